@@ -128,9 +128,7 @@ class SceneWriter:
         """Add a frame. T_cam_obj None = unlabelled. mask: (H, W) bool/uint8 in the image."""
         im_id = int(im_id)
         if image is not None:
-            p = self.scene_dir / "rgb" / f"{im_id:06d}.{self.image_ext}"
-            params = [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality] if self.image_ext == "jpg" else []
-            cv2.imwrite(str(p), image, params)
+            self.write_image(im_id, image)
         self.camera[im_id] = {"cam_K": [float(v) for v in np.asarray(self.K).reshape(-1)],
                               "depth_scale": 1.0}
         self.gt[im_id] = [] if T_cam_obj is None else [T_to_gt(T_cam_obj)]
@@ -146,6 +144,14 @@ class SceneWriter:
                 d = self.scene_dir / sub
                 d.mkdir(exist_ok=True)
                 cv2.imwrite(str(d / f"{im_id:06d}_000000.png"), (np.asarray(m) > 0).astype(np.uint8) * 255)
+
+    def image_path(self, im_id: int) -> Path:
+        return self.scene_dir / "rgb" / f"{int(im_id):06d}.{self.image_ext}"
+
+    def write_image(self, im_id: int, image: np.ndarray):
+        """Write the frame's image only (thread-safe: touches no label dict), BGR uint8."""
+        params = [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality] if self.image_ext == "jpg" else []
+        cv2.imwrite(str(self.image_path(im_id)), image, params)
 
     def finish(self, source: dict):
         save_json(self.scene_dir / "scene_camera.json", self.camera)

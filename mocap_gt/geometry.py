@@ -83,8 +83,10 @@ def T_to_rvec(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def rotation_angle(R: np.ndarray) -> float:
     """Angle [rad] of a rotation matrix (3, 3), in [0, pi]."""
+    # atan2(sin, cos) stays accurate near 0 and pi, where arccos(cos) loses half the digits
     c = (np.trace(R) - 1.0) / 2.0
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+    s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    return float(np.arctan2(s, c))
 
 
 def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:

@@ -108,6 +108,31 @@ class VideoReader:
         elif self.info.n_frames and idx + 1 < self.info.n_frames and self.damage is None:
             self.damage = f"video ends after {idx + 1} of {self.info.n_frames} frames (truncated?)"
 
+    def raw_frames(self, stride: int = 1, threads: bool = True,
+                   start: int = 0) -> Iterator[tuple[int, float, "av.VideoFrame"]]:
+        """Like :meth:`frames` but yield ``(index, time_s, av.VideoFrame)`` without converting,
+        for callers that read the planes themselves (e.g. luma for detection, chroma for a
+        small colour output). Damage is recorded in ``self.damage`` the same way."""
+        s = self._stream
+        if threads:
+            s.thread_type = "AUTO"
+        idx = -1
+        tb = float(s.time_base) if s.time_base else 1.0 / self.info.fps
+        try:
+            for packet in self._container.demux(s):
+                for fr in packet.decode():
+                    idx += 1
+                    if idx < start or (idx - start) % stride:
+                        continue
+                    t = float(fr.pts * tb) if fr.pts is not None else idx / self.info.fps
+                    yield idx, t, fr
+        except av.error.FFmpegError as e:
+            self.damage = f"decode error after frame {idx}: {e}"
+        if idx < 0 and self.damage is None:
+            self.damage = "no frame could be decoded"
+        elif self.info.n_frames and idx + 1 < self.info.n_frames and self.damage is None:
+            self.damage = f"video ends after {idx + 1} of {self.info.n_frames} frames (truncated?)"
+
     def close(self):
         self._container.close()
 

@@ -1,0 +1,247 @@
+"""Calibration outputs: Kalibr's results-cam.txt, report PNGs and report.json.
+
+results-cam.txt follows kalibr.md §4 line by line (``reprojection error: [mx, my] +- [sx, sy]`` =
+signed per-axis mean and population std of measured - predicted [px] over the inlier corners
+of the used views). The ``+-`` of the parameters are 1-sigma from the Gauss-Newton covariance
+scaled by the residual variance (Kalibr assumes 1 px corner noise instead).
+
+Plots (PNG, matplotlib Agg), as the pages of Kalibr's report-cam.pdf and a coverage map:
+``reprojection_errors.png`` (corners on the image canvas and error x vs y, coloured by view),
+``error_over_image.png`` (mean error norm per image cell), ``polar_error.png`` /
+``azimuthal_error.png`` (error norm against the ray's polar / azimuthal angle, with histograms),
+``coverage.png`` (corners used per image cell, with the cells never seen).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+
+_KALIBR_TYPE = {
+    "pinhole-radtan": "DistortedPinholeCameraGeometry",
+    "pinhole-equi": "EquidistantDistortedPinholeCameraGeometry",
+    "ds": "DoubleSphereCameraGeometry",
+    "eucm": "ExtendedUnifiedCameraGeometry",
+    "pinhole": "PinholeCameraGeometry",
+}
+
+
+def _arr(v) -> str:
+    """numpy str() of a 1-D array, as Kalibr prints it, without line wrapping."""
+    return np.array2string(np.asarray(v, float), max_line_width=10 ** 6)
+
+
+def results_text(result, target, rostopic: str = "/cam0/image_raw") -> str:
+    """The text of Kalibr's results-cam.txt for one camera."""
+    cam: Camera = result.camera
+    if cam.model.startswith("pinhole"):
+        proj, sproj = cam.intrinsics, result.sigma_intrinsics
+        dist, sdist = cam.distortion, result.sigma_distortion
+    else:  # ds/eucm: the shape parameters are part of the projection in Kalibr
+        proj, sproj = cam.intrinsics, result.sigma_intrinsics
+        dist, sdist = (), ()
+    mx, my = result.reproj_mean
+    sx, sy = result.reproj_std
+    lines = [
+        "Calibration results ",
+        "====================",
+        "Camera-system parameters:",
+        f"cam0 ({rostopic}):",
+        f"    type: <class 'aslam_cv.libaslam_cv_python.{_KALIBR_TYPE[cam.model]}'>",
+        f"    distortion: {_arr(dist)} +- {_arr(sdist)}",
+        f"    projection: {_arr(proj)} +- {_arr(sproj)}",
+        "    reprojection error: [%f, %f] +- [%f, %f]" % (mx, my, sx, sy),
+        "", "", "",
+        "Target configuration",
+        "====================",
+        "",
+    ]
+    if hasattr(target, "tag_rows"):
+        lines += ["  Type: aprilgrid", "  Tags: ", f"    Rows: {target.tag_rows}",
+                  f"    Cols: {target.tag_cols}", f"    Size: {target.tag_size} [m]",
+                  f"    Spacing {target.tag_size * target.tag_spacing} [m]"]
+    else:
+        lines += ["  Type: checkerboard", "  Rows", f"    Count: {target.rows}",
+                  f"    Distance: {target.row_spacing} [m]", "  Cols",
+                  f"    Count: {target.cols}", f"    Distance: {target.col_spacing} [m]"]
+    return "\n".join(lines) + "\n"
+
+
+def write_results_txt(path, result, target, rostopic: str = "/cam0/image_raw") -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(results_text(result, target, rostopic))
+    return path
+
+
+def results_path_for(camchain_path) -> Path:
+    """Kalibr's naming: calib/gopro.yaml -> calib/gopro-results-cam.txt."""
+    p = Path(camchain_path)
+    stem = p.stem[:-len("-camchain")] if p.stem.endswith("-camchain") else p.stem
+    return p.with_name(stem + "-results-cam.txt")
+
+
+def summary_lines(result) -> list[str]:
+    """Short human summary printed at the end of ``mocap-gt calibrate``."""
+    cam = result.camera
+    st = result.stats or {}
+    out = [f"model {cam.model}, {cam.resolution[0]}x{cam.resolution[1]}",
+           f"  intrinsics {_arr(cam.intrinsics)} +- {_arr(result.sigma_intrinsics)}"]
+    if cam.distortion:
+        out.append(f"  distortion {_arr(cam.distortion)} +- {_arr(result.sigma_distortion)}")
+    if st:
+        out.append(f"  frames examined {st['n_frames_examined']} (every {st['every']}), with target "
+                   f"{st['n_frames_with_target']}, usable {st['n_views_usable']}, used "
+                   f"{st['n_views_used']}")
+    out.append("  reprojection error [%.4f, %.4f] +- [%.4f, %.4f] px, rms %.4f px, %d outlier "
+               "corners removed" % (*result.reproj_mean, *result.reproj_std, result.reproj_rms,
+                                    result.n_outliers))
+    return out
+
+
+# ---------------------------------------------------------------------------- report
+def _collect(result):
+    uv, err, view, inl, rays = [], [], [], [], []
+    for k, v in enumerate(result.views):
+        uv.append(v.image_points)
+        err.append(v.residuals)
+        view.append(np.full(len(v.image_points), k))
+        inl.append(v.inlier)
+        p = v.object_points @ v.T_cam_target[:3, :3].T + v.T_cam_target[:3, 3]
+        rays.append(p / np.linalg.norm(p, axis=1, keepdims=True))
+    return (np.concatenate(uv), np.concatenate(err), np.concatenate(view), np.concatenate(inl),
+            np.concatenate(rays))
+
+
+def coverage_fraction(result, cells=(16, 9)) -> float:
+    """Fraction of image cells (grid ``cells`` = (nx, ny)) holding at least one inlier corner."""
+    uv, _, _, inl, _ = _collect(result)
+    w, h = result.camera.resolution
+    H, _, _ = np.histogram2d(uv[inl, 0], uv[inl, 1], bins=cells, range=[[-0.5, w - 0.5], [-0.5, h - 0.5]])
+    return float(np.mean(H > 0))
+
+
+def report_figures(result) -> dict:
+    """Numbers of report.json."""
+    cam = result.camera
+    uv, err, view, inl, rays = _collect(result)
+    en = np.linalg.norm(err[inl], axis=1)
+    polar = np.degrees(np.arccos(np.clip(rays[inl, 2], -1, 1)))
+    return {
+        "camera": {"model": cam.model, "resolution": list(cam.resolution),
+                   "intrinsics": list(cam.intrinsics), "distortion": list(cam.distortion),
+                   "sigma_intrinsics": list(result.sigma_intrinsics),
+                   "sigma_distortion": list(result.sigma_distortion)},
+        "reprojection_error_px": {"mean": list(result.reproj_mean), "std": list(result.reproj_std),
+                                  "rms": result.reproj_rms, "median_norm": float(np.median(en)),
+                                  "p95_norm": float(np.percentile(en, 95)),
+                                  "max_norm": float(en.max())},
+        "corners_used": int(inl.sum()), "outlier_corners_removed": int(result.n_outliers),
+        "views_used": len(result.views), "views_usable": int(result.n_usable),
+        "view_frames": [int(v.frame) for v in result.views],
+        "coverage_fraction_16x9": coverage_fraction(result),
+        "max_polar_angle_deg": float(polar.max()),
+        "recording": result.stats or {},
+    }
+
+
+def write_report(out_dir, result, target=None) -> list[Path]:
+    """Write the PNG plots and report.json into ``out_dir``; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cam = result.camera
+    w, h = cam.resolution
+    uv, err, view, inl, rays = _collect(result)
+    en = np.linalg.norm(err, axis=1)
+    written = []
+
+    def save(fig, name):
+        p = out / name
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        written.append(p)
+
+    # 1. reprojection errors (Kalibr page "camN: reprojection errors")
+    fig, ax = plt.subplots(1, 2, figsize=(14, 5.5))
+    sc = ax[0].scatter(uv[inl, 0], uv[inl, 1], c=view[inl], s=3, cmap="viridis")
+    if (~inl).any():
+        ax[0].scatter(uv[~inl, 0], uv[~inl, 1], marker="x", c="r", s=12, label="outliers removed")
+        ax[0].legend(loc="upper right")
+    ax[0].set(xlim=(-0.5, w - 0.5), ylim=(h - 0.5, -0.5), aspect="equal", xlabel="u [px]",
+              ylabel="v [px]", title="corners of all views (colour = view)")
+    ax[1].scatter(err[inl, 0], err[inl, 1], c=view[inl], s=3, cmap="viridis")
+    lim = max(1e-3, float(np.percentile(np.abs(err[inl]), 99.5)) * 1.2)
+    ax[1].set(xlim=(-lim, lim), ylim=(-lim, lim), aspect="equal", xlabel="error x [px]",
+              ylabel="error y [px]", title="reprojection errors (measured - predicted)")
+    ax[1].axhline(0, c="k", lw=0.5)
+    ax[1].axvline(0, c="k", lw=0.5)
+    fig.colorbar(sc, ax=ax[1], label="view index")
+    save(fig, "reprojection_errors.png")
+
+    # 2. error over the image (mean error norm per cell)
+    nx, ny = 32, max(2, round(32 * h / w))
+    S, xe, ye = np.histogram2d(uv[inl, 0], uv[inl, 1], bins=(nx, ny), weights=en[inl],
+                               range=[[-0.5, w - 0.5], [-0.5, h - 0.5]])
+    C, _, _ = np.histogram2d(uv[inl, 0], uv[inl, 1], bins=(nx, ny),
+                             range=[[-0.5, w - 0.5], [-0.5, h - 0.5]])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        M = np.where(C > 0, S / C, np.nan)
+    fig, ax = plt.subplots(figsize=(9, 9 * h / w + 1))
+    im = ax.imshow(M.T, extent=(-0.5, w - 0.5, h - 0.5, -0.5), cmap="magma", interpolation="nearest")
+    ax.set(xlabel="u [px]", ylabel="v [px]", title="mean reprojection error norm per cell [px] "
+                                                     "(blank = no corners)")
+    fig.colorbar(im, ax=ax, label="px", shrink=0.8)
+    save(fig, "error_over_image.png")
+
+    # 3. polar / azimuthal error (Kalibr's pages), angles of the ray in the camera frame
+    polar = np.degrees(np.arccos(np.clip(rays[:, 2], -1, 1)))
+    azim = np.degrees(np.arctan2(rays[:, 1], rays[:, 0]))
+    for name, ang, label in (("polar_error.png", polar, "polar angle [deg]"),
+                             ("azimuthal_error.png", azim, "azimuthal angle [deg]")):
+        fig, ax = plt.subplots(2, 1, figsize=(9, 7), sharex=True,
+                               gridspec_kw={"height_ratios": [3, 1]})
+        ax[0].scatter(ang[inl], en[inl], s=2, c=view[inl], cmap="viridis")
+        ax[0].set(ylabel="reprojection error norm [px]", title=f"error against {label}")
+        ax[1].hist(ang[inl], bins=60, color="0.4")
+        ax[1].set(xlabel=label, ylabel="corners")
+        save(fig, name)
+
+    # 4. coverage of the image by the corners used
+    cx, cy = 16, 9
+    H, _, _ = np.histogram2d(uv[inl, 0], uv[inl, 1], bins=(cx, cy),
+                             range=[[-0.5, w - 0.5], [-0.5, h - 0.5]])
+    fig, ax = plt.subplots(figsize=(9, 9 * h / w + 1))
+    im = ax.imshow(np.where(H > 0, H, np.nan).T, extent=(-0.5, w - 0.5, h - 0.5, -0.5),
+                   cmap="viridis", interpolation="nearest")
+    ax.scatter(uv[inl, 0], uv[inl, 1], s=0.3, c="w", alpha=0.5)
+    ax.set(xlabel="u [px]", ylabel="v [px]",
+           title=f"coverage: corners per cell ({100 * np.mean(H > 0):.0f}% of {cx}x{cy} cells seen; "
+                 "blank = never seen)")
+    fig.colorbar(im, ax=ax, label="corners", shrink=0.8)
+    save(fig, "coverage.png")
+
+    figs = report_figures(result)
+    p = out / "report.json"
+    p.write_text(json.dumps(figs, indent=2, default=_json_default))
+    written.append(p)
+    return written
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        v = float(o)
+        return v if math.isfinite(v) else None
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))

@@ -1,0 +1,262 @@
+"""Calibration-target detection: Kalibr aprilgrid (tag36h11, 2-bit border) and checkerboard.
+
+Aprilgrid detection uses the ``aprilgrid`` package (quad finder + tag36h11 decoder for 2-bit
+borders): on the real EuRoC frames it finds 36/36 tags where OpenCV's ArucoDetector
+(DICT_APRILTAG_36h11, markerBorderBits=2) finds 26-35 (measured, see the calibration report
+of issue 3). Around it we follow Kalibr's rules (kalibr.md §3):
+
+* the quad finder runs on a decimated copy of large images (longest side <= ``detect_max_side``);
+  the corners are then refined at full resolution with ``cv2.cornerSubPix`` (X-junctions thanks
+  to the grid's corner squares). The refinement runs on a lightly smoothed image (Gaussian,
+  sigma 1 px) with a window that scales with the tag size in pixels; on the EuRoC frames this
+  lowers the PnP RMS with the published intrinsics (e.g. 0.253 -> 0.243 px).
+* a tag is dropped when any corner lies within ``border_px`` (4) of the image border;
+* a corner is marked unobserved when the refinement moved it by more than sqrt(1.5) pixels of
+  the detection image (Kalibr: 1.5 px^2 on its full-resolution detections);
+* a view is usable only with at least ``min_tags`` tags (Kalibr's calibrator: max(rows, cols)+1).
+
+Checkerboards use ``cv2.findChessboardCorners`` (adaptive threshold, normalise, filter quads, as
+Kalibr) on the decimated image and ``cv2.cornerSubPix`` at full resolution; the whole board
+must be seen.
+
+Pixel coordinates everywhere are OpenCV's: integer values are pixel centres. A pixel (i, j)
+of an image decimated by a factor ``r`` (small = r * full) covers full-resolution coordinates
+[(i - 0.5) / r, (i + 0.5) / r), so small coordinates map as ``full = (small + 0.5) / r - 0.5``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+
+#: Tag family and border of Kalibr's aprilgrid (the only one Kalibr detects).
+APRILGRID_FAMILY = "tag36h11"
+APRILGRID_BORDER_BITS = 2
+
+_SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
+
+
+def is_aprilgrid(target) -> bool:
+    return hasattr(target, "tag_rows")
+
+
+def target_description(target) -> str:
+    """One phrase naming what the detector looks for (used in error messages)."""
+    if is_aprilgrid(target):
+        return (f"aprilgrid {APRILGRID_FAMILY}, {APRILGRID_BORDER_BITS}-bit border, "
+                f"{target.tag_rows}x{target.tag_cols} tags of {target.tag_size} m")
+    return f"checkerboard with {target.rows}x{target.cols} inner corners"
+
+
+@dataclass(frozen=True)
+class TargetObservation:
+    """The target as seen in one frame.
+
+    point_ids: (N,) int. aprilgrid: ``4 * tag_id + j``, j = Kalibr corner 0..3 (BL, BR, TR, TL
+    of the tag in the target frame); checkerboard: index into ``target.object_points()``.
+    image_points: (N, 2) float64 [px, OpenCV centres], refined. object_points: (N, 3) [m],
+    target frame. Only observed corners are listed (those that passed the refinement check).
+    tag_ids: tags kept (aprilgrid; sorted), () for a checkerboard. n_found: tags (aprilgrid) or
+    boards (checkerboard, 0/1) the detector found before the border rule. usable: enough tags
+    for calibration.
+    """
+
+    frame: int
+    time_s: float
+    image_size: tuple
+    point_ids: np.ndarray
+    image_points: np.ndarray
+    object_points: np.ndarray
+    tag_ids: tuple = ()
+    n_found: int = 0
+    usable: bool = False
+    rejected_corners: int = 0
+    tag_corners_px: dict = field(default_factory=dict, repr=False)  # tag id -> (4, 2), all four
+
+    @property
+    def n_points(self) -> int:
+        return int(len(self.point_ids))
+
+    def to_json(self, target) -> dict:
+        """JSON-ready dict: per tag its four refined corners [px], target points [m] and which
+        corners passed the refinement check (aprilgrid); or the board corners (checkerboard)."""
+        out = {"frame": self.frame, "time_s": round(float(self.time_s), 6),
+               "usable": bool(self.usable), "n_points": self.n_points}
+        if is_aprilgrid(target):
+            obj = target.object_points()
+            observed = set(int(i) for i in self.point_ids)
+            out["tags"] = [
+                {"id": int(t),
+                 "corners_px": np.round(self.tag_corners_px[t], 4).tolist(),
+                 "target_points": np.asarray(obj[t]).round(9).tolist(),
+                 "observed": [4 * t + j in observed for j in range(4)]}
+                for t in self.tag_ids]
+        else:
+            out["corners_px"] = np.round(self.image_points, 4).tolist()
+            out["target_points"] = self.object_points.round(9).tolist()
+        return out
+
+
+def _decimation(shape, max_side: int) -> float:
+    s = max(shape[:2])
+    return 1.0 if s <= max_side else max_side / s
+
+
+def _resize(gray: np.ndarray, r: float) -> np.ndarray:
+    if r == 1.0:
+        return gray
+    return cv2.resize(gray, None, fx=r, fy=r, interpolation=cv2.INTER_AREA)
+
+
+def _to_full(pts_small: np.ndarray, r: float) -> np.ndarray:
+    return pts_small if r == 1.0 else (pts_small + 0.5) / r - 0.5
+
+
+def _as_gray_u8(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if img.dtype != np.uint8:
+        raise InputError(f"images must be 8- or 16-bit, got {img.dtype}")
+    return img
+
+
+class TargetDetector:
+    """Detect one calibration target (from ``kalibr.read_target``) in grey images.
+
+    One detector per thread is safest (it holds no per-image state, but the aprilgrid package
+    gives no thread-safety promise).
+    """
+
+    def __init__(self, target, *, min_tags: int | None = None, border_px: float = 4.0,
+                 max_subpix_disp: float = math.sqrt(1.5), detect_max_side: int = 1280):
+        self.target = target
+        self.border_px = float(border_px)
+        self.max_subpix_disp = float(max_subpix_disp)
+        self.detect_max_side = int(detect_max_side)
+        if is_aprilgrid(target):
+            from aprilgrid import Detector
+
+            self._ag = Detector("t36h11")
+            self._obj = {int(k): np.asarray(v, float) for k, v in target.object_points().items()}
+            self.min_tags = (max(target.tag_rows, target.tag_cols) + 1) if min_tags is None \
+                else int(min_tags)
+        else:
+            self._ag = None
+            self._obj_cb = np.asarray(target.object_points(), float).reshape(-1, 3)
+            self.min_tags = 1
+
+    # ------------------------------------------------------------------ public
+    def detect(self, image: np.ndarray, frame: int = 0, time_s: float = 0.0) -> TargetObservation:
+        """Detect the target in ``image`` (H, W) uint8/uint16 grey (or BGR)."""
+        gray = _as_gray_u8(image)
+        if self._ag is not None:
+            return self._detect_aprilgrid(gray, frame, time_s)
+        return self._detect_checkerboard(gray, frame, time_s)
+
+    # ------------------------------------------------------------------ aprilgrid
+    def _find_tags(self, gray: np.ndarray) -> tuple[list[tuple[int, np.ndarray]], float]:
+        """Tags found by the aprilgrid quad finder + decoder on the decimated image.
+
+        Returns ([(tag_id, corners (4, 2) in full-resolution px, Kalibr corner order)], r)."""
+        from aprilgrid.detector import filter_duplicate_detections
+
+        r = _decimation(gray.shape, self.detect_max_side)
+        small = _resize(gray, r)
+        blur = cv2.GaussianBlur(small, (3, 3), 1)
+        quads = self._ag.apriltag_quad_thresh(blur)
+        quads = [cv2.cornerSubPix(blur, q.astype(np.float32), (5, 5), (-1, -1), _SUBPIX_CRITERIA)
+                 for q in quads]
+        dets = filter_duplicate_detections(self._ag.tag_family.decodeQuad(quads, small))
+        n_tags = len(self._obj)
+        out = []
+        for d in dets:
+            tid = int(d.tag_id)
+            if tid >= n_tags:  # Kalibr: ids beyond the grid are faulty detections
+                continue
+            # aprilgrid returns the corners in Kalibr's order (BL, BR, TR, TL of the tag);
+            # checked against the EuRoC frames with the published intrinsics.
+            c = np.asarray(d.corners, np.float64).reshape(4, 2)
+            out.append((tid, _to_full(c, r)))
+        return out, r
+
+    def _detect_aprilgrid(self, gray, frame, time_s) -> TargetObservation:
+        h, w = gray.shape
+        found, r = self._find_tags(gray)
+        b = self.border_px
+        kept = [(t, c) for t, c in found
+                if np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b)
+                          & (c[:, 1] <= h - 1 - b))]
+        kept.sort(key=lambda tc: tc[0])
+        usable = len(kept) >= self.min_tags
+        ids, img_pts, obj_pts, tag_corners = [], [], [], {}
+        rejected = 0
+        if kept:
+            smooth = cv2.GaussianBlur(gray, (0, 0), 1.0)
+            g = min(float(self.target.tag_spacing), 0.2)
+            max_disp = self.max_subpix_disp / r
+            for t, c in kept:
+                side = float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
+                # clean X-junction radius ~ min(spacing, border 0.2) * side; stay inside it
+                half = int(np.clip(0.75 * g * side, 2, 15))
+                ref = cv2.cornerSubPix(smooth, c.astype(np.float32).reshape(-1, 1, 2).copy(),
+                                       (half, half), (-1, -1), _SUBPIX_CRITERIA)
+                ref = ref.reshape(4, 2).astype(np.float64)
+                tag_corners[t] = ref
+                ok = np.linalg.norm(ref - c, axis=1) <= max_disp
+                rejected += int(np.sum(~ok))
+                for j in np.flatnonzero(ok):
+                    ids.append(4 * t + j)
+                    img_pts.append(ref[j])
+                    obj_pts.append(self._obj[t][j])
+        return TargetObservation(
+            frame=int(frame), time_s=float(time_s), image_size=(w, h),
+            point_ids=np.asarray(ids, int), image_points=np.asarray(img_pts, float).reshape(-1, 2),
+            object_points=np.asarray(obj_pts, float).reshape(-1, 3),
+            tag_ids=tuple(t for t, _ in kept), n_found=len(found), usable=bool(usable),
+            rejected_corners=rejected, tag_corners_px=tag_corners)
+
+    # ------------------------------------------------------------------ checkerboard
+    def _detect_checkerboard(self, gray, frame, time_s) -> TargetObservation:
+        h, w = gray.shape
+        tgt = self.target
+        pattern = (int(tgt.cols), int(tgt.rows))
+        r = _decimation(gray.shape, self.detect_max_side)
+        small = _resize(gray, r)
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FILTER_QUADS
+        ok, corners = cv2.findChessboardCorners(small, pattern, flags=flags)
+        empty = TargetObservation(int(frame), float(time_s), (w, h), np.zeros(0, int),
+                                  np.zeros((0, 2)), np.zeros((0, 3)))
+        if not ok:
+            return empty
+        c = corners.reshape(-1, 2).astype(np.float64)
+        if r != 1.0:
+            c = cv2.cornerSubPix(small, c.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1),
+                                 _SUBPIX_CRITERIA).reshape(-1, 2).astype(np.float64)
+            c = _to_full(c, r)
+        b = self.border_px
+        if not np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b) & (c[:, 1] <= h - 1 - b)):
+            return TargetObservation(int(frame), float(time_s), (w, h), np.zeros(0, int),
+                                     np.zeros((0, 2)), np.zeros((0, 3)), n_found=1)
+        # window: a third of the smallest square side in pixels (clean X-junction), >= 2.
+        # Kalibr checks no refinement displacement on checkerboards: all corners observed.
+        grid = c.reshape(pattern[1], pattern[0], 2)
+        d = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+                np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+        half = int(np.clip(d / 3.0, 2, 15))
+        ref = cv2.cornerSubPix(gray, c.astype(np.float32).reshape(-1, 1, 2).copy(), (half, half),
+                               (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2).astype(np.float64)
+        idx = np.arange(len(ref))
+        return TargetObservation(
+            frame=int(frame), time_s=float(time_s), image_size=(w, h), point_ids=idx,
+            image_points=ref, object_points=self._obj_cb, n_found=1, usable=True)
+
+
+def detect_target(image: np.ndarray, target, **kw) -> TargetObservation:
+    """Detect ``target`` in one image (convenience wrapper of :class:`TargetDetector`)."""
+    return TargetDetector(target, **kw).detect(image)

@@ -1,0 +1,90 @@
+"""Tag-cube rig tools.
+
+rig calibrate: bundle self-calibration of the tag poses on the cube. From the frames of the
+videos where two or more tags are seen together, every tag's pose on the cube is estimated by a
+bundle adjustment over the tag corners (robust loss, one reference tag held at its nominal pose so
+the cube frame, and the rig's mount T_object_cube, stay as they are). Prints how far each tag was
+from its nominal pose (translation in mm, rotation in degrees) and writes a rig file in the same
+format with the calibrated tag poses.
+
+example:
+  mocap-gt rig calibrate rec1.mp4 rec2.mp4 --camera calib/gopro.yaml --rig rigs/cube.yaml \\
+      --out rigs/cube_calibrated.yaml
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(p: argparse.ArgumentParser):
+    sub = p.add_subparsers(dest="rig_command", metavar="ACTION", required=True)
+    c = sub.add_parser("calibrate", help="bundle self-calibration of the tag poses on the cube",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("videos", nargs="+", metavar="VIDEO", help="videos showing the cube from many sides")
+    c.add_argument("--camera", required=True, metavar="CAMCHAIN",
+                   help="Kalibr camchain YAML (cam0; scaled to the video resolution if needed)")
+    c.add_argument("--rig", required=True, metavar="RIG", help="nominal rig YAML")
+    c.add_argument("--out", required=True, metavar="RIG_CALIBRATED", help="calibrated rig YAML to write")
+    c.add_argument("--reference", type=int, default=None, metavar="ID",
+                   help="tag id held at its nominal pose (default: the tag seen with others most often)")
+    c.add_argument("--stride", type=int, default=1, metavar="N",
+                   help="use every N-th frame (default: 1)")
+    c.add_argument("--max-frames", type=int, default=400, metavar="N",
+                   help="at most N frames with several tags enter the adjustment, evenly spread "
+                        "(default: 400)")
+    c.add_argument("--max-hamming", type=int, default=0, metavar="BITS",
+                   help="accept detections with up to this many corrected bits (default: 0)")
+    c.add_argument("--huber-px", type=float, default=1.0, metavar="PX",
+                   help="robust (Huber) loss scale [px] (default: 1.0)")
+    c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    c.set_defaults(_run=run)
+
+
+def run(args) -> int:
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    from ..errors import InputError
+    from ..kalibr import read_camchain
+    from ..rig import load_rig, save_rig
+    from ..rigcal import calibrate_rig, detect_in_videos
+
+    if args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    cam_path, rig_path = Path(args.camera), Path(args.rig)
+    if not cam_path.exists():
+        raise InputError("camera file not found", file=cam_path)
+    if not rig_path.exists():
+        raise InputError("rig file not found", file=rig_path)
+    camera = read_camchain(cam_path)
+    rig = load_rig(rig_path)
+    videos = [Path(v) for v in args.videos]
+    for v in videos:
+        if not v.exists():
+            raise InputError("video not found", file=v)
+    if args.reference is not None and args.reference not in rig.ids:
+        raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
+    progress = not args.no_progress and sys.stderr.isatty()
+    frames = detect_in_videos(videos, camera, rig, stride=args.stride,
+                              max_hamming=args.max_hamming, progress=progress)
+    # the detections carry normalised corners, so the (unscaled) camera only sets the px scale;
+    # use the video's scaled focal length for it
+    from ..video import VideoReader
+    with VideoReader(videos[0]) as vr:
+        size = (vr.info.width, vr.info.height)
+    cam = camera if tuple(camera.resolution) == size else camera.scaled(size)
+    res = calibrate_rig(cam, rig, frames, reference=args.reference, max_frames=args.max_frames,
+                        huber_px=args.huber_px)
+    out = save_rig(res.rig, Path(args.out))
+    print(f"frames used: {res.n_frames} (of {len(frames)}), tag observations: {res.n_observations}, "
+          f"reference tag: {res.reference}")
+    print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated")
+    print(f"{'tag':>5} {'frames':>7} {'moved [mm]':>11} {'turned [deg]':>13}")
+    for c in res.corrections:
+        note = "  (reference)" if c.tag_id == res.reference else ""
+        print(f"{c.tag_id:>5} {c.n_frames:>7} {c.translation * 1e3:>11.2f} "
+              f"{np.degrees(c.rotation):>13.3f}{note}")
+    print(f"wrote {out}")
+    return 0

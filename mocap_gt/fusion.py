@@ -1,0 +1,587 @@
+"""Tag detections -> cube pose -> object pose, frame by frame, with ambiguity handling and gating.
+
+Two methods (``PoseTracker(method=...)``):
+
+- ``"joint"`` (default): one PnP over all corners of all visible tags in the cube frame, on
+  undistorted normalised coordinates (K = I): SQPnP, then Levenberg-Marquardt refinement, then
+  ``T_cam_object = T_cam_cube @ inv(T_object_cube)``.
+- ``"average"`` (the original method): one IPPE pose per tag (both solutions considered),
+  each composed to an object pose, positions averaged, orientations by the weighted eigenvector
+  quaternion average (``geometry.average_quaternions``).
+
+Ambiguity. A planar target (one visible face) has two local minima of the reprojection error
+(the IPPE pair); with two faces seen at a grazing angle the second minimum can come close too.
+``joint`` therefore collects candidate poses (SQPnP, each visible face's two IPPE solutions
+refined over all corners, the pose predicted from the track), and accepts the best one only when
+it is *decisively* better: ``(RSS_2 - RSS_1) / sigma^2 > decisive_chi2`` (RSS in normalised
+units, sigma^2 the corner noise variance). Otherwise the candidate nearest to the rotation
+predicted from the previous frames' motion is taken; without usable history the frame is marked
+ambiguous and left unlabelled, keeping both hypotheses for a backward pass
+(:func:`resolve_backward`).
+
+Gating (``PoseEstimate.gate``): ``"ok"``, ``"no-tags"``, ``"ambiguous"``, ``"reproj"`` (RMS
+reprojection error above ``max_reproj_px`` even after dropping the worst tag), ``"jump"``
+(the pose moved faster than ``max_speed`` m/s or ``max_rate`` rad/s from the prediction),
+``"uncertain"`` (rotation standard deviation above ``max_rot_std``: a small far single face),
+``"outlier"`` (rejected by the smoother's Mahalanobis gate).
+
+Covariance. Each labelled estimate carries ``cov`` (6, 6): the covariance of the pose error
+of ``T_cam_cube`` as ``[dtheta (3) rad, dt (3) m]`` with ``R = exp(dtheta) R_hat`` (rotation
+perturbed on the left, in the camera frame) and ``t = t_hat + dt``, from the Gauss-Newton normal
+matrix of the corner residuals. The smoother (``smooth.py``) weights frames with it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import geometry as geo
+
+GATES = ("ok", "no-tags", "ambiguous", "reproj", "jump", "uncertain", "outlier")
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Pose of one frame. T_* are (4, 4) [m]; ``None`` = unlabelled (see ``gate``)."""
+
+    frame: int
+    time_s: float
+    T_cam_object: np.ndarray | None
+    T_cam_cube: np.ndarray | None
+    tags_used: tuple[int, ...]
+    reproj_rms_px: float
+    ambiguous: bool
+    gate: str
+    # optional additions (not in the original contract)
+    cov: np.ndarray | None = None              # (6, 6) [rad, m]^2 of T_cam_cube, see module doc
+    hypotheses: tuple["Hypothesis", ...] = ()  # competing minima (best first), for the smoother
+    smoothed: bool = False
+    max_tag_px: float = 0.0                    # longest edge of the largest tag used [px]
+    T_object_cube: np.ndarray | None = field(default=None, repr=False)  # (4, 4) the rig's
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One local minimum of a frame's reprojection error: T_cam_cube (4, 4) [m], its RSS excess
+    over the best minimum in units of the corner noise variance (chi^2, 0 for the best) and its
+    covariance (6, 6) (see module doc)."""
+
+    T_cam_cube: np.ndarray
+    dchi2: float
+    cov: np.ndarray
+
+
+# ----------------------------------------------------------------------------- PnP building blocks
+
+_LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+
+
+def _residuals(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
+    """Normalised reprojection residuals (2N,) of obj (N, 3) [m] under T (4, 4) vs norm (N, 2)."""
+    p = geo.transform_points(T, obj)
+    z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
+    return (p[:, :2] / z[:, None] - norm).ravel()
+
+
+def _perturb(T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """T with the left rotation perturbation d[:3] [rad] (camera frame) and translation d[3:] [m]."""
+    out = T.copy()
+    out[:3, :3] = Rotation.from_rotvec(d[:3]).as_matrix() @ T[:3, :3]
+    out[:3, 3] = T[:3, 3] + d[3:]
+    return out
+
+
+def pose_covariance(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, sigma2: float) -> np.ndarray:
+    """Covariance (6, 6) of the pose T (4, 4) fitted to obj (N, 3) / norm (N, 2), corner noise
+    variance sigma2 [normalised units^2]: sigma2 * (J^T J)^-1 with J the numerical Jacobian of the
+    residuals in the (dtheta, dt) parametrisation of the module doc."""
+    r0 = _residuals(T, obj, norm)
+    J = np.empty((len(r0), 6))
+    h = 1e-7
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h
+        J[:, i] = (_residuals(_perturb(T, d), obj, norm) - r0) / h
+    try:
+        return sigma2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return np.eye(6) * 1e6
+
+
+def refine_lm(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
+    """Levenberg-Marquardt refinement (cv2.solvePnPRefineLM, K = I) of T_cam_cube (4, 4)."""
+    rvec, tvec = geo.T_to_rvec(T)
+    rvec = rvec.reshape(3, 1).copy()
+    tvec = tvec.reshape(3, 1).copy()
+    rvec, tvec = cv2.solvePnPRefineLM(obj.astype(np.float64), norm.astype(np.float64), np.eye(3),
+                                      None, rvec, tvec, _LM_CRITERIA)
+    return geo.T_from_rvec(rvec.ravel(), tvec.ravel())
+
+
+def joint_pnp(obj: np.ndarray, norm: np.ndarray, T_init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """One PnP over all corners: obj (N, 3) [m] in the cube frame, norm (N, 2) undistorted
+    normalised image coordinates. SQPnP (global) then LM; with ``T_init`` (4, 4) LM starts there
+    instead. Returns (T_cam_cube (4, 4), residual sum of squares [normalised units^2])."""
+    obj = np.ascontiguousarray(obj, np.float64).reshape(-1, 3)
+    norm = np.ascontiguousarray(norm, np.float64).reshape(-1, 2)
+    if T_init is None:
+        ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            raise ValueError("SQPnP failed")
+        T_init = geo.T_from_rvec(rvec.ravel(), tvec.ravel())
+    T = refine_lm(T_init, obj, norm)
+    r = _residuals(T, obj, norm)
+    return T, float(r @ r)
+
+
+def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """Both IPPE solutions for coplanar points obj_plane (N, 3) with z = 0 [m] (the plane's
+    frame). Uses SOLVEPNP_IPPE_SQUARE for one square tag (4 points in IPPE order is not required
+    here: the generic SOLVEPNP_IPPE takes any coplanar layout). Returns [(T_cam_plane, RSS), ...]
+    sorted by RSS (normalised units^2)."""
+    obj_plane = np.ascontiguousarray(obj_plane, np.float64).reshape(-1, 3)
+    norm = np.ascontiguousarray(norm, np.float64).reshape(-1, 2)
+    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj_plane, norm, np.eye(3), None,
+                                            flags=cv2.SOLVEPNP_IPPE)
+    out = []
+    for rv, tv in zip(rvecs[:n], tvecs[:n]):
+        T = geo.T_from_rvec(np.ravel(rv), np.ravel(tv))
+        if T[2, 3] <= 0:
+            continue
+        r = _residuals(T, obj_plane, norm)
+        out.append((T, float(r @ r)))
+    return sorted(out, key=lambda x: x[1])
+
+
+def _rot_std(cov: np.ndarray | None) -> float:
+    """Largest standard deviation [rad] of the rotation part of a pose covariance (6, 6)."""
+    if cov is None:
+        return float("inf")
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0)))
+
+
+def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return geo.rotation_angle(Ra.T @ Rb)
+
+
+# ----------------------------------------------------------------------------- the tracker
+
+@dataclass(frozen=True)
+class _Obs:
+    """Corners of the usable detections of one frame."""
+    ids: tuple[int, ...]
+    obj: np.ndarray        # (N, 3) [m] cube frame
+    norm: np.ndarray       # (N, 2) normalised
+    per_tag: tuple         # ((id, obj (4,3), norm (4,2), px (4,2)), ...)
+
+
+class PoseTracker:
+    """Frame-by-frame pose of the object from tag detections; keeps the recent motion to resolve
+    ambiguities and gate jumps. One tracker per video (stateful), frames in time order.
+
+    camera: ``camera.Camera`` (its focal length converts normalised residuals to px).
+    rig: ``rig.Rig`` (tag poses on the cube, T_object_cube).
+    method: "joint" or "average".
+    corner_sigma_px: assumed corner noise [px] (floor of the per-frame estimate).
+    max_reproj_px: gate on the RMS reprojection error [px].
+    decisive_chi2: a candidate wins without history when its RSS is lower by this many sigma^2.
+    max_speed [m/s], max_rate [rad/s]: plausible motion of the object relative to the camera.
+    max_rot_std: largest rotation standard deviation [rad] of a labelled frame (None = no limit).
+    history_s: how old the last pose may be to serve as a prediction [s].
+    """
+
+    def __init__(self, camera, rig, method: str = "joint", *, corner_sigma_px: float = 0.3,
+                 max_reproj_px: float = 3.0, decisive_chi2: float = 25.0,
+                 max_speed: float = 5.0, max_rate: float = np.radians(720.0),
+                 history_s: float = 0.5, reset_after: int = 5, max_hyp_chi2: float = 100.0,
+                 max_rot_std: float | None = np.radians(1.0)):
+        if method not in ("joint", "average"):
+            raise ValueError(f"unknown fusion method {method!r}")
+        self.camera = camera
+        self.rig = rig
+        self.method = method
+        K = np.asarray(camera.K, float)
+        self.f_px = float((K[0, 0] + K[1, 1]) / 2.0)
+        self.sigma2_prior = (corner_sigma_px / self.f_px) ** 2
+        self.max_reproj_px = max_reproj_px
+        self.decisive_chi2 = decisive_chi2
+        self.max_speed = max_speed
+        self.max_rate = max_rate
+        self.history_s = history_s
+        self.reset_after = reset_after
+        self.max_hyp_chi2 = max_hyp_chi2
+        self.max_rot_std = max_rot_std
+        self.T_object_cube = np.asarray(rig.T_object_cube, float)
+        self.T_cube_object = geo.invert(self.T_object_cube)
+        self._tags = {t.id: t for t in rig.tags}
+        self._history: list[tuple[float, np.ndarray]] = []  # (time_s, T_cam_cube) of accepted frames
+        self._n_gated = 0
+
+    # -- prediction ----------------------------------------------------------------------------
+    def predict(self, time_s: float) -> np.ndarray | None:
+        """T_cam_cube (4, 4) extrapolated at constant velocity from the last accepted poses, or
+        None when there is no recent history."""
+        if not self._history or time_s - self._history[-1][0] > self.history_s:
+            return None
+        t1, T1 = self._history[-1]
+        if len(self._history) < 2:
+            return T1
+        t0, T0 = self._history[-2]
+        if t1 - t0 <= 0 or t1 - t0 > self.history_s:
+            return T1
+        s = (time_s - t1) / (t1 - t0)
+        # constant velocity in the camera frame: R = exp(s * log(R1 R0^T)) R1, t extrapolated
+        w = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(s * w).as_matrix() @ T1[:3, :3]
+        T[:3, 3] = T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
+        return T
+
+    def reset(self):
+        """Forget the motion history (e.g. at a cut in the video)."""
+        self._history.clear()
+        self._n_gated = 0
+
+    # -- observations --------------------------------------------------------------------------
+    def _observations(self, detections) -> _Obs | None:
+        per_tag = []
+        seen = set()
+        for d in detections:
+            tag = self._tags.get(int(d.tag_id))
+            if tag is None or d.tag_id in seen:
+                continue  # unknown id, or a duplicate id (cannot both be the cube's tag)
+            seen.add(d.tag_id)
+            per_tag.append((int(d.tag_id), np.asarray(tag.corners_cube(), float),
+                            np.asarray(d.corners_norm, float), np.asarray(d.corners_px, float)))
+        if not per_tag:
+            return None
+        per_tag.sort(key=lambda x: x[0])
+        return _Obs(tuple(p[0] for p in per_tag), np.vstack([p[1] for p in per_tag]),
+                    np.vstack([p[2] for p in per_tag]), tuple(per_tag))
+
+    def _faces(self, obs: _Obs) -> list[list[int]]:
+        """Groups of indices into obs.per_tag whose tags are coplanar (normals within 5 deg)."""
+        groups: list[list[int]] = []
+        normals = []
+        for i, (tid, *_rest) in enumerate(obs.per_tag):
+            n = self._tags[tid].T_cube_tag[:3, 2]
+            for g, ng in zip(groups, normals):
+                if n @ ng > np.cos(np.radians(5.0)):
+                    g.append(i)
+                    break
+            else:
+                groups.append([i])
+                normals.append(n)
+        return groups
+
+    def _sigma2(self, rss: float, n_pts: int) -> float:
+        dof = 2 * n_pts - 6
+        return max(self.sigma2_prior, rss / dof if dof > 0 else 0.0)
+
+    # -- candidates ----------------------------------------------------------------------------
+    def _candidates(self, obs: _Obs, T_pred: np.ndarray | None) -> list[tuple[np.ndarray, float]]:
+        """Local minima of the joint reprojection error: [(T_cam_cube, RSS)], sorted, deduplicated."""
+        cands = []
+        try:
+            cands.append(joint_pnp(obs.obj, obs.norm))
+        except (ValueError, cv2.error):
+            pass
+        for g in self._faces(obs):
+            tid0 = obs.per_tag[g[0]][0]
+            T_cube_plane = self._tags[tid0].T_cube_tag
+            obj_plane = geo.transform_points(geo.invert(T_cube_plane),
+                                             np.vstack([obs.per_tag[i][1] for i in g]))
+            obj_plane[:, 2] = 0.0
+            norm = np.vstack([obs.per_tag[i][2] for i in g])
+            try:
+                sols = planar_pnp(obj_plane, norm)
+            except cv2.error:
+                continue
+            for T_cam_plane, _ in sols:
+                T0 = T_cam_plane @ geo.invert(T_cube_plane)
+                cands.append(joint_pnp(obs.obj, obs.norm, T_init=T0))
+        if T_pred is not None:
+            cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_pred))
+        cands = [c for c in cands if np.all(geo.transform_points(c[0], obs.obj)[:, 2] > 0)]
+        cands.sort(key=lambda c: c[1])
+        out: list[tuple[np.ndarray, float]] = []
+        for T, rss in cands:
+            if all(_rot_angle(T[:3, :3], U[:3, :3]) > np.radians(0.5)
+                   or np.linalg.norm(T[:3, 3] - U[:3, 3]) > 1e-3 * max(1.0, T[2, 3]) for U, _ in out):
+                out.append((T, rss))
+        return out
+
+    def _choose(self, cands, n_pts: int, T_pred: np.ndarray | None):
+        """(T_cam_cube or None, ambiguous flag) from candidate minima."""
+        if not cands:
+            return None, False
+        T1, rss1 = cands[0]
+        if len(cands) == 1:
+            return T1, False
+        sigma2 = self._sigma2(rss1, n_pts)
+        decisive = (cands[1][1] - rss1) / sigma2 > self.decisive_chi2
+        if decisive:
+            return T1, False
+        if T_pred is not None:
+            # only minima that fit the corners comparably well compete
+            plausible = [c for c in cands if (c[1] - rss1) / sigma2 <= self.decisive_chi2]
+            ang = [_rot_angle(c[0][:3, :3], T_pred[:3, :3]) for c in plausible]
+            order = np.argsort(ang)
+            return plausible[order[0]][0], False
+        return None, True
+
+    # -- update --------------------------------------------------------------------------------
+    def _hypotheses(self, cands, obs: _Obs) -> tuple[Hypothesis, ...]:
+        """Candidates within ``max_hyp_chi2`` of the best, with covariances."""
+        if not cands:
+            return ()
+        sigma2 = self._sigma2(cands[0][1], len(obs.obj))
+        out = []
+        for T, rss in cands:
+            d = (rss - cands[0][1]) / sigma2
+            if d <= self.max_hyp_chi2:
+                out.append(Hypothesis(T, float(d), pose_covariance(T, obs.obj, obs.norm, sigma2)))
+        return tuple(out)
+
+    def _estimate(self, frame, time_s, T_cube, obs: _Obs, ids, gate="ok", ambiguous=False,
+                  hypotheses=()):
+        rss_norm = None
+        cov = None
+        rms = float("nan")
+        max_px = 0.0
+        if ids:
+            sel = [p for p in obs.per_tag if p[0] in ids]
+            max_px = max(float(np.max(np.linalg.norm(p[3] - np.roll(p[3], 1, axis=0), axis=1)))
+                         for p in sel)
+        if T_cube is not None:
+            sel = [p for p in obs.per_tag if p[0] in ids]
+            obj = np.vstack([p[1] for p in sel])
+            norm = np.vstack([p[2] for p in sel])
+            r = _residuals(T_cube, obj, norm)
+            rss_norm = float(r @ r)
+            rms = float(np.sqrt(rss_norm / len(obj))) * self.f_px
+            cov = pose_covariance(T_cube, obj, norm, self._sigma2(rss_norm, len(obj)))
+        labelled = gate == "ok" and T_cube is not None
+        return PoseEstimate(
+            frame=int(frame), time_s=float(time_s),
+            T_cam_object=(T_cube @ self.T_cube_object) if labelled else None,
+            T_cam_cube=T_cube if labelled else None,
+            tags_used=tuple(ids), reproj_rms_px=rms, ambiguous=ambiguous, gate=gate,
+            cov=cov if labelled else None, hypotheses=tuple(hypotheses), max_tag_px=max_px,
+            T_object_cube=self.T_object_cube)
+
+    def _decisive(self, hyps) -> bool:
+        d = sorted(h.dchi2 for h in hyps)
+        return len(d) < 2 or d[1] - d[0] > self.decisive_chi2
+
+    def _solve_joint(self, obs: _Obs, T_pred):
+        cands = self._candidates(obs, T_pred)
+        T, amb = self._choose(cands, len(obs.obj), T_pred)
+        return T, amb, cands
+
+    def _subset(self, obs: _Obs, keep: list[int]) -> _Obs:
+        pt = tuple(obs.per_tag[i] for i in keep)
+        return _Obs(tuple(p[0] for p in pt), np.vstack([p[1] for p in pt]),
+                    np.vstack([p[2] for p in pt]), pt)
+
+    def _rms_px(self, T, obs: _Obs) -> float:
+        r = _residuals(T, obs.obj, obs.norm)
+        return float(np.sqrt(r @ r / len(obs.obj))) * self.f_px
+
+    def _is_jump(self, T: np.ndarray, T_pred: np.ndarray | None, time_s: float) -> bool:
+        if T_pred is None:
+            return False
+        dt = max(time_s - self._history[-1][0], 1e-3)
+        d_ang = _rot_angle(T[:3, :3], T_pred[:3, :3])
+        d_pos = float(np.linalg.norm(T[:3, 3] - T_pred[:3, 3]))
+        # allowance: plausible motion plus the depth uncertainty of a small target far away
+        return bool(d_ang > self.max_rate * dt + np.radians(10.0)
+                    or d_pos > self.max_speed * dt + 0.02 * T[2, 3])
+
+    def update(self, frame: int, time_s: float, detections) -> PoseEstimate:
+        """Pose of one frame from its detections (list of ``detect.TagDetection``)."""
+        obs = self._observations(detections)
+        if obs is None:
+            return PoseEstimate(int(frame), float(time_s), None, None, (), float("nan"), False,
+                                "no-tags", T_object_cube=self.T_object_cube)
+        T_pred = self.predict(time_s)
+        solve = self._solve_joint if self.method == "joint" else self._solve_average
+        T, amb, cands = solve(obs, T_pred)
+        used = obs
+        if T is not None and self._rms_px(T, obs) > self.max_reproj_px and len(obs.per_tag) > 1:
+            # leave one tag out: a false or badly localised detection spoils the joint fit
+            best = None
+            for drop in range(len(obs.per_tag)):
+                sub = self._subset(obs, [i for i in range(len(obs.per_tag)) if i != drop])
+                Ts, amb_s, c_s = solve(sub, T_pred)
+                if Ts is not None:
+                    e = self._rms_px(Ts, sub)
+                    if best is None or e < best[0]:
+                        best = (e, Ts, amb_s, c_s, sub)
+            if best is not None and best[0] <= self.max_reproj_px:
+                _, T, amb, cands, used = best
+        if T is None:
+            return self._estimate(frame, time_s, None, used, used.ids,
+                                  gate="ambiguous" if amb else "reproj", ambiguous=amb,
+                                  hypotheses=self._hypotheses(cands, used) if amb else ())
+        if self._rms_px(T, used) > self.max_reproj_px:
+            return self._estimate(frame, time_s, T, used, used.ids, gate="reproj")
+        # the chosen pose first, then the other minima (the smoother may choose again)
+        hyps = self._hypotheses(cands, used)
+        hyps = tuple(sorted(hyps, key=lambda h: not np.allclose(h.T_cam_cube, T)))
+        hyps = hyps if len(hyps) > 1 else ()
+        est = self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps)
+        if self.max_rot_std is not None and _rot_std(est.cov) > self.max_rot_std:
+            # a small, far, single face: the rotation is not determined well enough to label;
+            # the smoother may still use it (with its covariance) between better frames
+            hyps = hyps or self._hypotheses(cands[:1], used)
+            return self._estimate(frame, time_s, T, used, used.ids, gate="uncertain",
+                                  hypotheses=hyps, ambiguous=not self._decisive(hyps))
+        if self._is_jump(T, T_pred, time_s):
+            self._n_gated += 1
+            if self._n_gated >= self.reset_after:
+                self.reset()  # the history itself was probably wrong: start afresh
+            return self._estimate(frame, time_s, T, used, used.ids, gate="jump", hypotheses=hyps)
+        self._n_gated = 0
+        self._history = (self._history + [(float(time_s), T)])[-2:]
+        return self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps,
+                              ambiguous=len(hyps) > 1 and not self._decisive(hyps))
+
+    # -- average fusion ------------------------------------------------------------------------
+    def _solve_average(self, obs: _Obs, T_pred):
+        """Per-tag IPPE poses composed to cube poses and averaged. Returns (T_cam_cube, amb, cands).
+
+        Per tag, both IPPE solutions (refined by LM on the tag's 4 corners) are considered: the
+        best is taken when decisive (as in ``joint``), else the one nearest the prediction, else
+        the one nearest the decisive tags' consensus; a tag left ambiguous is dropped.
+        Weights: w = area_px * cos(viewing angle) / (1 + (rms_px / corner_sigma)^2) -- bigger,
+        more frontal tags with smaller residuals weigh more (pixel area ~ corner count per
+        metre, the viewing angle foreshortens one axis, residual ~ detection quality).
+        """
+        per = []  # (id, [T_cam_cube candidates], decisive, weight inputs)
+        sig_px = np.sqrt(self.sigma2_prior) * self.f_px
+        for tid, obj_cube, norm, px in obs.per_tag:
+            tag = self._tags[tid]
+            obj_tag = geo.transform_points(geo.invert(tag.T_cube_tag), obj_cube)
+            obj_tag[:, 2] = 0.0
+            try:
+                sols = planar_pnp(obj_tag, norm)
+            except cv2.error:
+                continue
+            sols = [(refine_lm(T, obj_tag, norm), 0.0) for T, _ in sols]
+            sols = sorted(((T, float(_residuals(T, obj_tag, norm) @ _residuals(T, obj_tag, norm)))
+                           for T, _ in sols), key=lambda x: x[1])
+            if not sols:
+                continue
+            decisive = len(sols) == 1 or (sols[1][1] - sols[0][1]) / self._sigma2(sols[0][1], 4) \
+                > self.decisive_chi2
+            area = 0.5 * abs(np.cross(px[2] - px[0], px[3] - px[1]))
+            per.append((tid, [(T @ geo.invert(tag.T_cube_tag), T, rss) for T, rss in sols],
+                        decisive, area))
+        if not per:
+            return None, False, []
+        ref = T_pred
+        if ref is None:
+            dec = [p[1][0][0] for p in per if p[2]]
+            if dec:
+                ref = geo.average_poses(np.array(dec)) if len(dec) > 1 else dec[0]
+        if ref is None and len(per) > 1:
+            ref = self._consensus([p[1] for p in per])
+        chosen = []
+        for tid, sols, decisive, area in per:
+            if decisive:
+                chosen.append((tid, sols[0], area))
+            elif ref is not None:
+                k = int(np.argmin([_rot_angle(s[0][:3, :3], ref[:3, :3]) for s in sols]))
+                chosen.append((tid, sols[k], area))
+        if not chosen:
+            hyps = [(s[0], s[2]) for s in per[0][1]]
+            return None, True, hyps
+        Ts, w = [], []
+        for tid, (T_cam_cube, T_cam_tag, rss), area in chosen:
+            view = T_cam_tag[:3, 2]           # tag z (out of the face) in the camera
+            ray = T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
+            cos_view = max(abs(float(view @ ray)), 0.05)
+            rms_px = np.sqrt(rss / 4.0) * self.f_px
+            w.append(area * cos_view / (1.0 + (rms_px / sig_px) ** 2))
+            Ts.append(T_cam_cube @ self.T_cube_object)   # object poses are what gets averaged
+        T_obj = geo.average_poses(np.array(Ts), np.array(w)) if len(Ts) > 1 else Ts[0]
+        T_cube = T_obj @ self.T_object_cube
+        used_ids = [c[0] for c in chosen]
+        if len(used_ids) != len(obs.ids):
+            keep = [i for i, p in enumerate(obs.per_tag) if p[0] in used_ids]
+            obs2 = self._subset(obs, keep)
+            rss = float(_residuals(T_cube, obs2.obj, obs2.norm) @ _residuals(T_cube, obs2.obj, obs2.norm))
+            return T_cube, False, [(T_cube, rss)]
+        rss = float(_residuals(T_cube, obs.obj, obs.norm) @ _residuals(T_cube, obs.obj, obs.norm))
+        return T_cube, False, [(T_cube, rss)]
+
+
+    @staticmethod
+    def _consensus(sols_per_tag, max_spread=np.radians(5.0), margin=np.radians(10.0)):
+        """Cube pose on which one solution of every tag agrees: the combination of per-tag
+        solutions with the smallest largest pairwise rotation difference, accepted when that
+        spread is below ``max_spread`` and the next combination's is ``margin`` larger."""
+        import itertools
+
+        scores = []
+        for combo in itertools.product(*[range(len(s)) for s in sols_per_tag]):
+            Rs = [sols_per_tag[i][k][0][:3, :3] for i, k in enumerate(combo)]
+            spread = max(_rot_angle(a, b) for a, b in itertools.combinations(Rs, 2))
+            scores.append((spread, combo))
+        scores.sort(key=lambda x: x[0])
+        if scores[0][0] > max_spread or (len(scores) > 1 and scores[1][0] < scores[0][0] + margin):
+            return None
+        return sols_per_tag[0][scores[0][1][0]][0]
+
+
+def average_fusion(camera, rig, detections, T_pred=None):
+    """One-shot ``average`` fusion of one frame: T_cam_cube (4, 4) or None."""
+    tr = PoseTracker(camera, rig, method="average")
+    obs = tr._observations(detections)
+    if obs is None:
+        return None
+    return tr._solve_average(obs, T_pred)[0]
+
+
+# ----------------------------------------------------------------------------- backward pass
+
+def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
+                     max_dev: float = np.radians(20.0)) -> list[PoseEstimate]:
+    """Label ambiguous frames (typically the start of a track, before any decisive frame) with
+    the hypothesis nearest to the motion extrapolated backwards from the following labelled
+    frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
+    hypothesis is within ``max_dev`` [rad] of the prediction and the other is not.
+    estimates: in time order. Returns a new list (resolved frames get gate "ok", ambiguous
+    stays True as a record that it was resolved by motion)."""
+    out = list(estimates)
+    nxt: list[tuple[float, np.ndarray]] = []   # the two following accepted (time, T_cam_cube)
+    for i in range(len(out) - 1, -1, -1):
+        e = out[i]
+        if e.T_cam_cube is not None:
+            nxt = [(e.time_s, e.T_cam_cube)] + nxt[:1]
+            continue
+        if not (e.gate == "ambiguous" and e.hypotheses and nxt):
+            continue
+        t1, T1 = nxt[0]
+        if t1 - e.time_s > max_gap_s:
+            continue
+        R_pred = T1[:3, :3]
+        if len(nxt) > 1 and 0 < nxt[1][0] - t1 <= max_gap_s:
+            s = (e.time_s - t1) / (nxt[1][0] - t1)   # negative: backwards
+            w = Rotation.from_matrix(nxt[1][1][:3, :3] @ T1[:3, :3].T).as_rotvec()
+            R_pred = Rotation.from_rotvec(s * w).as_matrix() @ T1[:3, :3]
+        ang = [_rot_angle(h.T_cam_cube[:3, :3], R_pred) for h in e.hypotheses]
+        k = int(np.argmin(ang))
+        others = [a for j, a in enumerate(ang) if j != k]
+        if ang[k] > max_dev or (others and min(others) < max_dev):
+            continue
+        T = e.hypotheses[k].T_cam_cube
+        T_oc = e.T_object_cube if e.T_object_cube is not None else np.eye(4)
+        out[i] = replace(e, T_cam_cube=T, T_cam_object=T @ geo.invert(T_oc), gate="ok",
+                         cov=e.hypotheses[k].cov)
+        nxt = [(e.time_s, T)] + nxt[:1]
+    return out

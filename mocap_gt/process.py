@@ -1,0 +1,782 @@
+"""The marker labeller pipeline: videos -> tag detections -> fused object pose -> BOP scenes.
+
+``process_videos`` labels one video or a folder of videos (sorted by name; video k becomes
+scene k, numbered from 1) into ``DATASET/<split>/<scene:06d>`` (layout: ``bop.py``).
+``process_video`` does one video.
+
+Per frame (three stages overlapping in threads; cv2, pupil-apriltags and FFmpeg release the GIL):
+
+1. a decode thread reads the video with PyAV's threaded decoder;
+2. the calling thread detects tags on the full-resolution luma plane (no colour conversion) and
+   updates the pose tracker;
+3. a writer thread builds the output frame -- rectified into the output pinhole camera at
+   ``size`` -- and encodes it to PNG/JPG. For yuv420p video only the output's pixels are
+   resampled, straight from the Y, U, V planes (a full-resolution BGR conversion of a 4K frame
+   costs about as much as decoding it), then converted to BGR at output size.
+
+After the track: ambiguous frames are resolved backwards (``fusion.resolve_backward``),
+optionally smoothed (``--smooth rts``), and the labels are written: poses in the output
+camera (identical to the source camera's: identity rotation), its cam_K, masks and
+scene_gt_info when the rig has an object model, a per-frame quality file, and
+``scene_source.json``.
+
+Faults: a scene is written into a temporary folder and renamed into place when complete;
+``DATASET/manifest.json`` (atomic writes) lists finished scenes with the hash of their inputs
+(video sha256, camera and rig file contents, options), so a rerun skips them and a killed run
+leaves nothing half-done marked finished. A damaged video keeps the frames before the damage
+and is reported as failed.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import queue
+import shutil
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import __version__
+from .errors import InputError, MocapGtError, ProcessingError, VideoError
+from .video import VIDEO_EXTS, VideoReader, sha256_file
+
+MANIFEST = "manifest.json"
+IMAGE_FORMATS = ("png", "jpg")
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """Options of one ``process`` run (everything that changes the output is hashed).
+
+    size: output (width, height) [px]; stride: label every stride-th frame; fusion: "joint" |
+    "average"; smooth: "none" | "rts"; split: BOP split folder; image_format: "png" | "jpg";
+    masks: write masks + scene_gt_info when the rig has an object model; max_hamming: accepted
+    tag bit errors.
+    """
+
+    size: tuple[int, int] = (640, 480)
+    stride: int = 1
+    fusion: str = "joint"
+    smooth: str = "none"
+    split: str = "train"
+    image_format: str = "png"
+    masks: bool = True
+    max_hamming: int = 0
+
+    def __post_init__(self):
+        w, h = self.size
+        if w <= 0 or h <= 0 or w % 2 or h % 2:
+            raise InputError(f"--size must be two positive even numbers WxH, got {w}x{h}")
+        if self.stride < 1:
+            raise InputError(f"--stride must be >= 1, got {self.stride}")
+        if self.fusion not in ("joint", "average"):
+            raise InputError(f"--fusion must be joint or average, got {self.fusion!r}")
+        if self.smooth not in ("none", "rts"):
+            raise InputError(f"--smooth must be none or rts, got {self.smooth!r}")
+        if self.image_format not in IMAGE_FORMATS:
+            raise InputError(f"--image-format must be png or jpg, got {self.image_format!r}")
+        if not self.split or "/" in self.split or self.split.startswith("."):
+            raise InputError(f"--split must be a plain folder name, got {self.split!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["size"] = list(self.size)
+        return d
+
+
+@dataclass(frozen=True)
+class VideoResult:
+    """Outcome of one video. ``error``: the video failed (nothing or a partial scene written);
+    ``damage``: decoding stopped early (the frames before are labelled)."""
+
+    video: str
+    scene: str                     # "<split>/<scene:06d>"
+    frames: int = 0                # frames processed (after stride)
+    labelled: int = 0
+    median_tags: float = float("nan")
+    median_reproj_px: float = float("nan")
+    warnings: tuple[str, ...] = ()
+    damage: str | None = None
+    error: str | None = None
+    skipped: bool = False          # finished by an earlier run with the same inputs
+    seconds: float = 0.0
+    fps: float = 0.0
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None or self.damage is not None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["warnings"] = list(self.warnings)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "VideoResult":
+        d = dict(d)
+        d["warnings"] = tuple(d.get("warnings", ()))
+        known = VideoResult.__dataclass_fields__
+        return VideoResult(**{k: v for k, v in d.items() if k in known})
+
+
+# ----------------------------------------------------------------------------- inputs
+
+def list_videos(input_path: Path) -> list[Path]:
+    """One video, or the videos of a folder sorted by name. InputError when there are none."""
+    p = Path(input_path)
+    if not p.exists():
+        raise InputError("input not found", file=p)
+    if p.is_dir():
+        vids = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in VIDEO_EXTS)
+        if not vids:
+            raise InputError(f"no videos ({', '.join(sorted(VIDEO_EXTS))}) in folder", file=p)
+        return vids
+    if p.suffix.lower() not in VIDEO_EXTS:
+        raise InputError(f"not a video file (expected {', '.join(sorted(VIDEO_EXTS))})", file=p)
+    return [p]
+
+
+def load_camera(path: Path):
+    """cam0 of a Kalibr camchain YAML; InputError when the file is missing or malformed."""
+    from . import kalibr
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("camera file not found", file=path)
+    return kalibr.read_camchain(path)
+
+
+def load_rig_file(path: Path):
+    """The rig; ConfigError also for unknown keys (rig.py only warns about them): a mistyped key
+    such as ``mout:`` would otherwise label every frame with a wrong object pose."""
+    import warnings
+
+    from .errors import ConfigError
+    from .rig import load_rig
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("rig file not found", file=path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rig = load_rig(path)
+    unknown = [str(w.message) for w in caught if "unknown key" in str(w.message)]
+    if unknown:
+        keys = [m.split("'")[1] for m in unknown if m.count("'") >= 2]
+        raise ConfigError(f"unknown key{'s' if len(keys) > 1 else ''} "
+                          f"{', '.join(repr(k) for k in keys) or unknown[0]} (a typo would change "
+                          "the labels; remove or fix it)", file=path)
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return rig
+
+
+def camera_for_video(camera, video_size: tuple[int, int], video: Path):
+    """The camera at the video's resolution (scaled when calibrated at another resolution of the
+    same aspect ratio); InputError naming the video otherwise."""
+    if tuple(camera.resolution) == tuple(video_size):
+        return camera
+    try:
+        return camera.scaled(tuple(video_size))
+    except InputError as e:
+        raise InputError(e.message, file=video) from None
+
+
+def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: ProcessOptions) -> str:
+    """sha256 over everything that determines a scene's content."""
+    h = hashlib.sha256()
+    h.update(b"mocap-gt process v1\n")
+    h.update(video_sha256.encode() + b"\n")
+    h.update(hashlib.sha256(Path(camera_path).read_bytes()).hexdigest().encode() + b"\n")
+    h.update(hashlib.sha256(Path(rig_path).read_bytes()).hexdigest().encode() + b"\n")
+    h.update(json.dumps(options.to_dict(), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------- output frames
+
+class FrameRectifier:
+    """Output frames in the output pinhole camera from decoded PyAV frames, tables built once.
+
+    For 8-bit limited-range yuv420p frames the three planes are remapped at output size (chroma
+    tables = the luma tables averaged over 2x2 output pixels, in chroma-plane coordinates), then
+    converted to BGR with OpenCV's BT.601 I420 conversion (FFmpeg's default for untagged video);
+    the output carries 4:2:0 chroma like any JPEG or H.264 frame. Other pixel formats are
+    converted to full-resolution BGR first and remapped (slower).
+    """
+
+    def __init__(self, src_camera, out_camera):
+        import cv2
+
+        from .camera import Rectifier
+
+        self.rect = Rectifier(src_camera, out_camera)
+        w, h = out_camera.resolution
+        self.size = (w, h)
+        mx, my = self.rect.map_x, self.rect.map_y
+        # fixed-point tables (1/32 px) are about twice as fast in cv2.remap as float ones
+        self._y = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        # chroma sample j of a 4:2:0 plane sits at luma coordinate 2 j + 0.5 (centred siting)
+        cx = (cv2.resize(mx, (w // 2, h // 2), interpolation=cv2.INTER_AREA) - 0.5) / 2.0
+        cy = (cv2.resize(my, (w // 2, h // 2), interpolation=cv2.INTER_AREA) - 0.5) / 2.0
+        # invalid source pixels (-1e6) stay far outside after averaging: border colour
+        self._c = cv2.convertMaps(cx.astype(np.float32), cy.astype(np.float32), cv2.CV_16SC2)
+
+    def __call__(self, frame) -> np.ndarray:
+        """frame: av.VideoFrame at the source resolution -> BGR uint8 (h, w, 3) at output size."""
+        import cv2
+
+        fmt = frame.format.name
+        if fmt == "yuv420p" and getattr(frame, "color_range", 0) != 2:  # 2 = full (JPEG) range
+            W, H = frame.width, frame.height
+            planes = []
+            for i, (pw, ph) in enumerate(((W, H), ((W + 1) // 2, (H + 1) // 2), ((W + 1) // 2, (H + 1) // 2))):
+                p = frame.planes[i]
+                planes.append(np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:ph, :pw])
+            w, h = self.size
+            y = cv2.remap(planes[0], *self._y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=16)
+            u = cv2.remap(planes[1], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=128)
+            v = cv2.remap(planes[2], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=128)
+            i420 = np.concatenate([y, u.reshape(-1, w), v.reshape(-1, w)])
+            return cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420)
+        return self.rect.rectify(frame.to_ndarray(format="bgr24"))
+
+
+def luma(frame) -> np.ndarray:
+    """(H, W) uint8 grey of an av.VideoFrame: its Y plane when 8-bit YUV (no conversion)."""
+    from .video import _luma
+
+    return _luma(frame)
+
+
+# ----------------------------------------------------------------------------- one video
+
+_END = object()
+
+
+class _Decoder(threading.Thread):
+    """Decodes into a bounded queue so decoding overlaps detection."""
+
+    def __init__(self, reader: VideoReader, stride: int, maxsize: int = 6):
+        super().__init__(daemon=True, name="mocap-gt-decode")
+        self.reader, self.stride = reader, stride
+        self.q: queue.Queue = queue.Queue(maxsize)
+        self.error: BaseException | None = None
+        self.stop = threading.Event()
+
+    def run(self):
+        try:
+            for item in self.reader.raw_frames(stride=self.stride):
+                if self.stop.is_set():
+                    break
+                self.q.put(item)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer thread
+            self.error = e
+        finally:
+            self.q.put(_END)
+
+
+class _Writer(threading.Thread):
+    """Rectifies and encodes output frames from a bounded queue."""
+
+    def __init__(self, scene, rectify: FrameRectifier, maxsize: int = 6):
+        super().__init__(daemon=True, name="mocap-gt-write")
+        self.scene, self.rectify = scene, rectify
+        self.q: queue.Queue = queue.Queue(maxsize)
+        self.error: BaseException | None = None
+
+    def run(self):
+        while True:
+            item = self.q.get()
+            if item is _END:
+                return
+            if self.error is not None:
+                continue
+            try:
+                im_id, frame = item
+                self.scene.write_image(im_id, self.rectify(frame))
+            except BaseException as e:  # noqa: BLE001
+                self.error = e
+
+
+def _quality(est, smoothed: bool) -> dict:
+    rms = float(est.reproj_rms_px)
+    return {"tags": [int(t) for t in est.tags_used],
+            "reproj_rms_px": rms if np.isfinite(rms) else None,
+            "ambiguous": bool(est.ambiguous),
+            "smoothed": bool(smoothed),
+            "gate": str(est.gate),
+            "labelled": est.T_cam_object is not None,
+            "time_s": float(est.time_s)}
+
+
+def _mask_tools(rig, out_camera, enabled: bool):
+    """(renderer, message): a MaskRenderer for the rig's object, or None and why not."""
+    if not enabled:
+        return None, None
+    if getattr(rig, "object", None) is None:
+        return None, None
+    try:
+        from .mask import MaskRenderer
+        from .model import load_rig_model
+    except ImportError as e:
+        return None, f"masks skipped: {e}"
+    model = load_rig_model(rig)
+    return MaskRenderer(model, out_camera.K, tuple(out_camera.resolution)), None
+
+
+def _render_mask(renderer, T_cam_obj, size):
+    """(mask (H, W) bool in the image, scene_gt_info dict) from the renderer's output."""
+    from .bop import mask_info
+
+    out = renderer.render(T_cam_obj)
+    if isinstance(out, tuple):  # (full canvas, offset) for truncated silhouettes
+        full, offset = out[0], tuple(out[1])
+        info = mask_info(np.asarray(full) > 0, size, offset)
+        w, h = size
+        m = np.asarray(full)[offset[1]:offset[1] + h, offset[0]:offset[0] + w] > 0
+    else:
+        m = np.asarray(out) > 0
+        info = mask_info(m, size)
+    return m, info
+
+
+def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOptions, *,
+                  camera_file: Path | None = None, rig_file: Path | None = None,
+                  video_sha256: str | None = None, scene: str = "",
+                  on_frames: Callable[[int], None] | None = None,
+                  on_start: Callable[[int], None] | None = None) -> VideoResult:
+    """Label one video into ``scene_dir`` (written in place: the caller gives a temporary folder).
+
+    camera: ``Camera`` (scaled to the video's resolution here when needed); rig: ``Rig``.
+    on_start(n_expected_frames) and on_frames(n_new) report progress.
+    Returns the VideoResult (damage recorded, not raised). Raises MocapGtError on bad input.
+    """
+    from .bop import SceneWriter
+    from .camera import output_camera
+    from .detect import TagDetector
+    from .fusion import PoseTracker, resolve_backward
+
+    t0 = time.perf_counter()
+    video = Path(video)
+    reader = VideoReader(video)
+    info = reader.info
+    cam = camera_for_video(camera, (info.width, info.height), video)
+    out_cam = output_camera(cam, options.size)
+    rectify = FrameRectifier(cam, out_cam)
+    writer = SceneWriter(Path(scene_dir), out_cam.K, image_ext=options.image_format)
+    renderer, mask_msg = _mask_tools(rig, out_cam, options.masks)
+    warnings: list[str] = [mask_msg] if mask_msg else []
+
+    detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
+    tracker = PoseTracker(cam, rig, method=options.fusion)
+    if on_start:
+        on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
+
+    dec = _Decoder(reader, options.stride)
+    wr = _Writer(writer, rectify)
+    dec.start()
+    wr.start()
+    estimates = []
+    try:
+        while True:
+            item = dec.q.get()
+            if item is _END:
+                break
+            idx, t, frame = item
+            wr.q.put((idx, frame))
+            estimates.append(tracker.update(idx, t, detector.detect(luma(frame))))
+            if on_frames:
+                on_frames(1)
+            if wr.error is not None:
+                break
+    finally:
+        dec.stop.set()
+        while dec.is_alive():  # drain so the decoder can see the stop flag
+            try:
+                dec.q.get(timeout=0.1)
+            except queue.Empty:
+                pass
+        wr.q.put(_END)
+        wr.join()
+        reader.close()
+    if dec.error is not None:
+        raise dec.error
+    if wr.error is not None:
+        raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
+
+    estimates = resolve_backward(estimates)
+    if options.smooth == "rts":
+        from .smooth import smooth_track
+
+        estimates = smooth_track(estimates)
+
+    size = tuple(out_cam.resolution)
+    n_tags, rms = [], []
+    for est in estimates:
+        T = est.T_cam_object
+        smoothed = bool(getattr(est, "smoothed", False))
+        mask = inf = None
+        if T is not None:
+            n_tags.append(len(est.tags_used))
+            if np.isfinite(est.reproj_rms_px):
+                rms.append(float(est.reproj_rms_px))
+            if renderer is not None:
+                mask, inf = _render_mask(renderer, T, size)
+        writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
+    labelled = sum(e.T_cam_object is not None for e in estimates)
+    if reader.damage:
+        warnings.append(f"damaged video: {reader.damage}")
+    if estimates and not labelled:
+        warnings.append("no frame labelled")
+    source = {
+        "path": str(video.resolve()), "name": video.name, "size": video.stat().st_size,
+        "sha256": video_sha256 or sha256_file(video), "fps": info.fps,
+        "resolution": [info.width, info.height], "codec": info.codec,
+        "frames_decoded": len(estimates), "damage": reader.damage,
+        "timestamps": {str(e.frame): float(e.time_s) for e in estimates},
+        "camera_file": str(camera_file) if camera_file else None,
+        "rig_file": str(rig_file) if rig_file else None,
+        "camera": {"model": cam.model, "intrinsics": list(cam.intrinsics),
+                   "distortion": list(cam.distortion), "resolution": list(cam.resolution)},
+        "output_camera": {"K": [float(v) for v in np.asarray(out_cam.K).reshape(-1)],
+                          "resolution": list(size)},
+        "options": options.to_dict(), "mocap_gt_version": __version__,
+    }
+    writer.finish(source)
+    dt = time.perf_counter() - t0
+    return VideoResult(
+        video=str(video), scene=scene, frames=len(estimates), labelled=int(labelled),
+        median_tags=float(np.median(n_tags)) if n_tags else float("nan"),
+        median_reproj_px=float(np.median(rms)) if rms else float("nan"),
+        warnings=tuple(warnings), damage=reader.damage, seconds=dt,
+        fps=len(estimates) / dt if dt > 0 else 0.0)
+
+
+# ----------------------------------------------------------------------------- batches
+
+@dataclass(frozen=True)
+class _Task:
+    video: str
+    scene: str          # "<split>/<scene:06d>"
+    dataset: str
+    camera_file: str
+    rig_file: str
+    options: ProcessOptions
+    sha256: str
+    input_hash: str
+
+
+def _scene_path(dataset: Path, scene: str) -> Path:
+    return Path(dataset) / scene
+
+
+def _tmp_dir(dataset: Path, scene: str) -> Path:
+    split, sid = scene.split("/")
+    return Path(dataset) / split / f".tmp-{sid}-{os.getpid()}"
+
+
+def _install_scene(tmp: Path, final: Path):
+    """Move a complete scene into place, replacing an older one (never half-replaced: the old
+    one is renamed away first, then the new one renamed in)."""
+    old = None
+    if final.exists():
+        old = final.with_name(f".old-{final.name}-{os.getpid()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
+    """Process one video into a temporary folder and move it into place; errors -> result."""
+    dataset = Path(task.dataset)
+    tmp = _tmp_dir(dataset, task.scene)
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        camera = load_camera(Path(task.camera_file))
+        rig = load_rig_file(Path(task.rig_file))
+        res = process_video(Path(task.video), tmp, camera, rig, task.options,
+                            camera_file=Path(task.camera_file), rig_file=Path(task.rig_file),
+                            video_sha256=task.sha256, scene=task.scene,
+                            on_frames=on_frames, on_start=on_start)
+    except MocapGtError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return VideoResult(video=task.video, scene=task.scene, error=str(e))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _install_scene(tmp, _scene_path(dataset, task.scene))
+    return res
+
+
+# progress from worker processes: (kind, task index, n) on a multiprocessing queue
+_progress_q = None
+
+
+def _init_worker(q):
+    global _progress_q
+    _progress_q = q
+
+
+def _run_task_in_worker(i: int, task: _Task) -> dict:
+    q = _progress_q
+    pending = [0]
+
+    def on_frames(n):
+        pending[0] += n
+        if pending[0] >= 10 and q is not None:
+            q.put(("frames", i, pending[0]))
+            pending[0] = 0
+
+    def on_start(n):
+        if q is not None:
+            q.put(("start", i, n))
+
+    res = _run_task(task, on_frames, on_start)
+    if q is not None and pending[0]:
+        q.put(("frames", i, pending[0]))
+    return res.to_dict()
+
+
+class Manifest:
+    """DATASET/manifest.json: finished scenes -> {video, input_hash, result}. Atomic writes."""
+
+    def __init__(self, dataset: Path):
+        from .bop import load_json
+
+        self.path = Path(dataset) / MANIFEST
+        self.data = {"version": 1, "scenes": {}}
+        if self.path.exists():
+            d = load_json(self.path, keys_to_int=False)
+            if not isinstance(d, dict) or not isinstance(d.get("scenes"), dict):
+                raise InputError("not a mocap-gt manifest (no 'scenes')", file=self.path)
+            self.data = d
+
+    def finished(self, scene: str, ihash: str, dataset: Path) -> dict | None:
+        e = self.data["scenes"].get(scene)
+        if e and e.get("input_hash") == ihash and (_scene_path(dataset, scene) / "scene_gt.json").exists():
+            return e
+        return None
+
+    def remove(self, scene: str):
+        if self.data["scenes"].pop(scene, None) is not None:
+            self.save()
+
+    def add(self, scene: str, ihash: str, result: VideoResult):
+        self.data["scenes"][scene] = {"video": result.video, "input_hash": ihash,
+                                      "result": result.to_dict()}
+        self.save()
+
+    def save(self):
+        from .bop import save_json
+
+        save_json(self.path, self.data)
+
+
+class _Progress:
+    """Per-video and overall tqdm bars (stderr; frames/s and ETA)."""
+
+    def __init__(self, enabled: bool, total: int):
+        from tqdm import tqdm
+
+        self.tqdm = tqdm
+        self.enabled = enabled
+        self.overall = tqdm(total=total or None, desc="all videos", unit="frame",
+                            position=0, disable=not enabled, dynamic_ncols=True)
+        self.bars: dict[int, object] = {}
+
+    def start(self, i: int, name: str, n: int):
+        self.bars[i] = self.tqdm(total=n or None, desc=name, unit="frame", leave=False,
+                                 position=1 + len(self.bars) % 8, disable=not self.enabled,
+                                 dynamic_ncols=True)
+
+    def frames(self, i: int, n: int):
+        if i in self.bars:
+            self.bars[i].update(n)
+        self.overall.update(n)
+
+    def end(self, i: int):
+        bar = self.bars.pop(i, None)
+        if bar is not None:
+            bar.close()
+
+    def close(self):
+        for i in list(self.bars):
+            self.end(i)
+        self.overall.close()
+
+
+def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset: Path,
+                   options: ProcessOptions = ProcessOptions(), *, jobs: int = 1,
+                   progress: bool = True, log: Callable[[str], None] | None = None) -> list[VideoResult]:
+    """Label every video of ``input_path`` into ``dataset`` (one scene per video).
+
+    Checks all inputs before any work starts: InputError for a missing input/camera/rig, a bad
+    rig, or a video whose aspect ratio differs from the calibration. Videos that cannot be
+    decoded (or only partly) are reported in their VideoResult; the caller decides the exit code
+    (``any(r.failed for r in results)``). Scenes finished by an earlier run with the same inputs
+    are skipped (``skipped=True``).
+    """
+    videos = list_videos(input_path)
+    camera_file, rig_file, dataset = Path(camera_file), Path(rig_file), Path(dataset)
+    camera = load_camera(camera_file)
+    rig = load_rig_file(rig_file)
+    if jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {jobs}")
+    if dataset.exists() and not dataset.is_dir():
+        raise InputError("output exists and is not a folder", file=dataset)
+
+    # every video's resolution against the calibration, before any work
+    sizes: dict[int, int] = {}
+    open_errors: dict[int, str] = {}
+    for i, v in enumerate(videos):
+        try:
+            with VideoReader(v) as r:
+                camera_for_video(camera, (r.info.width, r.info.height), v)
+                sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
+        except VideoError as e:
+            open_errors[i] = str(e)
+    dataset.mkdir(parents=True, exist_ok=True)
+    split_dir = dataset / options.split
+    split_dir.mkdir(exist_ok=True)
+    for p in list(split_dir.glob(".tmp-*")) + list(split_dir.glob(".old-*")):
+        shutil.rmtree(p, ignore_errors=True)  # leftovers of a killed run
+    manifest = Manifest(dataset)
+    _write_models_once(rig, dataset, options, log)
+
+    results: dict[int, VideoResult] = {}
+    tasks: dict[int, _Task] = {}
+    for i, v in enumerate(videos):
+        scene = f"{options.split}/{i + 1:06d}"
+        if i in open_errors:
+            manifest.remove(scene)
+            results[i] = VideoResult(video=str(v), scene=scene, error=open_errors[i])
+            continue
+        sha = sha256_file(v)
+        ih = input_hash(sha, camera_file, rig_file, options)
+        done = manifest.finished(scene, ih, dataset)
+        if done is not None:
+            r = VideoResult.from_dict(done["result"])
+            results[i] = replace(r, skipped=True)
+            continue
+        manifest.remove(scene)  # about to be replaced: not finished any more
+        tasks[i] = _Task(str(v), scene, str(dataset), str(camera_file), str(rig_file),
+                         options, sha, ih)
+
+    prog = _Progress(progress, sum(sizes.get(i, 0) for i in tasks))
+    try:
+        if jobs == 1 or len(tasks) <= 1:
+            for i, task in tasks.items():
+                name = Path(task.video).name
+                res = _run_task(task, on_frames=lambda n, i=i: prog.frames(i, n),
+                                on_start=lambda n, i=i, name=name: prog.start(i, name, n))
+                prog.end(i)
+                results[i] = res
+                if res.error is None:
+                    manifest.add(task.scene, task.input_hash, res)
+                if log:
+                    log(_one_line(res))
+        else:
+            _run_parallel(tasks, jobs, prog, results, manifest, log)
+    finally:
+        prog.close()
+    return [results[i] for i in range(len(videos))]
+
+
+def _run_parallel(tasks, jobs, prog, results, manifest, log):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")  # no fork of a process with decoder/writer threads
+    with ctx.Manager() as mgr:
+        q = mgr.Queue()
+        stop = threading.Event()
+
+        def pump():
+            while not stop.is_set() or not q.empty():
+                try:
+                    kind, i, n = q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if kind == "start":
+                    prog.start(i, Path(tasks[i].video).name, n)
+                else:
+                    prog.frames(i, n)
+
+        th = threading.Thread(target=pump, daemon=True)
+        th.start()
+        try:
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
+                                     initargs=(q,)) as ex:
+                futs = {ex.submit(_run_task_in_worker, i, t): i for i, t in tasks.items()}
+                for f in as_completed(futs):
+                    i = futs[f]
+                    res = VideoResult.from_dict(f.result())
+                    prog.end(i)
+                    results[i] = res
+                    if res.error is None:
+                        manifest.add(tasks[i].scene, tasks[i].input_hash, res)
+                    if log:
+                        log(_one_line(res))
+        finally:
+            stop.set()
+            th.join()
+
+
+def _write_models_once(rig, dataset: Path, options: ProcessOptions, log):
+    """DATASET/models/obj_000001.ply + models_info.json from the rig's object (once)."""
+    if not options.masks or getattr(rig, "object", None) is None:
+        return
+    models = dataset / "models"
+    if (models / "models_info.json").exists():
+        return
+    try:
+        from .model import load_rig_model, write_bop_models
+    except ImportError as e:
+        if log:
+            log(f"BOP models not written: {e}")
+        return
+    # each file is replaced atomically and models_info.json is written last
+    write_bop_models(dataset, load_rig_model(rig))
+
+
+def _one_line(r: VideoResult) -> str:
+    if r.error:
+        return f"{r.scene}: {Path(r.video).name}: FAILED: {r.error}"
+    s = f"{r.scene}: {Path(r.video).name}: {r.labelled}/{r.frames} frames labelled"
+    if r.fps:
+        s += f", {r.fps:.1f} frames/s"
+    if r.damage:
+        s += f"; DAMAGED: {r.damage}"
+    return s
+
+
+def summary_table(results: list[VideoResult]) -> str:
+    """Markdown table: per video frames, labelled, median tags/frame, median reprojection, warnings."""
+    rows = ["| scene | video | frames | labelled | median tags | median reproj [px] | warnings |",
+            "|---|---|---:|---:|---:|---:|---|"]
+
+    def f(x, fmt):
+        return "-" if x is None or not np.isfinite(x) else format(x, fmt)
+
+    for r in results:
+        warn = list(r.warnings)
+        if r.error:
+            warn = [f"FAILED: {r.error}"] + warn
+        if r.skipped:
+            warn = ["skipped (finished earlier)"] + warn
+        pct = f" ({100.0 * r.labelled / r.frames:.0f}%)" if r.frames else ""
+        rows.append(f"| {r.scene} | {Path(r.video).name} | {r.frames} | {r.labelled}{pct} | "
+                    f"{f(r.median_tags, '.1f')} | {f(r.median_reproj_px, '.2f')} | "
+                    f"{'; '.join(warn) or '-'} |")
+    return "\n".join(rows)

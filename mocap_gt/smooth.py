@@ -1,0 +1,216 @@
+"""Fixed-interval smoothing of a pose track on SE(3), with ambiguity resolution and outlier gating.
+
+Input: the ``PoseEstimate`` list of one video from ``fusion.PoseTracker`` (time order). Output:
+the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (gate
+``"outlier"``), frames without tags left unlabelled (no pose is ever invented for them).
+
+1. Tracks. Frames with a pose or pose hypotheses are split into tracks at gaps longer than
+   ``max_gap_s``.
+2. Hypothesis choice (Viterbi). A frame may carry several local minima of its reprojection error
+   (``PoseEstimate.hypotheses``, the planar two-fold ambiguity). Along a track the sequence of
+   minima with the least total cost is chosen: emission = the minimum's chi^2 excess over the
+   frame's best, transition = (rotation change / allowed change)^2 with the allowed change from
+   ``rate_sigma`` [rad/s] x dt plus both poses' rotation uncertainty. The true branch fits the
+   corners better on average and is continuous with the frames where several faces decide, so
+   the evidence of the whole track (forwards and backwards) decides each frame.
+3. Rauch-Tung-Striebel smoother. State x = [dphi (3), omega (3), p (3), v (3)]: rotation error
+   dphi [rad] about a nominal rotation R_bar_k (R = exp(dphi) R_bar_k, camera frame, the
+   convention of the fusion covariances), angular velocity omega [rad/s] (camera frame),
+   position p [m] of the cube origin, velocity v [m/s]. White-noise acceleration model
+   (``q_acc`` [m^2/s^3], ``q_alpha`` [rad^2/s^3]); the rotation is propagated in the tangent
+   space of the nominal trajectory: dphi_{k+1} = dphi_k + omega dt - log(R_bar_{k+1} R_bar_k^T)
+   (first order in the small dphi; relinearised ``iterations`` times about the smoothed track).
+   Measurements: each frame's pose with its covariance ``PoseEstimate.cov``.
+   Outliers: innovations with Mahalanobis distance^2 above ``gate_chi2`` (6 dof) are not used and
+   the frame is unlabelled (gate "outlier"); frames whose smoothed rotation is still too
+   uncertain (``max_rot_std``) too (gate "uncertain"). (The filter equations are written out because no installed library
+   smooths on SO(3) x R^3 with per-step tangent-space inputs.)
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import geometry as geo
+from .fusion import PoseEstimate
+
+
+def _log(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def _exp(w: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def _candidates(e: PoseEstimate) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """[(T_cam_cube, dchi2, cov)] of a frame; the tracker's choice first."""
+    if e.hypotheses:
+        return [(h.T_cam_cube, h.dchi2, h.cov) for h in e.hypotheses]
+    if e.T_cam_cube is not None:
+        cov = e.cov if e.cov is not None else np.diag([1e-4] * 3 + [1e-4] * 3)
+        return [(e.T_cam_cube, 0.0, cov)]
+    return []
+
+
+def _usable(e: PoseEstimate) -> bool:
+    return e.T_cam_cube is not None or (bool(e.hypotheses) and e.gate in ("ok", "ambiguous", "jump", "uncertain"))
+
+
+def _viterbi(cands: list[list], times: np.ndarray, rate_sigma: float) -> list[int]:
+    """Index of the chosen candidate per frame (min emission + transition cost)."""
+    n = len(cands)
+    cost = [np.array([c[1] for c in cands[0]], float)]
+    back = []
+    for k in range(1, n):
+        dt = max(times[k] - times[k - 1], 1e-3)
+        prev, cur = cands[k - 1], cands[k]
+        trans = np.empty((len(prev), len(cur)))
+        for i, a in enumerate(prev):
+            for j, b in enumerate(cur):
+                ang = geo.rotation_angle(a[0][:3, :3].T @ b[0][:3, :3])
+                var = (rate_sigma * dt) ** 2 + np.trace(a[2][:3, :3]) + np.trace(b[2][:3, :3])
+                trans[i, j] = ang ** 2 / var
+        tot = cost[-1][:, None] + trans
+        back.append(np.argmin(tot, axis=0))
+        cost.append(tot.min(axis=0) + np.array([c[1] for c in cur], float))
+    idx = [int(np.argmin(cost[-1]))]
+    for b in reversed(back):
+        idx.append(int(b[idx[-1]]))
+    return idx[::-1]
+
+
+def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, p0_scale):
+    """One RTS pass. Rm (n, 3, 3), pm (n, 3) measurements, covs (n, 6, 6) [dtheta, dt],
+    R_bar (n, 3, 3) nominal rotations. Returns (R_s (n,3,3), p_s (n,3), P_s (n,12,12), used (n,))."""
+    n = len(times)
+    H = np.zeros((6, 12))
+    H[:3, 0:3] = np.eye(3)
+    H[3:, 6:9] = np.eye(3)
+    xf = np.zeros((n, 12))
+    Pf = np.zeros((n, 12, 12))
+    xp = np.zeros((n, 12))
+    Pp = np.zeros((n, 12, 12))
+    Fs = np.zeros((n, 12, 12))
+    used = np.ones(n, bool)
+    x = np.zeros(12)
+    x[0:3] = _log(Rm[0] @ R_bar[0].T)
+    x[6:9] = pm[0]
+    P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
+    n_rej = 0
+    for k in range(n):
+        if k > 0:
+            dt = max(times[k] - times[k - 1], 1e-6)
+            F = np.eye(12)
+            F[0:3, 3:6] = np.eye(3) * dt
+            F[6:9, 9:12] = np.eye(3) * dt
+            u = np.zeros(12)
+            u[0:3] = -_log(R_bar[k] @ R_bar[k - 1].T)
+            Q = np.zeros((12, 12))
+            for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc)):
+                blk = q * np.block([[np.eye(3) * dt ** 3 / 3, np.eye(3) * dt ** 2 / 2],
+                                    [np.eye(3) * dt ** 2 / 2, np.eye(3) * dt]])
+                Q[sl, sl] = blk
+            x = F @ x + u
+            P = F @ P @ F.T + Q
+            Fs[k] = F
+        xp[k], Pp[k] = x, P
+        z = np.concatenate([_log(Rm[k] @ R_bar[k].T), pm[k]])
+        y = z - H @ x
+        S = H @ P @ H.T + covs[k]
+        try:
+            Si = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            Si = np.linalg.pinv(S)
+        d2 = float(y @ Si @ y)
+        if k > 0 and d2 > gate_chi2 and n_rej < 5:
+            used[k] = False
+            n_rej += 1
+        else:
+            if k > 0 and d2 > gate_chi2:
+                # five rejections in a row: the motion model lost the track; restart from here
+                x = np.zeros(12)
+                x[0:3] = z[0:3]
+                x[6:9] = z[3:]
+                P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
+                xp[k], Pp[k] = x, P
+                S = H @ P @ H.T + covs[k]
+                Si = np.linalg.inv(S)
+                y = z - H @ x
+            n_rej = 0
+            Kg = P @ H.T @ Si
+            x = x + Kg @ y
+            IKH = np.eye(12) - Kg @ H
+            P = IKH @ P @ IKH.T + Kg @ covs[k] @ Kg.T   # Joseph form: stays symmetric PSD
+        xf[k], Pf[k] = x, P
+    xs = xf.copy()
+    Ps = Pf.copy()
+    for k in range(n - 2, -1, -1):
+        try:
+            C = Pf[k] @ Fs[k + 1].T @ np.linalg.inv(Pp[k + 1])
+        except np.linalg.LinAlgError:
+            C = Pf[k] @ Fs[k + 1].T @ np.linalg.pinv(Pp[k + 1])
+        xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
+        Ps[k] = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
+    R_s = np.array([_exp(xs[k, 0:3]) @ R_bar[k] for k in range(n)])
+    return R_s, xs[:, 6:9].copy(), Ps, used
+
+
+def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 2.0, q_alpha: float = 4.0,
+                 gate_chi2: float = 22.5, max_gap_s: float = 0.5, rate_sigma: float = np.radians(90.0),
+                 iterations: int = 2, choose_hypotheses: bool = True,
+                 max_rot_std: float | None = np.radians(1.0)) -> list[PoseEstimate]:
+    """Smooth a track (see module doc). estimates: one video's frames in time order.
+
+    q_acc: white-noise acceleration spectral density [m^2/s^3]; q_alpha: same for the angular
+    acceleration [rad^2/s^3]; gate_chi2: Mahalanobis gate (6 dof, 22.5 = 99.9 %); max_gap_s:
+    longer gaps start a new track [s]; rate_sigma: typical rotation rate for the hypothesis choice
+    [rad/s]; iterations: relinearisations of the rotation; choose_hypotheses: re-decide ambiguous
+    frames along the track (else the tracker's choice is kept and ambiguous frames stay out);
+    max_rot_std: frames whose smoothed rotation standard deviation [rad] exceeds it stay
+    unlabelled (gate "uncertain"; None = no limit).
+    Returns a new list of the same length; smoothed frames have ``smoothed=True``.
+    """
+    out = list(estimates)
+    idx = [i for i, e in enumerate(estimates)
+           if (_usable(e) if choose_hypotheses else e.T_cam_cube is not None)]
+    tracks: list[list[int]] = []
+    for i in idx:
+        if tracks and estimates[i].time_s - estimates[tracks[-1][-1]].time_s <= max_gap_s:
+            tracks[-1].append(i)
+        else:
+            tracks.append([i])
+    for tr in tracks:
+        times = np.array([estimates[i].time_s for i in tr], float)
+        cands = [_candidates(estimates[i]) for i in tr]
+        if not choose_hypotheses:
+            cands = [c[:1] for c in cands]
+        choice = _viterbi(cands, times, rate_sigma)
+        chosen = [cands[k][c] for k, c in enumerate(choice)]
+        Rm = np.array([c[0][:3, :3] for c in chosen])
+        pm = np.array([c[0][:3, 3] for c in chosen])
+        covs = np.array([0.5 * (c[2] + c[2].T) for c in chosen])
+        R_bar = Rm.copy()
+        for _ in range(max(1, iterations)):
+            R_s, p_s, P_s, used = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, 1e2)
+            R_bar = R_s
+        for k, i in enumerate(tr):
+            e = estimates[i]
+            T_oc = e.T_object_cube if e.T_object_cube is not None else (
+                geo.invert(e.T_cam_object) @ e.T_cam_cube if e.T_cam_object is not None else np.eye(4))
+            if not used[k]:
+                out[i] = replace(e, T_cam_object=None, T_cam_cube=None, gate="outlier", smoothed=True)
+                continue
+            T = geo.make_T(R_s[k], p_s[k])
+            cov = np.zeros((6, 6))
+            sel = [0, 1, 2, 6, 7, 8]
+            cov[:, :] = P_s[k][np.ix_(sel, sel)]
+            if max_rot_std is not None and np.sqrt(np.linalg.eigvalsh(cov[:3, :3]).max()) > max_rot_std:
+                out[i] = replace(e, T_cam_object=None, T_cam_cube=None, gate="uncertain",
+                                 smoothed=True, cov=cov)
+                continue
+            out[i] = replace(e, T_cam_cube=T, T_cam_object=T @ geo.invert(T_oc), gate="ok",
+                             smoothed=True, cov=cov)
+    return out

@@ -1,0 +1,257 @@
+"""Synthetic robot-arm world: a jig on a simulated GP7-like arm filmed by a fixed camera.
+
+``mocap-gt synth arm --out DIR`` writes (all poses exact, metres)::
+
+    DIR/camchain.yaml          true camera (pinhole, no distortion)
+    DIR/robot.yaml             the robot (copy of the shipped nominal GP7)
+    DIR/jig.stl                the object mesh [m]; DIR/jig_tags.yaml: rig with the tag on the jig
+    DIR/target.yaml            Kalibr aprilgrid fixed on the end-effector for the hand-eye recording
+    DIR/handeye/images/, DIR/handeye/poses.csv      hand-eye recording (random poses, target seen)
+    DIR/session/images/, DIR/session/poses.csv, DIR/session/plan.csv   the jig along the plan
+    DIR/first_pose.yaml        exact T_cam_obj of session frame 0
+    DIR/gt.json                {"T_cam_base", "T_ee_target", "T_ee_obj": 16 floats row-major [m],
+                                "session": {im_id: T_cam_obj}, "handeye": {im_id: T_cam_target}}
+
+Both recordings run through the real collection loop (mocap_gt.arm.driver.collect) on the
+simulated arm and camera. Session frame 0 is a reference pose (axes 4-6 at 0, the jig and its
+tag facing the camera) put before the plan, where a first pose is easy to annotate.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+
+JIG_STL = Path(__file__).resolve().parents[1] / "data" / "jig" / "jig.stl"
+JIG_TAG_ID = 0
+JIG_TAG_SIZE = 0.04                                   # [m] outer edge of the black border
+T_OBJ_TAG = np.array([[1, 0, 0, -0.015], [0, 1, 0, 0.0], [0, 0, 1, 0.015], [0, 0, 0, 1.0]])
+COARSE_RANGES = ((-40_000, 40_000, 20_000), (-40_000, 60_000, 25_000), (0, 100_000, 50_000))
+
+
+def make_jig_mesh():
+    """The built-in L-shaped jig (trimesh.Trimesh, metres): base plate 120 x 80 x 15 mm on z = 0,
+    an upright 15 x 80 x 95 mm at its -x end and a pin (r 10 mm, 40 mm) at x = +40 mm.
+    Object frame: origin at the centre of the plate's bottom face, z up out of the plate."""
+    import trimesh
+    plate = trimesh.creation.box((0.12, 0.08, 0.015))
+    plate.apply_translation((0, 0, 0.0075))
+    upright = trimesh.creation.box((0.015, 0.08, 0.095))
+    upright.apply_translation((-0.0525, 0, 0.015 + 0.0475))
+    pin = trimesh.creation.cylinder(radius=0.01, height=0.04, sections=24)
+    pin.apply_translation((0.04, 0, 0.015 + 0.02))
+    return trimesh.util.concatenate([plate, upright, pin])
+
+
+def jig_mesh_path() -> Path:
+    """Path of the shipped jig STL (written from make_jig_mesh when missing)."""
+    if not JIG_STL.exists():
+        JIG_STL.parent.mkdir(parents=True, exist_ok=True)
+        make_jig_mesh().export(str(JIG_STL))
+    return JIG_STL
+
+
+def look_at(eye, target, down=(0.0, 0.0, -1.0)) -> np.ndarray:
+    """T_cam_world (4, 4) of an OpenCV camera at ``eye`` looking at ``target`` (world [m]),
+    image y as close as possible to ``down``."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    y = np.asarray(down, float) - z * (z @ np.asarray(down, float))
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    R_world_cam = np.stack([x, y, z], 1)
+    T = np.eye(4)
+    T[:3, :3] = R_world_cam.T
+    T[:3, 3] = -R_world_cam.T @ eye
+    return T
+
+
+def aprilgrid_texture(target):
+    """Texture (x, y) [m, target frame] -> grey of a Kalibr aprilgrid: tags with 2-bit border
+    (bits of mocap_gt.synth.tags), black squares of side spacing*size at every tag corner
+    (Kalibr's symmCorners), white gaps. Returns (texture, (x0, y0, width, height)) [m]."""
+    from .tags import kalibr_tag_bits
+    s, p = target.tag_size, target.pitch
+    R, C = target.tag_rows, target.tag_cols
+    bits = np.stack([kalibr_tag_bits(i) for i in range(R * C)])  # (n, 10, 10) True = white
+
+    def tex(x, y):
+        tc = np.floor(x / p).astype(int)
+        tr = np.floor(y / p).astype(int)
+        lx, ly = x - tc * p, y - tr * p
+        out = np.full(np.shape(x), 235.0)
+        in_tag = (tc >= 0) & (tc < C) & (tr >= 0) & (tr < R) & (lx < s) & (ly < s)
+        tid = tr * C + tc
+        col = np.clip(np.floor(lx / (s / 10)).astype(int), 0, 9)
+        row = np.clip(9 - np.floor(ly / (s / 10)).astype(int), 0, 9)
+        white = bits[np.clip(tid, 0, R * C - 1), row, col]
+        out[in_tag] = np.where(white[in_tag], 235.0, 20.0)
+        sq = (lx >= s) & (ly >= s) & (tc >= -1) & (tc < C) & (tr >= -1) & (tr < R)
+        out[sq] = 20.0
+        return out
+    g = p - s
+    return tex, (-2 * g, -2 * g, C * p + 3 * g, R * p + 3 * g)
+
+
+def default_world():
+    """The fixed geometry of the synthetic world: (K, size, T_cam_base, T_ee_obj, T_ee_target)."""
+    from ..geometry import make_T
+    from scipy.spatial.transform import Rotation
+    K = np.array([[650.0, 0, 319.5], [0, 650.0, 239.5], [0, 0, 1]])
+    size = (640, 480)
+    T_cam_base = look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81))
+    T_ee_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), (0.005, -0.004, 0.002))
+    # aprilgrid centred on the flange, 10 mm in front of it, turned by 10 deg
+    T_ee_target = make_T(Rotation.from_euler("zx", [10, 3], degrees=True).as_matrix(), (0, 0, 0.01)) \
+        @ make_T(np.eye(3), (-0.093, -0.073, 0.0))
+    return K, size, T_cam_base, T_ee_obj, T_ee_target
+
+
+def _handeye_plan(robot, n, rng, K, size, T_cam_base, T_ee_target, target):
+    """Random pulse targets near home where the whole aprilgrid is in the image, facing the camera."""
+    corners = np.concatenate(list(target.object_points().values()))
+    spread_deg = np.array([6, 5, 5, 30, 30, 40])
+    plan = []
+    for _ in range(200 * n):
+        q = rng.uniform(-1, 1, 6) * spread_deg
+        pulses = np.asarray(robot.home_pulses) + np.rint(q * np.asarray(robot.pulses_per_degree)).astype(np.int64)
+        T = T_cam_base @ robot.forward(pulses) @ T_ee_target
+        p = corners @ T[:3, :3].T + T[:3, 3]
+        if np.any(p[:, 2] < 0.2):
+            continue
+        uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+        view = -T[:3, 3] / np.linalg.norm(T[:3, 3])
+        if np.all((uv > 15) & (uv < np.array(size) - 16)) and T[:3, 2] @ view > 0.55:
+            plan.append(pulses)
+            if len(plan) == n:
+                return np.asarray(plan)
+    raise InputError("could not find hand-eye poses with the whole target in view")
+
+
+def _flat(T):
+    return [float(v) for v in np.asarray(T).reshape(-1)]
+
+
+def jig_scene():
+    """SimScene of the jig (mesh + its tag) on the end-effector at T_ee_obj of default_world()."""
+    from ..arm.sim import MeshItem, PlaneItem, SimScene, bitmap_texture
+    from .tags import tag36h11_bits
+    T_ee_obj = default_world()[3]
+    mesh = make_jig_mesh()
+    # the tag: 8x8 cells (1-bit border) of size/8, with a white quiet zone of one cell
+    cell = JIG_TAG_SIZE / 8
+    tag_plane = PlaneItem(T_ee_obj @ T_OBJ_TAG, -JIG_TAG_SIZE / 2 - cell, -JIG_TAG_SIZE / 2 - cell,
+                          JIG_TAG_SIZE + 2 * cell, JIG_TAG_SIZE + 2 * cell,
+                          bitmap_texture(tag36h11_bits(JIG_TAG_ID), -JIG_TAG_SIZE / 2, -JIG_TAG_SIZE / 2, cell))
+    return SimScene([MeshItem(np.asarray(mesh.vertices), np.asarray(mesh.faces), T_ee_obj, (150, 170, 200))],
+                    [tag_plane])
+
+
+def write_world_files(out: str | Path):
+    """camchain.yaml, robot.yaml, jig.stl, jig_tags.yaml, target.yaml of the synthetic world into out."""
+    import shutil
+
+    from ..arm.robot import load_robot
+    from ..camera import pinhole_camera
+    from ..kalibr import write_camchain, write_target
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    K, size = default_world()[:2]
+    shutil.copyfile(load_robot().path, out / "robot.yaml")
+    write_camchain(out / "camchain.yaml", pinhole_camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], size))
+    shutil.copyfile(jig_mesh_path(), out / "jig.stl")
+    write_target(grid_target(), out / "target.yaml")
+    t = T_OBJ_TAG[:3, 3]
+    (out / "jig_tags.yaml").write_text(
+        "# the AprilTag glued on the jig's plate (tag frame = object axes), for --first-from-tags\n"
+        f"tag_family: tag36h11\ntags:\n  - {{id: {JIG_TAG_ID}, size: {JIG_TAG_SIZE}, "
+        f"x: {t[0]}, y: {t[1]}, z: {t[2]}, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0}}\n")
+
+
+def grid_target():
+    """The aprilgrid of the hand-eye recording: 4 x 5 tags of 30 mm, spacing 0.3."""
+    from ..kalibr import AprilGridTarget
+    return AprilGridTarget(4, 5, 0.03, 0.3)
+
+
+def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, ss: int = 3, seed: int = 1,
+                     progress: bool = True) -> dict:
+    """Run the collection loop on the simulated arm + camera filming the jig along ``plan``
+    (N, 6) [pulses] into out/images, out/poses.csv; writes out/first_pose.yaml (exact pose of
+    frame 0) and returns {im_id: T_cam_obj exact (4, 4)}."""
+    from ..arm.driver import collect
+    from ..arm.label import write_first_pose
+    from ..arm.robot import load_robot
+    from ..arm.sim import SimArm, SimCamera
+    out = Path(out)
+    robot = load_robot()
+    K, size, T_cam_base, T_ee_obj, _ = default_world()
+    arm = SimArm(robot)
+    res = collect(arm, SimCamera(arm, K, size, T_cam_base, jig_scene(), ss=ss, noise=noise, seed=seed),
+                  plan, out, progress=progress)
+    exact = {i: T_cam_base @ robot.forward(plan[i]) @ T_ee_obj for i in range(len(plan)) if i not in res.skipped}
+    first = min(exact)
+    write_first_pose(out / "first_pose.yaml", exact[first], im_id=first)
+    from ..bop import save_json
+    save_json(out / "gt.json", {"T_cam_base": _flat(T_cam_base), "T_ee_obj": _flat(T_ee_obj),
+                                "session": {str(i): _flat(T) for i, T in exact.items()}}, int_keys_sorted=False)
+    return exact
+
+
+def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: int = 20, seed: int = 0,
+                         noise: float = 1.0, ss: int = 3, progress: bool = True) -> dict:
+    """Render the synthetic arm world into ``out`` (layout in the module docstring). Returns gt."""
+    import shutil
+
+    from ..arm.driver import collect
+    from ..arm.plan import make_plan, write_plan
+    from ..arm.robot import load_robot
+    from ..arm.sim import PlaneItem, SimArm, SimCamera, SimScene
+    from ..bop import save_json
+    out = Path(out)
+    write_world_files(out)
+    rng = np.random.default_rng(seed)
+    robot = load_robot()
+    K, size, T_cam_base, T_ee_obj, T_ee_target = default_world()
+    target = grid_target()
+    tex, (x0, y0, w, h) = aprilgrid_texture(target)
+    grid_scene = SimScene([], [PlaneItem(T_ee_target, x0, y0, w, h, tex)])
+    arm = SimArm(robot)
+    he_plan = _handeye_plan(robot, n_handeye, rng, K, size, T_cam_base, T_ee_target, target)
+    collect(arm, SimCamera(arm, K, size, T_cam_base, grid_scene, ss=ss, noise=noise, seed=seed),
+            he_plan, out / "handeye", progress=progress)
+    write_plan(out / "handeye" / "plan.csv", he_plan)
+    home = np.asarray(robot.home_pulses)
+    plan = np.concatenate([home[None], make_plan(home, ranges)])
+    write_plan(out / "session" / "plan.csv", plan)
+    exact = simulate_session(plan, out / "session", noise=noise, ss=ss, seed=seed + 1, progress=progress)
+    shutil.move(str(out / "session" / "first_pose.yaml"), str(out / "first_pose.yaml"))
+    gt = {"camera": "camchain.yaml", "resolution": list(size),
+          "T_cam_base": _flat(T_cam_base), "T_ee_target": _flat(T_ee_target), "T_ee_obj": _flat(T_ee_obj),
+          "session": {str(i): _flat(T) for i, T in exact.items()},
+          "handeye": {str(i): _flat(T_cam_base @ robot.forward(p) @ T_ee_target) for i, p in enumerate(he_plan)},
+          "noise_grey_levels": noise, "seed": seed}
+    save_json(out / "gt.json", gt, int_keys_sorted=False)
+    return gt
+
+
+def add_arguments(parser):
+    parser.add_argument("--out", required=True, help="output folder")
+    for a, (s0, s1, st) in zip((4, 5, 6), COARSE_RANGES):
+        parser.add_argument(f"--axis{a}", type=int, nargs=3, default=[s0, s1, st], metavar=("START", "STOP", "STEP"),
+                            help=f"axis {a} sweep of the session plan [pulses] (default: {s0} {s1} {st}; "
+                                 "the original work's finer plan: see `mocap-gt arm plan`)")
+    parser.add_argument("--handeye-poses", type=int, default=20, help="poses of the hand-eye recording (default 20)")
+    parser.add_argument("--noise", type=float, default=1.0, help="image noise std [grey levels] (default 1)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def run(args) -> int:
+    import sys
+    gt = render_arm_recording(args.out, ranges=(args.axis4, args.axis5, args.axis6), n_handeye=args.handeye_poses,
+                              seed=args.seed, noise=args.noise, progress=sys.stderr.isatty())
+    print(f"wrote {args.out}: {len(gt['handeye'])} hand-eye images, {len(gt['session'])} session images")
+    return 0

@@ -1,0 +1,754 @@
+"""Exact renderer of planar textured targets (tags, aprilgrids, checkerboards) through any camera.
+
+Why hand-written: no installed library renders through Kalibr's camera models (radtan, equi,
+double sphere, EUCM) exactly. OpenCV/trimesh rasterise straight-edged triangles in a pinhole
+image; a warped pinhole render would put the tag edges where a homography puts them, not where
+the lens does. Here every pixel is traced instead:
+
+* a pixel's value is the mean of ``samples`` rays through points of the pixel's square
+  (pixel centres at integer coordinates, OpenCV convention); the rays of all pixel centres are
+  computed once per camera with ``Camera.unproject`` (exact inverse of the lens model) and
+  cached; rays through sub-pixel points are a quadratic interpolation of the 3 x 3 cached
+  neighbour rays (third-order error, < 1e-6 px for lens distortions like a GoPro's; tested);
+* each ray is intersected with the plane of each target (a "patch") and the texture is looked
+  up analytically at the hit point (tag bits, grid squares), so edges are exactly where the
+  lens model puts them;
+* pixels whose centre ray sees one colour and whose neighbours all see the same colour are
+  taken from the centre ray alone; only pixels near an edge (and all pixels of patches whose
+  features are smaller than 3 px) are super-sampled (adaptive super-sampling). The sub-pixel
+  points form a Fibonacci lattice, so an edge of any direction is resolved in 1/samples px
+  steps rather than the 1/sqrt(samples) of a square grid.
+
+Around the targets: an object mesh (triangles, flat Lambert shading, painter's order into a
+triangle-index image with one ``cv2.fillConvexPoly`` per triangle; the depth of each pixel is
+then the exact ray-triangle-plane intersection) is the layer the patches are depth-tested
+against, and a textured background panorama at infinity (:class:`Panorama`) is the layer
+behind everything. Mesh triangles are straight in the image between exactly projected
+vertices: meshes are not metrology targets (they are subdivided so that the error is small).
+
+Frame synthesis (:class:`FrameSynth`): motion blur (mean of sub-frame renders over the
+exposure for the targets and the mesh; a directional kernel for the background), a Gaussian
+lens blur, signal-dependent noise, 8-bit output (H.264 compression is done by the writer).
+
+Image values are float32 in [0, 1] inside, uint8 BGR at the output.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from .tags import kalibr_tag_bits, tag36h11_bits
+
+BLACK = 0.06   # reflectance of printed black
+WHITE = 0.90   # reflectance of paper white
+
+# ----------------------------------------------------------------------------- textures
+
+
+class Texture:
+    """A texture on a plane: ``lookup(x, y)`` with x, y [m] in the patch frame (any shape).
+
+    Returns (value float32 reflectance in [0, 1], cls int8 colour class used to find edges).
+    ``extent`` = (xmin, xmax, ymin, ymax) [m]: the patch exists only there.
+    ``feature`` [m]: smallest feature size (a bit, a square) for the super-sampling decision.
+    """
+
+    extent: tuple[float, float, float, float]
+    feature: float
+
+    def lookup(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class UniformTexture(Texture):
+    """A plain rectangle of reflectance ``value``."""
+
+    extent: tuple[float, float, float, float]
+    value: float = 0.85
+
+    @property
+    def feature(self) -> float:
+        return min(self.extent[1] - self.extent[0], self.extent[3] - self.extent[2])
+
+    def lookup(self, x, y):
+        return (np.full(np.shape(x), self.value, np.float32), np.zeros(np.shape(x), np.int8))
+
+
+@dataclass(frozen=True, eq=False)
+class BitsTexture(Texture):
+    """A bitmap of rectangular cells: bits (rows, cols) bool, True = white, row 0 at the top
+    (+y), column 0 at the left (-x); cells of cell = (width, height) [m]; the top-left corner of
+    the bitmap at (left, top) [m] in the patch frame. Exact for any texture whose edges lie on
+    the cell lattice (a cell is looked up by the floor of the hit point's cell coordinates)."""
+
+    bits: np.ndarray
+    cell: tuple[float, float]
+    left: float
+    top: float
+
+    @property
+    def extent(self):
+        r, c = self.bits.shape
+        return (self.left, self.left + c * self.cell[0], self.top - r * self.cell[1], self.top)
+
+    @property
+    def feature(self) -> float:
+        return min(self.cell)
+
+    def lookup(self, x, y):
+        r, c = self.bits.shape
+        col = np.clip(np.floor((x - self.left) / self.cell[0]).astype(np.int64), 0, c - 1)
+        row = np.clip(np.floor((self.top - y) / self.cell[1]).astype(np.int64), 0, r - 1)
+        white = self.bits[row, col]
+        return np.where(white, WHITE, BLACK).astype(np.float32), white.astype(np.int8)
+
+
+def tag_texture(tag_id: int, size: float) -> BitsTexture:
+    """A rig tag: tag36h11 ``tag_id`` whose black border's outer edge is ``size`` [m], centred
+    at the origin of its frame (x right, y up, as the official image is printed)."""
+    s = float(size)
+    return BitsTexture(tag36h11_bits(tag_id), (s / 8.0, s / 8.0), -s / 2.0, s / 2.0)
+
+
+def lattice_texture(texture: Texture, cell_x: float, cell_y: float) -> BitsTexture | None:
+    """The same texture as a bitmap on cells of cell_x x cell_y [m] (much faster lookups), or
+    None if the texture's extent is not a whole number of cells. The caller guarantees that
+    every colour edge of ``texture`` lies on the lattice (checked by the tests per texture)."""
+    x0, x1, y0, y1 = texture.extent
+    nc, nr = (x1 - x0) / cell_x, (y1 - y0) / cell_y
+    if abs(nc - round(nc)) > 1e-6 or abs(nr - round(nr)) > 1e-6:
+        return None
+    nc, nr = int(round(nc)), int(round(nr))
+    xs = x0 + (np.arange(nc) + 0.5) * cell_x
+    ys = y1 - (np.arange(nr) + 0.5) * cell_y
+    _, cls = texture.lookup(*np.meshgrid(xs, ys))
+    bits = cls.astype(bool)
+    bits.setflags(write=False)
+    return BitsTexture(bits, (float(cell_x), float(cell_y)), float(x0), float(y1))
+
+
+@dataclass(frozen=True, eq=False)
+class AprilGridTexture(Texture):
+    """A Kalibr aprilgrid in the target frame (origin = outer corner of tag 0, x right, y up).
+
+    Exact Kalibr geometry (kalibr.md §2): tag i at column i % cols, row i // cols, its
+    bottom-left corner at ((i % cols), (i // cols)) * (1 + spacing) * size; 2-bit black border
+    (bit = size / 10); black squares of side spacing * size in every gap crossing (also on the
+    outer ring); white margin of ``margin`` [m] outside the printed extent.
+    """
+
+    rows: int
+    cols: int
+    size: float
+    spacing: float
+    margin: float = 0.0
+
+    def __post_init__(self):
+        bits = np.stack([kalibr_tag_bits(i) for i in range(self.rows * self.cols)])
+        object.__setattr__(self, "_bits", bits)
+
+    @property
+    def extent(self):
+        g, s, m = self.spacing * self.size, self.size, self.margin
+        pitch = (1.0 + self.spacing) * s
+        return (-g - m, self.cols * pitch + m, -g - m, self.rows * pitch + m)
+
+    @property
+    def feature(self) -> float:
+        return min(self.size / 10.0, self.spacing * self.size)
+
+    def lookup(self, x, y):
+        s = self.size
+        pitch = (1.0 + self.spacing) * s
+        kx = np.floor(x / pitch).astype(np.int64)
+        ky = np.floor(y / pitch).astype(np.int64)
+        fx = x - kx * pitch
+        fy = y - ky * pitch
+        in_x, in_y = fx < s, fy < s
+        tag = in_x & in_y & (kx >= 0) & (kx < self.cols) & (ky >= 0) & (ky < self.rows)
+        gap = ~in_x & ~in_y & (kx >= -1) & (kx < self.cols) & (ky >= -1) & (ky < self.rows)
+        tid = np.clip(ky, 0, self.rows - 1) * self.cols + np.clip(kx, 0, self.cols - 1)
+        col = np.clip(np.floor(fx / (s / 10.0)).astype(np.int64), 0, 9)
+        row = np.clip(9 - np.floor(fy / (s / 10.0)).astype(np.int64), 0, 9)
+        white = np.where(tag, self._bits[tid, row, col], ~gap)
+        return np.where(white, WHITE, BLACK).astype(np.float32), white.astype(np.int8)
+
+
+@dataclass(frozen=True, eq=False)
+class CheckerboardTexture(Texture):
+    """A checkerboard of ``rows`` x ``cols`` inner corners in the frame of
+    ``mocap_gt.kalibr.CheckerboardTarget.object_points``: corner r * cols + c at
+    (c * col_spacing, r * row_spacing, 0); the squares around the inner corners complete the
+    board ((cols + 1) x (rows + 1) squares); a white margin of ``margin_squares`` squares."""
+
+    rows: int
+    cols: int
+    row_spacing: float
+    col_spacing: float
+    margin_squares: int = 1
+
+    @property
+    def extent(self):
+        m = 1 + self.margin_squares
+        return (-m * self.col_spacing, (self.cols - 1 + m) * self.col_spacing,
+                -m * self.row_spacing, (self.rows - 1 + m) * self.row_spacing)
+
+    @property
+    def feature(self) -> float:
+        return min(self.row_spacing, self.col_spacing)
+
+    def lookup(self, x, y):
+        i = np.floor(x / self.col_spacing).astype(np.int64)
+        j = np.floor(y / self.row_spacing).astype(np.int64)
+        board = (i >= -1) & (i < self.cols) & (j >= -1) & (j < self.rows)
+        white = ~(board & ((i + j) % 2 == 0))
+        return np.where(white, WHITE, BLACK).astype(np.float32), white.astype(np.int8)
+
+
+# ----------------------------------------------------------------------------- scene items
+
+
+@dataclass(frozen=True, eq=False)
+class Patch:
+    """A textured plane patch. Its frame: origin and axes of the texture's (x, y), z = normal
+    (the visible side). ``depth_bias`` [m] lets a decal (a tag glued on a face) win against
+    the patch it lies on; ``shaded``: Lambert shading by the light direction."""
+
+    texture: Texture
+    name: str = ""
+    depth_bias: float = 0.0
+    shaded: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """Triangles (vertices (N, 3) [m] in the mesh frame, faces (M, 3) int), reflectance."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    albedo: float = 0.55
+
+    @staticmethod
+    def from_arrays(vertices, faces, albedo: float = 0.55, max_edge: float | None = 0.04) -> "Mesh":
+        """Subdivide (trimesh) until no edge is longer than ``max_edge`` [m], so that straight
+        triangle edges stay close to their curved images under lens distortion."""
+        v = np.asarray(vertices, float).reshape(-1, 3)
+        f = np.asarray(faces, np.int64).reshape(-1, 3)
+        if max_edge:
+            import trimesh.remesh
+
+            v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=12)
+        return Mesh(np.asarray(v, float), np.asarray(f, np.int64), float(albedo))
+
+
+@dataclass(frozen=True)
+class PatchStat:
+    front_facing: bool
+    pixels_total: int      # pixel centres on the patch (ignoring occlusion)
+    pixels_drawn: int      # pixel centres where the patch is the visible surface
+
+
+@dataclass
+class RenderResult:
+    image: np.ndarray      # (y1 - y0, x1 - x0) float32 crop of the frame
+    region: tuple[int, int, int, int]   # x0, y0, x1, y1 [px], exclusive end
+    stats: dict = field(default_factory=dict)   # patch name -> PatchStat
+
+
+def fibonacci_offsets(n: int) -> np.ndarray:
+    """(n, 2) sub-pixel offsets in (-0.5, 0.5)^2 of a rank-1 Fibonacci lattice (n = 8, 13, 21,
+    34, ...; other n use the nearest Fibonacci generator)."""
+    fib = [1, 1]
+    while fib[-1] < n:
+        fib.append(fib[-1] + fib[-2])
+    g = fib[-2] if fib[-1] == n else max(1, int(round(n / 1.618033988749895)))
+    k = np.arange(n)
+    a = (k + 0.5) / n
+    b = np.mod(k * g / n + 0.5 / n, 1.0)
+    return np.stack([a - 0.5, b - 0.5], axis=1)
+
+
+@lru_cache(maxsize=2)
+def _ray_cache(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Unit rays (H, W, 3) float32 of every pixel centre and their validity (H, W)."""
+    w, h = camera.resolution
+    rays = np.empty((h, w, 3), np.float32)
+    valid = np.empty((h, w), bool)
+    us = np.arange(w, dtype=float)
+    step = max(1, 400_000 // w)
+    for r0 in range(0, h, step):
+        r1 = min(h, r0 + step)
+        vv, uu = np.meshgrid(np.arange(r0, r1, dtype=float), us, indexing="ij")
+        r, ok = camera.unproject(np.stack([uu.ravel(), vv.ravel()], 1))
+        r[~ok] = 0.0
+        rays[r0:r1] = r.reshape(r1 - r0, w, 3)
+        valid[r0:r1] = ok.reshape(r1 - r0, w)
+    rays.setflags(write=False)
+    valid.setflags(write=False)
+    return rays, valid
+
+
+class Renderer:
+    """Renders patches and meshes over a base image for one camera (rays cached once).
+
+    camera: the true camera; samples: sub-pixel rays per super-sampled pixel.
+    """
+
+    def __init__(self, camera: Camera, samples: int = 21):
+        self.camera = camera
+        self.samples = int(samples)
+        self.offsets = fibonacci_offsets(self.samples)
+        self.rays, self.valid = _ray_cache(camera)
+        self.width, self.height = camera.resolution
+
+    # ------------------------------------------------------------------ geometry helpers
+    def patch_outline_px(self, patch: Patch, T_cam_patch: np.ndarray, n: int = 24):
+        """Projected boundary of the patch extent: (uv (4n, 2) [px], all_valid)."""
+        x0, x1, y0, y1 = patch.texture.extent
+        t = np.linspace(0.0, 1.0, n, endpoint=False)
+        pts = np.concatenate([
+            np.stack([x0 + (x1 - x0) * t, np.full(n, y0)], 1),
+            np.stack([np.full(n, x1), y0 + (y1 - y0) * t], 1),
+            np.stack([x1 - (x1 - x0) * t, np.full(n, y1)], 1),
+            np.stack([np.full(n, x0), y1 - (y1 - y0) * t], 1)])
+        p = pts @ T_cam_patch[:3, :2].T + T_cam_patch[:3, 3]
+        uv, ok = self.camera.project(p)
+        return uv, bool(np.all(ok))
+
+    def _bbox(self, uv: np.ndarray, all_valid: bool, margin: int = 3):
+        if not all_valid:
+            return (0, 0, self.width, self.height)
+        x0 = int(np.floor(uv[:, 0].min())) - margin
+        y0 = int(np.floor(uv[:, 1].min())) - margin
+        x1 = int(np.ceil(uv[:, 0].max())) + margin + 1
+        y1 = int(np.ceil(uv[:, 1].max())) + margin + 1
+        x0, y0 = max(0, x0), max(0, y0)
+        x1, y1 = min(self.width, x1), min(self.height, y1)
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return (x0, y0, x1, y1)
+
+    def footprint(self, patches, meshes=()):
+        """Pixel bbox (x0, y0, x1, y1) of everything drawn, or None. patches: [(Patch, T_cam_patch)],
+        meshes: [(Mesh, T_cam_mesh)]."""
+        boxes = []
+        for patch, T in patches:
+            if -float(T[:3, 2] @ T[:3, 3]) <= 0:
+                continue  # back side towards the camera
+            uv, ok = self.patch_outline_px(patch, T)
+            b = self._bbox(uv, ok)
+            if b:
+                boxes.append(b)
+        for mesh, T in meshes:
+            uv, ok = self.camera.project(mesh.vertices @ T[:3, :3].T + T[:3, 3])
+            if np.any(ok):
+                b = self._bbox(uv[ok], True)
+                if b:
+                    boxes.append(b)
+        if not boxes:
+            return None
+        b = np.array(boxes)
+        return (int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max()))
+
+    # ------------------------------------------------------------------ mesh layer
+    def _draw_mesh(self, mesh: Mesh, T: np.ndarray, region, img, depth, light_cam):
+        x0, y0, x1, y1 = region
+        v = mesh.vertices @ T[:3, :3].T + T[:3, 3]
+        uv, ok = self.camera.project(v)
+        f = mesh.faces
+        good = ok[f].all(1) & (v[f][:, :, 2] > 1e-3).all(1)
+        if not np.any(good):
+            return
+        f = f[good]
+        tri = v[f]                                   # (M, 3, 3) camera frame
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        nn = np.linalg.norm(n, axis=1)
+        keep = nn > 1e-12
+        f, tri, n = f[keep], tri[keep], n[keep] / nn[keep, None]
+        d = np.einsum("ij,ij->i", n, tri[:, 0])      # plane n . p = d
+        shade = 0.35 + 0.65 * np.abs(n @ light_cam)  # two-sided Lambert
+        order = np.argsort(-tri[:, :, 2].mean(1))    # far to near (painter's)
+        pts = np.round((uv[f] - [x0, y0]) * 16.0).astype(np.int32)  # 4 fractional bits
+        w, h = x1 - x0, y1 - y0
+        idx = np.full((h, w), -1, np.int32)
+        lo = pts.min(1)
+        hi = pts.max(1)
+        inside = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < w * 16) & (lo[:, 1] < h * 16)
+        for k in order:
+            if inside[k]:
+                cv2.fillConvexPoly(idx, pts[k], int(k), lineType=cv2.LINE_8, shift=4)
+        m = idx >= 0
+        if not np.any(m):
+            return
+        k = idx[m]
+        r = self.rays[y0:y1, x0:x1][m].astype(float)
+        den = np.einsum("ij,ij->i", n[k], r)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = d[k] / den * r[:, 2]
+        z = np.where(np.isfinite(z) & (z > 0), z, tri[k, :, 2].mean(1))
+        sub_d = depth[m]
+        closer = z < sub_d
+        sub_i = img[m]
+        sub_i[closer] = (mesh.albedo * shade[k])[closer]
+        sub_d[closer] = z[closer]
+        img[m] = sub_i
+        depth[m] = sub_d
+
+    # ------------------------------------------------------------------ patches
+    @staticmethod
+    def _hit(T, rays):
+        """Intersections of rays (..., 3) with the patch plane: (x, y, z_cam) [m]; NaN if none.
+        Computed in the rays' dtype (float32 for the pixel-centre pass, float64 for sub-pixel
+        rays, which decide the edge positions)."""
+        dt = rays.dtype
+        o, ex, ey, nz = (np.asarray(v, dt) for v in (T[:3, 3], T[:3, 0], T[:3, 1], T[:3, 2]))
+        den = rays @ nz
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (nz @ o) / den
+        t = np.where(t > 0, t, dt.type(np.nan))
+        x = t * (rays @ ex) - (ex @ o)
+        y = t * (rays @ ey) - (ey @ o)
+        return x, y, t * rays[..., 2]
+
+    def render(self, base: np.ndarray, patches, meshes=(), light_cam=(0.0, 0.0, 1.0),
+               region=None, offsets=None) -> RenderResult | None:
+        """Render ``patches`` [(Patch, T_cam_patch (4, 4))] and ``meshes`` [(Mesh, T_cam_mesh)]
+        over ``base`` (H, W) float32 (the background) inside ``region`` (default: footprint).
+
+        light_cam: (3,) direction the light travels, camera frame. offsets: (S, 2) sub-pixel
+        sample points in (-0.5, 0.5)^2 (default: this renderer's lattice). Returns None if
+        nothing is in view, else the crop and per-patch statistics at pixel centres.
+        """
+        if region is None:
+            region = self.footprint(patches, meshes)
+            if region is None:
+                return None
+        x0, y0, x1, y1 = region
+        h, w = y1 - y0, x1 - x0
+        light = np.asarray(light_cam, float)
+        light = light / np.linalg.norm(light)
+        under = base[y0:y1, x0:x1].astype(np.float32, copy=True)
+        depth = np.full((h, w), np.inf, np.float32)
+        for mesh, T in meshes:
+            self._draw_mesh(mesh, np.asarray(T, float), region, under, depth, light)
+
+        out = under.copy()
+        best = np.full((h, w), np.inf)           # biased depth of the winning patch
+        label = np.full((h, w), -1, np.int32)    # patch index * 2 + colour class
+        stats = {}
+        active = []                              # (index, patch, T, shade, bbox in region coords)
+        full_ss = np.zeros((h, w), bool)         # pixels to super-sample regardless of edges
+        for i, (patch, T) in enumerate(patches):
+            T = np.asarray(T, float)
+            front = -float(T[:3, 2] @ T[:3, 3]) > 0
+            if not front:
+                stats[patch.name] = PatchStat(False, 0, 0)
+                continue
+            uv, ok = self.patch_outline_px(patch, T)
+            b = self._bbox(uv, ok)
+            if b is None:
+                stats[patch.name] = PatchStat(True, 0, 0)
+                continue
+            bx0, by0 = max(b[0], x0), max(b[1], y0)
+            bx1, by1 = min(b[2], x1), min(b[3], y1)
+            if bx1 <= bx0 or by1 <= by0:
+                stats[patch.name] = PatchStat(True, 0, 0)
+                continue
+            shade = (0.55 + 0.45 * max(0.0, -float(T[:3, 2] @ light))) if patch.shaded else 1.0
+            rb = (bx0 - x0, by0 - y0, bx1 - x0, by1 - y0)
+            rays = self.rays[by0:by1, bx0:bx1]
+            px, py, pz = self._hit(T, rays)
+            ex0, ex1, ey0, ey1 = patch.texture.extent
+            on = (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1) & self.valid[by0:by1, bx0:bx1]
+            val, cls = patch.texture.lookup(np.where(on, px, 0.0), np.where(on, py, 0.0))
+            sl = (slice(rb[1], rb[3]), slice(rb[0], rb[2]))
+            zb = np.where(on, pz - patch.depth_bias, np.inf)
+            win = on & (pz < depth[sl]) & (zb < best[sl])
+            out[sl][win] = val[win] * shade
+            best[sl][win] = zb[win]
+            label[sl][win] = 2 * i + cls[win]
+            n_on = int(on.sum())
+            active.append((i, patch, T, shade, rb, n_on))
+            # features smaller than 3 px: super-sample the whole patch
+            if n_on:
+                zmin = float(np.nanmin(np.where(on, pz, np.nan)))
+                f_px = patch.texture.feature * self.camera.fu_fv_pu_pv[0] / zmin
+                if f_px < 3.0:
+                    full_ss[sl] |= on
+        # statistics: pixels where each patch is the visible surface
+        for i, patch, T, shade, rb, n_on in active:
+            drawn = int(np.count_nonzero((label >> 1) == i))
+            stats[patch.name] = PatchStat(True, n_on, drawn)
+
+        # ---- adaptive super-sampling of pixels near a colour/patch/occlusion edge
+        lab = label
+        edge = np.zeros((h, w), bool)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dx == 0 and dy == 0:
+                    continue
+                a = lab[max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)]
+                b = lab[max(0, -dy):h + min(0, -dy), max(0, -dx):w + min(0, -dx)]
+                edge[max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)] |= a != b
+        edge |= full_ss
+        # the 3x3 ray stencil needs neighbours inside the image
+        ys, xs = np.nonzero(edge)
+        gx, gy = xs + x0, ys + y0
+        ok = (gx > 0) & (gx < self.width - 1) & (gy > 0) & (gy < self.height - 1)
+        ys, xs, gx, gy = ys[ok], xs[ok], gx[ok], gy[ok]
+        if len(ys) and active:
+            self._supersample(out, under, depth, ys, xs, gx, gy, active, region,
+                              self.offsets if offsets is None else np.asarray(offsets, float))
+        return RenderResult(out, region, stats)
+
+    def _subpixel_rays(self, gx, gy, offsets):
+        """(m, S, 3) float32 rays through the sub-pixel ``offsets`` (S, 2) of pixels (gx, gy):
+        quadratic interpolation of the 3 x 3 cached centre rays (error third order in the
+        offset; with the float32 cache ~1e-4 px, far below the 1/S px sampling step)."""
+        R = self.rays
+        c = R[gy, gx]
+        xp, xm = R[gy, gx + 1], R[gy, gx - 1]
+        yp, ym = R[gy + 1, gx], R[gy - 1, gx]
+        cu, cv = 0.5 * (xp - xm), 0.5 * (yp - ym)
+        cuu, cvv = 0.5 * (xp + xm) - c, 0.5 * (yp + ym) - c
+        cuv = 0.25 * ((R[gy + 1, gx + 1] - R[gy - 1, gx + 1]) - (R[gy + 1, gx - 1] - R[gy - 1, gx - 1]))
+        a = offsets[:, 0].astype(np.float32)[None, :, None]
+        b = offsets[:, 1].astype(np.float32)[None, :, None]
+        return (c[:, None] + (cu[:, None] + cuu[:, None] * a + cuv[:, None] * b) * a
+                + (cv[:, None] + cvv[:, None] * b) * b)
+
+    def _supersample(self, out, under, depth, ys, xs, gx, gy, active, region, offsets,
+                     chunk=60_000):
+        for s in range(0, len(ys), chunk):
+            sy, sx = ys[s:s + chunk], xs[s:s + chunk]
+            rays = self._subpixel_rays(gx[s:s + chunk], gy[s:s + chunk], offsets)   # (m, S, 3)
+            m, S = rays.shape[:2]
+            val = np.repeat(under[sy, sx][:, None], S, axis=1).astype(np.float32)
+            best = np.full((m, S), np.inf)
+            dz = depth[sy, sx][:, None]
+            for i, patch, T, shade, rb, n_on in active:
+                sel = (sx >= rb[0]) & (sx < rb[2]) & (sy >= rb[1]) & (sy < rb[3])
+                if not np.any(sel):
+                    continue
+                px, py, pz = self._hit(T, rays[sel])
+                ex0, ex1, ey0, ey1 = patch.texture.extent
+                on = (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
+                zb = np.where(on, pz - patch.depth_bias, np.inf)
+                win = on & (pz < dz[sel]) & (zb < best[sel])
+                if not np.any(win):
+                    continue
+                v, _ = patch.texture.lookup(np.where(win, px, 0.0), np.where(win, py, 0.0))
+                bv, bb = val[sel], best[sel]
+                bv[win] = v[win] * shade
+                bb[win] = zb[win]
+                val[sel], best[sel] = bv, bb
+            out[sy, sx] = val.mean(1)
+
+
+# ----------------------------------------------------------------------------- background
+
+
+class Panorama:
+    """A seeded textured background at infinity (equirectangular, periodic in longitude).
+
+    World directions (z up) map to longitude/latitude; rendered through the camera's cached
+    rays on a coarse grid (every 8 px) and bilinearly interpolated (background is context,
+    not a metrology target). Texture: 1/f noise plus random bright/dark bars and blobs.
+    """
+
+    def __init__(self, seed: int, width: int = 4096):
+        rng = np.random.default_rng(seed)
+        w, h = int(width), int(width) // 2
+        fy = np.fft.fftfreq(h)[:, None]
+        fx = np.fft.rfftfreq(w)[None, :]
+        f = np.sqrt(fx * fx + fy * fy)
+        f[0, 0] = 1.0
+        spec = (rng.normal(size=f.shape) + 1j * rng.normal(size=f.shape)) / f ** 1.6
+        spec[0, 0] = 0.0
+        tex = np.fft.irfft2(spec, s=(h, w)).astype(np.float32)
+        tex = (tex - tex.mean()) / (tex.std() + 1e-12)
+        tex = 0.45 + 0.12 * tex
+        for _ in range(160):  # structure: bars and blobs of random grey (edges for detectors)
+            c = float(rng.uniform(0.1, 0.85))
+            x, y = int(rng.integers(0, w)), int(rng.integers(0, h))
+            if rng.random() < 0.5:
+                bw, bh = int(rng.integers(8, w // 20)), int(rng.integers(8, h // 8))
+                for sx in (0, -w):  # draw twice so the wrap-around seam stays continuous
+                    cv2.rectangle(tex, (x + sx, y), (x + sx + bw, y + bh), c, -1)
+            else:
+                r = int(rng.integers(6, h // 20))
+                for sx in (0, -w, w):
+                    cv2.circle(tex, (x + sx, y), r, c, -1, lineType=cv2.LINE_AA)
+        self.texture = np.clip(cv2.GaussianBlur(tex, (0, 0), 1.0), 0.02, 0.98)
+        self.width, self.height = w, h
+
+    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8):
+        """(map_x, map_y) float32 (H, W): panorama coordinates of every pixel."""
+        W, H = renderer.width, renderer.height
+        gu = np.arange(0, W + step, step).clip(0, W - 1)
+        gv = np.arange(0, H + step, step).clip(0, H - 1)
+        r = renderer.rays[gv][:, gu].astype(float) @ R_world_cam.T
+        lon = np.arctan2(r[..., 1], r[..., 0])
+        lat = np.arcsin(np.clip(r[..., 2], -1, 1))
+        lc = lon[len(gv) // 2, len(gu) // 2]
+        lon = lc + np.angle(np.exp(1j * (lon - lc)))   # unwrap around the view direction
+        mx = (np.mod(lc / (2 * np.pi), 1.0) + (lon - lc) / (2 * np.pi)) * self.width
+        my = (0.5 - lat / np.pi) * self.height
+        size = (len(gu) * step, len(gv) * step)
+        mx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:H, :W]
+        my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:H, :W]
+        return mx, my
+
+    def render(self, renderer: Renderer, R_world_cam: np.ndarray) -> np.ndarray:
+        """(H, W) float32 background seen by a camera with orientation R_world_cam (3, 3)."""
+        mx, my = self.maps(renderer, R_world_cam)
+        return cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def gopro_camera(model: str = "pinhole-radtan", resolution=(3840, 2160)) -> Camera:
+    """A plausible wide GoPro-like lens (about 115 deg diagonal at 16:9) in each Kalibr model.
+
+    Defined at 3840 x 2160 and scaled to ``resolution`` (width, height) [px]; other aspect
+    ratios keep the focal length per pixel of width and centre the principal point.
+    """
+    cx, cy = 1925.3, 1071.8
+    if model == "pinhole-radtan":
+        cam = Camera(model, (1800.0, 1798.0, cx, cy), (-0.25, 0.07, 2e-4, -3e-4), (3840, 2160))
+    elif model == "pinhole-equi":
+        cam = Camera(model, (1650.0, 1649.0, cx, cy), (0.03, -0.01, 0.002, -0.0005), (3840, 2160))
+    elif model == "ds":
+        cam = Camera(model, (-0.2, 0.6, 1440.0, 1439.0, cx, cy), (), (3840, 2160))
+    elif model == "eucm":
+        cam = Camera(model, (0.55, 1.0, 1800.0, 1798.0, cx, cy), (), (3840, 2160))
+    elif model == "pinhole":
+        cam = Camera(model, (1800.0, 1798.0, cx, cy), (), (3840, 2160))
+    else:
+        raise InputError(f"unknown camera model '{model}' (expected pinhole-radtan, pinhole-equi, "
+                         "ds, eucm or pinhole)")
+    w, h = (int(v) for v in resolution)
+    if w <= 0 or h <= 0:
+        raise InputError(f"resolution must be positive, got {w}x{h}")
+    if abs(w * 2160 - h * 3840) <= 3840:
+        return cam.scaled((w, h))
+    s = w / 3840.0
+    intr = list(cam.intrinsics)
+    intr[-4:] = [intr[-4] * s, intr[-3] * s, (w - 1) / 2.0 + (cx - 1919.5) * s,
+                 (h - 1) / 2.0 + (cy - 1079.5) * s]
+    return Camera(model, tuple(intr), cam.distortion, (w, h))
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Image degradations. exposure_s [s]: shutter time (motion blur); blur_sigma_px: lens PSF
+    (Gaussian sigma [px]); read_noise / shot_noise: noise sigma = sqrt(read^2 + shot^2 * I)
+    in grey levels for I in grey levels; max_subframes: cap of the motion-blur sub-frames."""
+
+    exposure_s: float = 1.0 / 240.0
+    blur_sigma_px: float = 0.6
+    read_noise: float = 1.5
+    shot_noise: float = 0.25
+    max_subframes: int = 7
+
+
+def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
+    """Normalised motion-blur kernel of a straight motion (dx, dy) [px], or None if < 0.75 px."""
+    L = float(np.hypot(dx, dy))
+    if L < 0.75:
+        return None
+    n = int(np.ceil(L)) | 1
+    n += 2
+    k = np.zeros((n * 8, n * 8), np.float32)
+    c = n * 4
+    cv2.line(k, (int(round((c - dx * 4) * 16)), int(round((c - dy * 4) * 16))),
+             (int(round((c + dx * 4) * 16)), int(round((c + dy * 4) * 16))), 1.0, 8,
+             lineType=cv2.LINE_AA, shift=4)
+    k = cv2.resize(k, (n, n), interpolation=cv2.INTER_AREA)
+    return k / k.sum()
+
+
+class FrameSynth:
+    """Synthesises frames of one camera: background + sub-frame renders + degradations.
+
+    scene(t) -> (T_world_cam (4, 4), patches [(Patch, T_cam_patch)], meshes [(Mesh, T_cam_mesh)])
+    describes the world at time t [s]. ``light_world``: direction the light travels (world).
+    """
+
+    def __init__(self, camera: Camera, seed: int, sensor: SensorConfig = SensorConfig(),
+                 samples: int = 21, light_world=(0.3, 0.2, -1.0)):
+        self.camera = camera
+        self.renderer = Renderer(camera, samples)
+        self.panorama = Panorama(seed, width=int(min(8192, max(2048, 2 ** np.ceil(
+            np.log2(2 * np.pi * camera.fu_fv_pu_pv[0] / 2.0))))))
+        self.sensor = sensor
+        self.rng = np.random.default_rng(seed + 1)
+        lw = np.asarray(light_world, float)
+        self.light_world = lw / np.linalg.norm(lw)
+
+    def frame(self, scene, t: float):
+        """Render time t: returns (grey uint8 (H, W), stats of the patches at exactly t)."""
+        cam = self.camera
+        sen = self.sensor
+        T_wc_mid, patches_mid, meshes_mid = scene(t)
+        R_mid = T_wc_mid[:3, :3]
+        bg = self.panorama.render(self.renderer, R_mid)
+        # background motion blur: image motion of the centre ray over the exposure
+        if sen.exposure_s > 0:
+            T0 = scene(t - sen.exposure_s / 2)[0]
+            T1 = scene(t + sen.exposure_s / 2)[0]
+            ray = self.renderer.rays[cam.height // 2, cam.width // 2].astype(float)
+            uv0, _ = cam.project((T0[:3, :3].T @ R_mid @ ray)[None])
+            uv1, _ = cam.project((T1[:3, :3].T @ R_mid @ ray)[None])
+            k = _line_kernel(*(uv1[0] - uv0[0]))
+            if k is not None:
+                bg = cv2.filter2D(bg, -1, k, borderType=cv2.BORDER_REFLECT)
+        img = bg
+        # sub-frames: enough that the targets move < ~1.5 px between two
+        n_sub = 1
+        if sen.exposure_s > 0 and patches_mid:
+            def centre_px(tt):
+                _, pp, _ = scene(tt)
+                return np.array([self.camera.project(T[:3, 3][None])[0][0] for _, T in pp])
+            a, b = centre_px(t - sen.exposure_s / 2), centre_px(t + sen.exposure_s / 2)
+            motion = float(np.nanmax(np.linalg.norm(b - a, axis=1))) if len(a) else 0.0
+            n_sub = int(np.clip(np.ceil(motion / 1.5), 1, sen.max_subframes)) | 1
+        times = [t] if n_sub == 1 else list(t + sen.exposure_s * (np.arange(n_sub) / (n_sub - 1) - 0.5))
+        mid = len(times) // 2  # n_sub is odd: the middle sub-frame is exactly at t
+        worlds = [(T_wc_mid, patches_mid, meshes_mid) if k == mid else scene(tt)
+                  for k, tt in enumerate(times)]
+        boxes = [self.renderer.footprint(p, m) for _, p, m in worlds]
+        boxes = [b for b in boxes if b is not None]
+        stats = {}
+        if boxes:
+            b = np.array(boxes)
+            region = (int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max()))
+            acc = None
+            # the sub-frames share one sub-pixel lattice (each takes every n-th point), so the
+            # blurred frame costs about as many sub-pixel rays as a sharp one
+            per = max(5, -(-self.renderer.samples // len(worlds)))
+            lattice = fibonacci_offsets(per * len(worlds))
+            for k, (T_wc, pp, mm) in enumerate(worlds):
+                light_cam = T_wc[:3, :3].T @ self.light_world
+                res = self.renderer.render(bg, pp, mm, light_cam, region,
+                                           offsets=lattice[k::len(worlds)])
+                acc = res.image if acc is None else acc + res.image
+                if k == mid:
+                    stats = res.stats
+            img = bg.copy()
+            x0, y0, x1, y1 = region
+            img[y0:y1, x0:x1] = acc / len(worlds)
+        img = img * np.float32(255.0)
+        if sen.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), sen.blur_sigma_px)
+        noise = self.rng.standard_normal(img.shape, dtype=np.float32)
+        sigma = np.sqrt(sen.read_noise ** 2 + sen.shot_noise ** 2 * np.maximum(img, 0))
+        img = img + noise * sigma
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8), stats

@@ -1,0 +1,28 @@
+"""Shared fixtures: small synthetic recordings made once per test session with the real CLI.
+
+``synth_rig_small``: ``mocap-gt synth rig --resolution 640x360 --frames 20`` -> a folder with
+video.mp4, camchain.yaml, rig.yaml, gt.json (see docs/architecture.md). Read-only: copy what a
+test wants to modify.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from mocap_gt.cli import main
+
+
+def _synth_rig(out: Path, *extra: str) -> Path:
+    rc = main(["synth", "rig", "--out", str(out), *extra])
+    assert rc == 0, f"mocap-gt synth rig failed with exit code {rc}"
+    for name in ("video.mp4", "camchain.yaml", "rig.yaml", "gt.json"):
+        assert (out / name).exists(), f"synth rig did not write {name}"
+    return out
+
+
+@pytest.fixture(scope="session")
+def synth_rig_small(tmp_path_factory) -> Path:
+    """A 640x360, 20-frame tag-cube recording (read-only)."""
+    return _synth_rig(tmp_path_factory.mktemp("synth_rig_small") / "rec",
+                      "--resolution", "640x360", "--frames", "20")

@@ -1,0 +1,266 @@
+"""Marker blurring: no tag survives, pixels outside the region are untouched, unlabelled frames reported."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pupil_apriltags
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocap_gt import blur, bop
+from mocap_gt.cli import main
+from mocap_gt.geometry import make_T, transform_points
+from mocap_gt.rig import load_rig
+
+W, H = 640, 360
+K = np.array([[520.0, 0, 319.5], [0, 520.0, 179.5], [0, 0, 1]])
+
+RIG_YAML = """\
+tag_family: tag36h11
+cube:
+  edge: 0.15
+  tag_size: 0.12
+  faces: {+x: 0, -x: 1, +y: 2, -y: 3, +z: 4}
+mount: {xyz: [0.0, 0.0, 0.3], quat_wxyz: [1.0, 0.0, 0.0, 0.0]}
+shaft: {shape: cylinder, frame: object, xyz: [0.0, 0.0, 0.11], quat_wxyz: [1.0, 0.0, 0.0, 0.0], radius: 0.012, length: 0.22}
+"""
+
+
+def write_rig(path):
+    path.write_text(RIG_YAML)
+    return load_rig(path)
+
+
+def _tag_texture(tag_id, px=160):
+    # cv2.aruco's APRILTAG_36h11 image is the official tag turned by 180 degrees: turn it back
+    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    return cv2.rotate(cv2.aruco.generateImageMarker(d, tag_id, px), cv2.ROTATE_180)
+
+
+def render(rig, T_cam_object, rng):
+    """BGR frame: textured noisy background, white cube faces, tags, grey shaft."""
+    img = np.clip(rng.normal(120, 30, (H, W, 3)), 0, 255).astype(np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 2)
+    T_cam_cube = T_cam_object @ rig.T_object_cube
+    sh = rig.shaft
+    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
+    for z in np.linspace(-sh.length / 2, sh.length / 2, 12):
+        ring = np.c_[sh.radius * np.cos(a), sh.radius * np.sin(a), np.full_like(a, z)]
+        p = transform_points(T_cam_object @ sh.T_frame_shaft, ring)
+        uv = p[:, :2] / p[:, 2:] * 520.0 + [319.5, 179.5]
+        cv2.fillConvexPoly(img, cv2.convexHull(np.round(uv).astype(np.int32)), (90, 90, 90))
+    cam_in_cube = transform_points(np.linalg.inv(T_cam_cube), np.zeros((1, 3)))[0]
+    for t in rig.tags:
+        n, c = t.T_cube_tag[:3, 2], t.T_cube_tag[:3, 3]
+        if n @ (cam_in_cube - c) <= 0:
+            continue
+        e = rig.cube_edge / 2
+        face = np.array([[-e, -e, 0], [e, -e, 0], [e, e, 0], [-e, e, 0]]) @ t.T_cube_tag[:3, :3].T + c
+        for pts, tex in ((face, None), (t.corners_cube(), _tag_texture(t.id))):
+            p = transform_points(T_cam_cube, pts)
+            uv = (p[:, :2] / p[:, 2:] * 520.0 + [319.5, 179.5]).astype(np.float32)
+            if tex is None:
+                cv2.fillConvexPoly(img, np.round(uv).astype(np.int32), (255, 255, 255))
+                continue
+            s = tex.shape[0] - 1
+            # texture pixel (0, 0) is the tag's top-left corner = corner TL (index 3)
+            src = np.float32([[0, s], [s, s], [s, 0], [0, 0]])
+            Hm = cv2.getPerspectiveTransform(src, uv)
+            warped = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+            m = cv2.warpPerspective(np.full_like(tex, 255), Hm, (W, H), flags=cv2.INTER_NEAREST) > 0
+            img[m] = warped[m, None]
+    return img
+
+
+def poses():
+    out = {}
+    for i, (rv, t) in enumerate([((2.2, 0.3, 0.2), (0.0, 0.25, 1.1)), ((2.0, -0.5, 0.6), (-0.15, 0.2, 0.9)),
+                                 ((1.6, 0.6, -0.4), (0.2, 0.3, 1.3)), ((2.4, 0.0, 0.0), (0.0, 0.25, 1.0)),
+                                 ((2.2, 0.3, 0.2), (4.0, 0.25, 1.1))]):
+        out[i] = make_T(Rotation.from_rotvec(rv).as_matrix(), t)
+    return out
+
+
+def make_scene(root, rig, ext="png", unlabelled=(3,), n=5):
+    """Scene DATASET/test/000001 with frames 0..n-1; `unlabelled` frames have no label; frame 4 has
+    the marker far outside the image."""
+    rng = np.random.default_rng(7)
+    w = bop.SceneWriter(root / "test" / "000001", K, image_ext=ext)
+    ps = poses()
+    for i in range(n):
+        img = render(rig, ps[i % len(ps)], rng)
+        w.add(i, img, None if i in unlabelled else ps[i % len(ps)], {"tags": [0, 4]})
+    w.finish({"path": "x.mp4"})
+    return root / "test" / "000001", ps
+
+
+def detect(img):
+    det = pupil_apriltags.Detector(families="tag36h11")
+    return det.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+
+
+def test_region_covers_cube_and_shaft(tmp_path):
+    rig = write_rig(tmp_path / "rig.yaml")
+    T = poses()[0]
+    region = blur.marker_region(rig, T, K, (W, H), margin_px=0)
+    corners = np.vstack([t.corners_cube() for t in rig.tags])
+    p = transform_points(T @ rig.T_object_cube, corners)
+    uv = np.round(p[:, :2] / p[:, 2:] * 520.0 + [319.5, 179.5]).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    assert inside.all() and region[uv[:, 1], uv[:, 0]].all()
+    sh = transform_points(T @ rig.shaft.T_frame_shaft, [[0, 0, -0.1], [0, 0, 0.1]])
+    suv = np.round(sh[:, :2] / sh[:, 2:] * 520.0 + [319.5, 179.5]).astype(int)
+    assert region[suv[:, 1], suv[:, 0]].all()
+    grown = blur.marker_region(rig, T, K, (W, H), margin_px=8)
+    assert grown.sum() > region.sum() and grown[region].all()
+    # far from the marker stays out of the region
+    assert not region[0, 0] and region.mean() < 0.5
+
+
+def test_region_camera_inside_cube_bounding(tmp_path):
+    """Parts behind the camera are clipped, not mirrored: a cube straddling the image plane still
+    yields a region, one fully behind the camera none."""
+    rig = write_rig(tmp_path / "rig.yaml")
+    T = make_T(np.eye(3), [0, 0, -0.3 + 0.05])      # cube centre at z = 0.05 m
+    assert blur.marker_region(rig, T, K, (W, H), 0).mean() > 0.5
+    T_behind = make_T(np.eye(3), [0, 0, -0.3 - 1.0])
+    behind = blur.marker_region(rig, T_behind, K, (W, H), 0, parts=blur.marker_parts(rig)[:1])
+    assert not behind.any()
+
+
+@pytest.mark.parametrize("method", ["gaussian", "inpaint"])
+def test_cli_blur_scene(tmp_path, capsys, method):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, ps = make_scene(tmp_path / "ds", rig)
+    src_imgs = {i: cv2.imread(str(sd / "rgb" / f"{i:06d}.png")) for i in range(5)}
+    assert all(len(detect(src_imgs[i])) >= 2 for i in (0, 1, 2, 3)), "test frames must show decodable tags"
+    out = tmp_path / "blurred"
+    rc = main(["blur", str(sd), "--rig", str(tmp_path / "rig.yaml"), "--out", str(out), "--method", method])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "3 blurred" in printed and "1 unlabelled" in printed
+    osd = out / "test" / "000001"
+    rep = json.loads((out / "blur_report.json").read_text())
+    assert rep["n_unlabelled"] == 1 and rep["scenes"][0]["unlabelled"] == [3]
+    assert rep["scenes"][0]["out_of_view"] == [4]
+    assert not (osd / "rgb" / "000003.png").exists()            # dropped, listed
+    assert sorted(bop.read_scene(osd).K) == [0, 1, 2, 4]
+    for i in (0, 1, 2):
+        b = cv2.imread(str(osd / "rgb" / f"{i:06d}.png"))
+        assert detect(b) == [], f"frame {i}: tag still decodes after blurring"
+        region = blur.marker_region(rig, ps[i], K, (W, H), 8)
+        assert np.array_equal(b[~region], src_imgs[i][~region])
+        assert (b[region] != src_imgs[i][region]).any()
+    assert (osd / "rgb" / "000004.png").read_bytes() == (sd / "rgb" / "000004.png").read_bytes()
+    # the input is untouched
+    assert all(np.array_equal(cv2.imread(str(sd / "rgb" / f"{i:06d}.png")), src_imgs[i]) for i in range(5))
+
+
+def test_jpg_input_written_as_lossless_png(tmp_path):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, ps = make_scene(tmp_path / "ds", rig, ext="jpg", unlabelled=(), n=2)
+    s = blur.blur_scene(sd, rig, tmp_path / "o", unlabelled="drop")
+    assert s.blurred == (0, 1)
+    for i in (0, 1):
+        src = cv2.imread(str(sd / "rgb" / f"{i:06d}.jpg"))
+        b = cv2.imread(str(tmp_path / "o" / "rgb" / f"{i:06d}.png"))
+        region = blur.marker_region(rig, ps[i], K, (W, H), 8)
+        assert np.array_equal(b[~region], src[~region]) and detect(b) == []
+
+
+def test_unlabelled_full_and_copy(tmp_path):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, _ = make_scene(tmp_path / "ds", rig, n=4)
+    s = blur.blur_scene(sd, rig, tmp_path / "full", unlabelled="full")
+    assert s.unlabelled == (3,) and detect(cv2.imread(str(tmp_path / "full" / "rgb" / "000003.png"))) == []
+    s = blur.blur_scene(sd, rig, tmp_path / "copy", unlabelled="copy")
+    assert s.unlabelled == (3,)
+    assert (tmp_path / "copy" / "rgb" / "000003.png").read_bytes() == (sd / "rgb" / "000003.png").read_bytes()
+
+
+def test_in_place(tmp_path):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, _ = make_scene(tmp_path / "ds", rig, n=2, unlabelled=())
+    assert main(["blur", str(tmp_path / "ds"), "--rig", str(tmp_path / "rig.yaml"), "--in-place"]) == 0
+    assert detect(cv2.imread(str(sd / "rgb" / "000000.png"))) == []
+    assert (tmp_path / "ds" / "blur_report.json").exists()
+
+
+def test_cli_bad_inputs(tmp_path, capsys):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, _ = make_scene(tmp_path / "ds", rig, n=2)
+    rp = str(tmp_path / "rig.yaml")
+    assert main(["blur", str(sd), "--rig", rp]) == 2                        # neither --out nor --in-place
+    assert "--out" in capsys.readouterr().err
+    assert main(["blur", str(tmp_path / "nope"), "--rig", rp, "--out", str(tmp_path / "o")]) == 2
+    assert "not a dataset" in capsys.readouterr().err
+    (tmp_path / "bad.yaml").write_text("tags: 3\n")
+    assert main(["blur", str(sd), "--rig", str(tmp_path / "bad.yaml"), "--out", str(tmp_path / "o")]) == 2
+    assert "tags" in capsys.readouterr().err
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "o"), "--margin", "-1"]) == 2
+    assert "margin" in capsys.readouterr().err and not (tmp_path / "o" / "test").exists()
+    # a missing image is found before anything is written
+    (sd / "rgb" / "000001.png").unlink()
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err
+    assert "image missing" in err and err.count("\n") == 1
+    assert not (tmp_path / "o2" / "test" / "000001").exists()
+    # existing output is not overwritten
+    (tmp_path / "o3" / "test" / "000001").mkdir(parents=True)
+    (sd / "rgb" / "000001.png").write_bytes((sd / "rgb" / "000000.png").read_bytes())
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "o3")]) == 2
+    assert "exists" in capsys.readouterr().err
+
+
+def test_region_with_distortion(tmp_path):
+    from mocap_gt.camera import Camera
+
+    rig = write_rig(tmp_path / "rig.yaml")
+    cam = Camera("pinhole-radtan", (520.0, 520.0, 319.5, 179.5), (-0.25, 0.06, 0.001, -0.001), (W, H))
+    T = poses()[1]
+    region = blur.marker_region(rig, T, cam.K, (W, H), 0, camera=cam)
+    corners = np.vstack([t.corners_cube() for t in rig.tags])
+    uv, ok = cam.project(transform_points(T @ rig.T_object_cube, corners))
+    assert ok.all()
+    uv = np.round(uv).astype(int)
+    assert region[uv[:, 1], uv[:, 0]].all()
+
+
+def test_cli_blur_video(tmp_path, capsys):
+    from mocap_gt.camera import pinhole_camera
+    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.video import VideoReader, VideoWriter
+
+    rig = write_rig(tmp_path / "rig.yaml")
+    ps = poses()
+    rng = np.random.default_rng(3)
+    frames = [render(rig, ps[i], rng) for i in range(4)]
+    with VideoWriter(tmp_path / "rec.mp4", 30.0, (W, H)) as w:
+        for f in frames:
+            w.write(f)
+    write_camchain(tmp_path / "camchain.yaml", pinhole_camera(520.0, 520.0, 319.5, 179.5, (W, H)))
+    gt = {"camera": "camchain.yaml", "fps": 30.0, "frames": [
+        {"index": i, "time_s": i / 30, "T_cam_object": None if i == 2 else ps[i].reshape(-1).tolist()} for i in range(4)]}
+    (tmp_path / "gt.json").write_text(json.dumps(gt))
+    with VideoReader(tmp_path / "rec.mp4") as r:
+        src = [f.image for f in r.frames(gray=False)]
+    assert all(len(detect(s)) >= 2 for s in src)
+    rc = main(["blur", str(tmp_path / "rec.mp4"), "--rig", str(tmp_path / "rig.yaml"), "--labels",
+               str(tmp_path / "gt.json"), "--out", str(tmp_path / "o")])
+    assert rc == 0 and "3 blurred" in capsys.readouterr().out
+    with VideoReader(tmp_path / "o" / "rec_blurred.mp4") as r:
+        out = [f.image for f in r.frames(gray=False)]
+    assert len(out) == 4 and all(detect(o) == [] for o in out)
+    region = blur.marker_region(rig, ps[0], K, (W, H), 8)
+    far = ~cv2.dilate(region.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert np.abs(out[0][far].astype(int) - src[0][far].astype(int)).mean() < 3.0   # H.264 re-encoded
+    rep = json.loads((tmp_path / "o" / "blur_report.json").read_text())
+    assert rep["unlabelled"] == [2] and rep["unlabelled_policy"] == "full"
+    # refused: drop for a video, and a missing --labels
+    assert main(["blur", str(tmp_path / "rec.mp4"), "--rig", str(tmp_path / "rig.yaml"), "--labels",
+                 str(tmp_path / "gt.json"), "--out", str(tmp_path / "o2"), "--unlabelled", "drop"]) == 2
+    assert "timing" in capsys.readouterr().err and not (tmp_path / "o2" / "rec_blurred.mp4").exists()
+    assert main(["blur", str(tmp_path / "rec.mp4"), "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o3")]) == 2
+    assert "--labels" in capsys.readouterr().err

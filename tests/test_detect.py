@@ -1,0 +1,138 @@
+"""Tag detection: corner convention, undistortion, id/hamming filtering, region-of-interest tracking."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mocap_gt import geometry as geo
+from mocap_gt.camera import Camera, pinhole_camera
+from mocap_gt.detect import TagDetector
+from mocap_gt.rig import Rig, cube_tags
+from mocap_gt.synth.tags import tag36h11_bits
+
+SS = 4  # supersampling of the test renderer
+
+
+def _rig(ids=(0, 1, 2, 3, 4, 5)):
+    faces = dict(zip(("+x", "-x", "+y", "-y", "+z", "-z"), ids))
+    return Rig(None, "tag36h11", cube_tags(0.15, faces, 0.13), np.eye(4), cube_edge=0.15)
+
+
+def draw_tag(img_hi: np.ndarray, tag_id: int, corners_px: np.ndarray, flip_bit=None):
+    """Draw tag ``tag_id`` into the SS-times supersampled image so that its outer black corners
+    land on corners_px (4, 2) [px, OpenCV centres of the final image], pupil order BL, BR, TR, TL."""
+    bits = tag36h11_bits(tag_id).copy()
+    if flip_bit is not None:
+        bits[flip_bit] = ~bits[flip_bit]
+    cell = 40
+    tex = np.kron(bits.astype(np.uint8) * 230 + 15, np.ones((cell, cell), np.uint8))
+    n = bits.shape[0] * cell
+    # texture coordinates (OpenCV centres) of the outer black corners: BL, BR, TR, TL
+    src = np.array([[-0.5, n - 0.5], [n - 0.5, n - 0.5], [n - 0.5, -0.5], [-0.5, -0.5]], np.float32)
+    dst = (np.asarray(corners_px, float) * SS + (SS - 1) / 2.0).astype(np.float32)
+    H = cv2.getPerspectiveTransform(src, dst)
+    h, w = img_hi.shape
+    warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
+    mask = cv2.warpPerspective(np.full_like(tex, 255), H, (w, h), flags=cv2.INTER_NEAREST)
+    img_hi[mask > 0] = warped[mask > 0]
+
+
+def render(size, tags, background=200, blur=0.0, noise=0.0, seed=0):
+    """Grey image (h, w) uint8 with tags [(id, corners_px (4, 2)), ...]; a white quiet zone is
+    drawn around each tag (the tag is printed on white)."""
+    w, h = size
+    hi = np.full((h * SS, w * SS), background, np.uint8)
+    for item in tags:
+        tid, c = item[0], np.asarray(item[1], float)
+        centre = c.mean(0)
+        white = centre + (c - centre) * 1.25
+        cv2.fillConvexPoly(hi, np.round((white * SS + (SS - 1) / 2.0) * 16).astype(np.int32), 245,
+                           lineType=cv2.LINE_AA, shift=4)
+        draw_tag(hi, tid, c, *(item[2:] or ()))
+    img = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA).astype(float)
+    if blur:
+        img = cv2.GaussianBlur(img, (0, 0), blur)
+    if noise:
+        img += np.random.default_rng(seed).normal(0, noise, img.shape)
+    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def square(cx, cy, half, angle_deg=0.0):
+    """Corners BL, BR, TR, TL (image y down) of a square tag centred at (cx, cy) [px]."""
+    a = np.radians(angle_deg)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    base = np.array([[-half, half], [half, half], [half, -half], [-half, -half]], float)
+    return base @ R.T + [cx, cy]
+
+
+CAM = pinhole_camera(700.0, 700.0, 479.5, 269.5, (960, 540))
+
+
+def test_corners_in_opencv_convention_and_order():
+    truth = square(300.3, 220.7, 40.0, angle_deg=17.0)
+    img = render((960, 540), [(3, truth)], blur=0.6, noise=1.0)
+    dets = TagDetector(CAM, _rig(), roi=False).detect(img)
+    assert [d.tag_id for d in dets] == [3]
+    err = np.linalg.norm(dets[0].corners_px - truth, axis=1)
+    # the 0.5 px shift of pupil's convention would give ~0.7 px; order BL, BR, TR, TL
+    assert err.max() < 0.15, err
+    xy_expected = (truth - [479.5, 269.5]) / 700.0
+    np.testing.assert_allclose(dets[0].corners_norm, xy_expected, atol=0.15 / 700.0)
+
+
+def test_corners_undistorted_with_the_camera_model():
+    cam = Camera("pinhole-radtan", (700.0, 700.0, 479.5, 269.5), (-0.2, 0.05, 0.0, 0.0), (960, 540))
+    truth = square(700.0, 400.0, 35.0)
+    img = render((960, 540), [(1, truth)])
+    d = TagDetector(cam, _rig(), roi=False).detect(img)[0]
+    xy_true, _ = cam.normalize(truth)
+    np.testing.assert_allclose(d.corners_norm, xy_true, atol=0.2 / 700.0)
+    # and it differs from the pinhole normalisation by far more than that
+    assert np.abs(d.corners_norm - (truth - [479.5, 269.5]) / 700.0).max() > 5 / 700.0
+
+
+def test_unknown_ids_and_hamming_are_rejected():
+    img = render((960, 540), [(2, square(200, 200, 40)), (77, square(500, 200, 40)),
+                              (4, square(750, 300, 40), (3, 4))])
+    ids = [d.tag_id for d in TagDetector(CAM, _rig(), roi=False).detect(img)]
+    assert ids == [2]            # 77 is not in the rig, 4 has one corrected bit
+    det = TagDetector(CAM, _rig(), roi=False, max_hamming=1).detect(img)
+    assert sorted(d.tag_id for d in det) == [2, 4]
+    assert {d.tag_id: d.hamming for d in det}[4] == 1
+
+
+def test_roi_tracking_and_fallback_to_full_frame():
+    det = TagDetector(CAM, _rig(), target_decimated_px=30.0)
+    a = render((960, 540), [(0, square(300, 250, 46)), (5, square(420, 250, 46))])
+    first = det.detect(a)
+    assert det.stats.mode == "full" and {d.tag_id for d in first} == {0, 5}
+    # small motion: found in the predicted region, decimated 3x for 92 px tags (>= 30 px left)
+    b = render((960, 540), [(0, square(310, 255, 46)), (5, square(430, 255, 46))])
+    second = det.detect(b)
+    assert det.stats.mode == "roi" and det.stats.decimate == 3.0
+    x0, y0, x1, y1 = det.stats.roi
+    assert (x1 - x0) * (y1 - y0) < 0.35 * 960 * 540   # cube extent 212 px + 60 % margin
+    truth = {0: square(310, 255, 46), 5: square(430, 255, 46)}
+    for d in second:
+        assert np.abs(d.corners_px - truth[d.tag_id]).max() < 0.2
+    # the cube jumps far away: ROI misses it, the full frame finds it
+    c = render((960, 540), [(5, square(800, 100, 45))])
+    third = det.detect(c)
+    assert det.stats.mode == "roi+full" and [d.tag_id for d in third] == [5]
+    # nothing at all: lost, next call searches the full frame at once
+    det.detect(np.full((540, 960), 200, np.uint8))
+    det.detect(a)
+    assert det.stats.mode == "full"
+
+
+def test_bad_image_raises():
+    with pytest.raises(ValueError):
+        TagDetector(CAM, _rig()).detect(np.zeros((10, 10, 3), np.uint8))
+
+
+def test_subpix_option_keeps_corners_accurate():
+    truth = square(480.2, 270.9, 50.0, angle_deg=-8.0)
+    img = render((960, 540), [(4, truth)], blur=0.8, noise=1.5, seed=3)
+    d = TagDetector(CAM, _rig(), roi=False, subpix=True).detect(img)[0]
+    assert np.linalg.norm(d.corners_px - truth, axis=1).max() < 0.5

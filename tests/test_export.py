@@ -1,0 +1,203 @@
+"""Export to Linemod (read back by an independent minimal reader), PVNet and COCO (RLE round trip)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+import yaml
+from scipy.spatial.transform import Rotation
+
+from mocap_gt import bop, export
+from mocap_gt.cli import main
+from mocap_gt.geometry import make_T, transform_points
+
+W, H = 320, 240
+K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
+HALF = 0.05   # model: 100 mm box
+
+
+def make_dataset(root, K2=K):
+    """Scene 1 (png, frames 0-3, frame 2 unlabelled) and scene 2 (jpg, frames 0-2), with masks of a box."""
+    mesh = trimesh.creation.box(extents=[100.0] * 3)
+    (root / "models").mkdir(parents=True)
+    mesh.export(root / "models" / "obj_000001.ply")
+    bop.save_json(root / "models" / "models_info.json", {1: {"diameter": 100.0 * np.sqrt(3)}})
+    rng = np.random.default_rng(5)
+    corners = np.array([[x, y, z] for x in (-HALF, HALF) for y in (-HALF, HALF) for z in (-HALF, HALF)])
+    poses = {}
+    for sid, ext, n, Ks in ((1, "png", 4, K), (2, "jpg", 3, K2)):
+        w = bop.SceneWriter(root / "train" / f"{sid:06d}", Ks, image_ext=ext)
+        for im in range(n):
+            T = make_T(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), [0.02 * im, -0.01, 0.6 + 0.1 * sid])
+            p = transform_points(T, corners)
+            uv = p[:, :2] / p[:, 2:] * Ks[0, 0] + Ks[:2, 2]
+            m = np.zeros((H, W), np.uint8)
+            cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+            img = rng.integers(0, 60, (H, W, 3), dtype=np.uint8)
+            img[m > 0] = (40, 180, 220)
+            lab = not (sid == 1 and im == 2)
+            w.add(im, img, T if lab else None, {}, mask=m > 0 if lab else None)
+            if lab:
+                poses[(sid, im)] = T
+        w.finish({})
+    return poses
+
+
+def write_targets(root):
+    bop.save_json(root / "train_targets.json", [{"scene_id": 1, "im_id": i, "obj_id": 1, "inst_count": 1, "split": "train"}
+                                               for i in (0, 1, 3)])
+    bop.save_json(root / "val_targets.json", [{"scene_id": 2, "im_id": i, "obj_id": 1, "inst_count": 1, "split": "train"}
+                                             for i in (0, 1, 2)])
+
+
+def read_linemod(base, object_id, train=True):
+    """Minimal reader written from the format description (dataset-formats.md section 2), the way
+    EfficientPose's generator reads: int() over data/ folders, stems from train.txt/test.txt, the
+    mask path by replacing "rgb" with "mask" in the image path, gt/info keyed by int(stem)."""
+    base = str(base)
+    subdirs = sorted(int(d.name) for d in (Path(base) / "data").iterdir())
+    assert object_id in subdirs
+    folder = f"{base}/data/{object_id:02d}"
+    stems = open(f"{folder}/{'train' if train else 'test'}.txt").read().split()
+    gt = yaml.safe_load(open(f"{folder}/gt.yml"))
+    info = yaml.safe_load(open(f"{folder}/info.yml"))
+    models_info = yaml.safe_load(open(f"{base}/models/models_info.yml"))
+    model = trimesh.load(f"{base}/models/obj_{object_id:02d}.ply", process=False)
+    out = []
+    for s in stems:
+        img_path = f"{folder}/rgb/{s}.png"
+        mask = cv2.imread(img_path.replace("rgb", "mask"))
+        ys, xs = np.nonzero(mask[..., 0] == 255)
+        ann = [a for a in gt[int(s)] if a["obj_id"] == object_id][0]
+        out.append({"image": cv2.imread(img_path), "mask": mask,
+                    "bbox": [xs.min(), ys.min(), xs.max(), ys.max()],
+                    "R": np.reshape(ann["cam_R_m2c"], (3, 3)), "t_mm": np.array(ann["cam_t_m2c"]),
+                    "K": np.reshape(info[int(s)]["cam_K"], (3, 3))})
+    return out, models_info[object_id], np.asarray(model.vertices)
+
+
+def test_linemod_independent_reader(tmp_path, capsys):
+    poses = make_dataset(tmp_path / "ds")
+    write_targets(tmp_path / "ds")
+    out = tmp_path / "lm"
+    assert main(["export", str(tmp_path / "ds"), "--format", "linemod", "--out", str(out)]) == 0
+    assert "3 train + 3 test" in capsys.readouterr().out
+    train, mi, verts = read_linemod(out, 1, train=True)
+    test, _, _ = read_linemod(out, 1, train=False)
+    assert len(train) == 3 and len(test) == 3
+    assert mi["diameter"] == pytest.approx(100 * np.sqrt(3)) and mi["size_x"] == pytest.approx(100.0)
+    assert np.ptp(verts, axis=0) == pytest.approx([100, 100, 100])          # mm
+    for rec, key in zip(train + test, [(1, 0), (1, 1), (1, 3), (2, 0), (2, 1), (2, 2)]):
+        T = poses[key]
+        assert np.allclose(rec["R"], T[:3, :3]) and np.allclose(rec["t_mm"], T[:3, 3] * 1000)
+        assert np.allclose(rec["K"], K)
+        assert set(np.unique(rec["mask"])) == {0, 255}
+        src_mask = cv2.imread(str(tmp_path / "ds" / "train" / f"{key[0]:06d}" / "mask_visib" / f"{key[1]:06d}_000000.png"), 0)
+        assert np.array_equal(rec["mask"][..., 0] == 255, src_mask > 0)
+        c = T[:2, 3] / T[2, 3] * K[0, 0] + K[:2, 2]                         # projected model centre
+        x0, y0, x1, y1 = rec["bbox"]
+        assert x0 <= c[0] <= x1 and y0 <= c[1] <= y1
+        ext = "png" if key[0] == 1 else "jpg"
+        src = cv2.imread(str(tmp_path / "ds" / "train" / f"{key[0]:06d}" / "rgb" / f"{key[1]:06d}.{ext}"))
+        assert np.array_equal(rec["image"], src)
+    m = json.loads((out / "export_map.json").read_text())["frames"]
+    assert [(f["scene_id"], f["im_id"]) for f in m] == [(1, 0), (1, 1), (1, 3), (2, 0), (2, 1), (2, 2)]
+
+
+def test_linemod_refuses_rgb_path(tmp_path, capsys):
+    make_dataset(tmp_path / "ds")
+    bad = tmp_path / "myrgbdata"
+    assert main(["export", str(tmp_path / "ds"), "--format", "linemod", "--out", str(bad)]) == 2
+    assert "'rgb'" in capsys.readouterr().err and not bad.exists()
+    with pytest.warns(UserWarning, match="rgb"):
+        assert main(["export", str(tmp_path / "ds"), "--format", "linemod", "--out", str(bad), "--allow-rgb-path"]) == 0
+    assert (bad / "data" / "01" / "train.txt").read_text().split() == ["0000", "0001", "0002", "0003", "0004", "0005"]
+    assert (bad / "data" / "01" / "test.txt").read_text() == ""
+
+
+def test_pvnet(tmp_path):
+    poses = make_dataset(tmp_path / "ds")
+    out = tmp_path / "pv"
+    assert main(["export", str(tmp_path / "ds"), "--format", "pvnet", "--out", str(out)]) == 0
+    n = len(poses)
+    assert sorted((out / "rgb").iterdir()) == sorted(out / "rgb" / f"{i}.jpg" for i in range(n))
+    keys = sorted(poses)
+    for i, key in enumerate(keys):
+        P = np.load(out / "pose" / f"pose{i}.npy")
+        assert P.shape == (3, 4) and np.allclose(P, poses[key][:3, :4])         # metres
+        m = cv2.imread(str(out / "mask" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
+        assert m.ndim == 2 and set(np.unique(m)) == {0, 255}
+        assert cv2.imread(str(out / "rgb" / f"{i}.jpg")).shape == (H, W, 3)
+    assert np.allclose(np.loadtxt(out / "camera.txt"), K)
+    assert float((out / "diameter.txt").read_text()) == pytest.approx(0.1 * np.sqrt(3))
+    head = (out / "model.ply").read_bytes()[:40].decode()
+    assert head.startswith("ply\nformat ascii")
+    v = np.asarray(trimesh.load(out / "model.ply", process=False).vertices)
+    assert np.ptp(v, axis=0) == pytest.approx([0.1, 0.1, 0.1])
+
+
+def test_pvnet_refuses_mixed_K(tmp_path, capsys):
+    K2 = K.copy()
+    K2[0, 0] = 310
+    make_dataset(tmp_path / "ds", K2=K2)
+    assert main(["export", str(tmp_path / "ds"), "--format", "pvnet", "--out", str(tmp_path / "pv")]) == 2
+    assert "camera.txt" in capsys.readouterr().err and not (tmp_path / "pv").exists()
+
+
+@pytest.mark.parametrize("shape", [(5, 7), (1, 1), (13, 4)])
+def test_rle_round_trip(shape):
+    rng = np.random.default_rng(sum(shape))
+    for m in (rng.random(shape) > 0.5, np.zeros(shape, bool), np.ones(shape, bool)):
+        r = export.rle_encode(m)
+        assert r["size"] == list(shape) and sum(r["counts"]) == m.size
+        assert np.array_equal(export.rle_decode(r), m)
+    # hand-made: column-major runs, counts start with the zeros
+    m = np.array([[0, 1], [0, 1], [1, 0]], bool)     # F-order: 0 0 1 1 1 0
+    assert export.rle_encode(m)["counts"] == [2, 3, 1]
+    assert export.rle_encode(~m)["counts"] == [0, 2, 3, 1]
+
+
+def test_coco(tmp_path):
+    make_dataset(tmp_path / "ds")
+    write_targets(tmp_path / "ds")
+    out = tmp_path / "coco"
+    assert main(["export", str(tmp_path / "ds"), "--format", "coco", "--out", str(out)]) == 0
+    tr = json.loads((out / "train.json").read_text())
+    va = json.loads((out / "val.json").read_text())
+    assert len(tr["images"]) == 3 and len(va["annotations"]) == 3
+    root = (out / tr["info"]["image_root"]).resolve()
+    for a in tr["annotations"] + va["annotations"]:
+        doc = tr if a in tr["annotations"] else va
+        img = [i for i in doc["images"] if i["id"] == a["image_id"]][0]
+        m = export.rle_decode(a["segmentation"])
+        rgb = root / img["file_name"]
+        src = cv2.imread(str(rgb.parent.parent / "mask_visib" / (rgb.stem + "_000000.png")), 0) > 0
+        assert np.array_equal(m, src) and a["area"] == int(src.sum())
+        ys, xs = np.nonzero(src)
+        assert a["bbox"] == [xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1]
+        assert a["category_id"] == 1 and a["iscrowd"] == 0
+
+
+def test_bad_inputs(tmp_path, capsys):
+    make_dataset(tmp_path / "ds")
+    # no masks for a labelled frame -> error, nothing written
+    (tmp_path / "ds" / "train" / "000002" / "mask_visib" / "000001_000000.png").unlink()
+    (tmp_path / "ds" / "train" / "000002" / "mask" / "000001_000000.png").unlink()
+    assert main(["export", str(tmp_path / "ds"), "--format", "linemod", "--out", str(tmp_path / "lm")]) == 2
+    err = capsys.readouterr().err
+    assert "no mask" in err and "frame 1" in err and err.count("\n") == 1
+    assert not (tmp_path / "lm").exists() and not list(tmp_path.glob(".lm*"))
+    # existing output is kept
+    (tmp_path / "pv").mkdir()
+    (tmp_path / "pv" / "keep.txt").write_text("x")
+    assert main(["export", str(tmp_path / "ds"), "--format", "coco", "--out", str(tmp_path / "pv")]) == 2
+    assert "not empty" in capsys.readouterr().err and (tmp_path / "pv" / "keep.txt").exists()
+    # missing model
+    (tmp_path / "ds" / "models" / "obj_000001.ply").unlink()
+    assert main(["export", str(tmp_path / "ds"), "--format", "pvnet", "--out", str(tmp_path / "x")]) == 2
+    assert "model" in capsys.readouterr().err
+    assert main(["export", str(tmp_path / "nope"), "--format", "coco", "--out", str(tmp_path / "y")]) == 2

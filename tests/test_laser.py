@@ -1,0 +1,116 @@
+"""verify-laser: a scene whose labels have a known error, laser readings from the truth with 1 mm noise."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocap_gt import bop, laser
+from mocap_gt.cli import main
+from mocap_gt.geometry import make_T, transform_points
+from mocap_gt.rig import load_rig
+
+K = np.array([[500.0, 0, 320], [0, 500, 180], [0, 0, 1]])
+RIG = """\
+cube: {edge: 0.15, tag_size: 0.12, faces: {+x: 0, -x: 1, +y: 2, -y: 3, +z: 4}}
+mount: {xyz: [0.02, -0.01, 0.45], quat_wxyz: [0.9659258, 0.0, 0.0, 0.2588190]}
+"""
+OFFSET = np.array([0.03, -0.05, 0.01])
+UNLABELLED = (50, 51)
+
+
+def make_case(tmp_path, n=60):
+    """Scene with true poses 0.8..5.6 m away; labels = truth perturbed by 3-15 mm and ~0.3 deg."""
+    (tmp_path / "rig.yaml").write_text(RIG)
+    rig = load_rig(tmp_path / "rig.yaml")
+    rng = np.random.default_rng(11)
+    w = bop.SceneWriter(tmp_path / "ds" / "test" / "000001", K)
+    truth, lab = {}, {}
+    for i in range(n):
+        R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+        d = 0.8 + 4.8 * i / (n - 1)
+        T = make_T(R, rng.normal(size=3) * [0.1, 0.1, 0] + [0, 0, d])
+        dT = make_T(Rotation.from_rotvec(rng.normal(size=3) * 0.005).as_matrix(),
+                    rng.normal(size=3) / np.sqrt(3) * rng.uniform(0.003, 0.015))
+        truth[i], lab[i] = T, T @ dT
+        w.add(i, None, None if i in UNLABELLED else lab[i], {})
+    w.finish({"fps": 30.0, "n_frames": n})
+    targets = ["cube_center", "tag:0", "tag:4", "point:0.075,0.02,-0.03"]
+    pts = {"cube_center": np.zeros(3), "tag:0": rig.tag(0).T_cube_tag[:3, 3], "tag:4": rig.tag(4).T_cube_tag[:3, 3],
+           "point:0.075,0.02,-0.03": np.array([0.075, 0.02, -0.03])}
+    rows, true_err = ["frame,distance_m,target,note"], []
+    for i in range(n):
+        tg = targets[i % 4]
+        def dist(T):
+            return np.linalg.norm(transform_points(T @ rig.T_object_cube, pts[tg])[0] - OFFSET)
+        meas = dist(truth[i]) + rng.normal(0, 0.001)
+        rows.append(f"{i},{meas:.6f},{tg},x")
+        if i not in UNLABELLED:
+            true_err.append((dist(lab[i]) - dist(truth[i])) * 1000)
+    (tmp_path / "laser.csv").write_text("\n".join(rows) + "\n")
+    return rig, np.array(true_err)
+
+
+def test_rmse_matches_true_label_error(tmp_path, capsys):
+    rig, true_err = make_case(tmp_path)
+    out = tmp_path / "rep"
+    assert main(["verify-laser", str(tmp_path / "ds" / "test" / "000001"), str(tmp_path / "laser.csv"),
+                 "--rig", str(tmp_path / "rig.yaml"), "--laser-offset", ",".join(map(str, OFFSET)),
+                 "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    true_rmse = float(np.sqrt(np.mean(true_err ** 2)))
+    assert true_rmse > 3.0                                         # the labels really are off
+    assert rep["overall"]["n"] == 58
+    assert abs(rep["overall"]["rmse_mm"] - true_rmse) < 1.0
+    assert abs(rep["overall"]["bias_mm"] - true_err.mean()) < 1.0
+    assert rep["overall"]["max_abs_mm"] == pytest.approx(np.abs(true_err).max(), abs=3.5)
+    assert [u["frame"] for u in rep["unlabelled"]] == list(UNLABELLED)
+    assert sum(b["n"] for b in rep["bands"].values()) == 58 and set(rep["bands"]) >= {"0-2 m", "2-4 m", "4-6 m"}
+    assert (out / "laser_error.png").stat().st_size > 1000
+    assert "2 measurements on unlabelled frames" in capsys.readouterr().out
+    # without the offset the predicted distances are off by about the offset's length along the ray
+    no = laser.verify(laser.read_csv(tmp_path / "laser.csv", rig, laser.load_labels(tmp_path / "ds" / "test" / "000001")),
+                      laser.load_labels(tmp_path / "ds" / "test" / "000001"), rig)
+    assert abs(no["overall"]["rmse_mm"] - true_rmse) > 3.0
+
+
+def test_time_column(tmp_path):
+    rig, _ = make_case(tmp_path, n=8)
+    (tmp_path / "t.csv").write_text("time_s,distance_m,target\n0.1001,2.0,cube_center\n")
+    lab = laser.load_labels(tmp_path / "ds" / "test" / "000001")
+    ms = laser.read_csv(tmp_path / "t.csv", rig, lab)
+    assert ms[0].frame == 3 and ms[0].line == 2
+
+
+@pytest.mark.parametrize("body, msg", [
+    ("frame,distance_m,target\n0,1.0,cube_center\n999,2.0,cube_center\n", ":3: frame 999 is outside the video"),
+    ("frame,distance_m,target\n0,1.0,tag:77\n", ":2: unknown tag 77"),
+    ("frame,distance_m,target\n0,abc,cube_center\n", ":2:"),
+    ("frame,distance_m,target\n0,-1,cube_center\n", "must be > 0"),
+    ("frame,distance_m,target\n0,1.0,\"point:1,2\"\n", "bad point target"),
+    ("frame,distance_m,target\n0,1.0,point:1,2\n", "three numbers"),
+    ("frame,distance_m,target\n0,1.0,corner\n", "unknown target"),
+    ("frame,distance_m,target\n0,1.0\n", ":2: expected 3 columns"),
+    ("frame,dist,target\n0,1.0,cube_center\n", ":1: header"),
+    ("time_s,distance_m,target\n99.0,1.0,cube_center\n", "outside the video"),
+])
+def test_cli_bad_rows(tmp_path, capsys, body, msg):
+    make_case(tmp_path, n=8)
+    (tmp_path / "bad.csv").write_text(body)
+    rc = main(["verify-laser", str(tmp_path / "ds" / "test" / "000001"), str(tmp_path / "bad.csv"),
+               "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 2 and msg in err and err.count("\n") == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_bad_offset_and_labels(tmp_path, capsys):
+    make_case(tmp_path, n=8)
+    with pytest.raises(SystemExit):
+        main(["verify-laser", str(tmp_path / "ds"), str(tmp_path / "laser.csv"), "--rig", str(tmp_path / "rig.yaml"),
+              "--laser-offset", "1,2", "--out", str(tmp_path / "o")])
+    assert main(["verify-laser", str(tmp_path / "nothing"), str(tmp_path / "laser.csv"),
+                 "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err

@@ -1,0 +1,302 @@
+"""mocap_gt.process / `mocap-gt process`: end-to-end runs of the real CLI on small synthetic videos."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+import pytest
+
+from mocap_gt import geometry as geo
+from mocap_gt.bop import load_json, read_scene
+from mocap_gt.camera import output_camera
+from mocap_gt.cli import main
+from mocap_gt.kalibr import read_camchain, write_camchain
+from mocap_gt.process import FrameRectifier, ProcessOptions, input_hash, list_videos
+from mocap_gt.video import VideoReader, sha256_file
+
+
+def _args(rec: Path, inp, out: Path, *extra):
+    return ["process", str(inp), "--camera", str(rec / "camchain.yaml"), "--rig", str(rec / "rig.yaml"),
+            "--out", str(out), "--no-progress", *extra]
+
+
+def _gt(rec: Path) -> dict:
+    return {int(f["index"]): f for f in json.loads((rec / "gt.json").read_text())["frames"]}
+
+
+def _scene_files(scene: Path) -> dict[str, bytes]:
+    """Every file of a scene (relative path -> bytes)."""
+    return {str(p.relative_to(scene)): p.read_bytes() for p in sorted(scene.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def processed(synth_rig_small, tmp_path_factory):
+    """One default run of the CLI on the small recording: (dataset, exit code, stdout)."""
+    out = tmp_path_factory.mktemp("proc") / "ds"
+    rc = main(_args(synth_rig_small, synth_rig_small / "video.mp4", out))
+    return out, rc
+
+
+def test_end_to_end_labels_match_truth(processed, synth_rig_small):
+    out, rc = processed
+    assert rc == 0
+    scene = read_scene(out / "train" / "000001")
+    gt = _gt(synth_rig_small)
+    n = len(gt)
+    assert scene.im_ids == sorted(gt)[:len(scene.im_ids)] and len(scene.im_ids) == n
+    # labels: most frames labelled, and the labelled poses agree with the synthetic truth
+    assert len(scene.poses) >= 0.8 * n
+    errs = [geo.pose_error(T, np.asarray(gt[i]["T_cam_object"], float).reshape(4, 4)) for i, T in scene.poses.items()]
+    dists = [np.linalg.norm(np.asarray(gt[i]["T_cam_object"], float).reshape(4, 4)[:3, 3]) for i in scene.poses]
+    t_rel = np.array([e[0] for e in errs]) / np.array(dists)
+    r_deg = np.degrees([e[1] for e in errs])
+    assert np.median(t_rel) < 0.01, f"median translation error {np.median(t_rel):.4f} of the distance"
+    assert np.median(r_deg) < 1.0 and r_deg.max() < 5.0
+    # cam_K is the output pinhole camera of the (possibly scaled) calibration, images at 640x480
+    cam = read_camchain(synth_rig_small / "camchain.yaml")
+    with VideoReader(synth_rig_small / "video.mp4") as r:
+        vw, vh = r.info.width, r.info.height
+    K = output_camera(cam.scaled((vw, vh)), (640, 480)).K
+    for i in scene.im_ids:
+        np.testing.assert_allclose(scene.K[i], K, atol=1e-9)
+    img = cv2.imread(str(scene.rgb_path(scene.im_ids[0])))
+    assert img.shape == (480, 640, 3)
+    assert len(list((scene.scene_dir / "rgb").glob("*.png"))) == n
+    # quality and source records
+    q = scene.quality[scene.im_ids[0]]
+    assert {"tags", "reproj_rms_px", "ambiguous", "smoothed", "gate"} <= set(q)
+    for i in scene.im_ids:
+        assert scene.quality[i]["labelled"] == (i in scene.poses)
+        if i in scene.poses:
+            assert scene.quality[i]["gate"] in ("ok",) and len(scene.quality[i]["tags"]) >= 1
+    src = scene.source
+    assert src["sha256"] == sha256_file(synth_rig_small / "video.mp4")
+    assert src["size"] == (synth_rig_small / "video.mp4").stat().st_size
+    assert src["resolution"] == [vw, vh]
+    assert len(src["timestamps"]) == n
+    np.testing.assert_allclose([src["timestamps"][str(i)] for i in sorted(gt)],
+                               [gt[i]["time_s"] for i in sorted(gt)], atol=1e-6)
+    assert src["options"]["fusion"] == "joint"
+    man = load_json(out / "manifest.json", keys_to_int=False)
+    assert "train/000001" in man["scenes"]
+
+
+def test_output_frame_is_the_rectified_frame(synth_rig_small):
+    """The fast YUV-plane rectification equals Rectifier.rectify on the full BGR frame (in grey)."""
+    cam = read_camchain(synth_rig_small / "camchain.yaml")
+    with av.open(str(synth_rig_small / "video.mp4")) as c:
+        fr = next(iter(c.decode(video=0)))
+        cam = cam.scaled((fr.width, fr.height))
+        rect = FrameRectifier(cam, output_camera(cam, (320, 240)))
+        fast = rect(fr)
+        ref = rect.rect.rectify(fr.to_ndarray(format="bgr24"))
+    g1 = cv2.cvtColor(fast, cv2.COLOR_BGR2GRAY).astype(int)
+    g2 = cv2.cvtColor(ref, cv2.COLOR_BGR2GRAY).astype(int)
+    assert fast.shape == ref.shape == (240, 320, 3)
+    assert np.abs(g1 - g2).mean() < 1.5
+    assert np.abs(fast.astype(int) - ref).mean() < 4.0   # colour: 4:2:0 chroma of the output
+    assert ref.std() > 5  # the frame is not blank
+
+
+def test_rerun_skips_and_option_change_reprocesses(processed, synth_rig_small, capsys):
+    out, _ = processed
+    scene = out / "train" / "000001"
+    before = _scene_files(scene)
+    mtime = (scene / "scene_gt.json").stat().st_mtime_ns
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out)) == 0
+    assert "skipped (finished earlier)" in capsys.readouterr().out
+    assert (scene / "scene_gt.json").stat().st_mtime_ns == mtime and _scene_files(scene) == before
+    # another stride changes the input hash: the scene is redone with every 2nd frame
+    out2 = out.parent / "ds_copy"
+    shutil.copytree(out, out2)
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out2, "--stride", "2",
+                      "--image-format", "jpg")) == 0
+    s2 = read_scene(out2 / "train" / "000001")
+    assert s2.im_ids == list(range(0, 20, 2))
+    assert len(list((s2.scene_dir / "rgb").glob("*.jpg"))) == 10
+    assert not list((s2.scene_dir / "rgb").glob("*.png"))   # the old scene was replaced whole
+
+
+def test_input_hash_depends_on_options(synth_rig_small):
+    sha = sha256_file(synth_rig_small / "video.mp4")
+    c, r = synth_rig_small / "camchain.yaml", synth_rig_small / "rig.yaml"
+    h = input_hash(sha, c, r, ProcessOptions())
+    assert h == input_hash(sha, c, r, ProcessOptions())
+    assert h != input_hash(sha, c, r, ProcessOptions(fusion="average"))
+    assert h != input_hash("0" * 64, c, r, ProcessOptions())
+
+
+def _folder_of_copies(rec: Path, folder: Path, n: int) -> Path:
+    folder.mkdir(parents=True)
+    for k in range(n):
+        shutil.copy(rec / "video.mp4", folder / f"clip{k}.mp4")
+    return folder
+
+
+def test_killed_run_resumes_identical(synth_rig_small, tmp_path):
+    vids = _folder_of_copies(synth_rig_small, tmp_path / "vids", 3)
+    ref = tmp_path / "ref"
+    # reference: a clean run, two worker processes
+    assert main(_args(synth_rig_small, vids, ref, "--jobs", "2")) == 0
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "mocap_gt.cli"] + _args(synth_rig_small, vids, out)
+    p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # kill it in the middle of the second scene (its temporary folder has frames)
+    t0 = time.time()
+    killed = False
+    while time.time() - t0 < 60 and p.poll() is None:
+        tmps = list((out / "train").glob(".tmp-000002-*/rgb/*.png")) if (out / "train").exists() else []
+        if tmps:
+            p.send_signal(signal.SIGKILL)
+            killed = True
+            break
+        time.sleep(0.005)
+    p.wait()
+    assert killed, "the run finished before it could be killed"
+    man = load_json(out / "manifest.json", keys_to_int=False) if (out / "manifest.json").exists() else {"scenes": {}}
+    assert "train/000002" not in man["scenes"] and "train/000003" not in man["scenes"]
+    assert not (out / "train" / "000002").exists()
+    # rerun: completes, leftovers gone, every scene identical to the clean run
+    assert main(_args(synth_rig_small, vids, out)) == 0
+    assert not list((out / "train").glob(".tmp-*"))
+    for k in (1, 2, 3):
+        a, b = _scene_files(ref / "train" / f"{k:06d}"), _scene_files(out / "train" / f"{k:06d}")
+        assert a.keys() == b.keys()
+        for name in a:
+            if name == "scene_source.json":  # records the video path: same inputs -> same file
+                pass
+            assert a[name] == b[name], name
+    man = load_json(out / "manifest.json", keys_to_int=False)
+    assert sorted(man["scenes"]) == ["train/000001", "train/000002", "train/000003"]
+
+
+def _remux_faststart(src: Path, dst: Path):
+    """Copy the H.264 stream into an MP4 with its index first (so a truncated file still opens)."""
+    with av.open(str(src)) as i, av.open(str(dst), "w", options={"movflags": "faststart"}) as o:
+        s_in = i.streams.video[0]
+        s_out = o.add_stream_from_template(s_in)
+        for pkt in i.demux(s_in):
+            if pkt.dts is None:
+                continue
+            pkt.stream = s_out
+            o.mux(pkt)
+
+
+def test_truncated_and_corrupt_videos(synth_rig_small, tmp_path, capsys):
+    vids = tmp_path / "vids"
+    vids.mkdir()
+    shutil.copy(synth_rig_small / "video.mp4", vids / "a_good.mp4")
+    _remux_faststart(synth_rig_small / "video.mp4", tmp_path / "fs.mp4")
+    data = (tmp_path / "fs.mp4").read_bytes()
+    (vids / "b_truncated.mp4").write_bytes(data[: int(len(data) * 0.6)])
+    (vids / "c_garbage.mp4").write_bytes(b"\x00not a video" * 100)
+    shutil.copy(synth_rig_small / "video.mp4", vids / "d_good.mp4")
+    out = tmp_path / "ds"
+    rc = main(_args(synth_rig_small, vids, out))
+    cap = capsys.readouterr()
+    assert rc == 4  # ProcessingError: some videos failed
+    assert cap.err.strip().splitlines()[-1].startswith("mocap-gt process: error:")
+    assert "Traceback" not in cap.err
+    good = [read_scene(out / "train" / s) for s in ("000001", "000004")]
+    assert all(len(g.im_ids) == 20 for g in good)
+    assert _scene_files(good[0].scene_dir)["scene_gt.json"] == _scene_files(good[1].scene_dir)["scene_gt.json"]
+    trunc = read_scene(out / "train" / "000002")
+    assert 0 < len(trunc.im_ids) < 20 and trunc.source["damage"]
+    assert len(trunc.poses) > 0   # frames before the damage are labelled
+    # the labels before the damage equal the intact video's
+    for i in trunc.poses:
+        if i in good[0].poses:
+            np.testing.assert_allclose(trunc.poses[i], good[0].poses[i], atol=1e-6)
+    assert not (out / "train" / "000003").exists()
+    assert "damaged" in cap.out.lower() or "damage" in cap.err.lower()
+    assert "FAILED" in cap.out   # the garbage file is in the summary table
+
+
+def test_camera_scaled_and_other_aspect_rejected(synth_rig_small, tmp_path, capsys):
+    cam = read_camchain(synth_rig_small / "camchain.yaml")
+    with VideoReader(synth_rig_small / "video.mp4") as r:
+        w, h = r.info.width, r.info.height
+    cam = cam.scaled((w, h))
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    shutil.copy(synth_rig_small / "rig.yaml", rec / "rig.yaml")
+    # the rig may reference files next to it (URDF): keep its folder's other files reachable
+    for p in synth_rig_small.iterdir():
+        if p.name not in ("camchain.yaml", "rig.yaml", "video.mp4", "gt.json") and not (rec / p.name).exists():
+            os.symlink(p, rec / p.name)
+    write_camchain(rec / "camchain.yaml", cam.scaled((2 * w, 2 * h)))
+    out = tmp_path / "ds"
+    assert main(_args(rec, synth_rig_small / "video.mp4", out, "--no-masks")) == 0
+    ref = tmp_path / "ref"
+    write_camchain(rec / "camchain.yaml", cam)
+    assert main(_args(rec, synth_rig_small / "video.mp4", ref, "--no-masks")) == 0
+    a, b = read_scene(out / "train" / "000001"), read_scene(ref / "train" / "000001")
+    assert a.poses.keys() == b.poses.keys() and len(a.poses) > 0
+    for i in a.poses:
+        dt, dr = geo.pose_error(a.poses[i], b.poses[i])
+        assert dt < 1e-6 and dr < 1e-6
+    # another aspect ratio: one-line input error before any work (nothing written)
+    write_camchain(rec / "camchain.yaml", cam.scaled((w, w)) if w != h else cam.scaled((w, w // 2)))
+    capsys.readouterr()
+    out3 = tmp_path / "ds3"
+    assert main(_args(rec, synth_rig_small / "video.mp4", out3)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "aspect ratio" in err
+    assert not out3.exists()
+
+
+def test_bad_inputs_give_one_line_errors(synth_rig_small, tmp_path, capsys):
+    rec = synth_rig_small
+    out = tmp_path / "ds"
+    cases = [
+        ["process", str(tmp_path / "missing.mp4"), "--camera", str(rec / "camchain.yaml"), "--rig",
+         str(rec / "rig.yaml"), "--out", str(out)],
+        ["process", str(rec / "video.mp4"), "--camera", str(tmp_path / "nocam.yaml"), "--rig",
+         str(rec / "rig.yaml"), "--out", str(out)],
+    ]
+    bad_rig = tmp_path / "rig_bad.yaml"
+    bad_rig.write_text((rec / "rig.yaml").read_text() + "\nfrobnicate: 3\n")
+    cases.append(["process", str(rec / "video.mp4"), "--camera", str(rec / "camchain.yaml"), "--rig",
+                  str(bad_rig), "--out", str(out)])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    cases.append(["process", str(empty), "--camera", str(rec / "camchain.yaml"), "--rig",
+                  str(rec / "rig.yaml"), "--out", str(out)])
+    expect = ["missing.mp4", "nocam.yaml", "frobnicate", "no videos"]
+    for argv, word in zip(cases, expect):
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, err
+        assert err.startswith("mocap-gt process: error:") and word in err, err
+    assert not out.exists()
+
+
+def test_list_videos_sorted(tmp_path):
+    for name in ("b.mp4", "a.MOV", "c.txt", "d.mkv"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in list_videos(tmp_path)] == ["a.MOV", "b.mp4", "d.mkv"]
+
+
+def test_fusion_average_and_rts_smoothing(synth_rig_small, tmp_path):
+    out = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out, "--fusion", "average",
+                      "--smooth", "rts", "--split", "val", "--no-masks", "--size", "320x240")) == 0
+    s = read_scene(out / "val" / "000001")
+    assert len(s.poses) > 0
+    assert any(s.quality[i]["smoothed"] for i in s.poses)
+    assert s.source["options"]["fusion"] == "average" and s.source["options"]["smooth"] == "rts"
+    assert cv2.imread(str(s.rgb_path(s.im_ids[0]))).shape == (240, 320, 3)
+    gt = _gt(synth_rig_small)
+    r_deg = [np.degrees(geo.pose_error(T, np.asarray(gt[i]["T_cam_object"], float).reshape(4, 4))[1])
+             for i, T in s.poses.items()]
+    assert np.median(r_deg) < 2.0
