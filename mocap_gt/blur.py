@@ -179,13 +179,15 @@ class BlurSummary:
     out_of_view: tuple              # labelled frames with the marker outside the image (copied)
     unlabelled: tuple               # frames without a label
     unlabelled_policy: str
+    still_detected: tuple = ()      # with verify: (im_id, (tag ids...)) of written frames where a rig tag decodes
 
     def to_dict(self) -> dict:
         return {"scene": self.scene, "out_dir": self.out_dir, "method": self.method, "margin_px": self.margin_px,
                 "n_frames": self.n_frames, "n_blurred": len(self.blurred), "n_out_of_view": len(self.out_of_view),
                 "n_unlabelled": len(self.unlabelled), "unlabelled_policy": self.unlabelled_policy,
                 "blurred": list(self.blurred), "out_of_view": list(self.out_of_view),
-                "unlabelled": list(self.unlabelled)}
+                "unlabelled": list(self.unlabelled),
+                "still_detected": [{"im_id": i, "tags": list(t)} for i, t in self.still_detected]}
 
 
 def _write_png_atomic(path: Path, img: np.ndarray):
@@ -201,15 +203,31 @@ def _filter(d: dict, keep: set) -> dict:
     return {k: v for k, v in d.items() if k in keep}
 
 
+class TagCheck:
+    """Runs pupil-apriltags on output frames and returns the rig tags that still decode."""
+
+    def __init__(self, rig):
+        import pupil_apriltags
+
+        self.ids = rig.ids
+        self.det = pupil_apriltags.Detector(families=rig.tag_family)
+
+    def __call__(self, img: np.ndarray) -> tuple:
+        g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return tuple(sorted({d.tag_id for d in self.det.detect(g) if d.tag_id in self.ids}))
+
+
 def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: int = 8,
                method: str = "gaussian", im_ids=None, unlabelled: str = "drop",
-               progress: bool = False) -> BlurSummary:
+               progress: bool = False, verify: bool = False) -> BlurSummary:
     """Blur the marker in the frames of one dataset scene.
 
     out_scene_dir: the output scene folder (must not exist; built in a temporary sibling and renamed
     when complete), or None to blur in place (each image replaced atomically; with "drop" the
     unlabelled frames are then kept unchanged, as deleting input is never done). im_ids: the frames
     to process (default: all of scene_camera.json); the output scene holds only the written frames.
+    verify: run the tag detector on every written labelled frame (also those left unchanged) and
+    list frames where a rig tag still decodes (e.g. a wrong label put the region off the marker).
     """
     from tqdm import tqdm
 
@@ -236,7 +254,8 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
         (work / "rgb").mkdir()
     else:
         work = scene.scene_dir
-    blurred, out_of_view, unl, written = [], [], [], []
+    blurred, out_of_view, unl, written, still = [], [], [], [], []
+    check = TagCheck(rig) if verify else None
     try:
         for i in tqdm(ids, desc=f"blur {scene.scene_dir.name}", disable=not progress, unit="frame"):
             src = paths[i]
@@ -263,10 +282,14 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
                 out_of_view.append(i)
                 if not in_place:
                     shutil.copy2(src, work / "rgb" / src.name)
+                if check is not None and (ids_left := check(img)):
+                    still.append((i, ids_left))
                 continue
             if T is not None:
                 blurred.append(i)
             out = blur_region(img, region, method)
+            if check is not None and (ids_left := check(out)):
+                still.append((i, ids_left))
             dst = work / "rgb" / f"{i:06d}.png"
             _write_png_atomic(dst, out)
             if in_place and src != dst:
@@ -292,7 +315,8 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
             shutil.rmtree(work, ignore_errors=True)
         raise
     return BlurSummary(str(scene.scene_dir), str(scene.scene_dir if in_place else out_scene_dir), method,
-                       margin_px, len(ids), tuple(blurred), tuple(out_of_view), tuple(unl), unlabelled)
+                       margin_px, len(ids), tuple(blurred), tuple(out_of_view), tuple(unl), unlabelled,
+                       tuple(still))
 
 
 def copy_dataset_files(dataset: Path, out: Path):

@@ -424,8 +424,8 @@ def output_camera(src: Camera, size, policy: str = "fit") -> Camera:
         uv, valid = src.project(p)
         return bool(np.all(valid & src.in_image(uv)))
 
-    _, centre_valid = src.project(np.array([[0.0, 0.0, 1.0]]))
-    if not (centre_valid[0] and src.in_image(src.project(np.array([[0.0, 0.0, 1.0]]))[0])[0]):
+    axis_uv, axis_valid = src.project(np.array([[0.0, 0.0, 1.0]]))
+    if not (axis_valid[0] and src.in_image(axis_uv)[0]):
         raise InputError("the source camera's optical axis does not hit its image")
     lo, hi = 0.0, 1.0
     while ok(hi) and hi < 1e3:
@@ -461,39 +461,42 @@ class Rectifier:
                 mx, my = cv2.initUndistortRectifyMap(K, D, np.eye(3), dst.K, (w, h), cv2.CV_32FC1)
             # OpenCV maps rays beyond the monotonic range of the distortion polynomial to wrong
             # ("folded back") source pixels; blank those with our validity mask.
-            valid = self._dst_rays_valid(lambda uv, rays: src.project(rays)[1])
+            valid = self._over_dst_rays(lambda rows, rays, ok: src.project(rays)[1])
         else:
             # no OpenCV map for ds/eucm: project the output rays with our own models
             mx = np.empty((h, w), np.float32)
             my = np.empty((h, w), np.float32)
 
-            def fill(rows, uv, rays, ok):
-                uvs, v = src.project(np.where(ok[:, None], rays, 0.0))
+            def fill(rows, rays, ok):
+                uvs, v = src.project(rays)
                 uvs[~(v & ok)] = -1e6
                 mx[rows] = uvs[:, 0].reshape(-1, w)
                 my[rows] = uvs[:, 1].reshape(-1, w)
                 return v
 
-            valid = self._dst_rays_valid(None, fill)
+            valid = self._over_dst_rays(fill)
+        valid &= ((mx >= -0.5) & (mx < src.width - 0.5) & (my >= -0.5) & (my < src.height - 0.5))
+        # the outer half pixel [-0.5, 0) still belongs to pixel 0: clamp instead of blending
+        # with the black border
+        np.clip(mx, 0.0, src.width - 1.0, out=mx)
+        np.clip(my, 0.0, src.height - 1.0, out=my)
         mx[~valid] = -1e6  # outside any image: BORDER_CONSTANT black
         my[~valid] = -1e6
         self.map_x, self.map_y = mx, my
-        self.valid_mask = valid & (mx > -1.0) & (mx < src.width) & (my > -1.0) & (my < src.height)
+        self.valid_mask = valid  # (H, W) bool at dst resolution: output pixels with image content
 
-    def _dst_rays_valid(self, test, fill=None, chunk_rows: int = 256) -> np.ndarray:
+    def _over_dst_rays(self, fn, chunk_rows: int = 256) -> np.ndarray:
+        """Call fn(rows, rays (N, 3), ok (N,)) on the output pixels' rays, a block of rows at a
+        time (bounded memory at 4K); returns (H, W) bool = ok & fn(...)."""
         w, h = self.dst.resolution
         valid = np.zeros((h, w), bool)
         us = np.arange(w, dtype=float)
         for r0 in range(0, h, chunk_rows):
             rows = slice(r0, min(h, r0 + chunk_rows))
             vv, uu = np.meshgrid(np.arange(rows.start, rows.stop, dtype=float), us, indexing="ij")
-            uv = np.stack([uu.ravel(), vv.ravel()], 1)
-            rays, ok = self.dst.unproject(uv)
-            if fill is not None:
-                v = fill(rows, uv, rays, ok)
-            else:
-                v = test(uv, np.where(ok[:, None], rays, 0.0))
-            valid[rows] = (v & ok).reshape(-1, w)
+            rays, ok = self.dst.unproject(np.stack([uu.ravel(), vv.ravel()], 1))
+            rays = np.where(ok[:, None], rays, 0.0)
+            valid[rows] = (fn(rows, rays, ok) & ok).reshape(-1, w)
         return valid
 
     def rectify(self, img: np.ndarray) -> np.ndarray:

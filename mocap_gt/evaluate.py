@@ -188,6 +188,8 @@ def load_targets(dataset: Path, split: str | None = None, targets: Path | None =
                                  file=targets, key=f"[{n}]")
             sel[key] = gt[key]
         gt = sel
+    if not gt:
+        raise InputError("no labelled frames to evaluate", file=targets or dataset)
     return gt
 
 

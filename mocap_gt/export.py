@@ -211,6 +211,9 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
                                  file=f.mask, frame=f.im_id)
             if not m.any():
                 raise InputError("mask is empty for a labelled frame", file=f.mask, frame=f.im_id)
+            if n == 0 and abs(img.shape[1] * 3 - img.shape[0] * 4) > 4:
+                warnings.warn(f"images are {img.shape[1]}x{img.shape[0]}: EfficientPose's Linemod generator "
+                              "assumes the 640/480 aspect ratio (image_aspect_ratio)")
             if f.rgb.suffix.lower() == ".png":
                 shutil.copy2(f.rgb, d / "rgb" / f"{stem}.png")
             else:

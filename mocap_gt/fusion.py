@@ -478,7 +478,8 @@ class PoseTracker:
                 continue
             decisive = len(sols) == 1 or (sols[1][1] - sols[0][1]) / self._sigma2(sols[0][1], 4) \
                 > self.decisive_chi2
-            area = 0.5 * abs(np.cross(px[2] - px[0], px[3] - px[1]))
+            d1, d2 = px[2] - px[0], px[3] - px[1]
+            area = 0.5 * abs(d1[0] * d2[1] - d1[1] * d2[0])   # quad area from its diagonals
             per.append((tid, [(T @ geo.invert(tag.T_cube_tag), T, rss) for T, rss in sols],
                         decisive, area))
         if not per:
@@ -550,13 +551,15 @@ def average_fusion(camera, rig, detections, T_pred=None):
 # ----------------------------------------------------------------------------- backward pass
 
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
-                     max_dev: float = np.radians(20.0)) -> list[PoseEstimate]:
+                     max_dev: float = np.radians(20.0),
+                     margin: float = np.radians(3.0)) -> list[PoseEstimate]:
     """Label ambiguous frames (typically the start of a track, before any decisive frame) with
     the hypothesis nearest to the motion extrapolated backwards from the following labelled
     frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
-    hypothesis is within ``max_dev`` [rad] of the prediction and the other is not.
-    estimates: in time order. Returns a new list (resolved frames get gate "ok", ambiguous
-    stays True as a record that it was resolved by motion)."""
+    hypothesis is within ``max_dev`` [rad] of the prediction and every other one is ``margin``
+    [rad] further away (or within ``margin`` of the chosen one, so that either is as good).
+    estimates: in time order. Returns a new list (resolved frames get gate "ok"; ``ambiguous``
+    stays True as a record that motion resolved them)."""
     out = list(estimates)
     nxt: list[tuple[float, np.ndarray]] = []   # the two following accepted (time, T_cam_cube)
     for i in range(len(out) - 1, -1, -1):
@@ -576,8 +579,11 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
             R_pred = Rotation.from_rotvec(s * w).as_matrix() @ T1[:3, :3]
         ang = [_rot_angle(h.T_cam_cube[:3, :3], R_pred) for h in e.hypotheses]
         k = int(np.argmin(ang))
-        others = [a for j, a in enumerate(ang) if j != k]
-        if ang[k] > max_dev or (others and min(others) < max_dev):
+        if ang[k] > max_dev:
+            continue
+        Rk = e.hypotheses[k].T_cam_cube[:3, :3]
+        if not all(a > ang[k] + margin or _rot_angle(h.T_cam_cube[:3, :3], Rk) < margin
+                   for j, (a, h) in enumerate(zip(ang, e.hypotheses)) if j != k):
             continue
         T = e.hypotheses[k].T_cam_cube
         T_oc = e.T_object_cube if e.T_object_cube is not None else np.eye(4)

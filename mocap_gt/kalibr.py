@@ -91,7 +91,7 @@ def _is_int(v) -> bool:
 
 
 # ---------------------------------------------------------------------------- camchain
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy field: compare explicitly
 class CamchainEntry:
     """One camera of a camchain: its name (cam0, ...), Camera, rostopic, cam_overlaps and
     T_cn_cnm1 (4, 4) [m] (camera n-1 -> camera n) or None, other keys kept in ``extra``."""

@@ -64,7 +64,7 @@ def load_labels(path: Path) -> Labels:
                 times[i] = float(ts[str(i)])
             elif fps:
                 times[i] = i / float(fps)
-        n = int(sc.source.get("n_frames") or (max(sc.im_ids) + 1))
+        n = int(sc.source.get("frames_decoded") or sc.source.get("n_frames") or (max(sc.im_ids) + 1))
         return Labels(path, poses, times, n)
     data = bop.load_json(path, keys_to_int=False)
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list):

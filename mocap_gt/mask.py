@@ -49,8 +49,11 @@ class MaskRenderer:
         self.vertices = np.asarray(model.vertices, float)
         self.n_vertices = len(self.vertices)
         if method == "points":
-            from .model import sample_surface
-            self.points = sample_surface(model, n_points, seed)
+            import trimesh
+            # samples kept as (face, barycentric) so they follow a vertices override
+            _, self._pt_face, self._pt_bary = trimesh.sample.sample_surface(
+                trimesh.Trimesh(self.vertices, self.faces, process=False), int(n_points), seed=seed,
+                return_barycentric=True)
             r = int(point_radius_px)
             self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else None
             return
@@ -64,8 +67,8 @@ class MaskRenderer:
         self._edge_v = np.stack([uniq // self.n_vertices, uniq % self.n_vertices], axis=1)
         self._he_dir = np.where(he[:, 0] == lo, 1.0, -1.0).reshape(-1, 3)
         self._n_edges = len(uniq)
-        # Per edge its first two half-edges (index -> weight array; 3M = a zero pad) and the
-        # rest (non-manifold edges), so the net weight per edge is two gathers, not a bincount.
+        # Per edge its first two half-edges and the rest (non-manifold edges), so the net
+        # weight per edge is two gathers per frame instead of a bincount over all half-edges.
         order = np.argsort(inv, kind="stable")
         count = np.bincount(inv, minlength=self._n_edges)
         start = np.cumsum(count) - count
@@ -202,7 +205,10 @@ class MaskRenderer:
     def _render_points(self, T, V):
         # The original method: project sampled surface points and dilate the dots.
         T = np.asarray(T, float)
-        P = self.points @ T[:3, :3].T + T[:3, 3]
+        if V.shape != (self.n_vertices, 3):
+            raise InputError(f"vertices shape {V.shape} != model ({self.n_vertices}, 3)")
+        pts = np.einsum("nk,nkd->nd", self._pt_bary, V[self.faces[self._pt_face]])
+        P = pts @ T[:3, :3].T + T[:3, 3]
         P = P[P[:, 2] > self.z_near]
         W, H = self.size
         if len(P) == 0:

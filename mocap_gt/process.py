@@ -203,14 +203,16 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
 class FrameRectifier:
     """Output frames in the output pinhole camera from decoded PyAV frames, tables built once.
 
-    For 8-bit limited-range yuv420p frames the three planes are remapped at output size (chroma
-    tables = the luma tables averaged over 2x2 output pixels, in chroma-plane coordinates), then
+    For 8-bit limited-range yuv420p frames the three planes are remapped at output size, then
     converted to BGR with OpenCV's BT.601 I420 conversion (FFmpeg's default for untagged video);
-    the output carries 4:2:0 chroma like any JPEG or H.264 frame. Other pixel formats are
-    converted to full-resolution BGR first and remapped (slower).
+    the output carries 4:2:0 chroma like any JPEG or H.264 frame. When the output samples the
+    source more than ``halve_above`` times more coarsely (4K -> 640x480 is about 4x), the luma
+    plane is first halved (2x2 mean, cheap and exact) so that bilinear sampling aliases less; the
+    halved luma has the chroma planes' grid. Other pixel formats are converted to full-resolution
+    BGR first and remapped (slower).
     """
 
-    def __init__(self, src_camera, out_camera):
+    def __init__(self, src_camera, out_camera, *, halve_above: float = 2.5):
         import cv2
 
         from .camera import Rectifier
@@ -219,13 +221,17 @@ class FrameRectifier:
         w, h = out_camera.resolution
         self.size = (w, h)
         mx, my = self.rect.map_x, self.rect.map_y
+        ratio = src_camera.K[0, 0] / out_camera.K[0, 0]
+        self.halve = bool(ratio > halve_above)
+        # a 4:2:0 chroma (or halved luma) sample j sits at luma coordinate 2 j + 0.5
+        hx, hy = (mx - 0.5) / 2.0, (my - 0.5) / 2.0
         # fixed-point tables (1/32 px) are about twice as fast in cv2.remap as float ones
-        self._y = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-        # chroma sample j of a 4:2:0 plane sits at luma coordinate 2 j + 0.5 (centred siting)
-        cx = (cv2.resize(mx, (w // 2, h // 2), interpolation=cv2.INTER_AREA) - 0.5) / 2.0
-        cy = (cv2.resize(my, (w // 2, h // 2), interpolation=cv2.INTER_AREA) - 0.5) / 2.0
-        # invalid source pixels (-1e6) stay far outside after averaging: border colour
-        self._c = cv2.convertMaps(cx.astype(np.float32), cy.astype(np.float32), cv2.CV_16SC2)
+        self._y = cv2.convertMaps(hx if self.halve else mx, hy if self.halve else my, cv2.CV_16SC2)
+        # chroma tables: the luma tables averaged over 2x2 output pixels; invalid source pixels
+        # (-1e6) stay far outside after averaging and get the border colour
+        cx = cv2.resize(hx, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        cy = cv2.resize(hy, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+        self._c = cv2.convertMaps(cx, cy, cv2.CV_16SC2)
 
     def __call__(self, frame) -> np.ndarray:
         """frame: av.VideoFrame at the source resolution -> BGR uint8 (h, w, 3) at output size."""
@@ -234,13 +240,18 @@ class FrameRectifier:
         fmt = frame.format.name
         if fmt == "yuv420p" and getattr(frame, "color_range", 0) != 2:  # 2 = full (JPEG) range
             W, H = frame.width, frame.height
+            cw, ch = (W + 1) // 2, (H + 1) // 2
             planes = []
-            for i, (pw, ph) in enumerate(((W, H), ((W + 1) // 2, (H + 1) // 2), ((W + 1) // 2, (H + 1) // 2))):
+            for i, (pw, ph) in enumerate(((W, H), (cw, ch), (cw, ch))):
                 p = frame.planes[i]
                 planes.append(np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:ph, :pw])
+            y = planes[0]
+            if self.halve:
+                # exact 2x bilinear downscale = mean of each 2x2 block
+                y = cv2.resize(y[: 2 * (H // 2), : 2 * (W // 2)], (W // 2, H // 2),
+                               interpolation=cv2.INTER_LINEAR)
             w, h = self.size
-            y = cv2.remap(planes[0], *self._y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=16)
+            y = cv2.remap(y, *self._y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=16)
             u = cv2.remap(planes[1], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=128)
             v = cv2.remap(planes[2], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
@@ -368,16 +379,19 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     t0 = time.perf_counter()
     video = Path(video)
     reader = VideoReader(video)
-    info = reader.info
-    cam = camera_for_video(camera, (info.width, info.height), video)
-    out_cam = output_camera(cam, options.size)
-    rectify = FrameRectifier(cam, out_cam)
-    writer = SceneWriter(Path(scene_dir), out_cam.K, image_ext=options.image_format)
-    renderer, mask_msg = _mask_tools(rig, out_cam, options.masks)
+    try:
+        info = reader.info
+        cam = camera_for_video(camera, (info.width, info.height), video)
+        out_cam = output_camera(cam, options.size)
+        rectify = FrameRectifier(cam, out_cam)
+        writer = SceneWriter(Path(scene_dir), out_cam.K, image_ext=options.image_format)
+        renderer, mask_msg = _mask_tools(rig, out_cam, options.masks)
+        detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
+        tracker = PoseTracker(cam, rig, method=options.fusion)
+    except BaseException:
+        reader.close()
+        raise
     warnings: list[str] = [mask_msg] if mask_msg else []
-
-    detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
-    tracker = PoseTracker(cam, rig, method=options.fusion)
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 

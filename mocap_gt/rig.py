@@ -74,7 +74,7 @@ _FACE_AXES = {
 _TOP_KEYS = ("tag_family", "tags", "cube", "cube_edge", "mount", "object", "shaft")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly
 class RigTag:
     """One tag. size: outer edge of the black border [m]; T_cube_tag (4, 4) [m]: the tag frame
     (apriltag_ros: origin tag centre, x right, y up, z out of the face) in the cube frame."""
@@ -106,7 +106,7 @@ class ObjectSpec:
     package_paths: tuple[tuple[str, Path], ...] = ()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly
 class ShaftSpec:
     """The post holding the cube. shape "box" | "cylinder"; frame "cube" | "object" (the frame
     T_frame_shaft (4, 4) [m] is given in; origin = shaft centre, shaft axis = its z);
@@ -120,7 +120,7 @@ class ShaftSpec:
     length: float | None = None
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # numpy fields: compare explicitly
 class Rig:
     """A tag-cube rig. T_object_cube (4, 4) [m]: the cube frame in the object frame."""
 

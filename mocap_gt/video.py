@@ -85,28 +85,10 @@ class VideoReader:
 
     def frames(self, gray: bool = True, stride: int = 1, threads: bool = True,
                start: int = 0) -> Iterator[Frame]:
-        """Yield frames (every ``stride``-th from ``start``). Stops at the first decode error,
-        recording it in ``self.damage``."""
-        s = self._stream
-        if threads:
-            s.thread_type = "AUTO"
-        idx = -1
-        tb = float(s.time_base) if s.time_base else 1.0 / self.info.fps
-        try:
-            for packet in self._container.demux(s):
-                for fr in packet.decode():
-                    idx += 1
-                    if idx < start or (idx - start) % stride:
-                        continue
-                    t = float(fr.pts * tb) if fr.pts is not None else idx / self.info.fps
-                    img = _luma(fr) if gray else fr.to_ndarray(format="bgr24")
-                    yield Frame(idx, t, img)
-        except av.error.FFmpegError as e:
-            self.damage = f"decode error after frame {idx}: {e}"
-        if idx < 0 and self.damage is None:
-            self.damage = "no frame could be decoded"
-        elif self.info.n_frames and idx + 1 < self.info.n_frames and self.damage is None:
-            self.damage = f"video ends after {idx + 1} of {self.info.n_frames} frames (truncated?)"
+        """Yield frames (every ``stride``-th from ``start``) as grey luma or BGR arrays. Stops at
+        the first decode error, recording it in ``self.damage``."""
+        for idx, t, fr in self.raw_frames(stride=stride, threads=threads, start=start):
+            yield Frame(idx, t, _luma(fr) if gray else fr.to_ndarray(format="bgr24"))
 
     def raw_frames(self, stride: int = 1, threads: bool = True,
                    start: int = 0) -> Iterator[tuple[int, float, "av.VideoFrame"]]:

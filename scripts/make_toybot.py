@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import trimesh
 
 BODY = (0.80, 0.30, 0.20)          # base box size [m]

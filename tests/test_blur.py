@@ -264,3 +264,19 @@ def test_cli_blur_video(tmp_path, capsys):
     assert "timing" in capsys.readouterr().err and not (tmp_path / "o2" / "rec_blurred.mp4").exists()
     assert main(["blur", str(tmp_path / "rec.mp4"), "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o3")]) == 2
     assert "--labels" in capsys.readouterr().err
+
+
+def test_verify_catches_wrong_label(tmp_path, capsys):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, ps = make_scene(tmp_path / "ds", rig, unlabelled=(), n=2)
+    rp = str(tmp_path / "rig.yaml")
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "ok"), "--verify"]) == 0
+    # frame 1's label moved 0.4 m sideways: the region misses the cube, the tags still decode
+    gt = bop.load_json(sd / "scene_gt.json")
+    gt[1][0]["cam_t_m2c"][0] += 400.0
+    bop.save_json(sd / "scene_gt.json", gt)
+    capsys.readouterr()
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "bad"), "--verify"]) == 4
+    assert "still show a decodable rig tag" in capsys.readouterr().err
+    rep = json.loads((tmp_path / "bad" / "blur_report.json").read_text())
+    assert [d["im_id"] for d in rep["scenes"][0]["still_detected"]] == [1]

@@ -220,7 +220,10 @@ def test_output_camera_fit_is_the_largest_fully_valid_view(cam):
     assert out.model == "pinhole" and out.resolution == size
     fu, fv, pu, pv = out.intrinsics
     assert fu == fv and (pu, pv) == (159.5, 89.5)
-    assert Rectifier(cam, out).valid_mask.all()
+    rect = Rectifier(cam, out)
+    assert rect.valid_mask.all()
+    # no black border, not even a half-dark outer pixel ring
+    assert (rect.rectify(np.full((cam.height, cam.width), 200, np.uint8)) == 200).all()
     # 1 % wider field of view: some output pixels see no source pixel
     wider = pinhole_camera(fu * 0.99, fu * 0.99, pu, pv, size)
     assert not Rectifier(cam, wider).valid_mask.all()

@@ -39,17 +39,18 @@ def draw_tag(img_hi: np.ndarray, tag_id: int, corners_px: np.ndarray, flip_bit=N
 
 
 def render(size, tags, background=200, blur=0.0, noise=0.0, seed=0):
-    """Grey image (h, w) uint8 with tags [(id, corners_px (4, 2)), ...]; a white quiet zone is
-    drawn around each tag (the tag is printed on white)."""
+    """Grey image (h, w) uint8 with tags [(id, corners_px (4, 2)[, flipped bit]), ...]. A white
+    quiet zone (1.15 x the tag) is drawn around each tag first (tags are printed on white)."""
     w, h = size
     hi = np.full((h * SS, w * SS), background, np.uint8)
     for item in tags:
-        tid, c = item[0], np.asarray(item[1], float)
+        c = np.asarray(item[1], float)
         centre = c.mean(0)
-        white = centre + (c - centre) * 1.25
+        white = centre + (c - centre) * 1.15
         cv2.fillConvexPoly(hi, np.round((white * SS + (SS - 1) / 2.0) * 16).astype(np.int32), 245,
                            lineType=cv2.LINE_AA, shift=4)
-        draw_tag(hi, tid, c, *(item[2:] or ()))
+    for item in tags:
+        draw_tag(hi, item[0], np.asarray(item[1], float), *(item[2:] or ()))
     img = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA).astype(float)
     if blur:
         img = cv2.GaussianBlur(img, (0, 0), blur)

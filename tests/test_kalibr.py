@@ -9,7 +9,7 @@ import yaml
 
 from mocap_gt.camera import Camera
 from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.kalibr import (AprilGridTarget, CamchainEntry, CheckerboardTarget, read_camchain,
+from mocap_gt.kalibr import (AprilGridTarget, CheckerboardTarget, read_camchain,
                              read_camchain_entries, read_target, write_camchain, write_target)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -38,6 +38,17 @@ def test_camchain_write_read_is_identity(tmp_path, cam):
     back = read_camchain(p)
     assert back == cam  # exact: floats are written with repr precision
     assert back.intrinsics == cam.intrinsics and back.distortion == cam.distortion
+
+
+def test_camchain_round_trip_is_exact_for_any_float(tmp_path):
+    rng = np.random.default_rng(0)
+    for i in range(100):
+        dist = tuple(rng.choice([-1.0, 1.0], 4) * 10.0 ** rng.uniform(-300, 300, 4))
+        cam = Camera("pinhole-radtan", tuple(rng.uniform(1, 5000, 2)) + tuple(rng.uniform(0, 5000, 2)),
+                     dist, (4000, 3000))
+        assert read_camchain(write_camchain(tmp_path / "c.yaml", cam)) == cam
+    odd = Camera("pinhole-radtan", (1e16, 1.0, 0.0, 5e-324), (1e-5, 0.0, -0.0, 1e300), (4, 3))
+    assert read_camchain(write_camchain(tmp_path / "c.yaml", odd)) == odd
 
 
 def test_camchain_text_is_what_kalibr_writes(tmp_path):
@@ -305,3 +316,44 @@ def test_real_yac_target_file_uses_other_keys():
     with pytest.raises(ConfigError, match="key '(target_type|tagCols|tagRows|tagSize|tagSpacing)'"):
         with pytest.warns(UserWarning):
             read_target(p)
+
+
+def test_cli_bad_target_and_camchain_one_line_errors(tmp_path, capsys):
+    """End to end through the real CLI: exit code 2 and one stderr line naming file and key."""
+    from mocap_gt.cli import main
+
+    bad = tmp_path / "target.yaml"
+    bad.write_text("target_type: aprilgrid\ntagCols: 6\ntagRows: 6\ntagSize: 83\ntagSpacing: 0.3\n")
+    rc = main(["target", "detect", str(tmp_path / "img.png"), "--target", str(bad)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert str(bad) in err and "key 'tagSize'" in err, err
+
+    cc = tmp_path / "camchain.yaml"
+    cc.write_text(yaml.safe_dump({"cam0": dict(GOOD, resolution=[752.0, 480])}))
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("tags:\n  - {id: 0, size: 0.1}\n")
+    out = tmp_path / "out.yaml"
+    rc = main(["rig", "calibrate", str(tmp_path / "v.mp4"), "--camera", str(cc), "--rig", str(rig),
+               "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert str(cc) in err and "key 'cam0.resolution'" in err, err
+    assert not out.exists()
+
+
+def test_real_kalibr_checkerboard_image_pattern_size():
+    """Kalibr's own test image: GridCalibrationTargetCheckerboard(8, 9) = targetRows 8, targetCols 9."""
+    root = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+    p = root / "ethz-asl_kalibr/aslam_cv/aslam_cameras/test/testImageCheckerboard.jpg"
+    if not p.exists():
+        pytest.skip(f"../shared/realdata not found: {p}")
+    t = CheckerboardTarget(8, 9, 0.1, 0.1)
+    gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    found, corners = cv2.findChessboardCorners(gray, t.pattern_size)
+    assert found and len(corners) == len(t.object_points()) == 72
+    # consecutive points of one row are neighbours; the row step is much larger
+    c = corners.reshape(8, 9, 2)
+    step_in_row = np.linalg.norm(np.diff(c, axis=1), axis=2).mean()
+    jump = np.linalg.norm(c[1:, 0] - c[:-1, -1], axis=1).mean()
+    assert jump > 3 * step_in_row

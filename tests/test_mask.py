@@ -153,3 +153,32 @@ def test_vertices_override_follows_joint_configuration():
     assert iou(moved, raycast_mask(art.model(cfg), K, SIZE, T)) >= 0.995
     with pytest.raises(Exception, match="vertices shape"):
         r.render(T, vertices=art.vertices()[:10])
+
+
+def test_cli_model_mask_png(tmp_path, capsys):
+    import cv2
+
+    from mocap_gt.cli import main
+    out = tmp_path / "m.png"
+    assert main(["model", "mask", "--urdf", "builtin:toybot", "--links", "all", "--joint", "LF_HFE=0.8",
+                 "--size", "320x240", "--focal", "250", "--xyz", "0.1", "0", "2", "--out", str(out),
+                 "--compare"]) == 0
+    text = capsys.readouterr().out
+    assert "px_count_all" in text and "IoU raster vs points" in text
+    png = cv2.imread(str(out), cv2.IMREAD_UNCHANGED)
+    assert set(np.unique(png)) == {0, 255}
+    model = ArticulatedModel(toybot_urdf(), "base", "all").model({"LF_HFE": 0.8})
+    Kc = np.array([[250.0, 0, 159.5], [0, 250.0, 119.5], [0, 0, 1]])
+    T = make_T(Rotation.from_euler("xyz", [90, 0, 0], degrees=True).as_matrix(), [0.1, 0, 2])
+    assert iou(png > 0, raycast_mask(model, Kc, (320, 240), T)) >= 0.995
+    assert main(["model", "mask", "--urdf", "builtin:toybot", "--joint", "LF_HFE", "--out", str(out)]) == 2
+
+
+def test_points_method_follows_vertices_override():
+    art = ArticulatedModel(toybot_urdf(), "base", "all")
+    T = make_T(Rotation.from_euler("x", 90, degrees=True).as_matrix(), [0, 0.05, 1.5])
+    cfg = {"LF_HFE": 1.2}
+    rp = MaskRenderer(art.model(), K, SIZE, method="points", seed=3)
+    moved = rp.render_visible(T, vertices=art.vertices(cfg))
+    ref = MaskRenderer(art.model(cfg), K, SIZE).render_visible(T)
+    assert iou(moved, ref) > iou(rp.render_visible(T), ref) and iou(moved, ref) > 0.8

@@ -33,13 +33,14 @@ def _part(model, link):
     return model.vertices[start:start + model.link_vertex_counts[i]]
 
 
-def _box_urdf(tmp_path: Path, size=(0.8, 0.3, 0.2), origin="0 0 0") -> Path:
-    """A one-link URDF with an OBJ box mesh (text: exact decimal coordinates)."""
+def _box_urdf(tmp_path: Path, size=(0.8, 0.3, 0.2), origin="0 0 0", ext="obj") -> Path:
+    """A one-link URDF with a box mesh: OBJ (text, exact decimals) or PLY (float64)."""
     mesh = trimesh.creation.box(extents=size)
-    (tmp_path / "box.obj").write_text(trimesh.exchange.obj.export_obj(mesh))
+    (tmp_path / f"box.{ext}").write_bytes(mesh.export(file_type=ext).encode() if ext == "obj"
+                                          else mesh.export(file_type=ext))
     p = tmp_path / "box.urdf"
     p.write_text(f"""<robot name="box"><link name="base"><visual><origin xyz="{origin}"/>
-      <geometry><mesh filename="box.obj"/></geometry></visual></link></robot>""")
+      <geometry><mesh filename="box.{ext}"/></geometry></visual></link></robot>""")
     return p
 
 
@@ -118,6 +119,18 @@ def test_package_path_when_folder_is_renamed(tmp_path, monkeypatch):
     monkeypatch.delenv("ROS_PACKAGE_PATH")
     assert main(["model", "info", "--urdf", str(urdf)]) == 2
     assert main(["model", "info", "--urdf", str(urdf), "--package-path", "toybot"]) == 2
+    # a rig naming that URDF: --package-path on the command line, or package_paths in the rig
+    rig = tmp_path / "rig.yaml"
+    rig_text = ("tag_family: tag36h11\ncube: {edge: 0.15, tag_size: 0.13, faces: {+z: 0}}\n"
+                "mount: {xyz: [0, 0, 0.3], quat_wxyz: [1, 0, 0, 0]}\n"
+                "object: {urdf: robot_copy/urdf/toybot.urdf, frame: base%s}\n")
+    rig.write_text(rig_text % "")
+    assert main(["model", "export", "--rig", str(rig), "--out", str(tmp_path / "ds")]) == 2
+    assert not (tmp_path / "ds" / "models" / "obj_000001.ply").exists()
+    assert main(["model", "export", "--rig", str(rig), "--out", str(tmp_path / "ds"),
+                 "--package-path", f"toybot={pkg}"]) == 0
+    rig.write_text(rig_text % ", package_paths: {toybot: robot_copy}")
+    assert main(["model", "info", "--rig", str(rig)]) == 0
 
 
 def test_missing_mesh_names_link_and_file(tmp_path):
@@ -190,10 +203,16 @@ def test_anymal_b_mm_scale_and_missing_meshes(tmp_path):
 
 # ------------------------------------------------------------------ geometry, BOP files
 
-def test_box_diameter_extent_and_bop_files(tmp_path):
-    m = load_object_model(_box_urdf(tmp_path, origin="0.1 -0.2 0.05"), "base")
-    np.testing.assert_allclose(m.extent, [0.8, 0.3, 0.2], rtol=0, atol=1e-12)
-    assert diameter(m.vertices) == pytest.approx(np.sqrt(0.8 ** 2 + 0.3 ** 2 + 0.2 ** 2), abs=1e-12)
+@pytest.mark.parametrize("ext", ["obj", "ply"])
+def test_box_diameter_extent_and_bop_files(tmp_path, ext):
+    m = load_object_model(_box_urdf(tmp_path, origin="0.1 -0.2 0.05", ext=ext), "base")
+    # OBJ keeps the decimals; trimesh writes PLY coordinates as float32
+    half = np.array([0.4, 0.15, 0.1])
+    size = 2 * (half if ext == "obj" else half.astype(np.float32).astype(float))
+    np.testing.assert_allclose(m.extent, size, rtol=0, atol=1e-12)
+    assert diameter(m.vertices) == pytest.approx(np.linalg.norm(size), abs=1e-12)
+    if ext == "ply":
+        return
     ply = write_bop_models(tmp_path / "ds", m)
     assert ply == tmp_path / "ds" / "models" / "obj_000001.ply"
     back = trimesh.load(ply, process=False)

@@ -119,8 +119,12 @@ def test_save_keeps_relative_urdf_and_package_paths(tmp_path):
 
 def test_unknown_keys_are_kept_with_a_warning(tmp_path):
     p = _rig(tmp_path, ISSUE_FORM + "camera_hint: {fps: 60}\nnotes: glued 2026-01-05\n")
-    with pytest.warns(UserWarning, match="unknown key 'camera_hint'"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         rig = load_rig(p)
+    msgs = [str(w.message) for w in caught]
+    assert any("unknown key 'camera_hint'" in m and str(p) in m for m in msgs), msgs
+    assert any("unknown key 'notes'" in m for m in msgs), msgs
     assert rig.extra == {"camera_hint": {"fps": 60}, "notes": "glued 2026-01-05"}
     with pytest.warns(UserWarning):
         back = load_rig(save_rig(rig, tmp_path / "o.yaml"))
@@ -227,3 +231,20 @@ def test_non_unit_quaternion_normalised_with_warning(tmp_path):
     assert rig.object is None and np.array_equal(rig.T_object_cube, np.eye(4))
     with pytest.raises(KeyError):
         rig.tag(7)
+
+
+def test_cli_bad_rig_one_line_error(tmp_path, capsys):
+    """End to end through the real CLI: exit code 2, one stderr line naming file and key."""
+    from mocap_gt.cli import main
+    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.camera import pinhole_camera
+
+    cc = write_camchain(tmp_path / "camchain.yaml", pinhole_camera(500.0, 500.0, 319.5, 179.5, (640, 360)))
+    rig = _rig(tmp_path, "tags:\n  - {id: 0, size: 0.1}\n  - {id: 0, size: 0.1}\n", "dup.yaml")
+    out = tmp_path / "calibrated.yaml"
+    rc = main(["rig", "calibrate", str(tmp_path / "v.mp4"), "--camera", str(cc), "--rig", str(rig),
+               "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1
+    assert str(rig) in err and "key 'tags'" in err and "duplicate" in err, err
+    assert not out.exists()

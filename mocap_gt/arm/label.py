@@ -102,14 +102,14 @@ def _tag_corners(image, camera, rig, detector):
     return np.concatenate(obj), np.concatenate(norm), ids
 
 
-def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray, *, max_frames: int = 12):
+def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     """T_cam_obj_0 (4, 4) [m] of the first frame from AprilTags fixed on the object.
 
     frames: list of (image, T_base_ee (4, 4) [m]); frames[0] is the first-pose frame. The rig
     YAML gives the tags in the cube frame and its mount T_object_cube places them on the object.
     A small tag seen nearly frontally has two plausible poses (IPPE ambiguity); because the
     object is rigid on the end-effector, both candidates are checked against the tag corners of
-    up to ``max_frames`` other frames (spread over the session) and the winner is refined there
+    the other given frames (e.g. a dozen spread over the session) and the winner is refined there
     by least squares on all corners (T_ee_obj, 6 parameters; hand-eye held fixed).
     Returns (T_cam_obj_0, quality dict).
     """
@@ -135,9 +135,8 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray, *, max_fra
     if not cands:
         raise ProcessingError("--first-from-tags: no pose from the tags of the first image")
     B0 = frames[0][1]
-    step = max(1, (len(frames) - 1) // max(1, max_frames))
     others = []
-    for img, B in frames[1::step][:max_frames]:
+    for img, B in frames[1:]:
         r = _tag_corners(img, camera, rig, det)
         if r is not None:
             others.append((B, r[0], r[1]))
@@ -248,7 +247,10 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     if T_cam_obj_0 is None:
         if first_from_tags is None:
             raise InputError("give the first object pose (YAML) or --first-from-tags")
-        order = [k0] + [k for k in range(len(ids)) if k != k0 and ids[k] not in missing]
+        rest = [k for k in range(len(ids)) if k != k0 and ids[k] not in missing]
+        # the first frame plus up to 12 others spread over the session (see first_pose_from_tags)
+        rest = [rest[int(j)] for j in np.unique(np.linspace(0, len(rest) - 1, 12).round())] if rest else []
+        order = [k0] + rest
         frames = [(read_image(_image_path(images_dir, pose_log.images[k], ids[k])), pose_log.T_base_ee[k])
                   for k in order]
         T_cam_obj_0, first_quality = first_pose_from_tags(frames, camera, first_from_tags, T_cam_base)

@@ -34,6 +34,8 @@ def add_arguments(p):
     p.add_argument("--unlabelled", choices=("drop", "full", "copy"), default=None,
                    help="frames without a label: leave out (default for scenes), blur the whole frame "
                         "(default for videos), or copy unchanged")
+    p.add_argument("--verify", action="store_true",
+                   help="run the tag detector on every output frame; exit 4 if a rig tag still decodes")
     p.add_argument("--labels", type=Path, default=None, help="video mode: gt.json-like labels or scene folder")
     p.add_argument("--camchain", type=Path, default=None, help="video mode: Kalibr camchain YAML of the video")
 
@@ -73,7 +75,7 @@ def run(args) -> int:
     for sd in scenes:
         out_sd = None if args.in_place else args.out / sd.parent.name / sd.name
         s = blur.blur_scene(sd, rig, out_sd, margin_px=args.margin, method=args.method,
-                            unlabelled=args.unlabelled, progress=sys.stderr.isatty())
+                            unlabelled=args.unlabelled, progress=sys.stderr.isatty(), verify=args.verify)
         reports.append(s.to_dict())
         print(f"{sd}: {len(s.blurred)} blurred, {len(s.out_of_view)} marker out of view (copied), "
               f"{len(s.unlabelled)} unlabelled ({s.unlabelled_policy})")
@@ -86,6 +88,11 @@ def run(args) -> int:
                    "n_blurred": sum(r["n_blurred"] for r in reports), "n_unlabelled": n_unl,
                    "scenes": reports}, int_keys_sorted=False)
     print(f"unlabelled frames: {n_unl}" + (" (listed in blur_report.json)" if n_unl else ""))
+    still = [(r["scene"], d["im_id"]) for r in reports for d in r["still_detected"]]
+    if still:
+        from ..errors import ProcessingError
+        raise ProcessingError(f"{len(still)} output frames still show a decodable rig tag (first: "
+                              f"{still[0][0]} frame {still[0][1]}); listed in {out_root / 'blur_report.json'}")
     return 0
 
 

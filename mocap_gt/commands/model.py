@@ -10,6 +10,7 @@ examples:
   mocap-gt model info --urdf anymal_c_simple_description/urdf/anymal.urdf --frame base
   mocap-gt model info --rig rig.yaml
   mocap-gt model export --rig rig.yaml --out dataset      # dataset/models/obj_000001.ply (mm)
+  mocap-gt model mask --urdf builtin:toybot --links all --joint LF_HFE=0.8 --xyz 0 0 2 --out m.png
 """
 from __future__ import annotations
 
@@ -45,31 +46,48 @@ def add_arguments(p: argparse.ArgumentParser):
     _source_args(e)
     e.add_argument("--out", required=True, metavar="DATASET", help="dataset folder (models/ is created)")
     e.add_argument("--obj-id", type=int, default=1, help="BOP object id (default 1)")
+    m = sub.add_parser("mask", help="render the silhouette at one pose into a PNG (0/255) to check by eye",
+                       description="Render the object's silhouette in a pinhole camera (no distortion) "
+                                   "at one pose and print the BOP scene_gt_info fields; --compare also "
+                                   "renders the other mask method and prints the IoU of the two.")
+    _source_args(m)
+    m.add_argument("--out", required=True, metavar="PNG", help="mask image to write (0/255)")
+    m.add_argument("--size", default="640x480", help="image size WxH [px] (default 640x480)")
+    m.add_argument("--focal", type=float, default=500.0, help="focal length [px] (default 500; "
+                   "principal point at the image centre)")
+    m.add_argument("--xyz", type=float, nargs=3, default=(0.0, 0.0, 2.0), metavar=("X", "Y", "Z"),
+                   help="object origin in the camera (OpenCV axes: x right, y down, z forward) [m] "
+                        "(default 0 0 2)")
+    m.add_argument("--rpy-deg", type=float, nargs=3, default=(90.0, 0.0, 0.0), metavar=("R", "P", "Y"),
+                   help="object rotation in the camera, extrinsic x-y-z Euler angles [deg] (default "
+                        "90 0 0: object z up in the image, side view)")
+    m.add_argument("--joint", action="append", default=[], metavar="NAME=VALUE",
+                   help="joint position [rad or m] (repeatable; with --links all; others at 0)")
+    m.add_argument("--mask-method", choices=("raster", "points"), default="raster",
+                   help="raster: exact projected triangles (default); points: the original method, "
+                        "projected surface samples dilated")
+    m.add_argument("--compare", action="store_true", help="also print the IoU against the other method")
 
 
 def _load(args):
     from pathlib import Path
 
-    from ..errors import InputError
-    from ..model import ArticulatedModel, parse_package_paths, rig_articulated_model, toybot_urdf
+    from ..errors import ConfigError, InputError
+    from ..model import ArticulatedModel, parse_package_paths, toybot_urdf
 
     cli_pp = parse_package_paths(args.package_path)
     if args.rig and args.urdf:
         raise InputError("give --rig or --urdf, not both")
     if args.rig:
         from ..rig import load_rig
-        rig = load_rig(args.rig)
         if args.frame:
             raise InputError("--frame comes from the rig's object section; omit it with --rig")
-        art = rig_articulated_model(rig, links=args.links) if not cli_pp else None
-        if art is None:
-            spec = rig.object
-            if spec is None or spec.urdf is None:
-                raise InputError("the rig has no object.urdf", file=args.rig)
-            pp = dict(spec.package_paths or ())
-            pp.update(cli_pp)
-            art = ArticulatedModel(spec.urdf, spec.frame, args.links or spec.links, pp)
-        return art
+        spec = load_rig(args.rig).object
+        if spec is None or spec.urdf is None:
+            raise ConfigError("the rig has no object.urdf", file=args.rig, key="object.urdf")
+        pp = dict(spec.package_paths or ())
+        pp.update(cli_pp)                     # the command line wins over the rig file
+        return ArticulatedModel(spec.urdf, spec.frame, args.links or spec.links, pp)
     if not args.urdf:
         raise InputError("give --rig RIG or --urdf URDF")
     urdf = toybot_urdf() if args.urdf == "builtin:toybot" else Path(args.urdf)
@@ -82,6 +100,8 @@ def run(args) -> int:
     from ..model import diameter, write_bop_models
 
     art = _load(args)
+    if args.model_command == "mask":
+        return _mask(args, art)
     model = art.model()
     if args.model_command == "export":
         ply = write_bop_models(args.out, model, obj_id=args.obj_id)
@@ -104,3 +124,48 @@ def run(args) -> int:
     if art.joint_names:
         print(f"joints (at 0 here): {', '.join(art.joint_names)}")
     return 0 if np.all(np.isfinite(model.vertices)) else 1
+
+
+def _mask(args, art) -> int:
+    from pathlib import Path
+
+    import cv2
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from ..bop import mask_info
+    from ..errors import InputError
+    from ..geometry import make_T
+    from ..mask import MaskRenderer
+
+    try:
+        W, H = (int(v) for v in args.size.lower().split("x"))
+    except ValueError:
+        raise InputError(f"--size wants WxH, got '{args.size}'") from None
+    joints = {}
+    for item in args.joint:
+        name, sep, val = item.partition("=")
+        try:
+            joints[name.strip()] = float(val)
+        except ValueError:
+            raise InputError(f"--joint wants NAME=VALUE, got '{item}'") from None
+        if not sep:
+            raise InputError(f"--joint wants NAME=VALUE, got '{item}'")
+    model = art.model(joints)
+    K = np.array([[args.focal, 0, (W - 1) / 2], [0, args.focal, (H - 1) / 2], [0, 0, 1]])
+    T = make_T(Rotation.from_euler("xyz", args.rpy_deg, degrees=True).as_matrix(), args.xyz)
+    r = MaskRenderer(model, K, (W, H), method=args.mask_method)
+    full, off = r.render(T)
+    vis = full[off[1]:off[1] + H, off[0]:off[0] + W]
+    out = Path(args.out)
+    if out.parent and not out.parent.exists():
+        raise InputError("output folder does not exist", file=out.parent)
+    cv2.imwrite(str(out), vis.astype(np.uint8) * 255)
+    info = mask_info(full, (W, H), off)
+    print(f"{out}: {args.mask_method} mask {W}x{H}, " + ", ".join(f"{k} {v}" for k, v in info.items()))
+    if args.compare:
+        other = "points" if args.mask_method == "raster" else "raster"
+        o = MaskRenderer(model, K, (W, H), method=other).render_visible(T)
+        iou = (o & vis).sum() / max(1, (o | vis).sum())
+        print(f"IoU {args.mask_method} vs {other}: {iou:.4f}")
+    return 0

@@ -2,7 +2,7 @@
 
 ``mocap-gt synth arm --out DIR`` writes (all poses exact, metres)::
 
-    DIR/camchain.yaml          true camera (pinhole, no distortion)
+    DIR/camchain.yaml          true camera (640 x 480 pinhole-radtan, see default_world)
     DIR/robot.yaml             the robot (copy of the shipped nominal GP7)
     DIR/jig.stl                the object mesh [m]; DIR/jig_tags.yaml: rig with the tag on the jig
     DIR/target.yaml            Kalibr aprilgrid fixed on the end-effector for the hand-eye recording
@@ -27,7 +27,8 @@ from ..errors import InputError
 JIG_STL = Path(__file__).resolve().parents[1] / "data" / "jig" / "jig.stl"
 JIG_TAG_ID = 0
 JIG_TAG_SIZE = 0.04                                   # [m] outer edge of the black border
-T_OBJ_TAG = np.array([[1, 0, 0, -0.015], [0, 1, 0, 0.0], [0, 0, 1, 0.015], [0, 0, 0, 1.0]])
+# the tag sticker on the plate's top face (z = 15 mm), 0.2 mm thick so it is in front of the face
+T_OBJ_TAG = np.array([[1, 0, 0, -0.015], [0, 1, 0, 0.0], [0, 0, 1, 0.0152], [0, 0, 0, 1.0]])
 COARSE_RANGES = ((-40_000, 40_000, 20_000), (-40_000, 60_000, 25_000), (0, 100_000, 50_000))
 
 
@@ -69,51 +70,29 @@ def look_at(eye, target, down=(0.0, 0.0, -1.0)) -> np.ndarray:
     return T
 
 
-def aprilgrid_texture(target):
-    """Texture (x, y) [m, target frame] -> grey of a Kalibr aprilgrid: tags with 2-bit border
-    (bits of mocap_gt.synth.tags), black squares of side spacing*size at every tag corner
-    (Kalibr's symmCorners), white gaps. Returns (texture, (x0, y0, width, height)) [m]."""
-    from .tags import kalibr_tag_bits
-    s, p = target.tag_size, target.pitch
-    R, C = target.tag_rows, target.tag_cols
-    bits = np.stack([kalibr_tag_bits(i) for i in range(R * C)])  # (n, 10, 10) True = white
-
-    def tex(x, y):
-        tc = np.floor(x / p).astype(int)
-        tr = np.floor(y / p).astype(int)
-        lx, ly = x - tc * p, y - tr * p
-        out = np.full(np.shape(x), 235.0)
-        in_tag = (tc >= 0) & (tc < C) & (tr >= 0) & (tr < R) & (lx < s) & (ly < s)
-        tid = tr * C + tc
-        col = np.clip(np.floor(lx / (s / 10)).astype(int), 0, 9)
-        row = np.clip(9 - np.floor(ly / (s / 10)).astype(int), 0, 9)
-        white = bits[np.clip(tid, 0, R * C - 1), row, col]
-        out[in_tag] = np.where(white[in_tag], 235.0, 20.0)
-        sq = (lx >= s) & (ly >= s) & (tc >= -1) & (tc < C) & (tr >= -1) & (tr < R)
-        out[sq] = 20.0
-        return out
-    g = p - s
-    return tex, (-2 * g, -2 * g, C * p + 3 * g, R * p + 3 * g)
-
-
 def default_world():
-    """The fixed geometry of the synthetic world: (K, size, T_cam_base, T_ee_obj, T_ee_target)."""
-    from ..geometry import make_T
+    """The fixed geometry of the synthetic world: (camera, T_cam_base, T_ee_obj, T_ee_target).
+
+    camera: 640 x 480 pinhole-radtan (f = 650 px, mild barrel distortion), 0.5 m from the flange
+    at home; T_ee_obj: the jig on the flange (turned 25 deg, offset a few mm); T_ee_target: the
+    aprilgrid centred on the flange, 10 mm in front of it, turned by 10 deg and tilted by 3 deg."""
     from scipy.spatial.transform import Rotation
-    K = np.array([[650.0, 0, 319.5], [0, 650.0, 239.5], [0, 0, 1]])
-    size = (640, 480)
+
+    from ..camera import Camera
+    from ..geometry import make_T
+    camera = Camera("pinhole-radtan", (650.0, 650.0, 319.5, 239.5), (-0.08, 0.03, 2e-4, -1e-4), (640, 480))
     T_cam_base = look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81))
     T_ee_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), (0.005, -0.004, 0.002))
-    # aprilgrid centred on the flange, 10 mm in front of it, turned by 10 deg
     T_ee_target = make_T(Rotation.from_euler("zx", [10, 3], degrees=True).as_matrix(), (0, 0, 0.01)) \
         @ make_T(np.eye(3), (-0.093, -0.073, 0.0))
-    return K, size, T_cam_base, T_ee_obj, T_ee_target
+    return camera, T_cam_base, T_ee_obj, T_ee_target
 
 
-def _handeye_plan(robot, n, rng, K, size, T_cam_base, T_ee_target, target):
+def _handeye_plan(robot, n, rng, camera, T_cam_base, T_ee_target, target):
     """Random pulse targets near home where the whole aprilgrid is in the image, facing the camera."""
     corners = np.concatenate(list(target.object_points().values()))
     spread_deg = np.array([6, 5, 5, 30, 30, 40])
+    size = np.array(camera.resolution)
     plan = []
     for _ in range(200 * n):
         q = rng.uniform(-1, 1, 6) * spread_deg
@@ -122,9 +101,9 @@ def _handeye_plan(robot, n, rng, K, size, T_cam_base, T_ee_target, target):
         p = corners @ T[:3, :3].T + T[:3, 3]
         if np.any(p[:, 2] < 0.2):
             continue
-        uv = p[:, :2] / p[:, 2:3] * K[0, 0] + K[:2, 2]
+        uv, ok = camera.project(p)
         view = -T[:3, 3] / np.linalg.norm(T[:3, 3])
-        if np.all((uv > 15) & (uv < np.array(size) - 16)) and T[:3, 2] @ view > 0.55:
+        if ok.all() and np.all((uv > 15) & (uv < size - 16)) and T[:3, 2] @ view > 0.55:
             plan.append(pulses)
             if len(plan) == n:
                 return np.asarray(plan)
@@ -135,19 +114,18 @@ def _flat(T):
     return [float(v) for v in np.asarray(T).reshape(-1)]
 
 
-def jig_scene():
-    """SimScene of the jig (mesh + its tag) on the end-effector at T_ee_obj of default_world()."""
-    from ..arm.sim import MeshItem, PlaneItem, SimScene, bitmap_texture
-    from .tags import tag36h11_bits
-    T_ee_obj = default_world()[3]
+def jig_items():
+    """(patches, meshes) of the jig on the end-effector (T_ee_obj of default_world()): the mesh and
+    its tag (a decal on the plate, with a white quiet zone of one cell)."""
+    from .render import Mesh, Patch, UniformTexture, tag_texture
+    T_ee_obj = default_world()[2]
     mesh = make_jig_mesh()
-    # the tag: 8x8 cells (1-bit border) of size/8, with a white quiet zone of one cell
-    cell = JIG_TAG_SIZE / 8
-    tag_plane = PlaneItem(T_ee_obj @ T_OBJ_TAG, -JIG_TAG_SIZE / 2 - cell, -JIG_TAG_SIZE / 2 - cell,
-                          JIG_TAG_SIZE + 2 * cell, JIG_TAG_SIZE + 2 * cell,
-                          bitmap_texture(tag36h11_bits(JIG_TAG_ID), -JIG_TAG_SIZE / 2, -JIG_TAG_SIZE / 2, cell))
-    return SimScene([MeshItem(np.asarray(mesh.vertices), np.asarray(mesh.faces), T_ee_obj, (150, 170, 200))],
-                    [tag_plane])
+    q = JIG_TAG_SIZE / 2 + JIG_TAG_SIZE / 8
+    T_ee_tag = T_ee_obj @ T_OBJ_TAG
+    patches = [(Patch(UniformTexture((-q, q, -q, q), 0.9), "quiet", depth_bias=5e-4), T_ee_tag),
+               (Patch(tag_texture(JIG_TAG_ID, JIG_TAG_SIZE), "tag", depth_bias=1e-3), T_ee_tag)]
+    meshes = [(Mesh.from_arrays(np.asarray(mesh.vertices), np.asarray(mesh.faces), 0.6), T_ee_obj)]
+    return patches, meshes
 
 
 def write_world_files(out: str | Path):
@@ -155,13 +133,11 @@ def write_world_files(out: str | Path):
     import shutil
 
     from ..arm.robot import load_robot
-    from ..camera import pinhole_camera
     from ..kalibr import write_camchain, write_target
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    K, size = default_world()[:2]
     shutil.copyfile(load_robot().path, out / "robot.yaml")
-    write_camchain(out / "camchain.yaml", pinhole_camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], size))
+    write_camchain(out / "camchain.yaml", default_world()[0])
     shutil.copyfile(jig_mesh_path(), out / "jig.stl")
     write_target(grid_target(), out / "target.yaml")
     t = T_OBJ_TAG[:3, 3]
@@ -177,7 +153,7 @@ def grid_target():
     return AprilGridTarget(4, 5, 0.03, 0.3)
 
 
-def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, ss: int = 3, seed: int = 1,
+def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, seed: int = 1,
                      progress: bool = True) -> dict:
     """Run the collection loop on the simulated arm + camera filming the jig along ``plan``
     (N, 6) [pulses] into out/images, out/poses.csv; writes out/first_pose.yaml (exact pose of
@@ -188,9 +164,10 @@ def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, s
     from ..arm.sim import SimArm, SimCamera
     out = Path(out)
     robot = load_robot()
-    K, size, T_cam_base, T_ee_obj, _ = default_world()
+    camera, T_cam_base, T_ee_obj, _ = default_world()
     arm = SimArm(robot)
-    res = collect(arm, SimCamera(arm, K, size, T_cam_base, jig_scene(), ss=ss, noise=noise, seed=seed),
+    patches, meshes = jig_items()
+    res = collect(arm, SimCamera(arm, camera, T_cam_base, patches, meshes, noise=noise, seed=seed),
                   plan, out, progress=progress)
     exact = {i: T_cam_base @ robot.forward(plan[i]) @ T_ee_obj for i in range(len(plan)) if i not in res.skipped}
     first = min(exact)
@@ -202,32 +179,34 @@ def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, s
 
 
 def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: int = 20, seed: int = 0,
-                         noise: float = 1.0, ss: int = 3, progress: bool = True) -> dict:
+                         noise: float = 1.0, progress: bool = True) -> dict:
     """Render the synthetic arm world into ``out`` (layout in the module docstring). Returns gt."""
     import shutil
 
     from ..arm.driver import collect
     from ..arm.plan import make_plan, write_plan
     from ..arm.robot import load_robot
-    from ..arm.sim import PlaneItem, SimArm, SimCamera, SimScene
+    from ..arm.sim import SimArm, SimCamera
     from ..bop import save_json
+    from .render import AprilGridTexture, Patch
     out = Path(out)
     write_world_files(out)
     rng = np.random.default_rng(seed)
     robot = load_robot()
-    K, size, T_cam_base, T_ee_obj, T_ee_target = default_world()
+    camera, T_cam_base, T_ee_obj, T_ee_target = default_world()
+    size = camera.resolution
     target = grid_target()
-    tex, (x0, y0, w, h) = aprilgrid_texture(target)
-    grid_scene = SimScene([], [PlaneItem(T_ee_target, x0, y0, w, h, tex)])
+    grid = Patch(AprilGridTexture(target.tag_rows, target.tag_cols, target.tag_size, target.tag_spacing,
+                                  margin=0.01), "aprilgrid")
     arm = SimArm(robot)
-    he_plan = _handeye_plan(robot, n_handeye, rng, K, size, T_cam_base, T_ee_target, target)
-    collect(arm, SimCamera(arm, K, size, T_cam_base, grid_scene, ss=ss, noise=noise, seed=seed),
+    he_plan = _handeye_plan(robot, n_handeye, rng, camera, T_cam_base, T_ee_target, target)
+    collect(arm, SimCamera(arm, camera, T_cam_base, [(grid, T_ee_target)], noise=noise, seed=seed),
             he_plan, out / "handeye", progress=progress)
     write_plan(out / "handeye" / "plan.csv", he_plan)
     home = np.asarray(robot.home_pulses)
     plan = np.concatenate([home[None], make_plan(home, ranges)])
     write_plan(out / "session" / "plan.csv", plan)
-    exact = simulate_session(plan, out / "session", noise=noise, ss=ss, seed=seed + 1, progress=progress)
+    exact = simulate_session(plan, out / "session", noise=noise, seed=seed + 1, progress=progress)
     shutil.move(str(out / "session" / "first_pose.yaml"), str(out / "first_pose.yaml"))
     gt = {"camera": "camchain.yaml", "resolution": list(size),
           "T_cam_base": _flat(T_cam_base), "T_ee_target": _flat(T_ee_target), "T_ee_obj": _flat(T_ee_obj),

@@ -259,6 +259,7 @@ class RenderResult:
     image: np.ndarray      # (y1 - y0, x1 - x0) float32 crop of the frame
     region: tuple[int, int, int, int]   # x0, y0, x1, y1 [px], exclusive end
     stats: dict = field(default_factory=dict)   # patch name -> PatchStat
+    alpha: np.ndarray | None = None     # (y1 - y0, x1 - x0) float32 coverage of patches + meshes
 
 
 def fibonacci_offsets(n: int) -> np.ndarray:
@@ -276,9 +277,10 @@ def fibonacci_offsets(n: int) -> np.ndarray:
 
 @lru_cache(maxsize=2)
 def _ray_cache(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """Unit rays (H, W, 3) float32 of every pixel centre and their validity (H, W)."""
+    """Unit rays of every pixel centre as component planes (3, H, W) float32 (x, y, z planes,
+    contiguous for fast per-component arithmetic) and their validity (H, W)."""
     w, h = camera.resolution
-    rays = np.empty((h, w, 3), np.float32)
+    rays = np.empty((3, h, w), np.float32)
     valid = np.empty((h, w), bool)
     us = np.arange(w, dtype=float)
     step = max(1, 400_000 // w)
@@ -287,7 +289,7 @@ def _ray_cache(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
         vv, uu = np.meshgrid(np.arange(r0, r1, dtype=float), us, indexing="ij")
         r, ok = camera.unproject(np.stack([uu.ravel(), vv.ravel()], 1))
         r[~ok] = 0.0
-        rays[r0:r1] = r.reshape(r1 - r0, w, 3)
+        rays[:, r0:r1] = r.T.reshape(3, r1 - r0, w)
         valid[r0:r1] = ok.reshape(r1 - r0, w)
     rays.setflags(write=False)
     valid.setflags(write=False)
@@ -387,7 +389,7 @@ class Renderer:
         if not np.any(m):
             return
         k = idx[m]
-        r = self.rays[y0:y1, x0:x1][m].astype(float)
+        r = np.stack([c[m] for c in self.rays[:, y0:y1, x0:x1]], axis=1).astype(float)
         den = np.einsum("ij,ij->i", n[k], r)
         with np.errstate(divide="ignore", invalid="ignore"):
             z = d[k] / den * r[:, 2]
@@ -403,23 +405,25 @@ class Renderer:
     # ------------------------------------------------------------------ patches
     @staticmethod
     def _hit(T, rays):
-        """Intersections of rays (..., 3) with the patch plane: (x, y, z_cam) [m]; NaN if none.
-        Computed in the rays' dtype (float32 for the pixel-centre pass, float64 for sub-pixel
-        rays, which decide the edge positions)."""
-        dt = rays.dtype
-        o, ex, ey, nz = (np.asarray(v, dt) for v in (T[:3, 3], T[:3, 0], T[:3, 1], T[:3, 2]))
-        den = rays @ nz
+        """Intersections of rays given as component planes (3, ...) with the patch plane:
+        (x, y, z_cam) [m] each (...); NaN where the ray misses. float32 arithmetic (plane
+        coordinates to ~1e-7 relative, far below a texture cell)."""
+        M = np.asarray(T[:3, :3], np.float32)          # columns ex, ey, nz
+        o = np.asarray(T[:3, 3], np.float32)
+        X, Y, Z = rays[0], rays[1], rays[2]
+        a = M[0, 0] * X + M[1, 0] * Y + M[2, 0] * Z
+        b = M[0, 1] * X + M[1, 1] * Y + M[2, 1] * Z
+        den = M[0, 2] * X + M[1, 2] * Y + M[2, 2] * Z
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = (nz @ o) / den
-        t = np.where(t > 0, t, dt.type(np.nan))
-        x = t * (rays @ ex) - (ex @ o)
-        y = t * (rays @ ey) - (ey @ o)
-        return x, y, t * rays[..., 2]
+            t = np.float32(M[:, 2] @ o) / den
+        t[~(t > 0)] = np.nan
+        return t * a - np.float32(M[:, 0] @ o), t * b - np.float32(M[:, 1] @ o), t * Z
 
     def render(self, base: np.ndarray, patches, meshes=(), light_cam=(0.0, 0.0, 1.0),
                region=None, offsets=None) -> RenderResult | None:
         """Render ``patches`` [(Patch, T_cam_patch (4, 4))] and ``meshes`` [(Mesh, T_cam_mesh)]
-        over ``base`` (H, W) float32 (the background) inside ``region`` (default: footprint).
+        over ``base`` (H, W) float32 (the background; None = black, i.e. a premultiplied
+        foreground to composite with ``alpha``) inside ``region`` (default: footprint).
 
         light_cam: (3,) direction the light travels, camera frame. offsets: (S, 2) sub-pixel
         sample points in (-0.5, 0.5)^2 (default: this renderer's lattice). Returns None if
@@ -433,13 +437,17 @@ class Renderer:
         h, w = y1 - y0, x1 - x0
         light = np.asarray(light_cam, float)
         light = light / np.linalg.norm(light)
-        under = base[y0:y1, x0:x1].astype(np.float32, copy=True)
+        if base is None:  # premultiplied foreground: zero behind the patches and meshes
+            under = np.zeros((h, w), np.float32)
+        else:
+            under = base[y0:y1, x0:x1].astype(np.float32, copy=True)
         depth = np.full((h, w), np.inf, np.float32)
         for mesh, T in meshes:
             self._draw_mesh(mesh, np.asarray(T, float), region, under, depth, light)
+        fg = np.isfinite(depth)
 
         out = under.copy()
-        best = np.full((h, w), np.inf)           # biased depth of the winning patch
+        best = np.full((h, w), np.inf, np.float32)   # biased depth of the winning patch
         label = np.full((h, w), -1, np.int32)    # patch index * 2 + colour class
         stats = {}
         active = []                              # (index, patch, T, shade, bbox in region coords)
@@ -462,8 +470,7 @@ class Renderer:
                 continue
             shade = (0.55 + 0.45 * max(0.0, -float(T[:3, 2] @ light))) if patch.shaded else 1.0
             rb = (bx0 - x0, by0 - y0, bx1 - x0, by1 - y0)
-            rays = self.rays[by0:by1, bx0:bx1]
-            px, py, pz = self._hit(T, rays)
+            px, py, pz = self._hit(T, self.rays[:, by0:by1, bx0:bx1])
             ex0, ex1, ey0, ey1 = patch.texture.extent
             on = (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1) & self.valid[by0:by1, bx0:bx1]
             val, cls = patch.texture.lookup(np.where(on, px, 0.0), np.where(on, py, 0.0))
@@ -502,53 +509,67 @@ class Renderer:
         gx, gy = xs + x0, ys + y0
         ok = (gx > 0) & (gx < self.width - 1) & (gy > 0) & (gy < self.height - 1)
         ys, xs, gx, gy = ys[ok], xs[ok], gx[ok], gy[ok]
+        alpha = (fg | (label >= 0)).astype(np.float32)
         if len(ys) and active:
-            self._supersample(out, under, depth, ys, xs, gx, gy, active, region,
+            self._supersample(out, alpha, under, depth, ys, xs, gx, gy, active, region,
                               self.offsets if offsets is None else np.asarray(offsets, float))
-        return RenderResult(out, region, stats)
+        return RenderResult(out, region, stats, alpha)
 
     def _subpixel_rays(self, gx, gy, offsets):
-        """(m, S, 3) float32 rays through the sub-pixel ``offsets`` (S, 2) of pixels (gx, gy):
-        quadratic interpolation of the 3 x 3 cached centre rays (error third order in the
-        offset; with the float32 cache ~1e-4 px, far below the 1/S px sampling step)."""
-        R = self.rays
-        c = R[gy, gx]
-        xp, xm = R[gy, gx + 1], R[gy, gx - 1]
-        yp, ym = R[gy + 1, gx], R[gy - 1, gx]
-        cu, cv = 0.5 * (xp - xm), 0.5 * (yp - ym)
-        cuu, cvv = 0.5 * (xp + xm) - c, 0.5 * (yp + ym) - c
-        cuv = 0.25 * ((R[gy + 1, gx + 1] - R[gy - 1, gx + 1]) - (R[gy + 1, gx - 1] - R[gy - 1, gx - 1]))
-        a = offsets[:, 0].astype(np.float32)[None, :, None]
-        b = offsets[:, 1].astype(np.float32)[None, :, None]
-        return (c[:, None] + (cu[:, None] + cuu[:, None] * a + cuv[:, None] * b) * a
-                + (cv[:, None] + cvv[:, None] * b) * b)
+        """(3, S, m) float32 rays (component planes) through the sub-pixel ``offsets`` (S, 2) of
+        pixels (gx, gy): quadratic interpolation of the 3 x 3 cached centre rays (error third
+        order in the offset; with the float32 cache ~1e-4 px, far below the 1/S px sampling
+        step). Evaluated as matrix products basis (S, 6) @ coefficients (6, m)."""
+        a = offsets[:, 0].astype(np.float32)
+        b = offsets[:, 1].astype(np.float32)
+        basis = np.stack([np.ones_like(a), a, b, a * a, b * b, a * b], axis=1)
+        out = np.empty((3, len(a), len(gx)), np.float32)
+        for k in range(3):
+            R = self.rays[k]
+            c = R[gy, gx]
+            xp, xm = R[gy, gx + 1], R[gy, gx - 1]
+            yp, ym = R[gy + 1, gx], R[gy - 1, gx]
+            coef = np.stack([c, 0.5 * (xp - xm), 0.5 * (yp - ym), 0.5 * (xp + xm) - c,
+                             0.5 * (yp + ym) - c,
+                             0.25 * ((R[gy + 1, gx + 1] - R[gy - 1, gx + 1])
+                                     - (R[gy + 1, gx - 1] - R[gy - 1, gx - 1]))])
+            out[k] = basis @ coef
+        return out
 
-    def _supersample(self, out, under, depth, ys, xs, gx, gy, active, region, offsets,
-                     chunk=60_000):
+    def _supersample(self, out, alpha, under, depth, ys, xs, gx, gy, active, region, offsets,
+                     chunk=50_000):
         for s in range(0, len(ys), chunk):
             sy, sx = ys[s:s + chunk], xs[s:s + chunk]
-            rays = self._subpixel_rays(gx[s:s + chunk], gy[s:s + chunk], offsets)   # (m, S, 3)
-            m, S = rays.shape[:2]
-            val = np.repeat(under[sy, sx][:, None], S, axis=1).astype(np.float32)
-            best = np.full((m, S), np.inf)
-            dz = depth[sy, sx][:, None]
+            rays = self._subpixel_rays(gx[s:s + chunk], gy[s:s + chunk], offsets)   # (3, S, m)
+            S, m = rays.shape[1:]
+            val = np.repeat(under[sy, sx][None, :], S, axis=0)
+            best = np.full((S, m), np.inf, np.float32)
+            dz = depth[sy, sx][None, :]
+            hit = np.repeat(np.isfinite(dz), S, axis=0)
             for i, patch, T, shade, rb, n_on in active:
-                sel = (sx >= rb[0]) & (sx < rb[2]) & (sy >= rb[1]) & (sy < rb[3])
-                if not np.any(sel):
+                sel = np.nonzero((sx >= rb[0]) & (sx < rb[2]) & (sy >= rb[1]) & (sy < rb[3]))[0]
+                if not len(sel):
                     continue
-                px, py, pz = self._hit(T, rays[sel])
+                part = len(sel) < m
+                px, py, pz = self._hit(T, rays[:, :, sel] if part else rays)
                 ex0, ex1, ey0, ey1 = patch.texture.extent
-                on = (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
-                zb = np.where(on, pz - patch.depth_bias, np.inf)
-                win = on & (pz < dz[sel]) & (zb < best[sel])
+                zb = pz - np.float32(patch.depth_bias)
+                bb = best[:, sel] if part else best
+                win = ((px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
+                       & (pz < (dz[:, sel] if part else dz)) & (zb < bb))
                 if not np.any(win):
                     continue
-                v, _ = patch.texture.lookup(np.where(win, px, 0.0), np.where(win, py, 0.0))
-                bv, bb = val[sel], best[sel]
-                bv[win] = v[win] * shade
+                v, _ = patch.texture.lookup(px[win], py[win])
+                bv = val[:, sel] if part else val
+                bv[win] = v * np.float32(shade)
                 bb[win] = zb[win]
-                val[sel], best[sel] = bv, bb
-            out[sy, sx] = val.mean(1)
+                if part:
+                    val[:, sel], best[:, sel] = bv, bb
+                    hit[:, sel] |= win
+                else:
+                    hit |= win
+            out[sy, sx] = val.mean(0)
+            alpha[sy, sx] = hit.mean(0)
 
 
 # ----------------------------------------------------------------------------- background
@@ -593,7 +614,7 @@ class Panorama:
         W, H = renderer.width, renderer.height
         gu = np.arange(0, W + step, step).clip(0, W - 1)
         gv = np.arange(0, H + step, step).clip(0, H - 1)
-        r = renderer.rays[gv][:, gu].astype(float) @ R_world_cam.T
+        r = np.moveaxis(renderer.rays[:, gv][:, :, gu], 0, -1).astype(float) @ R_world_cam.T
         lon = np.arctan2(r[..., 1], r[..., 0])
         lat = np.arcsin(np.clip(r[..., 2], -1, 1))
         lc = lon[len(gv) // 2, len(gu) // 2]
@@ -650,13 +671,14 @@ def gopro_camera(model: str = "pinhole-radtan", resolution=(3840, 2160)) -> Came
 class SensorConfig:
     """Image degradations. exposure_s [s]: shutter time (motion blur); blur_sigma_px: lens PSF
     (Gaussian sigma [px]); read_noise / shot_noise: noise sigma = sqrt(read^2 + shot^2 * I)
-    in grey levels for I in grey levels; max_subframes: cap of the motion-blur sub-frames."""
+    in grey levels for I in grey levels; max_subframes: cap of the motion-blur sub-frames
+    (about one per pixel of image motion during the exposure)."""
 
     exposure_s: float = 1.0 / 240.0
     blur_sigma_px: float = 0.6
     read_noise: float = 1.5
     shot_noise: float = 0.25
-    max_subframes: int = 7
+    max_subframes: int = 15
 
 
 def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
@@ -693,58 +715,108 @@ class FrameSynth:
         lw = np.asarray(light_world, float)
         self.light_world = lw / np.linalg.norm(lw)
 
+    def _outline_points(self, patches, meshes):
+        """Points fixed on the scene items (item frames) for fitting the sub-frame image motion."""
+        pts = []
+        for patch, _ in patches:
+            x0, x1, y0, y1 = patch.texture.extent
+            pts.append(np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0],
+                                 [(x0 + x1) / 2, (y0 + y1) / 2, 0]], float))
+        for mesh, _ in meshes:
+            step = max(1, len(mesh.vertices) // 64)
+            pts.append(mesh.vertices[::step])
+        return pts
+
+    def _project_items(self, items, pts):
+        uv, ok = [], []
+        for (_, T), p in zip(items, pts):
+            u, v = self.camera.project(p @ T[:3, :3].T + T[:3, 3])
+            uv.append(u)
+            ok.append(v)
+        if not uv:
+            return np.zeros((0, 2)), np.zeros(0, bool)
+        return np.concatenate(uv), np.concatenate(ok)
+
     def frame(self, scene, t: float):
-        """Render time t: returns (grey uint8 (H, W), stats of the patches at exactly t)."""
+        """Render time t: returns (grey uint8 (H, W), stats of the patches at exactly t).
+
+        The scene is rendered exactly (see :class:`Renderer`) at t, the middle of the
+        exposure. Motion blur: the exposure is split into n sub-frames (odd, so that one is t
+        itself) so that the scene moves about 1 px between two; each sub-frame is the exact
+        render at t warped by the homography that maps the scene's projected points at t to
+        those at the sub-frame time (cheap; the blur is a degradation, the geometry that
+        matters is the frame at t). The background gets a directional kernel.
+        """
         cam = self.camera
         sen = self.sensor
         T_wc_mid, patches_mid, meshes_mid = scene(t)
         R_mid = T_wc_mid[:3, :3]
         bg = self.panorama.render(self.renderer, R_mid)
-        # background motion blur: image motion of the centre ray over the exposure
         if sen.exposure_s > 0:
             T0 = scene(t - sen.exposure_s / 2)[0]
             T1 = scene(t + sen.exposure_s / 2)[0]
-            ray = self.renderer.rays[cam.height // 2, cam.width // 2].astype(float)
+            ray = self.renderer.rays[:, cam.height // 2, cam.width // 2].astype(float)
             uv0, _ = cam.project((T0[:3, :3].T @ R_mid @ ray)[None])
             uv1, _ = cam.project((T1[:3, :3].T @ R_mid @ ray)[None])
             k = _line_kernel(*(uv1[0] - uv0[0]))
             if k is not None:
                 bg = cv2.filter2D(bg, -1, k, borderType=cv2.BORDER_REFLECT)
         img = bg
-        # sub-frames: enough that the targets move < ~1.5 px between two
-        n_sub = 1
-        if sen.exposure_s > 0 and patches_mid:
-            def centre_px(tt):
-                _, pp, _ = scene(tt)
-                return np.array([self.camera.project(T[:3, 3][None])[0][0] for _, T in pp])
-            a, b = centre_px(t - sen.exposure_s / 2), centre_px(t + sen.exposure_s / 2)
-            motion = float(np.nanmax(np.linalg.norm(b - a, axis=1))) if len(a) else 0.0
-            n_sub = int(np.clip(np.ceil(motion / 1.5), 1, sen.max_subframes)) | 1
-        times = [t] if n_sub == 1 else list(t + sen.exposure_s * (np.arange(n_sub) / (n_sub - 1) - 0.5))
-        mid = len(times) // 2  # n_sub is odd: the middle sub-frame is exactly at t
-        worlds = [(T_wc_mid, patches_mid, meshes_mid) if k == mid else scene(tt)
-                  for k, tt in enumerate(times)]
-        boxes = [self.renderer.footprint(p, m) for _, p, m in worlds]
-        boxes = [b for b in boxes if b is not None]
         stats = {}
-        if boxes:
-            b = np.array(boxes)
-            region = (int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max()))
-            acc = None
-            # the sub-frames share one sub-pixel lattice (each takes every n-th point), so the
-            # blurred frame costs about as many sub-pixel rays as a sharp one
-            per = max(5, -(-self.renderer.samples // len(worlds)))
-            lattice = fibonacci_offsets(per * len(worlds))
-            for k, (T_wc, pp, mm) in enumerate(worlds):
-                light_cam = T_wc[:3, :3].T @ self.light_world
-                res = self.renderer.render(bg, pp, mm, light_cam, region,
-                                           offsets=lattice[k::len(worlds)])
-                acc = res.image if acc is None else acc + res.image
-                if k == mid:
-                    stats = res.stats
-            img = bg.copy()
+        items = list(patches_mid) + list(meshes_mid)
+        pts = self._outline_points(patches_mid, meshes_mid)
+        uv_mid, ok_mid = self._project_items(items, pts)
+        homs = []
+        if sen.exposure_s > 0 and np.count_nonzero(ok_mid) >= 4:
+            ends = []
+            for tt in (t - sen.exposure_s / 2, t + sen.exposure_s / 2):
+                _, pp, mm = scene(tt)
+                ends.append(self._project_items(list(pp) + list(mm), pts))
+            ok = ok_mid & ends[0][1] & ends[1][1]
+            motion = float(max(np.abs(ends[0][0][ok] - uv_mid[ok]).max(initial=0),
+                               np.abs(ends[1][0][ok] - uv_mid[ok]).max(initial=0))) * 2.0
+            n_sub = int(np.clip(np.ceil(motion), 1, sen.max_subframes)) | 1
+            if n_sub > 1:
+                for tt in t + sen.exposure_s * (np.arange(n_sub) / (n_sub - 1) - 0.5):
+                    if tt == t:
+                        homs.append(None)
+                        continue
+                    _, pp, mm = scene(tt)
+                    uv_k, ok_k = self._project_items(list(pp) + list(mm), pts)
+                    sel = ok_mid & ok_k
+                    H = None
+                    if np.count_nonzero(sel) >= 4:
+                        H, _ = cv2.findHomography(uv_mid[sel], uv_k[sel], 0)
+                    homs.append(H if H is not None else np.eye(3))
+        region = self.renderer.footprint(patches_mid, meshes_mid)
+        if region is not None:
+            if homs:  # grow the region by the motion so the warped copies fit
+                m = int(np.ceil(motion)) + 2
+                region = (max(0, region[0] - m), max(0, region[1] - m),
+                          min(cam.width, region[2] + m), min(cam.height, region[3] + m))
+            res = self.renderer.render(None, patches_mid, meshes_mid,
+                                       R_mid.T @ self.light_world, region)
+            stats = res.stats
+            P, A = res.image, res.alpha
+            if homs:
+                x0, y0 = region[0], region[1]
+                S = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+                Si = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+                accP = np.zeros_like(P)
+                accA = np.zeros_like(A)
+                size = (P.shape[1], P.shape[0])
+                for H in homs:
+                    if H is None:
+                        accP += P
+                        accA += A
+                        continue
+                    M = Si @ H @ S
+                    accP += cv2.warpPerspective(P, M, size, flags=cv2.INTER_LINEAR)
+                    accA += cv2.warpPerspective(A, M, size, flags=cv2.INTER_LINEAR)
+                P, A = accP / len(homs), accA / len(homs)
             x0, y0, x1, y1 = region
-            img[y0:y1, x0:x1] = acc / len(worlds)
+            img = bg.copy()
+            img[y0:y1, x0:x1] = P + (1.0 - A) * bg[y0:y1, x0:x1]
         img = img * np.float32(255.0)
         if sen.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), sen.blur_sigma_px)

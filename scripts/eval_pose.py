@@ -1,0 +1,177 @@
+#!/usr/bin/env python3
+"""Accuracy of the pose core (detect -> fusion -> smoothing) on a `mocap-gt synth rig` recording.
+
+    python scripts/eval_pose.py REC [--rig RIG] [--methods joint,average] [--smooth none,rts]
+                                    [--max-frames N] [--compare-full] [--subpix] [--json OUT]
+
+REC is the folder written by `mocap-gt synth rig --out REC` (video.mp4, camchain.yaml, rig.yaml,
+gt.json). --rig replaces the nominal rig (e.g. the output of `mocap-gt rig calibrate`).
+Prints per distance band (distance of the object origin from the camera [m]): frames, share
+labelled, share of frames with a tag >= 30 px that are labelled, median / 95 % translation error
+[mm] (and median as % of the distance), median / 95 % rotation error [deg], flips (labelled frames
+with rotation error > 5 deg). Also the detection time per frame [ms] (ROI tracking; with
+--compare-full also full-frame detection on the same frames).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+BANDS = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 99.0))
+
+
+def load_gt(rec: Path):
+    gt = json.loads((rec / "gt.json").read_text())
+    frames = {int(f["index"]): f for f in gt["frames"]}
+    return gt, frames
+
+
+def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1):
+    from mocap_gt.detect import TagDetector
+    from mocap_gt.video import VideoReader
+
+    det = TagDetector(camera, rig, roi=roi, subpix=subpix)
+    out, times, modes = [], [], {}
+    with VideoReader(video) as vr:
+        for fr in vr.frames(gray=True, stride=stride):
+            if max_frames and len(out) >= max_frames:
+                break
+            t0 = time.perf_counter()
+            d = det.detect(fr.image)
+            times.append(time.perf_counter() - t0)
+            modes[det.stats.mode] = modes.get(det.stats.mode, 0) + 1
+            out.append((fr.index, fr.time_s, d))
+    return out, np.array(times), modes
+
+
+def run_track(dets, camera, rig, method, smooth):
+    from mocap_gt.fusion import PoseTracker, resolve_backward
+    from mocap_gt.smooth import smooth_track
+
+    tr = PoseTracker(camera, rig, method=method)
+    ests = [tr.update(i, t, d) for i, t, d in dets]
+    ests = resolve_backward(ests)
+    if smooth == "rts":
+        ests = smooth_track(ests)
+    return ests
+
+
+def table(ests, gt_frames, label):
+    from mocap_gt import geometry as geo
+
+    rows = []
+    recs = []
+    for e in ests:
+        g = gt_frames.get(e.frame)
+        if g is None:
+            continue
+        T_true = np.array(g["T_cam_object"], float).reshape(4, 4)
+        dist = float(np.linalg.norm(T_true[:3, 3]))
+        px = max([float(v) for v in g.get("visible_tags", {}).values()] or [0.0])
+        err = None
+        if e.T_cam_object is not None:
+            dt, dr = geo.pose_error(e.T_cam_object, T_true)
+            err = (dt, np.degrees(dr))
+        recs.append((dist, px, err, e.gate))
+    print(f"\n== {label}")
+    print(f"{'band [m]':>9} {'frames':>6} {'labelled':>8} {'lab|30px':>8} {'t med':>7} {'t 95%':>7} "
+          f"{'t med %':>7} {'r med':>6} {'r 95%':>6} {'r max':>6} {'flips':>5}")
+    for lo, hi in BANDS + ((0.0, 99.0),):
+        sel = [r for r in recs if lo <= r[0] < hi]
+        if not sel:
+            continue
+        lab = [r for r in sel if r[2] is not None]
+        big = [r for r in sel if r[1] >= 30.0]
+        lab_big = sum(r[2] is not None for r in big) / len(big) if big else float("nan")
+        name = "all" if (lo, hi) == (0.0, 99.0) else f"{lo:g}-{hi:g}"
+        if lab:
+            dt = np.array([r[2][0] for r in lab]) * 1e3
+            dr = np.array([r[2][1] for r in lab])
+            dd = np.array([r[0] for r in lab])
+            row = dict(band=name, frames=len(sel), labelled=len(lab) / len(sel), labelled_30px=lab_big,
+                       t_med_mm=float(np.median(dt)), t_p95_mm=float(np.percentile(dt, 95)),
+                       t_med_pct=float(np.median(dt / (dd * 1e3)) * 100), r_med_deg=float(np.median(dr)),
+                       r_p95_deg=float(np.percentile(dr, 95)), r_max_deg=float(dr.max()),
+                       flips=int((dr > 5.0).sum()))
+            print(f"{name:>9} {len(sel):>6} {row['labelled']:>8.1%} {lab_big:>8.1%} {row['t_med_mm']:>7.2f} "
+                  f"{row['t_p95_mm']:>7.2f} {row['t_med_pct']:>6.3f}% {row['r_med_deg']:>6.3f} "
+                  f"{row['r_p95_deg']:>6.3f} {row['r_max_deg']:>6.2f} {row['flips']:>5}")
+        else:
+            row = dict(band=name, frames=len(sel), labelled=0.0, labelled_30px=lab_big)
+            print(f"{name:>9} {len(sel):>6} {0:>8.1%} {lab_big:>8.1%}")
+        rows.append(row)
+    gates = {}
+    for r in recs:
+        gates[r[3]] = gates.get(r[3], 0) + 1
+    print("   gates:", ", ".join(f"{k} {v}" for k, v in sorted(gates.items())))
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("rec", type=Path, help="synth rig recording folder")
+    ap.add_argument("--rig", type=Path, default=None, help="rig YAML (default REC/rig.yaml)")
+    ap.add_argument("--methods", default="joint,average", help="fusion methods (default joint,average)")
+    ap.add_argument("--smooth", default="none,rts", help="smoothing variants (default none,rts)")
+    ap.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
+    ap.add_argument("--stride", type=int, default=1, help="every N-th frame (default 1)")
+    ap.add_argument("--compare-full", action="store_true",
+                    help="also time full-frame detection (no ROI) on the same frames")
+    ap.add_argument("--subpix", action="store_true", help="refine corners with cv2.cornerSubPix")
+    ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON")
+    args = ap.parse_args(argv)
+
+    from mocap_gt.kalibr import read_camchain
+    from mocap_gt.rig import load_rig
+    from mocap_gt.video import VideoReader
+
+    rec = args.rec
+    camera = read_camchain(rec / "camchain.yaml")
+    rig = load_rig(args.rig or rec / "rig.yaml")
+    gt, gt_frames = load_gt(rec)
+    with VideoReader(rec / "video.mp4") as vr:
+        size = (vr.info.width, vr.info.height)
+    if tuple(camera.resolution) != size:
+        camera = camera.scaled(size)
+    print(f"recording {rec}: {size[0]}x{size[1]}, {len(gt_frames)} gt frames, rig {args.rig or 'nominal'}",
+          f"placement errors: {'yes' if gt.get('tag_placement_errors') else 'no'}")
+
+    t0 = time.perf_counter()
+    with VideoReader(rec / "video.mp4") as vr:
+        n = 0
+        for _ in vr.frames(gray=True, stride=args.stride):
+            n += 1
+            if args.max_frames and n >= args.max_frames:
+                break
+    decode_s = (time.perf_counter() - t0) / max(n, 1)
+    dets, times, modes = detect_all(rec / "video.mp4", camera, rig, subpix=args.subpix,
+                                    max_frames=args.max_frames, stride=args.stride)
+    print(f"decode only: {decode_s * 1e3:.1f} ms/frame; detection (ROI tracking): median "
+          f"{np.median(times) * 1e3:.1f} ms, mean {times.mean() * 1e3:.1f} ms/frame; modes {modes}")
+    out = {"decode_ms": decode_s * 1e3, "detect_roi_ms_mean": float(times.mean() * 1e3),
+           "detect_roi_ms_median": float(np.median(times) * 1e3), "modes": modes, "tables": {}}
+    if args.compare_full:
+        _, tf, _ = detect_all(rec / "video.mp4", camera, rig, roi=False, subpix=args.subpix,
+                              max_frames=args.max_frames, stride=args.stride)
+        print(f"detection (full frame, decimate 2): median {np.median(tf) * 1e3:.1f} ms, "
+              f"mean {tf.mean() * 1e3:.1f} ms/frame")
+        out["detect_full_ms_mean"] = float(tf.mean() * 1e3)
+    for method in args.methods.split(","):
+        for smooth in args.smooth.split(","):
+            t1 = time.perf_counter()
+            ests = run_track(dets, camera, rig, method, smooth)
+            dt = (time.perf_counter() - t1) / max(len(ests), 1)
+            label = f"fusion {method}, smooth {smooth} ({dt * 1e3:.1f} ms/frame)"
+            out["tables"][f"{method}/{smooth}"] = table(ests, gt_frames, label)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

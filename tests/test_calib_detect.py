@@ -1,0 +1,168 @@
+"""Target detection: corner accuracy and pixel convention on exact synthetic frames, Kalibr's
+rules (border, minimum tags), real EuRoC / TUM VI / LifeCam frames."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocap_gt.calib.target_detect import TargetDetector
+from mocap_gt.camera import Camera
+from mocap_gt.kalibr import AprilGridTarget, CheckerboardTarget
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+EUROC_K = {  # EuRoC mav0 sensor.yaml (INDEX.md §7)
+    "cam0": ((458.654, 457.296, 367.215, 248.375), (-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05)),
+    "cam1": ((457.587, 456.134, 379.999, 255.238), (-0.28368365, 0.07451284, -0.00010473, -3.55590700e-05)),
+}
+
+
+def _real(rel: str) -> Path:
+    p = REAL / rel
+    if not p.exists():
+        pytest.skip(f"../shared/realdata not found: {p}")
+    return p
+
+
+def _pose(rx, ry, rz, centre, dist):
+    """T_cam_target: the board rotated by (rx, ry, rz) [deg], its point ``centre`` (3,) [m]
+    (target frame) at ``dist`` [m] on the optical axis."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [rx, ry, rz], degrees=True).as_matrix()
+    T[:3, 3] = np.array([0, 0, dist]) - T[:3, :3] @ np.asarray(centre, float)
+    return T
+
+
+def render_target(cam: Camera, target, T_cam_target, seed=0):
+    """One exact synthetic frame (mocap_gt.synth) of ``target`` at T_cam_target, no motion."""
+    from mocap_gt.geometry import invert
+    from mocap_gt.synth.calibration import target_texture
+    from mocap_gt.synth.render import FrameSynth, Patch, SensorConfig
+
+    patch = Patch(target_texture(target), name="target", shaded=True)
+    synth = FrameSynth(cam, seed, SensorConfig(exposure_s=0.0), samples=21)
+    img, _ = synth.frame(lambda t: (invert(T_cam_target), [(patch, T_cam_target)], []), 0.0)
+    return img
+
+
+GRID = AprilGridTarget(6, 6, 0.083, 0.3)
+CAM = Camera("pinhole-radtan", (500.0, 499.0, 319.3, 180.6), (-0.2, 0.05, 0.0, 0.0), (640, 360))
+T_VIEW = _pose(180 + 10, 15, 5, (0.27, 0.25, 0), 1.15)  # board facing the camera, tilted
+
+
+@pytest.fixture(scope="module")
+def grid_frame():
+    return render_target(CAM, GRID, T_VIEW)
+
+
+def _true_uv(cam, obs, T):
+    p = obs.object_points @ T[:3, :3].T + T[:3, 3]
+    return cam.project(p)[0]
+
+
+def test_aprilgrid_synthetic_corners_exact(grid_frame):
+    obs = TargetDetector(GRID).detect(grid_frame)
+    assert len(obs.tag_ids) == 36 and obs.usable and obs.n_points == 144
+    err = obs.image_points - _true_uv(CAM, obs, T_VIEW)
+    # OpenCV pixel centres: a 0.5 px convention slip would show as a mean of 0.5 px
+    assert np.all(np.abs(err.mean(0)) < 0.03), err.mean(0)
+    assert np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.08
+    # point ids follow Kalibr: 4 * tag + corner, object points from the target
+    obj = GRID.object_points()
+    for pid, P in zip(obs.point_ids, obs.object_points):
+        assert np.allclose(obj[pid // 4][pid % 4], P)
+
+
+def test_aprilgrid_decimated_detection_refined_at_full_resolution(grid_frame):
+    big = cv2.resize(grid_frame, (1280, 720), interpolation=cv2.INTER_CUBIC)
+    cam2 = CAM.scaled((1280, 720))
+    obs = TargetDetector(GRID, detect_max_side=400).detect(big)  # detection at 0.31x
+    assert len(obs.tag_ids) == 36
+    err = obs.image_points - _true_uv(cam2, obs, T_VIEW)
+    assert np.all(np.abs(err.mean(0)) < 0.05), err.mean(0)
+    assert np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.2
+
+
+def test_border_rule_and_min_tags(grid_frame):
+    det = TargetDetector(GRID)
+    full = det.detect(grid_frame)
+    xmax = full.image_points[:, 0].max()
+    # crop so that the right-most tag corners come within 4 px of the border
+    w = int(np.floor(xmax)) + 3
+    crop = np.ascontiguousarray(grid_frame[:, :w])
+    obs = det.detect(crop)
+    assert obs.n_found > len(obs.tag_ids)           # found, but dropped by the border rule
+    assert np.all(obs.image_points[:, 0] <= w - 1 - 4)
+    # minimum tags: Kalibr's max(rows, cols) + 1 = 7 by default
+    assert det.min_tags == 7
+    few = np.full_like(grid_frame, 255)
+    x0, y0 = full.tag_corners_px[0].min(0).astype(int) - 8
+    x1, y1 = full.tag_corners_px[2].max(0).astype(int) + 8
+    few[y0:y1, x0:x1] = grid_frame[y0:y1, x0:x1]   # only tags 0..2 (and neighbours' parts)
+    o2 = det.detect(few)
+    assert 1 <= len(o2.tag_ids) < 7 and not o2.usable
+
+
+def test_no_target_in_noise():
+    rng = np.random.default_rng(3)
+    img = (rng.random((360, 640)) * 255).astype(np.uint8)
+    obs = TargetDetector(GRID).detect(img)
+    assert obs.n_points == 0 and not obs.usable
+
+
+def test_checkerboard_synthetic():
+    board = CheckerboardTarget(6, 8, 0.04, 0.04)
+    T = _pose(180 + 10, -12, 3, (0.14, 0.1, 0), 0.6)
+    img = render_target(CAM, board, T)
+    obs = TargetDetector(board).detect(img)
+    assert obs.n_points == 48 and obs.usable
+    err = obs.image_points - _true_uv(CAM, obs, T)
+    # the board is symmetric under a 180 deg turn; OpenCV may number it from either end
+    if np.sqrt(np.mean(np.sum(err ** 2, 1))) > 5:
+        err = obs.image_points[::-1] - _true_uv(CAM, obs, T)
+    assert np.sqrt(np.mean(np.sum(err ** 2, 1))) < 0.1
+
+
+# ---------------------------------------------------------------------------- real frames
+@pytest.mark.parametrize("rel,cam", [
+    ("chutsu_yac/yac/tests/test_data/calib/aprilgrid/aprilgrid.png", "cam0"),
+    ("chutsu_yac/yac/tests/test_data/calib/stereo/cam0_1403709395937837056.png", "cam0"),
+    ("chutsu_yac/yac/tests/test_data/calib/stereo/cam1_1403709395937837056.png", "cam1"),
+    ("powei-lin_aprilgrid-rs/tests/data/EuRoC.png", "cam0"),
+])
+def test_euroc_all_tags_and_pnp_rms(rel, cam):
+    from mocap_gt.video import read_image
+
+    img = read_image(_real(rel))
+    tgt = AprilGridTarget(6, 6, 0.088, 0.3)
+    obs = TargetDetector(tgt).detect(img)
+    assert obs.tag_ids == tuple(range(36))
+    K = np.array([[EUROC_K[cam][0][0], 0, EUROC_K[cam][0][2]], [0, EUROC_K[cam][0][1], EUROC_K[cam][0][3]], [0, 0, 1]])
+    D = np.array(EUROC_K[cam][1])
+    ok, rv, tv = cv2.solvePnP(obs.object_points, obs.image_points, K, D)
+    rv, tv = cv2.solvePnPRefineLM(obs.object_points, obs.image_points, K, D, rv, tv)
+    e = cv2.projectPoints(obs.object_points, rv, tv, K, D)[0].reshape(-1, 2) - obs.image_points
+    rms = float(np.sqrt(np.mean(np.sum(e ** 2, 1))))
+    assert rms <= 0.25, rms
+
+
+def test_tum_vi_16bit_all_tags():
+    from mocap_gt.video import read_image
+
+    p = _real("powei-lin_aprilgrid-rs/tests/data/TUM_VI.png")
+    assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).dtype == np.uint16
+    obs = TargetDetector(AprilGridTarget(6, 6, 0.088, 0.3)).detect(read_image(p))
+    assert obs.tag_ids == tuple(range(36))
+
+
+def test_lifecam_checkerboard_all_boards():
+    from mocap_gt.video import read_image
+
+    d = _real("PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280")
+    det = TargetDetector(CheckerboardTarget(10, 10, 0.0254, 0.0254))
+    for i in range(14):
+        obs = det.detect(read_image(d / f"img{i}.png"))
+        assert obs.n_points == 100, i

@@ -1,0 +1,201 @@
+"""Pose fusion on projected cube corners with noise (exact ground truth)."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mocap_gt import geometry as geo
+from mocap_gt.camera import pinhole_camera
+from mocap_gt.detect import TagDetection
+from mocap_gt.fusion import PoseTracker, joint_pnp, planar_pnp, resolve_backward
+from mocap_gt.rig import Rig, cube_tags
+
+CAM = pinhole_camera(1800.0, 1798.0, 1925.3, 1071.8, (3840, 2160))
+T_OBJECT_CUBE = geo.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, 0.0, 0.35])
+
+
+def make_rig(tags=None):
+    tags = tags or cube_tags(0.15, {"+x": 0, "-x": 1, "+y": 2, "-y": 3, "+z": 4, "-z": 5}, 0.13)
+    return Rig(None, "tag36h11", tuple(tags), T_OBJECT_CUBE, cube_edge=0.15)
+
+
+def detections(rig, T_cam_cube, sigma_px, rng, min_cos=0.15, only=None, cam=CAM):
+    """Detections of the tags facing the camera: projected corners + Gaussian noise [px]."""
+    out = []
+    for t in rig.tags:
+        if only is not None and t.id not in only:
+            continue
+        T_cam_tag = T_cam_cube @ t.T_cube_tag
+        ray = T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
+        if T_cam_tag[:3, 2] @ ray > -min_cos:
+            continue
+        uv, _ = cam.project(geo.transform_points(T_cam_cube, t.corners_cube()))
+        uv = uv + rng.normal(0.0, sigma_px, uv.shape)
+        xy, _ = cam.normalize(uv)
+        out.append(TagDetection(t.id, uv, xy, 0, 60.0))
+    return out
+
+
+def trajectory(n, dist, seed=0, rate=(0.3, 0.5, -0.2)):
+    """Poses T_cam_cube of a cube turning at constant rate [rad/s] at ~dist [m], 30 fps."""
+    R0 = Rotation.random(random_state=seed)
+    out = []
+    for k in range(n):
+        t = k / 30.0
+        R = Rotation.from_rotvec(np.array(rate) * t) * R0
+        out.append((t, geo.make_T(R.as_matrix(), [0.3 * np.sin(t), 0.1, dist])))
+    return out
+
+
+def errors(ests, truth):
+    e = [geo.pose_error(x.T_cam_cube, T) for x, (_, T) in zip(ests, truth) if x.T_cam_cube is not None]
+    e = np.array(e).reshape(-1, 2)
+    return e[:, 0], np.degrees(e[:, 1])
+
+
+def test_joint_pnp_exact_without_noise():
+    rig = make_rig()
+    rng = np.random.default_rng(0)
+    T = geo.make_T(Rotation.from_euler("xyz", [30, -40, 10], degrees=True).as_matrix(), [0.2, -0.1, 2.0])
+    dets = detections(rig, T, 0.0, rng)
+    assert len(dets) >= 2
+    obj = np.vstack([rig.tag(d.tag_id).corners_cube() for d in dets])
+    norm = np.vstack([d.corners_norm for d in dets])
+    T_est, rss = joint_pnp(obj, norm)
+    dt, dr = geo.pose_error(T_est, T)
+    assert dt < 1e-9 and dr < 1e-9 and rss < 1e-18
+
+
+def test_planar_pnp_returns_both_solutions():
+    rig = make_rig()
+    tag = rig.tag(4)
+    T_cam_tag = geo.make_T(Rotation.from_euler("x", 160, degrees=True).as_matrix(), [0.0, 0.0, 3.0])
+    uv, _ = CAM.project(geo.transform_points(T_cam_tag, tag.corners_tag()))
+    xy, _ = CAM.normalize(uv + np.random.default_rng(1).normal(0, 0.3, uv.shape))
+    sols = planar_pnp(tag.corners_tag(), xy)
+    assert len(sols) == 2
+    errs = [np.degrees(geo.pose_error(T, T_cam_tag)[1]) for T, _ in sols]
+    assert min(errs) < 3.0 and max(errs) > 5.0   # one is right, the other the mirrored minimum
+
+
+def test_object_pose_is_composed_with_the_mount():
+    rig = make_rig()
+    T = geo.make_T(Rotation.from_euler("xyz", [20, 35, 5], degrees=True).as_matrix(), [0.0, 0.0, 1.2])
+    est = PoseTracker(CAM, rig).update(0, 0.0, detections(rig, T, 0.0, np.random.default_rng(0)))
+    assert est.gate == "ok"
+    np.testing.assert_allclose(est.T_cam_object, T @ geo.invert(T_OBJECT_CUBE), atol=1e-9)
+    assert est.reproj_rms_px < 1e-6 and est.cov.shape == (6, 6)
+
+
+def test_joint_accuracy_and_no_flips_1_to_6_m():
+    rig = make_rig()
+    for dist, t_tol, r_tol in ((1.5, 2e-3, 0.2), (3.0, 0.005 * 3.0, 0.35), (6.0, 0.005 * 6.0, 0.6)):
+        rng = np.random.default_rng(1)
+        truth = trajectory(150, dist)
+        tr = PoseTracker(CAM, rig)
+        ests = [tr.update(k, t, detections(rig, T, 0.3, rng)) for k, (t, T) in enumerate(truth)]
+        dt, dr = errors(ests, truth)
+        assert np.median(dt) < t_tol and np.median(dr) < r_tol, (dist, np.median(dt), np.median(dr))
+        assert dr.max() < 5.0, (dist, dr.max())     # no labelled flip
+        assert len(dt) > 0.8 * len(truth)
+
+
+def test_average_method_labels_and_is_less_accurate_than_joint():
+    rig = make_rig()
+    res = {}
+    for method in ("joint", "average"):
+        rng = np.random.default_rng(2)
+        truth = trajectory(120, 2.0, seed=3)
+        tr = PoseTracker(CAM, rig, method=method)
+        ests = [tr.update(k, t, detections(rig, T, 0.3, rng)) for k, (t, T) in enumerate(truth)]
+        dt, dr = errors(ests, truth)
+        assert len(dt) > 0.7 * len(truth)
+        res[method] = (np.median(dt), np.median(dr))
+    assert res["average"][0] < 0.02 and res["average"][1] < 1.0
+    assert res["joint"][0] < res["average"][0]
+
+
+def test_single_face_without_history_is_ambiguous_and_unlabelled():
+    rig = make_rig()
+    # one face, nearly fronto-parallel: the two IPPE minima fit equally well
+    T = geo.make_T(Rotation.from_euler("x", 180, degrees=True).as_matrix(), [0.0, 0.0, 2.5])
+    T = T @ geo.make_T(Rotation.from_euler("y", 8, degrees=True).as_matrix(), [0, 0, 0])
+    rng = np.random.default_rng(4)
+    est = PoseTracker(CAM, rig).update(0, 0.0, detections(rig, T, 0.3, rng))
+    assert est.tags_used == (4,)
+    assert est.gate == "ambiguous" and est.ambiguous and est.T_cam_object is None
+    assert len(est.hypotheses) >= 2
+    err = sorted(np.degrees(geo.pose_error(h.T_cam_cube, T)[1]) for h in est.hypotheses)
+    assert err[0] < 5.0 and err[1] > 10.0   # the truth is among them, next to its mirror
+
+
+def test_single_face_resolved_by_motion_never_by_luck():
+    rig = make_rig()
+    wrong = 0
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        tr = PoseTracker(CAM, rig)
+        # a few frames with two faces, then one face only (the +z tag, near frontal)
+        base = Rotation.from_euler("x", 180, degrees=True)
+        for k in range(12):
+            tilt = 40.0 - 3.0 * k   # degrees: the second face turns away
+            R = base * Rotation.from_euler("y", tilt, degrees=True)
+            T = geo.make_T(R.as_matrix(), [0.0, 0.0, 2.0])
+            est = tr.update(k, k / 30.0, detections(rig, T, 0.3, rng, min_cos=0.5))
+            if est.T_cam_cube is not None:
+                wrong += np.degrees(geo.pose_error(est.T_cam_cube, T)[1]) > 5.0
+    assert wrong == 0
+
+
+def test_leave_one_out_drops_a_bad_tag():
+    rig = make_rig()
+    T = geo.make_T(Rotation.from_euler("xyz", [25, -35, 40], degrees=True).as_matrix(), [0.1, 0.0, 1.5])
+    dets = detections(rig, T, 0.2, np.random.default_rng(5))
+    assert len(dets) == 3
+    bad = dets[1]
+    dets[1] = TagDetection(bad.tag_id, bad.corners_px + 15.0, bad.corners_norm + 15.0 / 1800.0, 0, 60.0)
+    est = PoseTracker(CAM, rig).update(0, 0.0, dets)
+    assert est.gate == "ok" and bad.tag_id not in est.tags_used and len(est.tags_used) == 2
+    assert geo.pose_error(est.T_cam_cube, T)[0] < 3e-3
+
+
+def test_unknown_and_duplicate_ids_are_ignored():
+    rig = make_rig()
+    T = geo.make_T(Rotation.from_euler("xyz", [25, -35, 40], degrees=True).as_matrix(), [0.1, 0.0, 1.5])
+    dets = detections(rig, T, 0.0, np.random.default_rng(6))
+    extra = TagDetection(99, dets[0].corners_px, dets[0].corners_norm, 0, 60.0)
+    est = PoseTracker(CAM, rig).update(0, 0.0, dets + [extra])
+    assert 99 not in est.tags_used and est.gate == "ok"
+    none = PoseTracker(CAM, rig).update(1, 0.0, [extra])
+    assert none.gate == "no-tags" and none.T_cam_object is None
+
+
+def test_jump_is_gated():
+    rig = make_rig()
+    tr = PoseTracker(CAM, rig)
+    rng = np.random.default_rng(7)
+    T = geo.make_T(Rotation.from_euler("xyz", [25, -35, 40], degrees=True).as_matrix(), [0.1, 0.0, 1.5])
+    for k in range(3):
+        assert tr.update(k, k / 30.0, detections(rig, T, 0.2, rng)).gate == "ok"
+    T2 = T.copy()
+    T2[:3, 3] += [1.0, 0.0, 0.0]    # 1 m in 1/30 s
+    est = tr.update(3, 3 / 30.0, detections(rig, T2, 0.2, rng))
+    assert est.gate == "jump" and est.T_cam_object is None
+
+
+def test_resolve_backward_labels_the_start_of_a_track():
+    rig = make_rig()
+    rng = np.random.default_rng(8)
+    base = Rotation.from_euler("x", 180, degrees=True)
+    truth, ests = [], []
+    tr = PoseTracker(CAM, rig)
+    for k in range(10):
+        tilt = 2.0 + 4.0 * k   # starts near-frontal single face, a second face turns in
+        T = geo.make_T((base * Rotation.from_euler("y", tilt, degrees=True)).as_matrix(), [0, 0, 3.0])
+        truth.append((k / 30.0, T))
+        ests.append(tr.update(k, k / 30.0, detections(rig, T, 0.3, rng, min_cos=0.3)))
+    assert ests[0].gate == "ambiguous"
+    out = resolve_backward(ests)
+    assert out[0].gate == "ok" and out[0].T_cam_object is not None
+    dt, dr = errors(out, truth)
+    assert dr.max() < 5.0

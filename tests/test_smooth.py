@@ -1,0 +1,88 @@
+"""RTS smoothing on SE(3): better than the raw track, no invented poses, outliers and flips removed."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mocap_gt import geometry as geo
+from mocap_gt.fusion import PoseTracker
+from mocap_gt.smooth import smooth_track
+
+from test_fusion import CAM, detections, errors, make_rig, trajectory
+
+
+def _track(dist, n=150, sigma=0.3, seed=0, drop=()):
+    rig = make_rig()
+    rng = np.random.default_rng(seed)
+    truth = trajectory(n, dist, seed=seed)
+    tr = PoseTracker(CAM, rig)
+    ests = []
+    for k, (t, T) in enumerate(truth):
+        dets = [] if k in drop else detections(rig, T, sigma, rng)
+        ests.append(tr.update(k, t, dets))
+    return truth, ests
+
+
+def test_smoothing_improves_accuracy():
+    for dist in (1.5, 4.0):
+        truth, ests = _track(dist)
+        sm = smooth_track(ests)
+        dt0, dr0 = errors(ests, truth)
+        dt1, dr1 = errors(sm, truth)
+        assert np.median(dt1) < 0.85 * np.median(dt0), dist
+        assert np.median(dr1) < 0.9 * np.median(dr0), dist
+        assert dr1.max() < 5.0
+        assert len(dt1) >= len(dt0)     # the smoother may label uncertain frames, never fewer here
+        assert all(e.smoothed for e in sm if e.T_cam_cube is not None)
+
+
+def test_frames_without_tags_stay_unlabelled():
+    truth, ests = _track(2.0, n=90, drop=set(range(40, 46)))
+    sm = smooth_track(ests)
+    for k in range(40, 46):
+        assert sm[k].T_cam_object is None and sm[k].gate == "no-tags"
+    assert sm[39].T_cam_object is not None and sm[46].T_cam_object is not None
+    # T_cam_object follows T_cam_cube with the rig's mount
+    np.testing.assert_allclose(sm[50].T_cam_object, sm[50].T_cam_cube @ geo.invert(make_rig().T_object_cube),
+                               atol=1e-12)
+
+
+def test_outlier_is_rejected():
+    truth, ests = _track(2.0, n=90)
+    e = ests[45]
+    bad = e.T_cam_cube.copy()
+    bad[:3, 3] += [0.05, 0.0, 0.0]          # 5 cm off, far outside its covariance
+    bad_obj = bad @ geo.invert(make_rig().T_object_cube)
+    ests[45] = replace(e, T_cam_cube=bad, T_cam_object=bad_obj, hypotheses=())
+    sm = smooth_track(ests)
+    assert sm[45].gate == "outlier" and sm[45].T_cam_object is None
+    dt, dr = errors(sm, truth)
+    assert dt.max() < 0.01
+
+
+def test_single_face_flips_resolved_along_the_track():
+    """A long single-face stretch between two-face frames: per frame the two minima fit about
+    equally; along the track the smoother keeps the continuous branch."""
+    rig = make_rig()
+    rng = np.random.default_rng(3)
+    base = Rotation.from_euler("x", 180, degrees=True)
+    truth, ests = [], []
+    tr = PoseTracker(CAM, rig)
+    for k in range(120):
+        t = k / 30.0
+        tilt = 35.0 * np.cos(2 * np.pi * t / 4.0)     # swings: two faces -> one face -> two faces
+        R = base * Rotation.from_euler("y", tilt, degrees=True) * Rotation.from_euler("x", 5, degrees=True)
+        T = geo.make_T(R.as_matrix(), [0.05 * np.sin(t), 0.0, 3.5])
+        truth.append((t, T))
+        ests.append(tr.update(k, t, detections(rig, T, 0.3, rng, min_cos=0.45)))
+    single = [e for e in ests if len(e.tags_used) == 1]
+    assert len(single) > 20
+    raw_labelled = sum(e.T_cam_cube is not None for e in ests)
+    sm = smooth_track(ests)
+    dt, dr = errors(sm, truth)
+    assert dr.max() < 5.0
+    labelled = sum(e.T_cam_cube is not None for e in sm)
+    # the tracker alone leaves the ambiguous/uncertain single-face frames out; the smoother labels them
+    assert labelled > 0.9 * len(sm) and labelled > raw_labelled + 30
