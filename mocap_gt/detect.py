@@ -45,6 +45,31 @@ class DetectStats:
     decimate: float
 
 
+def pupil_detector(**kwargs):
+    """A ``pupil_apriltags.Detector`` whose destructor frees in the right order.
+
+    pupil-apriltags' ``Detector.__del__`` destroys the tag family first and the detector after
+    it, but ``apriltag_detector_destroy`` still walks the family's decode tables (use after
+    free): after a frame with many quad candidates this segfaults at garbage collection or at
+    interpreter exit (measured: a 4K noise frame, exit code 139 every time; with this order 0).
+    """
+    import pupil_apriltags
+
+    class _Detector(pupil_apriltags.Detector):
+        def __del__(self):
+            if getattr(self, "tag_detector_ptr", None) is None:
+                return
+            self.libc.apriltag_detector_destroy.restype = None
+            self.libc.apriltag_detector_destroy(self.tag_detector_ptr)
+            self.tag_detector_ptr = None
+            for family, tf in self.tag_families.items():
+                destroy = getattr(self.libc, f"{family}_destroy")
+                destroy.restype = None
+                destroy(tf)
+
+    return _Detector(**kwargs)
+
+
 class TagDetector:
     """Stateful tag detector for one video (one per thread).
 
@@ -69,8 +94,6 @@ class TagDetector:
                  max_decimate: float = 6.0, roi_margin: float = 0.6, roi_min_margin_px: int = 48,
                  quad_sigma: float = 0.0, refine_edges: bool = True, subpix: bool = False,
                  decode_sharpening: float = 0.25, nthreads: int = 1):
-        import pupil_apriltags
-
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -82,7 +105,7 @@ class TagDetector:
         self.roi_margin = float(roi_margin)
         self.roi_min_margin_px = int(roi_min_margin_px)
         self.subpix = bool(subpix)
-        self._det = pupil_apriltags.Detector(families=family, nthreads=int(nthreads),
+        self._det = pupil_detector(families=family, nthreads=int(nthreads),
                                              quad_decimate=self.full_decimate,
                                              quad_sigma=float(quad_sigma),
                                              refine_edges=int(bool(refine_edges)))

@@ -84,6 +84,7 @@ class MaskRenderer:
         extra = order[rank >= 2]
         self._he_extra, self._he_extra_edge = extra, inv[extra]
         self._f = [np.ascontiguousarray(f[:, i]) for i in range(3)]
+        self._Vt = np.ascontiguousarray(self.vertices.T)
 
     # ------------------------------------------------------------------ public
     def render(self, T_cam_obj: np.ndarray, vertices: np.ndarray | None = None):
@@ -119,12 +120,16 @@ class MaskRenderer:
             raise InputError(f"vertices shape {V.shape} != model ({self.n_vertices}, 3)")
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         s = self.K[0, 1]
-        P = V @ T[:3, :3].T + T[:3, 3]
-        z = P[:, 2]
+        # camera coordinates row by row: for (N, 3) @ (3, 3) numpy's matmul is ~5x slower
+        Vt = self._Vt if V is self.vertices else V.T
+        R, t = T[:3, :3], T[:3, 3]
+        x = R[0, 0] * Vt[0] + R[0, 1] * Vt[1] + R[0, 2] * Vt[2] + t[0]
+        y = R[1, 0] * Vt[0] + R[1, 1] * Vt[1] + R[1, 2] * Vt[2] + t[1]
+        z = R[2, 0] * Vt[0] + R[2, 1] * Vt[1] + R[2, 2] * Vt[2] + t[2]
         front = z > self.z_near
         zs = np.where(front, z, 1.0)
-        u = (fx * P[:, 0] + s * P[:, 1]) / zs + cx
-        v = fy * P[:, 1] / zs + cy
+        u = (fx * x + s * y) / zs + cx
+        v = fy * y / zs + cy
         f0, f1, f2 = self._f
         all_front = bool(front.all())
         if all_front:
@@ -152,6 +157,7 @@ class MaskRenderer:
         ex1, ey1 = u[ev[:, 1]], v[ev[:, 1]]
         ew = net[sel]
         if cross is not None and cross.any():
+            P = np.stack([x, y, z], axis=1)
             cx0, cy0, cx1, cy1, cw = self._clipped_edges(P[self.faces[cross]])
             ex0, ey0 = np.concatenate([ex0, cx0]), np.concatenate([ey0, cy0])
             ex1, ey1 = np.concatenate([ex1, cx1]), np.concatenate([ey1, cy1])

@@ -5,13 +5,15 @@ Link sets: the ANYmal C body (base, top/bottom shell, two faces, battery, hatch;
 and everything rigid to its base, from ../shared/realdata next to the repository (or --realdata);
 falls back to the built-in toybot when that folder is absent. Random poses: uniform rotation,
 1.5..4 m in front of a pinhole camera f = 500 px at 640x480 (about the GoPro 4K field of view
-scaled down). IoU reference: trimesh ray casting through every pixel centre.
+scaled down). IoU reference: trimesh ray casting through every pixel centre. Wall-clock
+times depend on the machine's load; the CPU time per frame (process time) much less.
 
 usage: python scripts/bench_masks.py [--frames 200] [--iou-frames 5] [--realdata DIR]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -49,11 +51,12 @@ def bench(name, model, frames, iou_frames):
     rp = MaskRenderer(model, K, SIZE, method="points")
     Ts = poses(frames)
     r.render(Ts[0])
-    times = []
+    times, cpu = [], []
     for T in Ts:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r.render(T)
         times.append((time.perf_counter() - t) * 1000)
+        cpu.append((time.process_time() - c) * 1000)
     tp = time.perf_counter()
     for T in Ts[:50]:
         rp.render(T)
@@ -66,7 +69,8 @@ def bench(name, model, frames, iou_frames):
         ious_p.append((p & ref).sum() / (p | ref).sum())
     t = np.array(times)
     print(f"{name}: {len(model.faces)} faces | raster {np.median(t):.2f} ms median, {t.mean():.2f} mean, "
-          f"{np.percentile(t, 95):.2f} p95, {t.max():.2f} max over {frames} frames | "
+          f"{np.percentile(t, 95):.2f} p95, {t.max():.2f} max over {frames} frames "
+          f"(CPU time {np.sum(cpu) / len(cpu):.2f} ms/frame) | "
           f"IoU vs ray casting min {min(ious):.4f} mean {np.mean(ious):.4f} | "
           f"points method IoU min {min(ious_p):.4f} mean {np.mean(ious_p):.4f}, {tp:.2f} ms")
 
@@ -84,6 +88,8 @@ def main():
         sets = [("ANYmal C body set", urdf, C_BODY), ("ANYmal C rigid to base", urdf, "rigid")] + sets
     else:
         print(f"{urdf} not found: toybot only")
+    if hasattr(os, "getloadavg"):
+        print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (wall times grow with it)")
     for name, u, links in sets:
         bench(name, load_object_model(u, "base", links), args.frames, args.iou_frames)
 

@@ -114,3 +114,48 @@ def test_cli_bad_offset_and_labels(tmp_path, capsys):
     assert main(["verify-laser", str(tmp_path / "nothing"), str(tmp_path / "laser.csv"),
                  "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_pipeline_labels_against_laser(tmp_path):
+    """Labels made by the real pipeline (`mocap-gt process`) on a rendered recording with known
+    truth; laser readings = truth + 1 mm noise: the reported RMSE matches the labels' true error."""
+    from test_blur import H as RH, W as RW, render, write_rig
+
+    from mocap_gt.camera import pinhole_camera
+    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.video import VideoWriter
+
+    rig = write_rig(tmp_path / "rig.yaml")
+    rng = np.random.default_rng(4)
+    n = 40
+    truth = {}
+    with VideoWriter(tmp_path / "vids" / "rec.mp4", 30.0, (RW, RH), crf=12) as w:
+        for i in range(n):
+            s = i / (n - 1)
+            R = Rotation.from_rotvec([2.2 + 0.3 * s, 0.3 - 0.5 * s, 0.2 + 0.3 * s]).as_matrix()
+            T = make_T(R, [-0.05 + 0.1 * s, 0.25, 0.8 + 0.6 * s])
+            truth[i] = T
+            w.write(render(rig, T, rng))
+    write_camchain(tmp_path / "camchain.yaml", pinhole_camera(520.0, 520.0, 319.5, 179.5, (RW, RH)))
+    assert main(["process", str(tmp_path / "vids"), "--camera", str(tmp_path / "camchain.yaml"), "--rig",
+                 str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "ds"), "--size", f"{RW}x{RH}",
+                 "--no-progress", "--no-masks"]) == 0
+    scene = tmp_path / "ds" / "train" / "000001"
+    labels = laser.load_labels(scene)
+    lab = {i: T for i, T in labels.poses.items() if T is not None}
+    assert len(lab) >= n // 2
+    rows, true_err = ["frame,distance_m,target"], []
+    for i in range(n):
+        tg = ["cube_center", "tag:4", "tag:0"][i % 3]
+        p = np.zeros(3) if tg == "cube_center" else rig.tag(int(tg[4:])).T_cube_tag[:3, 3]
+        d = lambda T: np.linalg.norm(transform_points(T @ rig.T_object_cube, p)[0])   # noqa: E731
+        rows.append(f"{i},{d(truth[i]) + rng.normal(0, 0.001):.6f},{tg}")
+        if i in lab:
+            true_err.append((d(lab[i]) - d(truth[i])) * 1000)
+    (tmp_path / "laser.csv").write_text("\n".join(rows) + "\n")
+    assert main(["verify-laser", str(scene), str(tmp_path / "laser.csv"), "--rig", str(tmp_path / "rig.yaml"),
+                 "--out", str(tmp_path / "rep")]) == 0
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    true_err = np.array(true_err)
+    assert rep["overall"]["n"] == len(lab) and rep["n_unlabelled"] == n - len(lab)
+    assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0

@@ -152,6 +152,10 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
         return np.concatenate(out)
     scored = sorted(((float(np.sum(resid(object_in_ee(T_cam_base, B0, c)) ** 2)), c) for c in cands),
                     key=lambda x: x[0])
+    if len(scored) > 1 and scored[1][0] < 4.0 * scored[0][0]:
+        raise ProcessingError("--first-from-tags: the tag pose is ambiguous (two poses fit the first frame "
+                              f"and {len(data) - 1} other frames about equally well): use more tags, or a "
+                              "first pose YAML")
     Y0 = object_in_ee(T_cam_base, B0, scored[0][1])
     def fun(x):
         return resid(make_T(Rotation.from_rotvec(x[:3]).as_matrix() @ Y0[:3, :3], Y0[:3, 3] + x[3:]))

@@ -580,6 +580,16 @@ def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
     return int(stem) * 1e-9 if stem.isdigit() and len(stem) >= 10 else index / fps
 
 
+def _container_duration(path) -> float | None:
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            return c.duration / 1e6 if c.duration else None
+    except av.error.FFmpegError:
+        return None
+
+
 def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
                    max_auto_frames: int = 300, workers: int = 2, progress: bool = True,
                    min_tags: int | None = None, same_size: bool = True) -> RecordingScan:
@@ -627,10 +637,19 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
             step = max(1, int(every))
 
         def frames():
+            last_t = None
             for fr in reader.frames(gray=True, stride=step):
+                last_t = fr.time_s
                 yield fr.index, fr.time_s, fr.image
             if reader.damage:
                 damage.append(reader.damage)
+            elif last_t is not None:
+                # containers without a frame count (MKV, ...) still state their duration
+                dur = _container_duration(src)
+                fps = reader.info.fps or 30.0
+                if dur and last_t + (step + 1.5) / fps < dur:
+                    damage.append(f"video ends at {last_t:.2f} s of the {dur:.2f} s its header "
+                                  "states (truncated?)")
     n_expect = (n_total + step - 1) // step if n_total else None
     if max_frames is not None and n_expect is not None:
         n_expect = min(n_expect, int(max_frames))

@@ -92,6 +92,9 @@ class BitsTexture(Texture):
     left: float
     top: float
 
+    def __post_init__(self):
+        object.__setattr__(self, "bits_u8", np.ascontiguousarray(self.bits, np.uint8))
+
     @property
     def extent(self):
         r, c = self.bits.shape
@@ -276,24 +279,37 @@ def fibonacci_offsets(n: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=2)
-def _ray_cache(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """Unit rays of every pixel centre as component planes (3, H, W) float32 (x, y, z planes,
-    contiguous for fast per-component arithmetic) and their validity (H, W)."""
+def _norm_cache(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted normalised coordinates (H, W, 2) float32 of every pixel centre (the ray
+    (x, y, 1), ``Camera.normalize``: exact inverse of the lens model) and validity (H, W).
+    Pixels whose ray does not point forward (z <= 0) are invalid and show the background."""
     w, h = camera.resolution
-    rays = np.empty((3, h, w), np.float32)
+    xy = np.zeros((h, w, 2), np.float32)
     valid = np.empty((h, w), bool)
     us = np.arange(w, dtype=float)
     step = max(1, 400_000 // w)
     for r0 in range(0, h, step):
         r1 = min(h, r0 + step)
         vv, uu = np.meshgrid(np.arange(r0, r1, dtype=float), us, indexing="ij")
-        r, ok = camera.unproject(np.stack([uu.ravel(), vv.ravel()], 1))
-        r[~ok] = 0.0
-        rays[:, r0:r1] = r.T.reshape(3, r1 - r0, w)
+        n, ok = camera.normalize(np.stack([uu.ravel(), vv.ravel()], 1))
+        n[~ok] = 0.0
+        xy[r0:r1] = n.reshape(r1 - r0, w, 2)
         valid[r0:r1] = ok.reshape(r1 - r0, w)
-    rays.setflags(write=False)
+    xy.setflags(write=False)
     valid.setflags(write=False)
-    return rays, valid
+    return xy, valid
+
+
+def _plane_homography(T: np.ndarray) -> np.ndarray:
+    """(3, 3) H mapping a ray (x, y, 1) (normalised camera coordinates) to the homogeneous
+    hit point (px, py, 1) * w in the patch frame of T = T_cam_patch, with w = n . ray.
+
+    The ray t (x, y, 1) meets the plane n . p = n . o at t = (n . o) / (n . ray) (in front of
+    the camera iff t > 0); px = ex . (t ray - o) = ((n.o) ex . ray - (ex.o) n . ray) / (n . ray).
+    """
+    ex, ey, n, o = T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3]
+    no = float(n @ o)
+    return np.stack([no * ex - float(ex @ o) * n, no * ey - float(ey @ o) * n, n])
 
 
 class Renderer:
@@ -306,7 +322,7 @@ class Renderer:
         self.camera = camera
         self.samples = int(samples)
         self.offsets = fibonacci_offsets(self.samples)
-        self.rays, self.valid = _ray_cache(camera)
+        self.xy, self.valid = _norm_cache(camera)
         self.width, self.height = camera.resolution
 
     # ------------------------------------------------------------------ geometry helpers
@@ -389,10 +405,10 @@ class Renderer:
         if not np.any(m):
             return
         k = idx[m]
-        r = np.stack([c[m] for c in self.rays[:, y0:y1, x0:x1]], axis=1).astype(float)
-        den = np.einsum("ij,ij->i", n[k], r)
+        xy = self.xy[y0:y1, x0:x1][m].astype(float)
+        den = n[k, 0] * xy[:, 0] + n[k, 1] * xy[:, 1] + n[k, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            z = d[k] / den * r[:, 2]
+            z = d[k] / den                           # ray (x, y, 1): depth = t
         z = np.where(np.isfinite(z) & (z > 0), z, tri[k, :, 2].mean(1))
         sub_d = depth[m]
         closer = z < sub_d
@@ -403,23 +419,52 @@ class Renderer:
         depth[m] = sub_d
 
     # ------------------------------------------------------------------ patches
-    @staticmethod
-    def _hit(T, rays):
-        """Intersections of rays given as component planes (3, ...) with the patch plane:
-        (x, y, z_cam) [m] each (...); NaN where the ray misses. float32 arithmetic (plane
-        coordinates to ~1e-7 relative, far below a texture cell)."""
-        M = np.asarray(T[:3, :3], np.float32)          # columns ex, ey, nz
-        o = np.asarray(T[:3, 3], np.float32)
-        X, Y, Z = rays[0], rays[1], rays[2]
-        a = M[0, 0] * X + M[1, 0] * Y + M[2, 0] * Z
-        b = M[0, 1] * X + M[1, 1] * Y + M[2, 1] * Z
-        den = M[0, 2] * X + M[1, 2] * Y + M[2, 2] * Z
+    def _patch_centres(self, patch: Patch, T: np.ndarray, bx0, by0, bx1, by1):
+        """Pixel-centre pass of one patch in a bbox: (on (h, w) bool, cls int8, value float32,
+        z float32 [m]). Bitmap textures go through OpenCV (perspectiveTransform of the cached
+        normalised coordinates by the exact plane homography, then a nearest-cell remap);
+        others through numpy. Pixel-centre values only matter away from edges (edge pixels
+        are super-sampled), so the cell rounding here never decides an edge position."""
+        xy = self.xy[by0:by1, bx0:bx1]
+        H = _plane_homography(T)
+        no = float(T[:3, 2] @ T[:3, 3])
+        w = cv2.transform(xy, H[2:3, :2], ).reshape(xy.shape[:2]) + np.float32(H[2, 2])
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.float32(M[:, 2] @ o) / den
-        t[~(t > 0)] = np.nan
-        return t * a - np.float32(M[:, 0] @ o), t * b - np.float32(M[:, 1] @ o), t * Z
+            z = np.float32(no) / w
+        front = (z > 0) & self.valid[by0:by1, bx0:bx1]
+        tex = patch.texture
+        if isinstance(tex, BitsTexture):
+            cx, cy = tex.cell
+            A = np.array([[1.0 / cx, 0.0, -tex.left / cx - 0.5],
+                          [0.0, -1.0 / cy, tex.top / cy - 0.5], [0.0, 0.0, 1.0]])
+            cells = cv2.perspectiveTransform(xy, A @ H)
+            lab = cv2.remap(tex.bits_u8, cells, None, cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=255)
+            on = front & (lab != 255)
+            cls = np.where(on, lab, 0).astype(np.int8)
+            val = np.where(cls > 0, np.float32(WHITE), np.float32(BLACK))
+        else:
+            p = cv2.perspectiveTransform(xy, H)
+            px, py = p[..., 0], p[..., 1]
+            ex0, ex1, ey0, ey1 = tex.extent
+            on = front & (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
+            val, cls = tex.lookup(np.where(on, px, 0.0), np.where(on, py, 0.0))
+        return on, cls, val, z
 
-    def render(self, base: np.ndarray, patches, meshes=(), light_cam=(0.0, 0.0, 1.0),
+    @staticmethod
+    def _hit(T, x, y):
+        """Hits of the rays (x, y, 1) (arrays of any equal shape) on the patch plane: (px, py,
+        z [m]); z <= 0 or NaN where the ray misses (plane behind the camera)."""
+        H = _plane_homography(T).astype(np.float32)
+        a = H[0, 0] * x + H[0, 1] * y + H[0, 2]
+        b = H[1, 0] * x + H[1, 1] * y + H[1, 2]
+        w = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iw = np.float32(1.0) / w
+            z = np.float32(T[:3, 2] @ T[:3, 3]) * iw
+        return a * iw, b * iw, z
+
+    def render(self, base: np.ndarray | None, patches, meshes=(), light_cam=(0.0, 0.0, 1.0),
                region=None, offsets=None) -> RenderResult | None:
         """Render ``patches`` [(Patch, T_cam_patch (4, 4))] and ``meshes`` [(Mesh, T_cam_mesh)]
         over ``base`` (H, W) float32 (the background; None = black, i.e. a premultiplied
@@ -448,84 +493,77 @@ class Renderer:
 
         out = under.copy()
         best = np.full((h, w), np.inf, np.float32)   # biased depth of the winning patch
-        label = np.full((h, w), -1, np.int32)    # patch index * 2 + colour class
+        label = np.full((h, w), -1, np.int32)        # patch index * 2 + colour class
         stats = {}
-        active = []                              # (index, patch, T, shade, bbox in region coords)
-        full_ss = np.zeros((h, w), bool)         # pixels to super-sample regardless of edges
+        active = []                                  # (index, patch, T, shade, bbox in region)
+        full_ss = np.zeros((h, w), bool)             # pixels to super-sample regardless of edges
         for i, (patch, T) in enumerate(patches):
             T = np.asarray(T, float)
-            front = -float(T[:3, 2] @ T[:3, 3]) > 0
-            if not front:
+            if not -float(T[:3, 2] @ T[:3, 3]) > 0:
                 stats[patch.name] = PatchStat(False, 0, 0)
                 continue
             uv, ok = self.patch_outline_px(patch, T)
             b = self._bbox(uv, ok)
-            if b is None:
-                stats[patch.name] = PatchStat(True, 0, 0)
-                continue
-            bx0, by0 = max(b[0], x0), max(b[1], y0)
-            bx1, by1 = min(b[2], x1), min(b[3], y1)
+            bx0, by0 = (max(b[0], x0), max(b[1], y0)) if b else (0, 0)
+            bx1, by1 = (min(b[2], x1), min(b[3], y1)) if b else (0, 0)
             if bx1 <= bx0 or by1 <= by0:
                 stats[patch.name] = PatchStat(True, 0, 0)
                 continue
             shade = (0.55 + 0.45 * max(0.0, -float(T[:3, 2] @ light))) if patch.shaded else 1.0
             rb = (bx0 - x0, by0 - y0, bx1 - x0, by1 - y0)
-            px, py, pz = self._hit(T, self.rays[:, by0:by1, bx0:bx1])
-            ex0, ex1, ey0, ey1 = patch.texture.extent
-            on = (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1) & self.valid[by0:by1, bx0:bx1]
-            val, cls = patch.texture.lookup(np.where(on, px, 0.0), np.where(on, py, 0.0))
+            on, cls, val, z = self._patch_centres(patch, T, bx0, by0, bx1, by1)
             sl = (slice(rb[1], rb[3]), slice(rb[0], rb[2]))
-            zb = np.where(on, pz - patch.depth_bias, np.inf)
-            win = on & (pz < depth[sl]) & (zb < best[sl])
-            out[sl][win] = val[win] * shade
+            zb = np.where(on, z - np.float32(patch.depth_bias), np.float32(np.inf))
+            win = on & (z < depth[sl]) & (zb < best[sl])
+            out[sl][win] = val[win] * np.float32(shade)
             best[sl][win] = zb[win]
             label[sl][win] = 2 * i + cls[win]
-            n_on = int(on.sum())
+            n_on = int(np.count_nonzero(on))
             active.append((i, patch, T, shade, rb, n_on))
-            # features smaller than 3 px: super-sample the whole patch
-            if n_on:
-                zmin = float(np.nanmin(np.where(on, pz, np.nan)))
-                f_px = patch.texture.feature * self.camera.fu_fv_pu_pv[0] / zmin
-                if f_px < 3.0:
+            if n_on:  # features smaller than 3 px: super-sample the whole patch
+                zmin = float(z[on].min())
+                if patch.texture.feature * self.camera.fu_fv_pu_pv[0] / zmin < 3.0:
                     full_ss[sl] |= on
-        # statistics: pixels where each patch is the visible surface
         for i, patch, T, shade, rb, n_on in active:
             drawn = int(np.count_nonzero((label >> 1) == i))
             stats[patch.name] = PatchStat(True, n_on, drawn)
 
         # ---- adaptive super-sampling of pixels near a colour/patch/occlusion edge
-        lab = label
-        edge = np.zeros((h, w), bool)
+        edge = full_ss
         for dy in (-1, 0, 1):
             for dx in (-1, 0, 1):
                 if dx == 0 and dy == 0:
                     continue
-                a = lab[max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)]
-                b = lab[max(0, -dy):h + min(0, -dy), max(0, -dx):w + min(0, -dx)]
+                a = label[max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)]
+                b = label[max(0, -dy):h + min(0, -dy), max(0, -dx):w + min(0, -dx)]
                 edge[max(0, dy):h + min(0, dy), max(0, dx):w + min(0, dx)] |= a != b
-        edge |= full_ss
-        # the 3x3 ray stencil needs neighbours inside the image
+        # the 3x3 stencil of the sub-pixel interpolation needs neighbours inside the image
+        if x0 == 0:
+            edge[:, 0] = False
+        if y0 == 0:
+            edge[0, :] = False
+        if x1 == self.width:
+            edge[:, -1] = False
+        if y1 == self.height:
+            edge[-1, :] = False
         ys, xs = np.nonzero(edge)
-        gx, gy = xs + x0, ys + y0
-        ok = (gx > 0) & (gx < self.width - 1) & (gy > 0) & (gy < self.height - 1)
-        ys, xs, gx, gy = ys[ok], xs[ok], gx[ok], gy[ok]
         alpha = (fg | (label >= 0)).astype(np.float32)
         if len(ys) and active:
-            self._supersample(out, alpha, under, depth, ys, xs, gx, gy, active, region,
+            self._supersample(out, alpha, under, depth, ys, xs, xs + x0, ys + y0, active,
                               self.offsets if offsets is None else np.asarray(offsets, float))
         return RenderResult(out, region, stats, alpha)
 
-    def _subpixel_rays(self, gx, gy, offsets):
-        """(3, S, m) float32 rays (component planes) through the sub-pixel ``offsets`` (S, 2) of
-        pixels (gx, gy): quadratic interpolation of the 3 x 3 cached centre rays (error third
-        order in the offset; with the float32 cache ~1e-4 px, far below the 1/S px sampling
-        step). Evaluated as matrix products basis (S, 6) @ coefficients (6, m)."""
+    def _subpixel_xy(self, gx, gy, offsets):
+        """(2, S, m) float32 normalised coordinates of the sub-pixel ``offsets`` (S, 2) of
+        pixels (gx, gy): quadratic interpolation of the 3 x 3 cached pixel-centre values
+        (error third order in the offset; ~1e-4 px with the float32 cache, far below the
+        1/S px sampling step). Evaluated as matrix products basis (S, 6) @ coeffs (6, m)."""
         a = offsets[:, 0].astype(np.float32)
         b = offsets[:, 1].astype(np.float32)
         basis = np.stack([np.ones_like(a), a, b, a * a, b * b, a * b], axis=1)
-        out = np.empty((3, len(a), len(gx)), np.float32)
-        for k in range(3):
-            R = self.rays[k]
+        out = np.empty((2, len(a), len(gx)), np.float32)
+        for k in range(2):
+            R = self.xy[..., k]
             c = R[gy, gx]
             xp, xm = R[gy, gx + 1], R[gy, gx - 1]
             yp, ym = R[gy + 1, gx], R[gy - 1, gx]
@@ -536,12 +574,12 @@ class Renderer:
             out[k] = basis @ coef
         return out
 
-    def _supersample(self, out, alpha, under, depth, ys, xs, gx, gy, active, region, offsets,
+    def _supersample(self, out, alpha, under, depth, ys, xs, gx, gy, active, offsets,
                      chunk=50_000):
         for s in range(0, len(ys), chunk):
             sy, sx = ys[s:s + chunk], xs[s:s + chunk]
-            rays = self._subpixel_rays(gx[s:s + chunk], gy[s:s + chunk], offsets)   # (3, S, m)
-            S, m = rays.shape[1:]
+            xy = self._subpixel_xy(gx[s:s + chunk], gy[s:s + chunk], offsets)   # (2, S, m)
+            S, m = xy.shape[1:]
             val = np.repeat(under[sy, sx][None, :], S, axis=0)
             best = np.full((S, m), np.inf, np.float32)
             dz = depth[sy, sx][None, :]
@@ -551,11 +589,11 @@ class Renderer:
                 if not len(sel):
                     continue
                 part = len(sel) < m
-                px, py, pz = self._hit(T, rays[:, :, sel] if part else rays)
+                px, py, pz = self._hit(T, *(xy[:, :, sel] if part else xy))
                 ex0, ex1, ey0, ey1 = patch.texture.extent
                 zb = pz - np.float32(patch.depth_bias)
                 bb = best[:, sel] if part else best
-                win = ((px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
+                win = ((pz > 0) & (px >= ex0) & (px < ex1) & (py >= ey0) & (py < ey1)
                        & (pz < (dz[:, sel] if part else dz)) & (zb < bb))
                 if not np.any(win):
                     continue
@@ -609,27 +647,42 @@ class Panorama:
         self.texture = np.clip(cv2.GaussianBlur(tex, (0, 0), 1.0), 0.02, 0.98)
         self.width, self.height = w, h
 
-    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8):
-        """(map_x, map_y) float32 (H, W): panorama coordinates of every pixel."""
+    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8, scale: int = 1):
+        """(map_x, map_y) float32 (H / scale, W / scale): panorama coordinates of the pixels of
+        the image downscaled by ``scale``."""
         W, H = renderer.width, renderer.height
         gu = np.arange(0, W + step, step).clip(0, W - 1)
         gv = np.arange(0, H + step, step).clip(0, H - 1)
-        r = np.moveaxis(renderer.rays[:, gv][:, :, gu], 0, -1).astype(float) @ R_world_cam.T
+        xy = renderer.xy[gv][:, gu].astype(float)
+        r = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2)
+        r = (r / np.linalg.norm(r, axis=2, keepdims=True)) @ R_world_cam.T
         lon = np.arctan2(r[..., 1], r[..., 0])
         lat = np.arcsin(np.clip(r[..., 2], -1, 1))
         lc = lon[len(gv) // 2, len(gu) // 2]
         lon = lc + np.angle(np.exp(1j * (lon - lc)))   # unwrap around the view direction
         mx = (np.mod(lc / (2 * np.pi), 1.0) + (lon - lc) / (2 * np.pi)) * self.width
         my = (0.5 - lat / np.pi) * self.height
-        size = (len(gu) * step, len(gv) * step)
-        mx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:H, :W]
-        my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:H, :W]
+        size = (len(gu) * step // scale, len(gv) * step // scale)
+        h, w = -(-H // scale), -(-W // scale)
+        mx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
+        my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
         return mx, my
 
-    def render(self, renderer: Renderer, R_world_cam: np.ndarray) -> np.ndarray:
-        """(H, W) float32 background seen by a camera with orientation R_world_cam (3, 3)."""
-        mx, my = self.maps(renderer, R_world_cam)
-        return cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    def render(self, renderer: Renderer, R_world_cam: np.ndarray, motion_px=(0.0, 0.0)) -> np.ndarray:
+        """(H, W) float32 background seen by a camera with orientation R_world_cam (3, 3),
+        smeared along ``motion_px`` (dx, dy) [px] (motion blur). Rendered at half resolution
+        above 1280 px width (the texture is smooth) and upsampled."""
+        W, H = renderer.width, renderer.height
+        scale = 2 if W > 1280 else 1
+        mx, my = self.maps(renderer, R_world_cam, scale=scale)
+        img = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        k = _line_kernel(motion_px[0] / scale, motion_px[1] / scale)
+        if k is not None:
+            img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
+        if scale > 1:
+            img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
+                             interpolation=cv2.INTER_LINEAR)[:H, :W]
+        return img
 
 
 # ----------------------------------------------------------------------------- frames
@@ -678,7 +731,7 @@ class SensorConfig:
     blur_sigma_px: float = 0.6
     read_noise: float = 1.5
     shot_noise: float = 0.25
-    max_subframes: int = 15
+    max_subframes: int = 11
 
 
 def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
@@ -751,16 +804,15 @@ class FrameSynth:
         sen = self.sensor
         T_wc_mid, patches_mid, meshes_mid = scene(t)
         R_mid = T_wc_mid[:3, :3]
-        bg = self.panorama.render(self.renderer, R_mid)
-        if sen.exposure_s > 0:
+        motion_bg = (0.0, 0.0)
+        if sen.exposure_s > 0:  # background blur: image motion of the centre ray
             T0 = scene(t - sen.exposure_s / 2)[0]
             T1 = scene(t + sen.exposure_s / 2)[0]
-            ray = self.renderer.rays[:, cam.height // 2, cam.width // 2].astype(float)
+            ray = np.append(self.renderer.xy[cam.height // 2, cam.width // 2].astype(float), 1.0)
             uv0, _ = cam.project((T0[:3, :3].T @ R_mid @ ray)[None])
             uv1, _ = cam.project((T1[:3, :3].T @ R_mid @ ray)[None])
-            k = _line_kernel(*(uv1[0] - uv0[0]))
-            if k is not None:
-                bg = cv2.filter2D(bg, -1, k, borderType=cv2.BORDER_REFLECT)
+            motion_bg = tuple(uv1[0] - uv0[0])
+        bg = self.panorama.render(self.renderer, R_mid, motion_bg)
         img = bg
         stats = {}
         items = list(patches_mid) + list(meshes_mid)
@@ -775,7 +827,7 @@ class FrameSynth:
             ok = ok_mid & ends[0][1] & ends[1][1]
             motion = float(max(np.abs(ends[0][0][ok] - uv_mid[ok]).max(initial=0),
                                np.abs(ends[1][0][ok] - uv_mid[ok]).max(initial=0))) * 2.0
-            n_sub = int(np.clip(np.ceil(motion), 1, sen.max_subframes)) | 1
+            n_sub = int(np.clip(np.ceil(motion / 1.5), 1, sen.max_subframes)) | 1
             if n_sub > 1:
                 for tt in t + sen.exposure_s * (np.arange(n_sub) / (n_sub - 1) - 0.5):
                     if tt == t:
@@ -802,18 +854,13 @@ class FrameSynth:
                 x0, y0 = region[0], region[1]
                 S = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
                 Si = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
-                accP = np.zeros_like(P)
-                accA = np.zeros_like(A)
+                PA = np.ascontiguousarray(np.stack([P, A], axis=2))
+                acc = np.zeros_like(PA)
                 size = (P.shape[1], P.shape[0])
                 for H in homs:
-                    if H is None:
-                        accP += P
-                        accA += A
-                        continue
-                    M = Si @ H @ S
-                    accP += cv2.warpPerspective(P, M, size, flags=cv2.INTER_LINEAR)
-                    accA += cv2.warpPerspective(A, M, size, flags=cv2.INTER_LINEAR)
-                P, A = accP / len(homs), accA / len(homs)
+                    acc += PA if H is None else cv2.warpPerspective(
+                        PA, Si @ H @ S, size, flags=cv2.INTER_LINEAR)
+                P, A = acc[..., 0] / len(homs), acc[..., 1] / len(homs)
             x0, y0, x1, y1 = region
             img = bg.copy()
             img[y0:y1, x0:x1] = P + (1.0 - A) * bg[y0:y1, x0:x1]

@@ -1,0 +1,173 @@
+"""End-to-end runs of ``mocap-gt calibrate`` / ``mocap-gt target detect`` on a small rendered
+recording, and every bad input of issue 3 through the CLI."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mocap_gt.cli import main
+from mocap_gt.kalibr import read_camchain
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    from mocap_gt.synth.calibration import render_calibration_recording
+
+    out = tmp_path_factory.mktemp("synth_calib")
+    r = render_calibration_recording(out, model="pinhole-radtan", resolution=(640, 360), frames=36,
+                                     fps=3.0, seed=3, progress=False)
+    return r
+
+
+def _run(argv, capsys):
+    code = main(argv)
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
+    out = tmp_path / "calib" / "cam.yaml"
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target), "--model",
+                         "pinhole-radtan", "--out", str(out), "--report", str(tmp_path / "rep"),
+                         "--no-progress"], capsys)
+    assert code == 0, se
+    assert "reprojection error" in so and "model pinhole-radtan" in so
+    cam = read_camchain(out)
+    true = rec.camera
+    assert np.all(np.abs(np.array(cam.intrinsics[:2]) / true.intrinsics[:2] - 1) < 5e-3)
+    assert np.all(np.abs(np.array(cam.intrinsics[2:]) - true.intrinsics[2:]) < 2.0)
+    # the camchain is read back identically (same floats as the report's)
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert list(cam.intrinsics) == rep["camera"]["intrinsics"]
+    assert list(cam.distortion) == rep["camera"]["distortion"]
+    assert list(cam.resolution) == [640, 360]
+    txt = (tmp_path / "calib" / "cam-results-cam.txt").read_text()
+    m = re.search(r"^    reprojection error: \[(-?\d+\.\d{6}), (-?\d+\.\d{6})\] \+- "
+                  r"\[(\d+\.\d{6}), (\d+\.\d{6})\]$", txt, re.M)
+    assert m, txt
+    assert np.allclose([float(v) for v in m.groups()],
+                       rep["reprojection_error_px"]["mean"] + rep["reprojection_error_px"]["std"],
+                       atol=1e-6)
+    assert txt.startswith("Calibration results \n====================\nCamera-system parameters:\n"
+                          "cam0 (/cam0/image_raw):\n    type: <class 'aslam_cv.libaslam_cv_python."
+                          "DistortedPinholeCameraGeometry'>\n")
+    assert "  Type: aprilgrid\n  Tags: \n    Rows: 6\n    Cols: 6\n    Size: 0.083 [m]\n" in txt
+    for name in ("reprojection_errors.png", "error_over_image.png", "polar_error.png",
+                 "azimuthal_error.png", "coverage.png"):
+        img = cv2.imread(str(tmp_path / "rep" / name))
+        assert img is not None and img.shape[0] > 200, name
+    assert rep["views_used"] >= 5 and rep["recording"]["n_frames_examined"] == 36
+
+
+def test_calibrate_kalibr_image_folder(rec, tmp_path, capsys):
+    from mocap_gt.video import VideoReader
+
+    cam0 = tmp_path / "kalibr" / "cam0"
+    cam0.mkdir(parents=True)
+    with VideoReader(rec.video) as r:
+        for f in r.frames(gray=True):
+            cv2.imwrite(str(cam0 / f"{1403709395000000000 + int(f.time_s * 1e9)}.png"), f.image)
+    out = tmp_path / "k.yaml"
+    code, so, se = _run(["calibrate", str(tmp_path / "kalibr"), "--target", str(rec.target),
+                         "--out", str(out), "--model", "pinhole-equi", "--no-progress"], capsys)
+    assert code == 0, se
+    cam = read_camchain(out)
+    assert cam.model == "pinhole-equi"
+    # an equidistant fit of the radtan lens: same focal scale near the centre
+    assert abs(cam.intrinsics[0] / rec.camera.intrinsics[0] - 1) < 0.03
+
+
+def test_target_detect_json(rec, tmp_path, capsys):
+    gt = json.loads(rec.gt.read_text())
+    code, so, se = _run(["target", "detect", str(rec.video), "--target", str(rec.target), "--json",
+                         "--max-frames", "12"], capsys)
+    assert code == 0, se
+    doc = json.loads(so)
+    assert doc["frames_examined"] == 12 and doc["pixel_convention"].startswith("opencv")
+    fr = max(doc["frames"], key=lambda f: len(f.get("tags", [])))
+    assert len(fr["tags"]) >= 7
+    T = np.array(gt["frames"][fr["frame"]]["T_cam_target"]).reshape(4, 4)
+    for tag in fr["tags"]:
+        P = np.array(tag["target_points"])
+        uv, _ = rec.camera.project(P @ T[:3, :3].T + T[:3, 3])
+        err = np.linalg.norm(np.array(tag["corners_px"]) - uv, axis=1)
+        assert np.all(err[np.array(tag["observed"])] < 1.0), (tag["id"], err)
+
+
+# ---------------------------------------------------------------------------- bad inputs
+def _noise_video(path: Path, n: int):
+    from mocap_gt.video import VideoWriter
+
+    rng = np.random.default_rng(0)
+    with VideoWriter(path, 10, (320, 180)) as w:
+        for _ in range(n):
+            w.write((rng.random((180, 320, 3)) * 255).astype(np.uint8))
+
+
+def test_no_target(rec, tmp_path, capsys):
+    v = tmp_path / "noise.mp4"
+    _noise_video(v, 8)
+    code, so, se = _run(["calibrate", str(v), "--target", str(rec.target), "--out",
+                         str(tmp_path / "c.yaml"), "--no-progress"], capsys)
+    assert code == 3
+    assert "0 of 8 frames had the target (expected aprilgrid tag36h11, 2-bit border" in se
+    assert len(se.strip().splitlines()) == 1
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_too_few_views(rec, tmp_path, capsys):
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target), "--out",
+                         str(tmp_path / "c.yaml"), "--max-frames", "3", "--no-progress"], capsys)
+    assert code == 3
+    assert re.search(r"too few usable views: [0-3] of 3 frames show at least 7 tags .*at least 5 "
+                     r"needed", se), se
+
+
+def test_truncated_video_uses_frames_before_damage(rec, tmp_path, capsys):
+    from mocap_gt.video import VideoReader, VideoWriter
+
+    mkv = tmp_path / "rec.mkv"
+    with VideoReader(rec.video) as r, VideoWriter(mkv, 3.0, (640, 360)) as w:
+        for f in r.frames(gray=False):
+            w.write(f.image)
+    data = mkv.read_bytes()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(data[: int(len(data) * 0.7)])
+    out = tmp_path / "c.yaml"
+    code, so, se = _run(["calibrate", str(cut), "--target", str(rec.target), "--out", str(out),
+                         "--no-progress"], capsys)
+    assert code == 2
+    assert "truncated" in se and "calibrated from the" in se
+    assert out.exists()  # results from the frames before the damage are written
+    n = int(re.search(r"calibrated from the (\d+) frames", se).group(1))
+    assert 10 <= n < 36
+
+
+def test_unreadable_video(rec, tmp_path, capsys):
+    bad = tmp_path / "bad.mp4"
+    bad.write_bytes(b"this is not a video" * 100)
+    code, so, se = _run(["calibrate", str(bad), "--target", str(rec.target), "--out",
+                         str(tmp_path / "c.yaml")], capsys)
+    assert code == 2 and "bad.mp4" in se and "video" in se
+
+
+def test_wrong_target_yaml(rec, tmp_path, capsys):
+    t = tmp_path / "t.yaml"
+    t.write_text("target_type: aprilgrid\ntagCols: 6\ntagRows: 6\ntagSize: 1\ntagSpacing: 0.3\n")
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(t), "--out",
+                         str(tmp_path / "c.yaml")], capsys)
+    assert code == 2 and "key 'tagSize'" in se
+    t.write_text("target_type: aprilgrid\ntagCols: 6\ntagRows: 6\ntagSize: 0.08\n")
+    code, so, se = _run(["target", "detect", str(rec.video), "--target", str(t)], capsys)
+    assert code == 2 and "key 'tagSpacing'" in se and "missing" in se
+
+
+def test_missing_recording(rec, tmp_path, capsys):
+    code, so, se = _run(["calibrate", str(tmp_path / "nope.mp4"), "--target", str(rec.target),
+                         "--out", str(tmp_path / "c.yaml")], capsys)
+    assert code == 2 and "not found" in se
