@@ -85,6 +85,9 @@ class TagDetector:
     quad_sigma: Gaussian blur of the segmentation [px] (0 = none).
     refine_edges: pupil's edge refinement on the full-resolution image.
     subpix: additionally refine the corners with cv2.cornerSubPix on the full-resolution image.
+        Off by default: measured on rendered tags (960x540, blur 0.5-1.5 px, noise 2), pupil's
+        refine_edges gave 0.085 px median / 0.28 px 90 % corner error, cornerSubPix 1.8 / 3.5 px
+        (a tag corner is an L-corner, where cornerSubPix is biased).
     decode_sharpening: set in the C struct directly (pupil's constructor truncates it with int()).
     nthreads: pupil's worker threads.
     """

@@ -56,7 +56,7 @@ def _frame_obs(rig, detections) -> list:
 
 def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                   min_tags: int = 2, max_frames: int = 400, huber_px: float = 1.0,
-                  max_reproj_px: float = 20.0) -> RigCalibration:
+                  max_reproj_px: float = 20.0, gauge: str = "reference") -> RigCalibration:
     """Bundle-adjust the tag poses of ``rig``.
 
     camera: ``camera.Camera`` (focal length for the px scale). rig: ``rig.Rig`` (nominal).
@@ -64,8 +64,19 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     pose (default: the tag seen together with others most often, lowest id on ties).
     min_tags: frames with fewer tags are ignored; max_frames: evenly subsampled above this.
     huber_px: robust loss scale [px]; max_reproj_px: frames whose nominal-rig fit is worse are
-    dropped (false detections). Raises CalibrationError when the tags are not connected.
+    dropped (false detections).
+    gauge: "reference" keeps the reference tag at its nominal pose (the cube frame is that tag's
+    nominal placement); "all" moves the whole calibrated layout by the rigid transform that best
+    aligns all calibrated tag corners with their nominal positions (Kabsch, least squares), so
+    the cube frame follows the average of the tags instead of one tag's gluing error;
+    "planes" aligns only along the nominal face normals (point-to-plane least squares): tags are
+    glued flat on their faces, so a gluing error shifts and turns a tag mostly *within* its face,
+    and the face planes of the calibrated layout pin the cube frame down better than the tags'
+    in-plane positions (needs tags on three non-parallel faces).
+    Raises CalibrationError when the tags are not connected.
     """
+    if gauge not in ("reference", "all", "planes"):
+        raise ValueError(f"gauge must be 'reference', 'all' or 'planes', got {gauge!r}")
     f_px = float(np.mean(np.diag(np.asarray(camera.K))[:2]))
     tags = {t.id: t for t in rig.tags}
     usable = []
@@ -170,19 +181,30 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                         method="trf", max_nfev=100)
     r1 = sol.fun
     dt, _ = unpack(sol.x)
-    new_tags, corr = [], []
+    cal = {}
     for t in rig.tags:
         if t.id in tag_col:
             d = dt[tag_col[t.id]]
-            T_nt = geo.make_T(Rotation.from_rotvec(d[:3]).as_matrix(), d[3:])
-            T_new = t.T_cube_tag @ T_nt
+            cal[t.id] = t.T_cube_tag @ geo.make_T(Rotation.from_rotvec(d[:3]).as_matrix(), d[3:])
+        elif t.id == reference:
+            cal[t.id] = t.T_cube_tag
+    if gauge in ("all", "planes"):
+        src = np.vstack([geo.transform_points(cal[i], tags[i].corners_tag()) for i in sorted(cal)])
+        dst = np.vstack([tags[i].corners_cube() for i in sorted(cal)])
+        normals = np.vstack([np.tile(tags[i].T_cube_tag[:3, 2], (4, 1)) for i in sorted(cal)])
+        G = _align(src, dst) if gauge == "all" else _align_planes(src, dst, normals)
+        cal = {i: G @ T for i, T in cal.items()}
+    new_tags, corr = [], []
+    for t in rig.tags:
+        if t.id in cal:
+            T_new = cal[t.id]
+            T_nt = geo.invert(t.T_cube_tag) @ T_new
             new_tags.append(type(t)(t.id, t.size, T_new))
             corr.append(TagCorrection(t.id, float(np.linalg.norm(T_new[:3, 3] - t.T_cube_tag[:3, 3])),
                                       geo.rotation_angle(T_nt[:3, :3]), counts.get(t.id, 0), T_nt))
         else:
             new_tags.append(t)
-    corr.sort(key=lambda c: c.tag_id)
-    corr.insert(0, TagCorrection(reference, 0.0, 0.0, counts[reference], np.eye(4)))
+    corr.sort(key=lambda c: (c.tag_id != reference, c.tag_id))
     out_rig = rig.replace_tags(new_tags)
     if unlinked:
         import warnings
@@ -191,6 +213,29 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     return RigCalibration(out_rig, int(reference), tuple(corr),
                           float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r1 ** 2))),
                           n_f, len(obs))
+
+
+def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Rigid T (4, 4) minimising sum |T src_i - dst_i|^2 over points (N, 3) (Kabsch via SVD;
+    scipy's Rotation.align_vectors solves the rotation part on the centred points)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    R, _ = Rotation.align_vectors(dst - cd, src - cs)
+    Rm = R.as_matrix()
+    return geo.make_T(Rm, cd - Rm @ cs)
+
+
+def _align_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Rigid T (4, 4) minimising sum ((T src_i - dst_i) . n_i)^2: points src (N, 3) onto the
+    planes through dst (N, 3) with unit normals (N, 3) (scipy least_squares over 6 parameters)."""
+    if np.linalg.matrix_rank(normals, tol=0.1) < 3:
+        raise CalibrationError("gauge 'planes' needs calibrated tags on three non-parallel faces")
+
+    def res(x):
+        p = src @ Rotation.from_rotvec(x[:3]).as_matrix().T + x[3:]
+        return np.einsum("ij,ij->i", p - dst, normals)
+
+    x = least_squares(res, np.zeros(6), method="lm").x
+    return geo.make_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
 
 
 def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int = 0,

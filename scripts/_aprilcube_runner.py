@@ -11,7 +11,8 @@ JOB.json (written by the driver)::
     {"video": path, "cube_config": path to aprilcube config.json (lengths in mm),
      "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] [px], "dist_coeffs": [k1, k2, p1, p2, k3],
      "undistort_maps": null | {"map_x": npy path, "map_y": npy path},
-     "max_frames": int | null, "enable_filter": bool, "fast": bool, "out": result path}
+     "max_frames": int | null, "enable_filter": bool, "fast": bool,
+     "independent": bool (reset aprilcube's state before every frame), "out": result path}
 
 Camera model: aprilcube hands ``dist_coeffs`` to solvePnP/projectPoints (OpenCV's radtan model;
 no fisheye model) and detects on the raw, distorted image. For a Kalibr ``pinhole-radtan``
@@ -72,6 +73,8 @@ def main(argv: list[str]) -> int:
     frames, process_ms, remap_ms = [], [], []
     resolution = None
     idx = -1
+    tty = sys.stderr.isatty()
+    independent = bool(job.get("independent", False))
     while max_frames is None or idx + 1 < max_frames:
         ok, img = cap.read()
         if not ok:
@@ -83,6 +86,13 @@ def main(argv: list[str]) -> int:
             img = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             remap_ms.append((time.perf_counter() - t0) * 1e3)
+        if independent:
+            # each frame as a single image: forget the previous pose (PnP guess, jump gate,
+            # rejected-candidate recovery) and the previous image (optical flow)
+            det.prev_rvec = det.prev_tvec = None
+            det._prev_gray = det._prev_corners_2d = det._prev_corners_3d = None
+            if det.pose_filter is not None:
+                det.pose_filter.reset()
         t0 = time.perf_counter()
         res = det.process_frame(img, timestamp=idx / fps, store_latest=False)
         dt_ms = (time.perf_counter() - t0) * 1e3
@@ -99,10 +109,11 @@ def main(argv: list[str]) -> int:
             "tag_ids": [int(t) for t in res.get("tag_ids", [])],
             "ms": dt_ms,
         })
-        if idx % 10 == 0:
+        if tty and idx % 5 == 0:
             print(f"\raprilcube: frame {idx}, {dt_ms:.0f} ms", end="", file=sys.stderr, flush=True)
     cap.release()
-    print(file=sys.stderr)
+    print(f"{chr(13) if tty else ''}aprilcube: {idx + 1} frames, "
+          f"{sum(process_ms) / max(1, len(process_ms)):.1f} ms per process_frame", file=sys.stderr)
     out = {
         "aprilcube_version": aprilcube.__version__,
         "cv2_version": cv2.__version__,

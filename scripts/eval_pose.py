@@ -31,6 +31,16 @@ def load_gt(rec: Path):
     return gt, frames
 
 
+def _placement(gt) -> str:
+    from mocap_gt import geometry as geo
+
+    errs = [geo.pose_error(np.array(v["T_true_nominal"]).reshape(4, 4), np.eye(4))
+            for v in gt.get("tag_placement_errors", {}).values()]
+    if not errs or max(e[0] for e in errs) == 0 and max(e[1] for e in errs) == 0:
+        return "none"
+    return ", ".join(f"{e[0] * 1e3:.1f} mm/{np.degrees(e[1]):.2f} deg" for e in errs)
+
+
 def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1):
     from mocap_gt.detect import TagDetector
     from mocap_gt.video import VideoReader
@@ -139,7 +149,7 @@ def main(argv=None) -> int:
     if tuple(camera.resolution) != size:
         camera = camera.scaled(size)
     print(f"recording {rec}: {size[0]}x{size[1]}, {len(gt_frames)} gt frames, rig {args.rig or 'nominal'}",
-          f"placement errors: {'yes' if gt.get('tag_placement_errors') else 'no'}")
+          "placement errors:", _placement(gt))
 
     t0 = time.perf_counter()
     with VideoReader(rec / "video.mp4") as vr:

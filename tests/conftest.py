@@ -23,6 +23,6 @@ def _synth_rig(out: Path, *extra: str) -> Path:
 
 @pytest.fixture(scope="session")
 def synth_rig_small(tmp_path_factory) -> Path:
-    """A 640x360, 20-frame tag-cube recording (read-only)."""
+    """A 640x360, 20-frame tag-cube recording, object 0.7-1.3 m from the camera (read-only)."""
     return _synth_rig(tmp_path_factory.mktemp("synth_rig_small") / "rec",
-                      "--resolution", "640x360", "--frames", "20")
+                      "--resolution", "640x360", "--frames", "20", "--distance", "0.7,1.3")

@@ -35,6 +35,14 @@ def test_collect_loop_records_what_the_arm_reports(tmp_path):
     with pytest.raises(ProcessingError, match="did not arrive"):
         collect(SimArm(robot, unreachable=plan), SimCamera(arm, camera, T_cam_base), plan, tmp_path / "b",
                 progress=False, max_skipped=1)
+    # interrupted after two captures: the rows recorded so far are kept in poses.csv.partial
+    arm2 = SimArm(robot, unreachable=[plan[2]])
+    with pytest.raises(ProcessingError):
+        collect(arm2, SimCamera(arm2, camera, T_cam_base, patches, meshes), plan, tmp_path / "c",
+                progress=False, max_skipped=0)
+    assert not (tmp_path / "c" / "poses.csv").exists()
+    part = read_pose_log(tmp_path / "c" / "poses.csv.partial")
+    assert part.im_ids == (0, 1) and (tmp_path / "c" / "images" / "000001.png").exists()
 
 
 def test_cli_plan_collect_label_and_later_commands(tmp_path, capsys):
@@ -62,7 +70,15 @@ def test_cli_plan_collect_label_and_later_commands(tmp_path, capsys):
         # only the controller log's rounding (0.001 mm, 0.0001 deg) separates them
         assert et < 2e-5 and er < np.radians(1e-3)
         assert sc.rgb_path(i).suffix == ".jpg"
-    capsys.readouterr()
+    # a lost image: that frame is left out and listed, the others are labelled
+    (out / "images" / "000003.png").unlink()
+    assert main(["arm", "label", "--poses", str(out / "poses.csv"), "--images", str(out / "images"),
+                 "--camchain", str(out / "camchain.yaml"), "--handeye", str(tmp_path / "he.yaml"),
+                 "--mesh", str(out / "jig.stl"), "--first-pose", str(out / "first_pose.yaml"),
+                 "--dataset", str(ds), "--scene-id", "1"]) == 0
+    sc1 = read_scene(ds / "train/000001")
+    assert sorted(sc1.poses) == [0, 1, 2, 4, 5] and sc1.source["missing_images"] == [3]
+    assert "1 images missing" in capsys.readouterr().out
     assert main(["split", str(ds)]) == 0
     assert (ds / "train_targets.json").exists() and (ds / "val_targets.json").exists()
     assert main(["export", str(ds), "--format", "linemod", "--out", str(tmp_path / "lm")]) == 0

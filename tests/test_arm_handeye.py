@@ -113,3 +113,47 @@ def test_cli_from_rendered_images_within_acceptance(recording, tmp_path):
     assert et < 1e-3 and er < np.radians(0.1)
     d2 = yaml.safe_load((tmp_path / "he.yaml").read_text())
     assert d2["method"] == "reprojection" and d2["summary"]["rms_reproj_px"] < 0.3
+
+
+def test_unflip_checkerboard_makes_views_consistent():
+    from mocap_gt.arm.handeye import checkerboard_flip, unflip_checkerboard
+    from mocap_gt.kalibr import CheckerboardTarget
+    tg = CheckerboardTarget(6, 8, 0.02, 0.02)
+    F, Fx, Fy = (checkerboard_flip(tg, a) for a in "zxy")
+    pts = tg.object_points()
+    grid = pts.reshape(6, 8, 3)
+    # reversed / row-reversed / column-reversed corner orders are these half turns
+    assert np.allclose(pts[::-1], pts @ F[:3, :3].T + F[:3, 3])
+    assert np.allclose(grid[::-1].reshape(-1, 3), pts @ Fx[:3, :3].T + Fx[:3, 3])
+    assert np.allclose(grid[:, ::-1].reshape(-1, 3), pts @ Fy[:3, :3].T + Fy[:3, 3])
+    A, B = _poses(12, seed=5)
+    # the camera must see the board's front: re-express the test poses so +z faces the camera
+    A = np.stack([a @ Fx if a[:3, 2] @ a[:3, 3] > 0 else a for a in A])
+    B = np.linalg.inv(X_TRUE) @ A @ np.linalg.inv(Y_TRUE)
+    flips = [np.eye(4), F, Fx, Fy, F, np.eye(4), Fy, Fx, np.eye(4), F, Fx, np.eye(4)]
+    Af = np.stack([a @ g for a, g in zip(A, flips)])
+    A2, _, changed = unflip_checkerboard(Af, B, tg)
+    assert np.array_equal(changed, [not np.allclose(g, np.eye(4)) for g in flips]) and np.allclose(A2, A)
+    r = solve_hand_eye(A2, B)
+    assert pose_error(r.T_cam_base, X_TRUE)[0] < 1e-9
+
+
+def test_checkerboard_recording(tmp_path):
+    """Checkerboard on the end-effector: T_cam_base as accurate as with the aprilgrid; the board's
+    own frame is only defined up to the half turn F (symmetric pattern)."""
+    from mocap_gt.arm.handeye import checkerboard_flip
+    from mocap_gt.kalibr import read_target
+    from mocap_gt.synth.arm import render_arm_recording
+    render_arm_recording(tmp_path, ranges=((0, 0, 1), (0, 0, 1), (0, 0, 1)), n_handeye=8,
+                         target_kind="checkerboard", progress=False)
+    assert main(["arm", "handeye", "--poses", str(tmp_path / "handeye/poses.csv"), "--images",
+                 str(tmp_path / "handeye/images"), "--camchain", str(tmp_path / "camchain.yaml"),
+                 "--target", str(tmp_path / "target.yaml"), "--out", str(tmp_path / "he.yaml")]) == 0
+    gt = load_json(tmp_path / "gt.json", keys_to_int=False)
+    X, Y = read_handeye_yaml(tmp_path / "he.yaml")
+    et, er = pose_error(X, np.asarray(gt["T_cam_base"]).reshape(4, 4))
+    assert et < 1e-3 and er < np.radians(0.1)
+    Yt = np.asarray(gt["T_ee_target"]).reshape(4, 4)
+    F = checkerboard_flip(read_target(tmp_path / "target.yaml"), "z")
+    et, er = min((pose_error(Y, Yt), pose_error(Y, Yt @ F)), key=lambda e: e[0])
+    assert et < 1e-3 and er < np.radians(0.1)

@@ -1,6 +1,4 @@
 """`synth arm`: the rendered images agree with the ground truth written next to them."""
-import argparse
-
 import cv2
 import numpy as np
 
@@ -12,11 +10,9 @@ from mocap_gt.synth import arm as synth_arm
 
 
 def test_synth_arm_command_and_ground_truth(tmp_path, capsys):
-    p = argparse.ArgumentParser()
-    synth_arm.add_arguments(p)
-    args = p.parse_args(["--out", str(tmp_path), "--axis4", "0", "40000", "40000", "--axis5", "0", "0", "1",
-                         "--axis6", "0", "0", "1", "--handeye-poses", "4", "--noise", "0"])
-    assert synth_arm.run(args) == 0
+    from mocap_gt.cli import main
+    assert main(["synth", "arm", "--out", str(tmp_path), "--axis4", "0", "40000", "40000", "--axis5", "0", "0", "1",
+                 "--axis6", "0", "0", "1", "--handeye-poses", "4", "--noise", "0"]) == 0
     assert "4 hand-eye images, 3 session images" in capsys.readouterr().out
     for f in ("camchain.yaml", "robot.yaml", "jig.stl", "jig_tags.yaml", "target.yaml", "first_pose.yaml",
               "handeye/poses.csv", "session/poses.csv", "session/plan.csv"):
@@ -39,12 +35,22 @@ def test_synth_arm_command_and_ground_truth(tmp_path, capsys):
     masks = MaskRenderer(load_mesh_model(tmp_path / "jig.stl"), out.K, out.resolution)
     for i in log.im_ids:
         img = rect.rectify(cv2.imread(str(tmp_path / "session/images" / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE))
-        drawn = np.abs(img.astype(int) - round(0.25 * 255)) > 3
+        drawn = np.abs(img.astype(int) - round(0.12 * 255)) > 3
         m = masks.render_visible(np.asarray(gt["session"][str(i)]).reshape(4, 4))
-        iou = (drawn & m).sum() / (drawn | m).sum()
-        assert iou > 0.9, (i, iou)
+        # within one pixel (the edge blur of anti-aliasing + rectification): < 1 % disagreement
+        near = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        assert (drawn & ~near).sum() < 0.01 * m.sum() and (m & ~drawn).sum() < 0.01 * m.sum(), i
     # the hand-eye ground truth: target poses = T_cam_base @ T_base_ee @ T_ee_target
     Y = np.asarray(gt["T_ee_target"]).reshape(4, 4)
     hlog = read_pose_log(tmp_path / "handeye/poses.csv")
     for k, i in enumerate(hlog.im_ids):
         assert np.allclose(np.asarray(gt["handeye"][str(i)]).reshape(4, 4), X @ robot.forward(hlog.pulses[k]) @ Y)
+
+
+def test_shipped_jig_mesh_is_the_generated_one():
+    import trimesh
+    shipped = trimesh.load_mesh(str(synth_arm.jig_mesh_path()))
+    made = synth_arm.make_jig_mesh()
+    assert np.allclose(shipped.bounds, made.bounds, atol=1e-6)
+    assert np.allclose(shipped.bounds, [[-0.06, -0.04, 0.0], [0.06, 0.04, 0.11]], atol=1e-6)
+    assert len(shipped.faces) == len(made.faces)

@@ -141,3 +141,15 @@ def test_lifecam_checkerboard_focal_vs_mrcal():
     fx, fy = res.camera.intrinsics[:2]
     assert abs(fx / 1131.171517 - 1) < 5e-3, fx
     assert abs(fy / 1129.437477 - 1) < 5e-3, fy
+
+
+@pytest.mark.parametrize("model", ["ds", "eucm"])
+def test_ds_eucm(model):
+    from mocap_gt.synth.render import gopro_camera
+
+    true = gopro_camera(model, (W, H))
+    obs = synthetic_views(true, 160, 0.1, seed=7)
+    res = calibrate_observations(obs, GRID, (W, H), CalibrationOptions(model=model, max_views=60))
+    assert res.camera.model == model
+    assert np.all(np.abs(np.array(res.camera.intrinsics[2:4]) / true.intrinsics[2:4] - 1) < 1e-3)
+    assert model_disagreement(res.camera, true) < 0.3

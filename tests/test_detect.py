@@ -137,3 +137,21 @@ def test_subpix_option_keeps_corners_accurate():
     img = render((960, 540), [(4, truth)], blur=0.8, noise=1.5, seed=3)
     d = TagDetector(CAM, _rig(), roi=False, subpix=True).detect(img)[0]
     assert np.linalg.norm(d.corners_px - truth, axis=1).max() < 0.5
+
+
+def test_detector_is_destroyed_without_crash():
+    """pupil's own destructor frees the family before the detector and segfaults after a busy
+    4K frame; ours frees in the right order (run in a subprocess: a crash would kill pytest)."""
+    import subprocess
+    import sys
+
+    code = ("import gc, numpy as np\n"
+            "from mocap_gt.detect import pupil_detector\n"
+            "img = np.random.default_rng(0).integers(0, 255, (2160, 3840), dtype=np.uint8)\n"
+            "d = pupil_detector(families='tag36h11', quad_decimate=2.0)\n"
+            "d.detect(img)\n"
+            "del d\n"
+            "gc.collect()\n"
+            "print('done')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "done" in r.stdout, (r.returncode, r.stderr[-500:])

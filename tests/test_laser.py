@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -158,4 +159,37 @@ def test_pipeline_labels_against_laser(tmp_path):
     rep = json.loads((tmp_path / "rep" / "report.json").read_text())
     true_err = np.array(true_err)
     assert rep["overall"]["n"] == len(lab) and rep["n_unlabelled"] == n - len(lab)
+    assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0
+
+
+def test_synth_rig_recording(tmp_path):
+    """Acceptance: `mocap-gt synth rig` recording -> `mocap-gt process` labels; a laser CSV made from
+    gt.json with 1 mm noise gives an RMSE within 1 mm of the labels' true error."""
+    rec, ds = tmp_path / "rec", tmp_path / "ds"
+    assert main(["synth", "rig", "--out", str(rec), "--resolution", "960x540", "--frames", "14",
+                 "--distance", "1,2.2", "--exposure", "0", "--seed", "2"]) == 0
+    assert main(["process", str(rec / "video.mp4"), "--camera", str(rec / "camchain.yaml"), "--rig",
+                 str(rec / "rig.yaml"), "--out", str(ds), "--size", "960x540", "--no-progress", "--no-masks"]) == 0
+    rig = load_rig(rec / "rig.yaml")
+    gt = json.loads((rec / "gt.json").read_text())
+    scene = ds / "train" / "000001"
+    labels = laser.load_labels(scene)
+    rng = np.random.default_rng(0)
+    offset = np.array([0.02, -0.04, 0.0])
+    rows, true_err = ["frame,distance_m,target"], []
+    for k, f in enumerate(gt["frames"]):
+        i, T = f["index"], np.reshape(f["T_cam_object"], (4, 4))
+        tg = ["cube_center", "tag:4", "point:0.05,0.05,0.075"][k % 3]
+        p = laser._target_point(tg, rig, Path("x"), 0)
+        d = lambda T: np.linalg.norm(transform_points(T @ rig.T_object_cube, p)[0] - offset)   # noqa: E731
+        rows.append(f'{i},{d(T) + rng.normal(0, 0.001):.6f},"{tg}"')
+        if labels.poses.get(i) is not None:
+            true_err.append((d(labels.poses[i]) - d(T)) * 1000)
+    assert len(true_err) >= 3
+    (tmp_path / "laser.csv").write_text("\n".join(rows) + "\n")
+    assert main(["verify-laser", str(scene), str(tmp_path / "laser.csv"), "--rig", str(rec / "rig.yaml"),
+                 "--laser-offset", "0.02,-0.04,0", "--out", str(tmp_path / "rep")]) == 0
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    true_err = np.array(true_err)
+    assert rep["overall"]["n"] == len(true_err)
     assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0

@@ -134,3 +134,53 @@ def test_rig_calibrate_cli_errors(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "camera file not found" in err
     assert not (tmp_path / "o.yaml").exists()
+
+
+def test_gauge_all_aligns_the_layout_to_the_nominal_one():
+    from mocap_gt.rigcal import _align
+
+    rng = np.random.default_rng(3)
+    nominal = make_rig()
+    true = perturbed(nominal, rng, keep=())
+    frames = []
+    for k in range(80):
+        T = geo.make_T(Rotation.random(random_state=100 + k).as_matrix(),
+                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
+        frames.append(detections(true, T, 0.2, rng))
+    ref = calibrate_rig(CAM, nominal, frames, reference=0)
+    alln = calibrate_rig(CAM, nominal, frames, reference=0, gauge="all")
+    # same layout (relative poses) ...
+    for tid, (mm, deg) in relative_errors(alln.rig, ref.rig, 0).items():
+        assert mm < 1e-6 and deg < 1e-6
+    # ... but placed so that nominal and calibrated corners agree best overall
+    cal_c = np.vstack([t.corners_cube() for t in alln.rig.tags])
+    nom_c = np.vstack([t.corners_cube() for t in nominal.tags])
+    G = _align(cal_c, nom_c)
+    assert geo.pose_error(G, np.eye(4))[0] < 1e-9 and geo.pose_error(G, np.eye(4))[1] < 1e-9
+    assert not np.allclose(alln.rig.tag(0).T_cube_tag, nominal.tag(0).T_cube_tag)
+
+
+def test_gauge_planes_recovers_the_cube_frame_from_in_plane_gluing_errors():
+    """Tags shifted/turned only within their faces: the face planes still define the true cube
+    frame, which the 'planes' gauge recovers while 'reference' inherits its tag's error."""
+    rng = np.random.default_rng(4)
+    nominal = make_rig()
+    tags = []
+    for t in nominal.tags:
+        d = geo.make_T(Rotation.from_euler("z", rng.uniform(1.0, 2.0) * rng.choice([-1, 1]), degrees=True).as_matrix(),
+                       [*rng.uniform(-3e-3, 3e-3, 2), 0.0])
+        tags.append(RigTag(t.id, t.size, t.T_cube_tag @ d))
+    true = nominal.replace_tags(tags)
+    frames = []
+    for k in range(100):
+        T = geo.make_T(Rotation.random(random_state=200 + k).as_matrix(),
+                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
+        frames.append(detections(true, T, 0.2, rng))
+    for gauge, tol_mm, tol_deg in (("planes", 0.2, 0.05),):
+        res = calibrate_rig(CAM, nominal, frames, reference=0, gauge=gauge)
+        for t in true.tags:
+            dt, dr = geo.pose_error(res.rig.tag(t.id).T_cube_tag, t.T_cube_tag)
+            assert dt * 1e3 < tol_mm and np.degrees(dr) < tol_deg, (gauge, t.id, dt, dr)
+    ref = calibrate_rig(CAM, nominal, frames, reference=0)
+    dt, dr = geo.pose_error(ref.rig.tag(1).T_cube_tag, true.tag(1).T_cube_tag)
+    assert dt * 1e3 > 1.0 or np.degrees(dr) > 0.5

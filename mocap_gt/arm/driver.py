@@ -8,6 +8,15 @@ The loop :func:`collect` only talks to these two interfaces:
                         -> T_base_ee = driver.read_pose() -> image = camera.trigger()
                         -> images/<im_id:06d>.png + a row of poses.csv
 
+A real driver for ``mocap-gt arm collect --driver MODULE:FACTORY`` is a module with a function
+``FACTORY(options: str) -> (ArmDriver, CameraTrigger)`` (``options`` is ``--driver-options``, e.g.
+a host address); the command calls ``driver.close()`` at the end. Implementation notes:
+``move_to`` must not block; ``wait_until_arrived`` should return only when the controller reports
+"in position" and the arm is still (vibration blurs images and shifts poses), so also use
+``--settle``; ``read_pose`` must return the pose of the same tool frame for every target (the
+controller's flange or TCP, consistently), converted to metres (see
+:func:`mocap_gt.arm.robot.euler_matrix` for the controller's Rx/Ry/Rz).
+
 ``poses.csv`` is a pose log in the format of :func:`mocap_gt.arm.robot.read_pose_log`
 (x, y, z [mm], rx, ry, rz [deg], default z-y-x Euler convention, plus the commanded and the read
 pulses), so ``mocap-gt arm label`` reads it directly.
@@ -70,39 +79,44 @@ def collect(driver: ArmDriver, camera: CameraTrigger, plan: np.ndarray, out_dir:
 
     Steps where the arm does not arrive within ``timeout_s`` are skipped (and reported); more than
     ``max_skipped`` of them (default: all) raise ProcessingError. ``settle_s``: wait after arrival.
-    Images go to out_dir/images/, the log to out_dir/poses.csv (written when the loop ends).
+    Images go to out_dir/images/, the log to out_dir/poses.csv.partial, row by row, renamed to
+    out_dir/poses.csv when the loop ends (an interrupted run keeps its rows in the .partial file).
     """
     import time
 
     from tqdm import tqdm
 
-    from .robot import write_pose_log
+    from .robot import PoseLogWriter
     out_dir = Path(out_dir)
     img_dir = out_dir / "images"
     img_dir.mkdir(parents=True, exist_ok=True)
     plan = np.asarray(plan, np.int64).reshape(-1, 6)
-    ids, names, Ts, fb, skipped = [], [], [], [], []
-    for step, target in enumerate(tqdm(plan, desc="collect", unit="pose", disable=not progress)):
-        driver.move_to(target)
-        if not driver.wait_until_arrived(timeout_s):
-            skipped.append(step)
-            if max_skipped is not None and len(skipped) > max_skipped:
-                raise ProcessingError(f"arm did not arrive at {len(skipped)} targets (last: step {step})")
-            continue
-        if settle_s > 0:
-            time.sleep(settle_s)
-        T = np.asarray(driver.read_pose(), float)
-        pulses = np.asarray(driver.read_pulses())
-        img = camera.trigger()
-        name = f"{step:06d}.png"
-        if not cv2.imwrite(str(img_dir / name), img):
-            raise ProcessingError("cannot write image", frame=step)
-        ids.append(step)
-        names.append(name)
-        Ts.append(T)
-        fb.append(pulses)
-    if not Ts:
-        raise ProcessingError("no pose was captured")
     log = out_dir / "poses.csv"
-    write_pose_log(log, np.asarray(Ts), im_ids=ids, images=names, pulses=np.asarray(fb))
+    writer = PoseLogWriter(log, images=True, pulses=True)
+    ids, skipped = [], []
+    done = False
+    try:
+        for step, target in enumerate(tqdm(plan, desc="collect", unit="pose", disable=not progress)):
+            driver.move_to(target)
+            if not driver.wait_until_arrived(timeout_s):
+                skipped.append(step)
+                if max_skipped is not None and len(skipped) > max_skipped:
+                    raise ProcessingError(f"arm did not arrive at {len(skipped)} targets (last: step {step})")
+                continue
+            if settle_s > 0:
+                time.sleep(settle_s)
+            T = np.asarray(driver.read_pose(), float)
+            pulses = np.asarray(driver.read_pulses())
+            img = camera.trigger()
+            name = f"{step:06d}.png"
+            if not cv2.imwrite(str(img_dir / name), img):
+                raise ProcessingError("cannot write image", frame=step)
+            writer.write(step, T, name, pulses)
+            ids.append(step)
+        done = True
+    finally:
+        # an interrupted loop keeps its rows in poses.csv.partial
+        writer.close(complete=done and bool(ids))
+    if not ids:
+        raise ProcessingError("no pose was captured")
     return CollectionResult(out_dir, log, len(ids), tuple(skipped))

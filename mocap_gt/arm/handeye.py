@@ -311,3 +311,49 @@ def observe_target_images(paths, camera, target, *, progress: bool = True, min_p
         obs.append(r[1])
         rms.append(r[2])
     return idx, np.asarray(Ts).reshape(-1, 4, 4), obs, np.asarray(rms)
+
+
+def checkerboard_flip(target, axis: str = "z") -> np.ndarray:
+    """(4, 4) half turn of a CheckerboardTarget about its centre: about the board normal ("z",
+    what a reversed corner order does) or an in-plane axis ("x": rows reversed, "y": columns
+    reversed; the board then seen from behind)."""
+    cx = (target.cols - 1) * target.col_spacing / 2.0
+    cy = (target.rows - 1) * target.row_spacing / 2.0
+    sx, sy, sz = {"z": (-1, -1, 1), "x": (1, -1, -1), "y": (-1, 1, -1)}[axis]
+    return np.array([[sx, 0, 0, cx - sx * cx], [0, sy, 0, cy - sy * cy], [0, 0, sz, 0], [0, 0, 0, 1.0]])
+
+
+def unflip_checkerboard(T_cam_target: np.ndarray, T_base_ee: np.ndarray, target, observations=None):
+    """Make the corner order of checkerboard views consistent.
+
+    A checkerboard's corners may come in any of four orders (first corner at any board corner),
+    which turn the solved target pose by a half turn about its centre (checkerboard_flip). Per
+    view: (1) the half turn about x is applied if the board's front (+z) faces away from the
+    camera; (2) of the pose and its half turn about z, the one whose relative rotation to view 0
+    matches the robot's is kept: the angle of a relative motion is the same for the target and
+    the end-effector (A_0^-1 A_i = Y^-1 B_0^-1 B_i Y). The board frame itself stays defined only
+    up to the half turn about z (the first view's order). Returns (T_cam_target (N, 4, 4),
+    observations with target points mapped accordingly, changed (N,) bool).
+    """
+    A = np.array(T_cam_target, float)
+    B = np.asarray(T_base_ee, float)
+    Fx, Fz = checkerboard_flip(target, "x"), checkerboard_flip(target, "z")
+    G = [np.eye(4) for _ in A]
+    for i in range(len(A)):
+        if A[i, :3, 2] @ A[i, :3, 3] > 0:  # normal points away from the camera
+            G[i] = G[i] @ Fx
+    for i in range(1, len(A)):
+        rb = rotation_angle(B[0, :3, :3].T @ B[i, :3, :3])
+        A0 = A[0] @ G[0]
+        ra = rotation_angle(A0[:3, :3].T @ (A[i] @ G[i])[:3, :3])
+        rf = rotation_angle(A0[:3, :3].T @ (A[i] @ G[i] @ Fz)[:3, :3])
+        if abs(rf - rb) < abs(ra - rb):
+            G[i] = G[i] @ Fz
+    changed = np.array([not np.allclose(g, np.eye(4)) for g in G])
+    out = np.stack([a @ g for a, g in zip(A, G)])
+    obs = None
+    if observations is not None:
+        # p_old = g @ p_new, so the points in the new frame are inv(g) @ p_old (g is an involution)
+        obs = [TargetObservation(o.points_target @ g[:3, :3].T + g[:3, 3], o.xy_norm)
+               for o, g in zip(observations, G)]
+    return out, obs, changed

@@ -243,30 +243,59 @@ def read_pose_log(path: str | Path, *, euler: str = DEFAULT_EULER, robot: Robot 
     return PoseLog(tuple(ids), tuple(images), np.asarray(Ts), np.asarray(pulses) if pulses else None)
 
 
+class PoseLogWriter:
+    """Writes a pose log row by row (each row flushed to disk, so an interrupted collection keeps
+    what it recorded): x,y,z [mm] and rx,ry,rz [deg] rounded to ``decimals`` as a controller
+    would. Rows go to ``<path>.partial``; :meth:`close` renames it to ``path``."""
+
+    def __init__(self, path: str | Path, *, images: bool = False, pulses: bool = False,
+                 euler: str = DEFAULT_EULER, decimals: tuple[int, int] = (3, 4)):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.images, self.pulses, self.euler, self.decimals = images, pulses, euler, decimals
+        euler_matrix([0, 0, 0], euler)  # validates the sequence
+        self._f = open(self.partial, "w", newline="")
+        self._w = csv.writer(self._f)
+        self._f.write(f"# robot poses: x,y,z [mm], rx,ry,rz [deg], R = {euler} ({_formula(euler)})\n")
+        self._w.writerow(["im_id"] + (["image"] if images else []) + (list(PULSE_COLS) if pulses else [])
+                         + list(CART_COLS))
+        self._f.flush()
+
+    def write(self, im_id: int, T_base_ee: np.ndarray, image: str | None = None, pulses=None):
+        """One row: T_base_ee (4, 4) [m]; image name and pulses (6,) when the log has them."""
+        T = np.asarray(T_base_ee, float)
+        ang = matrix_to_euler(T[:3, :3], self.euler)
+        row = [int(im_id)] + ([image] if self.images else [])
+        if self.pulses:
+            row += [int(v) for v in pulses]
+        row += [f"{v * 1000.0:.{self.decimals[0]}f}" for v in T[:3, 3]]
+        row += [f"{v:.{self.decimals[1]}f}" for v in ang]
+        self._w.writerow(row)
+        self._f.flush()
+
+    def close(self, complete: bool = True):
+        """Close; ``complete``: rename the .partial file to the log's path (else it stays)."""
+        if not self._f.closed:
+            self._f.close()
+        if complete:
+            self.partial.replace(self.path)
+
+
 def write_pose_log(path: str | Path, T_base_ee: np.ndarray, *, im_ids=None, images=None, pulses=None,
                    euler: str = DEFAULT_EULER, decimals: tuple[int, int] = (3, 4)):
-    """Write a pose log as a controller would: x,y,z [mm] and rx,ry,rz [deg] rounded to ``decimals``."""
+    """Write a whole pose log (see PoseLogWriter); T_base_ee (N, 4, 4) [m]."""
     T = np.asarray(T_base_ee, float).reshape(-1, 4, 4)
-    n = len(T)
-    im_ids = list(range(n)) if im_ids is None else list(im_ids)
-    ang = matrix_to_euler(T[:, :3, :3], euler)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        f.write(f"# robot poses: x,y,z [mm], rx,ry,rz [deg], R = {euler} ({_formula(euler)})\n")
-        w = csv.writer(f)
-        head = ["im_id"] + (["image"] if images is not None else []) + \
-               (list(PULSE_COLS) if pulses is not None else []) + list(CART_COLS)
-        w.writerow(head)
-        for i in range(n):
-            row = [im_ids[i]] + ([images[i]] if images is not None else [])
-            if pulses is not None:
-                row += [int(v) for v in pulses[i]]
-            row += [f"{v * 1000.0:.{decimals[0]}f}" for v in T[i, :3, 3]]
-            row += [f"{v:.{decimals[1]}f}" for v in ang[i]]
-            w.writerow(row)
-    tmp.replace(path)
+    im_ids = list(range(len(T))) if im_ids is None else list(im_ids)
+    w = PoseLogWriter(path, images=images is not None, pulses=pulses is not None, euler=euler, decimals=decimals)
+    try:
+        for k in range(len(T)):
+            w.write(im_ids[k], T[k], None if images is None else images[k], None if pulses is None else pulses[k])
+    except BaseException:
+        w.close(complete=False)
+        w.partial.unlink(missing_ok=True)
+        raise
+    w.close()
 
 
 def _formula(euler: str) -> str:

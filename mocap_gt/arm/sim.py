@@ -49,7 +49,7 @@ class SimCamera(CameraTrigger):
     """
 
     def __init__(self, arm: SimArm, camera, T_cam_base: np.ndarray, patches=(), meshes=(), *,
-                 background: float = 0.25, samples: int = 21, noise: float = 0.0, seed: int = 0,
+                 background: float = 0.12, samples: int = 21, noise: float = 0.0, seed: int = 0,
                  light_cam=(0.3, 0.5, 1.0)):
         from ..synth.render import Renderer
         self.arm, self.camera, self.T_cam_base = arm, camera, np.asarray(T_cam_base, float)

@@ -260,37 +260,57 @@ class _Problem:
         self.view_of = np.repeat(np.arange(len(views)), self.sizes)
 
     def residuals(self, x):
-        return self._project(x[:self.n_intr], x[self.n_intr:].reshape(-1, 6))
+        return self._proj(x[:self.n_intr], self._points(x[self.n_intr:].reshape(-1, 6)))
 
-    def _project(self, intr, poses, rows=None):
-        cam = _unpack(self.model, intr, self.resolution)
+    def _points(self, poses) -> np.ndarray:
+        """(N, 3) [m] target points in the camera frame of their view."""
         R = Rotation.from_rotvec(poses[:, :3]).as_matrix()[self.view_of]
-        p = np.einsum("nij,nj->ni", R, self.obj_all) + poses[self.view_of, 3:]
-        uv, _ = cam.project(p)
+        return np.einsum("nij,nj->ni", R, self.obj_all) + poses[self.view_of, 3:]
+
+    def _proj(self, intr, p) -> np.ndarray:
+        """(2N,) predicted - measured [px] (NaN -> large) for camera points p (N, 3)."""
+        uv, _ = _unpack(self.model, intr, self.resolution).project(p)
         return np.nan_to_num((uv - self.uv_all).ravel(), nan=1e4, posinf=1e4, neginf=-1e4)
 
     def jacobian(self, x):
-        """(J_intr (m, n_intr), J_pose (m, 6)): central differences. Each residual depends on
-        its own view's pose only, so all poses are perturbed at once (6 + n_intr pairs of
-        evaluations instead of one per parameter)."""
+        """(J_intr (m, n_intr), J_pose (m, 6)) by central differences. The pose block is with
+        respect to a left perturbation (d_omega, d_t): p = exp(d_omega) R X + t + d_t, so
+        dp/d(d_omega) = -[p - t]_x, dp/d(d_t) = I, chained with d uv / d p (3 differences)."""
         ni = self.n_intr
         intr, poses = x[:ni], x[ni:].reshape(-1, 6)
         lo, hi = _bounds(self.model)
-        Ji = np.empty((2 * len(self.uv_all), ni))
+        p = self._points(poses)
+        m = 2 * len(self.uv_all)
+        Ji = np.empty((m, ni))
         for j in range(ni):
             h = 1e-6 * max(1.0, abs(intr[j]))
             a, b = intr.copy(), intr.copy()
             a[j] = min(a[j] + h, hi[j])
             b[j] = max(b[j] - h, lo[j])
-            Ji[:, j] = (self._project(a, poses) - self._project(b, poses)) / (a[j] - b[j])
-        Jp = np.empty((2 * len(self.uv_all), 6))
-        for c in range(6):
-            h = 1e-7 if c < 3 else 1e-7 * max(1.0, float(np.abs(poses[:, 3:]).max()))
-            a, b = poses.copy(), poses.copy()
-            a[:, c] += h
-            b[:, c] -= h
-            Jp[:, c] = (self._project(intr, a) - self._project(intr, b)) / (2 * h)
+            Ji[:, j] = (self._proj(a, p) - self._proj(b, p)) / (a[j] - b[j])
+        Juv = np.empty((len(p), 2, 3))
+        for c in range(3):
+            h = 1e-7 * np.maximum(1.0, np.abs(p[:, 2]))
+            pa, pb = p.copy(), p.copy()
+            pa[:, c] += h
+            pb[:, c] -= h
+            Juv[:, :, c] = ((self._proj(intr, pa) - self._proj(intr, pb)).reshape(-1, 2)
+                            / (2 * h[:, None]))
+        q = p - poses[self.view_of, 3:]          # R X
+        skew = np.zeros((len(p), 3, 3))
+        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
+        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
+        Jp_pts = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], axis=2)
+        Jp = np.einsum("nij,njk->nik", Juv, Jp_pts).reshape(m, 6)
         return Ji, Jp
+
+    @staticmethod
+    def _update_poses(poses, dp):
+        """Left-multiplicative update R <- exp(d_omega) R, t <- t + d_t (see jacobian)."""
+        out = poses.copy()
+        out[:, :3] = (Rotation.from_rotvec(dp[:, :3]) * Rotation.from_rotvec(poses[:, :3])).as_rotvec()
+        out[:, 3:] += dp[:, 3:]
+        return out
 
     def normal_equations(self, Ji, Jp, r):
         """Blocks of J^T J and J^T r: U (ni, ni), V (K, 6, 6), W (K, ni, 6), gi (ni,), gp (K, 6)."""
@@ -334,7 +354,7 @@ class _Problem:
                 dp = -np.einsum("kij,kj->ki", Vinv, gp + np.einsum("kji,j->ki", W, di))
                 xn = x.copy()
                 xn[:ni] = np.clip(x[:ni] + di, lo, hi)
-                xn[ni:] += dp.ravel()
+                xn[ni:] = self._update_poses(x[ni:].reshape(-1, 6), dp).ravel()
                 rn = self.residuals(xn)
                 cn = float(rn @ rn)
                 if cn < cost:
@@ -347,8 +367,8 @@ class _Problem:
             if not improved:
                 status, msg = 2, "no further decrease of the cost"
                 break
-            if rel < 1e-10:
-                status, msg = 1, "converged (relative cost change < 1e-10)"
+            if rel < 1e-9:
+                status, msg = 1, "converged (relative cost change < 1e-9)"
                 break
         # covariance of the intrinsics: inverse of the Schur complement (undamped)
         Ji, Jp = self.jacobian(x)
@@ -476,7 +496,7 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     n_out = 0
     for rnd in range(options.outlier_rounds + 1):
         sub = [_subset(o, m) for o, m in zip(views, masks)]
-        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses)
+        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=300)
         res = _all_residuals(cam, views, poses)
         if rnd == options.outlier_rounds:
             break

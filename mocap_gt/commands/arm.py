@@ -16,6 +16,15 @@ import argparse
 from ..arm.plan import DEFAULT_RANGES
 
 
+class _Fmt(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except None/False and where the help already names the default."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def _add_log_args(p):
     p.add_argument("--poses", required=True, help="robot pose log CSV (x,y,z [mm], rx,ry,rz [deg]; or t00..t33 "
                    "with translation [mm]; or a1..a6 [pulses] with --robot)")
@@ -28,7 +37,7 @@ def _add_log_args(p):
 def add_arguments(parser):
     sub = parser.add_subparsers(dest="arm_command", metavar="SUBCOMMAND")
     sub.required = True
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    fmt = _Fmt
 
     p = sub.add_parser("plan", help="write the joint-space plan CSV", formatter_class=fmt,
                        description="Nested sweeps of axes 4 (outer), 5 and 6 (inner) [motor pulses]; stop "
@@ -155,7 +164,13 @@ def _handeye(args) -> int:
         if len(idx) < 3:
             raise CalibrationError(f"target found in {len(idx)} of {len(paths)} images (need >= 3)")
         ids = [log.im_ids[k] for k in idx]
-        res = solve_hand_eye(A, log.T_base_ee[idx], obs, focal=float(cam.K[0, 0]), reject=not args.no_reject)
+        B = log.T_base_ee[idx]
+        if not hasattr(target, "tag_rows"):  # checkerboard: corner order may be reversed per view
+            from ..arm.handeye import unflip_checkerboard
+            A, obs, flipped = unflip_checkerboard(A, B, target, obs)
+            if flipped.any():
+                print(f"checkerboard corner order reversed in {int(flipped.sum())} views: made consistent")
+        res = solve_hand_eye(A, B, obs, focal=float(cam.K[0, 0]), reject=not args.no_reject)
         meta = {"images": str(args.images), "camchain": str(args.camchain), "target": str(args.target),
                 "images_without_target": [log.im_ids[k] for k in range(len(paths)) if k not in set(idx)]}
     meta.update({"poses": str(args.poses), "euler": args.euler})

@@ -5,7 +5,8 @@
     DIR/camchain.yaml          true camera (640 x 480 pinhole-radtan, see default_world)
     DIR/robot.yaml             the robot (copy of the shipped nominal GP7)
     DIR/jig.stl                the object mesh [m]; DIR/jig_tags.yaml: rig with the tag on the jig
-    DIR/target.yaml            Kalibr aprilgrid fixed on the end-effector for the hand-eye recording
+    DIR/target.yaml            Kalibr target fixed on the end-effector for the hand-eye recording
+                               (aprilgrid; --target checkerboard for a checkerboard)
     DIR/handeye/images/, DIR/handeye/poses.csv      hand-eye recording (random poses, target seen)
     DIR/session/images/, DIR/session/poses.csv, DIR/session/plan.csv   the jig along the plan
     DIR/first_pose.yaml        exact T_cam_obj of session frame 0
@@ -47,10 +48,9 @@ def make_jig_mesh():
 
 
 def jig_mesh_path() -> Path:
-    """Path of the shipped jig STL (written from make_jig_mesh when missing)."""
+    """Path of the shipped jig STL (make_jig_mesh() exported; a test checks they agree)."""
     if not JIG_STL.exists():
-        JIG_STL.parent.mkdir(parents=True, exist_ok=True)
-        make_jig_mesh().export(str(JIG_STL))
+        raise InputError("package data missing (reinstall mocap-gt)", file=JIG_STL)
     return JIG_STL
 
 
@@ -83,14 +83,16 @@ def default_world():
     camera = Camera("pinhole-radtan", (650.0, 650.0, 319.5, 239.5), (-0.08, 0.03, 2e-4, -1e-4), (640, 480))
     T_cam_base = look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81))
     T_ee_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), (0.005, -0.004, 0.002))
+    # (the aprilgrid's centre; render_arm_recording re-centres other targets)
     T_ee_target = make_T(Rotation.from_euler("zx", [10, 3], degrees=True).as_matrix(), (0, 0, 0.01)) \
-        @ make_T(np.eye(3), (-0.093, -0.073, 0.0))
+        @ make_T(np.eye(3), -target_centre(grid_target()))
     return camera, T_cam_base, T_ee_obj, T_ee_target
 
 
 def _handeye_plan(robot, n, rng, camera, T_cam_base, T_ee_target, target):
     """Random pulse targets near home where the whole aprilgrid is in the image, facing the camera."""
-    corners = np.concatenate(list(target.object_points().values()))
+    pts = target.object_points()
+    corners = np.concatenate(list(pts.values())) if isinstance(pts, dict) else np.asarray(pts)
     spread_deg = np.array([6, 5, 5, 30, 30, 40])
     size = np.array(camera.resolution)
     plan = []
@@ -128,7 +130,7 @@ def jig_items():
     return patches, meshes
 
 
-def write_world_files(out: str | Path):
+def write_world_files(out: str | Path, target_kind: str = "aprilgrid"):
     """camchain.yaml, robot.yaml, jig.stl, jig_tags.yaml, target.yaml of the synthetic world into out."""
     import shutil
 
@@ -139,7 +141,7 @@ def write_world_files(out: str | Path):
     shutil.copyfile(load_robot().path, out / "robot.yaml")
     write_camchain(out / "camchain.yaml", default_world()[0])
     shutil.copyfile(jig_mesh_path(), out / "jig.stl")
-    write_target(grid_target(), out / "target.yaml")
+    write_target(grid_target(target_kind), out / "target.yaml")
     t = T_OBJ_TAG[:3, 3]
     (out / "jig_tags.yaml").write_text(
         "# the AprilTag glued on the jig's plate (tag frame = object axes), for --first-from-tags\n"
@@ -147,10 +149,22 @@ def write_world_files(out: str | Path):
         f"x: {t[0]}, y: {t[1]}, z: {t[2]}, qw: 1.0, qx: 0.0, qy: 0.0, qz: 0.0}}\n")
 
 
-def grid_target():
-    """The aprilgrid of the hand-eye recording: 4 x 5 tags of 30 mm, spacing 0.3."""
-    from ..kalibr import AprilGridTarget
-    return AprilGridTarget(4, 5, 0.03, 0.3)
+def grid_target(kind: str = "aprilgrid"):
+    """The target of the hand-eye recording: an aprilgrid of 4 x 5 tags of 30 mm, spacing 0.3, or
+    a checkerboard of 6 x 8 inner corners, 20 mm squares."""
+    from ..kalibr import AprilGridTarget, CheckerboardTarget
+    if kind == "aprilgrid":
+        return AprilGridTarget(4, 5, 0.03, 0.3)
+    if kind == "checkerboard":
+        return CheckerboardTarget(6, 8, 0.02, 0.02)
+    raise InputError(f"unknown target kind '{kind}' (aprilgrid or checkerboard)")
+
+
+def target_centre(target) -> np.ndarray:
+    """Centre (3,) [m] of the target's points in its frame."""
+    pts = target.object_points()
+    pts = np.concatenate(list(pts.values())) if isinstance(pts, dict) else np.asarray(pts)
+    return (pts.min(0) + pts.max(0)) / 2.0
 
 
 def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, seed: int = 1,
@@ -179,7 +193,7 @@ def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, s
 
 
 def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: int = 20, seed: int = 0,
-                         noise: float = 1.0, progress: bool = True) -> dict:
+                         noise: float = 1.0, target_kind: str = "aprilgrid", progress: bool = True) -> dict:
     """Render the synthetic arm world into ``out`` (layout in the module docstring). Returns gt."""
     import shutil
 
@@ -188,16 +202,22 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.robot import load_robot
     from ..arm.sim import SimArm, SimCamera
     from ..bop import save_json
-    from .render import AprilGridTexture, Patch
+    from ..geometry import make_T
+    from .render import AprilGridTexture, CheckerboardTexture, Patch
     out = Path(out)
-    write_world_files(out)
+    write_world_files(out, target_kind)
     rng = np.random.default_rng(seed)
     robot = load_robot()
     camera, T_cam_base, T_ee_obj, T_ee_target = default_world()
     size = camera.resolution
-    target = grid_target()
-    grid = Patch(AprilGridTexture(target.tag_rows, target.tag_cols, target.tag_size, target.tag_spacing,
-                                  margin=0.01), "aprilgrid")
+    target = grid_target(target_kind)
+    if target_kind == "aprilgrid":
+        grid = Patch(AprilGridTexture(target.tag_rows, target.tag_cols, target.tag_size, target.tag_spacing,
+                                      margin=0.01), "aprilgrid")
+    else:
+        grid = Patch(CheckerboardTexture(target.rows, target.cols, target.row_spacing, target.col_spacing),
+                     "checkerboard")
+        T_ee_target = T_ee_target @ make_T(np.eye(3), target_centre(grid_target()) - target_centre(target))
     arm = SimArm(robot)
     he_plan = _handeye_plan(robot, n_handeye, rng, camera, T_cam_base, T_ee_target, target)
     collect(arm, SimCamera(arm, camera, T_cam_base, [(grid, T_ee_target)], noise=noise, seed=seed),
@@ -224,6 +244,9 @@ def add_arguments(parser):
                             help=f"axis {a} sweep of the session plan [pulses] (default: {s0} {s1} {st}; "
                                  "the original work's finer plan: see `mocap-gt arm plan`)")
     parser.add_argument("--handeye-poses", type=int, default=20, help="poses of the hand-eye recording (default 20)")
+    parser.add_argument("--target", choices=("aprilgrid", "checkerboard"), default="aprilgrid",
+                        help="hand-eye target on the end-effector (default aprilgrid: 4 x 5 tags of 30 mm; "
+                             "checkerboard: 6 x 8 inner corners, 20 mm)")
     parser.add_argument("--noise", type=float, default=1.0, help="image noise std [grey levels] (default 1)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
@@ -231,6 +254,7 @@ def add_arguments(parser):
 def run(args) -> int:
     import sys
     gt = render_arm_recording(args.out, ranges=(args.axis4, args.axis5, args.axis6), n_handeye=args.handeye_poses,
-                              seed=args.seed, noise=args.noise, progress=sys.stderr.isatty())
+                              seed=args.seed, noise=args.noise, target_kind=args.target,
+                              progress=sys.stderr.isatty())
     print(f"wrote {args.out}: {len(gt['handeye'])} hand-eye images, {len(gt['session'])} session images")
     return 0

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -150,7 +151,7 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
                                  frames: int = 300, fps: float = 30.0, seed: int = 0,
                                  target: str | AprilGridTarget | CheckerboardTarget = "aprilgrid",
                                  camera: Camera | None = None, sensor: SensorConfig | None = None,
-                                 samples: int = 21, crf: int = 18,
+                                 samples: int = 21, crf: int = 18, preset: str = "ultrafast",
                                  progress: bool | None = None) -> CalibrationRecording:
     """Render a calibration recording into folder ``out`` (see the module docstring).
 
@@ -187,11 +188,11 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
     records = []
     t_start = time.perf_counter()
     try:
-        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf) as vw:
+        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf, preset=preset) as vw:
             for i in _progress(frames, "synth calibration", progress):
                 t = i / fps
                 img, _ = synth.frame(scene, t)
-                vw.write(np.repeat(img[:, :, None], 3, axis=2))
+                vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
                 records.append({"index": i, "time_s": t,
                                 "T_cam_target": [float(v) for v in path(t).ravel()]})
     except BaseException:

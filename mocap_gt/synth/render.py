@@ -19,10 +19,9 @@ the lens does. Here every pixel is traced instead:
   points form a Fibonacci lattice, so an edge of any direction is resolved in 1/samples px
   steps rather than the 1/sqrt(samples) of a square grid.
 
-Around the targets: an object mesh (triangles, flat Lambert shading, painter's order into a
-triangle-index image with one ``cv2.fillConvexPoly`` per triangle; the depth of each pixel is
-then the exact ray-triangle-plane intersection) is the layer the patches are depth-tested
-against, and a textured background panorama at infinity (:class:`Panorama`) is the layer
+Around the targets: an object mesh (triangles, flat Lambert shading, z-buffered: one
+``cv2.fillConvexPoly`` per triangle, each pixel's depth the exact intersection of its ray with
+the triangle's plane) is the layer the patches are depth-tested against, and a textured background panorama at infinity (:class:`Panorama`) is the layer
 behind everything. Mesh triangles are straight in the image between exactly projected
 vertices: meshes are not metrology targets (they are subdivided so that the error is small).
 
@@ -39,6 +38,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+from scipy.linalg import fractional_matrix_power
 
 from ..camera import Camera
 from ..errors import InputError
@@ -391,32 +391,31 @@ class Renderer:
         f, tri, n = f[keep], tri[keep], n[keep] / nn[keep, None]
         d = np.einsum("ij,ij->i", n, tri[:, 0])      # plane n . p = d
         shade = 0.35 + 0.65 * np.abs(n @ light_cam)  # two-sided Lambert
-        order = np.argsort(-tri[:, :, 2].mean(1))    # far to near (painter's)
         pts = np.round((uv[f] - [x0, y0]) * 16.0).astype(np.int32)  # 4 fractional bits
         w, h = x1 - x0, y1 - y0
-        idx = np.full((h, w), -1, np.int32)
-        lo = pts.min(1)
-        hi = pts.max(1)
-        inside = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] < w * 16) & (lo[:, 1] < h * 16)
-        for k in order:
-            if inside[k]:
-                cv2.fillConvexPoly(idx, pts[k], int(k), lineType=cv2.LINE_8, shift=4)
-        m = idx >= 0
-        if not np.any(m):
-            return
-        k = idx[m]
-        xy = self.xy[y0:y1, x0:x1][m].astype(float)
-        den = n[k, 0] * xy[:, 0] + n[k, 1] * xy[:, 1] + n[k, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = d[k] / den                           # ray (x, y, 1): depth = t
-        z = np.where(np.isfinite(z) & (z > 0), z, tri[k, :, 2].mean(1))
-        sub_d = depth[m]
-        closer = z < sub_d
-        sub_i = img[m]
-        sub_i[closer] = (mesh.albedo * shade[k])[closer]
-        sub_d[closer] = z[closer]
-        img[m] = sub_i
-        depth[m] = sub_d
+        lo = np.maximum(pts.min(1) >> 4, 0)
+        hi = np.minimum((pts.max(1) >> 4) + 2, [w, h])
+        xy = self.xy[y0:y1, x0:x1]
+        # z-buffer: each triangle is filled on its own (cv2.fillConvexPoly into a mask of its
+        # bounding box; one fillPoly over many triangles would use the even-odd rule), then
+        # the exact depth of the triangle's plane along each pixel's ray is depth-tested
+        val = mesh.albedo * shade
+        for k in np.nonzero((hi[:, 0] > lo[:, 0]) & (hi[:, 1] > lo[:, 1]))[0]:
+            (bx, by), (ex, ey) = lo[k], hi[k]
+            mask = np.zeros((ey - by, ex - bx), np.uint8)
+            cv2.fillConvexPoly(mask, pts[k] - np.array([bx * 16, by * 16], np.int32), 1,
+                               lineType=cv2.LINE_8, shift=4)
+            ys, xs = np.nonzero(mask)
+            if not len(ys):
+                continue
+            ys += by
+            xs += bx
+            q = xy[ys, xs]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = d[k] / (n[k, 0] * q[:, 0] + n[k, 1] * q[:, 1] + n[k, 2])   # ray (x, y, 1)
+            closer = (z > 0) & (z < depth[ys, xs])
+            depth[ys[closer], xs[closer]] = z[closer]
+            img[ys[closer], xs[closer]] = val[k]
 
     # ------------------------------------------------------------------ patches
     def _patch_centres(self, patch: Patch, T: np.ndarray, bx0, by0, bx1, by1):
@@ -554,24 +553,30 @@ class Renderer:
         return RenderResult(out, region, stats, alpha)
 
     def _subpixel_xy(self, gx, gy, offsets):
-        """(2, S, m) float32 normalised coordinates of the sub-pixel ``offsets`` (S, 2) of
-        pixels (gx, gy): quadratic interpolation of the 3 x 3 cached pixel-centre values
-        (error third order in the offset; ~1e-4 px with the float32 cache, far below the
-        1/S px sampling step). Evaluated as matrix products basis (S, 6) @ coeffs (6, m)."""
-        a = offsets[:, 0].astype(np.float32)
-        b = offsets[:, 1].astype(np.float32)
-        basis = np.stack([np.ones_like(a), a, b, a * a, b * b, a * b], axis=1)
-        out = np.empty((2, len(a), len(gx)), np.float32)
+        """(2, S, m) float32 normalised coordinates of S sub-pixel points of pixels (gx, gy).
+
+        The points are the lattice ``offsets`` (S, 2) shifted per pixel by a hash of the pixel
+        position (modulo 1, a Cranley-Patterson rotation): each pixel's coverage estimate is
+        unbiased, so an edge's quantisation errors average out along it instead of shifting
+        it by up to 1/(2S) px. Coordinates: quadratic interpolation of the 3 x 3 cached
+        pixel-centre values (error third order in the offset; ~1e-4 px with the float32
+        cache, far below the sampling step)."""
+        h1 = ((gx.astype(np.uint32) * np.uint32(73856093)) ^ (gy.astype(np.uint32) * np.uint32(19349663)))
+        h2 = ((gx.astype(np.uint32) * np.uint32(83492791)) ^ (gy.astype(np.uint32) * np.uint32(2971215073)))
+        sx = (h1 & np.uint32(0xFFFFFF)).astype(np.float32) / np.float32(2 ** 24)
+        sy = (h2 & np.uint32(0xFFFFFF)).astype(np.float32) / np.float32(2 ** 24)
+        a = np.mod(offsets[:, 0:1].astype(np.float32) + 0.5 + sx[None, :], 1.0) - 0.5   # (S, m)
+        b = np.mod(offsets[:, 1:2].astype(np.float32) + 0.5 + sy[None, :], 1.0) - 0.5
+        out = np.empty((2,) + a.shape, np.float32)
         for k in range(2):
             R = self.xy[..., k]
             c = R[gy, gx]
             xp, xm = R[gy, gx + 1], R[gy, gx - 1]
             yp, ym = R[gy + 1, gx], R[gy - 1, gx]
-            coef = np.stack([c, 0.5 * (xp - xm), 0.5 * (yp - ym), 0.5 * (xp + xm) - c,
-                             0.5 * (yp + ym) - c,
-                             0.25 * ((R[gy + 1, gx + 1] - R[gy - 1, gx + 1])
-                                     - (R[gy + 1, gx - 1] - R[gy - 1, gx - 1]))])
-            out[k] = basis @ coef
+            cu, cv = 0.5 * (xp - xm), 0.5 * (yp - ym)
+            cuu, cvv = 0.5 * (xp + xm) - c, 0.5 * (yp + ym) - c
+            cuv = 0.25 * ((R[gy + 1, gx + 1] - R[gy - 1, gx + 1]) - (R[gy + 1, gx - 1] - R[gy - 1, gx - 1]))
+            out[k] = c + (cu + cuu * a + cuv * b) * a + (cv + cvv * b) * b
         return out
 
     def _supersample(self, out, alpha, under, depth, ys, xs, gx, gy, active, offsets,
@@ -725,13 +730,13 @@ class SensorConfig:
     """Image degradations. exposure_s [s]: shutter time (motion blur); blur_sigma_px: lens PSF
     (Gaussian sigma [px]); read_noise / shot_noise: noise sigma = sqrt(read^2 + shot^2 * I)
     in grey levels for I in grey levels; max_subframes: cap of the motion-blur sub-frames
-    (about one per pixel of image motion during the exposure)."""
+    (one per ~1.5 px of image motion during the exposure, a power of two)."""
 
     exposure_s: float = 1.0 / 240.0
     blur_sigma_px: float = 0.6
     read_noise: float = 1.5
     shot_noise: float = 0.25
-    max_subframes: int = 11
+    max_subframes: int = 16
 
 
 def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
@@ -767,6 +772,8 @@ class FrameSynth:
         self.rng = np.random.default_rng(seed + 1)
         lw = np.asarray(light_world, float)
         self.light_world = lw / np.linalg.norm(lw)
+        w, h = camera.resolution
+        self._noise = self.rng.standard_normal((2 * h, 2 * w), dtype=np.float32)
 
     def _outline_points(self, patches, meshes):
         """Points fixed on the scene items (item frames) for fitting the sub-frame image motion."""
@@ -794,11 +801,12 @@ class FrameSynth:
         """Render time t: returns (grey uint8 (H, W), stats of the patches at exactly t).
 
         The scene is rendered exactly (see :class:`Renderer`) at t, the middle of the
-        exposure. Motion blur: the exposure is split into n sub-frames (odd, so that one is t
-        itself) so that the scene moves about 1 px between two; each sub-frame is the exact
-        render at t warped by the homography that maps the scene's projected points at t to
-        those at the sub-frame time (cheap; the blur is a degradation, the geometry that
-        matters is the frame at t). The background gets a directional kernel.
+        exposure. Motion blur: the exposure is split into n sub-frames (a power of two) so that
+        the scene moves at most ~1.5 px between two; each sub-frame is the exact render at t
+        warped by a homography fitted to the motion of the scene's projected points (constant
+        velocity within the exposure), summed by log2(n) doublings (cheap; blur is a
+        degradation, the geometry that matters is the frame at t, exact when exposure_s = 0
+        or the motion is < 1.5 px). The background gets a directional kernel.
         """
         cam = self.camera
         sen = self.sensor
@@ -818,31 +826,32 @@ class FrameSynth:
         items = list(patches_mid) + list(meshes_mid)
         pts = self._outline_points(patches_mid, meshes_mid)
         uv_mid, ok_mid = self._project_items(items, pts)
-        homs = []
+        blur = None  # (n sub-frames, mid -> exposure start, one sub-frame step) homographies
+        motion = 0.0
         if sen.exposure_s > 0 and np.count_nonzero(ok_mid) >= 4:
             ends = []
             for tt in (t - sen.exposure_s / 2, t + sen.exposure_s / 2):
                 _, pp, mm = scene(tt)
                 ends.append(self._project_items(list(pp) + list(mm), pts))
             ok = ok_mid & ends[0][1] & ends[1][1]
-            motion = float(max(np.abs(ends[0][0][ok] - uv_mid[ok]).max(initial=0),
-                               np.abs(ends[1][0][ok] - uv_mid[ok]).max(initial=0))) * 2.0
-            n_sub = int(np.clip(np.ceil(motion / 1.5), 1, sen.max_subframes)) | 1
+            if np.count_nonzero(ok) >= 4:
+                motion = float(np.linalg.norm(ends[1][0][ok] - ends[0][0][ok], axis=1).max())
+            # sub-frames: a power of two, so that the sum is built by log2(n) doublings
+            n_sub = 1
+            while motion / n_sub > 1.5 and n_sub < sen.max_subframes:
+                n_sub *= 2
             if n_sub > 1:
-                for tt in t + sen.exposure_s * (np.arange(n_sub) / (n_sub - 1) - 0.5):
-                    if tt == t:
-                        homs.append(None)
-                        continue
-                    _, pp, mm = scene(tt)
-                    uv_k, ok_k = self._project_items(list(pp) + list(mm), pts)
-                    sel = ok_mid & ok_k
-                    H = None
-                    if np.count_nonzero(sel) >= 4:
-                        H, _ = cv2.findHomography(uv_mid[sel], uv_k[sel], 0)
-                    homs.append(H if H is not None else np.eye(3))
+                G, _ = cv2.findHomography(uv_mid[ok], ends[0][0][ok], 0)
+                F, _ = cv2.findHomography(uv_mid[ok], ends[1][0][ok], 0)
+                if G is not None and F is not None:
+                    whole = F @ np.linalg.inv(G)                    # start -> end of exposure
+                    whole /= np.cbrt(np.linalg.det(whole))
+                    step = np.real(fractional_matrix_power(whole, 1.0 / n_sub))
+                    half = np.real(fractional_matrix_power(step, 0.5))
+                    blur = (n_sub, half @ G, step)
         region = self.renderer.footprint(patches_mid, meshes_mid)
         if region is not None:
-            if homs:  # grow the region by the motion so the warped copies fit
+            if blur:  # grow the region by the motion so the warped copies fit
                 m = int(np.ceil(motion)) + 2
                 region = (max(0, region[0] - m), max(0, region[1] - m),
                           min(cam.width, region[2] + m), min(cam.height, region[3] + m))
@@ -850,24 +859,33 @@ class FrameSynth:
                                        R_mid.T @ self.light_world, region)
             stats = res.stats
             P, A = res.image, res.alpha
-            if homs:
+            if blur:
+                # sum over sub-frames j = 0..n-1 at times start + (j + 1/2) exposure / n: the
+                # exact render at t moved to each sub-frame by homographies (constant velocity
+                # within the exposure), accumulated by doubling: B <- B + warp(B, step^(2^k))
+                n_sub, first, step = blur
                 x0, y0 = region[0], region[1]
                 S = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
                 Si = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
-                PA = np.ascontiguousarray(np.stack([P, A], axis=2))
-                acc = np.zeros_like(PA)
                 size = (P.shape[1], P.shape[0])
-                for H in homs:
-                    acc += PA if H is None else cv2.warpPerspective(
-                        PA, Si @ H @ S, size, flags=cv2.INTER_LINEAR)
-                P, A = acc[..., 0] / len(homs), acc[..., 1] / len(homs)
+                PA = np.ascontiguousarray(np.stack([P, A], axis=2))
+                acc = cv2.warpPerspective(PA, Si @ first @ S, size, flags=cv2.INTER_LINEAR)
+                M, k = step, 1
+                while k < n_sub:
+                    acc = acc + cv2.warpPerspective(acc, Si @ M @ S, size, flags=cv2.INTER_LINEAR)
+                    M, k = M @ M, 2 * k
+                P, A = acc[..., 0] / n_sub, acc[..., 1] / n_sub
             x0, y0, x1, y1 = region
             img = bg.copy()
             img[y0:y1, x0:x1] = P + (1.0 - A) * bg[y0:y1, x0:x1]
-        img = img * np.float32(255.0)
+        img = cv2.multiply(img, 255.0)
         if sen.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), sen.blur_sigma_px)
-        noise = self.rng.standard_normal(img.shape, dtype=np.float32)
-        sigma = np.sqrt(sen.read_noise ** 2 + sen.shot_noise ** 2 * np.maximum(img, 0))
-        img = img + noise * sigma
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8), stats
+        # noise: sigma = sqrt(read^2 + shot^2 I); the unit normal field is a random window of
+        # a pre-drawn field twice the frame size (drawing 8 M normals per 4K frame is slow)
+        sigma = cv2.sqrt(cv2.addWeighted(img, sen.shot_noise ** 2, img, 0.0, sen.read_noise ** 2))
+        h, w = img.shape
+        oy = int(self.rng.integers(0, self._noise.shape[0] - h + 1))
+        ox = int(self.rng.integers(0, self._noise.shape[1] - w + 1))
+        img = cv2.add(img, cv2.multiply(self._noise[oy:oy + h, ox:ox + w], sigma))
+        return cv2.addWeighted(img, 1.0, img, 0.0, 0.0, dtype=cv2.CV_8U), stats

@@ -1,0 +1,279 @@
+"""Synthetic rig recordings: the tag cube on its mount on the object, filmed by a hand-held
+camera walking around it.
+
+Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true camera),
+``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json``::
+
+    {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
+     "pixel_size": "<definition>",
+     "tag_placement_errors": {"<id>": {"T_true_nominal": [16 floats]}},
+     "frames": [{"index": 0, "time_s": 0.0, "T_cam_object": [16], "T_cam_cube": [16],
+                 "visible_tags": {"<id>": pixel_size_px}}]}
+
+Poses are row-major 4x4 [m] at the frame time (the middle of the exposure). The world is the
+object frame (the object stands still, z up); the camera moves. Tags are rendered at their
+TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal); ``rig.yaml`` holds
+the nominal ones. A tag is "visible" when it faces the camera, all four corners project into
+the image and at least 90 % of its pixel centres show the tag (not occluded); its pixel size
+is the square root of the area [px^2] of the quadrilateral of its four projected corners.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ..camera import Camera
+from ..errors import InputError
+from ..geometry import invert, make_T
+from ..rig import Rig, RigTag, load_rig, save_rig
+from .calibration import _progress, _tmp
+from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, gopro_camera, tag_texture
+from .trajectory import SmoothNoise, jitter, look_at
+
+PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
+                         "corners (outer edge of the black border)")
+VISIBLE_FRACTION = 0.9
+
+
+@dataclass(frozen=True)
+class RigRecording:
+    """Paths of a written rig recording, the true camera and the truth."""
+
+    out: Path
+    video: Path
+    camchain: Path
+    rig: Path
+    gt: Path
+    camera: Camera
+    n_frames: int
+    seconds_per_frame: float   # wall time of rendering + encoding per frame [s]
+
+
+def default_rig_path() -> Path:
+    """rigs/toybot_cube.yaml of the source tree (the built-in toybot robot with a 15 cm cube)."""
+    return Path(__file__).resolve().parents[2] / "rigs" / "toybot_cube.yaml"
+
+
+def placement_errors(rig: Rig, mm: float, deg: float, seed: int) -> dict[int, np.ndarray]:
+    """Per tag id the error T_true_nominal (4, 4): how the glued tag sits off its nominal pose.
+
+    In the nominal tag frame the true tag is shifted in its plane by a length uniform in
+    [mm/2, mm] [mm] in a random direction and turned by an angle uniform in [deg/2, deg] [deg]
+    (random sign) about an axis close to the face normal (tilt components ~N(0, 0.3)).
+    mm = deg = 0: no error (identity).
+    """
+    rng = np.random.default_rng(seed + 7919)
+    out = {}
+    for tag in rig.tags:
+        if mm <= 0 and deg <= 0:
+            out[tag.id] = np.eye(4)
+            continue
+        phi = rng.uniform(0, 2 * np.pi)
+        d = rng.uniform(0.5, 1.0) * mm * 1e-3
+        axis = np.array([rng.normal(0, 0.3), rng.normal(0, 0.3), 1.0])
+        axis /= np.linalg.norm(axis)
+        ang = np.radians(rng.uniform(0.5, 1.0) * deg) * rng.choice([-1.0, 1.0])
+        T_nominal_true = make_T(Rotation.from_rotvec(axis * ang).as_matrix(),
+                                [d * np.cos(phi), d * np.sin(phi), 0.0])
+        out[tag.id] = invert(T_nominal_true)
+    return out
+
+
+def _cube_edge(rig: Rig) -> float:
+    if rig.cube_edge:
+        return float(rig.cube_edge)
+    # tags centred on the faces of a cube centred on the cube frame: edge = 2 |t|
+    return float(2.0 * np.median([np.linalg.norm(t.T_cube_tag[:3, 3]) for t in rig.tags]))
+
+
+def _cube_faces(edge: float) -> list[tuple[str, np.ndarray]]:
+    """The 6 faces of a cube of ``edge`` [m] centred on the cube frame: (name, T_cube_face)."""
+    faces = []
+    for k, axis in enumerate(np.eye(3)):
+        for sgn in (1.0, -1.0):
+            z = sgn * axis
+            x = np.roll(axis, 1)
+            y = np.cross(z, x)
+            faces.append((f"face{'+-'[sgn < 0]}{'xyz'[k]}", make_T(np.stack([x, y, z], 1), z * edge / 2)))
+    return faces
+
+
+def _shaft_mesh(rig: Rig) -> Mesh | None:
+    import trimesh
+
+    s = rig.shaft
+    if s is None:
+        return None
+    if s.shape == "box":
+        m = trimesh.creation.box(extents=s.size)
+    else:
+        m = trimesh.creation.cylinder(radius=s.radius, height=s.length, sections=24)
+    T = s.T_frame_shaft if s.frame == "object" else rig.T_object_cube @ s.T_frame_shaft
+    v = np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3]
+    return Mesh.from_arrays(v, m.faces, albedo=0.3, max_edge=0.03)
+
+
+def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: int):
+    """A hand-held camera walking around the standing object: t [s] -> T_world_cam (4, 4).
+
+    World = object frame (z up). The camera's distance to the object origin sweeps from
+    distance[0] to distance[1] and back over the recording, it circles ~270 deg around, at
+    0.3-1.2 m above the object origin, aiming at the cube with a wandering offset (the cube
+    is not always in the image centre) and a small hand shake.
+    """
+    rng = np.random.default_rng(seed)
+    d0, d1 = (float(v) for v in distance)
+    aim = rig.T_object_cube[:3, 3]
+    fu = camera.fu_fv_pu_pv[0]
+    half_fov = np.arctan(0.5 * camera.width / fu)
+    az0 = rng.uniform(0, 2 * np.pi)
+    sweep = np.radians(270.0) * rng.choice([-1.0, 1.0])
+    n_h, n_aim, n_d = SmoothNoise(rng, 1, 0.05, 0.2), SmoothNoise(rng, 3, 0.05, 0.3), SmoothNoise(rng, 1, 0.1, 0.4)
+    shake_r, shake_t = SmoothNoise(rng, 3, 1.5, 5.0), SmoothNoise(rng, 3, 1.5, 5.0)
+    T = max(duration, 1e-3)
+
+    def T_world_cam(t: float) -> np.ndarray:
+        u = t / T
+        d = d0 + (d1 - d0) * (0.5 - 0.5 * np.cos(2 * np.pi * u)) + 0.05 * (d1 - d0) * n_d(t)[0]
+        d = float(np.clip(d, d0, d1))
+        height = 0.75 + 0.3 * np.tanh(n_h(t)[0])
+        height = min(height, 0.7 * d)
+        rho = np.sqrt(max(d * d - height * height, 1e-6))
+        az = az0 + sweep * u
+        eye = np.array([rho * np.cos(az), rho * np.sin(az), height])
+        Tw = look_at(eye, aim)
+        a = n_aim(t)
+        off = Rotation.from_rotvec([0.25 * half_fov * np.tanh(a[0]), 0.35 * half_fov * np.tanh(a[1]),
+                                    np.radians(4.0) * a[2]]).as_matrix()
+        Tw = Tw @ make_T(off, np.zeros(3))
+        return jitter(Tw, np.radians(0.15) * shake_r(t), 0.002 * shake_t(t))
+
+    return T_world_cam
+
+
+def _quad_area(uv: np.ndarray) -> float:
+    x, y = uv[:, 0], uv[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
+                         resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
+                         distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
+                         camera: Camera | None = None, sensor: SensorConfig | None = None,
+                         samples: int = 21, crf: int = 18, preset: str = "ultrafast",
+                         draw_object: bool = True, progress: bool | None = None) -> RigRecording:
+    """Render a rig recording into folder ``out`` (see the module docstring).
+
+    rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
+    lens of :func:`gopro_camera` unless ``camera`` is given; distance: (min, max) [m] of the
+    camera to the object origin; placement_error: (mm, deg) of the tags' glue errors (see
+    :func:`placement_errors`); draw_object: draw the object's mesh (needs its URDF).
+    """
+    from ..bop import save_json
+    from ..video import VideoWriter
+
+    if not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise InputError(f"frames must be a positive integer, got {frames!r}")
+    if not fps > 0:
+        raise InputError(f"fps must be > 0, got {fps!r}")
+    d0, d1 = (float(v) for v in distance)
+    if not 0.2 <= d0 <= d1:
+        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
+    mm, deg = (float(v) for v in placement_error)
+    if mm < 0 or deg < 0 or deg > 10:
+        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
+    if rig is None:
+        rig = default_rig_path()
+        if not rig.exists():
+            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
+                             "source tree?): pass a rig file", file=rig)
+    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
+    if nominal.tag_family != "tag36h11":
+        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
+                         file=nominal.path, key="tag_family")
+    cam = camera if camera is not None else gopro_camera(model, resolution)
+
+    errors = placement_errors(nominal, mm, deg, seed)
+    true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
+    edge = _cube_edge(nominal)
+    items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
+             for n, T in _cube_faces(edge)]
+    # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
+    # little in and out of the face plane), and are depth-tested against the meshes
+    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
+                  t.T_cube_tag) for t in true_tags]
+    meshes = []
+    if draw_object and nominal.object is not None:
+        from ..model import load_rig_model
+
+        om = load_rig_model(nominal)
+        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.08))
+    shaft = _shaft_mesh(nominal)
+    if shaft is not None:
+        meshes.append(shaft)
+
+    duration = frames / fps
+    path = rig_trajectory(nominal, cam, duration, (d0, d1), seed)
+    T_oc = nominal.T_object_cube
+    synth = FrameSynth(cam, seed, sensor or SensorConfig(), samples=samples)
+
+    def scene(t):
+        T_wc = path(t)
+        T_co = invert(T_wc)                 # world = object frame
+        T_cc = T_co @ T_oc
+        patches = [(p, T_cc @ T) for p, T in tag_items] + [(p, T_cc @ T) for p, T in items]
+        return T_wc, patches, [(m, T_co) for m in meshes]
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {k: out / n for k, n in (("video", "video.mp4"), ("camchain", "camchain.yaml"),
+                                      ("rig", "rig.yaml"), ("gt", "gt.json"))}
+    tmp_video = _tmp(paths["video"])
+    records = []
+    t_start = time.perf_counter()
+    try:
+        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf, preset=preset) as vw:
+            for i in _progress(frames, "synth rig", progress):
+                t = i / fps
+                img, stats = synth.frame(scene, t)
+                vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+                T_co = invert(path(t))
+                T_cc = T_co @ T_oc
+                visible = {}
+                for tag in true_tags:
+                    st = stats.get(f"tag{tag.id}")
+                    if st is None or not st.front_facing or st.pixels_total == 0:
+                        continue
+                    if st.pixels_drawn < VISIBLE_FRACTION * st.pixels_total:
+                        continue
+                    c = tag.corners_cube() @ T_cc[:3, :3].T + T_cc[:3, 3]
+                    uv, ok = cam.project(c)
+                    if ok.all() and cam.in_image(uv).all():
+                        visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
+                records.append({"index": i, "time_s": t,
+                                "T_cam_object": [float(v) for v in T_co.ravel()],
+                                "T_cam_cube": [float(v) for v in T_cc.ravel()],
+                                "visible_tags": visible})
+    except BaseException:
+        tmp_video.unlink(missing_ok=True)
+        raise
+    spf = (time.perf_counter() - t_start) / frames
+    from ..kalibr import write_camchain
+
+    write_camchain(paths["camchain"], cam)
+    save_rig(nominal, paths["rig"])
+    save_json(paths["gt"], {
+        "camera": "camchain.yaml", "rig": "rig.yaml", "fps": float(fps),
+        "resolution": list(cam.resolution), "pixel_size": PIXEL_SIZE_DEFINITION,
+        "tag_placement_errors": {str(k): {"T_true_nominal": [float(v) for v in T.ravel()]}
+                                 for k, T in errors.items()},
+        "frames": records})
+    os.replace(tmp_video, paths["video"])
+    return RigRecording(out, paths["video"], paths["camchain"], paths["rig"], paths["gt"], cam,
+                        frames, spf)
