@@ -52,7 +52,7 @@ class EvalResult:
     accuracy: dict                  # threshold (fraction of diameter) -> share correct
     mean_error_mm: float            # mean ADD (or ADD-S) over the predicted targets [mm]
     diameter_mm: float
-    n_unmatched_predictions: int    # predictions for images/objects without ground truth
+    n_unmatched_predictions: int    # predictions matching no target (image/object not evaluated)
     per_target: tuple               # ((scene_id, im_id, obj_id, error_mm or None), ...)
 
     def to_dict(self) -> dict:
@@ -235,5 +235,5 @@ def format_table(res: EvalResult) -> str:
     share = res.n_missing / res.n_targets if res.n_targets else 0.0
     lines.append(f"no prediction: {res.n_missing} ({100 * share:.2f}%)")
     if res.n_unmatched_predictions:
-        lines.append(f"predictions without ground truth (ignored): {res.n_unmatched_predictions}")
+        lines.append(f"predictions matching no target (ignored): {res.n_unmatched_predictions}")
     return "\n".join(lines)

@@ -103,8 +103,9 @@ def draw_frame(img: np.ndarray, K: np.ndarray, T_cam_obj: np.ndarray | None,
         for k, col in ((1, _RED), (2, _GREEN), (3, _BLUE)):
             if ok[0] and ok[k]:
                 _line(out, uv[0], uv[k], col, 3)
-    cv2.putText(out, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 3, cv2.LINE_AA)
-    cv2.putText(out, text, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)
+    cv2.rectangle(out, (6, 8), (14 + tw, 14 + th + base), (0, 0, 0), -1)
+    cv2.putText(out, text, (10, 12 + th), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 

@@ -21,8 +21,10 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
    space of the nominal trajectory: dphi_{k+1} = dphi_k + omega dt - log(R_bar_{k+1} R_bar_k^T)
    (first order in the small dphi; relinearised ``iterations`` times about the smoothed track).
    Measurements: each frame's pose with its covariance ``PoseEstimate.cov``.
-   Outliers: innovations with Mahalanobis distance^2 above ``gate_chi2`` (6 dof) are not used and
-   the frame is unlabelled (gate "outlier"); frames whose smoothed rotation is still too
+   Outliers (fixed-interval, not only forwards): after a pass, measurements whose squared
+   Mahalanobis distance from the track smoothed without them (leave-one-out) exceeds
+   ``gate_chi2`` (6 dof) are dropped and the track is smoothed again, until the set is stable;
+   dropped frames are unlabelled (gate "outlier"); frames whose smoothed rotation is still too
    uncertain (``max_rot_std``) too (gate "uncertain"). (The filter equations are written out because no installed library
    smooths on SO(3) x R^3 with per-step tangent-space inputs.)
 """
@@ -82,9 +84,11 @@ def _viterbi(cands: list[list], times: np.ndarray, rate_sigma: float) -> list[in
     return idx[::-1]
 
 
-def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, p0_scale):
+def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     """One RTS pass. Rm (n, 3, 3), pm (n, 3) measurements, covs (n, 6, 6) [dtheta, dt],
-    R_bar (n, 3, 3) nominal rotations. Returns (R_s (n,3,3), p_s (n,3), P_s (n,12,12), used (n,))."""
+    R_bar (n, 3, 3) nominal rotations, use (n,) bool: measurements taken (the others are only
+    predicted through). Returns (R_s (n, 3, 3), p_s (n, 3), P_s (n, 12, 12), d2 (n,)) with d2 the
+    leave-one-out squared Mahalanobis distance of each measurement (see below)."""
     n = len(times)
     H = np.zeros((6, 12))
     H[:3, 0:3] = np.eye(3)
@@ -94,12 +98,12 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, p0_scale):
     xp = np.zeros((n, 12))
     Pp = np.zeros((n, 12, 12))
     Fs = np.zeros((n, 12, 12))
-    used = np.ones(n, bool)
+    z_all = np.array([np.concatenate([_log(Rm[k] @ R_bar[k].T), pm[k]]) for k in range(n)])
+    first = int(np.argmax(use))
     x = np.zeros(12)
-    x[0:3] = _log(Rm[0] @ R_bar[0].T)
-    x[6:9] = pm[0]
+    x[0:3] = z_all[first, :3]
+    x[6:9] = z_all[first, 3:]
     P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
-    n_rej = 0
     for k in range(n):
         if k > 0:
             dt = max(times[k] - times[k - 1], 1e-6)
@@ -110,37 +114,16 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, p0_scale):
             u[0:3] = -_log(R_bar[k] @ R_bar[k - 1].T)
             Q = np.zeros((12, 12))
             for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc)):
-                blk = q * np.block([[np.eye(3) * dt ** 3 / 3, np.eye(3) * dt ** 2 / 2],
-                                    [np.eye(3) * dt ** 2 / 2, np.eye(3) * dt]])
-                Q[sl, sl] = blk
+                Q[sl, sl] = q * np.block([[np.eye(3) * dt ** 3 / 3, np.eye(3) * dt ** 2 / 2],
+                                          [np.eye(3) * dt ** 2 / 2, np.eye(3) * dt]])
             x = F @ x + u
             P = F @ P @ F.T + Q
             Fs[k] = F
         xp[k], Pp[k] = x, P
-        z = np.concatenate([_log(Rm[k] @ R_bar[k].T), pm[k]])
-        y = z - H @ x
-        S = H @ P @ H.T + covs[k]
-        try:
-            Si = np.linalg.inv(S)
-        except np.linalg.LinAlgError:
-            Si = np.linalg.pinv(S)
-        d2 = float(y @ Si @ y)
-        if k > 0 and d2 > gate_chi2 and n_rej < 5:
-            used[k] = False
-            n_rej += 1
-        else:
-            if k > 0 and d2 > gate_chi2:
-                # five rejections in a row: the motion model lost the track; restart from here
-                x = np.zeros(12)
-                x[0:3] = z[0:3]
-                x[6:9] = z[3:]
-                P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
-                xp[k], Pp[k] = x, P
-                S = H @ P @ H.T + covs[k]
-                Si = np.linalg.inv(S)
-                y = z - H @ x
-            n_rej = 0
-            Kg = P @ H.T @ Si
+        if use[k]:
+            y = z_all[k] - H @ x
+            S = H @ P @ H.T + covs[k]
+            Kg = np.linalg.solve(S, H @ P).T          # P H^T S^-1 (S, P symmetric)
             x = x + Kg @ y
             IKH = np.eye(12) - Kg @ H
             P = IKH @ P @ IKH.T + Kg @ covs[k] @ Kg.T   # Joseph form: stays symmetric PSD
@@ -148,17 +131,26 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, p0_scale):
     xs = xf.copy()
     Ps = Pf.copy()
     for k in range(n - 2, -1, -1):
-        try:
-            C = Pf[k] @ Fs[k + 1].T @ np.linalg.inv(Pp[k + 1])
-        except np.linalg.LinAlgError:
-            C = Pf[k] @ Fs[k + 1].T @ np.linalg.pinv(Pp[k + 1])
+        C = np.linalg.solve(Pp[k + 1], Fs[k + 1] @ Pf[k]).T   # Pf F^T Pp^-1
         xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
         Ps[k] = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
+    # leave-one-out test of each measurement: for a used one the smoothed residual r has
+    # covariance R - H P_s H^T, and r^T (R - H P_s H^T)^-1 r equals the squared Mahalanobis
+    # distance of z_k from the track smoothed without it; an unused one is compared with
+    # covariance R + H P_s H^T
+    d2 = np.empty(n)
+    for k in range(n):
+        r = z_all[k] - H @ xs[k]
+        HPH = H @ Ps[k] @ H.T
+        A = covs[k] - HPH if use[k] else covs[k] + HPH
+        w, V = np.linalg.eigh(0.5 * (A + A.T))
+        w = np.maximum(w, 1e-6 * max(w.max(), 1e-300))
+        d2[k] = float(((V.T @ r) ** 2 / w).sum())
     R_s = np.array([_exp(xs[k, 0:3]) @ R_bar[k] for k in range(n)])
-    return R_s, xs[:, 6:9].copy(), Ps, used
+    return R_s, xs[:, 6:9].copy(), Ps, d2
 
 
-def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 2.0, q_alpha: float = 4.0,
+def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: float = 1.0,
                  gate_chi2: float = 22.5, max_gap_s: float = 0.5, rate_sigma: float = np.radians(90.0),
                  iterations: int = 2, choose_hypotheses: bool = True,
                  max_rot_std: float | None = np.radians(1.0)) -> list[PoseEstimate]:
@@ -192,10 +184,20 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 2.0, q_alpha: 
         Rm = np.array([c[0][:3, :3] for c in chosen])
         pm = np.array([c[0][:3, 3] for c in chosen])
         covs = np.array([0.5 * (c[2] + c[2].T) for c in chosen])
+        # fixed-interval outlier rejection: smooth, drop measurements far from the smoothed
+        # track (Mahalanobis), smooth again without them (relinearising the rotation each time)
+        use = np.ones(len(tr), bool)
         R_bar = Rm.copy()
-        for _ in range(max(1, iterations)):
-            R_s, p_s, P_s, used = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, gate_chi2, 1e2)
+        for it in range(max(1, iterations) + 3):
+            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use)
             R_bar = R_s
+            new_use = d2 <= gate_chi2
+            if not new_use.any():
+                new_use = d2 <= np.min(d2)
+            if it + 1 >= iterations and np.array_equal(new_use, use):
+                break
+            use = new_use
+        used = use
         for k, i in enumerate(tr):
             e = estimates[i]
             T_oc = e.T_object_cube if e.T_object_cube is not None else (

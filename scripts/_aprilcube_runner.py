@@ -27,13 +27,15 @@ Decoding: cv2.VideoCapture (PyAV is not an aprilcube dependency and is not neede
 Frames go to ``process_frame`` as BGR, aprilcube's documented input; its own grey conversion
 and CLAHE are part of the timed call. Decode time is excluded from frames/s.
 
-Timing: ``time.perf_counter`` around each ``process_frame`` call only, ``store_latest=False``
+Timing: ``time.perf_counter`` (and ``time.process_time``, CPU time of all threads, which a
+shared machine disturbs less) around each ``process_frame`` call only, ``store_latest=False``
 (that flag only draws a debug overlay). The video timestamp ``index / fps`` is passed so that
 aprilcube's Kalman filter (on by default, as its authors run it on video) sees video time.
 
 RESULT.json: {"aprilcube_version", "cv2_version", "cv2_threads", "fps_video", "resolution",
 "frames": [{"index", "success", "predicted", "T_cam_cube_mm": 16 floats row-major | null,
-"reproj_px", "n_tags", "tag_ids", "ms"}], "process_ms": [...], "remap_ms_mean": float | null}
+"reproj_px", "n_tags", "tag_ids", "ms"}], "process_ms": [...] (wall), "cpu_ms": [...] (CPU time
+of this process, all threads, during each call), "remap_ms_mean": float | null}
 """
 from __future__ import annotations
 
@@ -70,7 +72,7 @@ def main(argv: list[str]) -> int:
         return 3
     fps = float(cap.get(cv2.CAP_PROP_FPS)) or 30.0
     max_frames = job.get("max_frames")
-    frames, process_ms, remap_ms = [], [], []
+    frames, process_ms, cpu_ms, remap_ms = [], [], [], []
     resolution = None
     idx = -1
     tty = sys.stderr.isatty()
@@ -93,10 +95,11 @@ def main(argv: list[str]) -> int:
             det._prev_gray = det._prev_corners_2d = det._prev_corners_3d = None
             if det.pose_filter is not None:
                 det.pose_filter.reset()
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         res = det.process_frame(img, timestamp=idx / fps, store_latest=False)
         dt_ms = (time.perf_counter() - t0) * 1e3
         process_ms.append(dt_ms)
+        cpu_ms.append((time.process_time() - c0) * 1e3)
         T = res.get("T") if res.get("success") else None
         frames.append({
             "index": idx,
@@ -122,6 +125,7 @@ def main(argv: list[str]) -> int:
         "resolution": resolution,
         "frames": frames,
         "process_ms": process_ms,
+        "cpu_ms": cpu_ms,
         "remap_ms_mean": (sum(remap_ms) / len(remap_ms)) if remap_ms else None,
     }
     tmp = job["out"] + ".part"

@@ -28,7 +28,9 @@ than its 100 mm / 45 deg per-frame jump gate, e.g. a short synthetic sweep over 
 (``predicted``: no measurement) count as labelled, as aprilcube reports them as successes; their
 number is reported per band.
 
-Output JSON: settings and versions, ``fps`` (frames / summed process_frame time), ms per frame,
+Output JSON: settings and versions, ``fps`` (frames / summed process_frame wall time), ms per
+frame, ``cpu_s_per_frame`` (CPU time of all its threads per frame: less disturbed by a busy
+machine; the machine's load average is in ``machine``),
 ``accuracy`` {band: {frames, frames_visible, labelled, predicted, labelled_share,
 labelled_share_visible, t_median_mm, t_p90_mm, t_max_mm, t_median_pct, r_median_deg, r_p90_deg,
 r_max_deg}}, and ``poses`` {frame index: T_cam_object, 16 floats row-major [m]} so that the
@@ -242,7 +244,9 @@ def markdown_table(result: dict) -> str:
              f"{'fast' if s['fast'] else 'accurate'} preset; camera: {s['camera_handling']}) on "
              f"{result['video']['resolution'][0]}x{result['video']['resolution'][1]}, "
              f"{result['frames']} frames: **{result['fps']:.2f} frames/s** (process_frame only, "
-             f"median {result['ms_per_frame']['median']:.1f} ms/frame), labelled "
+             f"median {result['ms_per_frame']['median']:.1f} ms/frame, "
+             f"{result['cpu_s_per_frame']:.3f} CPU-s/frame; load avg "
+             f"{(result.get('machine') or {}).get('loadavg_1_5_15', ['?'])[0]}), labelled "
              f"{result['labelled']}/{result['frames']}", ""]
     acc = result.get("accuracy")
     if acc:
@@ -394,6 +398,7 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
         "labelled": len(estimates),
         "predicted": len(predicted),
         "fps": float(ms.size / (ms.sum() / 1000.0)),
+        "cpu_s_per_frame": float(np.sum(res["cpu_ms"]) / 1000.0 / ms.size),
         "ms_per_frame": {"mean": float(ms.mean()), "median": float(np.median(ms)),
                          "p90": float(np.percentile(ms, 90)), "max": float(ms.max())},
         "remap_ms_mean": res["remap_ms_mean"],

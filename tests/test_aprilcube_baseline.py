@@ -213,9 +213,10 @@ def test_compare_empty_band_and_markdown():
     result = {"aprilcube_version": "0.3.1", "cv2_version": "4.x", "cv2_threads": 2,
               "settings": {"enable_filter": True, "fast": False, "camera_handling": "dist"},
               "video": {"resolution": [640, 360]}, "frames": 2, "labelled": 0, "fps": 10.0,
-              "ms_per_frame": {"median": 100.0}, "accuracy": acc}
+              "ms_per_frame": {"median": 100.0}, "cpu_s_per_frame": 0.15,
+              "machine": {"loadavg_1_5_15": [1.5, 1.0, 1.0]}, "accuracy": acc}
     md = ab.markdown_table(result)
-    assert "10.00 frames/s" in md and "| 2-4 m | 0 | 0 (0) | - |" in md
+    assert "10.00 frames/s" in md and "0.150 CPU-s/frame; load avg 1.5" in md and "| 2-4 m | 0 | 0 (0) | - |" in md
     assert ab.markdown_table({"skipped": "offline"}) == "aprilcube: skipped: offline"
 
 

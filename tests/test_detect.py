@@ -5,7 +5,6 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt import geometry as geo
 from mocap_gt.camera import Camera, pinhole_camera
 from mocap_gt.detect import TagDetector
 from mocap_gt.rig import Rig, cube_tags

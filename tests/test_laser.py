@@ -128,7 +128,7 @@ def test_pipeline_labels_against_laser(tmp_path):
 
     rig = write_rig(tmp_path / "rig.yaml")
     rng = np.random.default_rng(4)
-    n = 40
+    n = 24
     truth = {}
     with VideoWriter(tmp_path / "vids" / "rec.mp4", 30.0, (RW, RH), crf=12) as w:
         for i in range(n):

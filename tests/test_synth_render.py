@@ -142,24 +142,30 @@ def test_lattice_textures_equal_the_analytic_ones():
 
 
 def test_aprilgrid_has_kalibr_geometry():
-    """cv2.aruco (markerBorderBits=2) reads every id of a rendered aprilgrid at the corners
-    AprilGridTarget.tag_corners puts it (ids from the bottom-left, +x then +y)."""
+    """The Kalibr-grid detector ``aprilgrid`` (2-bit border, sub-pixel corners) reads every id
+    of a rendered aprilgrid at the corners AprilGridTarget.tag_corners gives (Kalibr order BL,
+    BR, TR, TL; ids from the bottom-left, +x then +y); cv2.aruco with markerBorderBits=2 reads
+    the same ids."""
+    aprilgrid = pytest.importorskip("aprilgrid")
     tgt = AprilGridTarget(4, 5, 0.05, 0.3)
     r = Renderer(RADTAN)
-    T = make_T(Rotation.from_euler("xyz", [172, 12, 4], degrees=True).as_matrix(), [-0.17, -0.12, 0.75])
+    R = Rotation.from_euler("xyz", [165, 15, 4], degrees=True).as_matrix()
+    centre = np.array([5 * tgt.pitch - 0.015, 4 * tgt.pitch - 0.015, 0.0]) / 2
+    T = make_T(R, np.array([0.03, -0.02, 0.75]) - R @ centre)
     img, _ = _frame(r, 0.5, [(Patch(target_texture(tgt), shaded=False), T)])
+    g = _u8(img, 0.7)
+    dets = aprilgrid.Detector("t36h11").detect(g)
+    assert sorted(int(d.tag_id) for d in dets) == list(range(20))
+    errs = []
+    for d in dets:
+        truth, _ = RADTAN.project(tgt.tag_corners(int(d.tag_id)) @ T[:3, :3].T + T[:3, 3])
+        errs.append(np.asarray(d.corners).reshape(4, 2) - truth)
+    assert np.abs(np.concatenate(errs)).max() < 0.15
     params = cv2.aruco.DetectorParameters()
     params.markerBorderBits = 2
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
     det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11), params)
-    corners, ids, _ = det.detectMarkers(_u8(img, 0.7))
+    _, ids, _ = det.detectMarkers(g)
     assert ids is not None and sorted(ids.ravel().tolist()) == list(range(20))
-    errs = []
-    for c, i in zip(corners, ids.ravel()):
-        truth, _ = RADTAN.project(tgt.tag_corners(int(i)) @ T[:3, :3].T + T[:3, 3])
-        # aruco corner k is Kalibr corner (1, 0, 3, 2)[k] (kalibr.md §9)
-        errs.append(c.reshape(4, 2) - truth[[1, 0, 3, 2]])
-    assert np.abs(np.concatenate(errs)).max() < 0.3
 
 
 def _cube_patches(rig, T_cam_cube, edge=0.15):
