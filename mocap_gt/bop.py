@@ -212,6 +212,8 @@ def read_scene(scene_dir: Path) -> Scene:
 def list_scenes(dataset: Path, split: str | None = None) -> list[Path]:
     """Scene folders of a dataset (all splits, or one)."""
     dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise InputError("dataset folder not found", file=dataset)
     splits = [dataset / split] if split else [p for p in sorted(dataset.iterdir()) if p.is_dir()]
     out = []
     for sp in splits:

@@ -103,7 +103,7 @@ def _write_laser_csv(rec: Path, path: Path, rng, noise_m=0.001, every=3):
             w.writerow([fr["index"], f"{d:.4f}", "cube_center"])
 
 
-def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=4.0, r_sigma_deg=1.0, miss=0.05):
+def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=15.0, r_sigma_deg=2.0, miss=0.05):
     """Perturbed 'network' predictions in the BOP results CSV format (R row-major, t in mm)."""
     from scipy.spatial.transform import Rotation
     with open(path, "w", newline="") as f:
@@ -179,7 +179,7 @@ def run_demo(args) -> int:
     _write_predictions(dataset, preds, rng)
     run.cli("eval", "eval", dataset, preds, "--out", out / "eval.json")
     ev = load_json(out / "eval.json", keys_to_int=False)
-    run.figure("eval of perturbed predictions (4 mm, 1°)", _eval_text(ev))
+    run.figure("eval of perturbed predictions (15 mm, 2° noise, 5% missing)", _eval_text(ev))
     for fmt in ("linemod", "pvnet", "coco"):
         run.cli(f"export {fmt}", "export", dataset, "--format", fmt, "--out", out / f"export_{fmt}",
                 "--overwrite")
@@ -218,8 +218,9 @@ def _laser_text(rep: dict) -> str:
 def _eval_text(ev: dict) -> str:
     acc = ev.get("accuracy", {})
     parts = [f"ADD<{k}d {100 * v:.1f}%" for k, v in acc.items()]
-    if "mean_add_mm" in ev:
-        parts.append(f"mean ADD {ev['mean_add_mm']:.1f} mm")
+    if ev.get("mean_error_mm") is not None:
+        parts.append(f"mean {ev.get('metric', 'add').upper()} {ev['mean_error_mm']:.1f} mm")
+    parts.append(f"{100 * ev.get('missing_share', 0):.0f}% without prediction")
     return ", ".join(parts)
 
 

@@ -86,10 +86,24 @@ def _residuals(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
     return (p[:, :2] / z[:, None] - norm).ravel()
 
 
+def _rodrigues(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (3,) [rad] (cv2.Rodrigues: ~10x faster than
+    scipy's Rotation for a single rotation, which matters at several calls per frame)."""
+    return cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))[0]
+
+
+def _rvec(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
+
+
+def _T(rvec, tvec) -> np.ndarray:
+    return geo.make_T(_rodrigues(rvec), np.ravel(tvec))
+
+
 def _perturb(T: np.ndarray, d: np.ndarray) -> np.ndarray:
     """T with the left rotation perturbation d[:3] [rad] (camera frame) and translation d[3:] [m]."""
     out = T.copy()
-    out[:3, :3] = Rotation.from_rotvec(d[:3]).as_matrix() @ T[:3, :3]
+    out[:3, :3] = _rodrigues(d[:3]) @ T[:3, :3]
     out[:3, 3] = T[:3, 3] + d[3:]
     return out
 
@@ -113,12 +127,11 @@ def pose_covariance(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, sigma2: fl
 
 def refine_lm(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
     """Levenberg-Marquardt refinement (cv2.solvePnPRefineLM, K = I) of T_cam_cube (4, 4)."""
-    rvec, tvec = geo.T_to_rvec(T)
-    rvec = rvec.reshape(3, 1).copy()
-    tvec = tvec.reshape(3, 1).copy()
+    rvec = _rvec(T[:3, :3]).reshape(3, 1)
+    tvec = T[:3, 3].reshape(3, 1).copy()
     rvec, tvec = cv2.solvePnPRefineLM(obj.astype(np.float64), norm.astype(np.float64), np.eye(3),
                                       None, rvec, tvec, _LM_CRITERIA)
-    return geo.T_from_rvec(rvec.ravel(), tvec.ravel())
+    return _T(rvec, tvec)
 
 
 def joint_pnp(obj: np.ndarray, norm: np.ndarray, T_init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -131,7 +144,7 @@ def joint_pnp(obj: np.ndarray, norm: np.ndarray, T_init: np.ndarray | None = Non
         ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
         if not ok:
             raise ValueError("SQPnP failed")
-        T_init = geo.T_from_rvec(rvec.ravel(), tvec.ravel())
+        T_init = _T(rvec, tvec)
     T = refine_lm(T_init, obj, norm)
     r = _residuals(T, obj, norm)
     return T, float(r @ r)
@@ -148,7 +161,7 @@ def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray
                                             flags=cv2.SOLVEPNP_IPPE)
     out = []
     for rv, tv in zip(rvecs[:n], tvecs[:n]):
-        T = geo.T_from_rvec(np.ravel(rv), np.ravel(tv))
+        T = _T(rv, tv)
         if T[2, 3] <= 0:
             continue
         r = _residuals(T, obj_plane, norm)

@@ -11,7 +11,7 @@ calibration``; rendered into DIR/source unless --source names an existing one): 
 renders are about 8 s per frame here, far too slow for 3600 frames, so the source has N
 rendered poses (default 120 at 1 fps = a 2-minute trajectory) and each is held for
 30 / 1 frames with fresh sensor noise (sigma 1.5 grey levels) in every frame, so that the encoder
-and decoder see 3600 distinct frames (H.264, crf 20). The decode cost is that of a real
+and decoder see 3600 distinct frames (H.264 as a GoPro writes it: closed GOP of 15 frames, 2 B-frames, crf 23). The decode cost is that of a real
 2-minute 4K video; the calibrator examines every 12th frame by default.
 
 Prints one JSON line: seconds, frames, accuracy (focal error %, principal-point error px,
@@ -28,10 +28,14 @@ from pathlib import Path
 
 
 def build_video(source: Path, out: Path, fps: float = 30.0, seconds: float = 120.0,
-                noise: float = 1.5, crf: int = 20) -> Path:
+                noise: float = 1.5, crf: int = 23, gop: int = 15) -> Path:
+    """H.264 like a GoPro's (High profile, closed GOP of ``gop`` frames = 0.5 s, 2 B-frames)."""
+    from fractions import Fraction
+
+    import av
     import numpy as np
 
-    from mocap_gt.video import VideoReader, VideoWriter
+    from mocap_gt.video import VideoReader
 
     with VideoReader(source / "video.mp4") as r:
         frames = [f.image.copy() for f in r.frames(gray=True)]
@@ -40,15 +44,26 @@ def build_video(source: Path, out: Path, fps: float = 30.0, seconds: float = 120
     rng = np.random.default_rng(0)
     h, w = frames[0].shape
     t0 = time.perf_counter()
-    with VideoWriter(out, fps, (w, h), crf=crf, preset="veryfast") as vw:
+    tmp = out.with_name(out.stem + ".tmp" + out.suffix)
+    with av.open(str(tmp), "w") as c:
+        s = c.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+        s.width, s.height, s.pix_fmt = w, h, "yuv420p"
+        s.options = {"crf": str(crf), "preset": "veryfast",
+                     "x264-params": f"keyint={gop}:min-keyint={gop}:bframes=2:scenecut=0"}
+        chroma = np.full((h // 2, w // 2), 128, np.uint8)
         for i in range(n_out):
             src = frames[min(len(frames) - 1, int(i / hold))].astype(np.float32)
-            img = np.clip(src + rng.normal(0, noise, src.shape).astype(np.float32), 0, 255)
-            g = img.astype(np.uint8)
-            vw.write(np.repeat(g[:, :, None], 3, axis=2))
+            g = np.clip(src + rng.normal(0, noise, src.shape).astype(np.float32), 0, 255)
+            yuv = np.concatenate([g.astype(np.uint8), chroma.reshape(h // 4, w),
+                                  chroma.reshape(h // 4, w)])
+            for p in s.encode(av.VideoFrame.from_ndarray(yuv, format="yuv420p")):
+                c.mux(p)
             if i % 300 == 0:
                 print(f"  encoded {i}/{n_out} frames ({time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr, flush=True)
+        for p in s.encode():
+            c.mux(p)
+    tmp.rename(out)
     return out
 
 

@@ -87,11 +87,11 @@ def naive_baseline(video: Path, camera, rig) -> dict:
                 if not ok.all():
                     continue
                 tag = tags[d.tag_id]
-                obj = tag.corners_tag() if hasattr(tag, "corners_tag") else None
-                if obj is None:
-                    continue
-                okp, rvec, tvec = cv2.solvePnP(obj.astype(np.float64), xy.astype(np.float64), np.eye(3), None,
-                                               flags=cv2.SOLVEPNP_IPPE_SQUARE)
+                obj = tag.corners_tag()
+                # SOLVEPNP_IPPE_SQUARE wants the corners in the order (-s, s), (s, s), (s, -s), (-s, -s)
+                k = [3, 2, 1, 0]
+                okp, rvec, tvec = cv2.solvePnP(obj[k].astype(np.float64), xy[k].astype(np.float64), np.eye(3),
+                                               None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
                 if not okp:
                     continue
                 T_cam_tag = geo.T_from_rvec(rvec.ravel(), tvec.ravel())
@@ -121,8 +121,9 @@ def aprilcube_config(rig, order) -> dict:
             "faces": {f"tag{t.id}": [int(t.id)] for t in rig.tags}}
 
 
-def aprilcube_run(video: Path, camera, rig, work: Path, python: str | None) -> dict:
-    """Run aprilcube (Python API, no temporal filter) on every frame in its own interpreter."""
+def aprilcube_run(video: Path, camera, rig, work: Path, python: str | None, max_frames: int) -> dict:
+    """Run aprilcube (Python API, no temporal filter) on the first max_frames frames in its own
+    interpreter (it is slow: its accurate preset runs 13 adaptive thresholds per frame)."""
     if python is None:
         try:
             import aprilcube  # noqa: F401
@@ -133,20 +134,18 @@ def aprilcube_run(video: Path, camera, rig, work: Path, python: str | None) -> d
     if camera.model not in ("pinhole", "pinhole-radtan"):
         return {"skipped": f"aprilcube has no {camera.model} model"}
     K, dist = camera.cv_K_dist()
-    best = None
-    # which of our corners is aruco's TL: OpenCV's 36h11 codes are the official tags rotated by
-    # 180 degrees, so aruco's TL is the printed tag's BR; the reprojection error decides
-    for order in ((1, 0, 3, 2), (3, 2, 1, 0)):
-        cfg = work / f"aprilcube_{''.join(map(str, order))}.json"
-        cfg.write_text(json.dumps(aprilcube_config(rig, order)))
-        out = work / (cfg.stem + "_out.json")
-        subprocess.run([python, str(Path(__file__).resolve()), "--aprilcube-worker", str(video), str(cfg),
-                        json.dumps({"K": K.tolist(), "dist": dist.tolist()}), str(out)], check=True)
-        r = json.loads(out.read_text())
-        err = np.median([p["reproj"] for p in r["poses"].values()]) if r["poses"] else np.inf
-        if best is None or err < best[0]:
-            best = (err, r, order)
-    err, r, order = best
+    # aruco's corner order is [TL, TR, BR, BL] of the code as OpenCV stores it, which is the
+    # printed tag rotated by 180 degrees: aruco's TL is the printed tag's BR (our index 1)
+    # (checked: the other order labels only single-tag frames, 180 degrees off)
+    order = (1, 0, 3, 2)
+    cfg = work / "aprilcube_config.json"
+    cfg.write_text(json.dumps(aprilcube_config(rig, order)))
+    out = work / "aprilcube_out.json"
+    subprocess.run([python, str(Path(__file__).resolve()), "--aprilcube-worker", str(video), str(cfg),
+                    json.dumps({"K": K.tolist(), "dist": dist.tolist(), "max_frames": max_frames}), str(out)],
+                   check=True)
+    r = json.loads(out.read_text())
+    err = float(np.median([p["reproj"] for p in r["poses"].values()])) if r["poses"] else float("nan")
     T_cube_object = geo.invert(rig.T_object_cube)
     poses = {int(i): np.asarray(p["T_mm"], float).reshape(4, 4) for i, p in r["poses"].items()}
     for T in poses.values():
@@ -171,6 +170,8 @@ def _aprilcube_worker(video: str, cfg: str, intr: str, out: str):
         s.thread_type = "AUTO"
         t0 = time.perf_counter()
         for i, fr in enumerate(c.decode(s)):
+            if i >= intr["max_frames"]:
+                break
             n += 1
             res = det.process_frame(fr.to_ndarray(format="bgr24"), store_latest=False)
             if res.get("success") and not res.get("predicted"):
@@ -181,11 +182,12 @@ def _aprilcube_worker(video: str, cfg: str, intr: str, out: str):
                                      "version": aprilcube.__version__}))
 
 
-def accuracy(poses: dict, gt: dict) -> dict:
+def accuracy(poses: dict, gt: dict, n_frames: int | None = None) -> dict:
     """Per distance band: median translation error [mm] and [% of distance], median and max
     rotation error [deg], labelled share of frames with a tag of >= 30 px."""
     rows = {}
-    frames = {int(f["index"]): f for f in gt["frames"]}
+    frames = {int(f["index"]): f for f in gt["frames"]
+              if n_frames is None or int(f["index"]) < n_frames}
     for lo, hi in BANDS + [(0.0, 1e9)]:
         et, er, dist, n30, l30, nlab = [], [], [], 0, 0, 0
         for i, f in frames.items():
@@ -229,6 +231,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
     ap.add_argument("--aprilcube-python", help="python of a venv with aprilcube installed (it needs OpenCV < 5)")
+    ap.add_argument("--aprilcube-frames", type=int, default=30,
+                    help="aprilcube on the first N frames only (default 30; it is slow)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
 
@@ -268,7 +272,8 @@ def main(argv=None) -> int:
         base = naive_baseline(video, camera.scaled((info.width, info.height)), rig)
         print(f"  {base['fps']:.1f} frames/s", file=sys.stderr)
     print("aprilcube ...", file=sys.stderr)
-    cube = aprilcube_run(video, camera.scaled((info.width, info.height)), rig, work, a.aprilcube_python)
+    cube = aprilcube_run(video, camera.scaled((info.width, info.height)), rig, work, a.aprilcube_python,
+                         a.aprilcube_frames)
     print(f"  {cube.get('fps', 0):.1f} frames/s" if "fps" in cube else f"  {cube['skipped']}", file=sys.stderr)
 
     dec_fps = (dec["fps"] + dec2["fps"]) / 2
@@ -291,7 +296,8 @@ def main(argv=None) -> int:
         if base is not None:
             out["accuracy"]["baseline"] = accuracy(base["poses"], gt)
         if "poses" in cube:
-            out["accuracy"]["aprilcube"] = accuracy(cube["poses"], gt)
+            out["accuracy"]["aprilcube"] = accuracy(cube["poses"], gt, cube["frames"])
+            out["accuracy"]["process (same frames as aprilcube)"] = accuracy(proc["poses"], gt, cube["frames"])
 
     print()
     print(f"bench_process {out['date']}, {out['machine']['cpus']} CPUs, {info.width}x{info.height} "

@@ -610,14 +610,73 @@ def _container_duration(path) -> float | None:
         return None
 
 
+def _check_duration(src, last_t, step, fps, damage: list) -> None:
+    """Containers without a frame count (MKV, ...) still state their duration: a video that
+    ends well before it is reported as truncated."""
+    if last_t is None:
+        return
+    dur = _container_duration(src)
+    if dur and last_t + (step + 1.5) / fps < dur:
+        damage.append(f"video ends at {last_t:.2f} s of the {dur:.2f} s its header states "
+                      "(truncated?)")
+
+
+def _count_keyframes(path) -> int:
+    """Key-frame packets of the first video stream (demuxing only, no decoding)."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            return sum(1 for p in c.demux(s) if p.is_keyframe)
+    except (av.error.FFmpegError, IndexError):
+        return 0
+
+
+def _keyframes(path, kstep: int, fps: float, damage: list):
+    """Yield (frame index, time [s], grey (H, W) uint8) of every ``kstep``-th key frame,
+    decoding only those packets (key frames decode on their own). Frame indices are
+    round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
+    import av
+
+    from ..video import _luma
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        tb = float(s.time_base) if s.time_base else 1.0 / fps
+        t0 = None
+        k = -1
+        try:
+            for packet in c.demux(s):
+                if packet.size and not packet.is_keyframe:
+                    continue
+                if packet.size:
+                    k += 1
+                    if k % kstep:
+                        continue
+                for fr in packet.decode():
+                    if fr.pts is None:
+                        continue
+                    if t0 is None:
+                        t0 = (s.start_time or 0) * tb
+                    t = fr.pts * tb - t0
+                    yield int(round(t * fps)), t, _luma(fr).copy()
+        except av.error.FFmpegError as e:
+            damage.append(f"decode error after key frame {k}: {e}")
+
+
 def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
                    max_auto_frames: int = 300, workers: int = 2, progress: bool = True,
-                   min_tags: int | None = None, same_size: bool = True) -> RecordingScan:
+                   min_tags: int | None = None, same_size: bool = True,
+                   min_keyframes: int = 60) -> RecordingScan:
     """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
     detect the target in each examined frame (``workers`` threads; OpenCV releases the GIL).
 
-    every: stride; None = 1 for image folders and, for videos, the stride that examines at most
-    ``max_auto_frames`` frames. max_frames: stop after examining this many frames.
+    every: stride; None = 1 for image folders and, for videos, automatic: when the video has at
+    least ``min_keyframes`` key frames only key frames are decoded (every k-th, at most
+    ``max_auto_frames``), else every frame is decoded and every n-th examined (at most
+    ``max_auto_frames``). max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """
     import threading
@@ -651,25 +710,36 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     elif is_video(src) or src.is_file():
         reader = VideoReader(src)
         kind, n_total = "video", reader.info.n_frames
-        if every is None:
-            step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
-        else:
-            step = max(1, int(every))
+        fps = reader.info.fps or 30.0
+        n_key = _count_keyframes(src) if every is None else 0
+        if every is None and n_key >= min_keyframes:
+            # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
+            # would cost most of the decoding time and be near-duplicates anyway
+            kind = "video (key frames)"
+            kstep = max(1, math.ceil(n_key / max_auto_frames))
+            step = max(1, round((n_total or n_key) / n_key)) * kstep
 
-        def frames():
-            last_t = None
-            for fr in reader.frames(gray=True, stride=step):
-                last_t = fr.time_s
-                yield fr.index, fr.time_s, fr.image
-            if reader.damage:
-                damage.append(reader.damage)
-            elif last_t is not None:
-                # containers without a frame count (MKV, ...) still state their duration
-                dur = _container_duration(src)
-                fps = reader.info.fps or 30.0
-                if dur and last_t + (step + 1.5) / fps < dur:
-                    damage.append(f"video ends at {last_t:.2f} s of the {dur:.2f} s its header "
-                                  "states (truncated?)")
+            def frames():
+                last_t = None
+                for i, t, img in _keyframes(src, kstep, fps, damage):
+                    last_t = t
+                    yield i, t, img
+                _check_duration(src, last_t, step, fps, damage)
+        else:
+            if every is None:
+                step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
+            else:
+                step = max(1, int(every))
+
+            def frames():
+                last_t = None
+                for fr in reader.frames(gray=True, stride=step):
+                    last_t = fr.time_s
+                    yield fr.index, fr.time_s, fr.image
+                if reader.damage:
+                    damage.append(reader.damage)
+                else:
+                    _check_duration(src, last_t, step, fps, damage)
     n_expect = (n_total + step - 1) // step if n_total else None
     if max_frames is not None and n_expect is not None:
         n_expect = min(n_expect, int(max_frames))

@@ -197,16 +197,13 @@ class TargetDetector:
         ids, img_pts, obj_pts, tag_corners = [], [], [], {}
         rejected = 0
         if kept:
-            smooth = cv2.GaussianBlur(gray, (0, 0), 1.0)
             g = min(float(self.target.tag_spacing), 0.2)
             max_disp = self.max_subpix_disp / r
             for t, c in kept:
                 side = float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
                 # clean X-junction radius ~ min(spacing, border 0.2) * side; stay inside it
                 half = int(np.clip(0.75 * g * side, 2, 15))
-                ref = cv2.cornerSubPix(smooth, c.astype(np.float32).reshape(-1, 1, 2).copy(),
-                                       (half, half), (-1, -1), _SUBPIX_CRITERIA)
-                ref = ref.reshape(4, 2).astype(np.float64)
+                ref = _refine_smoothed(gray, c, half)
                 tag_corners[t] = ref
                 ok = np.linalg.norm(ref - c, axis=1) <= max_disp
                 rejected += int(np.sum(~ok))
@@ -255,6 +252,21 @@ class TargetDetector:
         return TargetObservation(
             frame=int(frame), time_s=float(time_s), image_size=(w, h), point_ids=idx,
             image_points=ref, object_points=self._obj_cb, n_found=1, usable=True)
+
+
+def _refine_smoothed(gray: np.ndarray, corners: np.ndarray, half: int) -> np.ndarray:
+    """cv2.cornerSubPix of ``corners`` (K, 2) [px] on a Gaussian-smoothed (sigma 1 px) copy of
+    the region around them only (cheaper than smoothing a whole 4K frame)."""
+    h, w = gray.shape
+    pad = half + 8
+    x0 = max(int(np.floor(corners[:, 0].min())) - pad, 0)
+    y0 = max(int(np.floor(corners[:, 1].min())) - pad, 0)
+    x1 = min(int(np.ceil(corners[:, 0].max())) + pad + 1, w)
+    y1 = min(int(np.ceil(corners[:, 1].max())) + pad + 1, h)
+    patch = cv2.GaussianBlur(gray[y0:y1, x0:x1], (0, 0), 1.0)
+    c = (corners - (x0, y0)).astype(np.float32).reshape(-1, 1, 2)
+    ref = cv2.cornerSubPix(patch, c, (half, half), (-1, -1), _SUBPIX_CRITERIA)
+    return ref.reshape(-1, 2).astype(np.float64) + (x0, y0)
 
 
 def detect_target(image: np.ndarray, target, **kw) -> TargetObservation:
