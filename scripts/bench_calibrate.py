@@ -8,11 +8,13 @@ Usage:
 
 Without --video the recording is made from a synthetic calibration recording (``mocap-gt synth
 calibration``; rendered into DIR/source unless --source names an existing one): exact 4K
-renders are about 8 s per frame here, far too slow for 3600 frames, so the source has N
-rendered poses (default 120 at 1 fps = a 2-minute trajectory) and each is held for
-30 / 1 frames with fresh sensor noise (sigma 1.5 grey levels) in every frame, so that the encoder
-and decoder see 3600 distinct frames (H.264 as a GoPro writes it: closed GOP of 15 frames, 2 B-frames, crf 23). The decode cost is that of a real
-2-minute 4K video; the calibrator examines every 12th frame by default.
+renders cost seconds per frame, far too slow for 3600 frames, so the source has N rendered
+poses (default 120) and each is held for 3600 / N frames, encoded as a GoPro does (H.264 High,
+closed GOP of 15 frames = 0.5 s, 2 B-frames, crf 23) with fresh sensor noise (sigma 1.5 grey
+levels) at every GOP start. Key frames therefore cost what real ones cost to decode; the
+frames in between are near-static and cheap to encode (a real 2-minute GoPro file is ~1 GB,
+this one smaller, so the demuxing I/O is lower than with a real file). The calibrator's
+default scan decodes key frames only (see mocap_gt.calib.calibrate.scan_recording).
 
 Prints one JSON line: seconds, frames, accuracy (focal error %, principal-point error px,
 largest model disagreement px over the image) and whether the 90 s goal is met.
@@ -51,11 +53,13 @@ def build_video(source: Path, out: Path, fps: float = 30.0, seconds: float = 120
         s.options = {"crf": str(crf), "preset": "veryfast",
                      "x264-params": f"keyint={gop}:min-keyint={gop}:bframes=2:scenecut=0"}
         chroma = np.full((h // 2, w // 2), 128, np.uint8)
+        yuv = None
         for i in range(n_out):
-            src = frames[min(len(frames) - 1, int(i / hold))].astype(np.float32)
-            g = np.clip(src + rng.normal(0, noise, src.shape).astype(np.float32), 0, 255)
-            yuv = np.concatenate([g.astype(np.uint8), chroma.reshape(h // 4, w),
-                                  chroma.reshape(h // 4, w)])
+            if i % gop == 0 or yuv is None:  # fresh sensor noise at every GOP start
+                src = frames[min(len(frames) - 1, int(i / hold))].astype(np.float32)
+                g = np.clip(src + rng.normal(0, noise, src.shape).astype(np.float32), 0, 255)
+                yuv = np.concatenate([g.astype(np.uint8), chroma.reshape(h // 4, w),
+                                      chroma.reshape(h // 4, w)])
             for p in s.encode(av.VideoFrame.from_ndarray(yuv, format="yuv420p")):
                 c.mux(p)
             if i % 300 == 0:

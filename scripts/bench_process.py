@@ -44,25 +44,26 @@ BANDS = [(1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0)]
 
 
 def decode_only(video: Path) -> dict:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     with VideoReader(video) as r:
         for fr in r.frames(gray=True):
             n += int(fr.image[0, 0] >= 0)  # touch the plane
-    dt = time.perf_counter() - t0
-    return {"frames": n, "seconds": dt, "fps": n / dt}
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms_per_frame": cpu / n * 1000}
 
 
 def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts: ProcessOptions) -> dict:
     camera, rig = load_camera(camera_file), load_rig_file(rig_file)
     scene_dir = work / "scene"
     shutil.rmtree(scene_dir, ignore_errors=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = process_video(video, scene_dir, camera, rig, opts, camera_file=camera_file, rig_file=rig_file,
                         video_sha256="-")
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     scene = read_scene(scene_dir)
     return {"frames": res.frames, "labelled": res.labelled, "seconds": dt, "fps": res.frames / dt,
+            "cpu_ms_per_frame": cpu / res.frames * 1000,
             "poses": {i: T for i, T in scene.poses.items()}}
 
 
@@ -231,6 +232,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
     ap.add_argument("--aprilcube-python", help="python of a venv with aprilcube installed (it needs OpenCV < 5)")
+    ap.add_argument("--no-aprilcube", action="store_true", help="skip aprilcube")
     ap.add_argument("--aprilcube-frames", type=int, default=30,
                     help="aprilcube on the first N frames only (default 30; it is slow)")
     ap.add_argument("--json", type=Path, help="write the results here")
@@ -260,10 +262,10 @@ def main(argv=None) -> int:
     opts = ProcessOptions(image_format=a.image_format, masks=not a.no_masks)
     print("decode-only ...", file=sys.stderr)
     dec = decode_only(video)
-    print(f"  {dec['fps']:.1f} frames/s", file=sys.stderr)
+    print(f"  {dec['fps']:.1f} frames/s, {dec['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
     print("process ...", file=sys.stderr)
     proc = run_process(video, camera_file, rig_file, work, opts)
-    print(f"  {proc['fps']:.1f} frames/s", file=sys.stderr)
+    print(f"  {proc['fps']:.1f} frames/s, {proc['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
     dec2 = decode_only(video)  # again: the machine is shared, bracket the process run
     print(f"decode-only again: {dec2['fps']:.1f} frames/s", file=sys.stderr)
     base = None
@@ -272,7 +274,7 @@ def main(argv=None) -> int:
         base = naive_baseline(video, camera.scaled((info.width, info.height)), rig)
         print(f"  {base['fps']:.1f} frames/s", file=sys.stderr)
     print("aprilcube ...", file=sys.stderr)
-    cube = aprilcube_run(video, camera.scaled((info.width, info.height)), rig, work, a.aprilcube_python,
+    cube = {"skipped": "--no-aprilcube"} if a.no_aprilcube else aprilcube_run(video, camera.scaled((info.width, info.height)), rig, work, a.aprilcube_python,
                          a.aprilcube_frames)
     print(f"  {cube.get('fps', 0):.1f} frames/s" if "fps" in cube else f"  {cube['skipped']}", file=sys.stderr)
 
@@ -286,6 +288,10 @@ def main(argv=None) -> int:
         "options": opts.to_dict(),
         "decode_only_fps": [dec["fps"], dec2["fps"]],
         "process_fps": proc["fps"], "process_ratio": proc["fps"] / dec_fps,
+        # CPU time of all threads per frame: less sensitive to other load on a shared machine
+        "decode_cpu_ms_per_frame": [dec["cpu_ms_per_frame"], dec2["cpu_ms_per_frame"]],
+        "process_cpu_ms_per_frame": proc["cpu_ms_per_frame"],
+        "cpu_ratio": (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2 / proc["cpu_ms_per_frame"],
         "process_labelled": proc["labelled"], "process_frames": proc["frames"],
         "baseline": None if base is None else {"fps": base["fps"], "labelled": base["labelled"],
                                                "ratio": base["fps"] / dec_fps},
@@ -303,19 +309,21 @@ def main(argv=None) -> int:
     print(f"bench_process {out['date']}, {out['machine']['cpus']} CPUs, {info.width}x{info.height} "
           f"{info.codec}, {dec['frames']} frames")
     print()
-    print("| method | frames/s | ratio to decode-only | labelled |")
-    print("|---|---:|---:|---:|")
-    print(f"| decode only (grey) | {dec_fps:.1f} | 1.00 | - |")
-    print(f"| process ({opts.image_format}, {opts.size[0]}x{opts.size[1]}) | {proc['fps']:.1f} | "
-          f"{out['process_ratio']:.2f} | {proc['labelled']}/{proc['frames']} |")
+    print("| method | frames/s | ratio to decode-only | CPU ms/frame | labelled |")
+    print("|---|---:|---:|---:|---:|")
+    dcpu = (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2
+    print(f"| decode only (grey) | {dec_fps:.1f} | 1.00 | {dcpu:.1f} | - |")
+    print(f"| process ({opts.image_format}, {opts.size[0]}x{opts.size[1]}{', masks' if opts.masks else ''}) | "
+          f"{proc['fps']:.1f} | {out['process_ratio']:.2f} (CPU-time ratio {out['cpu_ratio']:.2f}) | "
+          f"{proc['cpu_ms_per_frame']:.1f} | {proc['labelled']}/{proc['frames']} |")
     if base is not None:
-        print(f"| naive baseline | {base['fps']:.1f} | {out['baseline']['ratio']:.2f} | "
+        print(f"| naive baseline | {base['fps']:.1f} | {out['baseline']['ratio']:.2f} | - | "
               f"{base['labelled']}/{base['frames']} |")
     if "fps" in cube:
-        print(f"| aprilcube {cube['version']} (no filter) | {cube['fps']:.1f} | {cube['fps'] / dec_fps:.2f} | "
-              f"{cube['labelled']}/{cube['frames']} |")
+        print(f"| aprilcube {cube['version']} (no filter, first {cube['frames']} frames) | {cube['fps']:.2f} | "
+              f"{cube['fps'] / dec_fps:.2f} | - | {cube['labelled']}/{cube['frames']} |")
     else:
-        print(f"| aprilcube | skipped: {cube['skipped']} | | |")
+        print(f"| aprilcube | skipped: {cube['skipped']} | | | |")
     if gt is not None:
         print()
         print("| method | band | labelled | share (tag >= 30 px) | t median [mm] | t median [% dist] | "

@@ -171,3 +171,33 @@ def test_missing_recording(rec, tmp_path, capsys):
     code, so, se = _run(["calibrate", str(tmp_path / "nope.mp4"), "--target", str(rec.target),
                          "--out", str(tmp_path / "c.yaml")], capsys)
     assert code == 2 and "not found" in se
+
+
+def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
+    """Videos with enough key frames are scanned by decoding key frames only; the frames and
+    detections are those of a full decode at the same indices."""
+    import av
+
+    from mocap_gt.calib.calibrate import scan_recording
+    from mocap_gt.kalibr import read_target
+    from mocap_gt.video import VideoReader
+
+    v = tmp_path / "k2.mp4"
+    with VideoReader(rec.video) as r, av.open(str(v), "w") as c:
+        s = c.add_stream("libx264", rate=3)
+        s.width, s.height, s.pix_fmt = 640, 360, "yuv420p"
+        s.options = {"crf": "18", "x264-params": "keyint=2:min-keyint=2:bframes=1:scenecut=0"}
+        for f in r.frames(gray=False):
+            for p in s.encode(av.VideoFrame.from_ndarray(f.image, format="bgr24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    tgt = read_target(rec.target)
+    fast = scan_recording(v, tgt, progress=False, min_keyframes=10)
+    assert fast.kind == "video (key frames)"
+    assert [o.frame for o in fast.observations] == list(range(0, 36, 2))
+    full = {o.frame: o for o in scan_recording(v, tgt, every=1, progress=False).observations}
+    for o in fast.observations:
+        assert np.array_equal(o.point_ids, full[o.frame].point_ids)
+        assert np.allclose(o.image_points, full[o.frame].image_points)
+        assert abs(o.time_s - full[o.frame].time_s) < 1e-9

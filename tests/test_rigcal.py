@@ -51,7 +51,7 @@ def test_bundle_recovers_tag_placement():
         T = geo.make_T(Rotation.random(random_state=k).as_matrix(),
                        [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.5)])
         frames.append(detections(true, T, 0.3, rng))
-    res = calibrate_rig(CAM, nominal, frames, reference=0)
+    res = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
     before = relative_errors(nominal, true, 0)
     after = relative_errors(res.rig, true, 0)
     assert max(v[0] for v in before.values()) > 1.5 and max(v[1] for v in before.values()) > 1.0
@@ -111,7 +111,7 @@ def test_rig_calibrate_cli_end_to_end(tmp_path, capsys):
     save_rig(nominal, tmp_path / "rig.yaml")
     rc = main(["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
                "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"),
-               "--reference", "4", "--no-progress"])
+               "--reference", "4", "--gauge", "reference", "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "moved [mm]" in out and "(reference)" in out
@@ -147,7 +147,7 @@ def test_gauge_all_aligns_the_layout_to_the_nominal_one():
         T = geo.make_T(Rotation.random(random_state=100 + k).as_matrix(),
                        [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
         frames.append(detections(true, T, 0.2, rng))
-    ref = calibrate_rig(CAM, nominal, frames, reference=0)
+    ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
     alln = calibrate_rig(CAM, nominal, frames, reference=0, gauge="all")
     # same layout (relative poses) ...
     for tid, (mm, deg) in relative_errors(alln.rig, ref.rig, 0).items():
@@ -181,6 +181,6 @@ def test_gauge_planes_recovers_the_cube_frame_from_in_plane_gluing_errors():
         for t in true.tags:
             dt, dr = geo.pose_error(res.rig.tag(t.id).T_cube_tag, t.T_cube_tag)
             assert dt * 1e3 < tol_mm and np.degrees(dr) < tol_deg, (gauge, t.id, dt, dr)
-    ref = calibrate_rig(CAM, nominal, frames, reference=0)
+    ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
     dt, dr = geo.pose_error(ref.rig.tag(1).T_cube_tag, true.tag(1).T_cube_tag)
     assert dt * 1e3 > 1.0 or np.degrees(dr) > 0.5

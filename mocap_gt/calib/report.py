@@ -94,7 +94,8 @@ def summary_lines(result) -> list[str]:
     if cam.distortion:
         out.append(f"  distortion {_arr(cam.distortion)} +- {_arr(result.sigma_distortion)}")
     if st:
-        out.append(f"  frames examined {st['n_frames_examined']} (every {st['every']}), with target "
+        how = "key frames only, " if "key frames" in st.get("kind", "") else ""
+        out.append(f"  frames examined {st['n_frames_examined']} ({how}every {st['every']}), with target "
                    f"{st['n_frames_with_target']}, usable {st['n_views_usable']}, used "
                    f"{st['n_views_used']}")
     out.append("  reprojection error [%.4f, %.4f] +- [%.4f, %.4f] px, rms %.4f px, %d outlier "

@@ -5,7 +5,9 @@ borders): on the real EuRoC frames it finds 36/36 tags where OpenCV's ArucoDetec
 (DICT_APRILTAG_36h11, markerBorderBits=2) finds 26-35 (measured, see the calibration report
 of issue 3). Around it we follow Kalibr's rules (kalibr.md §3):
 
-* the quad finder runs on a decimated copy of large images (longest side <= ``detect_max_side``);
+* the quad finder runs on a decimated copy of large images (longest side <= ``detect_max_side``,
+  default 1000 px as the package's own threshold; on synthetic 4K frames it found more tags
+  than 1280 or 1600 px, and is faster);
   the corners are then refined at full resolution with ``cv2.cornerSubPix`` (X-junctions thanks
   to the grid's corner squares). The refinement runs on a lightly smoothed image (Gaussian,
   sigma 1 px) with a window that scales with the tag size in pixels; on the EuRoC frames this
@@ -19,7 +21,10 @@ Checkerboards use ``cv2.findChessboardCorners`` (adaptive threshold, normalise, 
 Kalibr) on the decimated image and ``cv2.cornerSubPix`` at full resolution; the whole board
 must be seen.
 
-Pixel coordinates everywhere are OpenCV's: integer values are pixel centres. A pixel (i, j)
+Pixel coordinates everywhere are OpenCV's: integer values are pixel centres. The ``aprilgrid``
+package's corners come from contour pixels refined by cv2.cornerSubPix, i.e. already in this
+convention (no 0.5 px shift, unlike pupil-apriltags); checked on exact synthetic frames (mean
+corner error < 0.03 px, tests/test_calib_detect.py). A pixel (i, j)
 of an image decimated by a factor ``r`` (small = r * full) covers full-resolution coordinates
 [(i - 0.5) / r, (i + 0.5) / r), so small coordinates map as ``full = (small + 0.5) / r - 0.5``.
 """
@@ -134,7 +139,7 @@ class TargetDetector:
     """
 
     def __init__(self, target, *, min_tags: int | None = None, border_px: float = 4.0,
-                 max_subpix_disp: float = math.sqrt(1.5), detect_max_side: int = 1280):
+                 max_subpix_disp: float = math.sqrt(1.5), detect_max_side: int = 1000):
         self.target = target
         self.border_px = float(border_px)
         self.max_subpix_disp = float(max_subpix_disp)

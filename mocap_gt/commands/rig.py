@@ -27,12 +27,12 @@ def add_arguments(p: argparse.ArgumentParser):
     c.add_argument("--out", required=True, metavar="RIG_CALIBRATED", help="calibrated rig YAML to write")
     c.add_argument("--reference", type=int, default=None, metavar="ID",
                    help="tag id held at its nominal pose (default: the tag seen with others most often)")
-    c.add_argument("--gauge", choices=("reference", "all", "planes"), default="reference",
-                   help="how the calibrated cube frame is tied to the nominal one. reference: the "
-                        "reference tag keeps its nominal pose (default); all: the calibrated "
-                        "layout is aligned to the nominal one over all tag corners (least "
-                        "squares), averaging the gluing errors; planes: aligned along the face "
-                        "normals only (gluing errors are mostly within the face)")
+    c.add_argument("--gauge", choices=("reference", "all", "planes"), default="planes",
+                   help="how the calibrated cube frame is tied to the nominal one. planes "
+                        "(default): the calibrated layout is aligned to the nominal face planes "
+                        "(gluing errors lie mostly within a face; needs 3 non-parallel faces, "
+                        "else falls back to reference); all: aligned over all tag corners "
+                        "(least squares); reference: the reference tag keeps its nominal pose")
     c.add_argument("--stride", type=int, default=1, metavar="N",
                    help="use every N-th frame (default: 1)")
     c.add_argument("--max-frames", type=int, default=400, metavar="N",
@@ -85,11 +85,15 @@ def run(args) -> int:
                         huber_px=args.huber_px, gauge=args.gauge)
     out = save_rig(res.rig, Path(args.out))
     print(f"frames used: {res.n_frames} (of {len(frames)}), tag observations: {res.n_observations}, "
-          f"reference tag: {res.reference}")
+          f"reference tag: {res.reference}, gauge: {res.gauge}")
+    seen = {c.tag_id for c in res.corrections}
+    unseen = sorted(rig.ids - seen)
+    if unseen:
+        print(f"never seen together with other tags (kept nominal): {unseen}")
     print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated")
     print(f"{'tag':>5} {'frames':>7} {'moved [mm]':>11} {'turned [deg]':>13}")
     for c in res.corrections:
-        note = "  (reference)" if c.tag_id == res.reference and args.gauge == "reference" else ""
+        note = "  (reference)" if c.tag_id == res.reference and res.gauge == "reference" else ""
         print(f"{c.tag_id:>5} {c.n_frames:>7} {c.translation * 1e3:>11.2f} "
               f"{np.degrees(c.rotation):>13.3f}{note}")
     print(f"wrote {out}")

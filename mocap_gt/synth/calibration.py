@@ -151,13 +151,14 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
                                  frames: int = 300, fps: float = 30.0, seed: int = 0,
                                  target: str | AprilGridTarget | CheckerboardTarget = "aprilgrid",
                                  camera: Camera | None = None, sensor: SensorConfig | None = None,
-                                 samples: int = 21, crf: int = 18, preset: str = "ultrafast",
+                                 samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
                                  progress: bool | None = None) -> CalibrationRecording:
     """Render a calibration recording into folder ``out`` (see the module docstring).
 
     model/resolution: the GoPro-like default lens (:func:`gopro_camera`), or ``camera`` given
     explicitly; frames at ``fps`` [Hz]; ``target``: "aprilgrid" | "checkerboard" or a target;
-    sensor: motion blur / lens blur / noise settings; crf: H.264 quality (lower = better).
+    sensor: motion blur / lens blur / noise settings; samples: sub-pixel rays per edge pixel
+    (default 21, 13 above 1920 px width); crf, preset: H.264 quality (lower crf = better).
     The outputs are written under temporary names and renamed at the end, so an interrupted
     run leaves earlier results in ``out`` intact.
     """

@@ -6,28 +6,34 @@ image; a warped pinhole render would put the tag edges where a homography puts t
 the lens does. Here every pixel is traced instead:
 
 * a pixel's value is the mean of ``samples`` rays through points of the pixel's square
-  (pixel centres at integer coordinates, OpenCV convention); the rays of all pixel centres are
-  computed once per camera with ``Camera.unproject`` (exact inverse of the lens model) and
-  cached; rays through sub-pixel points are a quadratic interpolation of the 3 x 3 cached
-  neighbour rays (third-order error, < 1e-6 px for lens distortions like a GoPro's; tested);
-* each ray is intersected with the plane of each target (a "patch") and the texture is looked
-  up analytically at the hit point (tag bits, grid squares), so edges are exactly where the
-  lens model puts them;
-* pixels whose centre ray sees one colour and whose neighbours all see the same colour are
-  taken from the centre ray alone; only pixels near an edge (and all pixels of patches whose
-  features are smaller than 3 px) are super-sampled (adaptive super-sampling). The sub-pixel
-  points form a Fibonacci lattice, so an edge of any direction is resolved in 1/samples px
-  steps rather than the 1/sqrt(samples) of a square grid.
+  (pixel centres at integer coordinates, OpenCV convention). The undistorted normalised
+  coordinates (the ray (x, y, 1)) of all pixel centres are computed once per camera with
+  ``Camera.normalize`` (exact inverse of the lens model) and cached (float32); those of
+  sub-pixel points are a quadratic interpolation of the 3 x 3 cached neighbours (third-order
+  error; < 2e-3 px including the float32 rounding, tested against the exact inverse);
+* each ray is intersected with the plane of each target (a "patch": exact plane homography
+  of the normalised coordinates) and the texture is looked up analytically at the hit point
+  (tag bits, grid squares), so edges are exactly where the lens model puts them;
+* pixels whose centre ray and all 8 neighbours see the same colour of the same patch keep
+  the centre value; only pixels at an edge (and all pixels of patches whose features are
+  smaller than 3 px) are super-sampled (adaptive super-sampling). The sub-pixel points are a
+  Fibonacci lattice (an edge of any direction is resolved in 1/samples px steps) shifted per
+  pixel by a hash of its position (so the coverage estimate is unbiased and quantisation
+  errors average out along an edge). Tested: the covered area of a square seen through a
+  distorted lens equals the area inside its exactly projected outline to 3e-4.
 
 Around the targets: an object mesh (triangles, flat Lambert shading, z-buffered: one
-``cv2.fillConvexPoly`` per triangle, each pixel's depth the exact intersection of its ray with
-the triangle's plane) is the layer the patches are depth-tested against, and a textured background panorama at infinity (:class:`Panorama`) is the layer
-behind everything. Mesh triangles are straight in the image between exactly projected
-vertices: meshes are not metrology targets (they are subdivided so that the error is small).
+``cv2.fillConvexPoly`` per triangle, each pixel's depth the exact intersection of its ray
+with the triangle's plane; back faces of closed meshes culled) is the layer the patches are
+depth-tested against, and a textured background panorama at infinity (:class:`Panorama`) is
+the layer behind everything. Mesh triangles are straight in the image between exactly
+projected vertices and not anti-aliased: meshes are context (masks, blur), not metrology
+targets (they are subdivided so that the bow of a distorted edge stays around a pixel).
 
-Frame synthesis (:class:`FrameSynth`): motion blur (mean of sub-frame renders over the
-exposure for the targets and the mesh; a directional kernel for the background), a Gaussian
-lens blur, signal-dependent noise, 8-bit output (H.264 compression is done by the writer).
+Frame synthesis (:class:`FrameSynth`): motion blur (the exact render at the frame time warped
+to sub-frames of the exposure by fitted homographies; a directional kernel for the
+background), a Gaussian lens blur, signal-dependent noise, 8-bit output (H.264 compression is
+done by the writer).
 
 Image values are float32 in [0, 1] inside, uint8 BGR at the output.
 """
@@ -38,7 +44,6 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
-from scipy.linalg import fractional_matrix_power
 
 from ..camera import Camera
 from ..errors import InputError
@@ -231,23 +236,29 @@ class Patch:
 
 @dataclass(frozen=True, eq=False)
 class Mesh:
-    """Triangles (vertices (N, 3) [m] in the mesh frame, faces (M, 3) int), reflectance."""
+    """Triangles (vertices (N, 3) [m] in the mesh frame, faces (M, 3) int), reflectance.
+    ``closed``: watertight with outward (counter-clockwise) faces, so back faces are culled."""
 
     vertices: np.ndarray
     faces: np.ndarray
     albedo: float = 0.55
+    closed: bool = False
 
     @staticmethod
     def from_arrays(vertices, faces, albedo: float = 0.55, max_edge: float | None = 0.04) -> "Mesh":
         """Subdivide (trimesh) until no edge is longer than ``max_edge`` [m], so that straight
         triangle edges stay close to their curved images under lens distortion."""
+        import trimesh
+
         v = np.asarray(vertices, float).reshape(-1, 3)
         f = np.asarray(faces, np.int64).reshape(-1, 3)
         if max_edge:
             import trimesh.remesh
 
             v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=12)
-        return Mesh(np.asarray(v, float), np.asarray(f, np.int64), float(albedo))
+        tm = trimesh.Trimesh(v, f, process=False)
+        closed = bool(tm.is_watertight and tm.is_winding_consistent and tm.volume > 0)
+        return Mesh(np.asarray(v, float), np.asarray(f, np.int64), float(albedo), closed)
 
 
 @dataclass(frozen=True)
@@ -390,6 +401,9 @@ class Renderer:
         keep = nn > 1e-12
         f, tri, n = f[keep], tri[keep], n[keep] / nn[keep, None]
         d = np.einsum("ij,ij->i", n, tri[:, 0])      # plane n . p = d
+        if mesh.closed:                              # back faces of a closed mesh are hidden
+            front = d < 0
+            f, tri, n, d = f[front], tri[front], n[front], d[front]
         shade = 0.35 + 0.65 * np.abs(n @ light_cam)  # two-sided Lambert
         pts = np.round((uv[f] - [x0, y0]) * 16.0).astype(np.int32)  # 4 fractional bits
         w, h = x1 - x0, y1 - y0
@@ -763,8 +777,12 @@ class FrameSynth:
     """
 
     def __init__(self, camera: Camera, seed: int, sensor: SensorConfig = SensorConfig(),
-                 samples: int = 21, light_world=(0.3, 0.2, -1.0)):
+                 samples: int | None = None, light_world=(0.3, 0.2, -1.0)):
         self.camera = camera
+        # sub-pixel rays per edge pixel: the per-pixel lattice shift makes each pixel's
+        # coverage unbiased, so above 1920 px width (many pixels per edge) 13 suffice
+        if samples is None:
+            samples = 21 if camera.width <= 1920 else 13
         self.renderer = Renderer(camera, samples)
         self.panorama = Panorama(seed, width=int(min(8192, max(2048, 2 ** np.ceil(
             np.log2(2 * np.pi * camera.fu_fv_pu_pv[0] / 2.0))))))
@@ -841,14 +859,20 @@ class FrameSynth:
             while motion / n_sub > 1.5 and n_sub < sen.max_subframes:
                 n_sub *= 2
             if n_sub > 1:
-                G, _ = cv2.findHomography(uv_mid[ok], ends[0][0][ok], 0)
-                F, _ = cv2.findHomography(uv_mid[ok], ends[1][0][ok], 0)
-                if G is not None and F is not None:
-                    whole = F @ np.linalg.inv(G)                    # start -> end of exposure
-                    whole /= np.cbrt(np.linalg.det(whole))
-                    step = np.real(fractional_matrix_power(whole, 1.0 / n_sub))
-                    half = np.real(fractional_matrix_power(step, 0.5))
-                    blur = (n_sub, half @ G, step)
+                # homographies fitted to the projected scene points: mid -> first sub-frame
+                # (start + exposure / 2n) and one sub-frame step (first -> second)
+                t_first = t - sen.exposure_s / 2 + sen.exposure_s / (2 * n_sub)
+                uv = []
+                for tt in (t_first, t_first + sen.exposure_s / n_sub):
+                    _, pp, mm = scene(tt)
+                    uv.append(self._project_items(list(pp) + list(mm), pts))
+                sel = ok & uv[0][1] & uv[1][1]
+                first = step = None
+                if np.count_nonzero(sel) >= 4:
+                    first, _ = cv2.findHomography(uv_mid[sel], uv[0][0][sel], 0)
+                    step, _ = cv2.findHomography(uv[0][0][sel], uv[1][0][sel], 0)
+                if first is not None and step is not None:
+                    blur = (n_sub, first, step)
         region = self.renderer.footprint(patches_mid, meshes_mid)
         if region is not None:
             if blur:  # grow the region by the motion so the warped copies fit
@@ -878,14 +902,20 @@ class FrameSynth:
             x0, y0, x1, y1 = region
             img = bg.copy()
             img[y0:y1, x0:x1] = P + (1.0 - A) * bg[y0:y1, x0:x1]
-        img = cv2.multiply(img, 255.0)
-        if sen.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), sen.blur_sigma_px)
-        # noise: sigma = sqrt(read^2 + shot^2 I); the unit normal field is a random window of
-        # a pre-drawn field twice the frame size (drawing 8 M normals per 4K frame is slow)
-        sigma = cv2.sqrt(cv2.addWeighted(img, sen.shot_noise ** 2, img, 0.0, sen.read_noise ** 2))
+            if sen.blur_sigma_px > 0:
+                # lens blur where the sharp renders are (the background is smooth already)
+                m = int(np.ceil(3 * sen.blur_sigma_px)) + 1
+                X0, Y0 = max(0, x0 - m), max(0, y0 - m)
+                X1, Y1 = min(cam.width, x1 + m), min(cam.height, y1 + m)
+                img[Y0:Y1, X0:X1] = cv2.GaussianBlur(img[Y0:Y1, X0:X1], (0, 0), sen.blur_sigma_px)
+        # noise: sigma = sqrt(read^2 + shot^2 I) [grey levels] looked up per rounded level; the
+        # unit normal field is a random window of a pre-drawn field twice the frame size
+        # (drawing 8 M normals per 4K frame is slow); values stay in [0, 1] until the output
+        levels = np.arange(256, dtype=np.float32)
+        table = (np.sqrt(sen.read_noise ** 2 + sen.shot_noise ** 2 * levels) / 255.0).astype(np.float32)
+        sigma = cv2.LUT(cv2.convertScaleAbs(img, alpha=255.0), table)     # img >= 0
         h, w = img.shape
         oy = int(self.rng.integers(0, self._noise.shape[0] - h + 1))
         ox = int(self.rng.integers(0, self._noise.shape[1] - w + 1))
-        img = cv2.add(img, cv2.multiply(self._noise[oy:oy + h, ox:ox + w], sigma))
-        return cv2.addWeighted(img, 1.0, img, 0.0, 0.0, dtype=cv2.CV_8U), stats
+        noise = cv2.multiply(self._noise[oy:oy + h, ox:ox + w], sigma)
+        return cv2.addWeighted(img, 255.0, noise, 255.0, 0.0, dtype=cv2.CV_8U), stats

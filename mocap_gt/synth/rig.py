@@ -116,7 +116,7 @@ def _shaft_mesh(rig: Rig) -> Mesh | None:
         m = trimesh.creation.cylinder(radius=s.radius, height=s.length, sections=24)
     T = s.T_frame_shaft if s.frame == "object" else rig.T_object_cube @ s.T_frame_shaft
     v = np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3]
-    return Mesh.from_arrays(v, m.faces, albedo=0.3, max_edge=0.03)
+    return Mesh.from_arrays(v, m.faces, albedo=0.3, max_edge=0.08)
 
 
 def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: int):
@@ -166,14 +166,15 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
                          camera: Camera | None = None, sensor: SensorConfig | None = None,
-                         samples: int = 21, crf: int = 18, preset: str = "ultrafast",
+                         samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
                          draw_object: bool = True, progress: bool | None = None) -> RigRecording:
     """Render a rig recording into folder ``out`` (see the module docstring).
 
     rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
     lens of :func:`gopro_camera` unless ``camera`` is given; distance: (min, max) [m] of the
     camera to the object origin; placement_error: (mm, deg) of the tags' glue errors (see
-    :func:`placement_errors`); draw_object: draw the object's mesh (needs its URDF).
+    :func:`placement_errors`); draw_object: draw the object's mesh (needs its URDF); samples:
+    sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
     from ..bop import save_json
     from ..video import VideoWriter
@@ -213,7 +214,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         from ..model import load_rig_model
 
         om = load_rig_model(nominal)
-        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.08))
+        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
     shaft = _shaft_mesh(nominal)
     if shaft is not None:
         meshes.append(shaft)
