@@ -5,14 +5,20 @@ centres at +0.5) and in undistorted normalised coordinates (``camera.normalize``
 knows no lens distortion). Ids that are not in the rig and detections with more corrected bits
 than ``max_hamming`` are dropped.
 
-Speed. A 4K frame is expensive to search for quads. After a detection the detector predicts
-where the cube will be in the next frame (last corners shifted by their velocity in px/frame),
-crops a region of interest around it (margin ``roi_margin`` x the cube's pixel extent, at least
-``roi_min_margin_px``) and detects there, with ``quad_decimate`` chosen so the smallest tag of
-the last frame stays about ``target_decimated_px`` px long after decimation (quads are found on
-the decimated image; ``refine_edges`` fits the edges on the full-resolution image, so corner
-accuracy does not depend on the decimation). When the ROI yields no rig tag the full frame is
-searched (decimated by ``full_decimate``).
+Speed. A 4K frame is expensive to search for quads (measured, busy machine: ~0.45-0.9 s at
+quad_decimate 2, 2.5-4 s at 1). After a detection the detector predicts where the cube will be
+in the next frame (last corners shifted by their velocity in px/frame), crops a region of
+interest around it (margin ``roi_margin`` x the cube's pixel extent, at least
+``roi_min_margin_px``) and detects there (measured 6-15 ms). The scale follows the largest tag
+of the last frame: big tags are searched decimated (``decimate_px`` px of tag edge per
+decimation step: a neighbouring face seen at a grazing angle must still be found), small ones
+(< ``upsample_below_px``) on a 2x upsampled crop: far away the white quiet zone of a 13 cm tag
+on a 15 cm cube is 1-2 px wide and the quad segmentation merges neighbouring tags; upsampled
+they were found (measured on 4K synth frames: 35-45 px tags next to another face missed at full
+resolution, found 2x upsampled, corner error 0.1-0.3 px). Quads are found on the decimated
+image; ``refine_edges`` fits the edges on the full-resolution image, so corner accuracy does not
+depend on the decimation. When the ROI yields no rig tag the full frame is searched (decimated
+by ``full_decimate``); the last region stays in use for ``keep_lost`` frames.
 
 One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector across threads.
 """
@@ -42,7 +48,7 @@ class DetectStats:
 
     mode: str                 # "roi" | "full" | "roi+full"
     roi: tuple[int, int, int, int] | None   # (x0, y0, x1, y1) [px] of the ROI searched
-    decimate: float
+    decimate: float           # effective quad decimation (0.5 = the ROI was upsampled 2x)
 
 
 def pupil_detector(**kwargs):
@@ -78,10 +84,13 @@ class TagDetector:
     max_hamming: reject detections with more corrected bits (pupil corrects up to 2).
     roi: track the cube with a region of interest (False = always the full frame).
     full_decimate: quad_decimate of full-frame searches.
-    target_decimated_px: tag edge [px] to keep after decimation in the ROI (>= ~25-30 px).
+    upsample_below_px: when the largest tag of the last frame is shorter than this [px], the ROI
+        is upsampled 2x (bicubic) and mildly sharpened before detection.
+    decimate_px: otherwise the ROI is decimated by floor(largest tag edge / decimate_px) [px].
     max_decimate: cap of the ROI decimation.
     roi_margin: ROI margin as a fraction of the predicted cube extent [px/px].
     roi_min_margin_px: minimum ROI margin [px].
+    keep_lost: frames for which the last region is still searched (growing) after a miss.
     quad_sigma: Gaussian blur of the segmentation [px] (0 = none).
     refine_edges: pupil's edge refinement on the full-resolution image.
     subpix: additionally refine the corners with cv2.cornerSubPix on the full-resolution image.
@@ -93,64 +102,90 @@ class TagDetector:
     """
 
     def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
-                 full_decimate: float = 2.0, target_decimated_px: float = 30.0,
-                 max_decimate: float = 6.0, roi_margin: float = 0.6, roi_min_margin_px: int = 48,
-                 quad_sigma: float = 0.0, refine_edges: bool = True, subpix: bool = False,
-                 decode_sharpening: float = 0.25, nthreads: int = 1):
+                 full_decimate: float = 2.0, upsample_below_px: float = 110.0,
+                 decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.6,
+                 roi_min_margin_px: int = 48, keep_lost: int = 10, quad_sigma: float = 0.0,
+                 refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
+                 nthreads: int = 1):
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
         self.max_hamming = int(max_hamming)
         self.roi = bool(roi)
         self.full_decimate = float(full_decimate)
-        self.target_decimated_px = float(target_decimated_px)
+        self.upsample_below_px = float(upsample_below_px)
+        self.decimate_px = float(decimate_px)
         self.max_decimate = float(max_decimate)
         self.roi_margin = float(roi_margin)
         self.roi_min_margin_px = int(roi_min_margin_px)
+        self.keep_lost = int(keep_lost)
         self.subpix = bool(subpix)
         self._det = pupil_detector(families=family, nthreads=int(nthreads),
-                                             quad_decimate=self.full_decimate,
-                                             quad_sigma=float(quad_sigma),
-                                             refine_edges=int(bool(refine_edges)))
+                                   quad_decimate=self.full_decimate, quad_sigma=float(quad_sigma),
+                                   refine_edges=int(bool(refine_edges)))
         # pupil's constructor applies int() to decode_sharpening: write the struct field
         self._det.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
-        self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) of last frame
+        self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
         self._velocity = np.zeros(2)                        # px / call, of the tags' centroid
+        self._missed = 0                                    # calls since the last detection
         self.stats: DetectStats | None = None
 
     def reset(self):
         """Forget the tracked region (next call searches the full frame)."""
         self._last = None
         self._velocity = np.zeros(2)
+        self._missed = 0
 
     # ---------------------------------------------------------------------------------------
-    def _run(self, img: np.ndarray, decimate: float, x0: int = 0, y0: int = 0) -> list:
-        self._det.tag_detector_ptr.contents.quad_decimate = float(decimate)
+    def _run(self, img: np.ndarray, scale: float, x0: int = 0, y0: int = 0) -> list:
+        """Detect in img; scale < 1 decimates the quad search (pupil quad_decimate = 1/scale),
+        scale 2 upsamples the image first. Returns [(id, corners_px (4, 2), hamming, margin)]
+        in OpenCV pixel centres of the full frame."""
+        import cv2
+
         img = np.ascontiguousarray(img)
+        if scale > 1.0:
+            # upsampling helps the quad segmentation of small tags whose white quiet zone is
+            # only 1-2 px wide (a 13 cm tag on a 15 cm cube); a mild unsharp mask restores the
+            # contrast the lens blur took from those thin gaps
+            blur = cv2.GaussianBlur(img, (0, 0), 1.5)
+            img = cv2.addWeighted(img, 2.0, blur, -1.0, 0)
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+            self._det.tag_detector_ptr.contents.quad_decimate = 1.0
+        else:
+            self._det.tag_detector_ptr.contents.quad_decimate = float(1.0 / scale)
         out = []
         for d in self._det.detect(img):
             if d.tag_id not in self.ids or d.hamming > self.max_hamming:
                 continue
-            c = np.asarray(d.corners, float) + np.array([x0 - 0.5, y0 - 0.5])
-            out.append((int(d.tag_id), c, int(d.hamming), float(d.decision_margin)))
+            c = np.asarray(d.corners, float)
+            # pupil centres are at +0.5; cv2.resize maps OpenCV centres x' -> (x' + 0.5)/s - 0.5
+            c = (c / scale - 0.5) if scale > 1.0 else (c - 0.5)
+            out.append((int(d.tag_id), c + np.array([x0, y0], float), int(d.hamming),
+                        float(d.decision_margin)))
         return out
 
     def predicted_roi(self, shape) -> tuple[tuple[int, int, int, int], float] | None:
-        """((x0, y0, x1, y1) [px], decimation) predicted for the next frame, or None (lost)."""
+        """((x0, y0, x1, y1) [px], scale) predicted for the next frame, or None (lost).
+        scale: 2 = upsampled, 1 = full resolution, 1/n = quads searched decimated by n."""
         if not self._last:
             return None
         h, w = shape
         pts = np.vstack(list(self._last.values())) + self._velocity
         lo, hi = pts.min(0), pts.max(0)
         extent = float(max(hi - lo))
-        m = max(self.roi_margin * extent, self.roi_min_margin_px) + float(np.abs(self._velocity).max())
+        m = (max(self.roi_margin * extent, self.roi_min_margin_px) * (1.0 + 0.5 * self._missed)
+             + float(np.abs(self._velocity).max()))
         x0, y0 = int(max(0, np.floor(lo[0] - m))), int(max(0, np.floor(lo[1] - m)))
         x1, y1 = int(min(w, np.ceil(hi[0] + m))), int(min(h, np.ceil(hi[1] + m)))
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
-        edges = [np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min() for c in self._last.values()]
-        dec = float(np.clip(np.floor(min(edges) / self.target_decimated_px), 1.0, self.max_decimate))
-        return (x0, y0, x1, y1), dec
+        longest = max(float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
+                      for c in self._last.values())
+        if longest < self.upsample_below_px:
+            return (x0, y0, x1, y1), 2.0
+        dec = float(np.clip(np.floor(longest / self.decimate_px), 1.0, self.max_decimate))
+        return (x0, y0, x1, y1), 1.0 / dec
 
     def detect(self, gray: np.ndarray) -> list[TagDetection]:
         """Tags in one frame. gray (H, W) uint8 at the camera's resolution."""
@@ -159,19 +194,17 @@ class TagDetector:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
         raw = []
         pred = self.predicted_roi(gray.shape) if self.roi else None
-        mode = "full"
-        roi = None
-        dec = self.full_decimate
+        mode, roi, scale = "full", None, 1.0 / self.full_decimate
         if pred is not None:
-            (x0, y0, x1, y1), dec = pred
+            (x0, y0, x1, y1), scale = pred
             roi = (x0, y0, x1, y1)
-            raw = self._run(gray[y0:y1, x0:x1], dec, x0, y0)
+            raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)
             mode = "roi"
         if not raw:
             if pred is not None:
                 mode = "roi+full"
-            dec = self.full_decimate
-            raw = self._run(gray, dec)
+            scale = 1.0 / self.full_decimate
+            raw = self._run(gray, scale)
         # one detection per id (the larger decision margin wins)
         best: dict[int, tuple] = {}
         for r in raw:
@@ -186,21 +219,26 @@ class TagDetector:
             if not np.all(valid):
                 continue
             dets.append(TagDetection(tid, c, xy, ham, margin))
-        self._track(dets)
-        self.stats = DetectStats(mode, roi, dec)
+        self._track(dets, reacquired=mode != "roi")
+        self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
 
-    def _track(self, dets: list[TagDetection]):
+    def _track(self, dets: list[TagDetection], reacquired: bool = False):
         if not dets:
-            self._last = None
-            self._velocity = np.zeros(2)
+            # keep searching around the last place for a few frames (blur, a tag edge-on)
+            self._missed += 1
+            if self._missed > self.keep_lost:
+                self.reset()
             return
         new = {d.tag_id: d.corners_px for d in dets}
-        if self._last:
+        if self._last and self._missed == 0 and not reacquired:
             common = [i for i in new if i in self._last]
             if common:
                 self._velocity = np.mean([new[i].mean(0) - self._last[i].mean(0) for i in common], 0)
+        else:
+            self._velocity = np.zeros(2)   # found by a full-frame search: no motion estimate
         self._last = new
+        self._missed = 0
 
     @staticmethod
     def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:

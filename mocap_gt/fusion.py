@@ -564,13 +564,14 @@ def average_fusion(camera, rig, detections, T_pred=None):
 # ----------------------------------------------------------------------------- backward pass
 
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
-                     max_dev: float = np.radians(20.0),
-                     margin: float = np.radians(3.0)) -> list[PoseEstimate]:
+                     max_dev: float = np.radians(20.0), margin: float = np.radians(3.0),
+                     max_rot_std: float | None = np.radians(1.0)) -> list[PoseEstimate]:
     """Label ambiguous frames (typically the start of a track, before any decisive frame) with
     the hypothesis nearest to the motion extrapolated backwards from the following labelled
     frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
     hypothesis is within ``max_dev`` [rad] of the prediction and every other one is ``margin``
-    [rad] further away (or within ``margin`` of the chosen one, so that either is as good).
+    [rad] further away (or within ``margin`` of the chosen one, so that either is as good), and
+    its rotation standard deviation is at most ``max_rot_std`` [rad] (as the tracker's gate).
     estimates: in time order. Returns a new list (resolved frames get gate "ok"; ``ambiguous``
     stays True as a record that motion resolved them)."""
     out = list(estimates)
@@ -593,6 +594,8 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
         ang = [_rot_angle(h.T_cam_cube[:3, :3], R_pred) for h in e.hypotheses]
         k = int(np.argmin(ang))
         if ang[k] > max_dev:
+            continue
+        if max_rot_std is not None and _rot_std(e.hypotheses[k].cov) > max_rot_std:
             continue
         Rk = e.hypotheses[k].T_cam_cube[:3, :3]
         if not all(a > ang[k] + margin or _rot_angle(h.T_cam_cube[:3, :3], Rk) < margin

@@ -2,7 +2,8 @@
 """Peer baseline for the benchmark: the aprilcube detector (PyPI ``aprilcube`` 0.3.1) on a video.
 
   python scripts/aprilcube_baseline.py --video V.mp4 --camera camchain.yaml --rig rig.yaml \\
-      --gt gt.json [--venv DIR] [--max-frames N] [--no-filter] [--fast] --json OUT.json
+      --gt gt.json [--venv DIR] [--max-frames N] [--no-filter | --independent] [--fast] \\
+      --json OUT.json
 
 aprilcube needs opencv-contrib-python < 5, which conflicts with mocap_gt's OpenCV 5, so it runs
 in its own venv (default ``../.aprilcube-venv`` next to the repository, never inside it),
@@ -24,9 +25,9 @@ Steps (this file runs in OUR environment; scripts/_aprilcube_runner.py runs in a
 Settings: aprilcube's defaults for video (accurate detector preset, Kalman filter on, video
 timestamps); ``--no-filter`` / ``--fast`` switch to its other modes; ``--independent`` resets
 its state before every frame (each frame as a single image: fair when the camera moves faster
-than its 100 mm / 45 deg per-frame jump gate, e.g. a short synthetic sweep over 1-6 m). KF-predicted frames
-(``predicted``: no measurement) count as labelled, as aprilcube reports them as successes; their
-number is reported per band.
+than its 100 mm / 45 deg per-frame jump gate, e.g. a short synthetic sweep over 1-6 m).
+KF-predicted frames (``predicted``: no measurement) count as labelled, as aprilcube reports them
+as successes; their number is reported per band.
 
 Output JSON: settings and versions, ``fps`` (frames / summed process_frame wall time), ms per
 frame, ``cpu_s_per_frame`` (CPU time of all its threads per frame: less disturbed by a busy
@@ -60,8 +61,9 @@ BANDS = ((1.0, 2.0), (2.0, 4.0), (4.0, 6.0))
 # TR, TL (tag frame (-s,-s), (s,-s), (s,s), (-s,s), y up). aprilcube uses cv2.aruco's order, which
 # it calls [TL, TR, BR, BL]; but OpenCV's DICT_APRILTAG_* codes are the official tags rotated by
 # 180 degrees, so on a printed (official) tag cv2.aruco's "TL" is the official BOTTOM-RIGHT:
-# aruco corner k = pupil corner ARUCO_FROM_PUPIL[k] (checked on a rendered tag with both
-# detectors; tests/test_aprilcube_baseline.py re-checks it with cv2.aruco + solvePnP).
+# aruco corner k = pupil corner ARUCO_FROM_PUPIL[k] (checked with both detectors on the same
+# images for tag36h11, tag25h9 and tag16h5; tests/test_aprilcube_baseline.py re-checks it for
+# tag36h11 with cv2.aruco + solvePnP on a rendered cube).
 ARUCO_FROM_PUPIL = (1, 0, 3, 2)
 # our rig tag_family -> aprilcube "dict" (families cv2.aruco has; others cannot be compared)
 DICT_OF_FAMILY = {"tag36h11": ("apriltag_36h11", 6), "tag25h9": ("apriltag_25h9", 5),

@@ -33,12 +33,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-if __name__ != "__main__" or "--aprilcube-worker" not in sys.argv:
-    # the aprilcube worker runs in aprilcube's own venv (its OpenCV < 5), without mocap_gt
-    from mocap_gt import geometry as geo
-    from mocap_gt.bop import read_scene
-    from mocap_gt.process import ProcessOptions, load_camera, load_rig_file, process_video
-    from mocap_gt.video import VideoReader
+from mocap_gt import geometry as geo
+from mocap_gt.bop import read_scene
+from mocap_gt.process import ProcessOptions, load_camera, load_rig_file, process_video
+from mocap_gt.video import VideoReader
 
 BANDS = [(1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0)]
 
@@ -103,84 +101,27 @@ def naive_baseline(video: Path, camera, rig) -> dict:
     return {"frames": n, "labelled": len(poses), "seconds": dt, "fps": n / dt, "poses": poses}
 
 
-def aprilcube_config(rig, order) -> dict:
-    """aprilcube config.json (explicit-corner form, mm) for the rig's cube frame.
-
-    order: indices into our pupil-order corners (BL, BR, TR, TL) giving aprilcube's [TL, TR, BR,
-    BL] (cv2.aruco's corner order of the tag it decodes)."""
-    markers = []
-    for t in rig.tags:
-        c = t.corners_cube() * 1000.0
-        n = t.T_cube_tag[:3, 2]
-        markers.append({"id": int(t.id), "face": f"tag{t.id}", "normal": [float(v) for v in n],
-                        "corners_mm": [[float(v) for v in c[k]] for k in order]})
-    size_mm = float(rig.tags[0].size * 1000.0)
-    edge = float((rig.cube_edge or rig.tags[0].size) * 1000.0)
-    return {"grid": "1x1x1", "dict": "apriltag_36h11", "tag_ids": [int(t.id) for t in rig.tags],
-            "tag_size_mm": size_mm, "margin_cells": 0, "border_cells": 0.5, "cell_size_mm": size_mm / 8.0,
-            "marker_pixels": 8, "box_dims": [edge, edge, edge], "markers": markers,
-            "faces": {f"tag{t.id}": [int(t.id)] for t in rig.tags}}
-
-
-def aprilcube_run(video: Path, camera, rig, work: Path, python: str | None, max_frames: int) -> dict:
-    """Run aprilcube (Python API, no temporal filter) on the first max_frames frames in its own
-    interpreter (it is slow: its accurate preset runs 13 adaptive thresholds per frame)."""
-    if python is None:
-        try:
-            import aprilcube  # noqa: F401
-            python = sys.executable
-        except ImportError:
-            return {"skipped": "aprilcube is not installed (pip install aprilcube; it needs "
-                               "opencv-contrib-python<5: use a separate venv and --aprilcube-python)"}
-    if camera.model not in ("pinhole", "pinhole-radtan"):
-        return {"skipped": f"aprilcube has no {camera.model} model"}
-    K, dist = camera.cv_K_dist()
-    # aruco's corner order is [TL, TR, BR, BL] of the code as OpenCV stores it, which is the
-    # printed tag rotated by 180 degrees: aruco's TL is the printed tag's BR (our index 1)
-    # (checked: the other order labels only single-tag frames, 180 degrees off)
-    order = (1, 0, 3, 2)
-    cfg = work / "aprilcube_config.json"
-    cfg.write_text(json.dumps(aprilcube_config(rig, order)))
-    out = work / "aprilcube_out.json"
-    subprocess.run([python, str(Path(__file__).resolve()), "--aprilcube-worker", str(video), str(cfg),
-                    json.dumps({"K": K.tolist(), "dist": dist.tolist(), "max_frames": max_frames}), str(out)],
-                   check=True)
-    r = json.loads(out.read_text())
-    err = float(np.median([p["reproj"] for p in r["poses"].values()])) if r["poses"] else float("nan")
-    T_cube_object = geo.invert(rig.T_object_cube)
-    poses = {int(i): np.asarray(p["T_mm"], float).reshape(4, 4) for i, p in r["poses"].items()}
-    for T in poses.values():
-        T[:3, 3] /= 1000.0
-    poses = {i: T @ T_cube_object for i, T in poses.items()}
-    return {"fps": r["frames"] / r["seconds"], "frames": r["frames"], "labelled": len(poses),
-            "seconds": r["seconds"], "median_reproj_px": float(err), "corner_order": list(order),
-            "version": r["version"], "poses": poses}
-
-
-def _aprilcube_worker(video: str, cfg: str, intr: str, out: str):
-    import av
-    import aprilcube
-
-    intr = json.loads(intr)
-    det = aprilcube.detector(cfg, np.asarray(intr["K"], float), dist_coeffs=np.asarray(intr["dist"], float),
-                             enable_filter=False)
-    poses = {}
-    n = 0
-    with av.open(video) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        t0 = time.perf_counter()
-        for i, fr in enumerate(c.decode(s)):
-            if i >= intr["max_frames"]:
-                break
-            n += 1
-            res = det.process_frame(fr.to_ndarray(format="bgr24"), store_latest=False)
-            if res.get("success") and not res.get("predicted"):
-                poses[i] = {"T_mm": np.asarray(res["T"], float).reshape(-1).tolist(),
-                            "reproj": float(res["reproj_error"]), "n_tags": int(res["n_tags"])}
-        dt = time.perf_counter() - t0
-    Path(out).write_text(json.dumps({"frames": n, "seconds": dt, "poses": poses,
-                                     "version": aprilcube.__version__}))
+def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, work: Path, venv: Path | None,
+                  max_frames: int) -> dict:
+    """aprilcube on the first max_frames frames through scripts/aprilcube_baseline.py (its own
+    venv, no Kalman filter). Returns {"fps", "frames", "labelled", "version", "poses" {i:
+    T_cam_object (4, 4) m}} or {"skipped": reason}."""
+    out = work / "aprilcube.json"
+    cmd = [sys.executable, str(Path(__file__).resolve().parent / "aprilcube_baseline.py"), "--video", str(video),
+           "--camera", str(camera_file), "--rig", str(rig_file), "--max-frames", str(max_frames), "--no-filter",
+           "--work", str(work / "aprilcube"), "--json", str(out)]
+    if venv is not None:
+        cmd += ["--venv", str(venv)]
+    r = subprocess.run(cmd, stdout=subprocess.DEVNULL)
+    if r.returncode != 0 or not out.exists():
+        return {"skipped": f"scripts/aprilcube_baseline.py failed (exit {r.returncode})"}
+    res = json.loads(out.read_text())
+    if "skipped" in res:
+        return {"skipped": res["skipped"]}
+    poses = {int(i): np.asarray(T, float).reshape(4, 4) for i, T in res["poses"].items()}
+    return {"fps": float(res["fps"]), "frames": int(res["frames"]), "labelled": len(poses),
+            "version": str(res.get("aprilcube_version", "?")), "poses": poses,
+            "note": "frames/s of aprilcube's process_frame alone (decoding excluded), no Kalman filter"}
 
 
 def accuracy(poses: dict, gt: dict, n_frames: int | None = None) -> dict:
@@ -231,7 +172,8 @@ def main(argv=None) -> int:
     ap.add_argument("--image-format", choices=("png", "jpg"), default="png")
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
-    ap.add_argument("--aprilcube-python", help="python of a venv with aprilcube installed (it needs OpenCV < 5)")
+    ap.add_argument("--aprilcube-venv", type=Path,
+                    help="aprilcube's venv (default: that of scripts/aprilcube_baseline.py, made on first use)")
     ap.add_argument("--no-aprilcube", action="store_true", help="skip aprilcube")
     ap.add_argument("--aprilcube-frames", type=int, default=30,
                     help="aprilcube on the first N frames only (default 30; it is slow)")
@@ -274,8 +216,8 @@ def main(argv=None) -> int:
         base = naive_baseline(video, camera.scaled((info.width, info.height)), rig)
         print(f"  {base['fps']:.1f} frames/s", file=sys.stderr)
     print("aprilcube ...", file=sys.stderr)
-    cube = {"skipped": "--no-aprilcube"} if a.no_aprilcube else aprilcube_run(video, camera.scaled((info.width, info.height)), rig, work, a.aprilcube_python,
-                         a.aprilcube_frames)
+    cube = {"skipped": "--no-aprilcube"} if a.no_aprilcube else aprilcube_run(
+        video, camera_file, rig_file, work, a.aprilcube_venv, a.aprilcube_frames)
     print(f"  {cube.get('fps', 0):.1f} frames/s" if "fps" in cube else f"  {cube['skipped']}", file=sys.stderr)
 
     dec_fps = (dec["fps"] + dec2["fps"]) / 2
@@ -344,8 +286,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    if "--aprilcube-worker" in sys.argv:
-        i = sys.argv.index("--aprilcube-worker")
-        _aprilcube_worker(*sys.argv[i + 1:i + 5])
-        sys.exit(0)
     sys.exit(main())

@@ -103,11 +103,11 @@ def test_unknown_ids_and_hamming_are_rejected():
 
 
 def test_roi_tracking_and_fallback_to_full_frame():
-    det = TagDetector(CAM, _rig(), target_decimated_px=30.0)
+    det = TagDetector(CAM, _rig(), decimate_px=30.0, upsample_below_px=60.0)
     a = render((960, 540), [(0, square(300, 250, 46)), (5, square(420, 250, 46))])
     first = det.detect(a)
     assert det.stats.mode == "full" and {d.tag_id for d in first} == {0, 5}
-    # small motion: found in the predicted region, decimated 3x for 92 px tags (>= 30 px left)
+    # small motion: found in the predicted region, decimated 3x for 92 px tags (30 px per step)
     b = render((960, 540), [(0, square(310, 255, 46)), (5, square(430, 255, 46))])
     second = det.detect(b)
     assert det.stats.mode == "roi" and det.stats.decimate == 3.0
@@ -120,10 +120,27 @@ def test_roi_tracking_and_fallback_to_full_frame():
     c = render((960, 540), [(5, square(800, 100, 45))])
     third = det.detect(c)
     assert det.stats.mode == "roi+full" and [d.tag_id for d in third] == [5]
-    # nothing at all: lost, next call searches the full frame at once
-    det.detect(np.full((540, 960), 200, np.uint8))
+    # nothing at all: the last region is still searched for keep_lost frames, then the full frame
+    empty = np.full((540, 960), 200, np.uint8)
+    for _ in range(det.keep_lost):
+        det.detect(empty)
+        assert det.stats.mode == "roi+full"
+    det.detect(empty)
     det.detect(a)
     assert det.stats.mode == "full"
+
+
+def test_small_tags_are_searched_upsampled():
+    """Small tags: the ROI is upsampled 2x; corners come back in full-frame OpenCV pixels."""
+    det = TagDetector(CAM, _rig())
+    truth = {1: square(400.3, 300.2, 14.0, 10.0), 3: square(436.8, 300.9, 13.0, 10.0)}
+    img = render((960, 540), list(truth.items()), blur=0.7, noise=1.0)
+    det.detect(img)
+    found = det.detect(img)
+    assert det.stats.mode == "roi" and det.stats.decimate == 0.5
+    assert {d.tag_id for d in found} == {1, 3}
+    for d in found:
+        assert np.linalg.norm(d.corners_px - truth[d.tag_id], axis=1).max() < 0.3
 
 
 def test_bad_image_raises():

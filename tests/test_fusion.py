@@ -188,14 +188,18 @@ def test_resolve_backward_labels_the_start_of_a_track():
     rng = np.random.default_rng(8)
     base = Rotation.from_euler("x", 180, degrees=True)
     truth, ests = [], []
-    tr = PoseTracker(CAM, rig)
+    tr = PoseTracker(CAM, rig, max_rot_std=np.radians(5.0))
     for k in range(10):
         tilt = 2.0 + 4.0 * k   # starts near-frontal single face, a second face turns in
         T = geo.make_T((base * Rotation.from_euler("y", tilt, degrees=True)).as_matrix(), [0, 0, 3.0])
         truth.append((k / 30.0, T))
         ests.append(tr.update(k, k / 30.0, detections(rig, T, 0.3, rng, min_cos=0.3)))
-    assert ests[0].gate == "ambiguous"
-    out = resolve_backward(ests)
-    assert out[0].gate == "ok" and out[0].T_cam_object is not None
+    amb = [k for k, e in enumerate(ests) if e.gate == "ambiguous"]
+    assert 0 in amb and len(amb) >= 3
+    out = resolve_backward(ests, max_rot_std=np.radians(5.0))
+    resolved = [k for k in amb if out[k].T_cam_object is not None]
+    assert len(resolved) >= len(amb) - 1          # walking back from the first decisive frame
     dt, dr = errors(out, truth)
     assert dr.max() < 5.0
+    # with the default limit (1 deg) such poorly determined frames stay unlabelled
+    assert all(resolve_backward(ests)[k].T_cam_object is None for k in amb)

@@ -4,7 +4,6 @@ from __future__ import annotations
 import av
 import cv2
 import numpy as np
-import pytest
 
 from mocap_gt import geometry as geo
 from mocap_gt.bop import read_scene

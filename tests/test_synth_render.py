@@ -241,3 +241,32 @@ def test_mesh_occludes_the_tags_behind_it():
     # the back of a patch is not drawn
     _, res3 = _frame(r, 0.9, [(tag, make_T(np.eye(3), [0.0, 0.0, 1.0]))])
     assert res3 is None or not res3.stats["tag"].front_facing
+
+
+def test_motion_blur_smears_along_the_motion_and_keeps_the_centre():
+    from mocap_gt.synth.render import FrameSynth, SensorConfig
+
+    s = 0.2
+    sq = Patch(BitsTexture(np.zeros((1, 1), bool), (s, s), -s / 2, s / 2), name="sq", shaded=False)
+    R = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+
+    def scene(t):  # a black square moving right at 1.5 m/s, 1 m in front of a static camera
+        return np.eye(4), [(sq, make_T(R, [1.5 * t, 0.0, 1.0]))], []
+
+    frames = {}
+    for exp in (0.0, 1.0 / 60):
+        fs = FrameSynth(RADTAN, 0, SensorConfig(exposure_s=exp, read_noise=0.0, shot_noise=0.0,
+                                                blur_sigma_px=0.0))
+        frames[exp] = fs.frame(scene, 0.0)[0].astype(float)
+    uv, _ = RADTAN.project(np.array([[-s / 2, 0.0, 1.0], [s / 2, 0.0, 1.0]]))
+    row = int(round(uv[0, 1]))
+    for u in uv[:, 0]:  # at both vertical edges: a sharp step becomes a ~25 px ramp
+        win = slice(int(u) - 20, int(u) + 21)
+        g_sharp = np.abs(np.diff(frames[0.0][row, win])).max()
+        g_blur = np.abs(np.diff(frames[1.0 / 60][row, win])).max()
+        assert g_sharp > 40 and g_blur < 0.25 * g_sharp
+    inner = slice(int(uv[0, 0]) + 30, int(uv[1, 0]) - 30)   # the middle stays black
+    assert frames[1.0 / 60][row, inner].max() < 30
+    ys, xs = np.nonzero(frames[0.0] < 128)
+    yb, xb = np.nonzero(frames[1.0 / 60] < 128)
+    assert abs(xs.mean() - xb.mean()) < 0.5 and abs(ys.mean() - yb.mean()) < 0.5

@@ -621,16 +621,62 @@ def _check_duration(src, last_t, step, fps, damage: list) -> None:
                       "(truncated?)")
 
 
-def _count_keyframes(path) -> int:
-    """Key-frame packets of the first video stream (demuxing only, no decoding)."""
+def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
+    """Estimated key frames of the first video stream: key-frame packets among the first
+    ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
     import av
 
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
-            return sum(1 for p in c.demux(s) if p.is_keyframe)
+            n = k = 0
+            for p in c.demux(s):
+                if not p.size:
+                    continue
+                n += 1
+                k += bool(p.is_keyframe)
+                if n >= probe_packets:
+                    break
     except (av.error.FFmpegError, IndexError):
         return 0
+    if n == 0:
+        return 0
+    return k if n < probe_packets or not n_frames else int(k * n_frames / n)
+
+
+def _keyframes_by_seek(path, n_target: int, fps: float):
+    """Yield (frame index, time [s], grey (H, W) uint8) of up to ``n_target`` key frames spread
+    evenly over the video, by seeking to each (backward to the key frame at or before the
+    target time) and decoding that one packet. Duplicates (two targets, one key frame) are
+    skipped. Frame indices are round(t * fps) from the stream start."""
+    import av
+
+    from ..video import _luma
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "SLICE"  # frame threads would delay the single frame we decode
+        tb = float(s.time_base) if s.time_base else 1.0 / fps
+        start = s.start_time or 0
+        dur = float(s.duration * tb) if s.duration else (c.duration or 0) / 1e6
+        if dur <= 0:
+            return
+        seen = set()
+        for j in range(n_target):
+            t = j * dur / n_target + 0.5 / fps
+            c.seek(start + int(t / tb), stream=s, backward=True, any_frame=False)
+            got = None
+            for packet in c.demux(s):
+                for fr in packet.decode():
+                    got = fr
+                    break
+                if got is not None or not packet.size:
+                    break
+            if got is None or got.pts is None or got.pts in seen:
+                continue
+            seen.add(got.pts)
+            tt = float((got.pts - start) * tb)
+            yield int(round(tt * fps)), tt, _luma(got).copy()
 
 
 def _keyframes(path, kstep: int, fps: float, damage: list):
@@ -683,6 +729,7 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     import time
     from concurrent.futures import ThreadPoolExecutor
 
+    import av
     from tqdm import tqdm
 
     from ..errors import VideoError
@@ -711,7 +758,7 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
         reader = VideoReader(src)
         kind, n_total = "video", reader.info.n_frames
         fps = reader.info.fps or 30.0
-        n_key = _count_keyframes(src) if every is None else 0
+        n_key = _count_keyframes(src, n_total) if every is None else 0
         if every is None and n_key >= min_keyframes:
             # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
             # would cost most of the decoding time and be near-duplicates anyway
@@ -721,7 +768,14 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
 
             def frames():
                 last_t = None
-                for i, t, img in _keyframes(src, kstep, fps, damage):
+                n_seek = min(n_key, max_auto_frames)
+                try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
+                    items = list(_keyframes_by_seek(src, n_seek, fps))
+                except av.error.FFmpegError:
+                    items = []
+                if len(items) < 0.8 * n_seek:  # not seekable: demux through the file
+                    items = _keyframes(src, kstep, fps, damage)
+                for i, t, img in items:
                     last_t = t
                     yield i, t, img
                 _check_duration(src, last_t, step, fps, damage)
