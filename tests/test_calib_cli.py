@@ -201,3 +201,11 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
         assert np.array_equal(o.point_ids, full[o.frame].point_ids)
         assert np.allclose(o.image_points, full[o.frame].image_points)
         assert abs(o.time_s - full[o.frame].time_s) < 1e-9
+    # the demuxing fallback (containers that cannot seek) gives the same frames
+    from mocap_gt.calib.calibrate import _keyframes
+    from mocap_gt.video import VideoReader as VR
+
+    imgs = {f.index: f.image for f in VR(v).frames(gray=True)}
+    got = list(_keyframes(v, 2, 3.0, []))
+    assert [i for i, _, _ in got] == list(range(0, 36, 4))
+    assert all(np.array_equal(img, imgs[i]) for i, _, img in got)

@@ -769,15 +769,19 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
             def frames():
                 last_t = None
                 n_seek = min(n_key, max_auto_frames)
+                seen = set()
                 try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
-                    items = list(_keyframes_by_seek(src, n_seek, fps))
+                    for i, t, img in _keyframes_by_seek(src, n_seek, fps):
+                        seen.add(i)
+                        last_t = t if last_t is None else max(last_t, t)
+                        yield i, t, img
                 except av.error.FFmpegError:
-                    items = []
-                if len(items) < 0.8 * n_seek:  # not seekable: demux through the file
-                    items = _keyframes(src, kstep, fps, damage)
-                for i, t, img in items:
-                    last_t = t
-                    yield i, t, img
+                    pass
+                if len(seen) < 0.8 * n_seek:  # seeking did not work: demux through the file
+                    for i, t, img in _keyframes(src, kstep, fps, damage):
+                        if i not in seen:
+                            last_t = t if last_t is None else max(last_t, t)
+                            yield i, t, img
                 _check_duration(src, last_t, step, fps, damage)
         else:
             if every is None:
