@@ -196,6 +196,7 @@ def _write_png_atomic(path: Path, img: np.ndarray):
     if not cv2.imwrite(tmp, img):
         os.unlink(tmp)
         raise InputError("cannot write image", file=path)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600
     os.replace(tmp, path)
 
 

@@ -39,10 +39,15 @@ def save_json(path: Path, data, *, int_keys_sorted: bool = True):
     if isinstance(data, dict) and int_keys_sorted and all(str(k).isdigit() for k in data):
         data = {str(k): data[k] for k in sorted(data, key=lambda k: int(k))}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1)
+            f.write("\n")
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets are shared
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
 
 
 def load_json(path: Path, keys_to_int: bool = True):
@@ -54,6 +59,10 @@ def load_json(path: Path, keys_to_int: bool = True):
             data = json.load(f)
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON ({e.msg}, line {e.lineno})", file=path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text (JSON) file", file=path) from None
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", file=path) from None
     if keys_to_int and isinstance(data, dict) and all(k.isdigit() for k in data):
         data = {int(k): v for k, v in data.items()}
     return data

@@ -65,6 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     except MocapGtError as e:
         print(f"mocap-gt {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
+    except OSError as e:  # safety net: a path that cannot be read/written (exists as a file, read-only, ...)
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"mocap-gt {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"mocap-gt {args.command}: interrupted", file=sys.stderr)
         return 130

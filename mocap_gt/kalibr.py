@@ -47,6 +47,8 @@ def _load_yaml(path: Path, what: str):
         text = Path(path).read_text()
     except OSError as e:
         raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} is not a text (YAML) file", file=path) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

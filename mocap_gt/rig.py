@@ -406,6 +406,8 @@ def load_rig(path: str | Path) -> Rig:
         text = path.read_text()
     except OSError as e:
         raise InputError(f"cannot read rig file: {e.strerror}", file=path) from None
+    except UnicodeDecodeError:
+        raise InputError("not a text (YAML) file", file=path) from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as e:

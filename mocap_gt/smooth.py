@@ -153,7 +153,7 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
 def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: float = 1.0,
                  gate_chi2: float = 22.5, max_gap_s: float = 0.5, rate_sigma: float = np.radians(90.0),
                  iterations: int = 2, choose_hypotheses: bool = True,
-                 max_rot_std: float | None = np.radians(1.0)) -> list[PoseEstimate]:
+                 max_rot_std: float | None = np.radians(2.0)) -> list[PoseEstimate]:
     """Smooth a track (see module doc). estimates: one video's frames in time order.
 
     q_acc: white-noise acceleration spectral density [m^2/s^3]; q_alpha: same for the angular
@@ -162,7 +162,9 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
     [rad/s]; iterations: relinearisations of the rotation; choose_hypotheses: re-decide ambiguous
     frames along the track (else the tracker's choice is kept and ambiguous frames stay out);
     max_rot_std: frames whose smoothed rotation standard deviation [rad] exceeds it stay
-    unlabelled (gate "uncertain"; None = no limit).
+    unlabelled (gate "uncertain"; None = no limit). 2 deg by default (the tracker's per-frame
+    limit is 1 deg): measured on 4K synth recordings, the smoothed far single-face frames this
+    admits had rotation errors up to 1.8-2.5 deg, no flips.
     Returns a new list of the same length; smoothed frames have ``smoothed=True``.
     """
     out = list(estimates)

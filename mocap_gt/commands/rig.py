@@ -2,10 +2,12 @@
 
 rig calibrate: bundle self-calibration of the tag poses on the cube. From the frames of the
 videos where two or more tags are seen together, every tag's pose on the cube is estimated by a
-bundle adjustment over the tag corners (robust loss, one reference tag held at its nominal pose so
-the cube frame, and the rig's mount T_object_cube, stay as they are). Prints how far each tag was
-from its nominal pose (translation in mm, rotation in degrees) and writes a rig file in the same
-format with the calibrated tag poses.
+bundle adjustment over the tag corners (Huber loss; one reference tag held at its nominal pose
+during the adjustment). The calibrated layout is then tied to the nominal cube frame (--gauge,
+default: aligned to the nominal face planes) so the rig's mount T_object_cube still applies.
+Prints how far each tag was from its nominal pose (translation in mm, rotation in degrees) and
+writes a rig file in the same format with the calibrated tag poses (tags never seen together
+with others keep their nominal pose). Units: metres and quaternions in the rig file.
 
 example:
   mocap-gt rig calibrate rec1.mp4 rec2.mp4 --camera calib/gopro.yaml --rig rigs/cube.yaml \\

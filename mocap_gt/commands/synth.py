@@ -58,7 +58,7 @@ def _common(p: argparse.ArgumentParser, frames: int):
                    help="shutter time [s] for motion blur, 0 = sharp (default: 1/240)")
     p.add_argument("--noise", type=float, default=1.5,
                    help="read noise sigma [grey levels]; shot noise scales with it (default: 1.5)")
-    p.add_argument("--crf", type=int, default=18, help="H.264 quality, lower = better (default: 18)")
+    p.add_argument("--crf", type=int, default=18, help="H.264 quality 0..51, lower = better (default: 18)")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,6 +106,8 @@ def _sensor(args):
         raise InputError("--exposure and --noise must be >= 0")
     if not args.fps > 0:
         raise InputError(f"--fps must be > 0, got {args.fps}")
+    if not 0 <= args.crf <= 51:
+        raise InputError(f"--crf must be in 0..51 (libx264), got {args.crf}")
     return SensorConfig(exposure_s=args.exposure, read_noise=args.noise,
                         shot_noise=args.noise / 6.0)
 

@@ -253,6 +253,15 @@ def add_arguments(parser):
 
 def run(args) -> int:
     import sys
+    for a, (start, stop, step) in zip((4, 5, 6), (args.axis4, args.axis5, args.axis6)):
+        if step <= 0 or stop < start:
+            raise InputError(f"expected START <= STOP and STEP > 0 [pulses], got {start} {stop} {step}",
+                             key=f"--axis{a}")
+    if args.handeye_poses < 3:
+        raise InputError(f"hand-eye calibration needs at least 3 poses, got {args.handeye_poses}",
+                         key="--handeye-poses")
+    if not args.noise >= 0:
+        raise InputError(f"image noise std must be >= 0 [grey levels], got {args.noise}", key="--noise")
     gt = render_arm_recording(args.out, ranges=(args.axis4, args.axis5, args.axis6), n_handeye=args.handeye_poses,
                               seed=args.seed, noise=args.noise, target_kind=args.target,
                               progress=sys.stderr.isatty())
