@@ -195,12 +195,27 @@ def _load_urdf(urdf: Path):
     urdf = Path(urdf)
     if not urdf.is_file():
         raise InputError("URDF not found", file=urdf)
+    # yourdfpy logs its parse errors ("Start tag expected ...") to stderr and then raises a
+    # less telling exception: keep its records and name the first one in our one-line error.
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    ylog = logging.getLogger("yourdfpy")
+    ylog.addHandler(handler)
+    propagate, ylog.propagate = ylog.propagate, False
     try:
         # Meshes are loaded here (not by yourdfpy) for package resolution and clear errors.
-        return yourdfpy.URDF.load(str(urdf), load_meshes=False, build_scene_graph=True,
-                                  filename_handler=lambda f: f)
+        robot = yourdfpy.URDF.load(str(urdf), load_meshes=False, build_scene_graph=True,
+                                   filename_handler=lambda f: f)
     except Exception as e:  # lxml / yourdfpy parse errors
-        raise InputError(f"cannot parse URDF: {e}", file=urdf) from None
+        why = records[0].getMessage() if records else str(e)
+        raise InputError(f"cannot parse URDF: {why}", file=urdf) from None
+    finally:
+        ylog.removeHandler(handler)
+        ylog.propagate = propagate
+    for r in records:  # warnings of a URDF that did load
+        log.warning("%s: %s", urdf, r.getMessage())
+    return robot
 
 
 def rigid_links(robot, frame: str) -> list[str]:
@@ -460,16 +475,22 @@ def write_bop_models(dataset_dir: Path, model: ObjectModel, obj_id: int = 1) -> 
     update ``models_info.json``. Files are replaced atomically. Returns the PLY path."""
     import trimesh
     from .bop import load_json, save_json
+    from .errors import ConfigError
+    if int(obj_id) < 1:
+        raise InputError(f"BOP object ids (--obj-id) are positive integers, got {obj_id}")
     models = Path(dataset_dir) / "models"
     models.mkdir(parents=True, exist_ok=True)
+    info_p = models / "models_info.json"
+    # read (and check) the existing models_info.json before anything is replaced
+    info = load_json(info_p, keys_to_int=False) if info_p.exists() else {}
+    if not isinstance(info, dict):
+        raise ConfigError("models_info.json must be a JSON object {obj_id: info}", file=info_p)
     mesh = trimesh.Trimesh(model.vertices * 1000.0, model.faces, process=False)
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=True)
     ply = models / f"obj_{obj_id:06d}.ply"
     tmp = ply.with_name("." + ply.name + ".tmp")
     tmp.write_bytes(data)
     os.replace(tmp, ply)
-    info_p = models / "models_info.json"
-    info = load_json(info_p, keys_to_int=False) if info_p.exists() else {}
     info[str(obj_id)] = models_info_entry(model)
     save_json(info_p, info)
     return ply

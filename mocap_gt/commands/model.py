@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser):
                                    "its other objects.")
     _source_args(e)
     e.add_argument("--out", required=True, metavar="DATASET", help="dataset folder (models/ is created)")
-    e.add_argument("--obj-id", type=int, default=1, help="BOP object id (default 1)")
+    e.add_argument("--obj-id", type=int, default=1, help="BOP object id, >= 1 (default 1)")
     m = sub.add_parser("mask", help="render the silhouette at one pose into a PNG (0/255) to check by eye",
                        description="Render the object's silhouette in a pinhole camera (no distortion) "
                                    "at one pose and print the BOP scene_gt_info fields; --compare also "
@@ -142,6 +142,17 @@ def _mask(args, art) -> int:
         W, H = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
         raise InputError(f"--size wants WxH, got '{args.size}'") from None
+    if W < 1 or H < 1:
+        raise InputError(f"--size wants a positive WxH [px], got '{args.size}'")
+    if not args.focal > 0:
+        raise InputError(f"--focal must be > 0 [px], got {args.focal}")
+    out = Path(args.out)
+    if out.suffix.lower() not in (".png", ".bmp", ".tif", ".tiff", ".pgm"):
+        raise InputError("mask image must be a lossless image file (.png, .bmp, .tif, .pgm)", file=out)
+    if out.is_dir():
+        raise InputError("is a folder; give the mask image file", file=out)
+    if out.parent and not out.parent.exists():
+        raise InputError("output folder does not exist", file=out.parent)
     joints = {}
     for item in args.joint:
         name, sep, val = item.partition("=")
@@ -157,10 +168,8 @@ def _mask(args, art) -> int:
     r = MaskRenderer(model, K, (W, H), method=args.mask_method)
     full, off = r.render(T)
     vis = full[off[1]:off[1] + H, off[0]:off[0] + W]
-    out = Path(args.out)
-    if out.parent and not out.parent.exists():
-        raise InputError("output folder does not exist", file=out.parent)
-    cv2.imwrite(str(out), vis.astype(np.uint8) * 255)
+    if not cv2.imwrite(str(out), vis.astype(np.uint8) * 255):
+        raise InputError("cannot write the mask image", file=out)
     info = mask_info(full, (W, H), off)
     print(f"{out}: {args.mask_method} mask {W}x{H}, " + ", ".join(f"{k} {v}" for k, v in info.items()))
     if args.compare:

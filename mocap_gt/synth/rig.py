@@ -60,27 +60,31 @@ def default_rig_path() -> Path:
     return Path(__file__).resolve().parents[2] / "rigs" / "toybot_cube.yaml"
 
 
-def placement_errors(rig: Rig, mm: float, deg: float, seed: int) -> dict[int, np.ndarray]:
+def placement_errors(rig: Rig, mm: float, deg: float, seed: int,
+                     tilt_deg: float = 0.0) -> dict[int, np.ndarray]:
     """Per tag id the error T_true_nominal (4, 4): how the glued tag sits off its nominal pose.
 
-    In the nominal tag frame the true tag is shifted in its plane by a length uniform in
-    [mm/2, mm] [mm] in a random direction and turned by an angle uniform in [deg/2, deg] [deg]
-    (random sign) about an axis close to the face normal (tilt components ~N(0, 0.3)).
-    mm = deg = 0: no error (identity).
+    A printed tag glued on a flat face stays in the face plane, so the error is a rigid motion
+    within that plane: in the nominal tag frame the true tag is shifted by a length uniform in
+    [mm/2, mm] [mm] in a random direction and turned about the face normal by an angle uniform
+    in [deg/2, deg] [deg] (random sign). ``tilt_deg`` > 0 adds an out-of-plane tilt of that size
+    about a random in-plane axis (a tag on a face that is not flat; not used by the CLI).
+    mm = deg = tilt_deg = 0: no error (identity).
     """
     rng = np.random.default_rng(seed + 7919)
     out = {}
     for tag in rig.tags:
-        if mm <= 0 and deg <= 0:
+        if mm <= 0 and deg <= 0 and tilt_deg <= 0:
             out[tag.id] = np.eye(4)
             continue
         phi = rng.uniform(0, 2 * np.pi)
         d = rng.uniform(0.5, 1.0) * mm * 1e-3
-        axis = np.array([rng.normal(0, 0.3), rng.normal(0, 0.3), 1.0])
-        axis /= np.linalg.norm(axis)
         ang = np.radians(rng.uniform(0.5, 1.0) * deg) * rng.choice([-1.0, 1.0])
-        T_nominal_true = make_T(Rotation.from_rotvec(axis * ang).as_matrix(),
-                                [d * np.cos(phi), d * np.sin(phi), 0.0])
+        R = Rotation.from_rotvec([0.0, 0.0, ang])
+        if tilt_deg > 0:
+            psi = rng.uniform(0, 2 * np.pi)
+            R = Rotation.from_rotvec(np.radians(tilt_deg) * np.array([np.cos(psi), np.sin(psi), 0.0])) * R
+        T_nominal_true = make_T(R.as_matrix(), [d * np.cos(phi), d * np.sin(phi), 0.0])
         out[tag.id] = invert(T_nominal_true)
     return out
 
