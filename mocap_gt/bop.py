@@ -35,6 +35,8 @@ OBJ_ID = 1
 def save_json(path: Path, data, *, int_keys_sorted: bool = True):
     """Write JSON atomically (temp file + rename), keys of dicts sorted numerically when digits."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; expected a JSON file path", file=path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, dict) and int_keys_sorted and all(str(k).isdigit() for k in data):
         data = {str(k): data[k] for k in sorted(data, key=lambda k: int(k))}
@@ -196,6 +198,32 @@ class Scene:
         return self.scene_dir / ("mask_visib" if visib else "mask") / f"{im_id:06d}_000000.png"
 
 
+def _frames(data, path: Path, kind: type) -> dict:
+    """Check a per-frame BOP file: {im_id (digits): kind}; InputError naming file and key."""
+    if not isinstance(data, dict):
+        raise InputError("must be a JSON object {im_id: ...}", file=path)
+    for i, v in data.items():
+        if not isinstance(i, int):
+            raise InputError("keys must be image ids (digits)", file=path, key=str(i))
+        if not isinstance(v, kind):
+            raise InputError(f"must be a JSON {'list' if kind is list else 'object'}", file=path, key=str(i))
+    return data
+
+
+def _floats(entry: dict, name: str, n: int, path: Path, im_id: int) -> np.ndarray:
+    """entry[name] as n finite floats, else InputError naming file, image and key."""
+    try:
+        a = np.asarray(entry[name], float).reshape(-1)
+    except KeyError:
+        raise InputError("missing", file=path, key=f"{im_id}.{name}") from None
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.size != n or not np.all(np.isfinite(a)):
+        raise InputError(f"must be {n} finite numbers, got {entry[name]!r:.60}",
+                         file=path, key=f"{im_id}.{name}")
+    return a
+
+
 def read_scene(scene_dir: Path) -> Scene:
     scene_dir = Path(scene_dir)
     if not (scene_dir / "scene_gt.json").exists():
@@ -208,13 +236,21 @@ def read_scene(scene_dir: Path) -> Scene:
     quality = load_json(q_p) if q_p.exists() else {}
     s_p = scene_dir / "scene_source.json"
     source = load_json(s_p, keys_to_int=False) if s_p.exists() else {}
-    K = {i: np.asarray(v["cam_K"], float).reshape(3, 3) for i, v in cam.items()}
+    K = {}
+    for i, v in _frames(cam, scene_dir / "scene_camera.json", dict).items():
+        K[i] = _floats(v, "cam_K", 9, scene_dir / "scene_camera.json", i).reshape(3, 3)
     poses = {}
-    for i, entries in gt.items():
+    gt_p = scene_dir / "scene_gt.json"
+    for i, entries in _frames(gt, gt_p, list).items():
         for e in entries:
+            if not isinstance(e, dict):
+                raise InputError("each entry must be a JSON object", file=gt_p, key=str(i))
             if e.get("obj_id") == OBJ_ID:
-                poses[i] = gt_to_T(e)
-    inf = {i: v[0] for i, v in info.items() if v}
+                T = np.eye(4)
+                T[:3, :3] = _floats(e, "cam_R_m2c", 9, gt_p, i).reshape(3, 3)
+                T[:3, 3] = _floats(e, "cam_t_m2c", 3, gt_p, i) / 1000.0
+                poses[i] = T
+    inf = {i: v[0] for i, v in _frames(info, info_p, list).items() if v}
     return Scene(scene_dir, K, poses, inf, quality, source)
 
 

@@ -82,6 +82,13 @@ def read_results_csv(path: Path) -> list[Prediction]:
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", file=path)
+    try:
+        return _read_results_csv(path)
+    except UnicodeDecodeError:
+        raise InputError("not a text (CSV) file", file=path) from None
+
+
+def _read_results_csv(path: Path) -> list[Prediction]:
     out = []
     with open(path, newline="") as f:
         rows = csv.reader(f)

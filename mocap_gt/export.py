@@ -105,6 +105,13 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
                     break
             out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], sc.poses[im], part))
             seen.add((sd.parent.name, sid, im))
+    if split is None:  # every listed target must be a labelled frame of the dataset
+        for path, keys in ((train_targets, tr or set()), (test_targets, te)):
+            for sp, sid, im in sorted(keys, key=lambda k: (str(k[0]), k[1], k[2])):
+                if (sp, sid, im) not in seen and not (sp is None and any(
+                        k[1:] == (sid, im) for k in seen)):
+                    raise InputError(f"target scene {sid} image {im} is not a labelled frame of "
+                                     f"{dataset}", file=path)
     if not out:
         raise InputError("no labelled frames to export", file=dataset)
     return out
@@ -144,8 +151,14 @@ def _model_info(dataset: Path) -> tuple[np.ndarray, dict, Path]:
 class _Staging:
     """Build output in a temporary sibling folder; rename over ``out`` only when complete."""
 
-    def __init__(self, out: Path, overwrite: bool):
+    def __init__(self, out: Path, overwrite: bool, dataset: Path | None = None):
         self.out = Path(out)
+        if dataset is not None:
+            o, d = self.out.resolve(), Path(dataset).resolve()
+            if o == d or o in d.parents or d in o.parents:
+                # --overwrite would replace (part of) the input dataset
+                raise InputError("output folder must be outside the input dataset "
+                                 f"{dataset}", file=self.out, key="--out")
         if self.out.exists() and any(self.out.iterdir()) and not overwrite:
             raise InputError("output folder exists and is not empty (use --overwrite)", file=self.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
@@ -195,7 +208,7 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
     if not 1 <= obj_id <= 99:
         raise InputError(f"object id must be 1..99 for the XX folder, got {obj_id}", key="--obj-id")
     _, info, ply = _model_info(dataset)
-    st = _Staging(out, overwrite)
+    st = _Staging(out, overwrite, dataset)
     try:
         d = st.dir / "data" / f"{obj_id:02d}"
         (d / "rgb").mkdir(parents=True)
@@ -253,7 +266,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
             raise InputError("PVNet's camera.txt holds one K but the frames' cam_K differ "
                              f"(scene {f.scene_id} image {f.im_id})", key="cam_K")
     _, info, ply = _model_info(dataset)
-    st = _Staging(out, overwrite)
+    st = _Staging(out, overwrite, dataset)
     try:
         for sub in ("rgb", "mask", "pose"):
             (st.dir / sub).mkdir()
@@ -309,7 +322,7 @@ def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: 
                 category: str = "object") -> dict:
     """Write COCO instance annotations: OUT/train.json (+ OUT/val.json when test frames exist)."""
     dataset = Path(dataset)
-    st = _Staging(out, overwrite)
+    st = _Staging(out, overwrite, dataset)
     try:
         root = os.path.relpath(dataset.resolve(), Path(out).resolve())
         result, skipped = {}, []

@@ -40,7 +40,23 @@ from scipy.spatial.transform import Rotation
 
 from . import geometry as geo
 
-GATES = ("ok", "no-tags", "ambiguous", "reproj", "jump", "uncertain", "outlier")
+GATE_REASONS: dict[str, str] = {
+    "ok": "labelled (by this frame's own fit, or -- ``ambiguous``/``smoothed`` set -- by the track: "
+          "the hypothesis chosen by the motion, with the track-fused pose when the frame alone "
+          "does not determine the rotation)",
+    "no-tags": "no detection of a rig tag in the frame (never labelled, not even by the smoother)",
+    "ambiguous": "two or more minima of the reprojection error fit comparably well (planar two-fold "
+                 "ambiguity) and no motion history (forwards, backwards or along the smoothed "
+                 "track) decides between them",
+    "reproj": "RMS reprojection error above max_reproj_px even after leaving one tag out",
+    "jump": "the pose moved faster than max_speed / max_rate from the motion prediction",
+    "uncertain": "the rotation standard deviation is above the limit (a small far single face) "
+                 "and the track could not support it: tracker output before the backward pass, or "
+                 "left so when the smoothed rotation is still too uncertain",
+    "outlier": "rejected by the smoother's Mahalanobis gate (inconsistent with the track)",
+}
+"""Why a frame is (un)labelled: ``PoseEstimate.gate`` -> description (the quality file's ``gate``)."""
+GATES = tuple(GATE_REASONS)
 
 
 @dataclass(frozen=True)
@@ -565,7 +581,8 @@ def average_fusion(camera, rig, detections, T_pred=None):
 
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
                      max_dev: float = np.radians(20.0), margin: float = np.radians(3.0),
-                     max_rot_std: float | None = np.radians(1.0)) -> list[PoseEstimate]:
+                     max_rot_std: float | None = np.radians(1.0),
+                     from_track: bool = True) -> list[PoseEstimate]:
     """Label ambiguous frames (typically the start of a track, before any decisive frame) with
     the hypothesis nearest to the motion extrapolated backwards from the following labelled
     frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
@@ -573,7 +590,10 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
     [rad] further away (or within ``margin`` of the chosen one, so that either is as good), and
     its rotation standard deviation is at most ``max_rot_std`` [rad] (as the tracker's gate).
     estimates: in time order. Returns a new list (resolved frames get gate "ok"; ``ambiguous``
-    stays True as a record that motion resolved them)."""
+    stays True as a record that motion resolved them).
+
+    from_track: then label the frames still gated "uncertain" or "ambiguous" from the track
+    (:func:`label_from_track`): their own fit fixes the translation but not the rotation."""
     out = list(estimates)
     nxt: list[tuple[float, np.ndarray]] = []   # the two following accepted (time, T_cam_cube)
     for i in range(len(out) - 1, -1, -1):
@@ -606,4 +626,35 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
         out[i] = replace(e, T_cam_cube=T, T_cam_object=T @ geo.invert(T_oc), gate="ok",
                          cov=e.hypotheses[k].cov)
         nxt = [(e.time_s, T)] + nxt[:1]
+    return label_from_track(out) if from_track else out
+
+
+def label_from_track(estimates: list[PoseEstimate], **smooth_kwargs) -> list[PoseEstimate]:
+    """Label the frames gated "uncertain" or "ambiguous" (with hypotheses) from the track.
+
+    Such a frame (typically one small face far away) has a good translation but a rotation the
+    corners alone do not fix (standard deviation above the tracker's limit; two-fold ambiguity).
+    The fixed-interval smoother (``smooth.smooth_track``, with ``smooth_kwargs``) chooses its
+    hypothesis along the track (Viterbi over the minima, anchored by decisive frames) and fuses
+    its rotation with the neighbouring frames by their covariances; the frame takes that smoothed
+    pose (``smoothed=True``, ``ambiguous`` kept as recorded) when the smoother labels it. Frames
+    labelled by their own fit are returned unchanged (no smoothing of them here), and a frame the
+    smoother leaves unlabelled (no decisive frame in its track, outlier, smoothed rotation still
+    too uncertain) keeps the smoother's gate. Only the tracks that contain such frames are
+    smoothed. estimates: one video's frames in time order. Returns a new list.
+    """
+    from .smooth import smooth_track, track_indices
+
+    todo = {i for i, e in enumerate(estimates)
+            if e.T_cam_cube is None and e.hypotheses and e.gate in ("uncertain", "ambiguous")}
+    if not todo:
+        return list(estimates)
+    tracks = [tr for tr in track_indices(estimates, smooth_kwargs.get("max_gap_s", 0.5))
+              if todo.intersection(tr)]
+    sel = [i for tr in tracks for i in tr]
+    sm = smooth_track([estimates[i] for i in sel], **smooth_kwargs)
+    out = list(estimates)
+    for i, e in zip(sel, sm):
+        if i in todo:
+            out[i] = e if e.T_cam_cube is not None else replace(estimates[i], gate=e.gate)
     return out

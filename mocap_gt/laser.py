@@ -117,6 +117,13 @@ def read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", file=path)
+    try:
+        return _read_csv(path, rig, labels)
+    except UnicodeDecodeError:
+        raise InputError("not a text (CSV) file", file=path) from None
+
+
+def _read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
     out = []
     with open(path, newline="") as f:
         reader = csv.reader(f)

@@ -106,6 +106,7 @@ class VideoResult:
     skipped: bool = False          # finished by an earlier run with the same inputs
     seconds: float = 0.0
     fps: float = 0.0
+    timing: dict | None = None     # set-up / loop / after-loop seconds, CPU ms per frame by stage
 
     @property
     def failed(self) -> bool:
@@ -225,8 +226,19 @@ class FrameRectifier:
         self.halve = bool(ratio > halve_above)
         # a 4:2:0 chroma (or halved luma) sample j sits at luma coordinate 2 j + 0.5
         hx, hy = (mx - 0.5) / 2.0, (my - 0.5) / 2.0
+        # only the part of the source the output sees is halved (a 4:3 output of a 16:9 frame
+        # sees about 70 % of it): the block (x0, y0)-(x1, y1) of the halved grid, 2 px margin
+        W2, H2 = src_camera.resolution[0] // 2, src_camera.resolution[1] // 2
+        self._crop = (0, 0, W2, H2)
+        if self.halve:
+            v = self.rect.valid_mask
+            if v.any():
+                self._crop = (max(0, int(np.floor(hx[v].min())) - 2), max(0, int(np.floor(hy[v].min())) - 2),
+                              min(W2, int(np.ceil(hx[v].max())) + 3), min(H2, int(np.ceil(hy[v].max())) + 3))
+        x0, y0 = self._crop[:2]
         # fixed-point tables (1/32 px) are about twice as fast in cv2.remap as float ones
-        self._y = cv2.convertMaps(hx if self.halve else mx, hy if self.halve else my, cv2.CV_16SC2)
+        self._y = cv2.convertMaps(hx - x0 if self.halve else mx, hy - y0 if self.halve else my,
+                                  cv2.CV_16SC2)
         # chroma tables: the luma tables averaged over 2x2 output pixels; invalid source pixels
         # (-1e6) stay far outside after averaging and get the border colour
         cx = cv2.resize(hx, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
@@ -247,8 +259,9 @@ class FrameRectifier:
                 planes.append(np.frombuffer(p, np.uint8).reshape(-1, p.line_size)[:ph, :pw])
             y = planes[0]
             if self.halve:
-                # exact 2x bilinear downscale = mean of each 2x2 block
-                y = cv2.resize(y[: 2 * (H // 2), : 2 * (W // 2)], (W // 2, H // 2),
+                # exact 2x bilinear downscale = mean of each 2x2 block, of the part in view
+                x0, y0, x1, y1 = self._crop
+                y = cv2.resize(y[2 * y0: 2 * y1, 2 * x0: 2 * x1], (x1 - x0, y1 - y0),
                                interpolation=cv2.INTER_LINEAR)
             w, h = self.size
             y = cv2.remap(y, *self._y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=16)
@@ -295,27 +308,73 @@ class _Decoder(threading.Thread):
             self.q.put(_END)
 
 
-class _Writer(threading.Thread):
-    """Rectifies and encodes output frames from a bounded queue."""
+class _Writers:
+    """Rectify and encode output frames in ``n`` threads from one bounded queue (cv2.remap and
+    the PNG/JPG encoders release the GIL, so on 2 cores encoding overlaps detection).
 
-    def __init__(self, scene, rectify: FrameRectifier, maxsize: int = 6):
-        super().__init__(daemon=True, name="mocap-gt-write")
+    PNG: zlib level 1 with the "up" row filter -- measured on 640x480 frames (a 4K synthetic
+    frame rectified, a real LifeCam photo): 6-10 ms and 156-293 kB, against 7-13 ms and
+    243-312 kB with OpenCV's default settings; lossless either way. JPG: quality 95.
+    ``cpu_s``: thread CPU time [s] spent rectifying and encoding (summed over the threads).
+    """
+
+    def __init__(self, scene, rectify: FrameRectifier, image_format: str, n: int = 2,
+                 maxsize: int = 8):
+        import cv2
+
         self.scene, self.rectify = scene, rectify
+        self.params = ([cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else
+                       [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP])
         self.q: queue.Queue = queue.Queue(maxsize)
         self.error: BaseException | None = None
+        self.cpu_s = {"rectify": 0.0, "encode": 0.0}
+        self._lock = threading.Lock()
+        self.threads = [threading.Thread(target=self._run, daemon=True, name=f"mocap-gt-write-{k}")
+                        for k in range(max(1, int(n)))]
 
-    def run(self):
-        while True:
-            item = self.q.get()
-            if item is _END:
-                return
-            if self.error is not None:
-                continue
-            try:
-                im_id, frame = item
-                self.scene.write_image(im_id, self.rectify(frame))
-            except BaseException as e:  # noqa: BLE001
-                self.error = e
+    def start(self):
+        for t in self.threads:
+            t.start()
+
+    def put(self, item):
+        self.q.put(item)
+
+    def close(self):
+        """Finish the queued frames and stop the threads."""
+        for _ in self.threads:
+            self.q.put(_END)
+        for t in self.threads:
+            t.join()
+
+    def _run(self):
+        import cv2
+
+        tt = time.thread_time
+        cpu = {"rectify": 0.0, "encode": 0.0}
+        try:
+            while True:
+                item = self.q.get()
+                if item is _END:
+                    return
+                if self.error is not None:
+                    continue
+                try:
+                    im_id, frame = item
+                    c0 = tt()
+                    img = self.rectify(frame)
+                    del frame, item  # release the decoder's 4K buffer early
+                    c1 = tt()
+                    path = self.scene.image_path(im_id)  # rgb/ made by SceneWriter
+                    if not cv2.imwrite(str(path), img, self.params):
+                        raise OSError(f"cv2.imwrite failed for {path}")
+                    cpu["rectify"] += c1 - c0
+                    cpu["encode"] += tt() - c1
+                except BaseException as e:  # noqa: BLE001 - reported by the consumer
+                    self.error = e
+        finally:
+            with self._lock:
+                for k, v in cpu.items():
+                    self.cpu_s[k] += v
 
 
 def _quality(est, smoothed: bool) -> dict:
@@ -364,11 +423,15 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                   camera_file: Path | None = None, rig_file: Path | None = None,
                   video_sha256: str | None = None, scene: str = "",
                   on_frames: Callable[[int], None] | None = None,
-                  on_start: Callable[[int], None] | None = None) -> VideoResult:
+                  on_start: Callable[[int], None] | None = None,
+                  writer_threads: int = 2) -> VideoResult:
     """Label one video into ``scene_dir`` (written in place: the caller gives a temporary folder).
 
     camera: ``Camera`` (scaled to the video's resolution here when needed); rig: ``Rig``.
-    on_start(n_expected_frames) and on_frames(n_new) report progress.
+    on_start(n_expected_frames) and on_frames(n_new) report progress. writer_threads: threads
+    that rectify and encode the output frames.
+    The result's ``timing`` holds wall seconds of set-up / frame loop / labels after the loop
+    and the thread CPU time per stage [ms per frame] (decoding: the rest of the process's).
     Returns the VideoResult (damage recorded, not raised). Raises MocapGtError on bad input.
     """
     from .bop import SceneWriter
@@ -392,22 +455,31 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         reader.close()
         raise
     warnings: list[str] = [mask_msg] if mask_msg else []
+    t_setup = time.perf_counter()
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 
     dec = _Decoder(reader, options.stride)
-    wr = _Writer(writer, rectify)
+    wr = _Writers(writer, rectify, options.image_format, n=writer_threads)
     dec.start()
     wr.start()
     estimates = []
+    tt = time.thread_time
+    cpu = {"detect": 0.0, "track": 0.0}
     try:
         while True:
             item = dec.q.get()
             if item is _END:
                 break
             idx, t, frame = item
-            wr.q.put((idx, frame))
-            estimates.append(tracker.update(idx, t, detector.detect(luma(frame))))
+            wr.put((idx, frame))
+            c0 = tt()
+            dets = detector.detect(luma(frame))
+            del frame, item
+            c1 = tt()
+            estimates.append(tracker.update(idx, t, dets))
+            cpu["detect"] += c1 - c0
+            cpu["track"] += tt() - c1
             if on_frames:
                 on_frames(1)
             if wr.error is not None:
@@ -419,13 +491,14 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                 dec.q.get(timeout=0.1)
             except queue.Empty:
                 pass
-        wr.q.put(_END)
-        wr.join()
+        wr.close()
         reader.close()
     if dec.error is not None:
         raise dec.error
     if wr.error is not None:
         raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
+    cpu.update(wr.cpu_s)
+    t_loop = time.perf_counter()
 
     estimates = resolve_backward(estimates)
     if options.smooth == "rts":
@@ -469,12 +542,15 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     }
     writer.finish(source)
     dt = time.perf_counter() - t0
+    n = max(1, len(estimates))
+    timing = {"setup_s": t_setup - t0, "loop_s": t_loop - t_setup, "after_loop_s": time.perf_counter() - t_loop,
+              "cpu_ms_per_frame": {k: 1000.0 * v / n for k, v in cpu.items()}}
     return VideoResult(
         video=str(video), scene=scene, frames=len(estimates), labelled=int(labelled),
         median_tags=float(np.median(n_tags)) if n_tags else float("nan"),
         median_reproj_px=float(np.median(rms)) if rms else float("nan"),
         warnings=tuple(warnings), damage=reader.damage, seconds=dt,
-        fps=len(estimates) / dt if dt > 0 else 0.0)
+        fps=len(estimates) / dt if dt > 0 else 0.0, timing=timing)
 
 
 # ----------------------------------------------------------------------------- batches

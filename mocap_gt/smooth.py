@@ -5,7 +5,8 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
 ``"outlier"``), frames without tags left unlabelled (no pose is ever invented for them).
 
 1. Tracks. Frames with a pose or pose hypotheses are split into tracks at gaps longer than
-   ``max_gap_s``.
+   ``max_gap_s``. A track none of whose frames decides the two-fold ambiguity on its own (see
+   ``decisive_chi2``) is left unlabelled (gate "ambiguous"): choosing its branch would be luck.
 2. Hypothesis choice (Viterbi). A frame may carry several local minima of its reprojection error
    (``PoseEstimate.hypotheses``, the planar two-fold ambiguity). Along a track the sequence of
    minima with the least total cost is chosen: emission = the minimum's chi^2 excess over the
@@ -61,6 +62,33 @@ def _usable(e: PoseEstimate) -> bool:
     return e.T_cam_cube is not None or (bool(e.hypotheses) and e.gate in ("ok", "ambiguous", "jump", "uncertain"))
 
 
+def _anchored(estimates: list[PoseEstimate], decisive_chi2: float) -> bool:
+    """Whether a track has a frame that decides the ambiguity on its own: labelled by the tracker
+    (decisive, or chosen by a motion prediction that goes back to a decisive frame), a single
+    minimum, or a best minimum better than the next by ``decisive_chi2``."""
+    for e in estimates:
+        if e.T_cam_cube is not None:
+            return True
+        d = sorted(c[1] for c in _candidates(e))
+        if len(d) == 1 or (len(d) > 1 and d[1] - d[0] > decisive_chi2):
+            return True
+    return False
+
+
+def track_indices(estimates: list[PoseEstimate], max_gap_s: float = 0.5,
+                  choose_hypotheses: bool = True) -> list[list[int]]:
+    """Indices of the frames ``smooth_track`` uses, split into tracks at gaps > max_gap_s [s]."""
+    idx = [i for i, e in enumerate(estimates)
+           if (_usable(e) if choose_hypotheses else e.T_cam_cube is not None)]
+    tracks: list[list[int]] = []
+    for i in idx:
+        if tracks and estimates[i].time_s - estimates[tracks[-1][-1]].time_s <= max_gap_s:
+            tracks[-1].append(i)
+        else:
+            tracks.append([i])
+    return tracks
+
+
 def _viterbi(cands: list[list], times: np.ndarray, rate_sigma: float) -> list[int]:
     """Index of the chosen candidate per frame (min emission + transition cost)."""
     n = len(cands)
@@ -84,8 +112,29 @@ def _viterbi(cands: list[list], times: np.ndarray, rate_sigma: float) -> list[in
     return idx[::-1]
 
 
+def _los_frames(p: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) rotations A_k taking the camera's z axis to the line of sight p_k / |p_k| by
+    the shortest arc (p (n, 3) [m] in the camera frame, in front of the camera)."""
+    b = p / np.linalg.norm(p, axis=1, keepdims=True)
+    axis = np.cross([0.0, 0.0, 1.0], b)
+    s = np.linalg.norm(axis, axis=1, keepdims=True)
+    ang = np.arctan2(s[:, 0], b[:, 2])
+    rv = np.where(s > 1e-12, axis / np.maximum(s, 1e-300), 0.0) * ang[:, None]
+    return Rotation.from_rotvec(rv).as_matrix()
+
+
+def _to_frames(A: np.ndarray, R: np.ndarray, covs: np.ndarray):
+    """Rotations R (n, 3, 3) and pose covariances covs (n, 6, 6) [dtheta, dt] expressed with the
+    rotation in the frames A (n, 3, 3): R' = A^T R, dtheta' = A^T dtheta (dt unchanged)."""
+    R2 = np.einsum("nji,njk->nik", A, R)
+    B = np.zeros_like(covs)
+    B[:, :3, :3] = np.transpose(A, (0, 2, 1))
+    B[:, 3:, 3:] = np.eye(3)
+    return R2, B @ covs @ np.transpose(B, (0, 2, 1))
+
+
 def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
-    """One RTS pass. Rm (n, 3, 3), pm (n, 3) measurements, covs (n, 6, 6) [dtheta, dt],
+    """One RTS pass. q_alpha: scalar or per axis (3,) [rad^2/s^3]. Rm (n, 3, 3), pm (n, 3) measurements, covs (n, 6, 6) [dtheta, dt],
     R_bar (n, 3, 3) nominal rotations, use (n,) bool: measurements taken (the others are only
     predicted through). Returns (R_s (n, 3, 3), p_s (n, 3), P_s (n, 12, 12), d2 (n,)) with d2 the
     leave-one-out squared Mahalanobis distance of each measurement (see below)."""
@@ -114,8 +163,8 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
             u[0:3] = -_log(R_bar[k] @ R_bar[k - 1].T)
             Q = np.zeros((12, 12))
             for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc)):
-                Q[sl, sl] = q * np.block([[np.eye(3) * dt ** 3 / 3, np.eye(3) * dt ** 2 / 2],
-                                          [np.eye(3) * dt ** 2 / 2, np.eye(3) * dt]])
+                q = np.diag(np.broadcast_to(np.asarray(q, float), (3,)))   # per axis
+                Q[sl, sl] = np.block([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]])
             x = F @ x + u
             P = F @ P @ F.T + Q
             Fs[k] = F
@@ -151,32 +200,37 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
 
 
 def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: float = 1.0,
+                 q_tilt: float | None = 0.1,
                  gate_chi2: float = 22.5, max_gap_s: float = 0.5, rate_sigma: float = np.radians(90.0),
                  iterations: int = 2, choose_hypotheses: bool = True,
-                 max_rot_std: float | None = np.radians(2.0)) -> list[PoseEstimate]:
+                 max_rot_std: float | None = np.radians(2.0),
+                 decisive_chi2: float = 25.0) -> list[PoseEstimate]:
     """Smooth a track (see module doc). estimates: one video's frames in time order.
 
     q_acc: white-noise acceleration spectral density [m^2/s^3]; q_alpha: same for the angular
     acceleration [rad^2/s^3]; gate_chi2: Mahalanobis gate (6 dof, 22.5 = 99.9 %); max_gap_s:
     longer gaps start a new track [s]; rate_sigma: typical rotation rate for the hypothesis choice
-    [rad/s]; iterations: relinearisations of the rotation; choose_hypotheses: re-decide ambiguous
+    [rad/s]; q_tilt: when given, the rotation is smoothed in the line-of-sight frame (see module
+    doc) with ``q_tilt`` [rad^2/s^3] about the two axes across the line of sight and ``q_alpha``
+    about it; iterations: relinearisations of the rotation; choose_hypotheses: re-decide ambiguous
     frames along the track (else the tracker's choice is kept and ambiguous frames stay out);
     max_rot_std: frames whose smoothed rotation standard deviation [rad] exceeds it stay
     unlabelled (gate "uncertain"; None = no limit). 2 deg by default (the tracker's per-frame
     limit is 1 deg): measured on 4K synth recordings, the smoothed far single-face frames this
-    admits had rotation errors up to 1.8-2.5 deg, no flips.
+    admits had rotation errors up to 1.8-2.5 deg, no flips. decisive_chi2: a track is smoothed
+    only when one of its frames decides the ambiguity on its own (labelled by the tracker, a
+    single minimum, or the best minimum better than the next by this chi^2, as the tracker's
+    ``decisive_chi2``); the frames of a track without one stay unlabelled (gate "ambiguous").
     Returns a new list of the same length; smoothed frames have ``smoothed=True``.
     """
     out = list(estimates)
-    idx = [i for i, e in enumerate(estimates)
-           if (_usable(e) if choose_hypotheses else e.T_cam_cube is not None)]
-    tracks: list[list[int]] = []
-    for i in idx:
-        if tracks and estimates[i].time_s - estimates[tracks[-1][-1]].time_s <= max_gap_s:
-            tracks[-1].append(i)
-        else:
-            tracks.append([i])
-    for tr in tracks:
+    for tr in track_indices(estimates, max_gap_s, choose_hypotheses):
+        if choose_hypotheses and not _anchored([estimates[i] for i in tr], decisive_chi2):
+            # no frame decides the two-fold ambiguity: choosing a branch would be luck
+            for i in tr:
+                out[i] = replace(estimates[i], T_cam_object=None, T_cam_cube=None, gate="ambiguous",
+                                 ambiguous=True)
+            continue
         times = np.array([estimates[i].time_s for i in tr], float)
         cands = [_candidates(estimates[i]) for i in tr]
         if not choose_hypotheses:
@@ -186,12 +240,17 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
         Rm = np.array([c[0][:3, :3] for c in chosen])
         pm = np.array([c[0][:3, 3] for c in chosen])
         covs = np.array([0.5 * (c[2] + c[2].T) for c in chosen])
+        q_rot = q_alpha
+        if q_tilt is not None:
+            A = _los_frames(pm)
+            Rm, covs = _to_frames(A, Rm, covs)
+            q_rot = np.array([q_tilt, q_tilt, q_alpha])
         # fixed-interval outlier rejection: smooth, drop measurements far from the smoothed
         # track (Mahalanobis), smooth again without them (relinearising the rotation each time)
         use = np.ones(len(tr), bool)
         R_bar = Rm.copy()
         for it in range(max(1, iterations) + 3):
-            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use)
+            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use)
             R_bar = R_s
             new_use = d2 <= gate_chi2
             if not new_use.any():
@@ -200,6 +259,13 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
                 break
             use = new_use
         used = use
+        if q_tilt is not None:   # back to the camera frame: R = A R', dtheta = A dtheta'
+            R_s = np.einsum("nij,njk->nik", A, R_s)
+            P_s = P_s.copy()
+            for k in range(len(tr)):
+                for a in (0, 3):
+                    P_s[k][a:a + 3, :] = A[k] @ P_s[k][a:a + 3, :]
+                    P_s[k][:, a:a + 3] = P_s[k][:, a:a + 3] @ A[k].T
         for k, i in enumerate(tr):
             e = estimates[i]
             T_oc = e.T_object_cube if e.T_object_cube is not None else (

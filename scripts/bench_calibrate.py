@@ -13,8 +13,8 @@ poses (default 120) and each is held for 3600 / N frames, encoded as a GoPro doe
 closed GOP of 15 frames = 0.5 s, 2 B-frames, crf 23) with fresh sensor noise (sigma 1.5 grey
 levels) at every GOP start. Key frames therefore cost what real ones cost to decode; the
 frames in between are near-static and cheap to encode (a real 2-minute GoPro file is ~1 GB,
-this one smaller, so the demuxing I/O is lower than with a real file). The calibrator's
-default scan decodes key frames only (see mocap_gt.calib.calibrate.scan_recording).
+this one ~350 MB). The calibrator's default scan seeks to key frames and decodes only those
+(see mocap_gt.calib.calibrate.scan_recording), so the in-between frames are never read.
 
 Prints one JSON line: seconds, frames, accuracy (focal error %, principal-point error px,
 largest model disagreement px over the image) and whether the 90 s goal is met.

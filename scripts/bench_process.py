@@ -1,26 +1,35 @@
 #!/usr/bin/env python
 """Throughput and accuracy benchmark of ``mocap-gt process`` (issue 8, bench_process).
 
-One run, one machine, one 3840x2160 video (synthetic by default: ``mocap-gt synth rig``; or a
-user's with --video/--camera/--rig [--gt]):
+One run, one machine, one 3840x2160 video (synthetic by default: ``mocap-gt synth rig``, rendered
+once into --cache and reused; or a user's with --video/--camera/--rig [--gt]):
 
-- decode-only frames/s (PyAV threaded, grey luma plane): the physical limit of the job here;
+- decode-only frames/s (PyAV threaded, grey luma plane), measured before AND after the process
+  run (the machine is shared): the physical limit of the job here;
 - ``process`` frames/s (the real pipeline: detection, fusion, rectified 640x480 output frames,
-  labels) and its ratio to decode-only;
+  labels, masks when the rig has an object model), its ratio to decode-only (wall clock) and
+  the CPU-time ratio (CPU ms per frame of decode-only / of process: what the ratio would be on a
+  machine whose cores are all busy), and the CPU time per stage;
 - a naive baseline written here: pupil-apriltags (default settings) on every full frame, one
   IPPE pose per tag, the original unweighted averaging (mean position, eigenvector quaternion
   mean); its frames/s and accuracy;
-- aprilcube (PyPI) on the same frames when importable (skipped with a message otherwise);
-- accuracy per distance band of the object from the camera, against gt.json.
+- aprilcube (PyPI, its own venv) through scripts/aprilcube_baseline.py --independent on
+  --aprilcube-frames frames spread over the recording (every k-th frame, re-encoded losslessly
+  so that it decodes to the same pixels): frames/s, CPU s/frame, accuracy;
+- accuracy per distance band (1-2, 2-4, 4-6 m of the object from the camera) against gt.json,
+  side by side for process, naive and aprilcube (and process on aprilcube's frames).
 
-Writes JSON (--json) and prints a Markdown table.
+Writes JSON (--json) and prints a Markdown table with the date and machine (nproc, CPU model,
+load average at start and end).
 
-  python scripts/bench_process.py --frames 150 --json bench_process.json
+  python scripts/bench_process.py --cache ../bench_cache --json bench_process.json
+  python scripts/bench_process.py --video V.mp4 --camera cam.yaml --rig rig.yaml --gt gt.json
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -38,7 +47,7 @@ from mocap_gt.bop import read_scene
 from mocap_gt.process import ProcessOptions, load_camera, load_rig_file, process_video
 from mocap_gt.video import VideoReader
 
-BANDS = [(1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0)]
+BANDS = [(1.0, 2.0), (2.0, 4.0), (4.0, 6.0)]
 
 
 def decode_only(video: Path) -> dict:

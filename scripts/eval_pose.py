@@ -3,13 +3,15 @@
 
     python scripts/eval_pose.py REC [--rig RIG] [--methods joint,average] [--smooth none,rts]
                                     [--max-frames N] [--compare-full] [--subpix] [--json OUT]
+                                    [--cache DETS.pkl]
 
 REC is the folder written by `mocap-gt synth rig --out REC` (video.mp4, camchain.yaml, rig.yaml,
 gt.json). --rig replaces the nominal rig (e.g. the output of `mocap-gt rig calibrate`).
 Prints per distance band (distance of the object origin from the camera [m]): frames, share
 labelled, share of frames with a tag >= 30 px that are labelled, median / 95 % translation error
 [mm] (and median as % of the distance), median / 95 % rotation error [deg], flips (labelled frames
-with rotation error > 5 deg). Also the detection time per frame [ms] (ROI tracking; with
+with rotation error > 5 deg). --cache stores the detections (pickle) and reuses them on the next
+run with the same file (fusion/smoothing experiments without re-detecting). Also the detection time per frame [ms] (ROI tracking; with
 --compare-full also full-frame detection on the same frames).
 """
 from __future__ import annotations
@@ -134,6 +136,8 @@ def main(argv=None) -> int:
                     help="also time full-frame detection (no ROI) on the same frames")
     ap.add_argument("--subpix", action="store_true", help="refine corners with cv2.cornerSubPix")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="detections pickle: read when it exists, else written after detecting")
     args = ap.parse_args(argv)
 
     from mocap_gt.kalibr import read_camchain
@@ -151,6 +155,16 @@ def main(argv=None) -> int:
     print(f"recording {rec}: {size[0]}x{size[1]}, {len(gt_frames)} gt frames, rig {args.rig or 'nominal'}",
           "placement errors:", _placement(gt))
 
+    if args.cache and args.cache.exists():
+        import pickle
+
+        dets = pickle.loads(args.cache.read_bytes())
+        if args.max_frames:
+            dets = dets[:args.max_frames]
+        print(f"detections from {args.cache} ({len(dets)} frames)")
+        out = {"tables": {}}
+        _tables(args, dets, camera, rig, gt_frames, out)
+        return 0
     t0 = time.perf_counter()
     with VideoReader(rec / "video.mp4") as vr:
         n = 0
@@ -171,6 +185,15 @@ def main(argv=None) -> int:
         print(f"detection (full frame, decimate 2): median {np.median(tf) * 1e3:.1f} ms, "
               f"mean {tf.mean() * 1e3:.1f} ms/frame")
         out["detect_full_ms_mean"] = float(tf.mean() * 1e3)
+    if args.cache:
+        import pickle
+
+        args.cache.write_bytes(pickle.dumps(dets))
+    _tables(args, dets, camera, rig, gt_frames, out)
+    return 0
+
+
+def _tables(args, dets, camera, rig, gt_frames, out) -> None:
     for method in args.methods.split(","):
         for smooth in args.smooth.split(","):
             t1 = time.perf_counter()
@@ -180,7 +203,6 @@ def main(argv=None) -> int:
             out["tables"][f"{method}/{smooth}"] = table(ests, gt_frames, label)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
-    return 0
 
 
 if __name__ == "__main__":

@@ -201,5 +201,61 @@ def test_resolve_backward_labels_the_start_of_a_track():
     assert len(resolved) >= 3          # walking back from the first decisive frame
     dt, dr = errors(out, truth)
     assert dr.max() < 5.0
-    # with the default limit (1 deg) such poorly determined frames stay unlabelled
-    assert all(resolve_backward(ests)[k].T_cam_object is None for k in amb)
+    # with the default limit (1 deg) such poorly determined frames stay unlabelled by the
+    # backward walk alone ...
+    assert all(resolve_backward(ests, from_track=False)[k].T_cam_object is None for k in amb)
+    # ... and are labelled from the smoothed track by default (flagged smoothed and ambiguous)
+    out = resolve_backward(ests)
+    assert all(out[k].T_cam_object is not None and out[k].smoothed and out[k].ambiguous for k in amb)
+    assert errors(out, truth)[1].max() < 5.0
+
+
+def _far_swing(n=120, dist=5.5, seed=3):
+    """A cube at ~dist m (tags ~42 px at 5.5 m) swinging between two faces and one face."""
+    rig = make_rig()
+    rng = np.random.default_rng(seed)
+    base = Rotation.from_euler("x", 180, degrees=True)
+    truth, ests = [], []
+    tr = PoseTracker(CAM, rig)
+    for k in range(n):
+        t = k / 30.0
+        tilt = 35.0 * np.cos(2 * np.pi * t / 4.0)
+        R = base * Rotation.from_euler("y", tilt, degrees=True) * Rotation.from_euler("x", 5, degrees=True)
+        T = geo.make_T(R.as_matrix(), [0.05 * np.sin(t), 0.0, dist])
+        truth.append((t, T))
+        ests.append(tr.update(k, t, detections(rig, T, 0.3, rng, min_cos=0.45)))
+    return truth, ests
+
+
+def test_far_single_face_labelled_from_the_track_without_flips():
+    truth, ests = _far_swing()
+    uncertain = [k for k, e in enumerate(ests) if e.gate in ("uncertain", "ambiguous")]
+    assert len(uncertain) > 20 and all(ests[k].T_cam_object is None for k in uncertain)
+    assert all(ests[k].hypotheses for k in uncertain)
+    kept = resolve_backward(ests, from_track=False)
+    assert sum(e.T_cam_object is not None for e in kept) < 0.9 * len(kept)
+    out = resolve_backward(ests)
+    assert sum(e.T_cam_object is not None for e in out) >= 0.99 * len(out)
+    dt, dr = errors(out, truth)
+    assert dr.max() < 5.0 and np.median(dt) < 0.005 * 5.5
+    for k, e in enumerate(out):
+        if k in uncertain:
+            assert e.smoothed and e.gate == "ok"
+        else:   # frames labelled by their own fit are not touched
+            assert e is ests[k] or (e.T_cam_cube is not None and not e.smoothed)
+            if ests[k].T_cam_cube is not None:
+                np.testing.assert_array_equal(e.T_cam_cube, ests[k].T_cam_cube)
+
+
+def test_every_gate_in_use_is_documented():
+    from mocap_gt.fusion import GATE_REASONS, GATES
+    from mocap_gt.smooth import smooth_track
+
+    truth, ests = _far_swing(n=60)
+    seen = {e.gate for e in ests} | {e.gate for e in resolve_backward(ests)}
+    seen |= {e.gate for e in smooth_track(ests)}
+    seen |= {PoseTracker(CAM, make_rig()).update(0, 0.0, []).gate}
+    assert "uncertain" in seen and "no-tags" in seen
+    assert seen <= set(GATES) and set(GATES) == set(GATE_REASONS)
+    assert {"ok", "no-tags", "ambiguous", "reproj", "jump", "uncertain", "outlier"} <= set(GATES)
+    assert all(len(v) > 20 for v in GATE_REASONS.values())

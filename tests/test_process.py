@@ -234,10 +234,13 @@ def test_truncated_and_corrupt_videos(synth_rig_small, tmp_path, capsys):
     trunc = read_scene(out / "train" / "000002")
     assert 0 < len(trunc.im_ids) < 20 and trunc.source["damage"]
     assert len(trunc.poses) > 0   # frames before the damage are labelled
-    # the labels before the damage equal the intact video's
-    for i in trunc.poses:
-        if i in good[0].poses:
-            np.testing.assert_allclose(trunc.poses[i], good[0].poses[i], atol=1e-6)
+    # the labels before the damage equal the intact video's: those from the frame's own fit
+    # (frames labelled from the track, quality "smoothed", depend on the frames after them)
+    own = [i for i in trunc.poses if i in good[0].poses
+           and not trunc.quality[i]["smoothed"] and not good[0].quality[i]["smoothed"]]
+    assert own  # some frames before the damage are labelled from their own fit
+    for i in own:
+        np.testing.assert_allclose(trunc.poses[i], good[0].poses[i], atol=1e-6)
     assert not (out / "train" / "000003").exists()
     assert "damaged" in cap.out.lower() or "damage" in cap.err.lower()
     assert "FAILED" in cap.out   # the garbage file is in the summary table

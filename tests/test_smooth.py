@@ -86,3 +86,26 @@ def test_single_face_flips_resolved_along_the_track():
     labelled = sum(e.T_cam_cube is not None for e in sm)
     # the tracker alone leaves the ambiguous/uncertain single-face frames out; the smoother labels them
     assert labelled > 0.9 * len(sm) and labelled > raw_labelled + 30
+
+
+def test_track_without_a_decisive_frame_stays_ambiguous():
+    """Only near-frontal single-face frames: the two minima fit equally in every frame and no
+    frame decides; the smoother must not pick a branch by luck."""
+    rig = make_rig()
+    rng = np.random.default_rng(11)
+    base = Rotation.from_euler("x", 180, degrees=True)
+    tr = PoseTracker(CAM, rig)
+    ests = []
+    for k in range(30):
+        R = base * Rotation.from_euler("y", 6.0 + 0.1 * k, degrees=True)
+        T = geo.make_T(R.as_matrix(), [0.0, 0.0, 2.5])
+        ests.append(tr.update(k, k / 30.0, detections(rig, T, 0.3, rng)))
+    assert all(e.tags_used == (4,) and e.gate == "ambiguous" and len(e.hypotheses) >= 2 for e in ests)
+    sm = smooth_track(ests)
+    assert all(e.T_cam_object is None and e.gate == "ambiguous" for e in sm)
+    # one decisive frame (a second face) anchors the track: then the frames are labelled
+    T = geo.make_T((base * Rotation.from_euler("y", 40.0, degrees=True)).as_matrix(), [0.0, 0.0, 2.5])
+    anchor = PoseTracker(CAM, rig).update(30, 1.0, detections(rig, T, 0.3, rng, min_cos=0.3))
+    assert anchor.T_cam_cube is not None and len(anchor.tags_used) == 2
+    sm = smooth_track(ests + [anchor])
+    assert sum(e.T_cam_object is not None for e in sm) > 25

@@ -201,6 +201,8 @@ def write_handeye_yaml(path: str | Path, result: HandEyeResult, *, im_ids=None, 
     if meta:
         data["meta"] = meta
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; give the hand-eye YAML file", file=path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.name + ".tmp")
     tmp.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=10000))
@@ -212,10 +214,8 @@ def read_handeye_yaml(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError("hand-eye YAML not found", file=path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"not valid YAML ({e})", file=path) from None
+    from .robot import read_yaml
+    data = read_yaml(path)
     out = []
     for key in ("T_cam_base", "T_ee_target"):
         v = data.get(key) if isinstance(data, dict) else None
@@ -238,9 +238,8 @@ def read_target_pose_csv(path: str | Path) -> tuple[list[int], np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError("target pose CSV not found", file=path)
-    with open(path, newline="") as f:
-        lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
-    reader = csv.DictReader(lines)
+    from .robot import read_csv_lines
+    reader = csv.DictReader(read_csv_lines(path))
     cols = [c.strip().lower() for c in (reader.fieldnames or [])]
     mat = [f"t{r}{c}" for r in range(4) for c in range(4)]
     quat = ["x", "y", "z", "qw", "qx", "qy", "qz"]

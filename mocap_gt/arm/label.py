@@ -49,10 +49,8 @@ def read_first_pose(path: str | Path) -> tuple[int | None, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError("first-pose YAML not found", file=path)
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"not valid YAML ({e})", file=path) from None
+    from .robot import read_yaml
+    d = read_yaml(path)
     if not isinstance(d, dict):
         raise ConfigError("expected a mapping", file=path)
     try:

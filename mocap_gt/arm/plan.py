@@ -15,6 +15,7 @@ from ..errors import InputError
 
 # (start, stop, step) [pulses] of axes 4, 5, 6 in the original work
 DEFAULT_RANGES = ((-40_000, 40_000, 4_000), (-40_000, 60_000, 4_000), (0, 100_000, 10_000))
+MAX_PLAN_ROWS = 1_000_000  # far above any real session (the default plan has 5,346 poses)
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,11 @@ def make_plan(home_pulses, ranges=DEFAULT_RANGES) -> np.ndarray:
     """Pulse targets (N, 6) int64: axes 1-3 = home_pulses[:3], axes 4/5/6 swept (4 outer, 6 inner)."""
     home = np.asarray(home_pulses, np.int64).reshape(6)
     r4, r5, r6 = (r if isinstance(r, AxisRange) else AxisRange(*map(int, r)) for r in ranges)
+    counts = [(r.stop - r.start) // r.step + 1 if r.step > 0 and r.stop >= r.start else 1
+              for r in (r4, r5, r6)]
+    if counts[0] * counts[1] * counts[2] > MAX_PLAN_ROWS:
+        raise InputError(f"the sweeps give {counts[0]} x {counts[1]} x {counts[2]} poses, more than "
+                         f"{MAX_PLAN_ROWS}; use larger steps")
     v4, v5, v6 = r4.values(), r5.values(), r6.values()
     g4, g5, g6 = np.meshgrid(v4, v5, v6, indexing="ij")  # ij + C order = axis 6 varies fastest
     n = g4.size
@@ -49,6 +55,8 @@ def make_plan(home_pulses, ranges=DEFAULT_RANGES) -> np.ndarray:
 def write_plan(path: str | Path, plan: np.ndarray):
     """CSV with header ``step,a1..a6`` [pulses]."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError("is a folder; give the plan CSV file", file=path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.name + ".tmp")
     with open(tmp, "w", newline="") as f:
@@ -64,17 +72,21 @@ def read_plan(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.exists():
         raise InputError("plan not found", file=path)
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        cols = [f"a{i}" for i in range(1, 7)]
-        if reader.fieldnames is None or any(c not in reader.fieldnames for c in cols):
-            raise InputError("plan CSV needs columns a1..a6", file=path)
-        rows = []
-        for n, r in enumerate(reader):
-            try:
-                rows.append([int(r[c]) for c in cols])
-            except (TypeError, ValueError):
-                raise InputError("pulse values must be integers", file=path, line=n + 2) from None
+    try:
+        with open(path, newline="") as f:
+            text = f.read()
+    except UnicodeDecodeError:
+        raise InputError("not a text (CSV) file", file=path) from None
+    reader = csv.DictReader(text.splitlines())
+    cols = [f"a{i}" for i in range(1, 7)]
+    if reader.fieldnames is None or any(c not in reader.fieldnames for c in cols):
+        raise InputError("plan CSV needs columns a1..a6", file=path)
+    rows = []
+    for n, r in enumerate(reader):
+        try:
+            rows.append([int(r[c]) for c in cols])
+        except (TypeError, ValueError):
+            raise InputError("pulse values must be integers", file=path, line=n + 2) from None
     if not rows:
         raise InputError("plan has no rows", file=path)
     return np.asarray(rows, np.int64)

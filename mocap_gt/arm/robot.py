@@ -113,15 +113,39 @@ def _floats(data, key, n, path):
     return arr
 
 
+def read_yaml(path: Path):
+    """yaml.safe_load of a text file; InputError/ConfigError (file, line) in one line."""
+    try:
+        text = Path(path).read_text()
+    except UnicodeDecodeError:
+        raise InputError("not a text (YAML) file", file=path) from None
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", file=path) from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        raise ConfigError(f"not valid YAML: {getattr(e, 'problem', None) or e}", file=path,
+                          line=None if mark is None else mark.line + 1) from None
+
+
+def read_csv_lines(path: Path) -> list[str]:
+    """Non-empty, non-comment lines of a text CSV; InputError if it is not text."""
+    try:
+        with open(path, newline="") as f:
+            return [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+    except UnicodeDecodeError:
+        raise InputError("not a text (CSV) file", file=path) from None
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", file=path) from None
+
+
 def load_robot(path: str | Path | None = None) -> Robot:
     """Read a robot YAML (default: the shipped nominal GP7)."""
     path = default_robot_path() if path is None else Path(path)
     if not path.exists():
         raise InputError("robot YAML not found", file=path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ConfigError(f"not valid YAML ({e})", file=path) from None
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise ConfigError("expected a mapping", file=path)
     ppd = _floats(data, "pulses_per_degree", N_AXES, path)
@@ -196,8 +220,7 @@ def read_pose_log(path: str | Path, *, euler: str = DEFAULT_EULER, robot: Robot 
     path = Path(path)
     if not path.exists():
         raise InputError("pose log not found", file=path)
-    with open(path, newline="") as f:
-        lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+    lines = read_csv_lines(path)
     reader = csv.DictReader(lines)
     if reader.fieldnames is None:
         raise InputError("empty pose log", file=path)

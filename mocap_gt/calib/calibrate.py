@@ -713,7 +713,7 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
 
 
 def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
-                   max_auto_frames: int = 300, workers: int = 2, progress: bool = True,
+                   max_auto_frames: int = 150, workers: int = 2, progress: bool = True,
                    min_tags: int | None = None, same_size: bool = True,
                    min_keyframes: int = 60) -> RecordingScan:
     """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
@@ -842,7 +842,7 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
 def calibrate_recording(source, target, options: CalibrationOptions = CalibrationOptions(), *,
                         every: int | None = None, max_frames: int | None = None,
                         workers: int = 2, progress: bool = True,
-                        max_auto_frames: int = 300) -> CalibrationResult:
+                        max_auto_frames: int = 150) -> CalibrationResult:
     """Scan a recording (:func:`scan_recording`) and calibrate (:func:`calibrate_observations`).
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")

@@ -139,6 +139,8 @@ def _handeye(args) -> int:
                                write_handeye_yaml)
     from ..arm.label import _image_path
     from ..errors import CalibrationError, InputError
+    if Path(args.out).is_dir():  # before the (slow) calibration
+        raise InputError("is a folder; give the hand-eye YAML file", file=args.out, key="--out")
     log = _read_log(args)
     pos = {i: k for k, i in enumerate(log.im_ids)}
     if args.target_poses:
@@ -219,6 +221,13 @@ def _collect(args) -> int:
     from ..arm.plan import read_plan
     from ..errors import InputError
     plan = read_plan(args.plan)
+    for name, v in (("--timeout", args.timeout), ("--settle", args.settle), ("--noise", args.noise)):
+        if not v >= 0:
+            raise InputError(f"must be >= 0, got {v}", key=name)
+    from pathlib import Path
+    if (Path(args.out) / "poses.csv").exists():  # a collected session is not overwritten
+        raise InputError("a session was collected here already (poses.csv); choose another --out",
+                         file=args.out)
     if args.sim:
         from ..synth.arm import simulate_session, write_world_files
         write_world_files(args.out)

@@ -31,8 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=None, metavar="N",
                    help="examine every N-th frame (default: 1 for image folders; for videos the "
                         "stride that examines at most --auto-frames frames)")
-    p.add_argument("--auto-frames", type=int, default=300, metavar="N",
-                   help="frames examined by the default video stride (default: 300)")
+    p.add_argument("--auto-frames", type=int, default=150, metavar="N",
+                   help="frames examined by the default video scan (default: 150); videos with "
+                        ">= 60 key frames are scanned by decoding key frames only")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="stop after examining N frames (default: all)")
     p.add_argument("--max-views", type=int, default=60,

@@ -47,6 +47,8 @@ def run(args) -> int:
         raise InputError("give either counts or --train-fraction", key="--train-fraction")
     if args.blur_validation and args.rig is None:
         raise InputError("--blur-validation needs --rig RIG", key="--rig")
+    if args.blur_validation and args.margin < 0:  # checked before any target list is written
+        raise InputError(f"margin must be >= 0 px, got {args.margin}", key="--margin")
     rig = None
     blur_out = None
     if args.blur_validation:
