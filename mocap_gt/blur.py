@@ -208,10 +208,10 @@ class TagCheck:
     """Runs pupil-apriltags on output frames and returns the rig tags that still decode."""
 
     def __init__(self, rig):
-        import pupil_apriltags
+        from .detect import pupil_detector
 
         self.ids = rig.ids
-        self.det = pupil_apriltags.Detector(families=rig.tag_family)
+        self.det = pupil_detector(families=rig.tag_family)
 
     def __call__(self, img: np.ndarray) -> tuple:
         g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)

@@ -22,6 +22,16 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
    space of the nominal trajectory: dphi_{k+1} = dphi_k + omega dt - log(R_bar_{k+1} R_bar_k^T)
    (first order in the small dphi; relinearised ``iterations`` times about the smoothed track).
    Measurements: each frame's pose with its covariance ``PoseEstimate.cov``.
+   Line-of-sight frame (``q_tilt``). A hand-held camera shakes and pans: that rotates the
+   object in the camera frame quickly, but it turns the line of sight to the object (the
+   direction of the cube origin, measured far better than the rotation) with it. So the rotation
+   is smoothed as R' = A_k^T R_k with A_k the shortest-arc rotation from the camera's z axis to
+   the measured line of sight of frame k (a per-frame change of coordinates, undone after
+   smoothing): pan and tilt of the camera drop out of R', which then changes slowly about the
+   two axes across the line of sight (``q_tilt``) and only the roll about it keeps ``q_alpha``.
+   These across-axes are exactly the poorly determined ones of a small far face, so its frames
+   borrow more from the track without following the camera's shake less (measured on 4K synth
+   recordings, 4-6 m band: median rotation 0.32 -> 0.26 deg (seed 1), 0.20 -> 0.15 deg (seed 0)).
    Outliers (fixed-interval, not only forwards): after a pass, measurements whose squared
    Mahalanobis distance from the track smoothed without them (leave-one-out) exceeds
    ``gate_chi2`` (6 dof) are dropped and the track is smoothed again, until the set is stable;

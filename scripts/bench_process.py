@@ -76,9 +76,9 @@ def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts
 
 def naive_baseline(video: Path, camera, rig) -> dict:
     """pupil on every full frame (its default settings), per-tag IPPE pose, unweighted average."""
-    import pupil_apriltags
+    from mocap_gt.detect import pupil_detector
 
-    det = pupil_apriltags.Detector(families=rig.tag_family or "tag36h11")
+    det = pupil_detector(families=rig.tag_family or "tag36h11")
     tags = {t.id: t for t in rig.tags}
     poses = {}
     t0 = time.perf_counter()

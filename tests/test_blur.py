@@ -5,7 +5,7 @@ import json
 
 import cv2
 import numpy as np
-import pupil_apriltags
+from mocap_gt.detect import pupil_detector
 import pytest
 from scipy.spatial.transform import Rotation
 
@@ -97,7 +97,7 @@ def make_scene(root, rig, ext="png", unlabelled=(3,), n=5):
 
 
 def detect(img):
-    det = pupil_apriltags.Detector(families="tag36h11")
+    det = pupil_detector(families="tag36h11")
     return det.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
 
 

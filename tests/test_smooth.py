@@ -109,3 +109,42 @@ def test_track_without_a_decisive_frame_stays_ambiguous():
     assert anchor.T_cam_cube is not None and len(anchor.tags_used) == 2
     sm = smooth_track(ests + [anchor])
     assert sum(e.T_cam_object is not None for e in sm) > 25
+
+
+def test_line_of_sight_frame_removes_camera_shake():
+    """A still cube far away (one ~40 px face) seen by a panning, shaking camera: the object
+    rotates quickly in the camera frame, but with the line of sight; smoothing in the
+    line-of-sight frame is more accurate than in the camera frame, and both label every frame."""
+    from mocap_gt.smooth import _los_frames, _to_frames
+
+    rig = make_rig()
+    rng = np.random.default_rng(5)
+    R_obj = Rotation.from_euler("x", 180, degrees=True) * Rotation.from_euler("y", 8, degrees=True)
+    T_world_cube = geo.make_T(R_obj.as_matrix(), [0.0, 0.0, 5.5])
+    truth, ests = [], []
+    tr = PoseTracker(CAM, rig)
+    for k in range(90):
+        t = k / 30.0
+        shake = np.radians(0.3) * np.array([np.sin(2 * np.pi * 3.1 * t), np.sin(2 * np.pi * 4.3 * t + 1), 0.0])
+        pan = np.array([0.0, 0.15 * np.sin(2 * np.pi * 0.3 * t), 0.0])
+        T_cam_world = geo.make_T(Rotation.from_rotvec(shake + pan).as_matrix(), [0.0, 0.0, 0.0])
+        T = T_cam_world @ T_world_cube
+        truth.append((t, T))
+        ests.append(tr.update(k, t, detections(rig, T, 0.3, rng)))
+    # a decisive start: the track is anchored (as by a two-face frame), then single-face frames
+    ests = [replace(e, hypotheses=e.hypotheses[:1]) for e in ests]
+    los = smooth_track(ests)
+    cam = smooth_track(ests, q_tilt=None)
+    _, dr_los = errors(los, truth)
+    _, dr_cam = errors(cam, truth)
+    assert len(dr_los) == len(dr_cam) == len(truth)
+    assert np.median(dr_los) < 0.8 * np.median(dr_cam), (np.median(dr_los), np.median(dr_cam))
+    # the change of frame is exact: there and back
+    p = np.array([[0.3, -0.2, 5.0], [0.0, 0.0, 2.0]])
+    A = _los_frames(p)
+    np.testing.assert_allclose(A[:, :, 2], p / np.linalg.norm(p, axis=1, keepdims=True), atol=1e-12)
+    C = np.diag([1e-4, 4e-4, 9e-4, 1e-6, 1e-6, 4e-6])[None].repeat(2, 0)
+    R = np.array([Rotation.random(random_state=i).as_matrix() for i in range(2)])
+    R2, C2 = _to_frames(A, R, C)
+    np.testing.assert_allclose(np.einsum("nij,njk->nik", A, R2), R, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.eigvalsh(C2[0][:3, :3]), [1e-4, 4e-4, 9e-4], rtol=1e-9)

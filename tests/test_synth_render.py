@@ -178,9 +178,9 @@ def _cube_patches(rig, T_cam_cube, edge=0.15):
 
 @pytest.fixture(scope="module")
 def detector():
-    from pupil_apriltags import Detector
+    from mocap_gt.detect import pupil_detector
 
-    return Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    return pupil_detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
 
 
 def test_cube_tags_detect_with_rig_ids_and_corner_order(detector):

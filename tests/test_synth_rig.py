@@ -75,7 +75,7 @@ def test_placement_errors_have_the_requested_size(rec):
 
 def test_tags_are_rendered_at_their_true_poses(tmp_path):
     """Detected corners match the TRUE (glued-off) tag corners, not the nominal rig's."""
-    from pupil_apriltags import Detector
+    from mocap_gt.detect import pupil_detector
 
     out = render_rig_recording(tmp_path / "r", resolution=(960, 540), frames=3, distance=(1.0, 1.2),
                                placement_error=(6.0, 2.0), seed=1, sensor=SensorConfig(exposure_s=0.0),
@@ -83,7 +83,7 @@ def test_tags_are_rendered_at_their_true_poses(tmp_path):
     gt = load_json(out.gt, keys_to_int=False)
     rig = load_rig(out.rig)
     cam = read_camchain(out.camchain)
-    det = Detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    det = pupil_detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
     d_true, d_nom = [], []
     for f in VideoReader(out.video).frames(gray=True):
         T_cc = _T(gt["frames"][f.index]["T_cam_cube"])

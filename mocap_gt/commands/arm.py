@@ -196,6 +196,12 @@ def _label(args) -> int:
     from ..arm.handeye import read_handeye_yaml
     from ..arm.label import label_session, load_mesh_model, read_first_pose
     from ..process import load_camera
+    from ..errors import InputError
+    if args.scene_id < 0:
+        raise InputError(f"scene number must be >= 0, got {args.scene_id}", key="--scene-id")
+    if not args.split or Path(args.split).name != args.split or args.split in (".", ".."):
+        raise InputError(f"split must be a folder name inside the dataset, got '{args.split}'",
+                         key="--split")
     log = _read_log(args)
     T_cam_base, _ = read_handeye_yaml(args.handeye)
     cam = load_camera(Path(args.camchain))
