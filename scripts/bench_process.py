@@ -50,6 +50,20 @@ from mocap_gt.video import VideoReader
 BANDS = [(1.0, 2.0), (2.0, 4.0), (4.0, 6.0)]
 
 
+def machine() -> dict:
+    """nproc, CPU model, load average (1, 5, 15 min), platform."""
+    model = platform.processor() or "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu_model": model, "platform": platform.platform(),
+            "python": platform.python_version(), "loadavg": [round(v, 2) for v in os.getloadavg()]}
+
+
 def decode_only(video: Path) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
@@ -61,6 +75,8 @@ def decode_only(video: Path) -> dict:
 
 
 def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts: ProcessOptions) -> dict:
+    """process_video as ``mocap-gt process`` runs it (the input hash is not timed: the CLI
+    computes it once per video before the work)."""
     camera, rig = load_camera(camera_file), load_rig_file(rig_file)
     scene_dir = work / "scene"
     shutil.rmtree(scene_dir, ignore_errors=True)
@@ -69,19 +85,58 @@ def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts
                         video_sha256="-")
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     scene = read_scene(scene_dir)
+    timing = dict(res.timing or {})
+    stages = dict(timing.get("cpu_ms_per_frame", {}))
+    stages["decode + other"] = cpu / res.frames * 1000 - sum(stages.values())
+    timing["cpu_ms_per_frame"] = stages
     return {"frames": res.frames, "labelled": res.labelled, "seconds": dt, "fps": res.frames / dt,
-            "cpu_ms_per_frame": cpu / res.frames * 1000,
+            "cpu_ms_per_frame": cpu / res.frames * 1000, "timing": timing,
             "poses": {i: T for i, T in scene.poses.items()}}
+
+
+# pupil corner order is BL, BR, TR, TL = tag frame (-s,-s), (s,-s), (s,s), (-s,s);
+# SOLVEPNP_IPPE_SQUARE requires (-s,s), (s,s), (s,-s), (-s,-s): the pupil corners [3, 2, 1, 0]
+IPPE_SQUARE_ORDER = [3, 2, 1, 0]
+
+
+def tag_pose_ippe(obj: np.ndarray, xy: np.ndarray) -> np.ndarray | None:
+    """T_cam_tag (4, 4) [m] of one tag with SOLVEPNP_IPPE_SQUARE (the best of its two
+    solutions). obj (4, 3) [m] tag-frame corners in pupil order; xy (4, 2) normalised
+    undistorted image coordinates of the same corners."""
+    k = IPPE_SQUARE_ORDER
+    ok, rvec, tvec = cv2.solvePnP(obj[k].astype(np.float64), xy[k].astype(np.float64), np.eye(3), None,
+                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    return geo.T_from_rvec(rvec.ravel(), tvec.ravel()) if ok else None
+
+
+def check_ippe_order(size: float = 0.13) -> float:
+    """Project a tag with known poses, solve with tag_pose_ippe, return the largest pose error
+    (translation [m] + rotation [rad]); raises when it is not ~0 (wrong corner order)."""
+    rng = np.random.default_rng(0)
+    s = size / 2
+    obj = np.array([[-s, -s, 0.0], [s, -s, 0.0], [s, s, 0.0], [-s, s, 0.0]])
+    worst = 0.0
+    for _ in range(20):
+        rv = rng.normal(size=3)
+        rv *= np.radians(rng.uniform(5, 60)) / np.linalg.norm(rv)
+        T = geo.T_from_rvec(rv, np.array([*rng.uniform(-0.5, 0.5, 2), rng.uniform(1, 6)]))
+        p = geo.transform_points(T, obj)
+        Te = tag_pose_ippe(obj, p[:, :2] / p[:, 2:3])
+        t_err, r_err = geo.pose_error(Te, T)
+        worst = max(worst, t_err + r_err)
+    if worst > 1e-6:
+        raise SystemExit(f"naive baseline: IPPE_SQUARE corner order wrong (pose error {worst:.3g})")
+    return worst
 
 
 def naive_baseline(video: Path, camera, rig) -> dict:
     """pupil on every full frame (its default settings), per-tag IPPE pose, unweighted average."""
-    from mocap_gt.detect import pupil_detector
+    import pupil_apriltags
 
-    det = pupil_detector(families=rig.tag_family or "tag36h11")
+    det = pupil_apriltags.Detector(families=rig.tag_family or "tag36h11")
     tags = {t.id: t for t in rig.tags}
     poses = {}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     with VideoReader(video) as r:
         for fr in r.frames(gray=True):
@@ -94,31 +149,75 @@ def naive_baseline(video: Path, camera, rig) -> dict:
                 xy, ok = camera.normalize(c)
                 if not ok.all():
                     continue
-                tag = tags[d.tag_id]
-                obj = tag.corners_tag()
-                # SOLVEPNP_IPPE_SQUARE wants the corners in the order (-s, s), (s, s), (s, -s), (-s, -s)
-                k = [3, 2, 1, 0]
-                okp, rvec, tvec = cv2.solvePnP(obj[k].astype(np.float64), xy[k].astype(np.float64), np.eye(3),
-                                               None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-                if not okp:
-                    continue
-                T_cam_tag = geo.T_from_rvec(rvec.ravel(), tvec.ravel())
-                Ts.append(T_cam_tag @ geo.invert(rig.T_object_tag(d.tag_id)))
+                T_cam_tag = tag_pose_ippe(tags[d.tag_id].corners_tag(), xy)
+                if T_cam_tag is not None:
+                    Ts.append(T_cam_tag @ geo.invert(rig.T_object_tag(d.tag_id)))
             if Ts:
                 poses[fr.index] = geo.average_poses(np.array(Ts)) if len(Ts) > 1 else Ts[0]
-    dt = time.perf_counter() - t0
-    return {"frames": n, "labelled": len(poses), "seconds": dt, "fps": n / dt, "poses": poses}
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"frames": n, "labelled": len(poses), "seconds": dt, "fps": n / dt,
+            "cpu_ms_per_frame": cpu / n * 1000, "poses": poses}
 
 
-def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, work: Path, venv: Path | None,
-                  max_frames: int) -> dict:
-    """aprilcube on the first max_frames frames through scripts/aprilcube_baseline.py (its own
-    venv, no Kalman filter). Returns {"fps", "frames", "labelled", "version", "poses" {i:
-    T_cam_object (4, 4) m}} or {"skipped": reason}."""
+def subset_video(video: Path, gt: dict | None, n: int, out_dir: Path) -> tuple[Path, Path | None, list[int]]:
+    """Every k-th frame of video (k = frames // n) re-encoded losslessly (H.264 qp 0, yuv420p:
+    decodes to the same pixels, checked on the first frame), and gt.json of those frames
+    renumbered 0..n-1. Returns (video, gt path or None, source frame index of each new frame)."""
+    import av
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with VideoReader(video) as r:
+        total = r.info.n_frames or sum(1 for _ in r.raw_frames())
+    k = max(1, total // n)
+    keep = list(range(0, total, k))[:n]
+    vid = out_dir / f"every{k}_{len(keep)}.mp4"
+    first_src = None
+    if not vid.exists():
+        tmp = vid.with_name(vid.name + ".part.mp4")
+        with VideoReader(video) as r, av.open(str(tmp), "w") as oc:
+            st = None
+            for idx, t, fr in r.raw_frames(stride=k):
+                if idx > keep[-1]:
+                    break
+                if st is None:
+                    st = oc.add_stream("libx264", rate=max(1, round(r.info.fps)))
+                    st.width, st.height, st.pix_fmt = fr.width, fr.height, "yuv420p"
+                    st.options = {"qp": "0", "preset": "ultrafast"}
+                    first_src = fr.to_ndarray(format="gray").copy()
+                fr.pts = None
+                for pk in st.encode(fr):
+                    oc.mux(pk)
+            for pk in st.encode():
+                oc.mux(pk)
+        os.replace(tmp, vid)
+    with VideoReader(vid) as r:
+        first = next(iter(r.frames(gray=True))).image
+    if first_src is not None and not np.array_equal(first, first_src):
+        raise SystemExit(f"lossless re-encode of {video} changed the pixels")
+    gt_path = None
+    if gt is not None:
+        by_idx = {int(f["index"]): f for f in gt["frames"]}
+        frames = [{**by_idx[i], "index": j} for j, i in enumerate(keep) if i in by_idx]
+        gt_path = out_dir / f"every{k}_{len(keep)}_gt.json"
+        gt_path.write_text(json.dumps({**gt, "frames": frames}))
+    return vid, gt_path, keep
+
+
+def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | None, work: Path,
+                  venv: Path | None, n_frames: int) -> dict:
+    """aprilcube through scripts/aprilcube_baseline.py --independent (its own venv; each frame
+    as a single image, fair on a synthetic sweep that jumps faster than its tracking gate) on
+    n_frames frames spread over the recording. Returns {"fps", "cpu_s_per_frame", "frames",
+    "labelled", "version", "source_frames", "poses" {source frame index: T_cam_object (4, 4) m}}
+    or {"skipped": reason}."""
+    sub, sub_gt, keep = subset_video(video, gt, n_frames, work / "aprilcube_subset")
     out = work / "aprilcube.json"
-    cmd = [sys.executable, str(Path(__file__).resolve().parent / "aprilcube_baseline.py"), "--video", str(video),
-           "--camera", str(camera_file), "--rig", str(rig_file), "--max-frames", str(max_frames), "--no-filter",
+    out.unlink(missing_ok=True)
+    cmd = [sys.executable, str(Path(__file__).resolve().parent / "aprilcube_baseline.py"), "--video", str(sub),
+           "--camera", str(camera_file), "--rig", str(rig_file), "--independent",
            "--work", str(work / "aprilcube"), "--json", str(out)]
+    if sub_gt is not None:
+        cmd += ["--gt", str(sub_gt)]
     if venv is not None:
         cmd += ["--venv", str(venv)]
     r = subprocess.run(cmd, stdout=subprocess.DEVNULL)
@@ -127,25 +226,28 @@ def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, work: Path, ve
     res = json.loads(out.read_text())
     if "skipped" in res:
         return {"skipped": res["skipped"]}
-    poses = {int(i): np.asarray(T, float).reshape(4, 4) for i, T in res["poses"].items()}
-    return {"fps": float(res["fps"]), "frames": int(res["frames"]), "labelled": len(poses),
-            "version": str(res.get("aprilcube_version", "?")), "poses": poses,
-            "note": "frames/s of aprilcube's process_frame alone (decoding excluded), no Kalman filter"}
+    poses = {keep[int(i)]: np.asarray(T, float).reshape(4, 4) for i, T in res["poses"].items()}
+    return {"fps": float(res["fps"]), "cpu_s_per_frame": res.get("cpu_s_per_frame"),
+            "frames": int(res["frames"]), "labelled": len(poses),
+            "version": str(res.get("aprilcube_version", "?")), "source_frames": keep, "poses": poses,
+            "settings": res.get("settings"),
+            "note": "frames/s of aprilcube's process_frame alone (decoding excluded), --independent"}
 
 
-def accuracy(poses: dict, gt: dict, n_frames: int | None = None) -> dict:
+def accuracy(poses: dict, gt: dict, frames_subset=None) -> dict:
     """Per distance band: median translation error [mm] and [% of distance], median and max
     rotation error [deg], labelled share of frames with a tag of >= 30 px."""
     rows = {}
-    frames = {int(f["index"]): f for f in gt["frames"]
-              if n_frames is None or int(f["index"]) < n_frames}
+    keep = None if frames_subset is None else set(int(i) for i in frames_subset)
+    frames = {int(f["index"]): f for f in gt["frames"] if keep is None or int(f["index"]) in keep}
     for lo, hi in BANDS + [(0.0, 1e9)]:
-        et, er, dist, n30, l30, nlab = [], [], [], 0, 0, 0
+        et, er, dist, n30, l30, nlab, nfr = [], [], [], 0, 0, 0, 0
         for i, f in frames.items():
             T_true = np.asarray(f["T_cam_object"], float).reshape(4, 4)
             d = float(np.linalg.norm(T_true[:3, 3]))
             if not lo <= d < hi:
                 continue
+            nfr += 1
             big = any(float(v) >= 30.0 for v in f.get("visible_tags", {}).values())
             n30 += big
             T = poses.get(i)
@@ -158,15 +260,80 @@ def accuracy(poses: dict, gt: dict, n_frames: int | None = None) -> dict:
             er.append(r_err)
             dist.append(d)
         key = "all" if hi > 1e8 else f"{lo:g}-{hi:g} m"
-        if not et:
-            rows[key] = {"labelled": nlab, "frames_tag30": n30}
-            continue
-        et, er, dist = np.array(et), np.array(er), np.array(dist)
-        rows[key] = {"labelled": nlab, "frames_tag30": n30,
-                     "labelled_share_tag30": (l30 / n30) if n30 else None,
-                     "t_median_mm": float(np.median(et) * 1000), "t_median_pct": float(np.median(et / dist) * 100),
-                     "r_median_deg": float(np.degrees(np.median(er))), "r_max_deg": float(np.degrees(er.max()))}
+        row = {"frames": nfr, "labelled": nlab, "frames_tag30": n30,
+               "labelled_share_tag30": (l30 / n30) if n30 else None}
+        if et:
+            et, er, dist = np.array(et), np.array(er), np.array(dist)
+            row.update({"t_median_mm": float(np.median(et) * 1000),
+                        "t_median_pct": float(np.median(et / dist) * 100),
+                        "r_median_deg": float(np.degrees(np.median(er))),
+                        "r_max_deg": float(np.degrees(er.max())),
+                        "n_r_above_5deg": int(np.sum(np.degrees(er) > 5.0))})
+        rows[key] = row
     return rows
+
+
+def synth_recording(cache: Path, resolution: str, frames: int) -> Path:
+    """A `mocap-gt synth rig` recording in cache/<resolution>_<frames> (rendered once)."""
+    syn = cache / f"synth_rig_{resolution}_{frames}"
+    if not (syn / "gt.json").exists():
+        cmd = [sys.executable, "-m", "mocap_gt.cli", "synth", "rig", "--out", str(syn),
+               "--resolution", resolution, "--frames", str(frames)]
+        print("+", " ".join(cmd), file=sys.stderr)
+        subprocess.run(cmd, check=True)
+    return syn
+
+
+def _f(v, fmt=".2f"):
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, fmt)
+
+
+def markdown(out: dict) -> str:
+    m, v = out["machine"], out["video"]
+    L = [f"bench_process {out['date']} -- {m['nproc']} CPUs ({m['cpu_model']}), load average "
+         f"{' '.join(map(str, m['loadavg']))} at start, {' '.join(map(str, out['loadavg_end']))} at end; "
+         f"{v['resolution'][0]}x{v['resolution'][1]} {v['codec']}, {v['frames']} frames ({v['path']})", "",
+         "| method | frames/s | ratio to decode-only | CPU ms/frame | CPU-time ratio | labelled |",
+         "|---|---:|---:|---:|---:|---:|"]
+    d = out["decode_only"]
+    L.append(f"| decode only (grey), before / after | {d[0]['fps']:.1f} / {d[1]['fps']:.1f} | 1.00 | "
+             f"{d[0]['cpu_ms_per_frame']:.1f} / {d[1]['cpu_ms_per_frame']:.1f} | 1.00 | - |")
+    p, o = out["process"], out["options"]
+    L.append(f"| process ({o['image_format']}, {o['size'][0]}x{o['size'][1]}, fusion {o['fusion']}, smooth "
+             f"{o['smooth']}{', masks' if out['masks_rendered'] else ''}) | {p['fps']:.1f} | "
+             f"**{out['process_ratio']:.2f}** | {p['cpu_ms_per_frame']:.1f} | {out['cpu_ratio']:.2f} | "
+             f"{p['labelled']}/{p['frames']} |")
+    b = out.get("baseline")
+    if b:
+        L.append(f"| naive baseline (pupil full frame, IPPE per tag, average) | {b['fps']:.1f} | {b['ratio']:.2f} | "
+                 f"{b['cpu_ms_per_frame']:.1f} | {b['cpu_ratio']:.2f} | {b['labelled']}/{b['frames']} |")
+    c = out["aprilcube"]
+    if "fps" in c:
+        cpu = c.get("cpu_s_per_frame")
+        L.append(f"| aprilcube {c['version']} (--independent, {c['frames']} frames spread over the video; "
+                 f"decode excluded) | {c['fps']:.2f} | {c['fps'] / out['decode_only_fps']:.3f} | "
+                 f"{_f(None if cpu is None else cpu * 1000, '.0f')} | - | {c['labelled']}/{c['frames']} |")
+    else:
+        L.append(f"| aprilcube | skipped: {c['skipped']} | | | | |")
+    t = p.get("timing") or {}
+    if t:
+        st = t.get("cpu_ms_per_frame", {})
+        L += ["", f"process: set-up {t.get('setup_s', 0):.2f} s, frame loop {t.get('loop_s', 0):.1f} s, after the "
+              f"loop (smoothing, masks, labels) {t.get('after_loop_s', 0):.2f} s; CPU ms per frame by stage: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in st.items())]
+    if "accuracy" in out:
+        L += ["", "| band | method | frames | labelled | share (tag >= 30 px) | t median [mm] | t median [% dist] | "
+              "r median [deg] | r max [deg] | r > 5 deg |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        acc = out["accuracy"]
+        bands = list(next(iter(acc.values())).keys())
+        for band in bands:
+            for name, a in acc.items():
+                r = a[band]
+                L.append(f"| {band} | {name} | {r['frames']} | {r['labelled']} | {_f(r['labelled_share_tag30'], '.3f')} | "
+                         f"{_f(r.get('t_median_mm'))} | {_f(r.get('t_median_pct'), '.3f')} | "
+                         f"{_f(r.get('r_median_deg'), '.3f')} | {_f(r.get('r_max_deg'))} | "
+                         f"{_f(r.get('n_r_above_5deg'), 'd')} |")
+    return "\n".join(L)
 
 
 def main(argv=None) -> int:
@@ -175,29 +342,31 @@ def main(argv=None) -> int:
     ap.add_argument("--camera", type=Path, help="camchain of --video")
     ap.add_argument("--rig", type=Path, help="rig of --video")
     ap.add_argument("--gt", type=Path, help="gt.json of --video (accuracy; synth format)")
+    ap.add_argument("--cache", type=Path, default=Path("..") / "bench_cache",
+                    help="where the synthetic recording is rendered once and reused (default ../bench_cache, "
+                         "outside the repository)")
     ap.add_argument("--frames", type=int, default=150, help="frames of the synthetic video (default 150)")
     ap.add_argument("--resolution", default="3840x2160", help="synthetic video size (default 3840x2160)")
     ap.add_argument("--work", type=Path, help="work folder (default: a temporary one)")
-    ap.add_argument("--image-format", choices=("png", "jpg"), default="png")
+    ap.add_argument("--image-format", choices=("png", "jpg"), default="png", help="process output (default png)")
+    ap.add_argument("--smooth", choices=("none", "rts"), default=ProcessOptions().smooth,
+                    help=f"process --smooth (default: process's default, {ProcessOptions().smooth})")
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
     ap.add_argument("--aprilcube-venv", type=Path,
                     help="aprilcube's venv (default: that of scripts/aprilcube_baseline.py, made on first use)")
     ap.add_argument("--no-aprilcube", action="store_true", help="skip aprilcube")
     ap.add_argument("--aprilcube-frames", type=int, default=30,
-                    help="aprilcube on the first N frames only (default 30; it is slow)")
+                    help="aprilcube on this many frames spread over the video (default 30; ~1.6 CPU s "
+                         "per 4K frame)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
 
+    load0 = machine()
     work = a.work or Path(tempfile.mkdtemp(prefix="bench_process_"))
     work.mkdir(parents=True, exist_ok=True)
     if a.video is None:
-        syn = work / "synth"
-        if not (syn / "video.mp4").exists():
-            cmd = [sys.executable, "-m", "mocap_gt.cli", "synth", "rig", "--out", str(syn),
-                   "--resolution", a.resolution, "--frames", str(a.frames)]
-            print("+", " ".join(cmd), file=sys.stderr)
-            subprocess.run(cmd, check=True)
+        syn = synth_recording(a.cache, a.resolution, a.frames)
         video, camera_file, rig_file, gt_file = (syn / "video.mp4", syn / "camchain.yaml", syn / "rig.yaml",
                                                  syn / "gt.json")
     else:
@@ -210,7 +379,7 @@ def main(argv=None) -> int:
     with VideoReader(video) as r:
         info = r.info
 
-    opts = ProcessOptions(image_format=a.image_format, masks=not a.no_masks)
+    opts = ProcessOptions(image_format=a.image_format, masks=not a.no_masks, smooth=a.smooth)
     print("decode-only ...", file=sys.stderr)
     dec = decode_only(video)
     print(f"  {dec['fps']:.1f} frames/s, {dec['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
@@ -219,76 +388,47 @@ def main(argv=None) -> int:
     print(f"  {proc['fps']:.1f} frames/s, {proc['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
     dec2 = decode_only(video)  # again: the machine is shared, bracket the process run
     print(f"decode-only again: {dec2['fps']:.1f} frames/s", file=sys.stderr)
+    dec_fps = (dec["fps"] + dec2["fps"]) / 2
+    dcpu = (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2
     base = None
     if not a.no_baseline:
+        check_ippe_order()
         print("naive baseline ...", file=sys.stderr)
         base = naive_baseline(video, camera.scaled((info.width, info.height)), rig)
         print(f"  {base['fps']:.1f} frames/s", file=sys.stderr)
     print("aprilcube ...", file=sys.stderr)
     cube = {"skipped": "--no-aprilcube"} if a.no_aprilcube else aprilcube_run(
-        video, camera_file, rig_file, work, a.aprilcube_venv, a.aprilcube_frames)
-    print(f"  {cube.get('fps', 0):.1f} frames/s" if "fps" in cube else f"  {cube['skipped']}", file=sys.stderr)
+        video, camera_file, rig_file, gt, work, a.aprilcube_venv, a.aprilcube_frames)
+    print(f"  {cube.get('fps', 0):.2f} frames/s" if "fps" in cube else f"  {cube['skipped']}", file=sys.stderr)
 
-    dec_fps = (dec["fps"] + dec2["fps"]) / 2
     out = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": {"platform": platform.platform(), "python": platform.python_version(),
-                    "cpus": __import__("os").cpu_count(), "processor": platform.processor()},
+        "machine": load0, "loadavg_end": [round(v, 2) for v in os.getloadavg()],
         "video": {"path": str(video), "resolution": [info.width, info.height], "frames": dec["frames"],
                   "codec": info.codec},
-        "options": opts.to_dict(),
-        "decode_only_fps": [dec["fps"], dec2["fps"]],
+        "options": opts.to_dict(), "masks_rendered": bool(opts.masks and rig.object is not None),
+        "decode_only": [dec, dec2], "decode_only_fps": dec_fps,
+        "process": {k: v for k, v in proc.items() if k != "poses"},
         "process_fps": proc["fps"], "process_ratio": proc["fps"] / dec_fps,
-        # CPU time of all threads per frame: less sensitive to other load on a shared machine
-        "decode_cpu_ms_per_frame": [dec["cpu_ms_per_frame"], dec2["cpu_ms_per_frame"]],
-        "process_cpu_ms_per_frame": proc["cpu_ms_per_frame"],
-        "cpu_ratio": (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2 / proc["cpu_ms_per_frame"],
-        "process_labelled": proc["labelled"], "process_frames": proc["frames"],
-        "baseline": None if base is None else {"fps": base["fps"], "labelled": base["labelled"],
-                                               "ratio": base["fps"] / dec_fps},
+        # CPU time of all threads per frame: what the ratio is when every core is busy
+        "cpu_ratio": dcpu / proc["cpu_ms_per_frame"],
+        "baseline": None if base is None else {**{k: v for k, v in base.items() if k != "poses"},
+                                               "ratio": base["fps"] / dec_fps,
+                                               "cpu_ratio": dcpu / base["cpu_ms_per_frame"]},
         "aprilcube": {k: v for k, v in cube.items() if k != "poses"},
     }
     if gt is not None:
-        out["accuracy"] = {"process": accuracy(proc["poses"], gt)}
+        acc = {"process": accuracy(proc["poses"], gt)}
         if base is not None:
-            out["accuracy"]["baseline"] = accuracy(base["poses"], gt)
+            acc["naive"] = accuracy(base["poses"], gt)
         if "poses" in cube:
-            out["accuracy"]["aprilcube"] = accuracy(cube["poses"], gt, cube["frames"])
-            out["accuracy"]["process (same frames as aprilcube)"] = accuracy(proc["poses"], gt, cube["frames"])
-
+            acc["aprilcube"] = accuracy(cube["poses"], gt, cube["source_frames"])
+            acc["process (aprilcube's frames)"] = accuracy(proc["poses"], gt, cube["source_frames"])
+        out["accuracy"] = acc
     print()
-    print(f"bench_process {out['date']}, {out['machine']['cpus']} CPUs, {info.width}x{info.height} "
-          f"{info.codec}, {dec['frames']} frames")
-    print()
-    print("| method | frames/s | ratio to decode-only | CPU ms/frame | labelled |")
-    print("|---|---:|---:|---:|---:|")
-    dcpu = (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2
-    print(f"| decode only (grey) | {dec_fps:.1f} | 1.00 | {dcpu:.1f} | - |")
-    print(f"| process ({opts.image_format}, {opts.size[0]}x{opts.size[1]}{', masks' if opts.masks else ''}) | "
-          f"{proc['fps']:.1f} | {out['process_ratio']:.2f} (CPU-time ratio {out['cpu_ratio']:.2f}) | "
-          f"{proc['cpu_ms_per_frame']:.1f} | {proc['labelled']}/{proc['frames']} |")
-    if base is not None:
-        print(f"| naive baseline | {base['fps']:.1f} | {out['baseline']['ratio']:.2f} | - | "
-              f"{base['labelled']}/{base['frames']} |")
-    if "fps" in cube:
-        print(f"| aprilcube {cube['version']} (no filter, first {cube['frames']} frames) | {cube['fps']:.2f} | "
-              f"{cube['fps'] / dec_fps:.2f} | - | {cube['labelled']}/{cube['frames']} |")
-    else:
-        print(f"| aprilcube | skipped: {cube['skipped']} | | | |")
-    if gt is not None:
-        print()
-        print("| method | band | labelled | share (tag >= 30 px) | t median [mm] | t median [% dist] | "
-              "r median [deg] | r max [deg] |")
-        print("|---|---|---:|---:|---:|---:|---:|---:|")
-        for name, acc in out["accuracy"].items():
-            for band, r in acc.items():
-                def f(k, fmt=".2f"):
-                    v = r.get(k)
-                    return "-" if v is None else format(v, fmt)
-                print(f"| {name} | {band} | {r['labelled']} | {f('labelled_share_tag30', '.3f')} | "
-                      f"{f('t_median_mm')} | {f('t_median_pct', '.3f')} | {f('r_median_deg', '.3f')} | "
-                      f"{f('r_max_deg')} |")
+    print(markdown(out))
     if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(out, indent=1) + "\n")
         print(f"\nwrote {a.json}", file=sys.stderr)
     return 0
