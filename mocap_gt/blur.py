@@ -252,6 +252,7 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
             raise InputError("output scene exists already (choose another --out)", file=out_scene_dir)
         out_scene_dir.parent.mkdir(parents=True, exist_ok=True)
         work = Path(tempfile.mkdtemp(dir=out_scene_dir.parent, prefix="." + out_scene_dir.name + ".tmp"))
+        os.chmod(work, 0o755)  # mkdtemp creates 0700; the renamed scene folder keeps the mode
         (work / "rgb").mkdir()
     else:
         work = scene.scene_dir

@@ -8,9 +8,16 @@ model              intrinsics                               distortion
 ``pinhole``        (fu, fv, pu, pv)                         ()
 ``pinhole-radtan`` (fu, fv, pu, pv)                         (k1, k2, p1, p2)  = OpenCV
 ``pinhole-equi``   (fu, fv, pu, pv)                         (k1, k2, k3, k4)  = cv2.fisheye
+``pinhole-radtan8`` (fu, fv, pu, pv)                        (k1, k2, p1, p2, k3, k4, k5, k6)
 ``ds``             (xi, alpha, fu, fv, pu, pv)              ()  double sphere
 ``eucm``           (alpha, beta, fu, fv, pu, pv)            ()  extended unified
 =================  ======================================  ==========================
+
+``pinhole-radtan8`` is OpenCV's 8-coefficient rational model (cv2.calibrateCamera with
+CALIB_RATIONAL_MODEL; mrcal's LENSMODEL_OPENCV8), in OpenCV's coefficient order:
+x_d = x (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6) + tangential (as radtan).
+It is an EXTENSION: Kalibr has no such model and its tools do not read it (see kalibr.py,
+distortion_model ``radtan8``); Kalibr users should use the 4-parameter models.
 
 Pixels: OpenCV convention, integer coordinates are pixel centres; the image covers
 u in [-0.5, w - 0.5), v in [-0.5, h - 0.5). Camera frame: OpenCV (x right, y down, z forward).
@@ -32,9 +39,11 @@ import numpy as np
 
 from .errors import InputError
 
-MODELS = ("pinhole", "pinhole-radtan", "pinhole-equi", "ds", "eucm")
-_N_INTRINSICS = {"pinhole": 4, "pinhole-radtan": 4, "pinhole-equi": 4, "ds": 6, "eucm": 6}
-_N_DISTORTION = {"pinhole": 0, "pinhole-radtan": 4, "pinhole-equi": 4, "ds": 0, "eucm": 0}
+MODELS = ("pinhole", "pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8")
+_N_INTRINSICS = {"pinhole": 4, "pinhole-radtan": 4, "pinhole-equi": 4, "ds": 6, "eucm": 6,
+                 "pinhole-radtan8": 4}
+_N_DISTORTION = {"pinhole": 0, "pinhole-radtan": 4, "pinhole-equi": 4, "ds": 0, "eucm": 0,
+                 "pinhole-radtan8": 8}
 
 _NEWTON_ITERS = 50
 _NEWTON_TOL = 1e-15  # normalised-plane residual; ~1e-12 px at f = 1000 px
@@ -54,7 +63,8 @@ class Camera:
     """A calibrated camera, immutable and hashable.
 
     model: one of MODELS. intrinsics: Kalibr order (see module docstring). distortion: radtan
-    (k1, k2, p1, p2), equi (k1, k2, k3, k4), otherwise (). resolution: (width, height) [px].
+    (k1, k2, p1, p2), equi (k1, k2, k3, k4), radtan8 (k1, k2, p1, p2, k3, k4, k5, k6),
+    otherwise (). resolution: (width, height) [px].
     """
 
     model: str
@@ -122,6 +132,7 @@ class Camera:
         """(K (3, 3), dist (4,)) for OpenCV.
 
         pinhole/radtan: dist = (k1, k2, p1, p2) for cv2.projectPoints/undistortPoints/solvePnP;
+        radtan8: dist (8,) = (k1, k2, p1, p2, k3, k4, k5, k6), OpenCV's rational model;
         equi: D = (k1, k2, k3, k4) for the cv2.fisheye functions. ds/eucm have no OpenCV model:
         InputError (use :meth:`normalize` and K = I instead).
         """
@@ -140,7 +151,10 @@ class Camera:
 
     # ---------------------------------------------------------------- distortion helpers
     def _radtan_max_r2(self) -> float:
-        """Largest r^2 in which the radial part r (1 + k1 r^2 + k2 r^4) is increasing."""
+        """Largest r^2 in which the radial part r (1 + k1 r^2 + k2 r^4) is increasing
+        (radtan8: r N(r^2) / D(r^2) increasing and D > 0)."""
+        if self.model == "pinhole-radtan8":
+            return self._rational_max_r2()
         k1, k2 = self.distortion[:2]
         # d/dr [r (1 + k1 r^2 + k2 r^4)] = 1 + 3 k1 s + 5 k2 s^2, s = r^2
         roots = np.roots([5.0 * k2, 3.0 * k1, 1.0]) if (k1 or k2) else np.array([])
@@ -155,19 +169,47 @@ class Camera:
         pos = [np.sqrt(r.real) for r in np.atleast_1d(roots) if abs(r.imag) < 1e-12 and r.real > 0]
         return min([np.pi / 2] + pos)
 
+    def _rational_polys(self):
+        """radtan8: numerator N(s), denominator D(s) of the radial factor, s = r^2."""
+        k1, k2, _, _, k3, k4, k5, k6 = self.distortion
+        return (np.polynomial.Polynomial([1.0, k1, k2, k3]),
+                np.polynomial.Polynomial([1.0, k4, k5, k6]))
+
+    def _rational_max_r2(self) -> float:
+        """radtan8: smallest s = r^2 > 0 where D(s) = 0 or d/dr [r N/D] = 0, i.e.
+        (N + 2 s N') D - 2 s N D' = 0 (the numerator of the derivative, a polynomial in s)."""
+        N, D = self._rational_polys()
+        s = np.polynomial.Polynomial([0.0, 1.0])
+        g = (N + 2 * s * N.deriv()) * D - 2 * s * N * D.deriv()
+        pos = []
+        for poly in (g, D):
+            if np.any(poly.coef[1:] != 0):
+                pos += [r.real for r in np.atleast_1d(poly.roots())
+                        if abs(r.imag) < 1e-12 and r.real > 0]
+        return min(pos) if pos else np.inf
+
+    def _radial(self, r2):
+        """(factor, d factor / d r^2) of the radial distortion at r2 (radtan and radtan8)."""
+        if self.model == "pinhole-radtan8":
+            N, D = self._rational_polys()
+            n, d = N(r2), D(r2)
+            return n / d, (N.deriv()(r2) * d - n * D.deriv()(r2)) / (d * d)
+        k1, k2 = self.distortion[:2]
+        return 1.0 + k1 * r2 + k2 * r2 * r2, k1 + 2.0 * k2 * r2
+
     def _radtan(self, x, y):
-        k1, k2, p1, p2 = self.distortion
+        p1, p2 = self.distortion[2:4]
         r2 = x * x + y * y
-        rad = 1.0 + k1 * r2 + k2 * r2 * r2
+        rad = self._radial(r2)[0]
         xd = x * rad + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
         yd = y * rad + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y)
         return xd, yd
 
     def _radtan_jac(self, x, y):
-        k1, k2, p1, p2 = self.distortion
+        p1, p2 = self.distortion[2:4]
         r2 = x * x + y * y
-        rad = 1.0 + k1 * r2 + k2 * r2 * r2
-        drad = 2.0 * k1 + 4.0 * k2 * r2  # d rad / d x = drad * x
+        rad, drad_ds = self._radial(r2)
+        drad = 2.0 * drad_ds  # d rad / d x = drad * x
         j00 = rad + x * drad * x + 2.0 * p1 * y + 6.0 * p2 * x
         j01 = x * drad * y + 2.0 * p1 * x + 2.0 * p2 * y
         j10 = y * drad * x + 2.0 * p2 * y + 2.0 * p1 * x
@@ -193,7 +235,7 @@ class Camera:
             if self.model.startswith("pinhole"):
                 valid = z > 0
                 mx, my = x / z, y / z
-                if self.model == "pinhole-radtan":
+                if self.model in ("pinhole-radtan", "pinhole-radtan8"):
                     valid &= (mx * mx + my * my) < self._radtan_max_r2()
                     j00, j01, j10, j11 = self._radtan_jac(mx, my)
                     valid &= (j00 * j11 - j01 * j10) > 0
@@ -241,7 +283,7 @@ class Camera:
             if self.model == "pinhole":
                 rays = np.stack([mx, my, np.ones(n)], axis=1)
                 valid = np.all(np.isfinite(rays), axis=1)
-            elif self.model == "pinhole-radtan":
+            elif self.model in ("pinhole-radtan", "pinhole-radtan8"):
                 x, y, valid = self._undistort_radtan(mx, my)
                 rays = np.stack([x, y, np.ones(n)], axis=1)
             elif self.model == "pinhole-equi":
@@ -452,7 +494,8 @@ class Rectifier:
         self.src, self.dst = src, dst
         self.interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
         w, h = dst.resolution
-        if src.model in ("pinhole", "pinhole-radtan", "pinhole-equi") and dst.model == "pinhole":
+        if (src.model in ("pinhole", "pinhole-radtan", "pinhole-equi", "pinhole-radtan8")
+                and dst.model == "pinhole"):
             K, D = src.cv_K_dist()
             if src.model == "pinhole-equi":
                 mx, my = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), dst.K, (w, h),

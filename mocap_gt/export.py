@@ -163,6 +163,7 @@ class _Staging:
             raise InputError("output folder exists and is not empty (use --overwrite)", file=self.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
         self.dir = Path(tempfile.mkdtemp(dir=self.out.parent, prefix="." + self.out.name + ".tmp"))
+        os.chmod(self.dir, 0o755)  # mkdtemp creates 0700; the renamed output keeps the mode
 
     def commit(self):
         old = None

@@ -23,7 +23,13 @@ Gating (``PoseEstimate.gate``): ``"ok"``, ``"no-tags"``, ``"ambiguous"``, ``"rep
 reprojection error above ``max_reproj_px`` even after dropping the worst tag), ``"jump"``
 (the pose moved faster than ``max_speed`` m/s or ``max_rate`` rad/s from the prediction),
 ``"uncertain"`` (rotation standard deviation above ``max_rot_std``: a small far single face),
-``"outlier"`` (rejected by the smoother's Mahalanobis gate).
+``"outlier"`` (rejected by the smoother's Mahalanobis gate); described in ``GATE_REASONS``.
+"uncertain" and "ambiguous" are the tracker's per-frame verdicts, not final: such a frame keeps
+its hypotheses (translation good, rotation poorly fixed or two-fold), and the post-pass
+:func:`resolve_backward` labels it from the track (:func:`label_from_track`: the hypothesis
+chosen along the track, the rotation fused with the neighbouring frames by covariance;
+``ambiguous``/``smoothed`` record it). Only a frame whose track has no frame that decides the
+ambiguity, or whose track-fused rotation is still too uncertain, stays unlabelled.
 
 Covariance. Each labelled estimate carries ``cov`` (6, 6): the covariance of the pose error
 of ``T_cam_cube`` as ``[dtheta (3) rad, dt (3) m]`` with ``R = exp(dtheta) R_hat`` (rotation

@@ -13,7 +13,9 @@ Camchain, as ``kalibr_calibrate_cameras`` writes it (keys sorted, flow-style lis
 
 camera_model + distortion_model map to :class:`mocap_gt.camera.Camera` models:
 pinhole+radtan -> "pinhole-radtan", pinhole+equidistant -> "pinhole-equi", pinhole+none ->
-"pinhole", ds+none -> "ds", eucm+none -> "eucm". As Kalibr's reader, fu, fv, pu, pv must be YAML
+"pinhole", ds+none -> "ds", eucm+none -> "eucm". Extension that Kalibr itself does NOT read:
+pinhole+radtan8 -> "pinhole-radtan8" with distortion_coeffs [k1, k2, p1, p2, k3, k4, k5, k6]
+(OpenCV's rational model, cv2 order); Kalibr users should use the 4-parameter models. As Kalibr's reader, fu, fv, pu, pv must be YAML
 floats >= 0 (``500`` is refused, write ``500.0``) and resolution two ints. Floats are written
 with repr precision, so write then read gives the identical Camera.
 
@@ -34,10 +36,12 @@ from .camera import Camera
 from .errors import ConfigError, InputError
 
 _TO_MODEL = {("pinhole", "radtan"): "pinhole-radtan", ("pinhole", "equidistant"): "pinhole-equi",
-             ("pinhole", "none"): "pinhole", ("ds", "none"): "ds", ("eucm", "none"): "eucm"}
+             ("pinhole", "none"): "pinhole", ("ds", "none"): "ds", ("eucm", "none"): "eucm",
+             # extension, NOT read by Kalibr: OpenCV's 8-coefficient rational model
+             ("pinhole", "radtan8"): "pinhole-radtan8"}
 _FROM_MODEL = {v: k for k, v in _TO_MODEL.items()}
 _N_INTR = {"pinhole": 4, "omni": 5, "ds": 6, "eucm": 6}
-_N_DIST = {"radtan": 4, "equidistant": 4, "fov": 1, "none": 0}
+_N_DIST = {"radtan": 4, "equidistant": 4, "fov": 1, "none": 0, "radtan8": 8}
 
 
 def _load_yaml(path: Path, what: str):
@@ -122,7 +126,8 @@ def camera_from_kalibr(d, *, file=None, name: str = "cam0") -> Camera:
         raise err("camera_model", f"must be one of pinhole, omni, eucm, ds; got {cm!r}")
     dm = d.get("distortion_model", "none")
     if dm not in _N_DIST:
-        raise err("distortion_model", f"must be one of radtan, equidistant, fov, none; got {dm!r}")
+        raise err("distortion_model", f"must be one of radtan, equidistant, fov, none, radtan8 "
+                                        f"(radtan8: this project's extension); got {dm!r}")
     intr = d["intrinsics"]
     if not isinstance(intr, list) or len(intr) != _N_INTR[cm]:
         raise err("intrinsics", f"camera_model {cm} needs a list of {_N_INTR[cm]} values, got {intr!r}")

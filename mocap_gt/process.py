@@ -308,6 +308,18 @@ class _Decoder(threading.Thread):
             self.q.put(_END)
 
 
+def _stop_decoder(dec):
+    """Stop a _Decoder thread (None: not started) and wait for it."""
+    if dec is None:
+        return
+    dec.stop.set()
+    while dec.is_alive():  # drain so the decoder can see the stop flag
+        try:
+            dec.q.get(timeout=0.1)
+        except queue.Empty:
+            pass
+
+
 class _Writers:
     """Rectify and encode output frames in ``n`` threads from one bounded queue (cv2.remap and
     the PNG/JPG encoders release the GIL, so on 2 cores encoding overlaps detection).
@@ -442,37 +454,51 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     t0 = time.perf_counter()
     video = Path(video)
     reader = VideoReader(video)
+    from concurrent.futures import ThreadPoolExecutor
+
+    pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mocap-gt-masks")
+    dec = None
     try:
         info = reader.info
         cam = camera_for_video(camera, (info.width, info.height), video)
         out_cam = output_camera(cam, options.size)
-        rectify = FrameRectifier(cam, out_cam)
         writer = SceneWriter(Path(scene_dir), out_cam.K, image_ext=options.image_format)
-        renderer, mask_msg = _mask_tools(rig, out_cam, options.masks)
+        # decoding starts now, the mask renderer (0.5 s: mesh loading) is built in the
+        # background (it is needed after the frame loop), the rest while the first frames decode
+        dec = _Decoder(reader, options.stride)
+        dec.start()
+        masks_future = pool.submit(_mask_tools, rig, out_cam, options.masks)
         detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
         tracker = PoseTracker(cam, rig, method=options.fusion)
+        rectify = FrameRectifier(cam, out_cam)
     except BaseException:
+        _stop_decoder(dec)
+        pool.shutdown(wait=True, cancel_futures=True)
         reader.close()
         raise
-    warnings: list[str] = [mask_msg] if mask_msg else []
     t_setup = time.perf_counter()
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 
-    dec = _Decoder(reader, options.stride)
     wr = _Writers(writer, rectify, options.image_format, n=writer_threads)
-    dec.start()
     wr.start()
     estimates = []
     tt = time.thread_time
     cpu = {"detect": 0.0, "track": 0.0}
+    wait = {"decoder": 0.0, "writers": 0.0}   # wall seconds the detection thread waited
+    pc = time.perf_counter
+    ok = False
     try:
         while True:
+            w0 = pc()
             item = dec.q.get()
+            w1 = pc()
             if item is _END:
                 break
             idx, t, frame = item
             wr.put((idx, frame))
+            wait["decoder"] += w1 - w0
+            wait["writers"] += pc() - w1
             c0 = tt()
             dets = detector.detect(luma(frame))
             del frame, item
@@ -484,41 +510,44 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                 on_frames(1)
             if wr.error is not None:
                 break
+            if masks_future.done() and masks_future.exception() is not None:
+                break  # e.g. a bad object model: raised below, before more work
+        ok = True
     finally:
-        dec.stop.set()
-        while dec.is_alive():  # drain so the decoder can see the stop flag
-            try:
-                dec.q.get(timeout=0.1)
-            except queue.Empty:
-                pass
+        _stop_decoder(dec)
         wr.close()
         reader.close()
-    if dec.error is not None:
-        raise dec.error
-    if wr.error is not None:
-        raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
-    cpu.update(wr.cpu_s)
-    t_loop = time.perf_counter()
+        if not ok:
+            pool.shutdown(wait=True, cancel_futures=True)
+    with pool:  # shut down on every way out
+        renderer, mask_msg = masks_future.result()
+        if dec.error is not None:
+            raise dec.error
+        if wr.error is not None:
+            raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
+        warnings: list[str] = [mask_msg] if mask_msg else []
+        cpu.update(wr.cpu_s)
+        t_loop = time.perf_counter()
 
-    estimates = resolve_backward(estimates)
-    if options.smooth == "rts":
-        from .smooth import smooth_track
+        estimates = resolve_backward(estimates)
+        if options.smooth == "rts":
+            from .smooth import smooth_track
 
-        estimates = smooth_track(estimates)
+            estimates = smooth_track(estimates)
 
-    size = tuple(out_cam.resolution)
-    n_tags, rms = [], []
-    for est in estimates:
-        T = est.T_cam_object
-        smoothed = bool(getattr(est, "smoothed", False))
-        mask = inf = None
-        if T is not None:
-            n_tags.append(len(est.tags_used))
-            if np.isfinite(est.reproj_rms_px):
-                rms.append(float(est.reproj_rms_px))
-            if renderer is not None:
-                mask, inf = _render_mask(renderer, T, size)
-        writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
+        size = tuple(out_cam.resolution)
+        n_tags, rms = [], []
+        # masks rendered in 2 threads (cv2.fillPoly releases the GIL), labels added in order
+        masks = pool.map(lambda e: (None, None) if renderer is None or e.T_cam_object is None
+                         else _render_mask(renderer, e.T_cam_object, size), estimates)
+        for est, (mask, inf) in zip(estimates, masks):
+            T = est.T_cam_object
+            smoothed = bool(getattr(est, "smoothed", False))
+            if T is not None:
+                n_tags.append(len(est.tags_used))
+                if np.isfinite(est.reproj_rms_px):
+                    rms.append(float(est.reproj_rms_px))
+            writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
     labelled = sum(e.T_cam_object is not None for e in estimates)
     if reader.damage:
         warnings.append(f"damaged video: {reader.damage}")
@@ -544,7 +573,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     dt = time.perf_counter() - t0
     n = max(1, len(estimates))
     timing = {"setup_s": t_setup - t0, "loop_s": t_loop - t_setup, "after_loop_s": time.perf_counter() - t_loop,
-              "cpu_ms_per_frame": {k: 1000.0 * v / n for k, v in cpu.items()}}
+              "cpu_ms_per_frame": {k: 1000.0 * v / n for k, v in cpu.items()},
+              "detect_thread_waited_s": wait}
     return VideoResult(
         video=str(video), scene=scene, frames=len(estimates), labelled=int(labelled),
         median_tags=float(np.median(n_tags)) if n_tags else float("nan"),

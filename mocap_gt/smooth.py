@@ -32,6 +32,9 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
    These across-axes are exactly the poorly determined ones of a small far face, so its frames
    borrow more from the track without following the camera's shake less (measured on 4K synth
    recordings, 4-6 m band: median rotation 0.32 -> 0.26 deg (seed 1), 0.20 -> 0.15 deg (seed 0)).
+   The outlier test below keeps ``q_alpha`` about all axes (measured: with ``q_tilt`` there, an
+   uncalibrated rig with placement errors lost 17 % more frames at 1-2 m as "outliers", where
+   the pose steps when the visible tag set changes); ``q_tilt`` shapes only the final passes.
    Outliers (fixed-interval, not only forwards): after a pass, measurements whose squared
    Mahalanobis distance from the track smoothed without them (leave-one-out) exceeds
    ``gate_chi2`` (6 dof) are dropped and the track is smoothed again, until the set is stable;
@@ -197,6 +200,7 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     # covariance R - H P_s H^T, and r^T (R - H P_s H^T)^-1 r equals the squared Mahalanobis
     # distance of z_k from the track smoothed without it; an unused one is compared with
     # covariance R + H P_s H^T
+    # covariance R + H P_s H^T
     d2 = np.empty(n)
     for k in range(n):
         r = z_all[k] - H @ xs[k]
@@ -259,8 +263,11 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
         # track (Mahalanobis), smooth again without them (relinearising the rotation each time)
         use = np.ones(len(tr), bool)
         R_bar = Rm.copy()
+        # the outlier test uses q_alpha about all axes: a stiffer model across the line of
+        # sight would reject good frames where the pose changes faster (e.g. when the visible
+        # tag set changes on a rig with placement errors); q_tilt only shapes the final pass
         for it in range(max(1, iterations) + 3):
-            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use)
+            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use)
             R_bar = R_s
             new_use = d2 <= gate_chi2
             if not new_use.any():
@@ -269,6 +276,10 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
                 break
             use = new_use
         used = use
+        if q_tilt is not None:
+            for _ in range(max(1, iterations)):
+                R_s, p_s, P_s, _d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, used)
+                R_bar = R_s
         if q_tilt is not None:   # back to the camera frame: R = A R', dtheta = A dtheta'
             R_s = np.einsum("nij,njk->nik", A, R_s)
             P_s = P_s.copy()

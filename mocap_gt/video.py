@@ -153,8 +153,14 @@ class VideoWriter:
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: str = "libx264",
                  crf: int = 18, preset: str = "veryfast"):
         self.path = Path(path)
+        if self.path.is_dir():
+            raise VideoError("is a folder; give the video file to write", file=self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._c = av.open(str(self.path), "w")
+        try:
+            self._c = av.open(str(self.path), "w")
+        except (ValueError, av.error.FFmpegError) as e:  # e.g. "Could not determine output format"
+            raise VideoError(f"cannot create video ({e}); name it .mp4, .mkv or .mov",
+                             file=self.path) from None
         self._s = self._c.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
         self._s.width, self._s.height = size
         self._s.pix_fmt = "yuv420p"

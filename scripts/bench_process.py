@@ -320,7 +320,9 @@ def markdown(out: dict) -> str:
         st = t.get("cpu_ms_per_frame", {})
         L += ["", f"process: set-up {t.get('setup_s', 0):.2f} s, frame loop {t.get('loop_s', 0):.1f} s, after the "
               f"loop (smoothing, masks, labels) {t.get('after_loop_s', 0):.2f} s; CPU ms per frame by stage: "
-              + ", ".join(f"{k} {v:.1f}" for k, v in st.items())]
+              + ", ".join(f"{k} {v:.1f}" for k, v in st.items()) + "; the detection thread waited for the decoder "
+              + f"{t.get('detect_thread_waited_s', {}).get('decoder', 0):.1f} s, for the writers "
+              + f"{t.get('detect_thread_waited_s', {}).get('writers', 0):.1f} s"]
     if "accuracy" in out:
         L += ["", "| band | method | frames | labelled | share (tag >= 30 px) | t median [mm] | t median [% dist] | "
               "r median [deg] | r max [deg] | r > 5 deg |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]

@@ -4,7 +4,10 @@ Prints one table row per (corner source, model): fx, fy, cx, cy, their errors vs
 (LENSMODEL_OPENCV8, ../shared/realdata/INDEX.md §3) and the reprojection RMS; and the median
 distance of each corner detector's corners to the mrgingham reference corners (INDEX.md §11).
 
-Acceptance: |fx/fx_mrcal - 1| and |fy/fy_mrcal - 1| <= 0.5 %, principal point within 6 px.
+Acceptance: |fx/fx_mrcal - 1| and |fy/fy_mrcal - 1| <= 0.5 %, principal point within 6 px
+(distance; rows meeting it only per axis are marked). Corner sources: "project" = the
+project's detector (findChessboardCorners + cornerSubPix), "SB" = cv2.findChessboardCornersSB,
+"mrgingham" = the reference corners mrcal was run on (12 of the 14 images).
 
     python scripts/lifecam_check.py [--realdata ../shared/realdata]
 """
@@ -66,16 +69,23 @@ def row(src: str, model: str, f4, rms: float) -> str:
     efx = 100 * (fx / MRCAL["fx"] - 1)
     efy = 100 * (fy / MRCAL["fy"] - 1)
     ecx, ecy = cx - MRCAL["cx"], cy - MRCAL["cy"]
-    ok = abs(efx) <= 0.5 and abs(efy) <= 0.5 and np.hypot(ecx, ecy) <= 6.0
+    f_ok = abs(efx) <= 0.5 and abs(efy) <= 0.5
+    # "principal point within 6 px": read strictly as the distance; per-axis reading noted
+    verdict = ("MET" if f_ok and np.hypot(ecx, ecy) <= 6.0 else
+               "f only, pp per-axis<=6 (dist %.1f)" % np.hypot(ecx, ecy)
+               if f_ok and max(abs(ecx), abs(ecy)) <= 6.0 else
+               "f only" if f_ok else "not met")
     return (f"{src:<14} {model:<16} {fx:9.2f} {fy:9.2f} {cx:8.2f} {cy:8.2f} {efx:+7.2f}% {efy:+7.2f}% "
-            f"{ecx:+7.2f} {ecy:+7.2f} {rms:6.3f}  {'MET' if ok else 'not met'}")
+            f"{ecx:+7.2f} {ecy:+7.2f} {rms:6.3f}  {verdict}")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--realdata", type=Path,
                     default=Path(__file__).resolve().parents[2] / "shared" / "realdata")
-    ap.add_argument("--models", default="pinhole-radtan,pinhole-equi,ds,eucm")
+    ap.add_argument("--models", default="pinhole-radtan,pinhole-equi,ds,eucm,pinhole-radtan8",
+                    help="the project's calibrator (Kalibr-style 4-sigma outlier rejection) per model; "
+                         "a cv2.calibrateCamera CALIB_RATIONAL_MODEL row (no outlier rejection) is always added")
     a = ap.parse_args(argv)
     d = a.realdata / SET
     if not d.exists():
@@ -136,6 +146,11 @@ def main(argv=None) -> int:
                 print(row(src, model, r.camera.fu_fv_pu_pv, r.reproj_rms))
             except Exception as e:  # report and go on with the next model
                 print(f"{src:<14} {model:<16} failed: {e}")
+                continue
+            if model == "pinhole-radtan8":
+                si = r.sigma_intrinsics
+                print(f"{'':<14} {'  (1-sigma)':<16} {si[0]:9.2f} {si[1]:9.2f} {si[2]:8.2f} {si[3]:8.2f}"
+                      f"   {r.n_outliers} corners rejected as outliers")
         f4, rms, dist = cv_rational([o.image_points for o in obs], obj)
         print(row(src, "cv2 rational8", f4, rms))
         sys.stdout.flush()

@@ -136,3 +136,20 @@ def test_cli_collect_with_a_plugged_in_driver(tmp_path, capsys, monkeypatch):
     assert main(["arm", "collect", "--plan", str(tmp_path / "plan.csv"), "--driver", "no_such_mod:x",
                  "--out", str(tmp_path / "d")]) == 2
     assert "cannot load driver factory" in capsys.readouterr().err
+
+
+def test_cli_collect_refuses_bad_options_and_a_collected_folder(tmp_path, capsys):
+    plan = tmp_path / "plan.csv"
+    plan.write_text("step,a1,a2,a3,a4,a5,a6\n0,0,0,0,0,0,0\n")
+    out = tmp_path / "run"
+    for opt in ("--timeout=-1", "--settle=-1", "--noise=-1"):
+        assert main(["arm", "collect", "--plan", str(plan), "--sim", "--out", str(out), opt]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and opt.split("=")[0] in err[0]
+    assert not out.exists()
+    assert main(["arm", "collect", "--plan", str(plan), "--sim", "--out", str(out)]) == 0
+    capsys.readouterr()
+    log = (out / "poses.csv").read_bytes()
+    assert main(["arm", "collect", "--plan", str(plan), "--sim", "--out", str(out)]) == 2
+    assert "collected here already" in capsys.readouterr().err
+    assert (out / "poses.csv").read_bytes() == log

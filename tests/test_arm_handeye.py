@@ -157,3 +157,18 @@ def test_checkerboard_recording(tmp_path):
     F = checkerboard_flip(read_target(tmp_path / "target.yaml"), "z")
     et, er = min((pose_error(Y, Yt), pose_error(Y, Yt @ F)), key=lambda e: e[0])
     assert et < 1e-3 and er < np.radians(0.1)
+
+
+def test_cli_binary_log_and_folder_out(tmp_path, capsys):
+    png = tmp_path / "poses.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    tp = tmp_path / "tp.csv"
+    tp.write_text("im_id,x,y,z,qw,qx,qy,qz\n0,0,0,1,1,0,0,0\n")
+    assert main(["arm", "handeye", "--poses", str(png), "--target-poses", str(tp), "--out", str(tmp_path / "he.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "poses.png" in err[0] and "not a text (CSV)" in err[0]
+    assert main(["arm", "handeye", "--poses", str(tp), "--target-poses", str(tp), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a folder" in err[0]
+    with pytest.raises(InputError, match="not a text"):
+        read_target_pose_csv(png)

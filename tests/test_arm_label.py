@@ -135,3 +135,17 @@ def test_label_errors(world, tmp_path, capsys):
                  "--first-pose", str(world / "first_pose.yaml")]) == 2
     assert "hand-eye YAML not found" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_label_bad_split_scene_and_binary_yaml(world, tmp_path, capsys):
+    fp = ["--first-pose", str(world / "first_pose.yaml")]
+    assert _label(world, tmp_path / "ds", *fp, "--scene-id=-1") == 2
+    assert "--scene-id" in capsys.readouterr().err
+    assert _label(world, tmp_path / "ds", *fp, "--split", "../escape") == 2
+    assert "--split" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists() and not (tmp_path / "escape").exists()
+    png = tmp_path / "first.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    assert _label(world, tmp_path / "ds", "--first-pose", str(png)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "first.png" in err[0] and "not a text (YAML)" in err[0]

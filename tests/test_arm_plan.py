@@ -52,3 +52,22 @@ def test_cli_plan(tmp_path, capsys):
     assert plan.shape == (693, 6) and np.all(plan[:, :3] == [1, 2, 3])
     assert main(["arm", "plan", "--out", str(tmp_path / "x.csv"), "--axis6", "0", "10", "0"]) == 2
     assert "step must be > 0" in capsys.readouterr().err
+
+
+def test_cli_plan_bad_files_and_sizes(tmp_path, capsys):
+    png = tmp_path / "robot.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("a: [1, 2\n")
+    for argv, msg in ((["--robot", str(png)], "not a text (YAML)"),
+                      (["--robot", str(bad)], "bad.yaml:2: not valid YAML"),
+                      (["--axis4", "0", "100000000", "1", "--axis5", "0", "1000", "1"], "more than"),
+                      (["--out", str(tmp_path)], "is a folder")):
+        if "--out" not in argv:
+            argv = argv + ["--out", str(tmp_path / "p.csv")]
+        assert main(["arm", "plan", *argv]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and msg in err[0], (argv, err)
+    assert not (tmp_path / "p.csv").exists() and not list(tmp_path.glob(".*.tmp"))
+    with pytest.raises(InputError, match="not a text"):
+        read_plan(png)

@@ -1,10 +1,12 @@
 """`synth arm`: the rendered images agree with the ground truth written next to them."""
 import cv2
 import numpy as np
+import pytest
 
 from mocap_gt.arm.robot import load_robot, read_pose_log
 from mocap_gt.bop import load_json
 from mocap_gt.camera import Rectifier, output_camera
+from mocap_gt.cli import main
 from mocap_gt.kalibr import read_camchain
 from mocap_gt.synth import arm as synth_arm
 
@@ -54,3 +56,14 @@ def test_shipped_jig_mesh_is_the_generated_one():
     assert np.allclose(shipped.bounds, made.bounds, atol=1e-6)
     assert np.allclose(shipped.bounds, [[-0.06, -0.04, 0.0], [0.06, 0.04, 0.11]], atol=1e-6)
     assert len(shipped.faces) == len(made.faces)
+
+
+@pytest.mark.parametrize("args, key", [(["--handeye-poses", "0"], "--handeye-poses"),
+                                       (["--axis5", "0", "10", "0"], "--axis5"),
+                                       (["--axis4", "10", "0", "5"], "--axis4"),
+                                       (["--noise", "-1"], "--noise")])
+def test_bad_options_name_the_option(tmp_path, capsys, args, key):
+    assert main(["synth", "arm", "--out", str(tmp_path / "w"), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and key in err[0]
+    assert not (tmp_path / "w").exists()

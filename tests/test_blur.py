@@ -280,3 +280,21 @@ def test_verify_catches_wrong_label(tmp_path, capsys):
     assert "still show a decodable rig tag" in capsys.readouterr().err
     rep = json.loads((tmp_path / "bad" / "blur_report.json").read_text())
     assert [d["im_id"] for d in rep["scenes"][0]["still_detected"]] == [1]
+
+
+def test_cli_malformed_scene_gt_and_output_mode(tmp_path, capsys):
+    import stat
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd, _ = make_scene(tmp_path / "ds", rig, n=2)
+    rp = str(tmp_path / "rig.yaml")
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "o")]) == 0
+    out_scene = tmp_path / "o" / "test" / "000001"
+    assert stat.S_IMODE(out_scene.stat().st_mode) == 0o755
+    assert stat.S_IMODE((out_scene / "scene_gt.json").stat().st_mode) == 0o644
+    gt = json.loads((sd / "scene_gt.json").read_text())
+    gt["0"][0].pop("cam_t_m2c")
+    (sd / "scene_gt.json").write_text(json.dumps(gt))
+    assert main(["blur", str(sd), "--rig", rp, "--out", str(tmp_path / "o2")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scene_gt.json" in err[0] and "0.cam_t_m2c" in err[0]
+    assert not (tmp_path / "o2" / "test" / "000001").exists()

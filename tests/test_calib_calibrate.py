@@ -143,6 +143,66 @@ def test_lifecam_checkerboard_focal_vs_mrcal():
     assert abs(fy / 1129.437477 - 1) < 5e-3, fy
 
 
+_LIFECAM = "PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280"
+_LIFECAM_VNL = "wpilibsuite_allwpilib/tools/wpical/src/main/native/assets/lifecam_1280p_10x10.vnl"
+_MRCAL = (1131.171517, 1129.437477, 609.574878, 349.7414005)  # fx, fy, cx, cy (INDEX.md §3)
+
+
+def _realdata(rel):
+    from pathlib import Path
+
+    p = Path(__file__).resolve().parents[2] / "shared" / "realdata" / rel
+    if not p.exists():
+        pytest.skip(f"../shared/realdata not found: {p}")
+    return p
+
+
+def test_lifecam_radtan8_focal_vs_mrcal():
+    """pinhole-radtan8 (mrcal's own OPENCV8 model) on the project's detections: fx, fy within
+    0.5% of mrcal (measured -0.12%, -0.13%). Its principal point is NOT within 6 px (measured
+    (+4.6, -14.6) px): see scripts/lifecam_check.py and the issue-3 report."""
+    from mocap_gt.calib.target_detect import TargetDetector
+    from mocap_gt.kalibr import CheckerboardTarget
+    from mocap_gt.video import read_image
+
+    d = _realdata(_LIFECAM)
+    board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
+    det = TargetDetector(board)
+    obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
+    res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
+    fx, fy = res.camera.intrinsics[:2]
+    assert abs(fx / _MRCAL[0] - 1) < 5e-3, fx
+    assert abs(fy / _MRCAL[1] - 1) < 5e-3, fy
+
+
+def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
+    """The calibrator alone, on the reference corners mrcal was run on (mrgingham, 12 images):
+    pinhole-radtan8 reproduces mrcal's fx, fy within 0.5% and its principal point within 6 px
+    (measured +0.20%, +0.22%, (+1.3, -3.5) px)."""
+    from mocap_gt.calib.target_detect import TargetObservation
+    from mocap_gt.kalibr import CheckerboardTarget
+
+    vnl = _realdata(_LIFECAM_VNL)
+    board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
+    obj = board.object_points()
+    per = {}
+    for line in vnl.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            f, x, y = line.split()[:3]
+            if x != "-":
+                per.setdefault(f.rsplit("/", 1)[-1], []).append((float(x), float(y)))
+    # mrgingham lists the corners row by row from the image top-left; our object points are row
+    # major too, and a planar board's corner order only fixes the pose, not the intrinsics
+    obs = [TargetObservation(k, 0.0, (1280, 720), np.arange(100), np.array(c), obj, n_found=1,
+                             usable=True) for k, (n, c) in enumerate(sorted(per.items())) if len(c) == 100]
+    assert len(obs) == 12
+    res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
+    fx, fy, cx, cy = res.camera.fu_fv_pu_pv
+    assert abs(fx / _MRCAL[0] - 1) < 5e-3, fx
+    assert abs(fy / _MRCAL[1] - 1) < 5e-3, fy
+    assert np.hypot(cx - _MRCAL[2], cy - _MRCAL[3]) < 6.0, (cx, cy)
+
+
 @pytest.mark.parametrize("model", ["ds", "eucm"])
 def test_ds_eucm(model):
     from mocap_gt.synth.render import gopro_camera

@@ -79,3 +79,16 @@ def test_cli_bad_inputs(tmp_path, capsys):
     w.finish({})
     assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / "o")]) == 2
     assert "no labelled frames" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+def test_cli_malformed_scene_camera_is_one_line(tmp_path, capsys):
+    make_dataset(tmp_path / "ds")
+    sd = bop.list_scenes(tmp_path / "ds")[0]
+    cam = json.loads((sd / "scene_camera.json").read_text())
+    first = next(iter(cam))
+    cam[first]["cam_K"] = [1.0, 2.0]
+    (sd / "scene_camera.json").write_text(json.dumps(cam))
+    assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "scene_camera.json" in err[0] and f"{first}.cam_K" in err[0]
+    assert not (tmp_path / "o").exists()

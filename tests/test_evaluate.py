@@ -144,3 +144,18 @@ def test_cli_missing_model_and_bad_target(tmp_path, capsys):
     (tmp_path / "ds" / "models" / "obj_000001.ply").unlink()
     assert main(["eval", str(tmp_path / "ds"), str(tmp_path / "r.csv")]) == 2
     assert "object model missing" in capsys.readouterr().err
+
+
+def test_cli_binary_results_and_folder_out(tmp_path, capsys):
+    poses = make_dataset(tmp_path / "ds")
+    png = tmp_path / "r.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    assert main(["eval", str(tmp_path / "ds"), str(png)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "r.png" in err[0] and "not a text" in err[0]
+    write_results(tmp_path / "r.csv", poses)
+    (tmp_path / "out").mkdir()
+    assert main(["eval", str(tmp_path / "ds"), str(tmp_path / "r.csv"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is a folder" in err[0] and str(tmp_path / "out") in err[0]
+    assert not list(tmp_path.glob(".*.tmp"))

@@ -201,3 +201,28 @@ def test_bad_inputs(tmp_path, capsys):
     assert main(["export", str(tmp_path / "ds"), "--format", "pvnet", "--out", str(tmp_path / "x")]) == 2
     assert "model" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "nope"), "--format", "coco", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_out_inside_or_over_the_dataset_is_refused(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    make_dataset(ds)
+    before = sorted(p.relative_to(ds) for p in ds.rglob("*"))
+    for out in (ds, ds / "train", tmp_path):
+        assert main(["export", str(ds), "--format", "coco", "--out", str(out), "--overwrite"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "outside the input dataset" in err[0]
+    assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before
+
+
+def test_targets_not_in_the_dataset_and_output_mode(tmp_path, capsys):
+    import stat
+    ds = tmp_path / "ds"
+    make_dataset(ds)
+    bop.save_json(tmp_path / "t.json", [{"scene_id": 1, "im_id": 99, "obj_id": 1}])
+    assert main(["export", str(ds), "--format", "coco", "--out", str(tmp_path / "c"),
+                 "--train-targets", str(tmp_path / "t.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "t.json" in err[0] and "scene 1 image 99" in err[0]
+    assert not (tmp_path / "c").exists()
+    assert main(["export", str(ds), "--format", "coco", "--out", str(tmp_path / "c")]) == 0
+    assert stat.S_IMODE((tmp_path / "c").stat().st_mode) == 0o755

@@ -357,3 +357,11 @@ def test_real_kalibr_checkerboard_image_pattern_size():
     step_in_row = np.linalg.norm(np.diff(c, axis=1), axis=2).mean()
     jump = np.linalg.norm(c[1:, 0] - c[:-1, -1], axis=1).mean()
     assert jump > 3 * step_in_row
+
+
+def test_binary_file_is_an_input_error(tmp_path):
+    p = tmp_path / "camchain.yaml"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    with pytest.raises(InputError, match="not a text") as e:
+        read_camchain(p)
+    assert e.value.file == str(p)

@@ -193,3 +193,14 @@ def test_synth_rig_recording(tmp_path):
     true_err = np.array(true_err)
     assert rep["overall"]["n"] == len(true_err)
     assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0
+
+
+def test_cli_binary_csv(tmp_path, capsys):
+    make_case(tmp_path, n=8)
+    png = tmp_path / "laser.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    assert main(["verify-laser", str(tmp_path / "ds" / "test" / "000001"), str(png), "--rig", str(tmp_path / "rig.yaml"),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "laser.png" in err[0] and "not a text (CSV)" in err[0]
+    assert not (tmp_path / "o").exists()

@@ -295,3 +295,32 @@ object: {urdf: "builtin:toybot", frame: base, links: [base, battery]}
     assert main(["model", "info", "--urdf", "builtin:toybot", "--links", "all"]) == 0
     assert "LF_THIGH" in capsys.readouterr().out
     assert main(["model", "info", "--urdf", str(tmp_path / "none.urdf")]) == 2
+
+
+def _one_line_error(capsys, argv, msg, rc=2):
+    assert main(argv) == rc, argv
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and msg in err[0], (argv, err)
+
+
+def test_cli_bad_inputs_are_one_line_errors(tmp_path, capsys):
+    png = tmp_path / "img.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    src = ["--urdf", "builtin:toybot"]
+    # a non-URDF file: one line naming the parser's reason, no yourdfpy log lines on stderr
+    _one_line_error(capsys, ["model", "info", "--urdf", str(png)], "cannot parse URDF: Start tag expected")
+    _one_line_error(capsys, ["model", "mask", *src, "--out", str(tmp_path / "m.png"), "--size", "0x0"], "--size")
+    _one_line_error(capsys, ["model", "mask", *src, "--out", str(tmp_path / "m.png"), "--size=-640x480"], "--size")
+    _one_line_error(capsys, ["model", "mask", *src, "--out", str(tmp_path / "m.png"), "--focal=-5"], "--focal")
+    _one_line_error(capsys, ["model", "mask", *src, "--out", str(tmp_path / "m.txt")], "m.txt")
+    _one_line_error(capsys, ["model", "mask", *src, "--out", str(tmp_path)], str(tmp_path))
+    assert not (tmp_path / "m.png").exists()
+    _one_line_error(capsys, ["model", "export", *src, "--out", str(tmp_path / "ds"), "--obj-id", "0"], "--obj-id")
+    assert not (tmp_path / "ds" / "models" / "obj_000000.ply").exists()
+    # a models_info.json of the wrong type: refused before the PLY is replaced
+    models = tmp_path / "ds2" / "models"
+    models.mkdir(parents=True)
+    (models / "models_info.json").write_text("[1, 2]\n")
+    _one_line_error(capsys, ["model", "export", *src, "--out", str(tmp_path / "ds2")], "models_info.json")
+    assert not (models / "obj_000001.ply").exists()
+    assert (models / "models_info.json").read_text() == "[1, 2]\n"

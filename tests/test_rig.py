@@ -248,3 +248,10 @@ def test_cli_bad_rig_one_line_error(tmp_path, capsys):
     assert rc == 2 and len(err.splitlines()) == 1
     assert str(rig) in err and "key 'tags'" in err and "duplicate" in err, err
     assert not out.exists()
+
+
+def test_binary_file_is_an_input_error(tmp_path):
+    p = tmp_path / "rig.yaml"
+    p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))
+    with pytest.raises(InputError, match="not a text"):
+        load_rig(p)

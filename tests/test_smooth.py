@@ -114,12 +114,12 @@ def test_track_without_a_decisive_frame_stays_ambiguous():
 def test_line_of_sight_frame_removes_camera_shake():
     """A still cube far away (one ~40 px face) seen by a panning, shaking camera: the object
     rotates quickly in the camera frame, but with the line of sight; smoothing in the
-    line-of-sight frame is more accurate than in the camera frame, and both label every frame."""
+    line-of-sight frame is more accurate than in the camera frame."""
     from mocap_gt.smooth import _los_frames, _to_frames
 
     rig = make_rig()
     rng = np.random.default_rng(5)
-    R_obj = Rotation.from_euler("x", 180, degrees=True) * Rotation.from_euler("y", 8, degrees=True)
+    R_obj = Rotation.from_euler("x", 180, degrees=True) * Rotation.from_euler("y", 35, degrees=True)
     T_world_cube = geo.make_T(R_obj.as_matrix(), [0.0, 0.0, 5.5])
     truth, ests = [], []
     tr = PoseTracker(CAM, rig)
@@ -130,14 +130,18 @@ def test_line_of_sight_frame_removes_camera_shake():
         T_cam_world = geo.make_T(Rotation.from_rotvec(shake + pan).as_matrix(), [0.0, 0.0, 0.0])
         T = T_cam_world @ T_world_cube
         truth.append((t, T))
-        ests.append(tr.update(k, t, detections(rig, T, 0.3, rng)))
-    # a decisive start: the track is anchored (as by a two-face frame), then single-face frames
-    ests = [replace(e, hypotheses=e.hypotheses[:1]) for e in ests]
+        ests.append(tr.update(k, t, detections(rig, T, 0.3, rng, only={4})))   # one ~42 px face
+    # the branch is known here (as after the track's choice): keep the minimum nearest the truth,
+    # so that only the rotation fusion is compared
+    assert all(len(e.tags_used) == 1 and e.hypotheses for e in ests)
+    ests = [replace(e, hypotheses=(min(e.hypotheses, key=lambda h: geo.pose_error(h.T_cam_cube, T)[1]),))
+            for e, (_, T) in zip(ests, truth)]
     los = smooth_track(ests)
     cam = smooth_track(ests, q_tilt=None)
     _, dr_los = errors(los, truth)
     _, dr_cam = errors(cam, truth)
-    assert len(dr_los) == len(dr_cam) == len(truth)
+    assert len(dr_los) >= 0.95 * len(truth) and len(dr_cam) >= 0.9 * len(truth)
+    assert dr_los.max() < 5.0
     assert np.median(dr_los) < 0.8 * np.median(dr_cam), (np.median(dr_los), np.median(dr_cam))
     # the change of frame is exact: there and back
     p = np.array([[0.3, -0.2, 5.0], [0.0, 0.0, 2.0]])

@@ -95,3 +95,14 @@ def test_cli_blur_validation(tmp_path, capsys):
     assert len(detect(cv2.imread(str(sd / "rgb" / "000002.png")))) >= 2   # input untouched
     rep = json.loads((tmp_path / "vb" / "blur_report.json").read_text())
     assert rep["scenes"][0]["blurred"] == [2, 3] and rep["scenes"][0]["out_of_view"] == [4]
+
+
+def test_cli_bad_margin_writes_no_target_lists(tmp_path, capsys):
+    ds = make_dataset(tmp_path / "ds")
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("cube: {edge: 0.15, tag_size: 0.13, faces: {+x: 0}}\n")
+    assert main(["split", str(ds), "--blur-validation", "--rig", str(rig), "--margin=-3",
+                 "--out", str(tmp_path / "lists")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--margin" in err[0]
+    assert not (tmp_path / "lists").exists() and not (tmp_path / "ds_val_blurred").exists()

@@ -270,3 +270,12 @@ def test_motion_blur_smears_along_the_motion_and_keeps_the_centre():
     ys, xs = np.nonzero(frames[0.0] < 128)
     yb, xb = np.nonzero(frames[1.0 / 60] < 128)
     assert abs(xs.mean() - xb.mean()) < 0.5 and abs(ys.mean() - yb.mean()) < 0.5
+
+
+@pytest.mark.parametrize("res", [(642, 362), (638, 360), (640, 480)])
+def test_gopro_camera_near_16_9_sizes(res):
+    """Sizes near 16:9 that Camera.scaled refuses take the keep-focal-per-width path, not an error."""
+    from mocap_gt.synth.render import gopro_camera
+    cam = gopro_camera("pinhole-radtan", res)
+    assert cam.resolution == res
+    assert cam.intrinsics[0] == pytest.approx(1800.0 * res[0] / 3840.0, rel=1e-9)

@@ -1,6 +1,7 @@
 """`mocap-gt synth rig`: files, ground truth, visibility, tag placement errors, bad input."""
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -110,3 +111,19 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, args):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "error" in err[0]
     assert not (tmp_path / "x" / "video.mp4").exists()
+
+
+def test_bad_files_and_out_paths_are_one_line_errors(tmp_path, capsys):
+    """A PNG given as the rig YAML, an --out that is a file, a --crf libx264 refuses."""
+    png = tmp_path / "img.png"
+    cv2.imwrite(str(png), np.zeros((8, 8), np.uint8))
+    cases = [(["--out", str(tmp_path / "x"), "--rig", str(png)], "not a text (YAML) file"),
+             (["--out", str(png)], "img.png"),
+             (["--out", str(tmp_path / "x"), "--crf", "-5"], "--crf"),
+             (["--out", str(tmp_path / "x"), "--crf", "99"], "--crf")]
+    for args, msg in cases:
+        rc = main(["synth", "rig", "--resolution", "320x180", "--frames", "1", *args])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2, args
+        assert len(err) == 1 and msg in err[0] and "Traceback" not in err[0], (args, err)
+    assert png.read_bytes()[:4] == b"\x89PNG" and not (tmp_path / "x" / "video.mp4").exists()

@@ -40,8 +40,9 @@ from scipy.spatial.transform import Rotation
 from ..camera import Camera
 from ..errors import CalibrationError, InputError
 
-SUPPORTED_MODELS = ("pinhole-radtan", "pinhole-equi", "ds", "eucm")
-_N_INTR = {"pinhole-radtan": 8, "pinhole-equi": 8, "ds": 6, "eucm": 6}
+# pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
+SUPPORTED_MODELS = ("pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8")
+_N_INTR = {"pinhole-radtan": 8, "pinhole-equi": 8, "ds": 6, "eucm": 6, "pinhole-radtan8": 12}
 
 
 @dataclass(frozen=True)
@@ -91,8 +92,8 @@ def _pack(cam: Camera) -> np.ndarray:
 
 def _unpack(model: str, x, resolution) -> Camera:
     x = [float(v) for v in x]
-    if model in ("pinhole-radtan", "pinhole-equi"):
-        return Camera(model, tuple(x[:4]), tuple(x[4:8]), tuple(resolution))
+    if model in ("pinhole-radtan", "pinhole-equi", "pinhole-radtan8"):
+        return Camera(model, tuple(x[:4]), tuple(x[4:_N_INTR[model]]), tuple(resolution))
     return Camera(model, tuple(x[:6]), (), tuple(resolution))
 
 
@@ -386,7 +387,8 @@ def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution,
                        c0) -> Camera:
     """Camera of ``model`` best projecting the unit rays (N, 3) to the pixels uv (N, 2)."""
     if model.startswith("pinhole"):
-        x0 = np.array([f0, f0, c0[0], c0[1], 0, 0, 0, 0], float)
+        x0 = np.zeros(_N_INTR[model])
+        x0[:4] = f0, f0, c0[0], c0[1]
     elif model == "ds":
         x0 = np.array([0.0, 0.5, f0 / 2, f0 / 2, c0[0], c0[1]])
     else:

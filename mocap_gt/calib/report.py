@@ -27,6 +27,8 @@ _KALIBR_TYPE = {
     "ds": "DoubleSphereCameraGeometry",
     "eucm": "ExtendedUnifiedCameraGeometry",
     "pinhole": "PinholeCameraGeometry",
+    # no Kalibr class: OpenCV's rational model is this project's extension (see camera.py)
+    "pinhole-radtan8": "RationalPinholeCameraGeometry_mocap_gt_extension_not_kalibr",
 }
 
 

@@ -24,8 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="video file, image folder or Kalibr image folder")
     p.add_argument("--target", required=True, help="Kalibr target YAML (aprilgrid or checkerboard)")
     p.add_argument("--model", default="pinhole-radtan",
-                   choices=["pinhole-radtan", "pinhole-equi", "ds", "eucm"],
-                   help="camera model, Kalibr's names (default: pinhole-radtan)")
+                   choices=["pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8"],
+                   help="camera model, Kalibr's names (default: pinhole-radtan); pinhole-radtan8 "
+                        "= OpenCV's 8-coefficient rational model, an extension written as "
+                        "distortion_model radtan8 that Kalibr itself does NOT read")
     p.add_argument("--out", required=True, help="camchain YAML to write (Kalibr format)")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and report.json into DIR")
     p.add_argument("--every", type=int, default=None, metavar="N",

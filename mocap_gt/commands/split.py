@@ -24,8 +24,8 @@ def add_arguments(p):
                    help="sequential per-scene split (default) or seeded random split")
     p.add_argument("--train-fraction", type=float, default=None,
                    help="share of labelled frames for training (default 0.7 sequential, 0.8 random)")
-    p.add_argument("--train-count", type=int, default=None, help="random: number of training frames")
-    p.add_argument("--val-count", type=int, default=None, help="random: number of validation frames")
+    p.add_argument("--train-count", type=int, default=None, help="random: number of training frames (default: all not drawn for validation)")
+    p.add_argument("--val-count", type=int, default=None, help="random: number of validation frames (default: all not drawn for training)")
     p.add_argument("--seed", type=int, default=0, help="random: seed (default 0)")
     p.add_argument("--out", type=Path, default=None, help="folder for the target lists (default: the dataset)")
     p.add_argument("--blur-validation", action="store_true", help="also write the validation frames blurred")
@@ -33,7 +33,8 @@ def add_arguments(p):
     p.add_argument("--blur-out", type=Path, default=None,
                    help="output dataset of the blurred validation frames (default DATASET_val_blurred)")
     p.add_argument("--margin", type=int, default=8, help="blur margin [px] (default 8)")
-    p.add_argument("--method", choices=("gaussian", "inpaint"), default="gaussian", help="blur method")
+    p.add_argument("--method", choices=("gaussian", "inpaint"), default="gaussian",
+                   help="blur method (default: gaussian; see `mocap-gt blur`)")
 
 
 def run(args) -> int:

@@ -730,7 +730,7 @@ def gopro_camera(model: str = "pinhole-radtan", resolution=(3840, 2160)) -> Came
     w, h = (int(v) for v in resolution)
     if w <= 0 or h <= 0:
         raise InputError(f"resolution must be positive, got {w}x{h}")
-    if abs(w * 2160 - h * 3840) <= 3840:
+    if abs(w * 2160 - h * 3840) <= 2160:  # 16:9 within one pixel of width (Camera.scaled's bound)
         return cam.scaled((w, h))
     s = w / 3840.0
     intr = list(cam.intrinsics)
