@@ -78,7 +78,7 @@ def _label_errors(dataset: Path, recordings: dict[int, Path]) -> dict:
             else:
                 rows.append((d, np.nan, np.nan, False))
     out = {}
-    for lo, hi in ((0, 2), (2, 4), (4, 6.5)):
+    for lo, hi in ((0, 2), (2, 4), (4, 7)):
         sel = [r for r in rows if lo <= r[0] < hi]
         lab = [r for r in sel if r[3]]
         if not sel:
@@ -140,14 +140,15 @@ def run_demo(args) -> int:
             "--report", out / "calib" / "report", "--no-progress")
     _calibration_figures(run, cal / "camchain.yaml", out / "calib" / "camera.yaml")
 
-    # 2. two robot recordings (the second with tags glued slightly off)
+    # 2. two robot recordings of the same cube, its tags glued up to 3 mm / 2 deg off
     videos = out / "videos"
     videos.mkdir(exist_ok=True)
     recs = {}
-    for i, extra in ((1, []), (2, ["--placement-error", "3,2"])):
+    for i in (1, 2):
         rec = out / f"robot_recording_{i}"
         run.cli(f"synth rig {i}", "synth", "rig", "--out", rec, "--resolution", res,
-                "--frames", args.frames, "--seed", args.seed + i, *extra)
+                "--frames", args.frames, "--seed", args.seed + i, "--placement-error", "3,2",
+                "--placement-seed", args.seed)
         shutil.copy(rec / "video.mp4", videos / f"walk_{i}.mp4")
         recs[i] = rec
     rig = recs[1] / "rig.yaml"
@@ -156,14 +157,18 @@ def run_demo(args) -> int:
     # 3. tag-bundle self-calibration, then labelling
     run.cli("rig calibrate", "rig", "calibrate", videos / "walk_1.mp4", videos / "walk_2.mp4",
             "--camera", cam, "--rig", rig, "--out", out / "rig_calibrated.yaml")
+    nominal = out / "dataset_nominal_rig"
+    run.cli("process (nominal rig)", "process", videos, "--camera", cam, "--rig", rig,
+            "--out", nominal, "--smooth", "rts", "--no-masks", "--no-progress")
     dataset = out / "dataset"
     run.cli("process", "process", videos, "--camera", cam, "--rig", out / "rig_calibrated.yaml",
             "--out", dataset, "--smooth", "rts", "--no-progress")
-    for band, e in _label_errors(dataset, recs).items():
-        if e["median_t_mm"] is not None:
-            run.figure(f"label error {band} (median t / median r / max r)",
-                       f"{e['median_t_mm']:.2f} mm / {e['median_r_deg']:.3f}° / {e['max_r_deg']:.2f}° "
-                       f"({e['labelled']}/{e['frames']} labelled)")
+    for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset)):
+        for band, e in _label_errors(ds, recs).items():
+            if e["median_t_mm"] is not None:
+                run.figure(f"label error, {name}, {band} (median t / median r / max r)",
+                           f"{e['median_t_mm']:.2f} mm / {e['median_r_deg']:.3f}° / {e['max_r_deg']:.2f}° "
+                           f"({e['labelled']}/{e['frames']} labelled)")
 
     # 4. split with blurred validation frames, laser check, evaluation, export, coverage
     run.cli("split", "split", dataset, "--blur-validation", "--rig", rig,

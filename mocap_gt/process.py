@@ -6,13 +6,18 @@ scene k, numbered from 1) into ``DATASET/<split>/<scene:06d>`` (layout: ``bop.py
 
 Per frame (three stages overlapping in threads; cv2, pupil-apriltags and FFmpeg release the GIL):
 
-1. a decode thread reads the video with PyAV's threaded decoder;
-2. the calling thread detects tags on the full-resolution luma plane (no colour conversion) and
-   updates the pose tracker;
-3. a writer thread builds the output frame -- rectified into the output pinhole camera at
-   ``size`` -- and encodes it to PNG/JPG. For yuv420p video only the output's pixels are
-   resampled, straight from the Y, U, V planes (a full-resolution BGR conversion of a 4K frame
-   costs about as much as decoding it), then converted to BGR at output size.
+1. a decode thread reads the video with PyAV's threaded decoder into a bounded queue;
+2. the calling thread detects tags on the full-resolution luma plane (no colour conversion, no
+   copy) and updates the pose tracker;
+3. two writer threads build the output frames -- rectified into the output pinhole camera at
+   ``size`` -- and encode them to PNG (zlib level 1, "up" filter) or JPG. For yuv420p video only
+   the output's pixels are resampled, straight from the Y, U, V planes (a full-resolution BGR
+   conversion of a 4K frame costs about as much as decoding it), then converted to BGR at output
+   size.
+
+Set-up overlaps decoding: the decoder starts first, the mask renderer (mesh loading) is built in
+the background. ``VideoResult.timing`` records set-up / loop / after-loop seconds and the CPU
+time per stage (``scripts/bench_process.py`` prints them).
 
 After the track: ambiguous frames are resolved backwards (``fusion.resolve_backward``),
 optionally smoothed (``--smooth rts``), and the labels are written: poses in the output

@@ -209,3 +209,26 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     got = list(_keyframes(v, 2, 3.0, []))
     assert [i for i, _, _ in got] == list(range(0, 36, 4))
     assert all(np.array_equal(img, imgs[i]) for i, _, img in got)
+
+
+def test_calibrate_radtan8_writes_the_extension_model(rec, tmp_path, capsys):
+    """--model pinhole-radtan8 (OpenCV's rational model, not read by Kalibr) on a radtan lens:
+    the camchain says distortion_model radtan8 with 8 coefficients and reads back; the focal
+    lengths and principal point match the true radtan lens (radtan8 contains radtan)."""
+    import yaml
+
+    out = tmp_path / "r8.yaml"
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target), "--model",
+                         "pinhole-radtan8", "--max-frames", "12", "--out", str(out),
+                         "--no-progress"], capsys)
+    assert code == 0, se
+    assert "model pinhole-radtan8" in so
+    d = yaml.safe_load(out.read_text())["cam0"]
+    assert d["distortion_model"] == "radtan8" and len(d["distortion_coeffs"]) == 8
+    cam = read_camchain(out)
+    assert cam.model == "pinhole-radtan8"
+    true = np.array(rec.camera.fu_fv_pu_pv)
+    est = np.array(cam.fu_fv_pu_pv)
+    assert np.all(np.abs(est[:2] / true[:2] - 1) < 5e-3), est
+    assert np.all(np.abs(est[2:] - true[2:]) < 2.0), est
+    assert "mocap_gt_extension_not_kalibr" in (tmp_path / "r8-results-cam.txt").read_text()

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 def add_arguments(p):
     p.add_argument("--out", default="demo_out", help="output folder (default: ./demo_out)")
-    p.add_argument("--resolution", default="1280x720",
-                   help="robot recording resolution WxH [px] (default 1280x720; the benchmarks use 3840x2160)")
-    p.add_argument("--frames", type=int, default=90, help="frames per robot recording (default 90)")
+    p.add_argument("--resolution", default="1920x1080",
+                   help="recording resolution WxH [px] (default 1920x1080; the benchmarks use 3840x2160)")
+    p.add_argument("--frames", type=int, default=150, help="frames per robot recording (default 150)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the synthetic world (default 1)")
     p.add_argument("--keep", action="store_true", help="reuse finished stages of a previous demo run in --out")
 

@@ -42,7 +42,9 @@ def add_arguments(p: argparse.ArgumentParser):
                    help="joint: one PnP over all tag corners (default); average: per-tag poses "
                         "averaged (the original method)")
     p.add_argument("--smooth", choices=("none", "rts"), default="none",
-                   help="temporal smoothing of the track on SE(3) (default: none)")
+                   help="fixed-interval (RTS) smoothing of the whole track on SE(3), with outlier "
+                        "rejection (default: none; frames labelled from the track itself, e.g. "
+                        "uncertain single faces, are smoothed in either mode)")
     p.add_argument("--split", default="train", help="BOP split folder name (default: train)")
     p.add_argument("--image-format", choices=("png", "jpg"), default="png",
                    help="output frame format (default: png; jpg quality 95)")

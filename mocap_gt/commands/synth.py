@@ -87,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="glue error of each tag: in-plane shift [mm] and rotation [deg], each "
                         "drawn in [x/2, x]; rendered with the true tags, rig.yaml stays nominal "
                         "(default: 0,0)")
+    r.add_argument("--placement-seed", type=int, default=None, metavar="S",
+                   help="seed of the glue errors (default: --seed); recordings with the same value "
+                        "film the same physical cube")
     r.add_argument("--no-object", action="store_true", help="do not draw the object's mesh")
     # robot-arm scenes: registered when mocap_gt/synth/arm.py provides add_arguments/run
     if importlib.util.find_spec("mocap_gt.synth.arm") is not None:
@@ -129,6 +132,7 @@ def run(args) -> int:
     rec = render_rig_recording(args.out, rig=args.rig, model=args.model, resolution=args.resolution,
                                frames=args.frames, fps=args.fps, distance=args.distance,
                                placement_error=args.placement_error, seed=args.seed,
+                               placement_seed=args.placement_seed,
                                sensor=_sensor(args), crf=args.crf, draw_object=not args.no_object)
     print(f"wrote {rec.video}, {rec.camchain.name}, {rec.rig.name}, {rec.gt.name} "
           f"({rec.n_frames} frames, {rec.seconds_per_frame:.2f} s/frame)")

@@ -169,6 +169,7 @@ def _quad_area(uv: np.ndarray) -> float:
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
+                         placement_seed: int | None = None,
                          camera: Camera | None = None, sensor: SensorConfig | None = None,
                          samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
                          draw_object: bool = True, progress: bool | None = None) -> RigRecording:
@@ -177,7 +178,8 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
     lens of :func:`gopro_camera` unless ``camera`` is given; distance: (min, max) [m] of the
     camera to the object origin; placement_error: (mm, deg) of the tags' glue errors (see
-    :func:`placement_errors`); draw_object: draw the object's mesh (needs its URDF); samples:
+    :func:`placement_errors`); placement_seed: seed of the glue errors (default: ``seed``; give
+    several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
     from ..bop import save_json
@@ -204,7 +206,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          file=nominal.path, key="tag_family")
     cam = camera if camera is not None else gopro_camera(model, resolution)
 
-    errors = placement_errors(nominal, mm, deg, seed)
+    errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
     edge = _cube_edge(nominal)
     items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
