@@ -90,6 +90,25 @@ def test_end_to_end_labels_match_truth(processed, synth_rig_small):
     assert "train/000001" in man["scenes"]
 
 
+def test_written_frames_are_the_rectified_frames_in_order(processed, synth_rig_small):
+    """Every rgb/<im_id>.png (written by several writer threads) is losslessly the rectified
+    source frame with that index (catches frames swapped between files or lossy encoding)."""
+    out, rc = processed
+    assert rc == 0
+    scene = read_scene(out / "train" / "000001")
+    cam = read_camchain(synth_rig_small / "camchain.yaml")
+    with VideoReader(synth_rig_small / "video.mp4") as r:
+        cam = cam.scaled((r.info.width, r.info.height))
+        rect = FrameRectifier(cam, output_camera(cam, (640, 480)))
+        frames = {i: rect(fr) for i, _, fr in r.raw_frames()}
+    assert sorted(frames) == scene.im_ids
+    for i in scene.im_ids:
+        img = cv2.imread(str(scene.rgb_path(i)))
+        assert np.array_equal(img, frames[i]), f"rgb/{i:06d}.png is not source frame {i}"
+    # neighbouring frames differ (the comparison above could not pass with a shifted order)
+    assert any(not np.array_equal(frames[i], frames[i + 1]) for i in scene.im_ids[:-1])
+
+
 def _bgr_exact(fr) -> np.ndarray:
     """Full-resolution BGR of a yuv420p frame with OpenCV's BT.601 conversion (exact to 0.1 grey
     level; FFmpeg's default bgr24 conversion is ~1.5 levels darker)."""
