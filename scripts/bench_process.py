@@ -131,9 +131,9 @@ def check_ippe_order(size: float = 0.13) -> float:
 
 def naive_baseline(video: Path, camera, rig) -> dict:
     """pupil on every full frame (its default settings), per-tag IPPE pose, unweighted average."""
-    import pupil_apriltags
+    from mocap_gt.detect import pupil_detector  # pupil's Detector with a destructor that does not crash
 
-    det = pupil_apriltags.Detector(families=rig.tag_family or "tag36h11")
+    det = pupil_detector(families=rig.tag_family or "tag36h11")
     tags = {t.id: t for t in rig.tags}
     poses = {}
     t0, c0 = time.perf_counter(), time.process_time()
@@ -171,7 +171,6 @@ def subset_video(video: Path, gt: dict | None, n: int, out_dir: Path) -> tuple[P
     k = max(1, total // n)
     keep = list(range(0, total, k))[:n]
     vid = out_dir / f"every{k}_{len(keep)}.mp4"
-    first_src = None
     if not vid.exists():
         tmp = vid.with_name(vid.name + ".part.mp4")
         with VideoReader(video) as r, av.open(str(tmp), "w") as oc:
@@ -183,17 +182,26 @@ def subset_video(video: Path, gt: dict | None, n: int, out_dir: Path) -> tuple[P
                     st = oc.add_stream("libx264", rate=max(1, round(r.info.fps)))
                     st.width, st.height, st.pix_fmt = fr.width, fr.height, "yuv420p"
                     st.options = {"qp": "0", "preset": "ultrafast"}
-                    first_src = fr.to_ndarray(format="gray").copy()
                 fr.pts = None
                 for pk in st.encode(fr):
                     oc.mux(pk)
             for pk in st.encode():
                 oc.mux(pk)
         os.replace(tmp, vid)
-    with VideoReader(vid) as r:
-        first = next(iter(r.frames(gray=True))).image
-    if first_src is not None and not np.array_equal(first, first_src):
-        raise SystemExit(f"lossless re-encode of {video} changed the pixels")
+    # every frame's Y, U, V planes must be the source's (lossless), else the comparison is unfair
+    with VideoReader(video) as r0, VideoReader(vid) as r1:
+        src = ((i, fr) for i, _, fr in r0.raw_frames(stride=k) if i <= keep[-1])
+        n_ok = 0
+        for (i, a), (_, _, b) in zip(src, r1.raw_frames()):
+            for pa, pb in zip(a.planes, b.planes):
+                wa, ha = pa.width, pa.height
+                ya = np.frombuffer(pa, np.uint8).reshape(-1, pa.line_size)[:ha, :wa]
+                yb = np.frombuffer(pb, np.uint8).reshape(-1, pb.line_size)[:ha, :wa]
+                if not np.array_equal(ya, yb):
+                    raise SystemExit(f"lossless re-encode of {video} changed frame {i}")
+            n_ok += 1
+    if n_ok != len(keep):
+        raise SystemExit(f"re-encoded subset has {n_ok} frames, expected {len(keep)}")
     gt_path = None
     if gt is not None:
         by_idx = {int(f["index"]): f for f in gt["frames"]}
@@ -339,6 +347,9 @@ def markdown(out: dict) -> str:
 
 
 def main(argv=None) -> int:
+    import faulthandler
+
+    faulthandler.enable()  # a crash in a C library (pupil) names its Python frame
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--video", type=Path, help="use this video instead of a synthetic one")
     ap.add_argument("--camera", type=Path, help="camchain of --video")
