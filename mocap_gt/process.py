@@ -24,6 +24,11 @@ optionally smoothed (``--smooth rts``), and the labels are written: poses in the
 camera (identical to the source camera's: identity rotation), its cam_K, masks and
 scene_gt_info when the rig has an object model, a per-frame quality file, and
 ``scene_source.json``.
+Masks: the rig's object links rasterised (``--mask-method points``: the original point
+projection); with ``--joint-states`` every URDF link at the frame's joint configuration (CSV row
+of the source-video frame index, else interpolated at the frame's timestamp), the pose label
+staying the object frame's. The CSV is checked against the URDF (and, when frame-indexed,
+against every frame to be processed) before any work; its sha256 enters the input hash.
 
 Faults: a scene is written into a temporary folder and renamed into place when complete;
 ``DATASET/manifest.json`` (atomic writes) lists finished scenes with the hash of their inputs
@@ -61,7 +66,10 @@ class ProcessOptions:
     size: output (width, height) [px]; stride: label every stride-th frame; fusion: "joint" |
     "average"; smooth: "none" | "rts"; split: BOP split folder; image_format: "png" | "jpg";
     masks: write masks + scene_gt_info when the rig has an object model; max_hamming: accepted
-    tag bit errors.
+    tag bit errors; mask_method: "raster" (exact mesh silhouettes) | "points" (the original
+    work's projected surface samples); joint_states: path of a joint-states CSV (``frame`` or
+    ``time_s`` column + one column per URDF joint, rad or m) -> masks of the whole robot (every
+    URDF link, legs by forward kinematics); the pose label stays the object frame's (the base).
     """
 
     size: tuple[int, int] = (640, 480)
@@ -72,6 +80,8 @@ class ProcessOptions:
     image_format: str = "png"
     masks: bool = True
     max_hamming: int = 0
+    mask_method: str = "raster"
+    joint_states: str | None = None
 
     def __post_init__(self):
         w, h = self.size
@@ -85,6 +95,8 @@ class ProcessOptions:
             raise InputError(f"--smooth must be none or rts, got {self.smooth!r}")
         if self.image_format not in IMAGE_FORMATS:
             raise InputError(f"--image-format must be png or jpg, got {self.image_format!r}")
+        if self.mask_method not in ("raster", "points"):
+            raise InputError(f"--mask-method must be raster or points, got {self.mask_method!r}")
         if not self.split or "/" in self.split or self.split.startswith("."):
             raise InputError(f"--split must be a plain folder name, got {self.split!r}")
 
@@ -200,7 +212,14 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
     h.update(video_sha256.encode() + b"\n")
     h.update(hashlib.sha256(Path(camera_path).read_bytes()).hexdigest().encode() + b"\n")
     h.update(hashlib.sha256(Path(rig_path).read_bytes()).hexdigest().encode() + b"\n")
-    h.update(json.dumps(options.to_dict(), sort_keys=True).encode())
+    d = options.to_dict()
+    # options added later are hashed only when set, so manifests of earlier runs stay valid;
+    # the joint-states CSV by its content (a different CSV at the same path reprocesses)
+    if d.pop("mask_method") != "raster":
+        d["mask_method"] = options.mask_method
+    if d.pop("joint_states") is not None:
+        d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
+    h.update(json.dumps(d, sort_keys=True).encode())
     return h.hexdigest()
 
 
@@ -405,9 +424,52 @@ def _quality(est, smoothed: bool) -> dict:
             "time_s": float(est.time_s)}
 
 
-def _mask_tools(rig, out_camera, enabled: bool):
-    """(renderer, message): a MaskRenderer for the rig's object, or None and why not."""
-    if not enabled:
+class _JointStateMasks:
+    """Whole-robot masks: a MaskRenderer of every URDF link, rendered with the vertices of each
+    frame's joint configuration. The configuration is looked up by the frame's source-video index
+    when the CSV has a ``frame`` column, else by its timestamp (``time_s``, interpolated).
+    Forward kinematics (yourdfpy's scene graph) is not thread-safe: one lock around it."""
+
+    def __init__(self, art, joint_states, renderer):
+        self.art, self.js, self.renderer = art, joint_states, renderer
+        self._lock = threading.Lock()
+
+    def vertices(self, frame: int, time_s: float) -> np.ndarray:
+        """(N, 3) [m, object frame] vertices of the robot at one frame."""
+        if self.js.key == "frame":
+            cfg = self.js(frame=frame)
+            cfg.pop("time_s", None)   # a time column beside the frame column is not a joint
+        else:
+            cfg = self.js(time_s=time_s, frame=frame)
+        with self._lock:
+            return self.art.vertices(cfg)
+
+    def render(self, T_cam_obj, vertices):
+        return self.renderer.render(T_cam_obj, vertices=vertices)
+
+
+def check_joint_states(rig, path: Path):
+    """(ArticulatedModel of every link, JointStates) after checking the CSV against the rig's
+    URDF: InputError for a missing/malformed CSV, no object model, or joint columns that are not
+    URDF joints (naming the file and the columns)."""
+    from .model import load_joint_states, rig_articulated_model
+
+    path = Path(path)
+    js = load_joint_states(path)
+    if getattr(rig, "object", None) is None:
+        raise InputError("--joint-states needs a rig with an 'object' (URDF) section", file=path)
+    art = rig_articulated_model(rig, links="all")
+    unknown = [j for j in js.joints if j not in art.joint_names and not (js.key == "frame" and j == "time_s")]
+    if unknown:
+        raise InputError(f"unknown joint column(s) {', '.join(unknown)} (URDF joints: "
+                         f"{', '.join(art.joint_names)})", file=path, line=1)
+    return art, js
+
+
+def _mask_tools(rig, out_camera, options: ProcessOptions):
+    """(renderer, message): a MaskRenderer (or _JointStateMasks) for the rig's object, or None
+    and why not."""
+    if not options.masks:
         return None, None
     if getattr(rig, "object", None) is None:
         return None, None
@@ -416,15 +478,20 @@ def _mask_tools(rig, out_camera, enabled: bool):
         from .model import load_rig_model
     except ImportError as e:
         return None, f"masks skipped: {e}"
+    K, size = out_camera.K, tuple(out_camera.resolution)
+    if options.joint_states:
+        art, js = check_joint_states(rig, Path(options.joint_states))
+        return _JointStateMasks(art, js, MaskRenderer(art.model(), K, size, method=options.mask_method)), None
     model = load_rig_model(rig)
-    return MaskRenderer(model, out_camera.K, tuple(out_camera.resolution)), None
+    return MaskRenderer(model, K, size, method=options.mask_method), None
 
 
-def _render_mask(renderer, T_cam_obj, size):
-    """(mask (H, W) bool in the image, scene_gt_info dict) from the renderer's output."""
+def _render_mask(renderer, T_cam_obj, size, vertices=None):
+    """(mask (H, W) bool in the image, scene_gt_info dict) from the renderer's output.
+    vertices: (N, 3) [m, object frame] of the frame's joint configuration (_JointStateMasks)."""
     from .bop import mask_info
 
-    out = renderer.render(T_cam_obj)
+    out = renderer.render(T_cam_obj) if vertices is None else renderer.render(T_cam_obj, vertices)
     if isinstance(out, tuple):  # (full canvas, offset) for truncated silhouettes
         full, offset = out[0], tuple(out[1])
         info = mask_info(np.asarray(full) > 0, size, offset)
@@ -472,10 +539,17 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         # background (it is needed after the frame loop), the rest while the first frames decode
         dec = _Decoder(reader, options.stride)
         dec.start()
-        masks_future = pool.submit(_mask_tools, rig, out_cam, options.masks)
+        masks_future = pool.submit(_mask_tools, rig, out_cam, options)
         detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
         tracker = PoseTracker(cam, rig, method=options.fusion)
         rectify = FrameRectifier(cam, out_cam)
+        js_time = None   # time-indexed joint states: checked per frame in the loop (fail early)
+        if options.joint_states and options.masks:
+            from .model import load_joint_states
+
+            js_time = load_joint_states(Path(options.joint_states))
+            if js_time.key != "time_s":
+                js_time = None   # frame-indexed: checked against every frame before any work
     except BaseException:
         _stop_decoder(dec)
         pool.shutdown(wait=True, cancel_futures=True)
@@ -501,6 +575,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
             if item is _END:
                 break
             idx, t, frame = item
+            if js_time is not None:
+                js_time(time_s=t, frame=idx)   # InputError: no joint states at this time
             wr.put((idx, frame))
             wait["decoder"] += w1 - w0
             wait["writers"] += pc() - w1
@@ -543,8 +619,13 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         size = tuple(out_cam.resolution)
         n_tags, rms = [], []
         # masks rendered in 2 threads (cv2.fillPoly releases the GIL), labels added in order
-        masks = pool.map(lambda e: (None, None) if renderer is None or e.T_cam_object is None
-                         else _render_mask(renderer, e.T_cam_object, size), estimates)
+        def one_mask(e):
+            if renderer is None or e.T_cam_object is None:
+                return None, None
+            V = renderer.vertices(e.frame, e.time_s) if isinstance(renderer, _JointStateMasks) else None
+            return _render_mask(renderer, e.T_cam_object, size, V)
+
+        masks = pool.map(one_mask, estimates)
         for est, (mask, inf) in zip(estimates, masks):
             T = est.T_cam_object
             smoothed = bool(getattr(est, "smoothed", False))
@@ -574,6 +655,11 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                           "resolution": list(size)},
         "options": options.to_dict(), "mocap_gt_version": __version__,
     }
+    if options.joint_states:
+        js_path = Path(options.joint_states)
+        source["joint_states"] = {"file": str(js_path.resolve()), "sha256": sha256_file(js_path),
+                                  "indexed_by": renderer.js.key if isinstance(renderer, _JointStateMasks)
+                                  else None, "links": "all"}
     writer.finish(source)
     dt = time.perf_counter() - t0
     n = max(1, len(estimates))
@@ -762,6 +848,15 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
         raise InputError(f"--jobs must be >= 1, got {jobs}")
     if dataset.exists() and not dataset.is_dir():
         raise InputError("output exists and is not a folder", file=dataset)
+    js = None
+    if options.joint_states:
+        if len(videos) != 1:
+            raise InputError("--joint-states holds one recording's joints: give one video as INPUT",
+                             file=options.joint_states)
+        if not options.masks:
+            raise InputError("--joint-states only changes the masks: it cannot be used with --no-masks",
+                             file=options.joint_states)
+        _, js = check_joint_states(rig, Path(options.joint_states))
 
     # every video's resolution against the calibration, before any work
     sizes: dict[int, int] = {}
@@ -771,6 +866,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
             with VideoReader(v) as r:
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
+                if js is not None and js.key == "frame":
+                    for k in range(0, r.info.n_frames, options.stride):
+                        js(frame=k)   # InputError naming the CSV and the first frame without a row
         except VideoError as e:
             open_errors[i] = str(e)
     dataset.mkdir(parents=True, exist_ok=True)

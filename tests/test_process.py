@@ -346,3 +346,149 @@ def test_fusion_average_and_rts_smoothing(synth_rig_small, tmp_path):
     r_deg = [np.degrees(geo.pose_error(T, np.asarray(gt[i]["T_cam_object"], float).reshape(4, 4))[1])
              for i, T in s.poses.items()]
     assert np.median(r_deg) < 2.0
+
+
+# ----------------------------------------------------------------------------- mask options
+
+def _masks(scene_dir: Path) -> dict[int, np.ndarray]:
+    return {int(p.name.split("_")[0]): cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) > 0
+            for p in sorted((scene_dir / "mask").glob("*.png"))}
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def test_points_masks_agree_with_raster_masks(processed, synth_rig_small, tmp_path):
+    out, _ = processed
+    raster = _masks(out / "train" / "000001")
+    out2 = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out2, "--mask-method", "points")) == 0
+    scene = out2 / "train" / "000001"
+    points = _masks(scene)
+    assert sorted(points) == sorted(raster) and len(points) >= 10
+    ious = [_iou(points[i], raster[i]) for i in raster if raster[i].any()]
+    assert len(ious) >= 10
+    print(f"points vs raster mask IoU: mean {np.mean(ious):.3f}, min {np.min(ious):.3f}")
+    assert min(ious) >= 0.7, ious
+    # a different method: not the same masks (the points are dots dilated by 2 px)
+    assert np.mean(ious) < 0.999
+    # labels unchanged, the option recorded
+    assert (scene / "scene_gt.json").read_bytes() == (out / "train" / "000001" / "scene_gt.json").read_bytes()
+    assert load_json(scene / "scene_source.json", keys_to_int=False)["options"]["mask_method"] == "points"
+
+
+def _write_js(path: Path, rows, joints=("LF_HFE",), key="frame") -> Path:
+    lines = [",".join((key,) + tuple(joints))] + [",".join(str(v) for v in r) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_joint_states_whole_robot_masks(processed, synth_rig_small, tmp_path, capsys):
+    from mocap_gt.mask import MaskRenderer
+    from mocap_gt.model import rig_articulated_model
+    from mocap_gt.rig import load_rig
+
+    out, _ = processed
+    base_scene = out / "train" / "000001"
+    # frames 0-9 legs at zero, frames 10-19 the four thighs swung by 0.8 rad (HFE joints)
+    hfe = ("LF_HFE", "RF_HFE", "LH_HFE", "RH_HFE")
+    csv = _write_js(tmp_path / "js.csv", [(i,) + (0.0 if i < 10 else 0.8,) * 4 for i in range(20)], joints=hfe)
+    out2 = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out2, "--joint-states", str(csv))) == 0
+    scene_dir = out2 / "train" / "000001"
+    # the pose labels are the base's: identical to the run without joint states
+    assert (scene_dir / "scene_gt.json").read_bytes() == (base_scene / "scene_gt.json").read_bytes()
+    src = load_json(scene_dir / "scene_source.json", keys_to_int=False)
+    assert src["joint_states"]["sha256"] == sha256_file(csv) and src["joint_states"]["indexed_by"] == "frame"
+    assert src["options"]["joint_states"] == str(csv)
+    # every mask is the articulated model rendered directly at that frame's configuration
+    scene = read_scene(scene_dir)
+    art = rig_articulated_model(load_rig(synth_rig_small / "rig.yaml"), links="all")
+    K = next(iter(scene.K.values()))
+    ren = MaskRenderer(art.model(), K, (640, 480))
+    masks, base = _masks(scene_dir), _masks(base_scene)
+    assert sorted(masks) == sorted(scene.poses)
+    moved = added = 0
+    for i, T in scene.poses.items():
+        cfg = dict.fromkeys(hfe, 0.0 if i < 10 else 0.8)
+        np.testing.assert_array_equal(masks[i], ren.render_visible(T, vertices=art.vertices(cfg)))
+        assert (masks[i] | base[i]).sum() == masks[i].sum()   # the base's mask plus the legs
+        added += int(masks[i].sum() > base[i].sum())
+        if i >= 10:
+            moved += int(np.any(masks[i] != ren.render_visible(T, vertices=art.vertices({}))))
+    print(f"whole-robot masks larger than the base's in {added} frames, leg moved visibly in {moved}")
+    assert added >= 3 and moved >= 3, (added, moved)
+    # another CSV at the same path changes the input hash: the scene is redone
+    before = (scene_dir / "mask" / "000015_000000.png").read_bytes()
+    _write_js(csv, [(i,) + (0.0,) * 4 for i in range(20)], joints=hfe)
+    capsys.readouterr()
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out2, "--joint-states", str(csv))) == 0
+    assert "skipped" not in capsys.readouterr().out
+    assert (scene_dir / "mask" / "000015_000000.png").read_bytes() != before
+
+
+def test_bad_joint_states_give_one_line_errors(synth_rig_small, tmp_path, capsys):
+    video = synth_rig_small / "video.mp4"
+    cases = [
+        (tmp_path / "missing.csv", "missing.csv"),
+        (_write_js(tmp_path / "unknown.csv", [(i, 0.0) for i in range(20)], joints=("LF_KFE_typo",)),
+         "LF_KFE_typo"),
+        (_write_js(tmp_path / "short.csv", [(i, 0.0) for i in range(12)]), "frame 12"),
+        (_write_js(tmp_path / "nokey.csv", [(i, 0.0) for i in range(20)], key="index"), "frame"),
+    ]
+    out = tmp_path / "ds"
+    for csv, word in cases:
+        capsys.readouterr()
+        assert main(_args(synth_rig_small, video, out, "--joint-states", str(csv))) == 2, csv
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1, err
+        assert err.startswith("mocap-gt process: error:") and csv.name in err and word in err, err
+    # several videos with one recording's joints: refused
+    folder = _folder_of_copies(synth_rig_small, tmp_path / "two", 2)
+    capsys.readouterr()
+    assert main(_args(synth_rig_small, folder, out, "--joint-states", str(tmp_path / "short.csv"))) == 2
+    assert "one video" in capsys.readouterr().err
+    assert not out.exists()   # nothing written before the checks
+    # time-indexed: checked per decoded frame (timestamps are known only then): the video fails
+    # at the first frame beyond the CSV, no scene is written
+    csv = _write_js(tmp_path / "t.csv", [(0.0, 0.0), (0.2, 0.5)], key="time_s")
+    capsys.readouterr()
+    assert main(_args(synth_rig_small, video, out, "--joint-states", str(csv))) == 4
+    err = capsys.readouterr().err
+    assert "t.csv: frame 10: time 0.333 s outside the joint states" in err, err
+    assert not (out / "train" / "000001").exists()
+
+
+def test_joint_states_by_time_are_interpolated(synth_rig_small, tmp_path):
+    from mocap_gt.mask import MaskRenderer
+    from mocap_gt.model import rig_articulated_model
+    from mocap_gt.rig import load_rig
+
+    with VideoReader(synth_rig_small / "video.mp4") as r:
+        t_end = (r.info.n_frames - 1) / r.info.fps
+    hfe = ("LF_HFE", "RF_HFE", "LH_HFE", "RH_HFE")
+    # two rows: the thighs swing linearly from 0 to 1.2 rad over the video
+    csv = _write_js(tmp_path / "js_t.csv", [(0.0,) + (0.0,) * 4, (t_end,) + (1.2,) * 4], joints=hfe,
+                    key="time_s")
+    out = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out, "--joint-states", str(csv))) == 0
+    scene = read_scene(out / "train" / "000001")
+    assert scene.source["joint_states"]["indexed_by"] == "time_s"
+    ts = {int(k): v for k, v in scene.source["timestamps"].items()}
+    art = rig_articulated_model(load_rig(synth_rig_small / "rig.yaml"), links="all")
+    ren = MaskRenderer(art.model(), next(iter(scene.K.values())), (640, 480))
+    masks = _masks(scene.scene_dir)
+    assert len(scene.poses) >= 10
+    differs = 0
+    for i, T in scene.poses.items():
+        q = 1.2 * ts[i] / t_end
+        np.testing.assert_array_equal(masks[i], ren.render_visible(T, vertices=art.vertices(dict.fromkeys(hfe, q))))
+        differs += int(np.any(masks[i] != ren.render_visible(T, vertices=art.vertices({}))))
+    assert differs >= 3, differs
+    # the input hash follows the CSV's content
+    sha, c, r = sha256_file(synth_rig_small / "video.mp4"), synth_rig_small / "camchain.yaml", synth_rig_small / "rig.yaml"
+    h1 = input_hash(sha, c, r, ProcessOptions(joint_states=str(csv)))
+    assert h1 != input_hash(sha, c, r, ProcessOptions())
+    csv.write_text(csv.read_text().replace("1.2", "1.1"))
+    assert h1 != input_hash(sha, c, r, ProcessOptions(joint_states=str(csv)))

@@ -52,6 +52,17 @@ def add_arguments(p: argparse.ArgumentParser):
                    help="do not render masks / scene_gt_info even when the rig has an object model")
     p.add_argument("--max-hamming", type=int, default=0, metavar="BITS",
                    help="accept tag detections with up to this many corrected bits (default: 0)")
+    p.add_argument("--mask-method", choices=("raster", "points"), default="raster",
+                   help="raster: the mesh triangles projected and filled, exact silhouettes "
+                        "(default); points: the original work's projection of 20000 sampled "
+                        "surface points dilated by 2 px (for comparison)")
+    p.add_argument("--joint-states", metavar="CSV", default=None,
+                   help="joint positions of the recording (header: a 'frame' column = source-video "
+                        "frame index, or 'time_s' = video timestamp [s], interpolated linearly; then "
+                        "one column per URDF joint [rad or m]; 'frame' wins when both exist): masks "
+                        "of the whole robot, legs included, by forward kinematics. The pose label "
+                        "stays the object frame's. One video as INPUT (default: none = masks of "
+                        "the rig's object links only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -63,7 +74,8 @@ def run(args) -> int:
 
     opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
                           smooth=args.smooth, split=args.split, image_format=args.image_format,
-                          masks=not args.no_masks, max_hamming=args.max_hamming)
+                          masks=not args.no_masks, max_hamming=args.max_hamming,
+                          mask_method=args.mask_method, joint_states=args.joint_states)
     progress = not args.no_progress and sys.stderr.isatty()
     results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
                              progress=progress, log=lambda s: print(s, file=sys.stderr))
