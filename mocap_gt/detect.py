@@ -88,7 +88,9 @@ class TagDetector:
         is upsampled 2x (bicubic) and mildly sharpened before detection.
     decimate_px: otherwise the ROI is decimated by floor(largest tag edge / decimate_px) [px].
     max_decimate: cap of the ROI decimation.
-    roi_margin: ROI margin as a fraction of the predicted cube extent [px/px].
+    roi_margin: ROI margin as a fraction of the predicted cube extent [px/px] (0.2 measured
+        ~45 % cheaper than 0.6 at 4K; accuracy moved only within the spread that the ROI's
+        pixel offset alone causes, see the issue notes).
     roi_min_margin_px: minimum ROI margin [px].
     keep_lost: frames for which the last region is still searched (growing) after a miss.
     quad_sigma: Gaussian blur of the segmentation [px] (0 = none).
@@ -103,8 +105,8 @@ class TagDetector:
 
     def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
                  full_decimate: float = 2.0, upsample_below_px: float = 110.0,
-                 decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.6,
-                 roi_min_margin_px: int = 48, keep_lost: int = 10, quad_sigma: float = 0.0,
+                 decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.2,
+                 roi_min_margin_px: int = 32, keep_lost: int = 10, quad_sigma: float = 0.0,
                  refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
                  nthreads: int = 1):
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
