@@ -151,10 +151,14 @@ class SceneWriter:
             self.info[im_id] = []
         self.quality[im_id] = quality
         if mask is not None and T_cam_obj is not None:
-            for sub, m in (("mask", mask), ("mask_visib", mask if mask_visib is None else mask_visib)):
+            png = None
+            for sub, m in (("mask", mask), ("mask_visib", mask_visib)):
                 d = self.scene_dir / sub
                 d.mkdir(exist_ok=True)
-                cv2.imwrite(str(d / f"{im_id:06d}_000000.png"), (np.asarray(m) > 0).astype(np.uint8) * 255)
+                if m is not None or png is None:  # mask_visib None = the mask: encode once
+                    ok, png = cv2.imencode(".png", (np.asarray(m) > 0).astype(np.uint8) * 255,
+                                           [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                (d / f"{im_id:06d}_000000.png").write_bytes(png.tobytes())
 
     def image_path(self, im_id: int) -> Path:
         return self.scene_dir / "rgb" / f"{int(im_id):06d}.{self.image_ext}"

@@ -492,15 +492,30 @@ def _render_mask(renderer, T_cam_obj, size, vertices=None):
     from .bop import mask_info
 
     out = renderer.render(T_cam_obj) if vertices is None else renderer.render(T_cam_obj, vertices)
+    w, h = size
     if isinstance(out, tuple):  # (full canvas, offset) for truncated silhouettes
-        full, offset = out[0], tuple(out[1])
-        info = mask_info(np.asarray(full) > 0, size, offset)
-        w, h = size
-        m = np.asarray(full)[offset[1]:offset[1] + h, offset[0]:offset[0] + w] > 0
+        full, (ox, oy) = _as_bool(out[0]), tuple(out[1])
+        m = full[oy:oy + h, ox:ox + w]
+        # mask_info scans its whole canvas (np.nonzero, ~0.5 ms on a 640x480 one): give it the
+        # silhouette's bounding block of the canvas (offset moved with it) and the in-image mask
+        # explicitly; bbox_obj and the counts are the same numbers.
+        rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
+        if rows.size:
+            r0, c0 = int(rows[0]), int(cols[0])
+            full, ox, oy = full[r0:int(rows[-1]) + 1, c0:int(cols[-1]) + 1], ox - c0, oy - r0
+        else:
+            full = full[:0, :0]
+        info = mask_info(full, size, (ox, oy), mask_visib=m)
     else:
-        m = np.asarray(out) > 0
+        m = _as_bool(out)
         info = mask_info(m, size)
     return m, info
+
+
+def _as_bool(a) -> np.ndarray:
+    """a > 0, without a copy when a is already bool."""
+    a = np.asarray(a)
+    return a if a.dtype == bool else a > 0
 
 
 def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOptions, *,
@@ -515,7 +530,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     on_start(n_expected_frames) and on_frames(n_new) report progress. writer_threads: threads
     that rectify and encode the output frames.
     The result's ``timing`` holds wall seconds of set-up / frame loop / labels after the loop
-    and the thread CPU time per stage [ms per frame] (decoding: the rest of the process's).
+    and the thread CPU time per stage [ms per frame] (decoding: the rest of the process's), and
+    ``cpu_s``: the process CPU seconds (all threads) of set-up / frame loop / after the loop.
     Returns the VideoResult (damage recorded, not raised). Raises MocapGtError on bad input.
     """
     from .bop import SceneWriter
@@ -523,7 +539,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     from .detect import TagDetector
     from .fusion import PoseTracker, resolve_backward
 
-    t0 = time.perf_counter()
+    t0, p0 = time.perf_counter(), time.process_time()
     video = Path(video)
     reader = VideoReader(video)
     from concurrent.futures import ThreadPoolExecutor
@@ -555,7 +571,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         pool.shutdown(wait=True, cancel_futures=True)
         reader.close()
         raise
-    t_setup = time.perf_counter()
+    t_setup, p_setup = time.perf_counter(), time.process_time()
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 
@@ -608,7 +624,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
             raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
         warnings: list[str] = [mask_msg] if mask_msg else []
         cpu.update(wr.cpu_s)
-        t_loop = time.perf_counter()
+        t_loop, p_loop = time.perf_counter(), time.process_time()
 
         estimates = resolve_backward(estimates)
         if options.smooth == "rts":
@@ -619,21 +635,24 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         size = tuple(out_cam.resolution)
         n_tags, rms = [], []
         # masks rendered in 2 threads (cv2.fillPoly releases the GIL), labels added in order
-        def one_mask(e):
-            if renderer is None or e.T_cam_object is None:
-                return None, None
-            V = renderer.vertices(e.frame, e.time_s) if isinstance(renderer, _JointStateMasks) else None
-            return _render_mask(renderer, e.T_cam_object, size, V)
-
-        masks = pool.map(one_mask, estimates)
-        for est, (mask, inf) in zip(estimates, masks):
+        # each thread also adds its frame's labels and writes its mask PNGs (cv2.imwrite releases
+        # the GIL): SceneWriter.add only sets its dicts' entries of that frame (one key per
+        # frame), and the label files are written sorted by frame on finish
+        def one_frame(est):
             T = est.T_cam_object
+            mask = inf = None
+            if renderer is not None and T is not None:
+                V = renderer.vertices(est.frame, est.time_s) if isinstance(renderer, _JointStateMasks) else None
+                mask, inf = _render_mask(renderer, T, size, V)
             smoothed = bool(getattr(est, "smoothed", False))
-            if T is not None:
+            writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
+
+        done = pool.map(one_frame, estimates)
+        for est, _ in zip(estimates, done):   # in order; re-raises a thread's error
+            if est.T_cam_object is not None:
                 n_tags.append(len(est.tags_used))
                 if np.isfinite(est.reproj_rms_px):
                     rms.append(float(est.reproj_rms_px))
-            writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
     labelled = sum(e.T_cam_object is not None for e in estimates)
     if reader.damage:
         warnings.append(f"damaged video: {reader.damage}")
@@ -665,7 +684,10 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     n = max(1, len(estimates))
     timing = {"setup_s": t_setup - t0, "loop_s": t_loop - t_setup, "after_loop_s": time.perf_counter() - t_loop,
               "cpu_ms_per_frame": {k: 1000.0 * v / n for k, v in cpu.items()},
-              "detect_thread_waited_s": wait}
+              "detect_thread_waited_s": wait,
+              # process CPU seconds (all threads) of the three phases
+              "cpu_s": {"setup": p_setup - p0, "loop": p_loop - p_setup,
+                        "after_loop": time.process_time() - p_loop}}
     return VideoResult(
         video=str(video), scene=scene, frames=len(estimates), labelled=int(labelled),
         median_tags=float(np.median(n_tags)) if n_tags else float("nan"),

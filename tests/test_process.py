@@ -492,3 +492,59 @@ def test_joint_states_by_time_are_interpolated(synth_rig_small, tmp_path):
     assert h1 != input_hash(sha, c, r, ProcessOptions())
     csv.write_text(csv.read_text().replace("1.2", "1.1"))
     assert h1 != input_hash(sha, c, r, ProcessOptions(joint_states=str(csv)))
+
+
+# ----------------------------------------------------------------------------- mask info
+
+class _CanvasRenderer:
+    """A renderer stub returning a fixed (canvas, offset) like MaskRenderer.render."""
+
+    def __init__(self, canvas, offset):
+        self.out = (canvas, offset)
+
+    def render(self, T, vertices=None):
+        return self.out
+
+
+@pytest.mark.parametrize("case", ["inside", "truncated", "empty", "uint8"])
+def test_render_mask_info_equals_full_canvas_mask_info(case):
+    """_render_mask hands mask_info only the silhouette's block of the canvas: the numbers must
+    be those of the whole canvas (truncated parts included in bbox_obj / px_count_all)."""
+    from mocap_gt.bop import mask_info
+    from mocap_gt.process import _render_mask
+
+    rng = np.random.default_rng(3)
+    size = (64, 48)
+    canvas = np.zeros((48 + 30, 64 + 40), bool)
+    off = (25, 10)                       # canvas pixel (25, 10) is image pixel (0, 0)
+    if case == "inside":
+        canvas[20:40, 40:70] = rng.random((20, 30)) > 0.3
+    elif case in ("truncated", "uint8"):
+        canvas[2:30, 5:50] = rng.random((28, 45)) > 0.3   # sticks out left and above the image
+    if case == "uint8":
+        canvas = canvas.astype(np.uint8) * 255
+    m, info = _render_mask(_CanvasRenderer(canvas, off), np.eye(4), size)
+    full = np.asarray(canvas) > 0
+    assert m.dtype == bool and m.shape == (48, 64)
+    np.testing.assert_array_equal(m, full[10:58, 25:89])
+    assert info == mask_info(full, size, off)
+    if case == "truncated":
+        assert info["bbox_obj"][0] < 0 and info["px_count_all"] > info["px_count_visib"] > 0
+
+
+def test_scene_gt_info_equals_masks_rendered_directly(processed, synth_rig_small):
+    from mocap_gt.bop import mask_info
+    from mocap_gt.mask import MaskRenderer
+    from mocap_gt.model import load_rig_model
+    from mocap_gt.rig import load_rig
+
+    out, _ = processed
+    scene_dir = out / "train" / "000001"
+    scene = read_scene(scene_dir)
+    info = load_json(scene_dir / "scene_gt_info.json")
+    K = next(iter(scene.K.values()))
+    ren = MaskRenderer(load_rig_model(load_rig(synth_rig_small / "rig.yaml")), K, (640, 480))
+    assert scene.poses
+    for i, T in scene.poses.items():
+        full, off = ren.render(T)
+        assert info[i] == [mask_info(np.asarray(full) > 0, (640, 480), tuple(off))]
