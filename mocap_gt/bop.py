@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -256,6 +257,19 @@ def read_scene(scene_dir: Path) -> Scene:
                 poses[i] = T
     inf = {i: v[0] for i, v in _frames(info, info_p, list).items() if v}
     return Scene(scene_dir, K, poses, inf, quality, source)
+
+
+def install_scene(tmp: Path, final: Path):
+    """Move a complete scene folder into place, replacing an older one without ever leaving it
+    half-replaced: the old one is renamed away first, then the new one renamed in."""
+    tmp, final = Path(tmp), Path(final)
+    old = None
+    if final.exists():
+        old = final.with_name(f".old-{final.name}-{os.getpid()}")
+        os.replace(final, old)
+    os.replace(tmp, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def list_scenes(dataset: Path, split: str | None = None) -> list[Path]:

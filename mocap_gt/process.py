@@ -52,6 +52,7 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
+from .bop import install_scene
 from .errors import InputError, MocapGtError, ProcessingError, VideoError
 from .video import VIDEO_EXTS, VideoReader, sha256_file
 
@@ -719,18 +720,6 @@ def _tmp_dir(dataset: Path, scene: str) -> Path:
     return Path(dataset) / split / f".tmp-{sid}-{os.getpid()}"
 
 
-def _install_scene(tmp: Path, final: Path):
-    """Move a complete scene into place, replacing an older one (never half-replaced: the old
-    one is renamed away first, then the new one renamed in)."""
-    old = None
-    if final.exists():
-        old = final.with_name(f".old-{final.name}-{os.getpid()}")
-        os.replace(final, old)
-    os.replace(tmp, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     """Process one video into a temporary folder and move it into place; errors -> result."""
     dataset = Path(task.dataset)
@@ -750,7 +739,7 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    _install_scene(tmp, _scene_path(dataset, task.scene))
+    install_scene(tmp, _scene_path(dataset, task.scene))
     return res
 
 

@@ -224,7 +224,7 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     """
     from tqdm import tqdm
 
-    from ..bop import SceneWriter, mask_info
+    from ..bop import SceneWriter, install_scene, mask_info
     from ..camera import Rectifier, output_camera
     from ..mask import MaskRenderer
     from ..model import write_bop_models
@@ -302,13 +302,7 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
         if source_meta:
             source.update(source_meta)
         writer.finish(source)
-        old = None
-        if final.exists():
-            old = final.with_name(f".old-{final.name}-{os.getpid()}")
-            os.replace(final, old)
-        os.replace(tmp, final)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        install_scene(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
