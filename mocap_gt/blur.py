@@ -19,7 +19,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -27,7 +27,8 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
-from .geometry import invert, transform_points
+from .fileio import atomic_write
+from .geometry import transform_points
 
 METHODS = ("gaussian", "inpaint")
 UNLABELLED = ("drop", "full", "copy")
@@ -191,13 +192,11 @@ class BlurSummary:
 
 
 def _write_png_atomic(path: Path, img: np.ndarray):
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.stem, suffix=".png")
-    os.close(fd)
-    if not cv2.imwrite(tmp, img):
-        os.unlink(tmp)
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
         raise InputError("cannot write image", file=path)
-    os.chmod(tmp, 0o644)  # mkstemp creates 0600
-    os.replace(tmp, path)
+    with atomic_write(path, "wb") as f:
+        f.write(png.tobytes())
 
 
 def _filter(d: dict, keep: set) -> dict:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,6 +28,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .fileio import atomic_write
 
 OBJ_ID = 1
 
@@ -41,16 +41,9 @@ def save_json(path: Path, data, *, int_keys_sorted: bool = True):
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, dict) and int_keys_sorted and all(str(k).isdigit() for k in data):
         data = {str(k): data[k] for k in sorted(data, key=lambda k: int(k))}
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
-            f.write("\n")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; datasets are shared
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
 
 
 def load_json(path: Path, keys_to_int: bool = True):

@@ -7,7 +7,6 @@ compared with the synthetic truth.
 from __future__ import annotations
 
 import csv
-import json
 import shutil
 import sys
 import time

@@ -24,8 +24,6 @@ Targets: see :class:`AprilGridTarget` and :class:`CheckerboardTarget`.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +32,7 @@ import numpy as np
 
 from .camera import Camera
 from .errors import ConfigError, InputError
+from .fileio import atomic_write
 
 _TO_MODEL = {("pinhole", "radtan"): "pinhole-radtan", ("pinhole", "equidistant"): "pinhole-equi",
              ("pinhole", "none"): "pinhole", ("ds", "none"): "ds", ("eucm", "none"): "eucm",
@@ -69,18 +68,10 @@ def _dump_yaml(data: dict, path: Path, header: str | None = None) -> Path:
     import yaml
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            if header:
-                f.write(header)
-            yaml.safe_dump(data, f, default_flow_style=None, width=2147483647)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:
+        if header:
+            f.write(header)
+        yaml.safe_dump(data, f, default_flow_style=None, width=2147483647)
     return path
 
 

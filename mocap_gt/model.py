@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .fileio import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -488,9 +489,8 @@ def write_bop_models(dataset_dir: Path, model: ObjectModel, obj_id: int = 1) -> 
     mesh = trimesh.Trimesh(model.vertices * 1000.0, model.faces, process=False)
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=True)
     ply = models / f"obj_{obj_id:06d}.ply"
-    tmp = ply.with_name("." + ply.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, ply)
+    with atomic_write(ply, "wb") as f:
+        f.write(data)
     info[str(obj_id)] = models_info_entry(model)
     save_json(info_p, info)
     return ply

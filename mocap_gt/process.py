@@ -54,7 +54,7 @@ import numpy as np
 from . import __version__
 from .bop import install_scene
 from .errors import InputError, MocapGtError, ProcessingError, VideoError
-from .video import VIDEO_EXTS, VideoReader, sha256_file
+from .video import VIDEO_EXTS, VideoReader, luma, sha256_file
 
 MANIFEST = "manifest.json"
 IMAGE_FORMATS = ("png", "jpg")
@@ -297,13 +297,6 @@ class FrameRectifier:
             i420 = np.concatenate([y, u.reshape(-1, w), v.reshape(-1, w)])
             return cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420)
         return self.rect.rectify(frame.to_ndarray(format="bgr24"))
-
-
-def luma(frame) -> np.ndarray:
-    """(H, W) uint8 grey of an av.VideoFrame: its Y plane when 8-bit YUV (no conversion)."""
-    from .video import _luma
-
-    return _luma(frame)
 
 
 # ----------------------------------------------------------------------------- one video

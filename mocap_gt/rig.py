@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, InputError
+from .fileio import atomic_write
 from .geometry import T_from_xyz_quat, T_to_xyz_quat, make_T
 
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
@@ -478,14 +478,7 @@ def save_rig(rig: Rig, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     data = rig_to_dict(rig, path.resolve().parent)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write("# mocap_gt rig file (docs/conventions.md): metres, quaternions (w, x, y, z)\n")
-            yaml.safe_dump(data, f, default_flow_style=None, sort_keys=False, width=2147483647)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:
+        f.write("# mocap_gt rig file (docs/conventions.md): metres, quaternions (w, x, y, z)\n")
+        yaml.safe_dump(data, f, default_flow_style=None, sort_keys=False, width=2147483647)
     return path

@@ -51,7 +51,7 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def _luma(frame: "av.VideoFrame") -> np.ndarray:
+def luma(frame: "av.VideoFrame") -> np.ndarray:
     """The Y plane as (H, W) uint8 without a colour conversion when the format allows."""
     if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
                              "nv12", "gray"):
@@ -88,7 +88,7 @@ class VideoReader:
         """Yield frames (every ``stride``-th from ``start``) as grey luma or BGR arrays. Stops at
         the first decode error, recording it in ``self.damage``."""
         for idx, t, fr in self.raw_frames(stride=stride, threads=threads, start=start):
-            yield Frame(idx, t, _luma(fr) if gray else fr.to_ndarray(format="bgr24"))
+            yield Frame(idx, t, luma(fr) if gray else fr.to_ndarray(format="bgr24"))
 
     def raw_frames(self, stride: int = 1, threads: bool = True,
                    start: int = 0) -> Iterator[tuple[int, float, "av.VideoFrame"]]:
@@ -98,15 +98,15 @@ class VideoReader:
         s = self._stream
         if threads:
             s.thread_type = "AUTO"
-        idx = -1
+        idx, t = -1, None
         tb = float(s.time_base) if s.time_base else 1.0 / self.info.fps
         try:
             for packet in self._container.demux(s):
                 for fr in packet.decode():
                     idx += 1
+                    t = float(fr.pts * tb) if fr.pts is not None else idx / self.info.fps
                     if idx < start or (idx - start) % stride:
                         continue
-                    t = float(fr.pts * tb) if fr.pts is not None else idx / self.info.fps
                     yield idx, t, fr
         except av.error.FFmpegError as e:
             self.damage = f"decode error after frame {idx}: {e}"
@@ -114,6 +114,25 @@ class VideoReader:
             self.damage = "no frame could be decoded"
         elif self.info.n_frames and idx + 1 < self.info.n_frames and self.damage is None:
             self.damage = f"video ends after {idx + 1} of {self.info.n_frames} frames (truncated?)"
+        elif self.damage is None:
+            self.damage = self.truncation(t)
+
+    def duration_s(self) -> float | None:
+        """Duration [s] the file's header states: the video stream's, else the container's."""
+        s = self._stream
+        if s.duration and s.time_base:
+            return float(s.duration * s.time_base)
+        c = self._container.duration
+        return c / 1e6 if c else None
+
+    def truncation(self, last_t: float | None, slack_frames: float = 1.5) -> str | None:
+        """A damage message when the last decoded frame (time ``last_t`` [s]) ends well before
+        the duration the header states: containers without a frame count (MKV, ...) still
+        state their duration, so a cut-off file is found there. None when it looks complete."""
+        dur = self.duration_s()
+        if last_t is None or not dur or last_t + slack_frames / self.info.fps >= dur:
+            return None
+        return f"video ends at {last_t:.2f} s of the {dur:.2f} s its header states (truncated?)"
 
     def close(self):
         self._container.close()

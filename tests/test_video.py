@@ -20,3 +20,30 @@ def test_writer_bad_path(tmp_path, name, msg):
     with pytest.raises(VideoError, match=msg) as e:
         VideoWriter(tmp_path / name if name else tmp_path, 10.0, (64, 48))
     assert e.value.file == str(tmp_path / name if name else tmp_path)
+
+
+def _mkv(path, n=60):
+    with VideoWriter(path, 30.0, (64, 48)) as w:
+        for i in range(n):
+            w.write(np.full((48, 64, 3), (4 * i) % 255, np.uint8))
+    return path
+
+
+def test_complete_mkv_is_not_damaged(tmp_path):
+    r = VideoReader(_mkv(tmp_path / "v.mkv"))
+    assert len(list(r.frames())) == 60
+    assert r.damage is None
+
+
+def test_truncated_mkv_is_reported_by_its_header_duration(tmp_path):
+    """MKV states no frame count, only a duration: a cut-off file is found through it."""
+    p = _mkv(tmp_path / "v.mkv")
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mkv"
+    cut.write_bytes(data[: len(data) // 2])
+    r = VideoReader(cut)
+    n = len(list(r.frames()))
+    if r.info.n_frames or not r.duration_s():
+        pytest.skip("this FFmpeg build reports a frame count or no duration for MKV")
+    assert 0 < n < 60
+    assert r.damage and "truncated" in r.damage

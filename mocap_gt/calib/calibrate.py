@@ -602,27 +602,6 @@ def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
     return int(stem) * 1e-9 if stem.isdigit() and len(stem) >= 10 else index / fps
 
 
-def _container_duration(path) -> float | None:
-    import av
-
-    try:
-        with av.open(str(path)) as c:
-            return c.duration / 1e6 if c.duration else None
-    except av.error.FFmpegError:
-        return None
-
-
-def _check_duration(src, last_t, step, fps, damage: list) -> None:
-    """Containers without a frame count (MKV, ...) still state their duration: a video that
-    ends well before it is reported as truncated."""
-    if last_t is None:
-        return
-    dur = _container_duration(src)
-    if dur and last_t + (step + 1.5) / fps < dur:
-        damage.append(f"video ends at {last_t:.2f} s of the {dur:.2f} s its header states "
-                      "(truncated?)")
-
-
 def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
     """Estimated key frames of the first video stream: key-frame packets among the first
     ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
@@ -653,7 +632,7 @@ def _keyframes_by_seek(path, n_target: int, fps: float):
     skipped. Frame indices are round(t * fps) from the stream start."""
     import av
 
-    from ..video import _luma
+    from ..video import luma
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
@@ -678,7 +657,7 @@ def _keyframes_by_seek(path, n_target: int, fps: float):
                 continue
             seen.add(got.pts)
             tt = float((got.pts - start) * tb)
-            yield int(round(tt * fps)), tt, _luma(got).copy()
+            yield int(round(tt * fps)), tt, luma(got).copy()
 
 
 def _keyframes(path, kstep: int, fps: float, damage: list):
@@ -687,7 +666,7 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
     round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
     import av
 
-    from ..video import _luma
+    from ..video import luma
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
@@ -709,7 +688,7 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
                     if t0 is None:
                         t0 = (s.start_time or 0) * tb
                     t = fr.pts * tb - t0
-                    yield int(round(t * fps)), t, _luma(fr).copy()
+                    yield int(round(t * fps)), t, luma(fr).copy()
         except av.error.FFmpegError as e:
             damage.append(f"decode error after key frame {k}: {e}")
 
@@ -752,7 +731,7 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
             for i in range(0, len(files), step):
                 try:
                     img = read_image(files[i])
-                except VideoError as e:
+                except VideoError:
                     damage.append(f"{files[i].name}: unreadable image skipped")
                     continue
                 yield i, _image_time(files[i], i), img
@@ -784,7 +763,9 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
                         if i not in seen:
                             last_t = t if last_t is None else max(last_t, t)
                             yield i, t, img
-                _check_duration(src, last_t, step, fps, damage)
+                msg = reader.truncation(last_t, step + 1.5)
+                if msg:
+                    damage.append(msg)
         else:
             if every is None:
                 step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
@@ -792,14 +773,10 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
                 step = max(1, int(every))
 
             def frames():
-                last_t = None
                 for fr in reader.frames(gray=True, stride=step):
-                    last_t = fr.time_s
                     yield fr.index, fr.time_s, fr.image
                 if reader.damage:
                     damage.append(reader.damage)
-                else:
-                    _check_duration(src, last_t, step, fps, damage)
     n_expect = (n_total + step - 1) // step if n_total else None
     if max_frames is not None and n_expect is not None:
         n_expect = min(n_expect, int(max_frames))
