@@ -117,7 +117,14 @@ def _read_results_csv(path: Path) -> list[Prediction]:
 
 
 def load_model(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, dict]:
-    """Model vertices (N, 3) [mm] and its models_info entry (diameter etc. [mm]) of a BOP dataset."""
+    """Model vertices (N, 3) [mm] and its models_info entry [mm] of a BOP dataset."""
+    pts, _, info = load_model_mesh(dataset, obj_id)
+    return pts, info
+
+
+def load_model_mesh(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Model vertices (N, 3) [mm], faces (M, 3) (M may be 0: ADD needs only the points) and the
+    models_info entry (diameter etc. [mm]) of a BOP dataset."""
     import trimesh
 
     dataset = Path(dataset)
@@ -129,6 +136,7 @@ def load_model(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, dic
     except Exception as e:  # trimesh raises many types on bad files
         raise InputError(f"cannot read PLY ({e})", file=ply) from None
     pts = np.asarray(getattr(mesh, "vertices", np.zeros((0, 3))), float)
+    faces = np.asarray(getattr(mesh, "faces", np.zeros((0, 3))), np.int64)
     if len(pts) == 0:
         raise InputError("model has no vertices", file=ply)
     info_p = dataset / "models" / "models_info.json"
@@ -136,7 +144,7 @@ def load_model(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, dic
     info = infos.get(obj_id) if isinstance(infos, dict) else None
     if not info or "diameter" not in info:
         raise InputError(f"no diameter for obj_id {obj_id}", file=info_p, key=str(obj_id))
-    return pts, info
+    return pts, faces, info
 
 
 def add_error(R_est, t_est, R_gt, t_gt, pts) -> float:

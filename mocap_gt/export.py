@@ -135,17 +135,18 @@ def _read_rgb(f: ExportFrame) -> np.ndarray:
     return img
 
 
-def _model_info(dataset: Path) -> tuple[np.ndarray, dict, Path]:
-    from .evaluate import load_model
+def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
+    """(vertices (N, 3) [mm], faces (M, 3), models_info entry with extents [mm], PLY path)."""
+    from .evaluate import load_model_mesh
 
-    pts, info = load_model(dataset)
+    pts, faces, info = load_model_mesh(dataset)
     info = dict(info)
     lo, hi = pts.min(0), pts.max(0)
     for k, v in zip(("min_x", "min_y", "min_z"), lo):
         info.setdefault(k, float(v))
     for k, v in zip(("size_x", "size_y", "size_z"), hi - lo):
         info.setdefault(k, float(v))
-    return pts, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
+    return pts, faces, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
 
 
 class _Staging:
@@ -208,7 +209,7 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
     check_linemod_path(out, allow_rgb_path)
     if not 1 <= obj_id <= 99:
         raise InputError(f"object id must be 1..99 for the XX folder, got {obj_id}", key="--obj-id")
-    _, info, ply = _model_info(dataset)
+    _, _, info, ply = _model_info(dataset)
     st = _Staging(out, overwrite, dataset)
     try:
         d = st.dir / "data" / f"{obj_id:02d}"
@@ -266,7 +267,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
         if not np.allclose(f.K, K0, rtol=0, atol=1e-9):
             raise InputError("PVNet's camera.txt holds one K but the frames' cam_K differ "
                              f"(scene {f.scene_id} image {f.im_id})", key="cam_K")
-    _, info, ply = _model_info(dataset)
+    pts, faces, info, _ = _model_info(dataset)
     st = _Staging(out, overwrite, dataset)
     try:
         for sub in ("rgb", "mask", "pose"):
@@ -281,8 +282,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
             cv2.imwrite(str(st.dir / "mask" / f"{n}.png"), m.astype(np.uint8) * 255)
             np.save(st.dir / "pose" / f"pose{n}.npy", np.asarray(f.T_cam_object[:3, :4], np.float64))
             mapping.append({"index": n, "split": f.split, "scene_id": f.scene_id, "im_id": f.im_id})
-        mesh = trimesh.load(str(ply), process=False)
-        mesh = trimesh.Trimesh(np.asarray(mesh.vertices) / 1000.0, np.asarray(mesh.faces), process=False)
+        mesh = trimesh.Trimesh(pts / 1000.0, faces, process=False)
         mesh.export(st.dir / "model.ply", encoding="ascii")
         np.savetxt(st.dir / "camera.txt", K0)
         (st.dir / "diameter.txt").write_text(f"{float(info['diameter']) / 1000.0:.9g}\n")

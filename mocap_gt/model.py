@@ -435,6 +435,25 @@ def load_joint_states(path: Path) -> JointStates:
 
 # ----------------------------------------------------------------------------- geometry
 
+def load_mesh_model(path: str | Path, *, scale: float = 1.0):
+    """ObjectModel from one mesh file (STL/PLY/OBJ), vertices times ``scale`` (e.g. 0.001 for
+    a mm file -> metres; 1 keeps the file's unit). Missing, unreadable or empty files are
+    InputErrors naming the file."""
+    import trimesh
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError("object mesh not found", file=path)
+    try:
+        mesh = trimesh.load_mesh(str(path), process=False)
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise InputError(f"cannot read mesh ({e})", file=path) from None
+    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+        raise InputError("mesh has no triangles", file=path)
+    return ObjectModel(np.asarray(mesh.vertices, float) * scale, np.asarray(mesh.faces, np.int64),
+                       path.stem, (path.stem,))
+
+
 def sample_surface(model: ObjectModel, n: int, seed: int = 0) -> np.ndarray:
     """(n, 3) [m, object frame] points sampled uniformly on the surface (area-weighted), seeded."""
     import trimesh

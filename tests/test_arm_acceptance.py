@@ -15,7 +15,7 @@ from mocap_gt.geometry import pose_error, rotation_angle
 
 @pytest.mark.slow
 def test_acceptance_on_default_synth_arm(tmp_path):
-    from mocap_gt.arm.label import load_mesh_model
+    from mocap_gt.model import load_mesh_model
     d = tmp_path / "world"
     assert main(["synth", "arm", "--out", str(d)]) == 0
     gt = load_json(d / "gt.json", keys_to_int=False)

@@ -5,7 +5,8 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.arm.label import label_poses, load_mesh_model, object_in_ee, read_first_pose, write_first_pose
+from mocap_gt.arm.label import label_poses, object_in_ee, read_first_pose, write_first_pose
+from mocap_gt.model import load_mesh_model
 from mocap_gt.bop import load_json, read_scene
 from mocap_gt.cli import main
 from mocap_gt.errors import ConfigError, InputError

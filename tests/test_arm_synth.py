@@ -29,7 +29,7 @@ def test_synth_arm_command_and_ground_truth(tmp_path, capsys):
     for k, i in enumerate(log.im_ids):
         assert np.allclose(np.asarray(gt["session"][str(i)]).reshape(4, 4), X @ robot.forward(log.pulses[k]) @ Y_obj)
     # the jig is drawn where its ground-truth silhouette is (rectified image vs mask of the mesh)
-    from mocap_gt.arm.label import load_mesh_model
+    from mocap_gt.model import load_mesh_model
     from mocap_gt.mask import MaskRenderer
     cam = read_camchain(tmp_path / "camchain.yaml")
     out = output_camera(cam, cam.resolution, "fit")

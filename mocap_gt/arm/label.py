@@ -171,24 +171,6 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     return T_cam_base @ B0 @ Y, q
 
 
-def load_mesh_model(path: str | Path, *, scale: float = 1.0):
-    """ObjectModel from a mesh file (STL/PLY/OBJ; vertices times ``scale`` -> metres)."""
-    import trimesh
-
-    from ..model import ObjectModel
-    path = Path(path)
-    if not path.exists():
-        raise InputError("object mesh not found", file=path)
-    try:
-        mesh = trimesh.load_mesh(str(path), process=False)
-    except Exception as e:  # trimesh raises many types for unreadable files
-        raise InputError(f"cannot read mesh ({e})", file=path) from None
-    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
-        raise InputError("mesh has no triangles", file=path)
-    return ObjectModel(np.asarray(mesh.vertices, float) * scale, np.asarray(mesh.faces, np.int64),
-                       path.stem, (path.stem,))
-
-
 @dataclass(frozen=True)
 class LabelResult:
     scene_dir: Path

@@ -194,7 +194,8 @@ def _label(args) -> int:
     from pathlib import Path
 
     from ..arm.handeye import read_handeye_yaml
-    from ..arm.label import label_session, load_mesh_model, read_first_pose
+    from ..arm.label import label_session, read_first_pose
+    from ..model import load_mesh_model
     from ..process import load_camera
     from ..errors import InputError
     if args.scene_id < 0:
