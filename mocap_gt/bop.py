@@ -137,12 +137,7 @@ class SceneWriter:
         self.camera[im_id] = {"cam_K": [float(v) for v in np.asarray(self.K).reshape(-1)],
                               "depth_scale": 1.0}
         self.gt[im_id] = [] if T_cam_obj is None else [T_to_gt(T_cam_obj)]
-        if T_cam_obj is not None and info is not None:
-            self.info[im_id] = [info]
-        elif T_cam_obj is not None:
-            self.info[im_id] = []
-        else:
-            self.info[im_id] = []
+        self.info[im_id] = [info] if T_cam_obj is not None and info is not None else []
         self.quality[im_id] = quality
         if mask is not None and T_cam_obj is not None:
             png = None
