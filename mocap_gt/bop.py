@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import InputError
 from .fileio import atomic_write
+from .png import encode_png, write_png
 
 OBJ_ID = 1
 
@@ -145,17 +146,20 @@ class SceneWriter:
                 d = self.scene_dir / sub
                 d.mkdir(exist_ok=True)
                 if m is not None or png is None:  # mask_visib None = the mask: encode once
-                    ok, png = cv2.imencode(".png", (np.asarray(m) > 0).astype(np.uint8) * 255,
-                                           [cv2.IMWRITE_PNG_COMPRESSION, 1])
-                (d / f"{im_id:06d}_000000.png").write_bytes(png.tobytes())
+                    png = encode_png(np.asarray(m) > 0)
+                (d / f"{im_id:06d}_000000.png").write_bytes(png)
 
     def image_path(self, im_id: int) -> Path:
         return self.scene_dir / "rgb" / f"{int(im_id):06d}.{self.image_ext}"
 
     def write_image(self, im_id: int, image: np.ndarray):
         """Write the frame's image only (thread-safe: touches no label dict), BGR uint8."""
-        params = [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality] if self.image_ext == "jpg" else []
-        cv2.imwrite(str(self.image_path(im_id)), image, params)
+        if self.image_ext == "jpg":
+            path = self.image_path(im_id)
+            if not cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality]):
+                raise OSError(f"cv2.imwrite failed for {path}")
+        else:
+            write_png(self.image_path(im_id), image)
 
     def finish(self, source: dict):
         save_json(self.scene_dir / "scene_camera.json", self.camera)

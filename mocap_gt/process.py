@@ -342,19 +342,14 @@ class _Writers:
     """Rectify and encode output frames in ``n`` threads from one bounded queue (cv2.remap and
     the PNG/JPG encoders release the GIL, so on 2 cores encoding overlaps detection).
 
-    PNG: zlib level 1 with the "up" row filter -- measured on 640x480 frames (a 4K synthetic
-    frame rectified, a real LifeCam photo): 6-10 ms and 156-293 kB, against 7-13 ms and
-    243-312 kB with OpenCV's default settings; lossless either way. JPG: quality 95.
+    PNG: :func:`mocap_gt.png.write_png` (ISA-L deflate; 2.3 ms and 220 kB per 640x480 frame
+    against 9.2 ms and 293 kB for cv2.imwrite at zlib level 1, see ``scripts/bench_png.py``),
+    lossless. JPG: ``SceneWriter.write_image`` (OpenCV, quality 95).
     ``cpu_s``: thread CPU time [s] spent rectifying and encoding (summed over the threads).
     """
 
-    def __init__(self, scene, rectify: FrameRectifier, image_format: str, n: int = 2,
-                 maxsize: int = 8):
-        import cv2
-
+    def __init__(self, scene, rectify: FrameRectifier, n: int = 2, maxsize: int = 8):
         self.scene, self.rectify = scene, rectify
-        self.params = ([cv2.IMWRITE_JPEG_QUALITY, 95] if image_format == "jpg" else
-                       [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP])
         self.q: queue.Queue = queue.Queue(maxsize)
         self.error: BaseException | None = None
         self.cpu_s = {"rectify": 0.0, "encode": 0.0}
@@ -377,8 +372,6 @@ class _Writers:
             t.join()
 
     def _run(self):
-        import cv2
-
         tt = time.thread_time
         cpu = {"rectify": 0.0, "encode": 0.0}
         try:
@@ -394,9 +387,7 @@ class _Writers:
                     img = self.rectify(frame)
                     del frame, item  # release the decoder's 4K buffer early
                     c1 = tt()
-                    path = self.scene.image_path(im_id)  # rgb/ made by SceneWriter
-                    if not cv2.imwrite(str(path), img, self.params):
-                        raise OSError(f"cv2.imwrite failed for {path}")
+                    self.scene.write_image(im_id, img)   # rgb/ made by SceneWriter
                     cpu["rectify"] += c1 - c0
                     cpu["encode"] += tt() - c1
                 except BaseException as e:  # noqa: BLE001 - reported by the consumer
@@ -569,7 +560,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 
-    wr = _Writers(writer, rectify, options.image_format, n=writer_threads)
+    wr = _Writers(writer, rectify, n=writer_threads)
     wr.start()
     estimates = []
     tt = time.thread_time

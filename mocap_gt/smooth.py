@@ -160,7 +160,14 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     xp = np.zeros((n, 12))
     Pp = np.zeros((n, 12, 12))
     Fs = np.zeros((n, 12, 12))
-    z_all = np.array([np.concatenate([_log(Rm[k] @ R_bar[k].T), pm[k]]) for k in range(n)])
+    # rotations in one scipy call each (per-frame Rotation objects cost ~0.1 ms apiece)
+    z_all = np.hstack([_log(Rm @ np.transpose(R_bar, (0, 2, 1))), pm])
+    u_rot = np.zeros((n, 3))
+    if n > 1:
+        u_rot[1:] = -_log(R_bar[1:] @ np.transpose(R_bar[:-1], (0, 2, 1)))
+    q_diag = [(sl, np.diag(np.broadcast_to(np.asarray(q, float), (3,))))   # per axis
+              for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc))]
+    Q_of_dt: dict[float, np.ndarray] = {}
     first = int(np.argmax(use))
     x = np.zeros(12)
     x[0:3] = z_all[first, :3]
@@ -173,11 +180,13 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
             F[0:3, 3:6] = np.eye(3) * dt
             F[6:9, 9:12] = np.eye(3) * dt
             u = np.zeros(12)
-            u[0:3] = -_log(R_bar[k] @ R_bar[k - 1].T)
-            Q = np.zeros((12, 12))
-            for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc)):
-                q = np.diag(np.broadcast_to(np.asarray(q, float), (3,)))   # per axis
-                Q[sl, sl] = np.block([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]])
+            u[0:3] = u_rot[k]
+            Q = Q_of_dt.get(dt)
+            if Q is None:   # frame intervals repeat: build each one's Q once
+                Q = np.zeros((12, 12))
+                for sl, q in q_diag:
+                    Q[sl, sl] = np.block([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]])
+                Q_of_dt[dt] = Q
             x = F @ x + u
             P = F @ P @ F.T + Q
             Fs[k] = F
@@ -209,7 +218,7 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
         w, V = np.linalg.eigh(0.5 * (A + A.T))
         w = np.maximum(w, 1e-6 * max(w.max(), 1e-300))
         d2[k] = float(((V.T @ r) ** 2 / w).sum())
-    R_s = np.array([_exp(xs[k, 0:3]) @ R_bar[k] for k in range(n)])
+    R_s = _exp(xs[:, 0:3]) @ R_bar
     return R_s, xs[:, 6:9].copy(), Ps, d2
 
 

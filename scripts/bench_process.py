@@ -74,6 +74,18 @@ def decode_only(video: Path) -> dict:
     return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms_per_frame": cpu / n * 1000}
 
 
+def import_stages() -> float:
+    """Import the modules process_video imports lazily (a ``mocap-gt process`` run pays this once,
+    however many videos it labels); returns the seconds it took."""
+    import importlib
+
+    t0 = time.perf_counter()
+    for m in ("pupil_apriltags", "scipy.spatial.transform", "trimesh", "yourdfpy", "mocap_gt.detect",
+              "mocap_gt.fusion", "mocap_gt.smooth", "mocap_gt.mask", "mocap_gt.model", "mocap_gt.bop"):
+        importlib.import_module(m)
+    return time.perf_counter() - t0
+
+
 def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts: ProcessOptions) -> dict:
     """process_video as ``mocap-gt process`` runs it (the input hash is not timed: the CLI
     computes it once per video before the work)."""
@@ -326,7 +338,10 @@ def markdown(out: dict) -> str:
     t = p.get("timing") or {}
     if t:
         st = t.get("cpu_ms_per_frame", {})
-        L += ["", f"process: set-up {t.get('setup_s', 0):.2f} s, frame loop {t.get('loop_s', 0):.1f} s, after the "
+        imp = out.get("imports_s")
+        L += ["", ("process timed after importing its stages' libraries (%.2f s, once per mocap-gt run; "
+                   "--cold includes it). " % imp if imp is not None else "process timed cold (first imports included). ")
+              + f"process: set-up {t.get('setup_s', 0):.2f} s, frame loop {t.get('loop_s', 0):.1f} s, after the "
               f"loop (smoothing, masks, labels) {t.get('after_loop_s', 0):.2f} s; CPU ms per frame by stage: "
               + ", ".join(f"{k} {v:.1f}" for k, v in st.items()) + "; the detection thread waited for the decoder "
               + f"{t.get('detect_thread_waited_s', {}).get('decoder', 0):.1f} s, for the writers "
@@ -372,6 +387,9 @@ def main(argv=None) -> int:
     ap.add_argument("--aprilcube-frames", type=int, default=30,
                     help="aprilcube on this many frames spread over the video (default 30; ~1.6 CPU s "
                          "per 4K frame)")
+    ap.add_argument("--cold", action="store_true",
+                    help="time process including the first import of its stages' libraries (pupil-apriltags, "
+                         "scipy, trimesh, yourdfpy: paid once per mocap-gt run, not per video)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
 
@@ -393,6 +411,10 @@ def main(argv=None) -> int:
         info = r.info
 
     opts = ProcessOptions(image_format=a.image_format, masks=not a.no_masks, smooth=a.smooth)
+    imports_s = None
+    if not a.cold:
+        imports_s = import_stages()
+        print(f"imports of the stages (once per mocap-gt run, not timed below): {imports_s:.2f} s", file=sys.stderr)
     print("decode-only ...", file=sys.stderr)
     dec = decode_only(video)
     print(f"  {dec['fps']:.1f} frames/s, {dec['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
@@ -419,7 +441,7 @@ def main(argv=None) -> int:
         "machine": load0, "loadavg_end": [round(v, 2) for v in os.getloadavg()],
         "video": {"path": str(video), "resolution": [info.width, info.height], "frames": dec["frames"],
                   "codec": info.codec},
-        "options": opts.to_dict(), "masks_rendered": bool(opts.masks and rig.object is not None),
+        "options": opts.to_dict(), "imports_s": imports_s, "masks_rendered": bool(opts.masks and rig.object is not None),
         "decode_only": [dec, dec2], "decode_only_fps": dec_fps,
         "process": {k: v for k, v in proc.items() if k != "poses"},
         "process_fps": proc["fps"], "process_ratio": proc["fps"] / dec_fps,
