@@ -43,11 +43,12 @@ def _placement(gt) -> str:
     return ", ".join(f"{e[0] * 1e3:.1f} mm/{np.degrees(e[1]):.2f} deg" for e in errs)
 
 
-def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1):
+def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1, options=None):
+    """options: more TagDetector keyword arguments (e.g. {"refine": "none"})."""
     from mocap_gt.detect import TagDetector
     from mocap_gt.video import VideoReader
 
-    det = TagDetector(camera, rig, roi=roi, subpix=subpix)
+    det = TagDetector(camera, rig, roi=roi, subpix=subpix, **(options or {}))
     out, times, modes = [], [], {}
     with VideoReader(video) as vr:
         for fr in vr.frames(gray=True, stride=stride):
@@ -59,6 +60,21 @@ def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, s
             modes[det.stats.mode] = modes.get(det.stats.mode, 0) + 1
             out.append((fr.index, fr.time_s, d))
     return out, np.array(times), modes
+
+
+def _detector_options(spec: str) -> dict:
+    """'a=1,b=none' -> {'a': 1.0, 'b': 'none'} (booleans: curvature/refine_edges/roi/subpix)."""
+    out = {}
+    for item in filter(None, (x.strip() for x in spec.split(","))):
+        k, _, v = item.partition("=")
+        if k in ("curvature", "refine_edges", "roi", "subpix"):
+            out[k] = v.strip() not in ("0", "false", "no")
+        else:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                out[k] = v.strip()
+    return out
 
 
 def run_track(dets, camera, rig, method, smooth):
@@ -135,6 +151,9 @@ def main(argv=None) -> int:
     ap.add_argument("--compare-full", action="store_true",
                     help="also time full-frame detection (no ROI) on the same frames")
     ap.add_argument("--subpix", action="store_true", help="refine corners with cv2.cornerSubPix")
+    ap.add_argument("--detector", default="", metavar="K=V,...",
+                    help="TagDetector options, e.g. refine=none,curvature=0,upsample_below_px=60 "
+                         "(numbers as float, 0/1 for booleans; default: the detector's defaults)")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON")
     ap.add_argument("--cache", type=Path, default=None,
                     help="detections pickle: read when it exists, else written after detecting")
@@ -174,7 +193,8 @@ def main(argv=None) -> int:
                 break
     decode_s = (time.perf_counter() - t0) / max(n, 1)
     dets, times, modes = detect_all(rec / "video.mp4", camera, rig, subpix=args.subpix,
-                                    max_frames=args.max_frames, stride=args.stride)
+                                    max_frames=args.max_frames, stride=args.stride,
+                                    options=_detector_options(args.detector))
     print(f"decode only: {decode_s * 1e3:.1f} ms/frame; detection (ROI tracking): median "
           f"{np.median(times) * 1e3:.1f} ms, mean {times.mean() * 1e3:.1f} ms/frame; modes {modes}")
     out = {"decode_ms": decode_s * 1e3, "detect_roi_ms_mean": float(times.mean() * 1e3),
