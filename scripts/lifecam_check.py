@@ -6,8 +6,10 @@ distance of each corner detector's corners to the mrgingham reference corners (I
 
 Acceptance: |fx/fx_mrcal - 1| and |fy/fy_mrcal - 1| <= 0.5 %, principal point within 6 px
 (distance; rows meeting it only per axis are marked). Corner sources: "project" = the
-project's detector (findChessboardCorners + cornerSubPix), "SB" = cv2.findChessboardCornersSB,
-"mrgingham" = the reference corners mrcal was run on (12 of the 14 images).
+project's detector (findChessboardCorners + cornerSubPix sized from the local square size on a
+smoothed image), "SB" = cv2.findChessboardCornersSB, "mrgingham" = the reference corners mrcal
+was run on (12 of the 14 images). Outlier rules: "kalibr" = the calibrator's default (Kalibr's
+4-sigma rule, applied only with more than 20 views: off here), "4sig" = the rule forced on.
 
     python scripts/lifecam_check.py [--realdata ../shared/realdata]
 """
@@ -45,10 +47,14 @@ def detect_sb(gray):
     return c.reshape(-1, 2).astype(float) if ok else None
 
 
+def dist_to_ref(c: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """(N,) distance [px] from each reference corner to its nearest detected corner."""
+    return np.linalg.norm(ref[:, None, :] - c[None, :, :], axis=2).min(1)
+
+
 def median_to_ref(c: np.ndarray, ref: np.ndarray) -> float:
     """Median distance [px] from each reference corner to its nearest detected corner."""
-    d = np.linalg.norm(ref[:, None, :] - c[None, :, :], axis=2).min(1)
-    return float(np.median(d))
+    return float(np.median(dist_to_ref(c, ref)))
 
 
 def order_like(c: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -113,9 +119,13 @@ def main(argv=None) -> int:
                       ("findChessboardCornersSB (EXHAUSTIVE|ACCURACY)", {n: c for n, c in sb.items() if c is not None})):
         common = [n for n in names if n in cs and n in ref]
         per = [median_to_ref(cs[n], ref[n]) for n in common]
-        allm = median_to_ref(np.concatenate([cs[n] for n in common]), np.concatenate([ref[n] for n in common])) if common else np.nan
-        print(f"  {label:<48} boards {len(cs):2d}/14, compared {len(common):2d}, median {allm:.3f} px, "
-              f"per image {' '.join(f'{p:.2f}' for p in per)}")
+        d = np.concatenate([dist_to_ref(cs[n], ref[n]) for n in common]) if common else np.full(1, np.nan)
+        # per-image mean offset (detected - reference) of nearest pairs: a bias, not noise
+        bias = np.array([(order_like(cs[n], ref[n]) - ref[n]).mean(0) for n in common]) if common \
+            else np.full((1, 2), np.nan)
+        print(f"  {label:<48} boards {len(cs):2d}/14, compared {len(common):2d}, median {np.median(d):.3f} px, "
+              f"p90 {np.percentile(d, 90):.3f} px, mean |per-image bias| ({np.abs(bias[:, 0]).mean():.3f}, "
+              f"{np.abs(bias[:, 1]).mean():.3f}) px, per image {' '.join(f'{p:.2f}' for p in per)}")
 
     def obs_from(cs: dict) -> list:
         out = []
@@ -127,10 +137,11 @@ def main(argv=None) -> int:
             out.append(TargetObservation(i, 0.0, (W, H), np.arange(N * N), c, obj, n_found=1, usable=True))
         return out
 
+    acceptance = None
     sources = {"project": {n: o.image_points for n, o in ours.items() if o.usable},
                "SB": {n: c for n, c in sb.items() if c is not None},
                "mrgingham": ref}
-    hdr = (f"{'corners':<14} {'model':<16} {'fx':>9} {'fy':>9} {'cx':>8} {'cy':>8} {'dfx':>8} {'dfy':>8} "
+    hdr = (f"{'corners/rule':<14} {'model':<16} {'fx':>9} {'fy':>9} {'cx':>8} {'cy':>8} {'dfx':>8} {'dfy':>8} "
            f"{'dcx':>7} {'dcy':>7} {'rms':>6}  acceptance")
     print(f"\nmrcal OPENCV8: fx {MRCAL['fx']} fy {MRCAL['fy']} cx {MRCAL['cx']} cy {MRCAL['cy']}\n")
     print(hdr)
@@ -141,19 +152,49 @@ def main(argv=None) -> int:
             cs = {n: (order_like(c, ours[n].image_points) if ours[n].usable else c) for n, c in cs.items()}
         obs = obs_from(cs)
         for model in a.models.split(","):
-            try:
-                r = calibrate_observations(obs, board, (W, H), CalibrationOptions(model=model))
-                print(row(src, model, r.camera.fu_fv_pu_pv, r.reproj_rms))
-            except Exception as e:  # report and go on with the next model
-                print(f"{src:<14} {model:<16} failed: {e}")
-                continue
-            if model == "pinhole-radtan8":
-                si = r.sigma_intrinsics
-                print(f"{'':<14} {'  (1-sigma)':<16} {si[0]:9.2f} {si[1]:9.2f} {si[2]:8.2f} {si[3]:8.2f}"
-                      f"   {r.n_outliers} corners rejected as outliers")
+            # "kalibr": the default rule (4 sigma only with > 20 views, as Kalibr's
+            # --min-views-outlier; off for these 14 views); "4sig": the 4-sigma rule forced on
+            for rule, mvo in (("kalibr", 20), ("4sig", 0)):
+                label = f"{src}/{rule}"
+                try:
+                    r = calibrate_observations(obs, board, (W, H),
+                                               CalibrationOptions(model=model, min_views_outlier=mvo))
+                    print(row(label, model, r.camera.fu_fv_pu_pv, r.reproj_rms))
+                except Exception as e:  # report and go on with the next model
+                    print(f"{label:<14} {model:<16} failed: {e}")
+                    continue
+                if src == "project" and rule == "kalibr" and model == "pinhole-radtan8":
+                    acceptance = row(label, model, r.camera.fu_fv_pu_pv, r.reproj_rms)
+                if model == "pinhole-radtan8":
+                    si = r.sigma_intrinsics
+                    print(f"{'':<14} {'  (1-sigma)':<16} {si[0]:9.2f} {si[1]:9.2f} {si[2]:8.2f} {si[3]:8.2f}"
+                          f"   outlier rule: {r.outlier_rule}, {r.n_outliers} corners removed")
         f4, rms, dist = cv_rational([o.image_points for o in obs], obj)
         print(row(src, "cv2 rational8", f4, rms))
         sys.stdout.flush()
+    if acceptance:
+        print("\nacceptance row (the real pipeline: project corners, default outlier rule, "
+              "pinhole-radtan8):\n" + acceptance)
+        # how well does this set fix the principal point? leave one view out at a time
+        obs = obs_from(sources["project"])
+        f4s, failed = [], []
+        for k in range(len(obs)):
+            try:
+                r = calibrate_observations(obs[:k] + obs[k + 1:], board, (W, H),
+                                           CalibrationOptions(model="pinhole-radtan8"))
+            except Exception as e:  # report and go on
+                failed.append(f"without {names[obs[k].frame]}: {e}")
+                continue
+            f4s.append(r.camera.fu_fv_pu_pv)
+        for f in failed:
+            print("  leave-one-view-out run failed:", f)
+        f4s = np.array(f4s)
+        dpp = np.hypot(f4s[:, 2] - MRCAL["cx"], f4s[:, 3] - MRCAL["cy"])
+        print(f"leave-one-view-out ({len(f4s)} runs, same pipeline): fx {f4s[:, 0].min():.1f}.."
+              f"{f4s[:, 0].max():.1f}, cx {f4s[:, 2].min():.1f}..{f4s[:, 2].max():.1f} (std "
+              f"{f4s[:, 2].std():.1f}), cy {f4s[:, 3].min():.1f}..{f4s[:, 3].max():.1f} (std "
+              f"{f4s[:, 3].std():.1f}) px; principal point within 6 px of mrcal in "
+              f"{int(np.sum(dpp <= 6))}/{len(f4s)} runs (distance {dpp.min():.1f}..{dpp.max():.1f} px)")
     return 0
 
 

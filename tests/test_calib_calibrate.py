@@ -114,33 +114,49 @@ def test_outlier_corners_removed():
     assert np.all(np.abs(np.array(res.camera.intrinsics[:2]) / true.intrinsics[:2] - 1) < 1e-3)
 
 
+def test_outlier_rule_needs_more_than_min_views_outlier_views():
+    """Kalibr's rule runs only with more than --min-views-outlier (20) views: with 12 views the
+    gross error stays in (and shows in the residuals); forced on (0) it is removed."""
+    true = TRUE["pinhole-radtan"]
+    obs = synthetic_views(true, 12, 0.1, seed=8)
+    k = next(i for i, o in enumerate(obs) if o.usable)
+    j = 5
+    obs[k].image_points[j] += (6.0, -5.0)
+    off = calibrate_observations(obs, GRID, (W, H))
+    n = len(off.views)
+    assert 5 <= n <= 12 and off.n_outliers == 0
+    assert off.outlier_rule == f"off ({n} views <= 20, Kalibr's --min-views-outlier)"
+    v = next(v for v in off.views if v.frame == obs[k].frame)
+    assert v.inlier.all() and np.linalg.norm(v.residuals[j]) > 3.0
+    on = calibrate_observations(obs, GRID, (W, H), CalibrationOptions(min_views_outlier=0))
+    v = next(v for v in on.views if v.frame == obs[k].frame)
+    assert on.outlier_rule == "applied" and not v.inlier[j] and on.n_outliers >= 1
+    assert on.reproj_rms < off.reproj_rms
+
+
+def test_inconsistent_view_flagged():
+    """A view with a smooth 1.5 px misfit (a wobble along the rows, as a shaking hand under a
+    rolling shutter) is named in the summary; a clean calibration names none."""
+    from mocap_gt.calib.report import inconsistent_views, summary_lines
+
+    true = TRUE["pinhole-radtan"]
+    obs = synthetic_views(true, 12, 0.1, seed=9)
+    clean = calibrate_observations(obs, GRID, (W, H))
+    assert inconsistent_views(clean) == []
+    assert not any("fit much worse" in line for line in summary_lines(clean))
+    k = next(i for i, o in enumerate(obs) if o.usable)
+    y = obs[k].image_points[:, 1]
+    obs[k].image_points[:, 0] += 1.5 * np.sin(2 * np.pi * (y - y.min()) / (y.max() - y.min()))
+    res = calibrate_observations(obs, GRID, (W, H))
+    bad = inconsistent_views(res)
+    assert [f for f, _ in bad] == [obs[k].frame] and bad[0][1] > 0.3
+    assert any(f"frame {obs[k].frame} (" in line for line in summary_lines(res))
+
+
 def test_too_few_views():
     obs = synthetic_views(TRUE["pinhole-radtan"], 3, 0.1, seed=6)
     with pytest.raises(CalibrationError, match="too few usable views: [0-3] found, at least 5 needed"):
         calibrate_observations(obs, GRID, (W, H))
-
-
-def test_lifecam_checkerboard_focal_vs_mrcal():
-    """PhotonVision LifeCam set (INDEX.md §3): fx, fy within 0.5% of the published mrcal result.
-    (The principal point of this lens is not recovered within 6 px by Kalibr's 4-parameter
-    models; see the issue-3 report.)"""
-    from pathlib import Path
-
-    from mocap_gt.calib.target_detect import TargetDetector
-    from mocap_gt.kalibr import CheckerboardTarget
-    from mocap_gt.video import read_image
-
-    d = (Path(__file__).resolve().parents[2] / "shared" / "realdata" / "PhotonVision_photonvision"
-         / "test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280")
-    if not d.exists():
-        pytest.skip(f"../shared/realdata not found: {d}")
-    board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
-    det = TargetDetector(board)
-    obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
-    res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan"))
-    fx, fy = res.camera.intrinsics[:2]
-    assert abs(fx / 1131.171517 - 1) < 5e-3, fx
-    assert abs(fy / 1129.437477 - 1) < 5e-3, fy
 
 
 _LIFECAM = "PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280"
@@ -157,10 +173,12 @@ def _realdata(rel):
     return p
 
 
-def test_lifecam_radtan8_focal_vs_mrcal():
-    """pinhole-radtan8 (mrcal's own OPENCV8 model) on the project's detections: fx, fy within
-    0.5% of mrcal (measured -0.12%, -0.13%). Its principal point is NOT within 6 px (measured
-    (+4.6, -14.6) px): see scripts/lifecam_check.py and the issue-3 report."""
+def test_lifecam_radtan8_meets_acceptance():
+    """Issue 3 item 3 with the real pipeline (the project's detector, default options = Kalibr's
+    outlier rule, which needs more than 20 views and so is off for these 14), model
+    pinhole-radtan8 (mrcal's OPENCV8): fx, fy within 0.5 % of mrcal, principal point within 6 px
+    (measured -0.11 %, -0.10 %, (-3.9, +3.4) px). Kalibr's 4-coefficient pinhole-radtan does not
+    fit this lens (fx +1.15 %): scripts/lifecam_check.py."""
     from mocap_gt.calib.target_detect import TargetDetector
     from mocap_gt.kalibr import CheckerboardTarget
     from mocap_gt.video import read_image
@@ -170,15 +188,44 @@ def test_lifecam_radtan8_focal_vs_mrcal():
     det = TargetDetector(board)
     obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
     res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
-    fx, fy = res.camera.intrinsics[:2]
+    assert len(res.views) == 14 and res.n_outliers == 0
+    assert res.outlier_rule.startswith("off (14 views <= 20")
+    fx, fy, cx, cy = res.camera.fu_fv_pu_pv
     assert abs(fx / _MRCAL[0] - 1) < 5e-3, fx
     assert abs(fy / _MRCAL[1] - 1) < 5e-3, fy
+    assert np.hypot(cx - _MRCAL[2], cy - _MRCAL[3]) < 6.0, (cx, cy)
+    from mocap_gt.calib.report import inconsistent_views, radial_misfit
+
+    assert radial_misfit(res) is None                   # radtan8 fits this lens radially
+    assert [f for f, _ in inconsistent_views(res)] == [6, 7]   # img6, img7 fit 4x worse
+
+
+def test_radial_misfit_hint():
+    """The summary suggests a richer model when the residuals vary with the radius: LifeCam with
+    pinhole-radtan (ring means -0.26 .. +0.24 px); never on an exact synthetic radtan fit."""
+    from mocap_gt.calib.report import radial_misfit, summary_lines
+    from mocap_gt.calib.target_detect import TargetDetector
+    from mocap_gt.kalibr import CheckerboardTarget
+    from mocap_gt.video import read_image
+
+    syn = calibrate_observations(synthetic_views(TRUE["pinhole-radtan"], 30, 0.1, seed=10), GRID, (W, H))
+    assert radial_misfit(syn) is None and not any("hint:" in line for line in summary_lines(syn))
+    d = _realdata(_LIFECAM)
+    board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
+    det = TargetDetector(board)
+    obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
+    res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan"))
+    mis = radial_misfit(res)
+    assert mis is not None and mis > 0.2, mis
+    assert any("hint:" in line and "try --model pinhole-radtan8" in line for line in summary_lines(res))
 
 
 def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
-    """The calibrator alone, on the reference corners mrcal was run on (mrgingham, 12 images):
-    pinhole-radtan8 reproduces mrcal's fx, fy within 0.5% and its principal point within 6 px
-    (measured +0.20%, +0.22%, (+1.3, -3.5) px)."""
+    """The calibrator alone, on the reference corners mrcal was run on (mrgingham, 12 images),
+    with the 4-sigma outlier rule forced on (mrcal rejects outliers too; Kalibr's default would
+    skip it for 12 views): pinhole-radtan8 reproduces mrcal's fx, fy within 0.5% and its
+    principal point within 6 px (measured +0.20%, +0.22%, (+1.3, -3.5) px; without the rule
+    (-5.6, +9.2) px: this set fixes the principal point only to about +-8 px)."""
     from mocap_gt.calib.target_detect import TargetObservation
     from mocap_gt.kalibr import CheckerboardTarget
 
@@ -196,7 +243,9 @@ def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
     obs = [TargetObservation(k, 0.0, (1280, 720), np.arange(100), np.array(c), obj, n_found=1,
                              usable=True) for k, (n, c) in enumerate(sorted(per.items())) if len(c) == 100]
     assert len(obs) == 12
-    res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
+    res = calibrate_observations(obs, board, (1280, 720),
+                                 CalibrationOptions(model="pinhole-radtan8", min_views_outlier=0))
+    assert res.outlier_rule == "applied" and res.n_outliers > 0
     fx, fy, cx, cy = res.camera.fu_fv_pu_pv
     assert abs(fx / _MRCAL[0] - 1) < 5e-3, fx
     assert abs(fy / _MRCAL[1] - 1) < 5e-3, fy

@@ -232,3 +232,24 @@ def test_calibrate_radtan8_writes_the_extension_model(rec, tmp_path, capsys):
     assert np.all(np.abs(est[:2] / true[:2] - 1) < 5e-3), est
     assert np.all(np.abs(est[2:] - true[2:]) < 2.0), est
     assert "mocap_gt_extension_not_kalibr" in (tmp_path / "r8-results-cam.txt").read_text()
+
+
+def test_min_views_outlier_option(rec, tmp_path, capsys):
+    """--min-views-outlier: Kalibr's outlier rule runs only with more views than N (default 20:
+    applied to this recording's views); with a larger N it is skipped and the summary says so;
+    a negative value is a one-line input error."""
+    base = ["calibrate", str(rec.video), "--target", str(rec.target), "--no-progress"]
+    code, so, se = _run(base + ["--out", str(tmp_path / "a.yaml"), "--report", str(tmp_path / "rep")],
+                        capsys)
+    assert code == 0, se
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    n = rep["views_used"]
+    assert n > 20 and rep["outlier_rule"] == "applied"
+    assert re.search(r"rms \d+\.\d+ px, \d+ outlier corners removed", so), so
+    code, so, se = _run(base + ["--out", str(tmp_path / "b.yaml"), "--min-views-outlier", str(n)],
+                        capsys)
+    assert code == 0, se
+    assert f"outlier rejection off ({n} views <= {n}, Kalibr's --min-views-outlier)" in so
+    code, so, se = _run(base + ["--out", str(tmp_path / "c.yaml"), "--min-views-outlier", "-1"], capsys)
+    assert code == 2 and "--min-views-outlier must be >= 0" in se and "Traceback" not in se
+    assert not (tmp_path / "c.yaml").exists()

@@ -168,3 +168,77 @@ def test_lifecam_checkerboard_all_boards():
     for i in range(14):
         obs = det.detect(read_image(d / f"img{i}.png"))
         assert obs.n_points == 100, i
+
+
+def _render_board(rows, cols, H, size, gap=0.0, noise=2.0, ss=6, seed=0):
+    """(h, w) uint8 checkerboard of (cols+1) x (rows+1) squares (board units: 1 = one square)
+    mapped to the image by the homography H (3, 3) (board -> px, OpenCV centres), white
+    surround, optional grey gap lines of width ``gap`` squares between squares (as a phone or
+    monitor draws them), supersampled ``ss`` x ss, optics blur sigma 1 px, Gaussian noise."""
+    w, h = size
+    ys, xs = np.mgrid[0:h * ss, 0:w * ss]
+    q = np.linalg.inv(H) @ np.stack([((xs + 0.5) / ss - 0.5).ravel(), ((ys + 0.5) / ss - 0.5).ravel(),
+                                     np.ones(xs.size)])
+    u, v = (q[0] / q[2]).reshape(xs.shape), (q[1] / q[2]).reshape(xs.shape)
+    inside = (u >= 0) & (u <= cols + 1) & (v >= 0) & (v <= rows + 1)
+    img = np.where(inside & ((np.floor(u) + np.floor(v)) % 2 == 0), 20.0, 200.0)
+    if gap:
+        line = inside & ((np.abs(u - np.round(u)) < gap / 2) | (np.abs(v - np.round(v)) < gap / 2))
+        img = np.where(line, 110.0, img)
+    img = cv2.GaussianBlur(img.reshape(h, ss, w, ss).mean((1, 3)), (0, 0), 1.0)
+    img += np.random.default_rng(seed).normal(0, noise, img.shape)
+    uv = np.array([(c, r, 1.0) for r in range(1, rows + 1) for c in range(1, cols + 1)]).T
+    p = H @ uv
+    return np.clip(img, 0, 255).astype(np.uint8), (p[:2] / p[2]).T
+
+
+@pytest.mark.parametrize("gap,noise,scale,persp,rot,rms_max,err_max", [
+    (0.0, 2.0, 40.0, (0.0, 0.0), 0.1, 0.05, 0.15),
+    (0.1, 2.0, 38.0, (4e-3, -2e-3), 0.4, 0.05, 0.15),   # grey gap lines between the squares
+    # small squares, strong noise: measured 0.074 / 0.15 px (the former fixed window on the
+    # raw image: 0.12 / 0.27 px)
+    (0.1, 6.0, 22.0, (5e-3, 3e-3), -0.3, 0.1, 0.25),
+])
+def test_checkerboard_corners_window_from_square_size(gap, noise, scale, persp, rot, rms_max, err_max):
+    """Refinement window and smoothing sized from the local square size: corner accuracy on
+    sharp and on 'screen' boards (grey gap lines), large and small squares, noise."""
+    c, s = np.cos(rot), np.sin(rot)
+    H = np.array([[scale * c, -scale * s, 120.0], [scale * s, scale * c, 60.0], [persp[0], persp[1], 1.0]])
+    img, true = _render_board(7, 9, H, (960, 540), gap=gap, noise=noise)
+    obs = TargetDetector(CheckerboardTarget(7, 9, 0.03, 0.03)).detect(img)
+    assert obs.usable and obs.n_points == 63
+    d = np.linalg.norm(obs.image_points[:, None] - true[None], axis=2)
+    assert len(set(d.argmin(1))) == 63
+    err = d.min(1)
+    assert np.sqrt(np.mean(err ** 2)) < rms_max and err.max() < err_max, (np.sqrt(np.mean(err ** 2)), err.max())
+
+
+def test_lifecam_corners_close_to_mrgingham():
+    """Real LifeCam boards: the project's corners vs mrgingham's reference corners (the ones the
+    published mrcal result used), 12 images: median distance < 0.25 px (measured 0.20; 0.40
+    with the former fixed window on the raw image) and mean per-image offset < 0.1 px per axis
+    (measured 0.04, 0.05; former 0.18, 0.22)."""
+    from mocap_gt.video import read_image
+
+    d = _real("PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280")
+    vnl = _real("wpilibsuite_allwpilib/tools/wpical/src/main/native/assets/lifecam_1280p_10x10.vnl")
+    ref = {}
+    for line in vnl.read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            f, x, y = line.split()[:3]
+            if x != "-":
+                ref.setdefault(f.rsplit("/", 1)[-1], []).append((float(x), float(y)))
+    det = TargetDetector(CheckerboardTarget(10, 10, 0.0254, 0.0254))
+    dist, bias = [], []
+    for name, r in sorted(ref.items()):
+        r = np.array(r)
+        assert len(r) == 100
+        obs = det.detect(read_image(d / name))
+        nn = np.linalg.norm(r[:, None] - obs.image_points[None], axis=2).argmin(1)
+        assert len(set(nn)) == 100
+        e = obs.image_points[nn] - r
+        dist.append(np.linalg.norm(e, axis=1))
+        bias.append(e.mean(0))
+    assert len(dist) == 12
+    assert np.median(np.concatenate(dist)) < 0.25
+    assert np.all(np.abs(np.array(bias)).mean(0) < 0.1), np.abs(np.array(bias)).mean(0)

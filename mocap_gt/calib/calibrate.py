@@ -19,7 +19,11 @@ Pipeline (:func:`calibrate_observations`):
    intrinsics + all poses in the pinhole-equi model, conversion to the requested model by fitting
    it to the same rays, then the final joint refinement in the requested model.
 4. outlier rejection as Kalibr: remove corners with |e_x| > 4 sigma_x or |e_y| > 4 sigma_y and
-   refine again until none is removed.
+   refine again until none is removed. As in Kalibr (``--min-views-outlier``, default 20), the
+   rule runs only when more than ``min_views_outlier`` views are used: with fewer the error
+   statistics are too poor, and on the real LifeCam set (14 views, two with a smooth 1-2 px
+   misfit, probably motion during the exposure) the rule trimmed whole regions of those views
+   and moved the principal point by 10-15 px.
 5. 1-sigma parameter uncertainties from the Gauss-Newton covariance (J^T J)^-1 scaled by the
    residual variance (Kalibr fixes the corner noise at 1 px instead).
 
@@ -53,6 +57,7 @@ class CalibrationOptions:
     min_view_distance: float = 0.01  # descriptor distance of near-duplicates (image-normalised)
     outlier_sigma: float = 4.0     # Kalibr: 4 sigma per axis
     outlier_rounds: int = 5
+    min_views_outlier: int = 20    # Kalibr --min-views-outlier: the rule needs > this many views
     max_ray_angle_deg: float = 80.0  # PnP initialisation uses rays within this of the axis
 
 
@@ -83,6 +88,7 @@ class CalibrationResult:
     n_usable: int                  # usable views before selection
     n_outliers: int                # corners removed
     stats: dict = field(default_factory=dict)  # reading/detection figures (filled by callers)
+    outlier_rule: str = "applied"  # "applied" | "off (N views <= min_views_outlier)" | "off"
 
 
 # ---------------------------------------------------------------------------- model packing
@@ -496,11 +502,21 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     # joint refinement with outlier rejection (corners removed for good, as Kalibr)
     masks = [np.ones(o.n_points, bool) for o in views]
     n_out = 0
-    for rnd in range(options.outlier_rounds + 1):
+    if options.outlier_rounds <= 0 or options.outlier_sigma <= 0:
+        rounds, rule = 0, "off"
+    elif len(views) <= options.min_views_outlier:
+        rounds = 0
+        rule = (f"off ({len(views)} views <= {options.min_views_outlier}, Kalibr's "
+                f"--min-views-outlier)")
+    else:
+        rounds, rule = options.outlier_rounds, "applied"
+    for rnd in range(rounds + 1):
         sub = [_subset(o, m) for o, m in zip(views, masks)]
-        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=300)
+        # 1000: the rational model (pinhole-radtan8) has a flat valley (numerator and
+        # denominator coefficients trade off); on the LifeCam set without img1 LM needs 319
+        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=1000)
         res = _all_residuals(cam, views, poses)
-        if rnd == options.outlier_rounds:
+        if rnd == rounds:
             break
         sd = np.concatenate([r[m] for r, m in zip(res, masks)]).std(0)
         n_bad = 0
@@ -526,7 +542,7 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
                              r, m.copy()))
     ni = len(cam.intrinsics)
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
-                             tuple(std), rms, len(usable), n_out)
+                             tuple(std), rms, len(usable), n_out, outlier_rule=rule)
 
 
 def _subset(o, m):

@@ -87,6 +87,56 @@ def results_path_for(camchain_path) -> Path:
     return p.with_name(stem + "-results-cam.txt")
 
 
+def view_rms(result) -> np.ndarray:
+    """(K,) reprojection RMS [px] of each used view over its inlier corners."""
+    return np.array([float(np.sqrt(np.mean(np.sum(v.residuals[v.inlier] ** 2, axis=1))))
+                     if v.inlier.any() else float("nan") for v in result.views])
+
+
+def inconsistent_views(result, factor: float = 3.0) -> list[tuple[int, float]]:
+    """[(frame, rms [px])] of the views whose reprojection RMS exceeds ``factor`` times the
+    median view RMS: a smooth misfit of a whole view (motion during the exposure, rolling
+    shutter, a bent target) that per-corner outlier rules do not catch. On the LifeCam set
+    img6.png and img7.png have 1.04 / 1.06 px against a median of 0.24 px."""
+    r = view_rms(result)
+    if len(r) < 3 or not np.isfinite(r).any():
+        return []
+    med = float(np.nanmedian(r))
+    return [(int(v.frame), float(x)) for v, x in zip(result.views, r) if x > factor * med]
+
+
+def radial_error_profile(result, bins: int = 8) -> list[tuple[float, float, float]]:
+    """[(radius [px], mean signed radial error [px], its standard error [px])] of the inlier
+    corners in ``bins`` equally filled rings around the principal point. A distortion model
+    that fits leaves means near 0 in every ring; one that does not leaves a wave of several
+    standard errors (LifeCam set with pinhole-radtan: -0.26 .. +0.24 px, 10 sigma; with
+    pinhole-radtan8 all rings within 0.01 px)."""
+    fx, fy, cx, cy = result.camera.fu_fv_pu_pv
+    uv = np.concatenate([v.image_points[v.inlier] for v in result.views])
+    e = np.concatenate([v.residuals[v.inlier] for v in result.views])
+    d = uv - (cx, cy)
+    r = np.linalg.norm(d, axis=1)
+    er = np.sum(e * d, axis=1) / np.maximum(r, 1e-9)
+    if len(r) < 8 * bins:
+        return []
+    edges = np.quantile(r, np.linspace(0, 1, bins + 1))
+    out = []
+    for k, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        m = (r >= a) & ((r < b) if k < bins - 1 else (r <= b))
+        if m.sum() >= 2:
+            out.append((float(0.5 * (a + b)), float(er[m].mean()),
+                        float(er[m].std(ddof=1) / np.sqrt(m.sum()))))
+    return out
+
+
+def radial_misfit(result, min_px: float = 0.1, min_sigma: float = 5.0) -> float | None:
+    """Largest ring mean [px] of :func:`radial_error_profile` when it exceeds both ``min_px``
+    and ``min_sigma`` standard errors (the distortion model does not fit), else None."""
+    bad = [abs(m) for _, m, se in radial_error_profile(result)
+           if abs(m) > min_px and abs(m) > min_sigma * se]
+    return max(bad) if bad else None
+
+
 def summary_lines(result) -> list[str]:
     """Short human summary printed at the end of ``mocap-gt calibrate``."""
     cam = result.camera
@@ -100,9 +150,23 @@ def summary_lines(result) -> list[str]:
         out.append(f"  frames examined {st['n_frames_examined']} ({how}every {st['every']}), with target "
                    f"{st['n_frames_with_target']}, usable {st['n_views_usable']}, used "
                    f"{st['n_views_used']}")
-    out.append("  reprojection error [%.4f, %.4f] +- [%.4f, %.4f] px, rms %.4f px, %d outlier "
-               "corners removed" % (*result.reproj_mean, *result.reproj_std, result.reproj_rms,
-                                    result.n_outliers))
+    rule = getattr(result, "outlier_rule", "applied")
+    removed = (f"{result.n_outliers} outlier corners removed" if rule == "applied"
+               else f"outlier rejection {rule}")
+    out.append("  reprojection error [%.4f, %.4f] +- [%.4f, %.4f] px, rms %.4f px, %s"
+               % (*result.reproj_mean, *result.reproj_std, result.reproj_rms, removed))
+    bad = inconsistent_views(result)
+    if bad:
+        med = float(np.nanmedian(view_rms(result)))
+        out.append(f"  warning: {len(bad)} view(s) fit much worse than the others (rms > 3x the "
+                   f"median {med:.2f} px): " + ", ".join(f"frame {f} ({r:.2f} px)" for f, r in bad)
+                   + "; motion blur, rolling shutter or a bent target? check them")
+    mis = radial_misfit(result)
+    if mis is not None:
+        others = [m for m in ("pinhole-radtan8", "pinhole-equi") if m != result.camera.model]
+        out.append(f"  hint: the errors vary with the distance from the principal point (ring mean "
+                   f"up to {mis:.2f} px): {result.camera.model} does not fit this lens's distortion;"
+                   f" try --model {' or '.join(others)}")
     return out
 
 
@@ -144,8 +208,14 @@ def report_figures(result) -> dict:
                                   "p95_norm": float(np.percentile(en, 95)),
                                   "max_norm": float(en.max())},
         "corners_used": int(inl.sum()), "outlier_corners_removed": int(result.n_outliers),
+        "outlier_rule": getattr(result, "outlier_rule", "applied"),
         "views_used": len(result.views), "views_usable": int(result.n_usable),
         "view_frames": [int(v.frame) for v in result.views],
+        "view_rms_px": [round(float(x), 4) for x in view_rms(result)],
+        "inconsistent_views": [{"frame": f, "rms_px": round(r, 4)} for f, r in inconsistent_views(result)],
+        "radial_error_profile_px": [{"radius": round(a, 2), "mean": round(m, 4), "sem": round(se, 4)}
+                                    for a, m, se in radial_error_profile(result)],
+        "radial_misfit_px": radial_misfit(result),
         "coverage_fraction_16x9": coverage_fraction(result),
         "max_polar_angle_deg": float(polar.max()),
         "recording": result.stats or {},

@@ -18,7 +18,8 @@ of issue 3). Around it we follow Kalibr's rules (kalibr.md §3):
 * a view is usable only with at least ``min_tags`` tags (Kalibr's calibrator: max(rows, cols)+1).
 
 Checkerboards use ``cv2.findChessboardCorners`` (adaptive threshold, normalise, filter quads, as
-Kalibr) on the decimated image and ``cv2.cornerSubPix`` at full resolution; the whole board
+Kalibr) on the decimated image and ``cv2.cornerSubPix`` at full resolution, with a window and a
+pre-smoothing sized from the local square size (:func:`_refine_checkerboard`); the whole board
 must be seen.
 
 Pixel coordinates everywhere are OpenCV's: integer values are pixel centres. The ``aprilgrid``
@@ -245,14 +246,8 @@ class TargetDetector:
         if not np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b) & (c[:, 1] <= h - 1 - b)):
             return TargetObservation(int(frame), float(time_s), (w, h), np.zeros(0, int),
                                      np.zeros((0, 2)), np.zeros((0, 3)), n_found=1)
-        # window: a third of the smallest square side in pixels (clean X-junction), >= 2.
         # Kalibr checks no refinement displacement on checkerboards: all corners observed.
-        grid = c.reshape(pattern[1], pattern[0], 2)
-        d = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
-                np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
-        half = int(np.clip(d / 3.0, 2, 15))
-        ref = cv2.cornerSubPix(gray, c.astype(np.float32).reshape(-1, 1, 2).copy(), (half, half),
-                               (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2).astype(np.float64)
+        ref = _refine_checkerboard(gray, c, pattern[1], pattern[0])
         idx = np.arange(len(ref))
         return TargetObservation(
             frame=int(frame), time_s=float(time_s), image_size=(w, h), point_ids=idx,
@@ -272,6 +267,63 @@ def _refine_smoothed(gray: np.ndarray, corners: np.ndarray, half: int) -> np.nda
     c = (corners - (x0, y0)).astype(np.float32).reshape(-1, 1, 2)
     ref = cv2.cornerSubPix(patch, c, (half, half), (-1, -1), _SUBPIX_CRITERIA)
     return ref.reshape(-1, 2).astype(np.float64) + (x0, y0)
+
+
+def local_square_px(corners: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """(rows * cols,) local square size [px] at each corner of a checkerboard grid: the mean
+    distance to its grid neighbours. corners: (rows * cols, 2) [px], row-major."""
+    g = corners.reshape(rows, cols, 2)
+    tot = np.zeros((rows, cols))
+    cnt = np.zeros((rows, cols))
+    dx = np.linalg.norm(np.diff(g, axis=1), axis=2)   # (rows, cols - 1)
+    dy = np.linalg.norm(np.diff(g, axis=0), axis=2)   # (rows - 1, cols)
+    tot[:, :-1] += dx
+    tot[:, 1:] += dx
+    cnt[:, :-1] += 1
+    cnt[:, 1:] += 1
+    tot[:-1] += dy
+    tot[1:] += dy
+    cnt[:-1] += 1
+    cnt[1:] += 1
+    return (tot / np.maximum(cnt, 1)).ravel()
+
+
+#: checkerboard refinement: cornerSubPix half window = this fraction of the local square size
+#: (the window, 0.6 squares wide, stays inside the clean X-junction), Gaussian pre-smoothing
+#: sigma = half window / 3 (0.1 squares)
+CHECKER_HALF_WINDOW = 0.3
+CHECKER_HALF_WINDOW_MAX = 40
+
+
+def _refine_checkerboard(gray: np.ndarray, corners: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """cv2.cornerSubPix of each checkerboard corner (rows * cols, 2) [px] with a window and a
+    Gaussian pre-smoothing sized from the local square size in pixels (a fixed window is too
+    small for large squares and too big for small ones).
+
+    Why smoothing: on real boards the X-junction is rarely a clean saddle (printer dots, the
+    gap lines a phone or monitor draws between squares, defocus, JPEG); on the PhotonVision
+    LifeCam set (a board shown on a phone) cornerSubPix on the raw image with the old fixed
+    window was 0.40 px (median) from mrgingham's corners, with a per-image bias of 0.2 px;
+    smoothed with sigma 0.1 squares and a 0.3-square half window it is 0.20 px (p90 0.45 px),
+    as close as cv2.findChessboardCornersSB's (0.20 px, but 0.9 s per 720p frame). Smoothing
+    does not move the saddle point of a symmetric X-junction, so sharp synthetic boards keep
+    their accuracy (tests/test_calib_detect.py)."""
+    h, w = gray.shape
+    sq = local_square_px(corners, rows, cols)
+    out = np.empty_like(corners, dtype=np.float64)
+    for i, (p, s) in enumerate(zip(corners, sq)):
+        half = int(np.clip(round(CHECKER_HALF_WINDOW * s), 2, CHECKER_HALF_WINDOW_MAX))
+        sigma = half / 3.0
+        pad = half + int(np.ceil(3 * sigma)) + 4
+        x0, y0 = max(int(p[0]) - pad, 0), max(int(p[1]) - pad, 0)
+        x1, y1 = min(int(p[0]) + pad + 1, w), min(int(p[1]) + pad + 1, h)
+        patch = gray[y0:y1, x0:x1]
+        if sigma >= 0.5:
+            patch = cv2.GaussianBlur(patch, (0, 0), sigma)
+        q = (p - (x0, y0)).astype(np.float32).reshape(1, 1, 2)
+        q = cv2.cornerSubPix(patch, q, (half, half), (-1, -1), _SUBPIX_CRITERIA)
+        out[i] = q.reshape(2).astype(np.float64) + (x0, y0)
+    return out
 
 
 def detect_target(image: np.ndarray, target, **kw) -> TargetObservation:

@@ -27,7 +27,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    choices=["pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8"],
                    help="camera model, Kalibr's names (default: pinhole-radtan); pinhole-radtan8 "
                         "= OpenCV's 8-coefficient rational model, an extension written as "
-                        "distortion_model radtan8 that Kalibr itself does NOT read")
+                        "distortion_model radtan8 that Kalibr itself does NOT read; use it for "
+                        "lenses with strong higher-order radial distortion (on the LifeCam "
+                        "webcam set pinhole-radtan is 1.2 %% off in focal length, radtan8 0.1 %%)")
     p.add_argument("--out", required=True, help="camchain YAML to write (Kalibr format)")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and report.json into DIR")
     p.add_argument("--every", type=int, default=None, metavar="N",
@@ -43,8 +45,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-views", type=int, default=5,
                    help="fewer usable views is an error (default: 5)")
     p.add_argument("--outlier-sigma", type=float, default=4.0,
-                   help="remove corners with |error| > this many sigma per axis, as Kalibr "
-                        "(default: 4; 0 = keep all)")
+                   help="remove corners with |error| > this many sigma per axis [px/px], as "
+                        "Kalibr (default: 4; 0 = keep all)")
+    p.add_argument("--min-views-outlier", type=int, default=20, metavar="N",
+                   help="apply the outlier rule only with more than N views, as Kalibr's option "
+                        "of the same name (default: 20; 0 = always)")
     p.add_argument("--workers", type=int, default=2, help="detection threads (default: 2)")
     p.add_argument("--rostopic", default="/cam0/image_raw",
                    help="rostopic written into the camchain (default: /cam0/image_raw)")
@@ -61,10 +66,13 @@ def run(args) -> int:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if args.min_views_outlier < 0:
+        raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
     target = read_target(args.target)
     opts = CalibrationOptions(model=args.model, max_views=args.max_views,
                               min_views=args.min_views, outlier_sigma=args.outlier_sigma,
-                              outlier_rounds=5 if args.outlier_sigma > 0 else 0)
+                              outlier_rounds=5 if args.outlier_sigma > 0 else 0,
+                              min_views_outlier=args.min_views_outlier)
     res = calibrate_recording(args.recording, target, opts, every=args.every,
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
