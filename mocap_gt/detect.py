@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .curvature import correct_edge_curvature
+
 
 @dataclass(frozen=True)
 class TagDetection:
@@ -40,6 +42,23 @@ class TagDetection:
     corners_norm: np.ndarray
     hamming: int
     decision_margin: float
+
+
+def _longest_edge(c: np.ndarray) -> float:
+    """Longest side [px] of a quad c (4, 2)."""
+    return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
+
+
+def _ecc_config(rig, tag):
+    """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
+    when the rig gives the cube's edge, else the official tag image's 1 bit."""
+    from .refine import EccConfig
+
+    quiet = 1.0
+    cube_edge = getattr(rig, "cube_edge", None)
+    if cube_edge:
+        quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
+    return EccConfig(quiet_bits=quiet)
 
 
 @dataclass(frozen=True)
@@ -101,6 +120,29 @@ class TagDetector:
         (a tag corner is an L-corner, where cornerSubPix is biased).
     decode_sharpening: set in the C struct directly (pupil's constructor truncates it with int()).
     nthreads: pupil's worker threads.
+    refine: "ecc" (default) or "none": align the tag's bitmap to the image
+        (``refine.refine_tag_ecc``: all interior bit edges fix the corners, not just the four
+        outer edges) for tags whose longest edge is below ``refine_below_px`` [px]; when the
+        alignment is refused the detector's corners are kept. tag36h11 only. The white quiet
+        zone around each tag is (rig cube_edge - tag size) / 2 when the rig gives the cube's
+        edge, else the official image's 1 bit. Measured on three 3840x2160 synthetic
+        recordings (scripts/eval_corners.py, scripts/eval_pose.py): median corner error of
+        30-60 px tags 0.08-0.11 -> 0.05-0.06 px, 60-110 px 0.08-0.18 -> 0.08-0.10 px; median
+        rotation (joint, none and rts) at 3-6 m 0.11-0.28 deg (5 of 12 band figures > 0.2)
+        -> 0.06-0.17 deg, 2-3 m 0.04-0.20 -> 0.03-0.17 deg.
+    refine_below_px: size limit of the refinement [px]: its cost grows with the tag's area
+        (measured ~2 ms per 30-110 px tag in the pipeline, 35-90 ms per 110-300 px tag at full
+        template resolution) and near range gains nothing in pose (1-2 m: 0.03 deg either way).
+    refine_raw_below_px: tags shorter than this [px] are aligned in the raw image, bigger ones
+        in a local undistorted view (``refine_tag_ecc(undistort=...)``). Default: all refined
+        tags raw. Measured on clean4k: raw vs view 0.049 vs 0.047 px median corner error on
+        30-60 px tags, 0.084 vs 0.063 on 60-110 px; 4-6 m median rotation on three recordings
+        0.14 / 0.10 / 0.14 deg raw vs 0.13 / 0.09 / 0.11 view (both well inside 0.2); raw is
+        cheaper (inside the refinement 2.7 vs 3.3 ms/frame on clean4k, measured under load)
+        and the throughput budget of the refinement is ~2 ms/frame. Set it to 0 for accuracy.
+    curvature: correct the corners not refined by ECC for the lens's edge curvature
+        (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
+        measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
     """
 
     def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
@@ -108,7 +150,11 @@ class TagDetector:
                  decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.2,
                  roi_min_margin_px: int = 32, keep_lost: int = 10, quad_sigma: float = 0.0,
                  refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
-                 nthreads: int = 1):
+                 nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
+                 refine_raw_below_px: float = 110.0,
+                 curvature: bool = True):
+        if refine not in ("none", "ecc"):
+            raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -122,6 +168,12 @@ class TagDetector:
         self.roi_min_margin_px = int(roi_min_margin_px)
         self.keep_lost = int(keep_lost)
         self.subpix = bool(subpix)
+        self.curvature = bool(curvature)
+        # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
+        self.refine = refine if family == "tag36h11" else "none"
+        self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
+        self.refine_below_px = float(refine_below_px)
+        self.refine_raw_below_px = float(refine_raw_below_px)
         self._det = pupil_detector(families=family, nthreads=int(nthreads),
                                    quad_decimate=self.full_decimate, quad_sigma=float(quad_sigma),
                                    refine_edges=int(bool(refine_edges)))
@@ -215,12 +267,25 @@ class TagDetector:
         raw = [best[k] for k in sorted(best)]
         if self.subpix and raw:
             raw = [(i, self._subpix(gray, c), h, m) for i, c, h, m in raw]
-        dets = []
+        refined = []
         for tid, c, ham, margin in raw:
-            xy, valid = self.camera.normalize(c)
-            if not np.all(valid):
-                continue
-            dets.append(TagDetection(tid, c, xy, ham, margin))
+            xy = None
+            if self.refine == "ecc" and _longest_edge(c) < self.refine_below_px:
+                c, xy = self._refine_ecc(gray, tid, c)
+            refined.append([tid, c, xy, ham, margin])
+        # the others: pupil's straight-edge corners corrected for the lens's edge curvature
+        # (all tags of the frame in one call; see mocap_gt.curvature)
+        todo = [r for r in refined if r[2] is None]
+        if todo:
+            if self.curvature:
+                cs, xys = correct_edge_curvature(self.camera, np.array([r[1] for r in todo]))
+            else:
+                cs = np.array([r[1] for r in todo])
+                xys = self.camera.normalize(cs.reshape(-1, 2))[0].reshape(-1, 4, 2)
+            for r, c, xy in zip(todo, cs, xys):
+                r[1], r[2] = c, xy
+        dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
+                if np.all(np.isfinite(xy))]
         self._track(dets, reacquired=mode != "roi")
         self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
@@ -241,6 +306,18 @@ class TagDetector:
             self._velocity = np.zeros(2)   # found by a full-frame search: no motion estimate
         self._last = new
         self._missed = 0
+
+    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray):
+        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected."""
+        from .refine import refine_tag_ecc
+        from .synth.tags import tag36h11_bits
+
+        r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
+                           undistort=_longest_edge(c) >= self.refine_raw_below_px,
+                           config=self._ecc_config[tag_id])
+        if r is None:
+            return c, None
+        return r.corners_px, r.corners_norm
 
     @staticmethod
     def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:

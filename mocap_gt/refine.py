@@ -1,0 +1,409 @@
+"""Photometric refinement of tag corners: align the tag's known bitmap to the image (ECC).
+
+pupil-apriltags fits the four corners from the tag's four OUTER edges only. On a small tag
+(30-110 px edge) a fraction of a pixel of noise, blur and H.264 on those four lines moves the
+corners by 0.2-0.4 px, which is the rotation error of a one-tag pose far from the camera. The
+tag's interior is known exactly (tag36h11 bits), so every bit edge inside the tag can help:
+here the tag's bitmap (black border, data bits, a white margin around it) is aligned to the
+image with OpenCV's enhanced-correlation maximisation (``cv2.findTransformECC``,
+MOTION_HOMOGRAPHY), started from the homography of the detected corners. The refined corners
+are the aligned homography applied to the template's black-square corners.
+
+ECC is invariant to the image's gain and offset (zero-mean normalised correlation), so the
+printed black/white levels and the lighting need not be known.
+
+The template's appearance is fitted to the image first: the blur (a Gaussian, sigma chosen
+among candidates by linear least squares) and the brightness of the white quiet zone (a cube
+face is rarely the paper's white). A template sharper or blurrier than the image, or a margin
+brighter than the image's, biases the fitted tag's size (measured: ~0.05 px per corner, i.e.
+~1 per mille of the distance of a 50 px tag). The template holds only as much of the quiet
+zone as the rig says is printed (``quiet_bits``), minus a guard band that the blur of whatever
+lies beyond must not reach.
+
+Lens distortion: a homography maps a plane exactly only into an undistorted (pinhole) image.
+With ``camera`` given, a small patch around the tag is first resampled into a local
+undistorted view (an affine image of the normalised plane with the raw image's local pixel
+density; ``cv2.remap`` with a map built from ``Camera.project``); ECC runs in that view and
+the corners come out in undistorted normalised coordinates. Measured on 4K GoPro-like
+synthetic video (clean4k, template at the image's resolution, max_px_per_bit=64): tags of
+> 300 px, near the image edge, had pupil corners 0.66 px median off (straight lines fitted to
+curved edges), ECC in the raw image 0.86 px, ECC in the view 0.02 px; 110-300 px tags 0.17 /
+0.18 / 0.03 px. (Such tags cost 35-90 ms each, so the detector refines only small ones; see
+``detect.TagDetector``.) Without ``camera`` ECC runs on the raw image.
+
+Refused (None; the caller keeps the detector's corners): ECC not converging, low
+correlation (occlusion), a fitted blur above ``max_blur_px`` (motion blur, which the
+isotropic blur model does not describe), a tag too foreshortened (``min_px_per_bit``), a
+patch leaving the image, a corner moving more than ``max_move_px``.
+
+Pixels: OpenCV convention (integer coordinates are pixel centres), as everywhere in mocap_gt.
+Corner order: pupil-apriltags (tag's bottom-left, bottom-right, top-right, top-left).
+
+No library does this as a whole (OpenCV/pupil refine corners from gradients near the corner
+or the outer edges only); the pieces are OpenCV's (template warping, ECC, remap).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+_MAP_STEP = 4   # [view px] spacing of the exactly projected lens-map samples
+# blur candidates [template px]: uniform steps (for the parabola), fixed values (for the cache)
+_SIGMAS_TPL = 0.35 * np.arange(1, 10)
+
+
+@dataclass(frozen=True)
+class EccConfig:
+    """Settings of :func:`refine_tag_ecc`.
+
+    quiet_bits: width of the white quiet zone printed around the black border [bits] (the
+        official tag36h11 images: 1; a 13 cm tag on a 15 cm cube: 1 cm = 0.615 bit).
+    margin_bits: the template includes at most this much of the quiet zone [bits] ...
+    guard_px: ... and stops this far inside the quiet zone's outer edge [image px] (blur of
+        whatever lies beyond the quiet zone must not reach the template).
+    px_per_bit: template resolution [template px / bit]; None = about the image's (rounded up,
+        at least 3, at most ``max_px_per_bit``: ECC's cost grows with the template's area;
+        measured on clean4k 60-110 px tags: 5 px/bit 0.066 px median corner error, the image's
+        8-14 px/bit 0.058).
+    template_blur_px: Gaussian sigma applied to the template, in IMAGE pixels (the lens blur of
+        the image; the template is sharp otherwise).
+    gauss_filt_size: ECC's own Gaussian pre-filter of both images [px], odd (1 = none).
+    max_iter, eps: ECC termination (iterations, correlation increment).
+    min_rho: reject the result when the final correlation coefficient is lower (occlusion,
+        wrong template).
+    max_move_px: reject when a corner moved more than this [image px] from the detection.
+    adapt: "none" | "pre" | "post": estimate the image's blur and the margin's brightness
+        (linear least squares over blur candidates) at the initial corners ("pre") or after a
+        first alignment of ``first_iter`` iterations ("post"), and align with a template that
+        has them (a mismatch of either biases the tag's size).
+    max_blur_px: reject when the fitted blur sigma is larger [image px]: that is motion blur,
+        which the isotropic blur model does not fit (measured on clean4k: tags fitted at
+        sigma > 2 px came out 1.1 px median off, pupil's corners 0.5 px; below 2 px ECC was
+        better than pupil in every blur class).
+    min_px_per_bit: reject tags with fewer image px per bit in their most foreshortened
+        direction (seen at a grazing angle the quiet zone is ~1 px wide, and the image's blur
+        is anisotropic in the tag's frame where the template's is not: the fit stretches the
+        tag; measured 0.3-0.8 px errors at 2-2.5 px/bit where pupil had 0.1-0.4 px). 2.5 vs 3
+        measured on three 4K recordings: 3-4 m median rotation 0.06-0.17 vs 0.06-0.24 deg.
+    """
+
+    quiet_bits: float = 1.0
+    margin_bits: float = 0.5
+    guard_px: float = 2.0
+    px_per_bit: int | None = None
+    max_px_per_bit: int = 6
+    template_blur_px: float = 0.6
+    gauss_filt_size: int = 1
+    max_iter: int = 6
+    eps: float = 1e-5
+    min_rho: float = 0.8
+    max_move_px: float = 1.5
+    adapt: str = "pre"
+    max_blur_px: float = 2.0
+    min_px_per_bit: float = 2.5
+    first_iter: int = 10
+
+
+@dataclass(frozen=True)
+class EccResult:
+    """corners_px (4, 2) [px] distorted image, OpenCV centres, pupil order; corners_norm (4, 2)
+    undistorted normalised coordinates (only with a camera, else None); rho: ECC correlation
+    coefficient in [-1, 1]; moved_px: largest corner displacement from the input corners [px];
+    blur_px: blur sigma of the final template [image px]; margin_level: its margin brightness
+    (black 0, white 1)."""
+
+    corners_px: np.ndarray
+    corners_norm: np.ndarray | None
+    rho: float
+    moved_px: float
+    blur_px: float
+    margin_level: float
+
+
+@lru_cache(maxsize=256)
+def _template_parts(bits_key: bytes, n: int, ppb: int, margin_px: int):
+    """(tag (S, S) float32: black 0 / white 1 inside the tag, 0 in the margin; margin (S, S)
+    float32: 1 in the margin, 0 inside the tag)."""
+    import cv2
+
+    bits = np.frombuffer(bits_key, dtype=bool).reshape(n, n)
+    cells = np.where(bits, 1.0, 0.0).astype(np.float32)
+    # each bit is a block of ppb x ppb template pixels: the bit edges fall on pixel boundaries,
+    # so nearest-neighbour upscaling is the exact area sampling of the printed pattern
+    tag = cv2.resize(cells, (n * ppb, n * ppb), interpolation=cv2.INTER_NEAREST)
+    tag = cv2.copyMakeBorder(tag, margin_px, margin_px, margin_px, margin_px,
+                             cv2.BORDER_CONSTANT, value=0.0)
+    margin = np.ones_like(tag)
+    margin[margin_px:margin_px + n * ppb, margin_px:margin_px + n * ppb] = 0.0
+    tag.setflags(write=False)
+    margin.setflags(write=False)
+    return tag, margin
+
+
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    import cv2
+
+    if sigma <= 0:
+        return img
+    return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def tag_template(bits: np.ndarray, px_per_bit: int, margin_bits: float, blur_px: float = 0.0,
+                 margin_level: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """The tag's image as a template.
+
+    bits: (n, n) bool, True = white, row 0 at the top of the upright tag (``synth.tags``);
+    px_per_bit: template pixels per bit; margin_bits: width of the margin around the black
+    border [bits]; blur_px: Gaussian sigma [template px]; margin_level: brightness of the
+    margin (black = 0, the tag's white = 1). Returns (template float32 (S, S),
+    S = n ppb + 2 round(margin_bits ppb), corners (4, 2) [template px, OpenCV centres] of the
+    black square's outer edge in pupil order (BL, BR, TR, TL of the upright tag)).
+    """
+    bits = np.ascontiguousarray(bits, dtype=bool)
+    n = bits.shape[0]
+    ppb = int(px_per_bit)
+    tag, margin = _template_parts(bits.tobytes(), n, ppb, int(round(margin_bits * ppb)))
+    tpl = _blur(tag + np.float32(margin_level) * margin, float(blur_px))
+    return tpl, _template_geometry(n, ppb, margin_bits)[1]
+
+
+def _template_geometry(n: int, ppb: int, margin_bits: float):
+    """(template size S [px], black-square corners (4, 2) [template px, OpenCV centres, pupil
+    order BL, BR, TR, TL of the upright tag])."""
+    m = int(round(margin_bits * ppb))
+    lo, hi = m - 0.5, m + n * ppb - 0.5       # pixel (0, 0) covers [-0.5, 0.5)
+    return n * ppb + 2 * m, np.array([[lo, hi], [hi, hi], [hi, lo], [lo, lo]], float)
+
+
+@lru_cache(maxsize=256)
+def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int):
+    """The template parts blurred by every candidate sigma of _SIGMAS_TPL, stacked, with the
+    parts of the normal equations that do not depend on the image (cached: a video shows the
+    same tags at similar sizes frame after frame). Returns (T (K, S^2), M (K, S^2),
+    AtA (K, 3, 3)) for the model y ~ a + b T_k + c M_k."""
+    tag, margin = _template_parts(bits_key, n, ppb, margin_px)
+    T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
+    M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
+    N = float(T.shape[1])
+    st, sm = T.sum(1), M.sum(1)
+    tt, tm, mm = (T * T).sum(1), (T * M).sum(1), (M * M).sum(1)
+    AtA = np.stack([np.stack([np.full_like(st, N), st, sm], 1), np.stack([st, tt, tm], 1),
+                    np.stack([sm, tm, mm], 1)], 1)
+    for a in (T, M, AtA):
+        a.setflags(write=False)
+    return T, M, AtA
+
+
+def _fit_appearance(warped: np.ndarray, cands):
+    """Blur sigma [template px] and margin level that best explain the image warped into the
+    template frame: warped ~ a + b blur(tag) + c blur(margin), linear least squares (3 x 3
+    normal equations) for every candidate sigma of _SIGMAS_TPL, the sigma of least residual
+    refined by a parabola (uniform spacing). cands: _candidates(...). Returns (sigma, level)."""
+    T, M, AtA = cands
+    y = warped.ravel().astype(np.float64)
+    Aty = np.stack([np.full(len(T), y.sum()), T @ y, M @ y], 1)        # (K, 3)
+    try:
+        coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return float(_SIGMAS_TPL[0]), 1.0
+    res = float(y @ y) - np.sum(coef * Aty, 1)
+    k = int(np.argmin(res))
+    sigmas = _SIGMAS_TPL
+    sigma = float(sigmas[k])
+    if 0 < k < len(sigmas) - 1:
+        r0, r1, r2 = res[k - 1], res[k], res[k + 1]
+        den = r0 - 2 * r1 + r2
+        if den > 0:
+            sigma += 0.5 * (r0 - r2) / den * float(sigmas[1] - sigmas[0])
+    level = coef[k, 2] / coef[k, 1] if abs(coef[k, 1]) > 1e-9 else 1.0
+    return sigma, float(np.clip(level, 0.0, 1.5))
+
+
+def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
+    """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
+    [img px].
+    Returns (refined quad (4, 2), rho, blur sigma [img px], margin level) or None."""
+    import cv2
+
+    edge = float(np.mean(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
+    n = bits.shape[0]
+    ppb = cfg.px_per_bit or int(np.clip(np.ceil(edge / n), 3, cfg.max_px_per_bit))
+    scale = ppb * n / max(edge, 1e-6)           # template px per image px
+    # image px per bit in the tag's most foreshortened direction: the smaller singular value
+    # of the least-squares affine map bits -> image px of the four corners (closed form for a
+    # square: the columns are the mean edge vectors; 2 x 2 singular values from trace/det)
+    bl, br, tr, tl = quad
+    ax, ay = (br - bl + tr - tl) / (2.0 * n), (bl - tl + br - tr) / (2.0 * n)
+    fro2 = float(ax @ ax + ay @ ay)
+    det = abs(float(ax[0] * ay[1] - ax[1] * ay[0]))
+    px_bit = float(np.sqrt(max(0.5 * (fro2 - np.sqrt(max(fro2 ** 2 - 4.0 * det ** 2, 0.0))), 0.0)))
+    if px_bit < cfg.min_px_per_bit:
+        return None                              # too foreshortened / too small: keep the detection
+    margin_bits = min(cfg.margin_bits, (cfg.quiet_bits * px_bit - cfg.guard_px) / px_bit)
+    margin_bits = max(margin_bits, 1.0 / ppb)   # at least one template pixel of white
+    sigma, level = cfg.template_blur_px, 1.0
+    if cfg.adapt == "pre":                      # the template is made after the fit below
+        S, c_tpl = _template_geometry(n, ppb, margin_bits)
+    else:
+        tpl, c_tpl = tag_template(bits, ppb, margin_bits, sigma * scale)
+        S = tpl.shape[0]
+    H0 = cv2.getPerspectiveTransform(c_tpl.astype(np.float32), quad.astype(np.float32))
+    # crop the image region that the template covers (+ a border for the warp's motion)
+    box = np.array([[-0.5, -0.5], [S - 0.5, -0.5], [S - 0.5, S - 0.5], [-0.5, S - 0.5]],
+                   np.float32)
+    foot = cv2.perspectiveTransform(box[None], H0)[0]
+    pad = 4 + cfg.gauss_filt_size          # [px] room for the warp to move
+    x0 = int(np.floor(foot[:, 0].min() - pad))
+    y0 = int(np.floor(foot[:, 1].min() - pad))
+    x1 = int(np.ceil(foot[:, 0].max() + pad)) + 1
+    y1 = int(np.ceil(foot[:, 1].max() + pad)) + 1
+    h, w = img.shape
+    if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+        return None                              # tag at the image border: keep the detection
+    crop = np.ascontiguousarray(img[y0:y1, x0:x1], dtype=np.float32)
+    T = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+    warp = (T @ H0).astype(np.float32)
+    warp /= warp[2, 2]
+    # a template with the blur and margin brightness of this image (a mismatch of either
+    # biases the fitted tag size, measured ~0.05 px per corner): fitted at the initial corners
+    # ("pre") or after a first alignment ("post", slower)
+    steps = {"none": ("ecc",), "pre": ("fit", "ecc"), "post": ("ecc1", "fit", "ecc")}[cfg.adapt]
+    for step in steps:
+        if step == "fit":
+            warped = cv2.warpPerspective(crop, warp, (S, S),
+                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            key = (np.ascontiguousarray(bits, bool).tobytes(), n, ppb,
+                   int(round(margin_bits * ppb)))
+            sig_tpl, level = _fit_appearance(warped, _candidates(*key))
+            sigma = sig_tpl / scale
+            if sigma > cfg.max_blur_px:
+                return None                      # motion blur: keep the detection
+            tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level)
+            continue
+        iters = cfg.first_iter if step == "ecc1" else cfg.max_iter
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(cfg.eps))
+        try:
+            rho, warp = cv2.findTransformECC(tpl, crop, warp, cv2.MOTION_HOMOGRAPHY, crit, None,
+                                             int(cfg.gauss_filt_size))
+        except cv2.error:
+            return None                          # did not converge (e.g. flat or occluded crop)
+        if not np.all(np.isfinite(warp)) or rho < cfg.min_rho:
+            return None
+    Ti = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+    out = cv2.perspectiveTransform(c_tpl[None].astype(np.float64),
+                                   Ti @ warp.astype(np.float64))[0]
+    return out, float(rho), float(sigma), float(level)
+
+
+def _local_lens(camera, c: np.ndarray):
+    """(normalised coordinates (4, 2) of the corners c (4, 2) [px], J (2, 2) [px]: the lens's
+    Jacobian d(uv)/d(xy) over the tag), or (None, None) outside the model's domain. J is the
+    least-squares affine fit of the pixels on the normalised coordinates (the lens's secant over
+    the tag: as good as the tangent here, and no projection call)."""
+    xy, ok = camera.normalize(c)
+    if not np.all(ok):
+        return None, None
+    X = np.column_stack([xy - xy.mean(0), np.ones(4)])
+    sol, *_ = np.linalg.lstsq(X, c, rcond=None)
+    J = sol[:2].T
+    if not np.all(np.isfinite(J)) or abs(np.linalg.det(J)) < 1e-9:
+        return None, None
+    return xy, J
+
+
+def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of maps (H, W, 2) at points q (N, 2) [px, inside the map]."""
+    x, y = q[:, 0], q[:, 1]
+    x0 = np.clip(np.floor(x).astype(int), 0, maps.shape[1] - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, maps.shape[0] - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    m = maps.astype(np.float64)
+    return ((1 - fx) * (1 - fy) * m[y0, x0] + fx * (1 - fy) * m[y0, x0 + 1]
+            + (1 - fx) * fy * m[y0 + 1, x0] + fx * fy * m[y0 + 1, x0 + 1])
+
+
+def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
+                   camera=None, undistort: bool = True,
+                   config: EccConfig = EccConfig()) -> EccResult | None:
+    """Refine one tag's corners by aligning its bitmap to the image.
+
+    gray: (H, W) uint8 (or float) image; corners_px: (4, 2) [px, OpenCV centres, pupil order]
+    the detected corners (start of the search); bits: (n, n) bool tag pattern inside the outer
+    edge of the black border, True = white, row 0 at the top of the upright tag
+    (``synth.tags.tag36h11_bits``); camera: ``camera.Camera`` of the image (None = align in
+    the raw image, ignoring distortion, no corners_norm); undistort: with a camera, align in the
+    local undistorted view (True) or in the raw image (False: about half the cost; for small
+    tags, whose edges the lens hardly bends, as accurate: measured 0.049 vs 0.047 px median on
+    30-60 px tags, 0.084 vs 0.063 on 60-110 px), corners_norm then from the detected corners'
+    normalised coordinates moved by the local lens Jacobian. Returns None for the refusals
+    listed in the module docstring; the caller then keeps the detected corners.
+    """
+    import cv2
+
+    c = np.asarray(corners_px, float).reshape(4, 2)
+    if camera is None or not undistort:
+        xy = J = None
+        if camera is not None:
+            xy, J = _local_lens(camera, c)
+            if J is None:
+                return None
+        r = _ecc(gray, c, bits, config)
+        if r is None:
+            return None
+        out, rho, sigma, level = r
+        # corners move by < max_move_px: the lens's Jacobian over the tag maps the move to the
+        # normalised plane (measured on clean4k: <= 0.005 px, median 0.0004 px, from an exact
+        # normalize of the refined corners, which would cost another 0.3 ms)
+        norm = None if J is None else xy + (out - c) @ np.linalg.inv(J).T
+    else:
+        # local undistorted view around the tag: view pixel p <-> normalised xy with
+        # p = J (xy - xy_c) + p0, J ~ the lens's Jacobian d(uv)/d(xy) over the tag. An affine
+        # image of the undistorted plane, so a plane still maps by a homography, and it matches
+        # the raw image to first order (same pixel density and blur in every direction).
+        xy, J = _local_lens(camera, c)
+        if J is None:
+            return None
+        xy_c = xy.mean(0)
+        Ji = np.linalg.inv(J)
+        n = bits.shape[0]
+        edge_px = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
+        margin = ((min(config.margin_bits, config.quiet_bits) + 0.5) * float(edge_px.mean()) / n
+                  + 6 + config.gauss_filt_size)
+        # the lens map is smooth: exact projections on a coarse grid (every _MAP_STEP px of the
+        # view), bilinearly interpolated by cv2.resize (error ~ step^2/8 * u'' < 2e-3 px for
+        # GoPro-like distortion; 16x fewer projections). Coarse sample i sits at view pixel
+        # (i + 0.5) * step - 0.5 (cv2.resize's pixel-area alignment); the view gets one extra
+        # step of border where resize would only replicate.
+        k = _MAP_STEP
+        pq = (xy - xy_c) @ J.T                          # corners in the view, origin at p0
+        p0 = -pq.min(0) + margin + k
+        quad = pq + p0
+        nc = (np.ceil((quad.max(0) + margin + k) / k).astype(int) + 1)
+        gx, gy = np.meshgrid((np.arange(nc[0]) + 0.5) * k - 0.5,
+                             (np.arange(nc[1]) + 0.5) * k - 0.5)
+        g = (np.column_stack([gx.ravel(), gy.ravel()]) - p0) @ Ji.T + xy_c
+        uv, okp = camera.project(np.column_stack([g, np.ones(len(g))]))
+        if not np.all(okp):
+            return None
+        h, w = gray.shape
+        if (uv[:, 0].min() < 0 or uv[:, 1].min() < 0 or uv[:, 0].max() > w - 1
+                or uv[:, 1].max() > h - 1):
+            return None                          # patch leaves the image: keep the detection
+        coarse = uv.reshape(nc[1], nc[0], 2).astype(np.float32)
+        maps = cv2.resize(coarse, (int(nc[0]) * k, int(nc[1]) * k), interpolation=cv2.INTER_LINEAR)
+        view = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
+        r = _ecc(view, quad, bits, config)
+        if r is None:
+            return None
+        q, rho, sigma, level = r
+        norm = (q - p0) @ Ji.T + xy_c
+        # back to raw pixels through the view's own map (bilinear; < 2e-3 px from an exact
+        # projection, see above, and a projection call less)
+        out = _sample(maps, q)
+    moved = float(np.linalg.norm(out - c, axis=1).max())
+    if moved > config.max_move_px:
+        return None
+    return EccResult(out, norm, rho, moved, sigma, level)

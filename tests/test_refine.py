@@ -1,0 +1,237 @@
+"""Photometric corner refinement (ECC alignment of the tag bitmap): geometry, accuracy, rejection,
+the TagDetector hook, an end-to-end run on a CLI-made recording and real images."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mocap_gt.camera import Camera, pinhole_camera
+from mocap_gt.detect import TagDetector
+from mocap_gt.geometry import invert
+from mocap_gt.refine import EccConfig, refine_tag_ecc, tag_template
+from mocap_gt.rig import Rig, cube_tags
+from mocap_gt.synth.render import Patch, Renderer, UniformTexture, tag_texture
+from mocap_gt.synth.rig import _cube_faces
+from mocap_gt.synth.tags import tag36h11_bits
+from mocap_gt.synth.trajectory import look_at
+
+REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+# GoPro-like distortion on a small image (the tag edges bow by ~1 px over 200 px near the corners)
+WIDE = Camera("pinhole-radtan", (450.0, 449.5, 480.95, 267.6), (-0.25, 0.07, 2e-4, -3e-4), (960, 540))
+
+
+def _rig(edge=0.15, size=0.13):
+    faces = dict(zip(("+x", "-x", "+y", "-y", "+z", "-z"), range(6)))
+    return Rig(None, "tag36h11", cube_tags(edge, faces, size), np.eye(4), cube_edge=edge)
+
+
+def _err(a, b) -> float:
+    """Mean corner distance [px]."""
+    return float(np.linalg.norm(np.asarray(a) - np.asarray(b), axis=1).mean())
+
+
+def _render_cube(cam, T_cam_cube, rig, blur=0.7, noise=1.5, seed=0):
+    """Grey uint8 image of the rig's cube (exact ray-traced renderer) + true corners per id."""
+    r = Renderer(cam)
+    edge = rig.cube_edge
+    patches = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.04),
+                T_cam_cube @ t.T_cube_tag) for t in rig.tags]
+    patches += [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n),
+                 T_cam_cube @ T) for n, T in _cube_faces(edge)]
+    img = np.full((cam.height, cam.width), 0.35, np.float32)
+    res = r.render(img, patches, (), (0.3, 0.2, 1.0))
+    x0, y0, x1, y1 = res.region
+    img[y0:y1, x0:x1] = res.image
+    g = cv2.GaussianBlur(img * 255.0, (0, 0), blur)
+    g += np.random.default_rng(seed).normal(0.0, noise, g.shape).astype(np.float32)
+    truth = {}
+    for t in rig.tags:
+        uv, _ = cam.project(t.corners_cube() @ T_cam_cube[:3, :3].T + T_cam_cube[:3, 3])
+        truth[t.id] = uv
+    return np.clip(g + 0.5, 0, 255).astype(np.uint8), truth
+
+
+def _planar_tag(tag_id, quad, size=(200, 180), blur=0.8, noise=1.0, seed=0, ss=16):
+    """A tag on white paper whose black corners are at quad (4, 2) [px, pupil order], pinhole
+    (a plain homography), area-sampled by ss x ss supersampling."""
+    tpl, c = tag_template(tag36h11_bits(tag_id), 64, 2.0)
+    q = (np.asarray(quad, float) + 0.5) * ss - 0.5
+    H = cv2.getPerspectiveTransform(c.astype(np.float32), q.astype(np.float32))
+    w, h = size
+    big = cv2.warpPerspective(tpl * 0.84 + 0.06, H, (w * ss, h * ss), flags=cv2.INTER_LINEAR,
+                              borderValue=0.9)
+    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA) * 255.0
+    img = cv2.GaussianBlur(img, (0, 0), blur) if blur else img
+    img += np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def _quad(centre, half, angle, squash=0.85):
+    a = angle + np.array([0.75, 0.25, -0.25, -0.75]) * np.pi   # BL, BR, TR, TL (y down)
+    return np.asarray(centre) + half * np.column_stack([np.cos(a), -np.sin(a) * squash])
+
+
+# ------------------------------------------------------------------------------------ template
+def test_template_geometry_bits_and_margin():
+    bits = tag36h11_bits(7)
+    tpl, c = tag_template(bits, 4, 0.5, margin_level=0.7)
+    assert tpl.shape == (36, 36)                      # 8 bits x 4 px + 2 x 2 px margin
+    # black-square corners on pixel boundaries, OpenCV centres: BL, BR, TR, TL of the upright tag
+    np.testing.assert_allclose(c, [[1.5, 33.5], [33.5, 33.5], [33.5, 1.5], [1.5, 1.5]])
+    centres = tpl[2 + 4 * np.arange(8)[:, None] + 2, 2 + 4 * np.arange(8)[None, :] + 2]
+    np.testing.assert_array_equal(centres, np.where(bits, 1.0, 0.0))   # row 0 = top of the tag
+    assert np.all(tpl[:2] == np.float32(0.7)) and np.all(tpl[:, -2:] == np.float32(0.7))
+
+
+# ---------------------------------------------------------------------------------- accuracy
+@pytest.mark.parametrize("half", [22.0, 40.0])
+def test_recovers_a_known_homography_from_perturbed_corners(half):
+    rng = np.random.default_rng(3)
+    for trial in range(3):
+        quad = _quad([100.3 + trial, 90.6], half, rng.uniform(0, 2 * np.pi))
+        img = _planar_tag(11, quad, seed=trial)
+        start = quad + rng.normal(0.0, 0.35, (4, 2))
+        r = refine_tag_ecc(img, start, tag36h11_bits(11))
+        assert r is not None
+        assert _err(r.corners_px, quad) < 0.05, (trial, _err(r.corners_px, quad))
+        assert _err(r.corners_px, quad) < 0.25 * _err(start, quad)
+        assert r.rho > 0.95 and 0.5 < r.blur_px < 1.6   # image blur 0.8 px + pixel area
+
+
+def test_undistorted_view_removes_the_lens_bias_of_a_big_tag():
+    """Big tags (~140 px) through a wide lens: their edges are curved, a homography in the raw
+    image cannot fit them; in the local undistorted view it is exact."""
+    rig = _rig()
+    T = invert(look_at([0.40, -0.05, 0.30], [0.0, 0.0, 0.0]))
+    T[:3, 3] += [0.0, 0.10, 0.0]
+    img, truth = _render_cube(WIDE, T, rig)
+    det = TagDetector(WIDE, rig, roi=False, refine="none").detect(img)
+    big = max(det, key=lambda d: np.ptp(d.corners_px, axis=0).max())
+    assert np.ptp(big.corners_px, axis=0).max() > 90
+    bits = tag36h11_bits(big.tag_id)
+    cfg = EccConfig(quiet_bits=1.0 / 1.3)             # 1 cm of white around a 13 cm tag
+    und = refine_tag_ecc(img, big.corners_px, bits, camera=WIDE, config=cfg)
+    raw = refine_tag_ecc(img, big.corners_px, bits, config=cfg)
+    assert und is not None and raw is not None
+    e_und, e_raw = _err(und.corners_px, truth[big.tag_id]), _err(raw.corners_px, truth[big.tag_id])
+    assert e_und < 0.06, e_und
+    assert e_und < 0.5 * e_raw, (e_und, e_raw)
+    # corners_norm are the undistorted coordinates of corners_px
+    xy, _ = WIDE.normalize(und.corners_px)
+    np.testing.assert_allclose(und.corners_norm, xy, atol=2e-3 / 450.0)
+
+
+# --------------------------------------------------------------------------------- rejection
+def test_rejects_what_it_cannot_fit():
+    quad = _quad([100.0, 90.0], 30.0, 0.3)
+    bits = tag36h11_bits(11)
+    flat = np.full((180, 200), 128, np.uint8)
+    assert refine_tag_ecc(flat, quad, bits) is None                     # nothing to align
+    img = _planar_tag(11, quad, blur=0.0, noise=0.0)
+    k = np.zeros((1, 15), np.float32)
+    k[0, :] = 1.0 / 15                                                  # 15 px motion blur
+    smeared = cv2.filter2D(img, -1, k)
+    assert refine_tag_ecc(smeared, quad, bits) is None                  # blur model does not fit
+    assert refine_tag_ecc(img[:100], quad, bits) is None                # tag leaves the image
+    tiny = _quad([100.0, 90.0], 14.0, 0.3, squash=0.5)                  # 10 px sides
+    assert refine_tag_ecc(_planar_tag(11, tiny), tiny, bits) is None
+    ok = refine_tag_ecc(img, quad + 0.3, bits)
+    assert ok is not None and ok.moved_px < 1.0
+    far = refine_tag_ecc(img, quad + 0.3, bits, config=EccConfig(max_move_px=0.1))
+    assert far is None                                                  # moved more than allowed
+
+
+# ----------------------------------------------------------------------- TagDetector hook
+@pytest.mark.parametrize("raw_below", [110.0, 0.0], ids=["raw", "view"])
+def test_detector_refine_is_more_accurate_and_consistent(raw_below):
+    rig = _rig()
+    errs = {"none": [], "ecc": []}
+    rng = np.random.default_rng(5)
+    for trial in range(3):
+        eye = np.array([1.0, rng.normal() * 0.4, 0.4 + rng.normal() * 0.2])
+        T = invert(look_at(eye / np.linalg.norm(eye) * 1.6, rng.normal(size=3) * 0.02))
+        img, truth = _render_cube(WIDE, T, rig, seed=trial)
+        for mode in errs:
+            dets = TagDetector(WIDE, rig, roi=False, refine=mode, curvature=False,
+                               refine_raw_below_px=raw_below).detect(img)
+            assert dets
+            for d in dets:
+                errs[mode].append(_err(d.corners_px, truth[d.tag_id]))
+                xy, _ = WIDE.normalize(d.corners_px)
+                np.testing.assert_allclose(d.corners_norm, xy, atol=3e-3 / 450.0)
+    med = {m: float(np.median(v)) for m, v in errs.items()}
+    assert med["ecc"] < 0.8 * med["none"], med
+    assert med["ecc"] < 0.1, med
+    with pytest.raises(ValueError):
+        TagDetector(WIDE, rig, refine="subpixel")
+
+
+def test_detector_default_is_ecc_and_big_tags_keep_pupil_corners():
+    rig = _rig()
+    assert TagDetector(WIDE, rig).refine == "ecc"
+    T = invert(look_at([0.35, -0.2, 0.25], [0.0, 0.0, 0.0]))
+    img, _ = _render_cube(WIDE, T, rig)
+    a = TagDetector(WIDE, rig, roi=False, refine="none").detect(img)
+    b = TagDetector(WIDE, rig, roi=False, refine="ecc", refine_below_px=1.0).detect(img)
+    assert len(a) >= 2
+    assert [d.tag_id for d in a] == [d.tag_id for d in b]
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.corners_px, y.corners_px)
+
+
+# ------------------------------------------------------------------------------ end to end
+def test_end_to_end_on_a_cli_recording(synth_rig_small):
+    """Recording made by `mocap-gt synth rig` (640x360, noise, blur, H.264): the refined corners
+    are closer to the truth than the detector's."""
+    import json
+
+    from mocap_gt.kalibr import read_camchain
+    from mocap_gt.rig import load_rig
+    from mocap_gt.video import VideoReader
+
+    rec = synth_rig_small
+    cam = read_camchain(rec / "camchain.yaml")
+    rig = load_rig(rec / "rig.yaml")
+    gt = {f["index"]: f for f in json.loads((rec / "gt.json").read_text())["frames"]}
+    dets = {m: TagDetector(cam, rig, refine=m) for m in ("none", "ecc")}
+    errs = {m: [] for m in dets}
+    refined = 0
+    with VideoReader(rec / "video.mp4") as vr:
+        for fr in vr.frames(gray=True):
+            T = np.array(gt[fr.index]["T_cam_cube"], float).reshape(4, 4)
+            out = {m: {d.tag_id: d for d in det.detect(fr.image)} for m, det in dets.items()}
+            for tid in set(out["none"]) & set(out["ecc"]):
+                uv, _ = cam.project(rig.tag(tid).corners_cube() @ T[:3, :3].T + T[:3, 3])
+                for m in dets:
+                    errs[m].append(_err(out[m][tid].corners_px, uv))
+                refined += not np.array_equal(out["none"][tid].corners_px, out["ecc"][tid].corners_px)
+    assert len(errs["none"]) >= 20 and refined >= 10
+    assert np.median(errs["ecc"]) < np.median(errs["none"]), {m: np.median(v) for m, v in errs.items()}
+
+
+# --------------------------------------------------------------------------------- real data
+def test_real_rectified_images_converge_near_pupils_corners():
+    """Real photos (pupil-labs rotation series, rectified, K known; no corner truth): the alignment
+    is accepted on (almost) every frame, correlates well with the real tag and lands within a few
+    tenths of a pixel of pupil's corners (measured median 0.42 px; a half-pixel convention error
+    would put it above 0.6)."""
+    folder = REALDATA / "pupil-labs_apriltags" / "test"
+    if not folder.exists():
+        pytest.skip(f"../shared/realdata not found: {folder}")
+    cam = pinhole_camera(329.8729619143081, 332.94611303946357, 528.0, 396.0, (1056, 792))
+    rig = Rig(None, "tag36h11", cube_tags(0.2, {"+x": 76}, 0.065), np.eye(4))
+    moved, total = [], 0
+    for deg in range(-70, 80, 10):
+        img = cv2.imread(str(folder / f"test_image_rotation_{deg}.png"), cv2.IMREAD_GRAYSCALE)
+        (d,) = TagDetector(cam, rig, roi=False, refine="none").detect(img)
+        total += 1
+        r = refine_tag_ecc(img, d.corners_px, tag36h11_bits(76), camera=cam)
+        if r is None:
+            continue
+        assert r.rho > 0.95, (deg, r.rho)
+        moved.append(r.moved_px)
+    assert len(moved) >= total - 1, (len(moved), total)
+    assert np.median(moved) < 0.6, moved
