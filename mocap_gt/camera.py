@@ -33,6 +33,8 @@ to match cv2.projectPoints / cv2.fisheye.projectPoints to 1e-9 px.
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,6 +58,12 @@ def _as_points(p, dim: int, name: str) -> np.ndarray:
     if a.ndim != 2 or a.shape[1] != dim:
         raise InputError(f"{name} must have shape (N, {dim}), got {np.shape(p)}")
     return a
+
+
+@functools.lru_cache(maxsize=64)
+def _domain_limit(camera, which: str) -> float:
+    """Camera._radtan_max_r2 / _equi_max_theta of a (hashable, immutable) camera, computed once."""
+    return camera._radtan_max_r2_uncached() if which == "r2" else camera._equi_max_theta_uncached()
 
 
 @dataclass(frozen=True)
@@ -152,7 +160,11 @@ class Camera:
     # ---------------------------------------------------------------- distortion helpers
     def _radtan_max_r2(self) -> float:
         """Largest r^2 in which the radial part r (1 + k1 r^2 + k2 r^4) is increasing
-        (radtan8: r N(r^2) / D(r^2) increasing and D > 0)."""
+        (radtan8: r N(r^2) / D(r^2) increasing and D > 0). Cached per distortion (a polynomial
+        root search, ~0.1 ms, on every project/unproject call otherwise)."""
+        return _domain_limit(self, "r2")
+
+    def _radtan_max_r2_uncached(self) -> float:
         if self.model == "pinhole-radtan8":
             return self._rational_max_r2()
         k1, k2 = self.distortion[:2]
@@ -162,7 +174,10 @@ class Camera:
         return min(pos) if pos else np.inf
 
     def _equi_max_theta(self) -> float:
-        """Largest incidence angle [rad] (<= pi/2) in which theta_d(theta) is increasing."""
+        """Largest incidence angle [rad] (<= pi/2) in which theta_d(theta) is increasing (cached)."""
+        return _domain_limit(self, "theta")
+
+    def _equi_max_theta_uncached(self) -> float:
         k1, k2, k3, k4 = self.distortion
         # d theta_d / d theta = 1 + 3k1 t^2 + 5k2 t^4 + 7k3 t^6 + 9k4 t^8, polynomial in s = t^2
         roots = np.roots([9 * k4, 7 * k3, 5 * k2, 3 * k1, 1.0]) if any(self.distortion) else []
