@@ -104,7 +104,11 @@ class TagDetector:
     roi: track the cube with a region of interest (False = always the full frame).
     full_decimate: quad_decimate of full-frame searches.
     upsample_below_px: when the largest tag of the last frame is shorter than this [px], the ROI
-        is upsampled 2x (bicubic) and mildly sharpened before detection.
+        is upsampled 2x (bicubic) and mildly sharpened before detection. 60 px: with the ECC
+        refinement fixing the corners of tags below ``refine_below_px`` on the raw image, the
+        upsampling is only needed to find small tags; measured on two 4K recordings against
+        110 px: detection 12.3 -> 9.5 CPU ms/frame, all frames still labelled, median rotation
+        per band within 0.02 deg of it (all bands <= 0.2 deg).
     decimate_px: otherwise the ROI is decimated by floor(largest tag edge / decimate_px) [px].
     max_decimate: cap of the ROI decimation.
     roi_margin: ROI margin as a fraction of the predicted cube extent [px/px] (0.2 measured
@@ -146,7 +150,7 @@ class TagDetector:
     """
 
     def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
-                 full_decimate: float = 2.0, upsample_below_px: float = 110.0,
+                 full_decimate: float = 2.0, upsample_below_px: float = 60.0,
                  decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.2,
                  roi_min_margin_px: int = 32, keep_lost: int = 10, quad_sigma: float = 0.0,
                  refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
