@@ -132,15 +132,23 @@ def _perturb(T: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def pose_covariance(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, sigma2: float) -> np.ndarray:
     """Covariance (6, 6) of the pose T (4, 4) fitted to obj (N, 3) / norm (N, 2), corner noise
-    variance sigma2 [normalised units^2]: sigma2 * (J^T J)^-1 with J the numerical Jacobian of the
-    residuals in the (dtheta, dt) parametrisation of the module doc."""
-    r0 = _residuals(T, obj, norm)
-    J = np.empty((len(r0), 6))
-    h = 1e-7
-    for i in range(6):
-        d = np.zeros(6)
-        d[i] = h
-        J[:, i] = (_residuals(_perturb(T, d), obj, norm) - r0) / h
+    variance sigma2 [normalised units^2]: sigma2 * (J^T J)^-1 with J the Jacobian of the
+    residuals in the (dtheta, dt) parametrisation of the module doc (see :func:`_perturb`),
+    analytic: for p = R X + t, d p / d dtheta = -[R X]_x, d p / d dt = I, and the residual
+    (p_x / p_z, p_y / p_z) has d/dp = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]."""
+    RX = np.asarray(obj, float) @ T[:3, :3].T
+    p = RX + T[:3, 3]
+    z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
+    n = len(p)
+    D = np.zeros((n, 2, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0 / z
+    D[:, 0, 2] = -p[:, 0] / z ** 2
+    D[:, 1, 2] = -p[:, 1] / z ** 2
+    skew = np.zeros((n, 3, 3))          # -[RX]_x
+    skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
+    J = np.concatenate([D @ skew, D], axis=2).reshape(2 * n, 6)
     try:
         return sigma2 * np.linalg.inv(J.T @ J)
     except np.linalg.LinAlgError:

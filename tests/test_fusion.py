@@ -259,3 +259,25 @@ def test_every_gate_in_use_is_documented():
     assert seen <= set(GATES) and set(GATES) == set(GATE_REASONS)
     assert {"ok", "no-tags", "ambiguous", "reproj", "jump", "uncertain", "outlier"} <= set(GATES)
     assert all(len(v) > 20 for v in GATE_REASONS.values())
+
+
+def test_pose_covariance_jacobian_matches_finite_differences():
+    """The analytic Jacobian in pose_covariance equals central differences of the residuals in
+    the (dtheta, dt) left perturbation."""
+    from mocap_gt import geometry as geo
+    from mocap_gt.fusion import _perturb, _residuals, pose_covariance
+
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        obj = rng.uniform(-0.08, 0.08, (12, 3))
+        T = geo.T_from_rvec(rng.normal(size=3) * 0.5, [*rng.uniform(-1, 1, 2), rng.uniform(1, 6)])
+        p = geo.transform_points(T, obj)
+        norm = p[:, :2] / p[:, 2:] + rng.normal(size=(12, 2)) * 1e-4
+        J = np.empty((24, 6))
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = 1e-6
+            J[:, i] = (_residuals(_perturb(T, d), obj, norm) - _residuals(_perturb(T, -d), obj, norm)) / 2e-6
+        ref = 1e-6 * np.linalg.inv(J.T @ J)
+        cov = pose_covariance(T, obj, norm, 1e-6)
+        assert np.allclose(cov, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
