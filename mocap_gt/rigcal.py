@@ -1,14 +1,26 @@
 """Bundle self-calibration of the tag poses on the cube (``mocap-gt rig calibrate``).
 
 From frames where several tags are seen together, a bundle adjustment over all their corners
-estimates each tag's true pose on the cube, T_cube_tag, while one reference tag is held at its
-nominal pose (so the calibrated cube frame stays aligned with the nominal one and the rig's
-T_object_cube still applies). Unknowns: a 6-vector per non-reference tag (rotation vector
-[rad] and translation [m] of the correction, applied in the tag frame:
-``T_cube_tag = T_nominal @ [R(dr) | dt]``) and a 6-vector per frame (an increment of T_cam_cube
-on its joint-PnP initial value, rotation on the cube side). Residuals: reprojection of every corner in undistorted normalised coordinates,
-multiplied by the focal length (so the robust loss scale is in px). ``scipy.optimize.
-least_squares`` (trust-region reflective) with the sparse Jacobian pattern and a Huber loss.
+estimates each tag's true pose on the cube, T_cube_tag. Unknowns: per tag a correction in the
+tag frame, ``T_cube_tag = T_nominal @ [R(dr) | dt]`` -- by default (``tag_motion="in-plane"``)
+only the turn about the face normal and the shift within the face (3 unknowns: a printed tag
+glued on a flat face cannot tilt off it or sink into it), else (``"free"``) a full rotation
+vector [rad] and translation [m] -- and a 6-vector per frame (an increment of T_cam_cube on its
+joint-PnP initial value, rotation on the cube side). Residuals: reprojection of every corner in
+undistorted normalised coordinates, multiplied by the focal length (so the robust loss scale is
+in px) and by cos(viewing angle)^view_weight. ``scipy.optimize.least_squares`` (trust-region
+reflective) with the sparse Jacobian pattern and a Huber loss.
+
+The cube frame (gauge): with in-plane tags on three non-parallel faces the nominal face planes
+fix it by themselves (no tag is held); otherwise one reference tag is held at its nominal pose
+during the adjustment. Afterwards ``gauge`` moves the whole layout (see :func:`calibrate_rig`)
+so the rig's T_object_cube still applies.
+
+Why in-plane by default (measured, scripts/rigcal_check.py, 4K synth recordings with in-plane
+gluing errors of 3 mm / 2 deg): with free tags the adjustment fits the corners better than the
+true layout does (0.138 vs 0.144 px) by tilting the tags and sinking them into their faces
+(0.1 deg tilts, 0.26 mm), so pairwise tag errors stay 0.1-0.2 deg; in-plane tags leave
+0.02-0.08 deg and, with the viewing-angle weight, 0.02-0.04 deg.
 """
 from __future__ import annotations
 
@@ -48,6 +60,7 @@ class RigCalibration:
     n_frames: int
     n_observations: int
     gauge: str = "reference"
+    tag_motion: str = "free"
 
 
 def _frame_obs(rig, detections) -> list:
@@ -57,7 +70,8 @@ def _frame_obs(rig, detections) -> list:
 
 def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                   min_tags: int = 2, max_frames: int = 400, huber_px: float = 1.0,
-                  max_reproj_px: float = 20.0, gauge: str = "planes") -> RigCalibration:
+                  max_reproj_px: float = 20.0, gauge: str = "planes",
+                  tag_motion: str = "in-plane", view_weight: float = 2.0) -> RigCalibration:
     """Bundle-adjust the tag poses of ``rig``.
 
     camera: ``camera.Camera`` (focal length for the px scale). rig: ``rig.Rig`` (nominal).
@@ -66,22 +80,30 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     min_tags: frames with fewer tags are ignored; max_frames: evenly subsampled above this.
     huber_px: robust loss scale [px]; max_reproj_px: frames whose nominal-rig fit is worse are
     dropped (false detections).
-    gauge (default "planes", measured best): "reference" keeps the reference tag at its nominal pose (the cube frame is that tag's
-    nominal placement); "all" moves the whole calibrated layout by the rigid transform that best
-    aligns all calibrated tag corners with their nominal positions (Kabsch, least squares), so
-    the cube frame follows the average of the tags instead of one tag's gluing error;
-    "planes" aligns only along the nominal face normals (point-to-plane least squares): tags are
-    glued flat on their faces, so a gluing error shifts and turns a tag mostly *within* its face,
-    and the face planes of the calibrated layout pin the cube frame down better than the tags'
-    in-plane positions (needs tags on three non-parallel faces, else "reference" is used).
-    Measured on a 4K synth recording with 3 mm / 2 deg gluing errors (5 faces seen): the
-    calibrated tag poses were 0.9-1.3 mm / 0.3-0.6 deg from the truth with "planes",
-    0.5-1.9 mm / 0.5-1.0 deg with "all", 1.5-3.8 mm / 1.0 deg with "reference" (nominal:
-    1.6-2.9 mm / 1.1-1.8 deg); the relative layout is the same in all three.
+    gauge (default "planes"): how the calibrated cube frame is tied to the nominal one.
+    "planes": the calibrated layout lies on the nominal face planes (with in-plane tags on three
+    non-parallel faces this holds by construction; with free tags the layout is aligned to the
+    planes by point-to-plane least squares), so in-plane gluing errors of all tags, the
+    reference's included, are resolved as the truth resolves them; "reference": the reference
+    tag keeps its nominal pose (the cube frame is that tag's nominal placement); "all": the
+    rigid transform that best aligns all calibrated tag corners with their nominal positions
+    (Kabsch), i.e. the cube frame follows the average of the tags.
+    tag_motion: "in-plane" (default; 3 unknowns per tag, see the module docstring) or "free"
+    (6 unknowns). With in-plane tags seen on fewer than three non-parallel faces the face
+    planes do not fix the cube frame: falls back to "free" with gauge "reference" (warning).
+    view_weight: exponent of the cosine of the viewing angle (tag normal vs line of sight, from
+    the nominal fit) weighting each tag observation's residuals (default 2, 0 = unweighted):
+    corners of strongly foreshortened tags are located worse. Measured on five 4K synth
+    recordings (one with gluing errors, four calibrated from a rig perturbed by 3 mm / 2 deg
+    in-plane errors): largest pairwise tag rotation error 0.085/0.042/0.12/0.10/0.031 deg
+    with 0, 0.024/0.040/0.021/0.031/0.033 deg with 2 (1 was between, 3 and 4 no better).
+    Returns reprojection RMS [px] (unweighted) with the nominal and the calibrated rig.
     Raises CalibrationError when the tags are not connected.
     """
     if gauge not in ("reference", "all", "planes"):
         raise ValueError(f"gauge must be 'reference', 'all' or 'planes', got {gauge!r}")
+    if tag_motion not in ("in-plane", "free"):
+        raise ValueError(f"tag_motion must be 'in-plane' or 'free', got {tag_motion!r}")
     f_px = float(np.mean(np.diag(np.asarray(camera.K))[:2]))
     tags = {t.id: t for t in rig.tags}
     usable = []
@@ -113,8 +135,27 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
             if s & linked and not s <= linked:
                 linked |= s
                 changed = True
-    free = sorted(i for i in counts if i != reference and i in linked)
     unlinked = sorted(set(counts) - linked)
+    normals_linked = np.array([tags[i].T_cube_tag[:3, 2] for i in sorted(linked)])
+    three_faces = np.linalg.matrix_rank(normals_linked, tol=0.1) >= 3
+    if tag_motion == "in-plane" and not three_faces:
+        import warnings
+        warnings.warn("tags seen on fewer than three non-parallel faces: the face planes do not "
+                      "fix the cube frame, so the tags are adjusted freely (6 unknowns each) "
+                      "with the reference tag held at its nominal pose",
+                      RuntimeWarning, stacklevel=2)
+        tag_motion, gauge = "free", "reference"
+    if gauge == "planes" and not three_faces:
+        import warnings
+        warnings.warn("gauge 'planes' needs calibrated tags on three non-parallel faces: "
+                      "the reference tag is held at its nominal pose instead",
+                      RuntimeWarning, stacklevel=2)
+        gauge = "reference"
+    # in-plane tags on three non-parallel faces: the nominal face planes fix the cube frame by
+    # themselves, so no tag is held (the reference is adjusted like the others; the gauge is
+    # applied afterwards as a rigid motion of the whole layout)
+    hold_reference = tag_motion == "free"
+    free = sorted(i for i in counts if i in linked and not (hold_reference and i == reference))
     # initial per-frame poses from the nominal rig
     poses, obs = [], []
     for dets in usable:
@@ -130,14 +171,23 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
         poses.append(T)
         for d in dets:
             if d.tag_id in linked:
-                obs.append((fi, d.tag_id, np.asarray(d.corners_norm, float)))
+                # cosine of the viewing angle (tag normal vs line of sight) in the nominal fit
+                T_cam_tag = T @ tags[d.tag_id].T_cube_tag
+                view_cos = -T_cam_tag[:3, 2] @ T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
+                obs.append((fi, d.tag_id, np.asarray(d.corners_norm, float), view_cos))
     if not poses or not free:
         raise CalibrationError("not enough frames with several connected tags to calibrate")
     n_f, n_t = len(poses), len(free)
+    # unknowns per tag: "free" = rotation vector [rad] + translation [m] of the correction in the
+    # tag frame; "in-plane" = turn about the face normal [rad] + shift along tag x, y [m]
+    k_t = 6 if tag_motion == "free" else 3
     tag_col = {tid: k for k, tid in enumerate(free)}
     fi = np.array([o[0] for o in obs])
     tid = np.array([o[1] for o in obs])
     norm = np.array([o[2] for o in obs])                      # (M, 4, 2)
+    # corners of a foreshortened tag are located worse (and with a bias along the short
+    # direction): each observation's residuals are weighted by cos(viewing angle)^view_weight
+    w_obs = np.clip(np.array([o[3] for o in obs]), 0.05, 1.0) ** view_weight   # (M,)
     corners_tag = np.array([tags[i].corners_tag() for i in tid])   # (M, 4, 3)
     T_nom = np.array([tags[i].T_cube_tag for i in tid])         # (M, 4, 4)
     tcol = np.array([tag_col.get(i, -1) for i in tid])
@@ -147,14 +197,21 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     # keeps rotation and translation nearly uncorrelated, which the trust-region steps need
     R0 = np.array([T[:3, :3] for T in poses])
     t0 = np.array([T[:3, 3] for T in poses])
-    x0 = np.zeros(6 * n_t + 6 * n_f)
+    x0 = np.zeros(k_t * n_t + 6 * n_f)
+
+    def tag_six(p):
+        """(n, k_t) tag unknowns -> (n, 6) rotation vector [rad] + translation [m]."""
+        if k_t == 6:
+            return p
+        z = np.zeros((len(p), 1))
+        return np.hstack([z, z, p[:, :1], p[:, 1:3], z])
 
     def unpack(x):
-        dt = x[:6 * n_t].reshape(n_t, 6)
-        fp = x[6 * n_t:].reshape(n_f, 6)
+        dt = tag_six(x[:k_t * n_t].reshape(n_t, k_t))
+        fp = x[k_t * n_t:].reshape(n_f, 6)
         return dt, fp
 
-    def residuals(x):
+    def residuals(x, weighted=True):
         dt, fp = unpack(x)
         # corner positions in the cube frame
         R_corr = np.tile(np.eye(3), (len(tid), 1, 1))
@@ -168,23 +225,31 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
         R_f = R0[fi] @ Rotation.from_rotvec(fp[fi, :3]).as_matrix()
         p_cam = np.einsum("mij,mkj->mki", R_f, p_cube) + (t0[fi] + fp[fi, 3:])[:, None, :]
         z = np.maximum(p_cam[..., 2:3], 1e-9)
-        return ((p_cam[..., :2] / z - norm) * f_px).ravel()
+        r = (p_cam[..., :2] / z - norm) * f_px
+        return (r * w_obs[:, None, None] if weighted else r).ravel()
 
-    # sparsity: observation m (8 residuals) depends on its frame's 6 and its tag's 6 unknowns
+    # sparsity: observation m (8 residuals) depends on its frame's 6 and its tag's k_t unknowns
     S = lil_matrix((8 * len(obs), len(x0)), dtype=np.int8)
     for m in range(len(obs)):
         rows = slice(8 * m, 8 * m + 8)
-        c0 = 6 * n_t + 6 * fi[m]
+        c0 = k_t * n_t + 6 * fi[m]
         S[rows, c0:c0 + 6] = 1
         if tcol[m] >= 0:
-            S[rows, 6 * tcol[m]:6 * tcol[m] + 6] = 1
-    r0 = residuals(x0)
+            S[rows, k_t * tcol[m]:k_t * tcol[m] + k_t] = 1
+    r0 = residuals(x0, weighted=False)
     # plain least squares converges in a few steps from the nominal rig; the robust (Huber)
-    # pass then down-weights the corners that do not fit (bad detections)
-    sol = least_squares(residuals, x0, jac_sparsity=S, method="trf", max_nfev=100)
-    sol = least_squares(residuals, sol.x, jac_sparsity=S, loss="huber", f_scale=huber_px,
-                        method="trf", max_nfev=100)
-    r1 = sol.fun
+    # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
+    # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
+    # unscaled solver stopped at its evaluation limit, 100, before converging on a 4K recording;
+    # scaled: 13 evaluations, 0.2 s)
+    opts = dict(jac_sparsity=S, method="trf", x_scale="jac", max_nfev=500)
+    sol = least_squares(residuals, x0, **opts)
+    sol = least_squares(residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
+    if sol.status == 0:
+        import warnings
+        warnings.warn(f"bundle adjustment stopped after {sol.nfev} evaluations without "
+                      "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
+    r1 = residuals(sol.x, weighted=False)
     dt, _ = unpack(sol.x)
     cal = {}
     for t in rig.tags:
@@ -193,19 +258,15 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
             cal[t.id] = t.T_cube_tag @ geo.make_T(Rotation.from_rotvec(d[:3]).as_matrix(), d[3:])
         elif t.id == reference:
             cal[t.id] = t.T_cube_tag
-    if gauge in ("all", "planes"):
+    if gauge == "reference" and not hold_reference:
+        G = tags[reference].T_cube_tag @ geo.invert(cal[reference])
+        cal = {i: G @ T for i, T in cal.items()}
+    elif gauge == "all" or (gauge == "planes" and hold_reference):
         src = np.vstack([geo.transform_points(cal[i], tags[i].corners_tag()) for i in sorted(cal)])
         dst = np.vstack([tags[i].corners_cube() for i in sorted(cal)])
         normals = np.vstack([np.tile(tags[i].T_cube_tag[:3, 2], (4, 1)) for i in sorted(cal)])
-        if gauge == "planes" and np.linalg.matrix_rank(normals, tol=0.1) < 3:
-            import warnings
-            warnings.warn("gauge 'planes' needs calibrated tags on three non-parallel faces: "
-                          "the reference tag is held at its nominal pose instead",
-                          RuntimeWarning, stacklevel=2)
-            gauge = "reference"
-        else:
-            G = _align(src, dst) if gauge == "all" else _align_planes(src, dst, normals)
-            cal = {i: G @ T for i, T in cal.items()}
+        G = _align(src, dst) if gauge == "all" else _align_planes(src, dst, normals)
+        cal = {i: G @ T for i, T in cal.items()}
     new_tags, corr = [], []
     for t in rig.tags:
         if t.id in cal:
@@ -224,7 +285,7 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                       RuntimeWarning, stacklevel=2)
     return RigCalibration(out_rig, int(reference), tuple(corr),
                           float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r1 ** 2))),
-                          n_f, len(obs), gauge)
+                          n_f, len(obs), gauge, tag_motion)
 
 
 def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

@@ -51,7 +51,10 @@ def test_bundle_recovers_tag_placement():
         T = geo.make_T(Rotation.random(random_state=k).as_matrix(),
                        [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.5)])
         frames.append(detections(true, T, 0.3, rng))
-    res = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
+    # the 'true' rig has out-of-plane errors too, so the tags must move freely
+    res = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference", tag_motion="free",
+                        view_weight=0.0)
+    assert res.tag_motion == "free"
     before = relative_errors(nominal, true, 0)
     after = relative_errors(res.rig, true, 0)
     assert max(v[0] for v in before.values()) > 1.5 and max(v[1] for v in before.values()) > 1.0
@@ -111,7 +114,7 @@ def test_rig_calibrate_cli_end_to_end(tmp_path, capsys):
     save_rig(nominal, tmp_path / "rig.yaml")
     rc = main(["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
                "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"),
-               "--reference", "4", "--gauge", "reference", "--no-progress"])
+               "--reference", "4", "--gauge", "reference", "--tag-motion", "free", "--no-progress"])
     out = capsys.readouterr().out
     assert rc == 0, out
     assert "moved [mm]" in out and "(reference)" in out
@@ -147,8 +150,8 @@ def test_gauge_all_aligns_the_layout_to_the_nominal_one():
         T = geo.make_T(Rotation.random(random_state=100 + k).as_matrix(),
                        [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
         frames.append(detections(true, T, 0.2, rng))
-    ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
-    alln = calibrate_rig(CAM, nominal, frames, reference=0, gauge="all")
+    ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference", tag_motion="free")
+    alln = calibrate_rig(CAM, nominal, frames, reference=0, gauge="all", tag_motion="free")
     # same layout (relative poses) ...
     for tid, (mm, deg) in relative_errors(alln.rig, ref.rig, 0).items():
         assert mm < 1e-6 and deg < 1e-6
@@ -184,3 +187,152 @@ def test_gauge_planes_recovers_the_cube_frame_from_in_plane_gluing_errors():
     ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference")
     dt, dr = geo.pose_error(ref.rig.tag(1).T_cube_tag, true.tag(1).T_cube_tag)
     assert dt * 1e3 > 1.0 or np.degrees(dr) > 0.5
+
+
+def in_plane_errors(rig, rng, mm=3.0, deg=2.0, keep=()):
+    """The 'true' rig of tags glued on flat faces: each tag shifted by up to ``mm`` within its
+    face and turned by up to ``deg`` about the face normal (tags in ``keep`` untouched)."""
+    tags = []
+    for t in rig.tags:
+        if t.id in keep:
+            tags.append(t)
+            continue
+        d = geo.make_T(Rotation.from_euler("z", rng.uniform(0.5, 1.0) * deg * rng.choice([-1, 1]),
+                                           degrees=True).as_matrix(),
+                       [*rng.uniform(-mm, mm, 2) * 1e-3, 0.0])
+        tags.append(RigTag(t.id, t.size, t.T_cube_tag @ d))
+    return rig.replace_tags(tags)
+
+
+def random_views(true, n, seed, sigma_px=0.3, dist=(1.0, 2.5)):
+    rng = np.random.default_rng(seed)
+    frames = []
+    for k in range(n):
+        T = geo.make_T(Rotation.random(random_state=seed * 1000 + k).as_matrix(),
+                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(*dist)])
+        frames.append(detections(true, T, sigma_px, rng))
+    return frames
+
+
+def absolute_errors(rig, true):
+    """Per tag (mm, deg) of the calibrated tag pose against the true one (same cube frame)."""
+    out = {}
+    for t in true.tags:
+        dt, dr = geo.pose_error(rig.tag(t.id).T_cube_tag, t.T_cube_tag)
+        out[t.id] = (dt * 1e3, np.degrees(dr))
+    return out
+
+
+def test_in_plane_tags_stay_on_their_faces_and_beat_free_tags():
+    rng = np.random.default_rng(5)
+    nominal = make_rig()
+    true = in_plane_errors(nominal, rng)
+    frames = random_views(true, 150, 5)
+    inp = calibrate_rig(CAM, nominal, frames, view_weight=0.0)
+    free = calibrate_rig(CAM, nominal, frames, tag_motion="free", view_weight=0.0)
+    assert inp.tag_motion == "in-plane" and inp.gauge == "planes"
+    for t in inp.rig.tags:
+        n = nominal.tag(t.id).T_cube_tag
+        # same face normal and same distance of the tag plane from the cube centre
+        np.testing.assert_allclose(t.T_cube_tag[:3, 2], n[:3, 2], atol=1e-12)
+        assert abs(n[:3, 2] @ (t.T_cube_tag[:3, 3] - n[:3, 3])) < 1e-12
+    e_in, e_free = absolute_errors(inp.rig, true), absolute_errors(free.rig, true)
+    # 0.3 px corner noise: in-plane 0.02 deg mean / 0.06 deg worst, free tags 0.04 / 0.07 deg
+    assert max(v[1] for v in e_in.values()) < 0.08 and max(v[0] for v in e_in.values()) < 0.1, e_in
+    mean_in = np.mean([v[1] for v in e_in.values()])
+    mean_free = np.mean([v[1] for v in e_free.values()])
+    assert mean_in < 0.6 * mean_free, (e_in, e_free)
+
+
+def test_view_weight_discounts_foreshortened_tags():
+    """Corners of tags seen at a grazing angle (cos < 0.35) carry a bias (here: a 0.6 px turn
+    about the tag centre in the image); weighting by the viewing angle keeps it out of the
+    calibration (0.095 -> 0.019 deg worst tag error)."""
+    rng = np.random.default_rng(6)
+    nominal = make_rig()
+    true = in_plane_errors(nominal, rng)
+    frames = []
+    for k in range(80):
+        T = geo.make_T(Rotation.random(random_state=600 + k).as_matrix(),
+                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.5)])
+        dets = []
+        for d in detections(true, T, 0.2, rng):
+            T_cam_tag = T @ true.tag(d.tag_id).T_cube_tag
+            cos = -T_cam_tag[:3, 2] @ T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
+            uv = d.corners_px
+            if cos < 0.35:
+                r = uv - uv.mean(0)
+                uv = uv + 0.6 * np.stack([-r[:, 1], r[:, 0]], 1) / np.linalg.norm(r, axis=1, keepdims=True)
+            dets.append(type(d)(d.tag_id, uv, CAM.normalize(uv)[0], 0, 60.0))
+        frames.append(dets)
+    plain = calibrate_rig(CAM, nominal, frames, view_weight=0.0)
+    weighted = calibrate_rig(CAM, nominal, frames)   # default view_weight 2
+    w_plain = max(v[1] for v in absolute_errors(plain.rig, true).values())
+    w_weighted = max(v[1] for v in absolute_errors(weighted.rig, true).values())
+    assert w_weighted < 0.4 * w_plain, (w_plain, w_weighted)
+
+
+def test_reference_gauge_with_in_plane_tags_keeps_the_reference_nominal():
+    rng = np.random.default_rng(7)
+    nominal = make_rig()
+    true = in_plane_errors(nominal, rng)
+    frames = random_views(true, 40, 7)
+    planes = calibrate_rig(CAM, nominal, frames, reference=2)
+    ref = calibrate_rig(CAM, nominal, frames, reference=2, gauge="reference")
+    np.testing.assert_allclose(ref.rig.tag(2).T_cube_tag, nominal.tag(2).T_cube_tag, atol=1e-12)
+    # the same layout, moved as a whole
+    for tid, (mm, deg) in relative_errors(ref.rig, planes.rig, 2).items():
+        assert mm < 1e-6 and deg < 1e-6, (tid, mm, deg)
+    assert geo.pose_error(ref.rig.tag(2).T_cube_tag, planes.rig.tag(2).T_cube_tag)[1] > np.radians(0.3)
+
+
+def test_in_plane_needs_three_faces_else_falls_back_to_free_tags():
+    nominal = make_rig()
+    rng = np.random.default_rng(8)
+    true = in_plane_errors(nominal, rng)
+    frames = [[d for d in f if d.tag_id in (0, 2)] for f in random_views(true, 300, 8)]
+    with pytest.warns(RuntimeWarning, match="fewer than three"):
+        res = calibrate_rig(CAM, nominal, frames, reference=0)
+    assert res.tag_motion == "free" and res.gauge == "reference"
+    np.testing.assert_allclose(res.rig.tag(0).T_cube_tag, nominal.tag(0).T_cube_tag)
+    # the relative pose of the two tags is still recovered
+    assert relative_errors(res.rig, true, 0)[2][1] < 0.1
+
+
+def test_rig_calibrate_cli_defaults_recover_in_plane_gluing_errors(tmp_path, capsys):
+    """End to end on a rendered video: every tag (none held) glued off by up to 3 mm / 2 deg
+    within its face; the default in-plane adjustment with the planes gauge recovers the true
+    tag poses in the nominal cube frame."""
+    from mocap_gt.kalibr import write_camchain
+
+    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
+    rng = np.random.default_rng(9)
+    nominal = make_rig()
+    true = in_plane_errors(nominal, rng)
+    _render_video(tmp_path / "cube.mp4", true, cam)
+    write_camchain(tmp_path / "camchain.yaml", cam)
+    save_rig(nominal, tmp_path / "rig.yaml")
+    rc = main(["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
+               "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert "gauge: planes, tag motion: in-plane" in out
+    cal = load_rig(tmp_path / "cal.yaml")
+    seen = [i for i in cal.ids if not np.allclose(cal.tag(i).T_cube_tag, nominal.tag(i).T_cube_tag)]
+    assert len(seen) >= 5
+    before, after = absolute_errors(nominal, true), absolute_errors(cal, true)
+    assert max(before[i][1] for i in seen) > 1.0
+    assert max(after[i][0] for i in seen) < 0.5 and max(after[i][1] for i in seen) < 0.2, after
+
+
+def test_rig_calibrate_cli_rejects_negative_view_weight(tmp_path, capsys):
+    from mocap_gt.kalibr import write_camchain
+
+    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
+    write_camchain(tmp_path / "camchain.yaml", cam)
+    save_rig(make_rig(), tmp_path / "rig.yaml")
+    (tmp_path / "v.mp4").write_bytes(b"")
+    rc = main(["rig", "calibrate", str(tmp_path / "v.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
+               "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o.yaml"), "--view-weight", "-1"])
+    assert rc == 2 and "--view-weight" in capsys.readouterr().err
+    assert not (tmp_path / "o.yaml").exists()

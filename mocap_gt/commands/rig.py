@@ -2,9 +2,11 @@
 
 rig calibrate: bundle self-calibration of the tag poses on the cube. From the frames of the
 videos where two or more tags are seen together, every tag's pose on the cube is estimated by a
-bundle adjustment over the tag corners (Huber loss; one reference tag held at its nominal pose
-during the adjustment). The calibrated layout is then tied to the nominal cube frame (--gauge,
-default: aligned to the nominal face planes) so the rig's mount T_object_cube still applies.
+bundle adjustment over the tag corners (Huber loss; residuals weighted by the cosine of the
+viewing angle squared). By default each tag may only turn about its face normal and shift
+within its face (a printed tag glued on a flat face; --tag-motion free allows any correction),
+and with tags on three non-parallel faces the nominal face planes fix the cube frame, so the
+rig's mount T_object_cube still applies (--gauge).
 Prints how far each tag was from its nominal pose (translation in mm, rotation in degrees) and
 writes a rig file in the same format with the calibrated tag poses (tags never seen together
 with others keep their nominal pose). Units: metres and quaternions in the rig file.
@@ -28,13 +30,23 @@ def add_arguments(p: argparse.ArgumentParser):
     c.add_argument("--rig", required=True, metavar="RIG", help="nominal rig YAML")
     c.add_argument("--out", required=True, metavar="RIG_CALIBRATED", help="calibrated rig YAML to write")
     c.add_argument("--reference", type=int, default=None, metavar="ID",
-                   help="tag id held at its nominal pose (default: the tag seen with others most often)")
+                   help="reference tag: keeps its nominal pose with --gauge reference and is held "
+                        "during the adjustment of free tags (default: the tag seen with others "
+                        "most often)")
     c.add_argument("--gauge", choices=("reference", "all", "planes"), default="planes",
                    help="how the calibrated cube frame is tied to the nominal one. planes "
                         "(default): the calibrated layout is aligned to the nominal face planes "
                         "(gluing errors lie mostly within a face; needs 3 non-parallel faces, "
                         "else falls back to reference); all: aligned over all tag corners "
                         "(least squares); reference: the reference tag keeps its nominal pose")
+    c.add_argument("--tag-motion", choices=("in-plane", "free"), default="in-plane",
+                   help="unknowns per tag. in-plane (default): turn about the face normal [rad] "
+                        "and shift within the face [m] (3); free: any rotation and translation (6). "
+                        "in-plane needs tags on three non-parallel faces, else falls back to free "
+                        "with the reference gauge")
+    c.add_argument("--view-weight", type=float, default=2.0, metavar="P",
+                   help="residuals of a tag seen at angle a from its normal are weighted by "
+                        "cos(a)^P (default: 2; 0 = unweighted)")
     c.add_argument("--stride", type=int, default=1, metavar="N",
                    help="use every N-th frame (default: 1)")
     c.add_argument("--max-frames", type=int, default=400, metavar="N",
@@ -72,6 +84,8 @@ def run(args) -> int:
     for v in videos:
         if not v.exists():
             raise InputError("video not found", file=v)
+    if not args.view_weight >= 0:
+        raise InputError(f"--view-weight must be >= 0, got {args.view_weight}")
     if args.reference is not None and args.reference not in rig.ids:
         raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
     progress = not args.no_progress and sys.stderr.isatty()
@@ -84,10 +98,11 @@ def run(args) -> int:
         size = (vr.info.width, vr.info.height)
     cam = camera if tuple(camera.resolution) == size else camera.scaled(size)
     res = calibrate_rig(cam, rig, frames, reference=args.reference, max_frames=args.max_frames,
-                        huber_px=args.huber_px, gauge=args.gauge)
+                        huber_px=args.huber_px, gauge=args.gauge, tag_motion=args.tag_motion,
+                        view_weight=args.view_weight)
     out = save_rig(res.rig, Path(args.out))
     print(f"frames used: {res.n_frames} (of {len(frames)}), tag observations: {res.n_observations}, "
-          f"reference tag: {res.reference}, gauge: {res.gauge}")
+          f"reference tag: {res.reference}, gauge: {res.gauge}, tag motion: {res.tag_motion}")
     seen = {c.tag_id for c in res.corrections}
     unseen = sorted(rig.ids - seen)
     if unseen:
