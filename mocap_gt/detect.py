@@ -65,7 +65,7 @@ def _ecc_config(rig, tag):
 class DetectStats:
     """How the last ``detect`` call searched (for logs and the speed measurement)."""
 
-    mode: str                 # "roi" | "full" | "roi+full"
+    mode: str                 # "roi" | "roi+dec" (the ROI again, decimated 2x) | "full" | "roi+full"
     roi: tuple[int, int, int, int] | None   # (x0, y0, x1, y1) [px] of the ROI searched
     decimate: float           # effective quad decimation (0.5 = the ROI was upsampled 2x)
 
@@ -144,6 +144,10 @@ class TagDetector:
         0.14 / 0.10 / 0.14 deg raw vs 0.13 / 0.09 / 0.11 view (both well inside 0.2); raw is
         cheaper (inside the refinement 2.7 vs 3.3 ms/frame on clean4k, measured under load)
         and the throughput budget of the refinement is ~2 ms/frame. Set it to 0 for accuracy.
+    full_every: while the region of a lost cube is kept (``keep_lost`` frames), the full
+        frame is searched on the first missed frame and then on every ``full_every``-th
+        (1 = every missed frame). Measured on a 600-frame 4K recording: the same 586 frames
+        labelled with 3 as with 1, full-frame searches 18 -> 6 (5 ms/frame less detection).
     curvature: correct the corners not refined by ECC for the lens's edge curvature
         (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
         measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
@@ -156,7 +160,7 @@ class TagDetector:
                  refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
                  nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
                  refine_raw_below_px: float = 110.0,
-                 curvature: bool = True):
+                 curvature: bool = True, full_every: int = 3):
         if refine not in ("none", "ecc"):
             raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
@@ -173,6 +177,7 @@ class TagDetector:
         self.keep_lost = int(keep_lost)
         self.subpix = bool(subpix)
         self.curvature = bool(curvature)
+        self.full_every = max(1, int(full_every))
         # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
         self.refine = refine if family == "tag36h11" else "none"
         self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
@@ -258,7 +263,17 @@ class TagDetector:
             roi = (x0, y0, x1, y1)
             raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)
             mode = "roi"
-        if not raw:
+            if not raw and scale > 0.5:
+                # the same region decimated 2x before the full frame (~300 ms at 4K): a
+                # motion-blurred small tag that the upsampled search misses is often found
+                # there (measured on a 4K recording: 40 px tags moving 40 px/frame)
+                scale = 0.5
+                raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)
+                mode = "roi+dec"
+        if not raw and (pred is None or self._missed % self.full_every == 0):
+            # a full-frame search costs ~300 ms at 4K (30x a region): while the region is still
+            # kept (a few frames after the tags were last seen), only every full_every-th
+            # missed frame searches the whole frame
             if pred is not None:
                 mode = "roi+full"
             scale = 1.0 / self.full_decimate
@@ -290,11 +305,11 @@ class TagDetector:
                 r[1], r[2] = c, xy
         dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
                 if np.all(np.isfinite(xy))]
-        self._track(dets, reacquired=mode != "roi")
+        self._track(dets)
         self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
 
-    def _track(self, dets: list[TagDetection], reacquired: bool = False):
+    def _track(self, dets: list[TagDetection]):
         if not dets:
             # keep searching around the last place for a few frames (blur, a tag edge-on)
             self._missed += 1
@@ -302,12 +317,15 @@ class TagDetector:
                 self.reset()
             return
         new = {d.tag_id: d.corners_px for d in dets}
-        if self._last and self._missed == 0 and not reacquired:
-            common = [i for i in new if i in self._last]
-            if common:
-                self._velocity = np.mean([new[i].mean(0) - self._last[i].mean(0) for i in common], 0)
+        common = [i for i in new if i in self._last] if self._last else []
+        if common:
+            # also after a miss or a full-frame search: the displacement since the tags were
+            # last seen, per frame (with zero velocity after every reacquisition the region
+            # lagged behind a fast tag, missed it again and forced a full search every frame)
+            self._velocity = np.mean([new[i].mean(0) - self._last[i].mean(0) for i in common], 0) / (
+                self._missed + 1)
         else:
-            self._velocity = np.zeros(2)   # found by a full-frame search: no motion estimate
+            self._velocity = np.zeros(2)   # other tags than before: no motion estimate
         self._last = new
         self._missed = 0
 

@@ -120,14 +120,41 @@ def test_roi_tracking_and_fallback_to_full_frame():
     c = render((960, 540), [(5, square(800, 100, 45))])
     third = det.detect(c)
     assert det.stats.mode == "roi+full" and [d.tag_id for d in third] == [5]
-    # nothing at all: the last region is still searched for keep_lost frames, then the full frame
+    # nothing at all: the last region (90 px tag: searched decimated 3x) is still searched for
+    # keep_lost frames, the full frame on every full_every-th of them
     empty = np.full((540, 960), 200, np.uint8)
-    for _ in range(det.keep_lost):
+    for k in range(det.keep_lost):
         det.detect(empty)
-        assert det.stats.mode == "roi+full"
+        assert det.stats.mode == ("roi+full" if k % det.full_every == 0 else "roi"), k
     det.detect(empty)
     det.detect(a)
     assert det.stats.mode == "full"
+
+
+def test_blurred_small_tag_found_by_the_decimated_region_and_velocity_kept():
+    """A small tag the upsampled region misses (strong motion blur) is searched again in the
+    same region decimated 2x before any full-frame search; after a reacquisition the region
+    moves with the tag (velocity from the displacement since it was last seen)."""
+    det = TagDetector(CAM, _rig())
+    sharp = render((960, 540), [(0, square(300, 250, 22))])
+    assert [d.tag_id for d in det.detect(sharp)] == [0] and det.stats.mode == "full"
+    moved = render((960, 540), [(0, square(330, 250, 22))])
+    assert [d.tag_id for d in det.detect(moved)] == [0] and det.stats.mode == "roi"
+    assert np.allclose(det._velocity, [30, 0], atol=0.5)
+    # a 9 px motion smear of a 44 px tag: the upsampled search misses it (measured), the
+    # decimated one finds it
+    blurred = cv2.blur(render((960, 540), [(0, square(360, 250, 22))]), (9, 1))
+    found = det.detect(blurred)
+    assert det.stats.mode == "roi+dec" and [d.tag_id for d in found] == [0]
+    assert np.allclose(det._velocity, [30, 0], atol=3.0)
+    # lost for two frames, then found by a full-frame search 3 x 30 px further: the velocity is
+    # the displacement per frame, not zero
+    empty = np.full((540, 960), 200, np.uint8)
+    det.detect(empty)
+    det.detect(empty)
+    again = det.detect(render((960, 540), [(0, square(450, 250, 22))]))
+    assert [d.tag_id for d in again] == [0]
+    assert np.allclose(det._velocity, [30, 0], atol=3.0)
 
 
 def test_small_tags_are_searched_upsampled():
