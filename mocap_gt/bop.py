@@ -127,6 +127,7 @@ class SceneWriter:
     def __post_init__(self):
         self.scene_dir = Path(self.scene_dir)
         (self.scene_dir / "rgb").mkdir(parents=True, exist_ok=True)
+        self._cam_K = [float(v) for v in np.asarray(self.K).reshape(-1)]   # every frame's cam_K
 
     def add(self, im_id: int, image: np.ndarray | None, T_cam_obj: np.ndarray | None,
             quality: dict, mask: np.ndarray | None = None, info: dict | None = None,
@@ -135,8 +136,7 @@ class SceneWriter:
         im_id = int(im_id)
         if image is not None:
             self.write_image(im_id, image)
-        self.camera[im_id] = {"cam_K": [float(v) for v in np.asarray(self.K).reshape(-1)],
-                              "depth_scale": 1.0}
+        self.camera[im_id] = {"cam_K": list(self._cam_K), "depth_scale": 1.0}
         self.gt[im_id] = [] if T_cam_obj is None else [T_to_gt(T_cam_obj)]
         self.info[im_id] = [info] if T_cam_obj is not None and info is not None else []
         self.quality[im_id] = quality

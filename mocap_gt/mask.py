@@ -54,6 +54,8 @@ class MaskRenderer:
             _, self._pt_face, self._pt_bary = trimesh.sample.sample_surface(
                 trimesh.Trimesh(self.vertices, self.faces, process=False), int(n_points), seed=seed,
                 return_barycentric=True)
+            # the model's own sample points, once (a vertices override recomputes them per call)
+            self._pts = self._sample_points(self.vertices)
             r = int(point_radius_px)
             self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1)) if r > 0 else None
             return
@@ -82,7 +84,8 @@ class MaskRenderer:
         self._face2, self._dir2 = np.where(he2 < pad, he2 // 3, len(f)), dir_flat[he2]
         rank = np.arange(len(order)) - np.repeat(start, count)
         extra = order[rank >= 2]
-        self._he_extra, self._he_extra_edge = extra, inv[extra]
+        self._he_extra_edge = inv[extra]
+        self._he_extra_face, self._he_extra_dir = extra // 3, self._he_dir.reshape(-1)[extra]
         self._f = [np.ascontiguousarray(f[:, i]) for i in range(3)]
         self._Vt = np.ascontiguousarray(self.vertices.T)
 
@@ -148,8 +151,8 @@ class MaskRenderer:
             sign[:-1][~ok] = 0.0
         net = self._dir1 * sign[self._face1]
         net += self._dir2 * sign[self._face2]
-        if len(self._he_extra):
-            w_ex = self._he_dir.reshape(-1)[self._he_extra] * sign[self._he_extra // 3]
+        if len(self._he_extra_edge):
+            w_ex = self._he_extra_dir * sign[self._he_extra_face]
             net += np.bincount(self._he_extra_edge, weights=w_ex, minlength=self._n_edges)
         sel = np.flatnonzero(net)
         ev = self._edge_v[sel]
@@ -208,12 +211,16 @@ class MaskRenderer:
         return tuple(np.concatenate(a) for a in out)
 
     # ------------------------------------------------------------------ points
+    def _sample_points(self, V: np.ndarray) -> np.ndarray:
+        """(n_points, 3) surface samples of the mesh with vertices V (N, 3) [m, object frame]."""
+        return np.einsum("nk,nkd->nd", self._pt_bary, V[self.faces[self._pt_face]])
+
     def _render_points(self, T, V):
         # The original method: project sampled surface points and dilate the dots.
         T = np.asarray(T, float)
         if V.shape != (self.n_vertices, 3):
             raise InputError(f"vertices shape {V.shape} != model ({self.n_vertices}, 3)")
-        pts = np.einsum("nk,nkd->nd", self._pt_bary, V[self.faces[self._pt_face]])
+        pts = self._pts if V is self.vertices else self._sample_points(V)
         P = pts @ T[:3, :3].T + T[:3, 3]
         P = P[P[:, 2] > self.z_near]
         W, H = self.size

@@ -15,6 +15,7 @@ import numpy as np
 
 from .bop import load_json, read_scene
 from .errors import InputError
+from .geometry import transform_points
 
 _RED, _GREEN, _BLUE = (0, 0, 255), (0, 200, 0), (255, 0, 0)
 _BOX = (0, 255, 255)
@@ -49,7 +50,6 @@ def object_box(scene_dir: Path, source: dict) -> tuple[np.ndarray | None, str]:
             return np.stack([lo, lo + np.array([e["size_x"], e["size_y"], e["size_z"]]) / 1000.0]), "models_info"
     rig_file = source.get("rig_file")
     if rig_file and Path(rig_file).exists():
-        from .geometry import transform_points
         from .rig import load_rig
 
         rig = load_rig(rig_file)
@@ -60,7 +60,7 @@ def object_box(scene_dir: Path, source: dict) -> tuple[np.ndarray | None, str]:
 
 def _project(K: np.ndarray, T: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """uv (N, 2) [px] and in-front mask (N,) of object points p (N, 3) [m] under T_cam_obj."""
-    pc = p @ T[:3, :3].T + T[:3, 3]
+    pc = transform_points(T, p)
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (pc[:, :2] / z[:, None]) * np.diag(K)[:2] + K[:2, 2]

@@ -54,7 +54,7 @@ import numpy as np
 from . import __version__
 from .bop import install_scene
 from .errors import InputError, MocapGtError, ProcessingError, VideoError
-from .video import VIDEO_EXTS, VideoReader, luma, sha256_file
+from .video import VIDEO_EXTS, VideoReader, is_video, luma, sha256_file
 
 MANIFEST = "manifest.json"
 IMAGE_FORMATS = ("png", "jpg")
@@ -151,11 +151,11 @@ def list_videos(input_path: Path) -> list[Path]:
     if not p.exists():
         raise InputError("input not found", file=p)
     if p.is_dir():
-        vids = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in VIDEO_EXTS)
+        vids = sorted(q for q in p.iterdir() if q.is_file() and is_video(q))
         if not vids:
             raise InputError(f"no videos ({', '.join(sorted(VIDEO_EXTS))}) in folder", file=p)
         return vids
-    if p.suffix.lower() not in VIDEO_EXTS:
+    if not is_video(p):
         raise InputError(f"not a video file (expected {', '.join(sorted(VIDEO_EXTS))})", file=p)
     return [p]
 
@@ -211,8 +211,8 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
     h = hashlib.sha256()
     h.update(b"mocap-gt process v1\n")
     h.update(video_sha256.encode() + b"\n")
-    h.update(hashlib.sha256(Path(camera_path).read_bytes()).hexdigest().encode() + b"\n")
-    h.update(hashlib.sha256(Path(rig_path).read_bytes()).hexdigest().encode() + b"\n")
+    h.update(sha256_file(Path(camera_path)).encode() + b"\n")
+    h.update(sha256_file(Path(rig_path)).encode() + b"\n")
     d = options.to_dict()
     # options added later are hashed only when set, so manifests of earlier runs stay valid;
     # the joint-states CSV by its content (a different CSV at the same path reprocesses)
@@ -433,14 +433,15 @@ class _JointStateMasks:
         return self.renderer.render(T_cam_obj, vertices=vertices)
 
 
-def check_joint_states(rig, path: Path):
+def check_joint_states(rig, path: Path, js=None):
     """(ArticulatedModel of every link, JointStates) after checking the CSV against the rig's
     URDF: InputError for a missing/malformed CSV, no object model, or joint columns that are not
-    URDF joints (naming the file and the columns)."""
+    URDF joints (naming the file and the columns). js: the CSV already loaded (JointStates)."""
     from .model import load_joint_states, rig_articulated_model
 
     path = Path(path)
-    js = load_joint_states(path)
+    if js is None:
+        js = load_joint_states(path)
     if getattr(rig, "object", None) is None:
         raise InputError("--joint-states needs a rig with an 'object' (URDF) section", file=path)
     art = rig_articulated_model(rig, links="all")
@@ -451,9 +452,9 @@ def check_joint_states(rig, path: Path):
     return art, js
 
 
-def _mask_tools(rig, out_camera, options: ProcessOptions):
+def _mask_tools(rig, out_camera, options: ProcessOptions, joint_states=None):
     """(renderer, message): a MaskRenderer (or _JointStateMasks) for the rig's object, or None
-    and why not."""
+    and why not. joint_states: the loaded ``options.joint_states`` CSV (JointStates)."""
     if not options.masks:
         return None, None
     if getattr(rig, "object", None) is None:
@@ -465,7 +466,7 @@ def _mask_tools(rig, out_camera, options: ProcessOptions):
         return None, f"masks skipped: {e}"
     K, size = out_camera.K, tuple(out_camera.resolution)
     if options.joint_states:
-        art, js = check_joint_states(rig, Path(options.joint_states))
+        art, js = check_joint_states(rig, Path(options.joint_states), joint_states)
         return _JointStateMasks(art, js, MaskRenderer(art.model(), K, size, method=options.mask_method)), None
     model = load_rig_model(rig)
     return MaskRenderer(model, K, size, method=options.mask_method), None
@@ -476,25 +477,20 @@ def _render_mask(renderer, T_cam_obj, size, vertices=None):
     vertices: (N, 3) [m, object frame] of the frame's joint configuration (_JointStateMasks)."""
     from .bop import mask_info
 
-    out = renderer.render(T_cam_obj) if vertices is None else renderer.render(T_cam_obj, vertices)
+    canvas, (ox, oy) = renderer.render(T_cam_obj, vertices)  # full silhouette, truncated parts too
+    full = _as_bool(canvas)
     w, h = size
-    if isinstance(out, tuple):  # (full canvas, offset) for truncated silhouettes
-        full, (ox, oy) = _as_bool(out[0]), tuple(out[1])
-        m = full[oy:oy + h, ox:ox + w]
-        # mask_info scans its whole canvas (np.nonzero, ~0.5 ms on a 640x480 one): give it the
-        # silhouette's bounding block of the canvas (offset moved with it) and the in-image mask
-        # explicitly; bbox_obj and the counts are the same numbers.
-        rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
-        if rows.size:
-            r0, c0 = int(rows[0]), int(cols[0])
-            full, ox, oy = full[r0:int(rows[-1]) + 1, c0:int(cols[-1]) + 1], ox - c0, oy - r0
-        else:
-            full = full[:0, :0]
-        info = mask_info(full, size, (ox, oy), mask_visib=m)
+    m = full[oy:oy + h, ox:ox + w]
+    # mask_info scans its whole canvas (np.nonzero, ~0.5 ms on a 640x480 one): give it the
+    # silhouette's bounding block of the canvas (offset moved with it) and the in-image mask
+    # explicitly; bbox_obj and the counts are the same numbers.
+    rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
+    if rows.size:
+        r0, c0 = int(rows[0]), int(cols[0])
+        full, ox, oy = full[r0:int(rows[-1]) + 1, c0:int(cols[-1]) + 1], ox - c0, oy - r0
     else:
-        m = _as_bool(out)
-        info = mask_info(m, size)
-    return m, info
+        full = full[:0, :0]
+    return m, mask_info(full, size, (ox, oy), mask_visib=m)
 
 
 def _as_bool(a) -> np.ndarray:
@@ -540,17 +536,18 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         # background (it is needed after the frame loop), the rest while the first frames decode
         dec = _Decoder(reader, options.stride)
         dec.start()
-        masks_future = pool.submit(_mask_tools, rig, out_cam, options)
-        detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
-        tracker = PoseTracker(cam, rig, method=options.fusion)
-        rectify = FrameRectifier(cam, out_cam)
-        js_time = None   # time-indexed joint states: checked per frame in the loop (fail early)
+        js = None   # the joint-states CSV, read once: for the masks and the per-frame check
         if options.joint_states and options.masks:
             from .model import load_joint_states
 
-            js_time = load_joint_states(Path(options.joint_states))
-            if js_time.key != "time_s":
-                js_time = None   # frame-indexed: checked against every frame before any work
+            js = load_joint_states(Path(options.joint_states))
+        masks_future = pool.submit(_mask_tools, rig, out_cam, options, js)
+        detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
+        tracker = PoseTracker(cam, rig, method=options.fusion)
+        rectify = FrameRectifier(cam, out_cam)
+        # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
+        # ones were checked against every frame before any work
+        js_time = js if js is not None and js.key == "time_s" else None
     except BaseException:
         _stop_decoder(dec)
         pool.shutdown(wait=True, cancel_futures=True)
