@@ -243,8 +243,7 @@ class TagDetector:
         x1, y1 = int(min(w, np.ceil(hi[0] + m))), int(min(h, np.ceil(hi[1] + m)))
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
-        longest = max(float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
-                      for c in self._last.values())
+        longest = max(_longest_edge(c) for c in self._last.values())
         if longest < self.upsample_below_px:
             return (x0, y0, x1, y1), 2.0
         dec = float(np.clip(np.floor(longest / self.decimate_px), 1.0, self.max_decimate))
@@ -289,8 +288,9 @@ class TagDetector:
         refined = []
         for tid, c, ham, margin in raw:
             xy = None
-            if self.refine == "ecc" and _longest_edge(c) < self.refine_below_px:
-                c, xy = self._refine_ecc(gray, tid, c)
+            edge = _longest_edge(c)
+            if self.refine == "ecc" and edge < self.refine_below_px:
+                c, xy = self._refine_ecc(gray, tid, c, edge)
             refined.append([tid, c, xy, ham, margin])
         # the others: pupil's straight-edge corners corrected for the lens's edge curvature
         # (all tags of the frame in one call; see mocap_gt.curvature)
@@ -329,13 +329,14 @@ class TagDetector:
         self._last = new
         self._missed = 0
 
-    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray):
-        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected."""
+    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
+        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
+        edge: longest side of c [px]."""
         from .refine import refine_tag_ecc
         from .synth.tags import tag36h11_bits
 
         r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
-                           undistort=_longest_edge(c) >= self.refine_raw_below_px,
+                           undistort=edge >= self.refine_raw_below_px,
                            config=self._ecc_config[tag_id])
         if r is None:
             return c, None

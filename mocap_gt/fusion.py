@@ -99,6 +99,7 @@ class Hypothesis:
 # ----------------------------------------------------------------------------- PnP building blocks
 
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-14)
+_COPLANAR_COS = np.cos(np.radians(5.0))   # tags whose normals are within 5 deg share a face
 
 
 def _residuals(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
@@ -106,6 +107,18 @@ def _residuals(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
     p = geo.transform_points(T, obj)
     z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
     return (p[:, :2] / z[:, None] - norm).ravel()
+
+
+def _rss(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> float:
+    """Residual sum of squares [normalised units^2] of :func:`_residuals`."""
+    r = _residuals(T, obj, norm)
+    return float(r @ r)
+
+
+def _scaled_motion(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """exp(s * log(R1 R0^T)): the rotation R0 -> R1 (camera frame) scaled by s, for
+    constant-rate extrapolation (s in units of the R0 -> R1 interval; negative = backwards)."""
+    return Rotation.from_rotvec(s * Rotation.from_matrix(R1 @ R0.T).as_rotvec()).as_matrix()
 
 
 def _rodrigues(v: np.ndarray) -> np.ndarray:
@@ -176,8 +189,7 @@ def joint_pnp(obj: np.ndarray, norm: np.ndarray, T_init: np.ndarray | None = Non
             raise ValueError("SQPnP failed")
         T_init = _T(rvec, tvec)
     T = refine_lm(T_init, obj, norm)
-    r = _residuals(T, obj, norm)
-    return T, float(r @ r)
+    return T, _rss(T, obj, norm)
 
 
 def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray, float]]:
@@ -194,8 +206,7 @@ def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray
         T = _T(rv, tv)
         if T[2, 3] <= 0:
             continue
-        r = _residuals(T, obj_plane, norm)
-        out.append((T, float(r @ r)))
+        out.append((T, _rss(T, obj_plane, norm)))
     return sorted(out, key=lambda x: x[1])
 
 
@@ -208,6 +219,11 @@ def _rot_std(cov: np.ndarray | None) -> float:
 
 def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return geo.rotation_angle(Ra.T @ Rb)
+
+
+def _unlabelled(est: PoseEstimate, gate: str, **changes) -> PoseEstimate:
+    """est without its pose (gate != "ok"): what ``PoseTracker._estimate`` gives for that gate."""
+    return replace(est, T_cam_object=None, T_cam_cube=None, cov=None, gate=gate, **changes)
 
 
 # ----------------------------------------------------------------------------- the tracker
@@ -260,6 +276,11 @@ class PoseTracker:
         self.T_object_cube = np.asarray(rig.T_object_cube, float)
         self.T_cube_object = geo.invert(self.T_object_cube)
         self._tags = {t.id: t for t in rig.tags}
+        # per-tag constants, once per video instead of per frame
+        self._corners_cube = {t.id: np.asarray(t.corners_cube(), float) for t in rig.tags}
+        self._T_tag_cube = {t.id: geo.invert(t.T_cube_tag) for t in rig.tags}
+        for a in (*self._corners_cube.values(), *self._T_tag_cube.values()):
+            a.setflags(write=False)
         self._history: list[tuple[float, np.ndarray]] = []  # (time_s, T_cam_cube) of accepted frames
         self._n_gated = 0
 
@@ -276,12 +297,9 @@ class PoseTracker:
         if t1 - t0 <= 0 or t1 - t0 > self.history_s:
             return T1
         s = (time_s - t1) / (t1 - t0)
-        # constant velocity in the camera frame: R = exp(s * log(R1 R0^T)) R1, t extrapolated
-        w = Rotation.from_matrix(T1[:3, :3] @ T0[:3, :3].T).as_rotvec()
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(s * w).as_matrix() @ T1[:3, :3]
-        T[:3, 3] = T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3])
-        return T
+        # constant velocity in the camera frame: rotation and translation extrapolated
+        return geo.make_T(_scaled_motion(T0[:3, :3], T1[:3, :3], s) @ T1[:3, :3],
+                          T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3]))
 
     def reset(self):
         """Forget the motion history (e.g. at a cut in the video)."""
@@ -297,7 +315,7 @@ class PoseTracker:
             if tag is None or d.tag_id in seen:
                 continue  # unknown id, or a duplicate id (cannot both be the cube's tag)
             seen.add(d.tag_id)
-            per_tag.append((int(d.tag_id), np.asarray(tag.corners_cube(), float),
+            per_tag.append((int(d.tag_id), self._corners_cube[tag.id],
                             np.asarray(d.corners_norm, float), np.asarray(d.corners_px, float)))
         if not per_tag:
             return None
@@ -312,7 +330,7 @@ class PoseTracker:
         for i, (tid, *_rest) in enumerate(obs.per_tag):
             n = self._tags[tid].T_cube_tag[:3, 2]
             for g, ng in zip(groups, normals):
-                if n @ ng > np.cos(np.radians(5.0)):
+                if n @ ng > _COPLANAR_COS:
                     g.append(i)
                     break
             else:
@@ -333,10 +351,8 @@ class PoseTracker:
         except (ValueError, cv2.error):
             pass
         for g in self._faces(obs):
-            tid0 = obs.per_tag[g[0]][0]
-            T_cube_plane = self._tags[tid0].T_cube_tag
-            obj_plane = geo.transform_points(geo.invert(T_cube_plane),
-                                             np.vstack([obs.per_tag[i][1] for i in g]))
+            T_plane_cube = self._T_tag_cube[obs.per_tag[g[0]][0]]
+            obj_plane = geo.transform_points(T_plane_cube, np.vstack([obs.per_tag[i][1] for i in g]))
             obj_plane[:, 2] = 0.0
             norm = np.vstack([obs.per_tag[i][2] for i in g])
             try:
@@ -344,8 +360,7 @@ class PoseTracker:
             except cv2.error:
                 continue
             for T_cam_plane, _ in sols:
-                T0 = T_cam_plane @ geo.invert(T_cube_plane)
-                cands.append(joint_pnp(obs.obj, obs.norm, T_init=T0))
+                cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_cam_plane @ T_plane_cube))
         if T_pred is not None:
             cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_pred))
         cands = [c for c in cands if np.all(geo.transform_points(c[0], obs.obj)[:, 2] > 0)]
@@ -391,20 +406,17 @@ class PoseTracker:
 
     def _estimate(self, frame, time_s, T_cube, obs: _Obs, ids, gate="ok", ambiguous=False,
                   hypotheses=()):
-        rss_norm = None
         cov = None
         rms = float("nan")
         max_px = 0.0
+        sel = [p for p in obs.per_tag if p[0] in ids]
         if ids:
-            sel = [p for p in obs.per_tag if p[0] in ids]
             max_px = max(float(np.max(np.linalg.norm(p[3] - np.roll(p[3], 1, axis=0), axis=1)))
                          for p in sel)
         if T_cube is not None:
-            sel = [p for p in obs.per_tag if p[0] in ids]
             obj = np.vstack([p[1] for p in sel])
             norm = np.vstack([p[2] for p in sel])
-            r = _residuals(T_cube, obj, norm)
-            rss_norm = float(r @ r)
+            rss_norm = _rss(T_cube, obj, norm)
             rms = float(np.sqrt(rss_norm / len(obj))) * self.f_px
             cov = pose_covariance(T_cube, obj, norm, self._sigma2(rss_norm, len(obj)))
         labelled = gate == "ok" and T_cube is not None
@@ -431,8 +443,7 @@ class PoseTracker:
                     np.vstack([p[2] for p in pt]), pt)
 
     def _rms_px(self, T, obs: _Obs) -> float:
-        r = _residuals(T, obs.obj, obs.norm)
-        return float(np.sqrt(r @ r / len(obs.obj))) * self.f_px
+        return float(np.sqrt(_rss(T, obs.obj, obs.norm) / len(obs.obj))) * self.f_px
 
     def _is_jump(self, T: np.ndarray, T_pred: np.ndarray | None, time_s: float) -> bool:
         if T_pred is None:
@@ -454,7 +465,8 @@ class PoseTracker:
         solve = self._solve_joint if self.method == "joint" else self._solve_average
         T, amb, cands = solve(obs, T_pred)
         used = obs
-        if T is not None and self._rms_px(T, obs) > self.max_reproj_px and len(obs.per_tag) > 1:
+        rms = self._rms_px(T, obs) if T is not None else float("nan")
+        if rms > self.max_reproj_px and len(obs.per_tag) > 1:
             # leave one tag out: a false or badly localised detection spoils the joint fit
             best = None
             for drop in range(len(obs.per_tag)):
@@ -465,33 +477,32 @@ class PoseTracker:
                     if best is None or e < best[0]:
                         best = (e, Ts, amb_s, c_s, sub)
             if best is not None and best[0] <= self.max_reproj_px:
-                _, T, amb, cands, used = best
+                rms, T, amb, cands, used = best
         if T is None:
             return self._estimate(frame, time_s, None, used, used.ids,
                                   gate="ambiguous" if amb else "reproj", ambiguous=amb,
                                   hypotheses=self._hypotheses(cands, used) if amb else ())
-        if self._rms_px(T, used) > self.max_reproj_px:
+        if rms > self.max_reproj_px:
             return self._estimate(frame, time_s, T, used, used.ids, gate="reproj")
         # the chosen pose first, then the other minima (the smoother may choose again)
         hyps = self._hypotheses(cands, used)
         hyps = tuple(sorted(hyps, key=lambda h: not np.allclose(h.T_cam_cube, T)))
         hyps = hyps if len(hyps) > 1 else ()
+        # residuals and covariance once; the gates below only unlabel this estimate
         est = self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps)
         if self.max_rot_std is not None and _rot_std(est.cov) > self.max_rot_std:
             # a small, far, single face: the rotation is not determined well enough to label;
             # the smoother may still use it (with its covariance) between better frames
             hyps = hyps or self._hypotheses(cands[:1], used)
-            return self._estimate(frame, time_s, T, used, used.ids, gate="uncertain",
-                                  hypotheses=hyps, ambiguous=not self._decisive(hyps))
+            return _unlabelled(est, "uncertain", hypotheses=hyps, ambiguous=not self._decisive(hyps))
         if self._is_jump(T, T_pred, time_s):
             self._n_gated += 1
             if self._n_gated >= self.reset_after:
                 self.reset()  # the history itself was probably wrong: start afresh
-            return self._estimate(frame, time_s, T, used, used.ids, gate="jump", hypotheses=hyps)
+            return _unlabelled(est, "jump")
         self._n_gated = 0
         self._history = (self._history + [(float(time_s), T)])[-2:]
-        return self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps,
-                              ambiguous=len(hyps) > 1 and not self._decisive(hyps))
+        return replace(est, ambiguous=len(hyps) > 1 and not self._decisive(hyps))
 
     # -- average fusion ------------------------------------------------------------------------
     def _solve_average(self, obs: _Obs, T_pred):
@@ -507,23 +518,22 @@ class PoseTracker:
         per = []  # (id, [T_cam_cube candidates], decisive, weight inputs)
         sig_px = np.sqrt(self.sigma2_prior) * self.f_px
         for tid, obj_cube, norm, px in obs.per_tag:
-            tag = self._tags[tid]
-            obj_tag = geo.transform_points(geo.invert(tag.T_cube_tag), obj_cube)
+            T_tag_cube = self._T_tag_cube[tid]
+            obj_tag = geo.transform_points(T_tag_cube, obj_cube)
             obj_tag[:, 2] = 0.0
             try:
                 sols = planar_pnp(obj_tag, norm)
             except cv2.error:
                 continue
-            sols = [(refine_lm(T, obj_tag, norm), 0.0) for T, _ in sols]
-            sols = sorted(((T, float(_residuals(T, obj_tag, norm) @ _residuals(T, obj_tag, norm)))
-                           for T, _ in sols), key=lambda x: x[1])
+            sols = [refine_lm(T, obj_tag, norm) for T, _ in sols]
+            sols = sorted(((T, _rss(T, obj_tag, norm)) for T in sols), key=lambda x: x[1])
             if not sols:
                 continue
             decisive = len(sols) == 1 or (sols[1][1] - sols[0][1]) / self._sigma2(sols[0][1], 4) \
                 > self.decisive_chi2
             d1, d2 = px[2] - px[0], px[3] - px[1]
             area = 0.5 * abs(d1[0] * d2[1] - d1[1] * d2[0])   # quad area from its diagonals
-            per.append((tid, [(T @ geo.invert(tag.T_cube_tag), T, rss) for T, rss in sols],
+            per.append((tid, [(T @ T_tag_cube, T, rss) for T, rss in sols],
                         decisive, area))
         if not per:
             return None, False, []
@@ -556,13 +566,8 @@ class PoseTracker:
         T_cube = T_obj @ self.T_object_cube
         used_ids = [c[0] for c in chosen]
         if len(used_ids) != len(obs.ids):
-            keep = [i for i, p in enumerate(obs.per_tag) if p[0] in used_ids]
-            obs2 = self._subset(obs, keep)
-            rss = float(_residuals(T_cube, obs2.obj, obs2.norm) @ _residuals(T_cube, obs2.obj, obs2.norm))
-            return T_cube, False, [(T_cube, rss)]
-        rss = float(_residuals(T_cube, obs.obj, obs.norm) @ _residuals(T_cube, obs.obj, obs.norm))
-        return T_cube, False, [(T_cube, rss)]
-
+            obs = self._subset(obs, [i for i, p in enumerate(obs.per_tag) if p[0] in used_ids])
+        return T_cube, False, [(T_cube, _rss(T_cube, obs.obj, obs.norm))]
 
     @staticmethod
     def _consensus(sols_per_tag, max_spread=np.radians(5.0), margin=np.radians(10.0)):
@@ -623,8 +628,7 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
         R_pred = T1[:3, :3]
         if len(nxt) > 1 and 0 < nxt[1][0] - t1 <= max_gap_s:
             s = (e.time_s - t1) / (nxt[1][0] - t1)   # negative: backwards
-            w = Rotation.from_matrix(nxt[1][1][:3, :3] @ T1[:3, :3].T).as_rotvec()
-            R_pred = Rotation.from_rotvec(s * w).as_matrix() @ T1[:3, :3]
+            R_pred = _scaled_motion(T1[:3, :3], nxt[1][1][:3, :3], s) @ T1[:3, :3]
         ang = [_rot_angle(h.T_cam_cube[:3, :3], R_pred) for h in e.hypotheses]
         k = int(np.argmin(ang))
         if ang[k] > max_dev:

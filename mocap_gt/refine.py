@@ -210,13 +210,12 @@ def _fit_appearance(warped: np.ndarray, cands):
         return float(_SIGMAS_TPL[0]), 1.0
     res = float(y @ y) - np.sum(coef * Aty, 1)
     k = int(np.argmin(res))
-    sigmas = _SIGMAS_TPL
-    sigma = float(sigmas[k])
-    if 0 < k < len(sigmas) - 1:
+    sigma = float(_SIGMAS_TPL[k])
+    if 0 < k < len(_SIGMAS_TPL) - 1:
         r0, r1, r2 = res[k - 1], res[k], res[k + 1]
         den = r0 - 2 * r1 + r2
         if den > 0:
-            sigma += 0.5 * (r0 - r2) / den * float(sigmas[1] - sigmas[0])
+            sigma += 0.5 * (r0 - r2) / den * float(_SIGMAS_TPL[1] - _SIGMAS_TPL[0])
     level = coef[k, 2] / coef[k, 1] if abs(coef[k, 1]) > 1e-9 else 1.0
     return sigma, float(np.clip(level, 0.0, 1.5))
 
@@ -319,9 +318,10 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
     x0 = np.clip(np.floor(x).astype(int), 0, maps.shape[1] - 2)
     y0 = np.clip(np.floor(y).astype(int), 0, maps.shape[0] - 2)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    m = maps.astype(np.float64)
-    return ((1 - fx) * (1 - fy) * m[y0, x0] + fx * (1 - fy) * m[y0, x0 + 1]
-            + (1 - fx) * fy * m[y0 + 1, x0] + fx * fy * m[y0 + 1, x0 + 1])
+    # the four neighbours in float64 (only these: not a float64 copy of the whole map)
+    m00, m01, m10, m11 = (maps[r, c].astype(np.float64)
+                          for r, c in ((y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)))
+    return (1 - fx) * (1 - fy) * m00 + fx * (1 - fy) * m01 + (1 - fx) * fy * m10 + fx * fy * m11
 
 
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,

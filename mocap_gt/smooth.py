@@ -50,7 +50,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import geometry as geo
-from .fusion import PoseEstimate
+from .fusion import PoseEstimate, _rot_std
 
 
 def _log(R: np.ndarray) -> np.ndarray:
@@ -167,7 +167,8 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
         u_rot[1:] = -_log(R_bar[1:] @ np.transpose(R_bar[:-1], (0, 2, 1)))
     q_diag = [(sl, np.diag(np.broadcast_to(np.asarray(q, float), (3,))))   # per axis
               for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc))]
-    Q_of_dt: dict[float, np.ndarray] = {}
+    FQ_of_dt: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    I12 = np.eye(12)
     first = int(np.argmax(use))
     x = np.zeros(12)
     x[0:3] = z_all[first, :3]
@@ -176,18 +177,18 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     for k in range(n):
         if k > 0:
             dt = max(times[k] - times[k - 1], 1e-6)
-            F = np.eye(12)
-            F[0:3, 3:6] = np.eye(3) * dt
-            F[6:9, 9:12] = np.eye(3) * dt
-            u = np.zeros(12)
-            u[0:3] = u_rot[k]
-            Q = Q_of_dt.get(dt)
-            if Q is None:   # frame intervals repeat: build each one's Q once
+            FQ = FQ_of_dt.get(dt)
+            if FQ is None:   # frame intervals repeat: build each one's F and Q once
+                F = np.eye(12)
+                F[0:3, 3:6] = np.eye(3) * dt
+                F[6:9, 9:12] = np.eye(3) * dt
                 Q = np.zeros((12, 12))
                 for sl, q in q_diag:
                     Q[sl, sl] = np.block([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]])
-                Q_of_dt[dt] = Q
-            x = F @ x + u
+                FQ = FQ_of_dt[dt] = (F, Q)
+            F, Q = FQ
+            x = F @ x
+            x[0:3] += u_rot[k]      # the nominal rotation's step (input on dphi only)
             P = F @ P @ F.T + Q
             Fs[k] = F
         xp[k], Pp[k] = x, P
@@ -196,7 +197,7 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
             S = H @ P @ H.T + covs[k]
             Kg = np.linalg.solve(S, H @ P).T          # P H^T S^-1 (S, P symmetric)
             x = x + Kg @ y
-            IKH = np.eye(12) - Kg @ H
+            IKH = I12 - Kg @ H
             P = IKH @ P @ IKH.T + Kg @ covs[k] @ Kg.T   # Joseph form: stays symmetric PSD
         xf[k], Pf[k] = x, P
     xs = xf.copy()
@@ -208,7 +209,6 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     # leave-one-out test of each measurement: for a used one the smoothed residual r has
     # covariance R - H P_s H^T, and r^T (R - H P_s H^T)^-1 r equals the squared Mahalanobis
     # distance of z_k from the track smoothed without it; an unused one is compared with
-    # covariance R + H P_s H^T
     # covariance R + H P_s H^T
     d2 = np.empty(n)
     for k in range(n):
@@ -284,30 +284,29 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
             if it + 1 >= iterations and np.array_equal(new_use, use):
                 break
             use = new_use
-        used = use
         if q_tilt is not None:
             for _ in range(max(1, iterations)):
-                R_s, p_s, P_s, _d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, used)
+                R_s, p_s, P_s, _d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use)
                 R_bar = R_s
-        if q_tilt is not None:   # back to the camera frame: R = A R', dtheta = A dtheta'
+            # back to the camera frame: R = A R', dtheta = A dtheta' (rows and columns of the
+            # dphi and omega blocks)
             R_s = np.einsum("nij,njk->nik", A, R_s)
             P_s = P_s.copy()
-            for k in range(len(tr)):
-                for a in (0, 3):
-                    P_s[k][a:a + 3, :] = A[k] @ P_s[k][a:a + 3, :]
-                    P_s[k][:, a:a + 3] = P_s[k][:, a:a + 3] @ A[k].T
+            At = np.transpose(A, (0, 2, 1))
+            for a in (0, 3):
+                P_s[:, a:a + 3, :] = A @ P_s[:, a:a + 3, :]
+                P_s[:, :, a:a + 3] = P_s[:, :, a:a + 3] @ At
+        pose_rows = np.ix_([0, 1, 2, 6, 7, 8], [0, 1, 2, 6, 7, 8])   # [dphi, p] of the state
         for k, i in enumerate(tr):
             e = estimates[i]
-            T_oc = e.T_object_cube if e.T_object_cube is not None else (
-                geo.invert(e.T_cam_object) @ e.T_cam_cube if e.T_cam_object is not None else np.eye(4))
-            if not used[k]:
+            if not use[k]:
                 out[i] = replace(e, T_cam_object=None, T_cam_cube=None, gate="outlier", smoothed=True)
                 continue
+            T_oc = e.T_object_cube if e.T_object_cube is not None else (
+                geo.invert(e.T_cam_object) @ e.T_cam_cube if e.T_cam_object is not None else np.eye(4))
             T = geo.make_T(R_s[k], p_s[k])
-            cov = np.zeros((6, 6))
-            sel = [0, 1, 2, 6, 7, 8]
-            cov[:, :] = P_s[k][np.ix_(sel, sel)]
-            if max_rot_std is not None and np.sqrt(np.linalg.eigvalsh(cov[:3, :3]).max()) > max_rot_std:
+            cov = P_s[k][pose_rows]
+            if max_rot_std is not None and _rot_std(cov) > max_rot_std:
                 out[i] = replace(e, T_cam_object=None, T_cam_cube=None, gate="uncertain",
                                  smoothed=True, cov=cov)
                 continue
