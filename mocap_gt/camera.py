@@ -509,8 +509,7 @@ class Rectifier:
         self.src, self.dst = src, dst
         self.interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
         w, h = dst.resolution
-        if (src.model in ("pinhole", "pinhole-radtan", "pinhole-equi", "pinhole-radtan8")
-                and dst.model == "pinhole"):
+        if src.model.startswith("pinhole") and dst.model == "pinhole":
             K, D = src.cv_K_dist()
             if src.model == "pinhole-equi":
                 mx, my = cv2.fisheye.initUndistortRectifyMap(K, D, np.eye(3), dst.K, (w, h),

@@ -174,9 +174,7 @@ def camera_to_kalibr(camera: Camera, rostopic: str = "/cam0/image_raw",
 
 _CAM_KEYS = ("cam_overlaps", "camera_model", "distortion_coeffs", "distortion_model",
              "intrinsics", "resolution", "rostopic", "T_cn_cnm1")
-_KNOWN_CAM_KEYS = {"cam_overlaps", "camera_model", "distortion_coeffs", "distortion_model",
-                   "intrinsics", "resolution", "rostopic", "T_cn_cnm1", "T_cam_imu",
-                   "timeshift_cam_imu", "line_delay"}
+_KNOWN_CAM_KEYS = set(_CAM_KEYS) | {"T_cam_imu", "timeshift_cam_imu", "line_delay"}
 
 
 def read_camchain_entries(path: str | Path) -> list[CamchainEntry]:

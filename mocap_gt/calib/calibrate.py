@@ -43,6 +43,8 @@ from scipy.spatial.transform import Rotation
 
 from ..camera import Camera
 from ..errors import CalibrationError, InputError
+from ..geometry import T_from_rvec, transform_points
+from .target_detect import TargetDetector, is_aprilgrid, target_description
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
 SUPPORTED_MODELS = ("pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8")
@@ -140,7 +142,7 @@ def view_descriptor(obs, board_outline: np.ndarray) -> np.ndarray | None:
 
 def board_outline(target) -> np.ndarray:
     """(4, 2) [m] outer corners of the target's points in the target plane."""
-    if hasattr(target, "tag_rows"):
+    if is_aprilgrid(target):
         pts = np.concatenate([np.asarray(v) for v in target.object_points().values()])
     else:
         pts = np.asarray(target.object_points()).reshape(-1, 3)
@@ -237,9 +239,8 @@ def _pnp(cam: Camera, obs, max_angle_deg: float):
         return None
     obj = obs.object_points[ok]
     pts = xy[ok]
-    flag = cv2.SOLVEPNP_IPPE if len(obj) >= 4 else cv2.SOLVEPNP_ITERATIVE
     try:
-        good, rv, tv = cv2.solvePnP(obj, pts, np.eye(3), None, flags=flag)
+        good, rv, tv = cv2.solvePnP(obj, pts, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
         if not good:
             return None
         rv, tv = cv2.solvePnPRefineLM(obj, pts, np.eye(3), None, rv, tv)
@@ -250,20 +251,36 @@ def _pnp(cam: Camera, obs, max_angle_deg: float):
     return rv.ravel(), tv.ravel()
 
 
+def _pose_views(cam: Camera, views: list, max_angle_deg: float) -> tuple[list, list]:
+    """(poses, kept views): the views :func:`_pnp` can pose, with their (rvec, tvec)."""
+    poses, keep = [], []
+    for o in views:
+        p = _pnp(cam, o, max_angle_deg)
+        if p is not None:
+            poses.append(p)
+            keep.append(o)
+    return poses, keep
+
+
+def _target_in_cam(o, rv, tv) -> np.ndarray:
+    """(N, 3) [m] target points of observation ``o`` in the camera frame of pose (rv, tv)."""
+    return transform_points(T_from_rvec(rv, tv), o.object_points)
+
+
 # ---------------------------------------------------------------------------- bundle adjustment
 class _Problem:
     """Joint refinement of intrinsics + one pose per view. Residuals: predicted - measured [px]."""
 
     def __init__(self, model, resolution, views):
+        """views: objects with object_points (N_k, 3) [m] and image_points (N_k, 2) [px]."""
         self.model = model
         self.resolution = tuple(resolution)
-        self.obj = [v["obj"] for v in views]
-        self.uv = [v["uv"] for v in views]
         self.n_intr = _N_INTR[model]
-        self.sizes = [len(o) for o in self.obj]
+        self.lo, self.hi = _bounds(model)
+        self.sizes = [len(v.object_points) for v in views]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
-        self.obj_all = np.concatenate(self.obj)
-        self.uv_all = np.concatenate(self.uv)
+        self.obj_all = np.concatenate([v.object_points for v in views])
+        self.uv_all = np.concatenate([v.image_points for v in views])
         self.view_of = np.repeat(np.arange(len(views)), self.sizes)
 
     def residuals(self, x):
@@ -285,7 +302,7 @@ class _Problem:
         dp/d(d_omega) = -[p - t]_x, dp/d(d_t) = I, chained with d uv / d p (3 differences)."""
         ni = self.n_intr
         intr, poses = x[:ni], x[ni:].reshape(-1, 6)
-        lo, hi = _bounds(self.model)
+        lo, hi = self.lo, self.hi
         p = self._points(poses)
         m = 2 * len(self.uv_all)
         Ji = np.empty((m, ni))
@@ -335,7 +352,7 @@ class _Problem:
         most of its time in LSMR on this block structure). Returns a SimpleNamespace like
         scipy's OptimizeResult: x, fun, success, status, message, nit, cov_intr."""
         ni = self.n_intr
-        lo, hi = _bounds(self.model)
+        lo, hi = self.lo, self.hi
         x = np.array(x0, float)
         x[:ni] = np.clip(x[:ni], lo, hi)
         r = self.residuals(x)
@@ -411,8 +428,7 @@ def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution,
 
 
 def _run_ba(model, resolution, cam, views_obs, poses, max_iter=100):
-    vs = [{"obj": o.object_points, "uv": o.image_points} for o in views_obs]
-    prob = _Problem(model, resolution, vs)
+    prob = _Problem(model, resolution, views_obs)
     x0 = np.concatenate([_pack(cam)] + [np.concatenate(p) for p in poses])
     sol = prob.solve(x0, max_iter=max_iter)
     cam = _unpack(model, sol.x[:prob.n_intr], resolution)
@@ -434,12 +450,7 @@ def _initial_equi(observations: list, resolution, opts: CalibrationOptions):
     best = None
     for f in cands:
         cam = Camera("pinhole-equi", (f, f, c[0], c[1]), (0.0, 0.0, 0.0, 0.0), tuple(resolution))
-        poses, keep = [], []
-        for o in sub:
-            p = _pnp(cam, o, opts.max_ray_angle_deg)
-            if p is not None:
-                poses.append(p)
-                keep.append(o)
+        poses, keep = _pose_views(cam, sub, opts.max_ray_angle_deg)
         if len(keep) < 3:
             continue
         try:
@@ -479,13 +490,7 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
                                f"differ, at least {options.min_views} needed")
 
     cam = _initial_equi(views, resolution, options)
-    poses, keep = [], []
-    for o in views:
-        p = _pnp(cam, o, options.max_ray_angle_deg)
-        if p is not None:
-            poses.append(p)
-            keep.append(o)
-    views = keep
+    poses, views = _pose_views(cam, views, options.max_ray_angle_deg)
     if len(views) < options.min_views:
         raise CalibrationError(f"pose initialisation failed: {len(views)} views posed, "
                                f"{options.min_views} needed")
@@ -493,7 +498,7 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if model != "pinhole-equi":
         rays = []
         for o, (rv, tv) in zip(views, poses):
-            p = o.object_points @ Rotation.from_rotvec(rv).as_matrix().T + tv
+            p = _target_in_cam(o, rv, tv)
             rays.append(p / np.linalg.norm(p, axis=1, keepdims=True))
         cam = _fit_model_to_rays(model, np.concatenate(rays),
                                  np.concatenate([o.image_points for o in views]),
@@ -535,11 +540,8 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     mean, std, rms = _stats(res, masks)
     vr = []
     for o, (rv, tv), r, m in zip(views, poses, res, masks):
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(rv).as_matrix()
-        T[:3, 3] = tv
-        vr.append(ViewResult(o.frame, o.time_s, T, o.point_ids, o.object_points, o.image_points,
-                             r, m.copy()))
+        vr.append(ViewResult(o.frame, o.time_s, T_from_rvec(rv, tv), o.point_ids, o.object_points,
+                             o.image_points, r, m.copy()))
     ni = len(cam.intrinsics)
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
                              tuple(std), rms, len(usable), n_out, outlier_rule=rule)
@@ -552,8 +554,7 @@ def _subset(o, m):
 def _all_residuals(cam: Camera, views, poses) -> list:
     out = []
     for o, (rv, tv) in zip(views, poses):
-        p = o.object_points @ Rotation.from_rotvec(rv).as_matrix().T + tv
-        uv, _ = cam.project(p)
+        uv, _ = cam.project(_target_in_cam(o, rv, tv))
         out.append(o.image_points - uv)  # measured - predicted (Kalibr's sign)
     return out
 
@@ -731,7 +732,6 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
 
     from ..errors import VideoError
     from ..video import VideoReader, is_video, read_image
-    from .target_detect import TargetDetector
 
     src = Path(source)
     if not src.exists():
@@ -845,8 +845,6 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
     import dataclasses
     import time
 
-    from .target_detect import target_description
-
     scan = scan_recording(source, target, every=every, max_frames=max_frames, workers=workers,
                           progress=progress, max_auto_frames=max_auto_frames)
     n = len(scan.observations)
@@ -858,7 +856,7 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
                                f"{target_description(target)}){dmg}", file=source)
     if n_usable < options.min_views:
         need = (f"at least {max(target.tag_rows, target.tag_cols) + 1} tags"
-                if hasattr(target, "tag_rows") else "the whole board")
+                if is_aprilgrid(target) else "the whole board")
         raise CalibrationError(f"too few usable views: {n_usable} of {n} frames show {need} "
                                f"({n_with} show some of the target); at least {options.min_views} "
                                f"needed{dmg}", file=source)

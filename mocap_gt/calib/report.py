@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
+from ..geometry import transform_points
+from .target_detect import is_aprilgrid
 
 _KALIBR_TYPE = {
     "pinhole-radtan": "DistortedPinholeCameraGeometry",
@@ -40,12 +42,10 @@ def _arr(v) -> str:
 def results_text(result, target, rostopic: str = "/cam0/image_raw") -> str:
     """The text of Kalibr's results-cam.txt for one camera."""
     cam: Camera = result.camera
-    if cam.model.startswith("pinhole"):
-        proj, sproj = cam.intrinsics, result.sigma_intrinsics
-        dist, sdist = cam.distortion, result.sigma_distortion
-    else:  # ds/eucm: the shape parameters are part of the projection in Kalibr
-        proj, sproj = cam.intrinsics, result.sigma_intrinsics
-        dist, sdist = (), ()
+    proj, sproj = cam.intrinsics, result.sigma_intrinsics
+    # ds/eucm: no distortion, the shape parameters are part of the projection in Kalibr
+    dist, sdist = ((cam.distortion, result.sigma_distortion) if cam.model.startswith("pinhole")
+                   else ((), ()))
     mx, my = result.reproj_mean
     sx, sy = result.reproj_std
     lines = [
@@ -62,7 +62,7 @@ def results_text(result, target, rostopic: str = "/cam0/image_raw") -> str:
         "====================",
         "",
     ]
-    if hasattr(target, "tag_rows"):
+    if is_aprilgrid(target):
         lines += ["  Type: aprilgrid", "  Tags: ", f"    Rows: {target.tag_rows}",
                   f"    Cols: {target.tag_cols}", f"    Size: {target.tag_size} [m]",
                   f"    Spacing {target.tag_size * target.tag_spacing} [m]"]
@@ -178,7 +178,7 @@ def _collect(result):
         err.append(v.residuals)
         view.append(np.full(len(v.image_points), k))
         inl.append(v.inlier)
-        p = v.object_points @ v.T_cam_target[:3, :3].T + v.T_cam_target[:3, 3]
+        p = transform_points(v.T_cam_target, v.object_points)
         rays.append(p / np.linalg.norm(p, axis=1, keepdims=True))
     return (np.concatenate(uv), np.concatenate(err), np.concatenate(view), np.concatenate(inl),
             np.concatenate(rays))

@@ -31,6 +31,7 @@ of an image decimated by a factor ``r`` (small = r * full) covers full-resolutio
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -122,6 +123,12 @@ def _to_full(pts_small: np.ndarray, r: float) -> np.ndarray:
     return pts_small if r == 1.0 else (pts_small + 0.5) / r - 0.5
 
 
+def _inside(c: np.ndarray, w: int, h: int, b: float) -> bool:
+    """All points c (N, 2) [px] at least ``b`` px inside a w x h image (pixel centres 0..w-1)."""
+    return bool(np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b)
+                       & (c[:, 1] <= h - 1 - b)))
+
+
 def _as_gray_u8(img: np.ndarray) -> np.ndarray:
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -195,9 +202,7 @@ class TargetDetector:
         h, w = gray.shape
         found, r = self._find_tags(gray)
         b = self.border_px
-        kept = [(t, c) for t, c in found
-                if np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b)
-                          & (c[:, 1] <= h - 1 - b))]
+        kept = [(t, c) for t, c in found if _inside(c, w, h, b)]
         kept.sort(key=lambda tc: tc[0])
         usable = len(kept) >= self.min_tags
         ids, img_pts, obj_pts, tag_corners = [], [], [], {}
@@ -242,10 +247,8 @@ class TargetDetector:
             c = cv2.cornerSubPix(small, c.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1),
                                  _SUBPIX_CRITERIA).reshape(-1, 2).astype(np.float64)
             c = _to_full(c, r)
-        b = self.border_px
-        if not np.all((c[:, 0] >= b) & (c[:, 0] <= w - 1 - b) & (c[:, 1] >= b) & (c[:, 1] <= h - 1 - b)):
-            return TargetObservation(int(frame), float(time_s), (w, h), np.zeros(0, int),
-                                     np.zeros((0, 2)), np.zeros((0, 3)), n_found=1)
+        if not _inside(c, w, h, self.border_px):
+            return dataclasses.replace(empty, n_found=1)
         # Kalibr checks no refinement displacement on checkerboards: all corners observed.
         ref = _refine_checkerboard(gray, c, pattern[1], pattern[0])
         idx = np.arange(len(ref))
