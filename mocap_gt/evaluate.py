@@ -22,6 +22,7 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
+from .geometry import make_T, transform_points
 
 THRESHOLDS = (0.1, 0.05, 0.04, 0.03)
 RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
@@ -149,8 +150,8 @@ def load_model_mesh(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray
 
 def add_error(R_est, t_est, R_gt, t_gt, pts) -> float:
     """ADD: mean distance of corresponding model points. pts (N, 3), t (3,), same unit."""
-    e = pts @ np.asarray(R_est).T + np.asarray(t_est).reshape(3)
-    g = pts @ np.asarray(R_gt).T + np.asarray(t_gt).reshape(3)
+    e = transform_points(make_T(R_est, t_est), pts)
+    g = transform_points(make_T(R_gt, t_gt), pts)
     return float(np.linalg.norm(e - g, axis=1).mean())
 
 
@@ -158,8 +159,8 @@ def adds_error(R_est, t_est, R_gt, t_gt, pts) -> float:
     """ADD-S (BOP 'adi'): mean distance from each GT-posed point to the nearest estimated-posed point."""
     from scipy.spatial import cKDTree
 
-    e = pts @ np.asarray(R_est).T + np.asarray(t_est).reshape(3)
-    g = pts @ np.asarray(R_gt).T + np.asarray(t_gt).reshape(3)
+    e = transform_points(make_T(R_est, t_est), pts)
+    g = transform_points(make_T(R_gt, t_gt), pts)
     d, _ = cKDTree(e).query(g, k=1)
     return float(d.mean())
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import ConfigError, InputError
 from .fileio import atomic_write
+from .geometry import transform_points
 
 log = logging.getLogger(__name__)
 
@@ -173,8 +174,6 @@ def _link_geometry(link, urdf_path: Path, package_paths) -> list[tuple[np.ndarra
                                  f"(want {'/'.join(MESH_SUFFIXES)})", file=path)
             try:
                 v, f = _load_mesh_file(str(path), path.stat().st_mtime)
-            except InputError:
-                raise
             except Exception as e:  # trimesh/pycollada raise many types on broken files
                 raise InputError(f"cannot read mesh of link '{link.name}': {e}", file=path) from None
             v = v * _scale_vector(g.mesh.scale)
@@ -185,8 +184,15 @@ def _link_geometry(link, urdf_path: Path, package_paths) -> list[tuple[np.ndarra
             v, f = prim
         if len(f) == 0:
             continue
-        out.append((v @ T_link_vis[:3, :3].T + T_link_vis[:3, 3], f))
+        out.append((transform_points(T_link_vis, v), f))
     return out
+
+
+def _merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One mesh from (vertices, faces) parts: vertices stacked, face indices offset to match."""
+    offs = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return (np.concatenate([v for v, _ in parts]),
+            np.concatenate([f + o for (_, f), o in zip(parts, offs)]))
 
 
 # ----------------------------------------------------------------------------- URDF
@@ -275,17 +281,13 @@ class ArticulatedModel:
             if not geo:
                 self._skipped.append(name)
                 continue
-            v = np.concatenate([g[0] for g in geo])
-            offs = np.cumsum([0] + [len(g[0]) for g in geo[:-1]])
-            f = np.concatenate([g[1] + o for g, o in zip(geo, offs)])
             self._links.append(name)
-            self._meshes.append((v, f))
+            self._meshes.append(_merge(geo))
         if self._skipped:
             log.info("links without visual geometry skipped: %s", ", ".join(self._skipped))
         if not self._links:
             raise InputError(f"no visual geometry in the links {', '.join(selection)}", file=self.urdf_path)
-        offs = np.cumsum([0] + [len(v) for v, _ in self._meshes[:-1]])
-        self.faces = np.concatenate([f + o for (_, f), o in zip(self._meshes, offs)]).astype(np.int64)
+        self.faces = _merge(self._meshes)[1].astype(np.int64)
         self.faces.setflags(write=False)
         self._cache: dict = {}
         self._cache_size = cache_size
@@ -312,7 +314,7 @@ class ArticulatedModel:
         parts = []
         for name, (v, _) in zip(self._links, self._meshes):
             T = np.asarray(self.robot.get_transform(name, self.frame), float)   # T_frame_link
-            parts.append(v @ T[:3, :3].T + T[:3, 3])
+            parts.append(transform_points(T, v))
         verts = np.concatenate(parts)
         verts.setflags(write=False)
         if len(self._cache) >= self._cache_size:
@@ -495,7 +497,6 @@ def write_bop_models(dataset_dir: Path, model: ObjectModel, obj_id: int = 1) -> 
     update ``models_info.json``. Files are replaced atomically. Returns the PLY path."""
     import trimesh
     from .bop import load_json, save_json
-    from .errors import ConfigError
     if int(obj_id) < 1:
         raise InputError(f"BOP object ids (--obj-id) are positive integers, got {obj_id}")
     models = Path(dataset_dir) / "models"

@@ -54,7 +54,7 @@ import numpy as np
 
 from .errors import ConfigError, InputError
 from .fileio import atomic_write
-from .geometry import T_from_xyz_quat, T_to_xyz_quat, make_T
+from .geometry import T_from_xyz_quat, T_to_xyz_quat, make_T, transform_points
 
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
                 "tagStandard41h12", "tagStandard52h13", "tagCustom48h12")
@@ -91,7 +91,7 @@ class RigTag:
     def corners_cube(self) -> np.ndarray:
         """(4, 3) [m] corners in the cube frame, pupil-apriltags order (tag-frame (-s,-s),
         (s,-s), (s,s), (-s,s), s = size/2: bottom-left, bottom-right, top-right, top-left)."""
-        return self.corners_tag() @ self.T_cube_tag[:3, :3].T + self.T_cube_tag[:3, 3]
+        return transform_points(self.T_cube_tag, self.corners_tag())
 
 
 @dataclass(frozen=True)
@@ -476,9 +476,8 @@ def save_rig(rig: Rig, path: str | Path) -> Path:
     import yaml
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = rig_to_dict(rig, path.resolve().parent)
-    with atomic_write(path) as f:
+    with atomic_write(path) as f:   # creates the folder
         f.write("# mocap_gt rig file (docs/conventions.md): metres, quaternions (w, x, y, z)\n")
         yaml.safe_dump(data, f, default_flow_style=None, sort_keys=False, width=2147483647)
     return path

@@ -24,6 +24,7 @@ true layout does (0.138 vs 0.144 px) by tilting the tags and sinking them into t
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,14 +140,12 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     normals_linked = np.array([tags[i].T_cube_tag[:3, 2] for i in sorted(linked)])
     three_faces = np.linalg.matrix_rank(normals_linked, tol=0.1) >= 3
     if tag_motion == "in-plane" and not three_faces:
-        import warnings
         warnings.warn("tags seen on fewer than three non-parallel faces: the face planes do not "
                       "fix the cube frame, so the tags are adjusted freely (6 unknowns each) "
                       "with the reference tag held at its nominal pose",
                       RuntimeWarning, stacklevel=2)
         tag_motion, gauge = "free", "reference"
     if gauge == "planes" and not three_faces:
-        import warnings
         warnings.warn("gauge 'planes' needs calibrated tags on three non-parallel faces: "
                       "the reference tag is held at its nominal pose instead",
                       RuntimeWarning, stacklevel=2)
@@ -163,7 +162,7 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
         norm = np.vstack([d.corners_norm for d in dets])
         try:
             T, rss = joint_pnp(obj, norm)
-        except (ValueError, Exception):
+        except Exception:
             continue
         if np.sqrt(rss / len(obj)) * f_px > max_reproj_px:
             continue
@@ -246,7 +245,6 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     sol = least_squares(residuals, x0, **opts)
     sol = least_squares(residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
     if sol.status == 0:
-        import warnings
         warnings.warn(f"bundle adjustment stopped after {sol.nfev} evaluations without "
                       "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
     r1 = residuals(sol.x, weighted=False)
@@ -280,7 +278,6 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     corr.sort(key=lambda c: (c.tag_id != reference, c.tag_id))
     out_rig = rig.replace_tags(new_tags)
     if unlinked:
-        import warnings
         warnings.warn(f"tags {unlinked} are never seen together with the reference: kept nominal",
                       RuntimeWarning, stacklevel=2)
     return RigCalibration(out_rig, int(reference), tuple(corr),
@@ -322,9 +319,7 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
     out = []
     for path in videos:
         with VideoReader(path) as vr:
-            cam = camera
-            if tuple(cam.resolution) != (vr.info.width, vr.info.height):
-                cam = camera.scaled((vr.info.width, vr.info.height))
+            cam = camera.scaled((vr.info.width, vr.info.height))   # itself at its resolution
             det = TagDetector(cam, rig, max_hamming=max_hamming)
             it = vr.frames(gray=True, stride=stride)
             if progress:
@@ -334,6 +329,5 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
             for fr in it:
                 out.append(det.detect(fr.image))
             if vr.damage:
-                import warnings
                 warnings.warn(f"{path}: {vr.damage}", RuntimeWarning, stacklevel=2)
     return out

@@ -31,26 +31,35 @@ def perturbed(rig, rng, keep=(0,), t_mm=3.0, r_deg=2.0):
     return rig.replace_tags(tags)
 
 
+def mm_deg(A, B):
+    """(mm, deg) of pose_error(A, B)."""
+    dt, dr = geo.pose_error(A, B)
+    return dt * 1e3, np.degrees(dr)
+
+
 def relative_errors(rig_a, rig_b, ref):
     """Per tag (mm, deg) between the tag poses relative to the reference tag."""
-    out = {}
-    for t in rig_a.tags:
-        A = geo.invert(rig_a.tag(ref).T_cube_tag) @ t.T_cube_tag
-        B = geo.invert(rig_b.tag(ref).T_cube_tag) @ rig_b.tag(t.id).T_cube_tag
-        dt, dr = geo.pose_error(A, B)
-        out[t.id] = (dt * 1e3, np.degrees(dr))
-    return out
+    return {t.id: mm_deg(geo.invert(rig_a.tag(ref).T_cube_tag) @ t.T_cube_tag,
+                         geo.invert(rig_b.tag(ref).T_cube_tag) @ rig_b.tag(t.id).T_cube_tag)
+            for t in rig_a.tags}
+
+
+def views(true, n, rng, state0, sigma_px=0.3, dist=(1.0, 2.5)):
+    """Detections of ``true`` in n random views: cube orientation Rotation.random(state0 + k),
+    position and corner noise drawn from ``rng``."""
+    frames = []
+    for k in range(n):
+        T = geo.make_T(Rotation.random(random_state=state0 + k).as_matrix(),
+                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(*dist)])
+        frames.append(detections(true, T, sigma_px, rng))
+    return frames
 
 
 def test_bundle_recovers_tag_placement():
     rng = np.random.default_rng(0)
     nominal = make_rig()
     true = perturbed(nominal, rng)
-    frames = []
-    for k in range(120):
-        T = geo.make_T(Rotation.random(random_state=k).as_matrix(),
-                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.5)])
-        frames.append(detections(true, T, 0.3, rng))
+    frames = views(true, 120, rng, 0)
     # the 'true' rig has out-of-plane errors too, so the tags must move freely
     res = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference", tag_motion="free",
                         view_weight=0.0)
@@ -145,11 +154,7 @@ def test_gauge_all_aligns_the_layout_to_the_nominal_one():
     rng = np.random.default_rng(3)
     nominal = make_rig()
     true = perturbed(nominal, rng, keep=())
-    frames = []
-    for k in range(80):
-        T = geo.make_T(Rotation.random(random_state=100 + k).as_matrix(),
-                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
-        frames.append(detections(true, T, 0.2, rng))
+    frames = views(true, 80, rng, 100, 0.2, (1.0, 2.0))
     ref = calibrate_rig(CAM, nominal, frames, reference=0, gauge="reference", tag_motion="free")
     alln = calibrate_rig(CAM, nominal, frames, reference=0, gauge="all", tag_motion="free")
     # same layout (relative poses) ...
@@ -174,11 +179,7 @@ def test_gauge_planes_recovers_the_cube_frame_from_in_plane_gluing_errors():
                        [*rng.uniform(-3e-3, 3e-3, 2), 0.0])
         tags.append(RigTag(t.id, t.size, t.T_cube_tag @ d))
     true = nominal.replace_tags(tags)
-    frames = []
-    for k in range(100):
-        T = geo.make_T(Rotation.random(random_state=200 + k).as_matrix(),
-                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.0, 2.0)])
-        frames.append(detections(true, T, 0.2, rng))
+    frames = views(true, 100, rng, 200, 0.2, (1.0, 2.0))
     for gauge, tol_mm, tol_deg in (("planes", 0.2, 0.05),):
         res = calibrate_rig(CAM, nominal, frames, reference=0, gauge=gauge)
         for t in true.tags:
@@ -205,22 +206,12 @@ def in_plane_errors(rig, rng, mm=3.0, deg=2.0, keep=()):
 
 
 def random_views(true, n, seed, sigma_px=0.3, dist=(1.0, 2.5)):
-    rng = np.random.default_rng(seed)
-    frames = []
-    for k in range(n):
-        T = geo.make_T(Rotation.random(random_state=seed * 1000 + k).as_matrix(),
-                       [rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(*dist)])
-        frames.append(detections(true, T, sigma_px, rng))
-    return frames
+    return views(true, n, np.random.default_rng(seed), seed * 1000, sigma_px, dist)
 
 
 def absolute_errors(rig, true):
     """Per tag (mm, deg) of the calibrated tag pose against the true one (same cube frame)."""
-    out = {}
-    for t in true.tags:
-        dt, dr = geo.pose_error(rig.tag(t.id).T_cube_tag, t.T_cube_tag)
-        out[t.id] = (dt * 1e3, np.degrees(dr))
-    return out
+    return {t.id: mm_deg(rig.tag(t.id).T_cube_tag, t.T_cube_tag) for t in true.tags}
 
 
 def test_in_plane_tags_stay_on_their_faces_and_beat_free_tags():

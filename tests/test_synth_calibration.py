@@ -7,6 +7,7 @@ import pytest
 from mocap_gt.bop import load_json
 from mocap_gt.cli import main
 from mocap_gt.errors import InputError
+from mocap_gt.geometry import transform_points
 from mocap_gt.kalibr import AprilGridTarget, read_camchain, read_target
 from mocap_gt.synth.calibration import render_calibration_recording
 from mocap_gt.synth.render import SensorConfig, gopro_camera
@@ -47,7 +48,7 @@ def test_ground_truth_matches_the_video(small_grid):
     for f in VideoReader(small_grid / "video.mp4").frames(gray=True):
         T = np.asarray(gt["frames"][f.index]["T_cam_target"]).reshape(4, 4)
         for d in det.detect(f.image):
-            truth, ok = cam.project(tgt.tag_corners(int(d.tag_id)) @ T[:3, :3].T + T[:3, 3])
+            truth, ok = cam.project(transform_points(T, tgt.tag_corners(int(d.tag_id))))
             errs.append(np.linalg.norm(np.asarray(d.corners).reshape(4, 2) - truth, axis=1))
             n_tags += 1
     assert n_tags >= 40

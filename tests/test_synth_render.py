@@ -7,7 +7,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mocap_gt.camera import Camera
-from mocap_gt.geometry import invert, make_T
+from mocap_gt.geometry import invert, make_T, transform_points
 from mocap_gt.kalibr import AprilGridTarget, CheckerboardTarget
 from mocap_gt.rig import load_rig
 from mocap_gt.synth.calibration import target_texture
@@ -115,7 +115,7 @@ def test_checkerboard_corners_are_where_the_lens_puts_them():
         assert found
         corners = cv2.cornerSubPix(g, corners, (5, 5), (-1, -1),
                                    (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4))
-        truth, _ = RADTAN.project(tgt.object_points() @ T[:3, :3].T + T[:3, 3])
+        truth, _ = RADTAN.project(transform_points(T, tgt.object_points()))
         c = corners.reshape(-1, 2)
         # the detector's corner order is ambiguous on a symmetric board: nearest true corner
         d = np.linalg.norm(c[:, None] - truth[None], axis=2).min(1)
@@ -158,7 +158,7 @@ def test_aprilgrid_has_kalibr_geometry():
     assert sorted(int(d.tag_id) for d in dets) == list(range(20))
     errs = []
     for d in dets:
-        truth, _ = RADTAN.project(tgt.tag_corners(int(d.tag_id)) @ T[:3, :3].T + T[:3, 3])
+        truth, _ = RADTAN.project(transform_points(T, tgt.tag_corners(int(d.tag_id))))
         errs.append(np.asarray(d.corners).reshape(4, 2) - truth)
     assert np.abs(np.concatenate(errs)).max() < 0.15
     params = cv2.aruco.DetectorParameters()
@@ -193,7 +193,7 @@ def test_cube_tags_detect_with_rig_ids_and_corner_order(detector):
     front = {t.id for t in rig.tags if (T_cc[:3, :3] @ t.T_cube_tag[:3, 2]) @ (T_cc @ t.T_cube_tag)[:3, 3] < 0}
     assert {d.tag_id for d in dets} == front
     for d in dets:
-        truth, _ = WIDE.project(rig.tag(d.tag_id).corners_cube() @ T_cc[:3, :3].T + T_cc[:3, 3])
+        truth, _ = WIDE.project(transform_points(T_cc, rig.tag(d.tag_id).corners_cube()))
         assert np.abs(d.corners - 0.5 - truth).max() < 0.5        # same order: BL, BR, TR, TL
     # faces turned away are not drawn
     assert sum(st.front_facing for n, st in res.stats.items() if n.startswith("face")) == 3

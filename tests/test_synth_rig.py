@@ -1,6 +1,4 @@
 """`mocap-gt synth rig`: files, ground truth, visibility, tag placement errors, bad input."""
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
@@ -8,7 +6,7 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt.bop import load_json
 from mocap_gt.cli import main
-from mocap_gt.geometry import invert
+from mocap_gt.geometry import invert, transform_points
 from mocap_gt.kalibr import read_camchain
 from mocap_gt.rig import load_rig
 from mocap_gt.synth.render import SensorConfig, gopro_camera
@@ -91,10 +89,8 @@ def test_tags_are_rendered_at_their_true_poses(tmp_path):
         for d in det.detect(f.image):
             tag = rig.tag(d.tag_id)
             E = _T(gt["tag_placement_errors"][str(d.tag_id)]["T_true_nominal"])
-            c_tag = tag.corners_tag()
-            true = (T_cc @ tag.T_cube_tag @ invert(E))
-            uv_true, _ = cam.project(c_tag @ true[:3, :3].T + true[:3, 3])
-            uv_nom, _ = cam.project(tag.corners_cube() @ T_cc[:3, :3].T + T_cc[:3, 3])
+            uv_true, _ = cam.project(transform_points(T_cc @ tag.T_cube_tag @ invert(E), tag.corners_tag()))
+            uv_nom, _ = cam.project(transform_points(T_cc, tag.corners_cube()))
             d_true.append(np.linalg.norm(d.corners - 0.5 - uv_true, axis=1))
             d_nom.append(np.linalg.norm(d.corners - 0.5 - uv_nom, axis=1))
     assert len(d_true) >= 3

@@ -96,7 +96,7 @@ def run(args) -> int:
     from ..video import VideoReader
     with VideoReader(videos[0]) as vr:
         size = (vr.info.width, vr.info.height)
-    cam = camera if tuple(camera.resolution) == size else camera.scaled(size)
+    cam = camera.scaled(size)   # the camera itself at its own resolution
     res = calibrate_rig(cam, rig, frames, reference=args.reference, max_frames=args.max_frames,
                         huber_px=args.huber_px, gauge=args.gauge, tag_motion=args.tag_motion,
                         view_weight=args.view_weight)

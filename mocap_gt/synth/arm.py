@@ -91,8 +91,9 @@ def default_world():
 
 def _handeye_plan(robot, n, rng, camera, T_cam_base, T_ee_target, target):
     """Random pulse targets near home where the whole aprilgrid is in the image, facing the camera."""
-    pts = target.object_points()
-    corners = np.concatenate(list(pts.values())) if isinstance(pts, dict) else np.asarray(pts)
+    from ..geometry import transform_points
+
+    corners = _target_points(target)
     spread_deg = np.array([6, 5, 5, 30, 30, 40])
     size = np.array(camera.resolution)
     plan = []
@@ -100,7 +101,7 @@ def _handeye_plan(robot, n, rng, camera, T_cam_base, T_ee_target, target):
         q = rng.uniform(-1, 1, 6) * spread_deg
         pulses = np.asarray(robot.home_pulses) + np.rint(q * np.asarray(robot.pulses_per_degree)).astype(np.int64)
         T = T_cam_base @ robot.forward(pulses) @ T_ee_target
-        p = corners @ T[:3, :3].T + T[:3, 3]
+        p = transform_points(T, corners)
         if np.any(p[:, 2] < 0.2):
             continue
         uv, ok = camera.project(p)
@@ -160,10 +161,15 @@ def grid_target(kind: str = "aprilgrid"):
     raise InputError(f"unknown target kind '{kind}' (aprilgrid or checkerboard)")
 
 
+def _target_points(target) -> np.ndarray:
+    """All (N, 3) [m] points of a target in its frame (aprilgrid: every tag's corners)."""
+    pts = target.object_points()
+    return np.concatenate(list(pts.values())) if isinstance(pts, dict) else np.asarray(pts)
+
+
 def target_centre(target) -> np.ndarray:
     """Centre (3,) [m] of the target's points in its frame."""
-    pts = target.object_points()
-    pts = np.concatenate(list(pts.values())) if isinstance(pts, dict) else np.asarray(pts)
+    pts = _target_points(target)
     return (pts.min(0) + pts.max(0)) / 2.0
 
 

@@ -130,6 +130,13 @@ def calibration_trajectory(camera: Camera, extent, duration: float, seed: int):
     return T_cam_target
 
 
+def _check_frames_fps(frames, fps) -> None:
+    if not isinstance(frames, (int, np.integer)) or frames < 1:
+        raise InputError(f"frames must be a positive integer, got {frames!r}")
+    if not fps > 0:
+        raise InputError(f"fps must be > 0, got {fps!r}")
+
+
 def _resolve_camera(model: str, resolution, camera: Camera | None) -> Camera:
     if camera is not None:
         return camera
@@ -145,6 +152,38 @@ def _progress(n: int, desc: str, progress: bool | None):
 
 def _tmp(path: Path) -> Path:
     return path.with_name("." + path.name + ".tmp" + path.suffix)
+
+
+def _output_paths(out, names: dict[str, str]) -> dict[str, Path]:
+    """Create folder ``out``; ``{key: out / file name}``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return {k: out / n for k, n in names.items()}
+
+
+def _encode_recording(tmp_video: Path, frames: int, fps: float, cam: Camera, synth: FrameSynth, scene,
+                      record, *, desc: str, progress: bool | None, crf: int,
+                      preset: str) -> tuple[list[dict], float]:
+    """Render and encode ``frames`` frames of ``scene`` into ``tmp_video`` (removed on any
+    error; the caller renames it once its other outputs are written).
+
+    record(i, t, stats) -> the frame's gt.json entry. Returns (records, wall seconds per frame).
+    """
+    from ..video import VideoWriter
+
+    records = []
+    t_start = time.perf_counter()
+    try:
+        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf, preset=preset) as vw:
+            for i in _progress(frames, desc, progress):
+                t = i / fps
+                img, stats = synth.frame(scene, t)
+                vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+                records.append(record(i, t, stats))
+    except BaseException:
+        tmp_video.unlink(missing_ok=True)
+        raise
+    return records, (time.perf_counter() - t_start) / frames
 
 
 def render_calibration_recording(out, *, model: str = "pinhole-radtan", resolution=(3840, 2160),
@@ -163,12 +202,8 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
     run leaves earlier results in ``out`` intact.
     """
     from ..bop import save_json
-    from ..video import VideoWriter
 
-    if not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise InputError(f"frames must be a positive integer, got {frames!r}")
-    if not fps > 0:
-        raise InputError(f"fps must be > 0, got {fps!r}")
+    _check_frames_fps(frames, fps)
     cam = _resolve_camera(model, resolution, camera)
     tgt = default_target(target) if isinstance(target, str) else target
     tex = target_texture(tgt)
@@ -181,25 +216,16 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
         T_ct = path(t)
         return invert(T_ct), [(patch, T_ct)], []
 
+    def record(i, t, _stats):
+        return {"index": i, "time_s": t, "T_cam_target": [float(v) for v in path(t).ravel()]}
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {k: out / n for k, n in (("video", "video.mp4"), ("camchain", "camchain.yaml"),
-                                      ("target", "target.yaml"), ("gt", "gt.json"))}
+    paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
+                                "target": "target.yaml", "gt": "gt.json"})
     tmp_video = _tmp(paths["video"])
-    records = []
-    t_start = time.perf_counter()
-    try:
-        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf, preset=preset) as vw:
-            for i in _progress(frames, "synth calibration", progress):
-                t = i / fps
-                img, _ = synth.frame(scene, t)
-                vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
-                records.append({"index": i, "time_s": t,
-                                "T_cam_target": [float(v) for v in path(t).ravel()]})
-    except BaseException:
-        tmp_video.unlink(missing_ok=True)
-        raise
-    spf = (time.perf_counter() - t_start) / frames
+    records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
+                                     desc="synth calibration", progress=progress, crf=crf,
+                                     preset=preset)
     write_camchain(paths["camchain"], cam)
     write_target(tgt, paths["target"])
     save_json(paths["gt"], {"camera": "camchain.yaml", "target": "target.yaml", "fps": float(fps),

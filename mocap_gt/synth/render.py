@@ -47,6 +47,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError
+from ..geometry import transform_points
 from .tags import kalibr_tag_bits, tag36h11_bits
 
 BLACK = 0.06   # reflectance of printed black
@@ -375,7 +376,7 @@ class Renderer:
             if b:
                 boxes.append(b)
         for mesh, T in meshes:
-            uv, ok = self.camera.project(mesh.vertices @ T[:3, :3].T + T[:3, 3])
+            uv, ok = self.camera.project(transform_points(T, mesh.vertices))
             if np.any(ok):
                 b = self._bbox(uv[ok], True)
                 if b:
@@ -388,7 +389,7 @@ class Renderer:
     # ------------------------------------------------------------------ mesh layer
     def _draw_mesh(self, mesh: Mesh, T: np.ndarray, region, img, depth, light_cam):
         x0, y0, x1, y1 = region
-        v = mesh.vertices @ T[:3, :3].T + T[:3, 3]
+        v = transform_points(T, mesh.vertices)
         uv, ok = self.camera.project(v)
         f = mesh.faces
         good = ok[f].all(1) & (v[f][:, :, 2] > 1e-3).all(1)
@@ -808,7 +809,7 @@ class FrameSynth:
     def _project_items(self, items, pts):
         uv, ok = [], []
         for (_, T), p in zip(items, pts):
-            u, v = self.camera.project(p @ T[:3, :3].T + T[:3, 3])
+            u, v = self.camera.project(transform_points(T, p))
             uv.append(u)
             ok.append(v)
         if not uv:

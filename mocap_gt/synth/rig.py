@@ -20,20 +20,18 @@ is the square root of the area [px^2] of the quadrilateral of its four projected
 from __future__ import annotations
 
 import os
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..camera import Camera
 from ..errors import InputError
-from ..geometry import invert, make_T
+from ..geometry import invert, make_T, transform_points
 from ..rig import Rig, RigTag, load_rig, save_rig
-from .calibration import _progress, _tmp
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, gopro_camera, tag_texture
+from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
+from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
 from .trajectory import SmoothNoise, jitter, look_at
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -119,8 +117,7 @@ def _shaft_mesh(rig: Rig) -> Mesh | None:
     else:
         m = trimesh.creation.cylinder(radius=s.radius, height=s.length, sections=24)
     T = s.T_frame_shaft if s.frame == "object" else rig.T_object_cube @ s.T_frame_shaft
-    v = np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3]
-    return Mesh.from_arrays(v, m.faces, albedo=0.3, max_edge=0.08)
+    return Mesh.from_arrays(transform_points(T, m.vertices), m.faces, albedo=0.3, max_edge=0.08)
 
 
 def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: int):
@@ -183,12 +180,8 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
     from ..bop import save_json
-    from ..video import VideoWriter
 
-    if not isinstance(frames, (int, np.integer)) or frames < 1:
-        raise InputError(f"frames must be a positive integer, got {frames!r}")
-    if not fps > 0:
-        raise InputError(f"fps must be > 0, got {fps!r}")
+    _check_frames_fps(frames, fps)
     d0, d1 = (float(v) for v in distance)
     if not 0.2 <= d0 <= d1:
         raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
@@ -204,7 +197,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     if nominal.tag_family != "tag36h11":
         raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
                          file=nominal.path, key="tag_family")
-    cam = camera if camera is not None else gopro_camera(model, resolution)
+    cam = _resolve_camera(model, resolution, camera)
 
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
@@ -237,40 +230,32 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         patches = [(p, T_cc @ T) for p, T in tag_items] + [(p, T_cc @ T) for p, T in items]
         return T_wc, patches, [(m, T_co) for m in meshes]
 
+    corners = {tag.id: tag.corners_cube() for tag in true_tags}
+
+    def record(i, t, stats):
+        T_co = invert(path(t))
+        T_cc = T_co @ T_oc
+        visible = {}
+        for tag in true_tags:
+            st = stats.get(f"tag{tag.id}")
+            if st is None or not st.front_facing or st.pixels_total == 0:
+                continue
+            if st.pixels_drawn < VISIBLE_FRACTION * st.pixels_total:
+                continue
+            uv, ok = cam.project(transform_points(T_cc, corners[tag.id]))
+            if ok.all() and cam.in_image(uv).all():
+                visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
+        return {"index": i, "time_s": t,
+                "T_cam_object": [float(v) for v in T_co.ravel()],
+                "T_cam_cube": [float(v) for v in T_cc.ravel()],
+                "visible_tags": visible}
+
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {k: out / n for k, n in (("video", "video.mp4"), ("camchain", "camchain.yaml"),
-                                      ("rig", "rig.yaml"), ("gt", "gt.json"))}
+    paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
+                                "rig": "rig.yaml", "gt": "gt.json"})
     tmp_video = _tmp(paths["video"])
-    records = []
-    t_start = time.perf_counter()
-    try:
-        with VideoWriter(tmp_video, fps, cam.resolution, crf=crf, preset=preset) as vw:
-            for i in _progress(frames, "synth rig", progress):
-                t = i / fps
-                img, stats = synth.frame(scene, t)
-                vw.write(cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
-                T_co = invert(path(t))
-                T_cc = T_co @ T_oc
-                visible = {}
-                for tag in true_tags:
-                    st = stats.get(f"tag{tag.id}")
-                    if st is None or not st.front_facing or st.pixels_total == 0:
-                        continue
-                    if st.pixels_drawn < VISIBLE_FRACTION * st.pixels_total:
-                        continue
-                    c = tag.corners_cube() @ T_cc[:3, :3].T + T_cc[:3, 3]
-                    uv, ok = cam.project(c)
-                    if ok.all() and cam.in_image(uv).all():
-                        visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
-                records.append({"index": i, "time_s": t,
-                                "T_cam_object": [float(v) for v in T_co.ravel()],
-                                "T_cam_cube": [float(v) for v in T_cc.ravel()],
-                                "visible_tags": visible})
-    except BaseException:
-        tmp_video.unlink(missing_ok=True)
-        raise
-    spf = (time.perf_counter() - t_start) / frames
+    records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
+                                     desc="synth rig", progress=progress, crf=crf, preset=preset)
     from ..kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
