@@ -36,6 +36,11 @@ NEAR_M = 0.02          # points closer than this to the camera plane are clipped
 CYLINDER_SIDES = 24    # polygon approximation of a cylinder's end circles (circumscribed)
 
 
+def _check_method(method: str):
+    if method not in METHODS:
+        raise InputError(f"unknown blur method '{method}' (one of {', '.join(METHODS)})", key="--method")
+
+
 def _box_corners(size) -> np.ndarray:
     """(8, 3) corners of an axis-aligned box of extents size (3,) [m] centred at the origin."""
     s = np.asarray(size, float).reshape(3) / 2.0
@@ -141,8 +146,7 @@ def blur_region(img: np.ndarray, region: np.ndarray, method: str = "gaussian") -
     cells of any tag inside (at most size/8 wide) are smeared far below decodability; computed on a
     downscaled crop for speed. inpaint: cv2.inpaint (Telea) fills the region from its border.
     """
-    if method not in METHODS:
-        raise InputError(f"unknown blur method '{method}' (one of {', '.join(METHODS)})", key="--method")
+    _check_method(method)
     out = img.copy()
     if not region.any():
         return out
@@ -231,8 +235,7 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     """
     from tqdm import tqdm
 
-    if method not in METHODS:
-        raise InputError(f"unknown blur method '{method}' (one of {', '.join(METHODS)})", key="--method")
+    _check_method(method)
     if unlabelled not in UNLABELLED:
         raise InputError(f"unknown policy '{unlabelled}' (one of {', '.join(UNLABELLED)})", key="--unlabelled")
     if margin_px < 0:
@@ -263,14 +266,13 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
             T = scene.poses.get(i)
             if T is None:
                 unl.append(i)
-                if unlabelled == "drop" or (unlabelled == "copy" and in_place):
-                    if in_place:
-                        written.append(i)
+                if unlabelled != "full":   # drop / copy: the frame is not blurred
+                    if in_place or unlabelled == "copy":
+                        written.append(i)  # in place, the input frame stays as it is
+                    if unlabelled == "copy" and not in_place:
+                        shutil.copy2(src, work / "rgb" / src.name)
                     continue
             written.append(i)
-            if T is None and unlabelled == "copy":
-                shutil.copy2(src, work / "rgb" / src.name)
-                continue
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
                 raise InputError("cannot read image", file=src, frame=i)
@@ -331,6 +333,15 @@ def copy_dataset_files(dataset: Path, out: Path):
             shutil.copy2(p, out / p.name)
 
 
+def write_dataset_report(path: Path, rig_path, method: str, margin_px: int, reports: list[dict]) -> dict:
+    """Write (and return) the blur_report.json of a blurred dataset from its scenes' BlurSummary.to_dict()."""
+    rep = {"rig": str(rig_path), "method": method, "margin_px": margin_px,
+           "n_blurred": sum(r["n_blurred"] for r in reports),
+           "n_unlabelled": sum(r["n_unlabelled"] for r in reports), "scenes": reports}
+    bop.save_json(path, rep, int_keys_sorted=False)
+    return rep
+
+
 def blur_video(video: Path, poses: dict, camera, rig, out_video: Path, *, margin_px: int = 8,
                method: str = "gaussian", unlabelled: str = "full", progress: bool = False) -> BlurSummary:
     """Blur the marker in a raw video from per-frame labels.
@@ -346,8 +357,7 @@ def blur_video(video: Path, poses: dict, camera, rig, out_video: Path, *, margin
 
     from .video import VideoReader, VideoWriter
 
-    if method not in METHODS:
-        raise InputError(f"unknown blur method '{method}' (one of {', '.join(METHODS)})", key="--method")
+    _check_method(method)
     if unlabelled not in ("full", "copy"):
         raise InputError("for a video, unlabelled frames must be 'full' or 'copy' (dropping frames would "
                          "shift the timing)", key="--unlabelled")

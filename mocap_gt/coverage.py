@@ -15,6 +15,7 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
+from .fileio import atomic_write
 
 N_AZ, N_Z = 12, 6
 
@@ -126,9 +127,8 @@ def plot(cov: Coverage, path: Path, title: str = ""):
     ax4.set_ylabel("frames")
     fig.suptitle(title or f"{len(cov.distances)} labelled of {cov.n_frames} frames")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png")
+    finally:
+        plt.close(fig)

@@ -29,6 +29,7 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
+from .png import write_png
 
 FORMATS = ("linemod", "pvnet", "coco")
 
@@ -106,10 +107,10 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
             out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], sc.poses[im], part))
             seen.add((sd.parent.name, sid, im))
     if split is None:  # every listed target must be a labelled frame of the dataset
+        seen_any_split = {k[1:] for k in seen}
         for path, keys in ((train_targets, tr or set()), (test_targets, te)):
             for sp, sid, im in sorted(keys, key=lambda k: (str(k[0]), k[1], k[2])):
-                if (sp, sid, im) not in seen and not (sp is None and any(
-                        k[1:] == (sid, im) for k in seen)):
+                if (sp, sid, im) not in seen and not (sp is None and (sid, im) in seen_any_split):
                     raise InputError(f"target scene {sid} image {im} is not a labelled frame of "
                                      f"{dataset}", file=path)
     if not out:
@@ -150,7 +151,10 @@ def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
 
 
 class _Staging:
-    """Build output in a temporary sibling folder; rename over ``out`` only when complete."""
+    """Build output in a temporary sibling folder; rename over ``out`` only when complete.
+
+    ``with _Staging(...) as st:`` fills ``st.dir``; leaving the block normally commits, an
+    exception removes the temporary folder."""
 
     def __init__(self, out: Path, overwrite: bool, dataset: Path | None = None):
         self.out = Path(out)
@@ -179,6 +183,19 @@ class _Staging:
 
     def abort(self):
         shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            try:
+                self.commit()
+            except BaseException:
+                self.abort()
+                raise
+        else:
+            self.abort()
 
 
 def _yaml_dump(path: Path, data):
@@ -210,8 +227,7 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
     if not 1 <= obj_id <= 99:
         raise InputError(f"object id must be 1..99 for the XX folder, got {obj_id}", key="--obj-id")
     _, _, info, ply = _model_info(dataset)
-    st = _Staging(out, overwrite, dataset)
-    try:
+    with _Staging(out, overwrite, dataset) as st:
         d = st.dir / "data" / f"{obj_id:02d}"
         (d / "rgb").mkdir(parents=True)
         (d / "mask").mkdir()
@@ -232,8 +248,8 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
             if f.rgb.suffix.lower() == ".png":
                 shutil.copy2(f.rgb, d / "rgb" / f"{stem}.png")
             else:
-                cv2.imwrite(str(d / "rgb" / f"{stem}.png"), img)
-            cv2.imwrite(str(d / "mask" / f"{stem}.png"), m.astype(np.uint8) * 255)
+                write_png(d / "rgb" / f"{stem}.png", img)
+            write_png(d / "mask" / f"{stem}.png", m)
             T = f.T_cam_object
             gt[n] = [{"cam_R_m2c": [float(v) for v in T[:3, :3].reshape(-1)],
                       "cam_t_m2c": [float(v) * 1000.0 for v in T[:3, 3]],
@@ -250,10 +266,6 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
         keys = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
         _yaml_dump(st.dir / "models" / "models_info.yml", {int(obj_id): {k: float(info[k]) for k in keys}})
         bop.save_json(st.dir / "export_map.json", {"format": "linemod", "frames": mapping}, int_keys_sorted=False)
-        st.commit()
-    except BaseException:
-        st.abort()
-        raise
     return {"n_train": len(parts["train"]), "n_test": len(parts["test"]), "map": mapping}
 
 
@@ -268,8 +280,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
             raise InputError("PVNet's camera.txt holds one K but the frames' cam_K differ "
                              f"(scene {f.scene_id} image {f.im_id})", key="cam_K")
     pts, faces, info, _ = _model_info(dataset)
-    st = _Staging(out, overwrite, dataset)
-    try:
+    with _Staging(out, overwrite, dataset) as st:
         for sub in ("rgb", "mask", "pose"):
             (st.dir / sub).mkdir()
         mapping = []
@@ -279,7 +290,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
                 shutil.copy2(f.rgb, st.dir / "rgb" / f"{n}.jpg")
             else:
                 cv2.imwrite(str(st.dir / "rgb" / f"{n}.jpg"), _read_rgb(f), [cv2.IMWRITE_JPEG_QUALITY, jpg_quality])
-            cv2.imwrite(str(st.dir / "mask" / f"{n}.png"), m.astype(np.uint8) * 255)
+            write_png(st.dir / "mask" / f"{n}.png", m)
             np.save(st.dir / "pose" / f"pose{n}.npy", np.asarray(f.T_cam_object[:3, :4], np.float64))
             mapping.append({"index": n, "split": f.split, "scene_id": f.scene_id, "im_id": f.im_id})
         mesh = trimesh.Trimesh(pts / 1000.0, faces, process=False)
@@ -287,10 +298,6 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
         np.savetxt(st.dir / "camera.txt", K0)
         (st.dir / "diameter.txt").write_text(f"{float(info['diameter']) / 1000.0:.9g}\n")
         bop.save_json(st.dir / "export_map.json", {"format": "pvnet", "frames": mapping}, int_keys_sorted=False)
-        st.commit()
-    except BaseException:
-        st.abort()
-        raise
     return {"n": len(frames), "map": mapping}
 
 
@@ -323,8 +330,7 @@ def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: 
                 category: str = "object") -> dict:
     """Write COCO instance annotations: OUT/train.json (+ OUT/val.json when test frames exist)."""
     dataset = Path(dataset)
-    st = _Staging(out, overwrite, dataset)
-    try:
+    with _Staging(out, overwrite, dataset) as st:
         root = os.path.relpath(dataset.resolve(), Path(out).resolve())
         result, skipped = {}, []
         for part, name in (("train", "train"), ("test", "val")):
@@ -349,8 +355,4 @@ def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: 
             bop.save_json(st.dir / f"{name}.json", doc, int_keys_sorted=False)
             result[name] = {"images": len(images), "annotations": len(anns)}
         result["skipped_empty_masks"] = skipped
-        st.commit()
-    except BaseException:
-        st.abort()
-        raise
     return result

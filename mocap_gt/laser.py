@@ -22,6 +22,7 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
+from .fileio import atomic_write
 from .geometry import transform_points
 
 BANDS_M = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0))
@@ -132,6 +133,7 @@ def _read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
             raise InputError(f"header must have distance_m, target and one of frame / time_s; got {cols}",
                              file=path, line=1)
         by_time = "time_s" in cols
+        key = "time_s" if by_time else "frame"
         ti = cols.index("target")
         if by_time:
             if not labels.times:
@@ -151,7 +153,6 @@ def _read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
                         if len(cells) > ti and cells[ti].strip().startswith("point:") else "")
                 raise InputError(f"expected {len(cols)} columns, got {len(cells)}{hint}", file=path, line=line)
             row = dict(zip(cols, cells))
-            key = "time_s" if by_time else "frame"
             try:
                 d = float(row["distance_m"])
                 if by_time:
@@ -238,8 +239,8 @@ def plot(report: dict, path: Path):
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(path).with_name("." + Path(path).name + ".tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png")
+    finally:
+        plt.close(fig)

@@ -21,6 +21,7 @@ import numpy as np
 
 from . import bop
 from .errors import InputError
+from .fileio import atomic_write
 
 
 @dataclass(frozen=True)
@@ -111,9 +112,8 @@ def write_split(split: Split, out_dir: Path) -> list[Path]:
         p = out_dir / f"{name}_targets.json"
         bop.save_json(p, [t.to_dict() for t in targets])
         txt = out_dir / f"{name}.txt"
-        tmp = txt.with_name("." + txt.name + ".tmp")
-        tmp.write_text("".join(f"{t.split}/{t.scene_id:06d}/{t.im_id:06d}\n" for t in targets))
-        tmp.replace(txt)
+        with atomic_write(txt) as f:
+            f.write("".join(f"{t.split}/{t.scene_id:06d}/{t.im_id:06d}\n" for t in targets))
         written += [p, txt]
     return written
 

@@ -25,7 +25,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from ..errors import CalibrationError, ConfigError, InputError
-from ..geometry import invert, make_T, rotation_angle
+from ..fileio import atomic_write
+from ..geometry import T_from_rvec, T_to_rvec, invert, make_T, rotation_angle, transform_points
 
 MIN_POSES = 3
 
@@ -56,11 +57,11 @@ class HandEyeResult:
 
 
 def _params_to_T(p):
-    return make_T(Rotation.from_rotvec(p[:3]).as_matrix(), p[3:6])
+    return T_from_rvec(p[:3], p[3:6])
 
 
 def _T_to_params(T):
-    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+    return np.concatenate(T_to_rvec(T))
 
 
 def initial_hand_eye(T_cam_target: np.ndarray, T_base_ee: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,8 +92,7 @@ def pose_errors(X, Y, T_cam_target, T_base_ee) -> tuple[np.ndarray, np.ndarray]:
 def _reproj_residuals(X, Y, B, obs, focal):
     out = []
     for b, o in zip(B, obs):
-        T = X @ b @ Y
-        p = o.points_target @ T[:3, :3].T + T[:3, 3]
+        p = transform_points(X @ b @ Y, o.points_target)
         z = np.where(p[:, 2] > 1e-6, p[:, 2], 1e-6)
         out.append(((p[:, :2] / z[:, None]) - o.xy_norm).ravel() * focal)
     return out
@@ -177,11 +177,21 @@ def _flat(T):
     return [float(v) for v in np.asarray(T).reshape(-1)]
 
 
+def handeye_summary(result: HandEyeResult) -> dict:
+    """Pose count, inliers and the inliers' RMS errors (mm, deg; px with observations)."""
+    inl = np.array(result.inliers)
+    summ = {"poses": len(result.inliers), "inliers": int(inl.sum()),
+            "rms_err_t_mm": float(np.sqrt(np.mean(result.err_t[inl] ** 2)) * 1000),
+            "rms_err_r_deg": float(np.rad2deg(np.sqrt(np.mean(result.err_r[inl] ** 2))))}
+    if result.reproj_rms_px is not None:
+        summ["rms_reproj_px"] = float(np.sqrt(np.mean(result.reproj_rms_px[inl] ** 2)))
+    return summ
+
+
 def write_handeye_yaml(path: str | Path, result: HandEyeResult, *, im_ids=None, meta: dict | None = None):
     """YAML: T_cam_base, T_ee_target (16 floats row-major, m) and the per-pose residuals."""
     n = len(result.inliers)
     im_ids = list(range(n)) if im_ids is None else [int(i) for i in im_ids]
-    inl = np.array(result.inliers)
     poses = []
     for k in range(n):
         e = {"im_id": im_ids[k], "inlier": bool(result.inliers[k]),
@@ -190,23 +200,16 @@ def write_handeye_yaml(path: str | Path, result: HandEyeResult, *, im_ids=None, 
         if result.reproj_rms_px is not None:
             e["reproj_rms_px"] = round(float(result.reproj_rms_px[k]), 4)
         poses.append(e)
-    summ = {"poses": n, "inliers": int(inl.sum()),
-            "rms_err_t_mm": float(np.sqrt(np.mean(result.err_t[inl] ** 2)) * 1000),
-            "rms_err_r_deg": float(np.rad2deg(np.sqrt(np.mean(result.err_r[inl] ** 2))))}
-    if result.reproj_rms_px is not None:
-        summ["rms_reproj_px"] = float(np.sqrt(np.mean(result.reproj_rms_px[inl] ** 2)))
     data = {"T_cam_base": _flat(result.T_cam_base), "T_ee_target": _flat(result.T_ee_target),
             "units": "metres; T row-major 4x4; T_cam_base maps robot-base points into the camera",
-            "method": result.method, "summary": summ, "residuals": poses}
+            "method": result.method, "summary": handeye_summary(result), "residuals": poses}
     if meta:
         data["meta"] = meta
     path = Path(path)
     if path.is_dir():
         raise InputError("is a folder; give the hand-eye YAML file", file=path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.name + ".tmp")
-    tmp.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=10000))
-    tmp.replace(path)
+    with atomic_write(path) as f:
+        yaml.safe_dump(data, f, sort_keys=False, default_flow_style=None, width=10000)
 
 
 def read_handeye_yaml(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -341,9 +344,9 @@ def unflip_checkerboard(T_cam_target: np.ndarray, T_base_ee: np.ndarray, target,
     for i in range(len(A)):
         if A[i, :3, 2] @ A[i, :3, 3] > 0:  # normal points away from the camera
             G[i] = G[i] @ Fx
+    A0 = A[0] @ G[0]
     for i in range(1, len(A)):
         rb = rotation_angle(B[0, :3, :3].T @ B[i, :3, :3])
-        A0 = A[0] @ G[0]
         ra = rotation_angle(A0[:3, :3].T @ (A[i] @ G[i])[:3, :3])
         rf = rotation_angle(A0[:3, :3].T @ (A[i] @ G[i] @ Fz)[:3, :3])
         if abs(rf - rb) < abs(ra - rb):
@@ -353,6 +356,6 @@ def unflip_checkerboard(T_cam_target: np.ndarray, T_base_ee: np.ndarray, target,
     obs = None
     if observations is not None:
         # p_old = g @ p_new, so the points in the new frame are inv(g) @ p_old (g is an involution)
-        obs = [TargetObservation(o.points_target @ g[:3, :3].T + g[:3, 3], o.xy_norm)
+        obs = [TargetObservation(transform_points(g, o.points_target), o.xy_norm)
                for o, g in zip(observations, G)]
     return out, obs, changed

@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from ..errors import ConfigError, InputError, ProcessingError
-from ..geometry import invert
+from ..geometry import invert, make_T, transform_points
 
 
 def object_in_ee(T_cam_base: np.ndarray, T_base_ee_0: np.ndarray, T_cam_obj_0: np.ndarray) -> np.ndarray:
@@ -59,10 +59,9 @@ def read_first_pose(path: str | Path) -> tuple[int | None, np.ndarray]:
             T = np.asarray(d["T_cam_obj"], float).reshape(4, 4)
         elif "cam_R_m2c" in d and "cam_t_m2c" in d:
             key = "cam_R_m2c"
-            T = np.eye(4)
-            T[:3, :3] = np.asarray(d["cam_R_m2c"], float).reshape(3, 3)
+            R = np.asarray(d["cam_R_m2c"], float).reshape(3, 3)
             key = "cam_t_m2c"
-            T[:3, 3] = np.asarray(d["cam_t_m2c"], float).reshape(3) / 1000.0
+            T = make_T(R, np.asarray(d["cam_t_m2c"], float).reshape(3) / 1000.0)
         else:
             raise ConfigError("needs T_cam_obj (16 floats, m) or cam_R_m2c + cam_t_m2c (mm)", file=path)
     except (TypeError, ValueError):
@@ -83,7 +82,7 @@ def write_first_pose(path: str | Path, T_cam_obj: np.ndarray, im_id: int | None 
     Path(path).write_text(yaml.safe_dump(d, default_flow_style=None, width=10000))
 
 
-def _tag_corners(image, camera, rig, detector):
+def _tag_corners(image, rig, detector):
     """(obj (N, 3) [m, object frame], norm (N, 2), ids) of the rig's tags found in one image."""
     import cv2
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
@@ -92,7 +91,7 @@ def _tag_corners(image, camera, rig, detector):
     obj, norm, ids = [], [], []
     for d in dets:
         c = rig.tag(d.tag_id).corners_cube()
-        obj.append(c @ T_oc[:3, :3].T + T_oc[:3, 3])
+        obj.append(transform_points(T_oc, c))
         norm.append(d.corners_norm)
         ids.append(d.tag_id)
     if not ids:
@@ -116,9 +115,9 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
 
     from ..detect import TagDetector
     from ..fusion import joint_pnp, planar_pnp
-    from ..geometry import make_T
+    from .handeye import TargetObservation, _reproj_residuals
     det = TagDetector(camera, rig, roi=False)
-    first = _tag_corners(frames[0][0], camera, rig, det)
+    first = _tag_corners(frames[0][0], rig, det)
     if first is None:
         raise ProcessingError("--first-from-tags: no tag of the rig found in the first image")
     obj0, norm0, ids0 = first
@@ -133,21 +132,16 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     if not cands:
         raise ProcessingError("--first-from-tags: no pose from the tags of the first image")
     B0 = frames[0][1]
-    others = []
+    data = [(B0, obj0, norm0)]
     for img, B in frames[1:]:
-        r = _tag_corners(img, camera, rig, det)
+        r = _tag_corners(img, rig, det)
         if r is not None:
-            others.append((B, r[0], r[1]))
-    data = [(B0, obj0, norm0)] + others
+            data.append((B, r[0], r[1]))
+    Bs = [B for B, _, _ in data]
+    obs = [TargetObservation(obj, norm) for _, obj, norm in data]
 
-    def resid(T_ee_obj):
-        out = []
-        for B, obj, norm in data:
-            T = T_cam_base @ B @ T_ee_obj
-            p = obj @ T[:3, :3].T + T[:3, 3]
-            z = np.where(p[:, 2] > 1e-6, p[:, 2], 1e-6)
-            out.append((p[:, :2] / z[:, None] - norm).ravel())
-        return np.concatenate(out)
+    def resid(T_ee_obj):  # normalised-coordinate corner residuals over all frames
+        return np.concatenate(_reproj_residuals(T_cam_base, T_ee_obj, Bs, obs, 1.0))
     scored = sorted(((float(np.sum(resid(object_in_ee(T_cam_base, B0, c)) ** 2)), c) for c in cands),
                     key=lambda x: x[0])
     if len(scored) > 1 and scored[1][0] < 4.0 * scored[0][0]:
@@ -155,10 +149,11 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
                               f"and {len(data) - 1} other frames about equally well): use more tags, or a "
                               "first pose YAML")
     Y0 = object_in_ee(T_cam_base, B0, scored[0][1])
-    def fun(x):
-        return resid(make_T(Rotation.from_rotvec(x[:3]).as_matrix() @ Y0[:3, :3], Y0[:3, 3] + x[3:]))
-    sol = least_squares(fun, np.zeros(6), method="lm", x_scale="jac")
-    Y = make_T(Rotation.from_rotvec(sol.x[:3]).as_matrix() @ Y0[:3, :3], Y0[:3, 3] + sol.x[3:])
+
+    def perturbed(x):  # Y0 turned by rotvec x[:3] and moved by x[3:] [m]
+        return make_T(Rotation.from_rotvec(x[:3]).as_matrix() @ Y0[:3, :3], Y0[:3, 3] + x[3:])
+    sol = least_squares(lambda x: resid(perturbed(x)), np.zeros(6), method="lm", x_scale="jac")
+    Y = perturbed(sol.x)
     f = float(camera.K[0, 0])
     rms = float(np.sqrt(np.mean(sol.fun.reshape(-1, 2) ** 2) * 2)) * f
     if rms > 3.0:
@@ -225,13 +220,14 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     rect = Rectifier(camera, out_cam) if distorted else None
     size = tuple(int(v) for v in out_cam.resolution)
     missing = [i for i, n in zip(ids, pose_log.images) if not _image_path(images_dir, n, i).exists()]
+    missing_set = set(missing)
     if ids[k0] in missing:
         raise InputError("image of the first-pose frame is missing", file=_image_path(images_dir, pose_log.images[k0], first))
     first_quality = {}
     if T_cam_obj_0 is None:
         if first_from_tags is None:
             raise InputError("give the first object pose (YAML) or --first-from-tags")
-        rest = [k for k in range(len(ids)) if k != k0 and ids[k] not in missing]
+        rest = [k for k in range(len(ids)) if k != k0 and ids[k] not in missing_set]
         # the first frame plus up to 12 others spread over the session (see first_pose_from_tags)
         rest = [rest[int(j)] for j in np.unique(np.linspace(0, len(rest) - 1, 12).round())] if rest else []
         order = [k0] + rest
@@ -250,9 +246,9 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
         n_lab = 0
         for k, (im_id, name) in enumerate(tqdm(list(zip(ids, pose_log.images)), desc="label", unit="frame",
                                              disable=not progress)):
-            p = _image_path(images_dir, name, im_id)
-            if im_id in missing:
+            if im_id in missing_set:
                 continue
+            p = _image_path(images_dir, name, im_id)
             img = read_image(p, gray=False)
             if img.shape[1] != camera.resolution[0] or img.shape[0] != camera.resolution[1]:
                 raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, camera is "

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..fileio import atomic_write
 
 # (start, stop, step) [pulses] of axes 4, 5, 6 in the original work
 DEFAULT_RANGES = ((-40_000, 40_000, 4_000), (-40_000, 60_000, 4_000), (0, 100_000, 10_000))
@@ -57,14 +58,11 @@ def write_plan(path: str | Path, plan: np.ndarray):
     path = Path(path)
     if path.is_dir():
         raise InputError("is a folder; give the plan CSV file", file=path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name("." + path.name + ".tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_write(path) as f:
         w = csv.writer(f)
         w.writerow(["step"] + [f"a{i}" for i in range(1, 7)])
         for i, row in enumerate(np.asarray(plan, np.int64)):
             w.writerow([i] + [int(v) for v in row])
-    tmp.replace(path)
 
 
 def read_plan(path: str | Path) -> np.ndarray:

@@ -36,6 +36,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError, InputError
+from ..geometry import make_T
 
 N_AXES = 6
 CART_COLS = ("x", "y", "z", "rx", "ry", "rz")
@@ -226,6 +227,7 @@ def read_pose_log(path: str | Path, *, euler: str = DEFAULT_EULER, robot: Robot 
         raise InputError("empty pose log", file=path)
     cols = {c.strip().lower(): c for c in reader.fieldnames}
     have = lambda names: all(n in cols for n in names)  # noqa: E731
+    has_pulses = have(PULSE_COLS)
     mode = "cart" if have(CART_COLS) else "mat" if have(MAT_COLS) else "pulse" if have(PULSE_COLS) else None
     if mode is None:
         raise InputError("pose log needs columns x,y,z,rx,ry,rz [mm, deg] or t00..t33 or a1..a6", file=path)
@@ -244,13 +246,11 @@ def read_pose_log(path: str | Path, *, euler: str = DEFAULT_EULER, robot: Robot 
             return v
         ids.append(int(num("im_id")) if "im_id" in cols else n)
         images.append(str(row[cols["image"]]).strip() if "image" in cols else "")
-        if have(PULSE_COLS):
+        if has_pulses:
             pulses.append([num(c) for c in PULSE_COLS])
         if mode == "cart":
             v = [num(c) for c in CART_COLS]
-            T = np.eye(4)
-            T[:3, :3] = euler_matrix(v[3:], euler)
-            T[:3, 3] = np.asarray(v[:3]) / 1000.0
+            T = make_T(euler_matrix(v[3:], euler), np.asarray(v[:3]) / 1000.0)
         elif mode == "mat":
             T = np.asarray([num(c) for c in MAT_COLS]).reshape(4, 4)
             T[:3, 3] /= 1000.0

@@ -135,8 +135,8 @@ def _handeye(args) -> int:
 
     import numpy as np
 
-    from ..arm.handeye import (observe_target_images, read_target_pose_csv, solve_hand_eye,
-                               write_handeye_yaml)
+    from ..arm.handeye import (MIN_POSES, handeye_summary, observe_target_images, read_target_pose_csv,
+                               solve_hand_eye, write_handeye_yaml)
     from ..arm.label import _image_path
     from ..errors import CalibrationError, InputError
     if Path(args.out).is_dir():  # before the (slow) calibration
@@ -163,8 +163,8 @@ def _handeye(args) -> int:
             if not p.exists():
                 raise InputError("image missing", file=p)
         idx, A, obs, _ = observe_target_images(paths, cam, target, progress=_progress())
-        if len(idx) < 3:
-            raise CalibrationError(f"target found in {len(idx)} of {len(paths)} images (need >= 3)")
+        if len(idx) < MIN_POSES:
+            raise CalibrationError(f"target found in {len(idx)} of {len(paths)} images (need >= {MIN_POSES})")
         ids = [log.im_ids[k] for k in idx]
         B = log.T_base_ee[idx]
         if not hasattr(target, "tag_rows"):  # checkerboard: corner order may be reversed per view
@@ -173,8 +173,9 @@ def _handeye(args) -> int:
             if flipped.any():
                 print(f"checkerboard corner order reversed in {int(flipped.sum())} views: made consistent")
         res = solve_hand_eye(A, B, obs, focal=float(cam.K[0, 0]), reject=not args.no_reject)
+        found = set(idx)
         meta = {"images": str(args.images), "camchain": str(args.camchain), "target": str(args.target),
-                "images_without_target": [log.im_ids[k] for k in range(len(paths)) if k not in set(idx)]}
+                "images_without_target": [log.im_ids[k] for k in range(len(paths)) if k not in found]}
     meta.update({"poses": str(args.poses), "euler": args.euler})
     write_handeye_yaml(args.out, res, im_ids=ids, meta=meta)
     print(f"{'im_id':>6} {'inlier':>6} {'err_t [mm]':>10} {'err_r [deg]':>11}" +
@@ -184,9 +185,9 @@ def _handeye(args) -> int:
         if res.reproj_rms_px is not None:
             line += f" {res.reproj_rms_px[k]:11.3f}"
         print(line)
-    inl = np.array(res.inliers)
-    print(f"{inl.sum()} of {len(inl)} poses kept; RMS {np.sqrt(np.mean(res.err_t[inl] ** 2)) * 1000:.3f} mm, "
-          f"{np.rad2deg(np.sqrt(np.mean(res.err_r[inl] ** 2))):.4f} deg; wrote {args.out}")
+    s = handeye_summary(res)
+    print(f"{s['inliers']} of {s['poses']} poses kept; RMS {s['rms_err_t_mm']:.3f} mm, "
+          f"{s['rms_err_r_deg']:.4f} deg; wrote {args.out}")
     return 0
 
 

@@ -82,11 +82,8 @@ def run(args) -> int:
     out_root = dataset if args.in_place else args.out
     if not args.in_place:
         blur.copy_dataset_files(dataset, args.out)
-    n_unl = sum(r["n_unlabelled"] for r in reports)
-    bop.save_json(out_root / "blur_report.json",
-                  {"rig": str(args.rig), "method": args.method, "margin_px": args.margin,
-                   "n_blurred": sum(r["n_blurred"] for r in reports), "n_unlabelled": n_unl,
-                   "scenes": reports}, int_keys_sorted=False)
+    n_unl = blur.write_dataset_report(out_root / "blur_report.json", args.rig, args.method, args.margin,
+                                      reports)["n_unlabelled"]
     print(f"unlabelled frames: {n_unl}" + (" (listed in blur_report.json)" if n_unl else ""))
     still = [(r["scene"], d["im_id"]) for r in reports for d in r["still_detected"]]
     if still:

@@ -67,16 +67,14 @@ def run(args) -> int:
     print(f"{len(s.train)} train, {len(s.val)} validation targets from {len(frames)} scenes -> "
           + ", ".join(str(p) for p in written))
     if args.blur_validation:
-        from .. import blur, bop
+        from .. import blur
         reports = []
         for sd, ims in sp.val_frames_by_scene(s, args.dataset).items():
             r = blur.blur_scene(sd, rig, blur_out / sd.parent.name / sd.name, margin_px=args.margin,
                                 method=args.method, im_ids=ims)
             reports.append(r.to_dict())
         blur.copy_dataset_files(args.dataset, blur_out)
-        bop.save_json(blur_out / "blur_report.json",
-                      {"rig": str(args.rig), "method": args.method, "margin_px": args.margin,
-                       "n_blurred": sum(r["n_blurred"] for r in reports), "n_unlabelled": 0,
-                       "scenes": reports}, int_keys_sorted=False)
-        print(f"blurred validation set: {blur_out} ({sum(r['n_blurred'] for r in reports)} frames blurred)")
+        # validation targets are labelled frames, so n_unlabelled is 0
+        rep = blur.write_dataset_report(blur_out / "blur_report.json", args.rig, args.method, args.margin, reports)
+        print(f"blurred validation set: {blur_out} ({rep['n_blurred']} frames blurred)")
     return 0
