@@ -333,15 +333,14 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     cannot be set up). Raises mocap_gt errors for bad inputs, ProcessingError when the runner
     fails on valid input."""
     from mocap_gt.errors import InputError, ProcessingError
-    from mocap_gt.process import load_camera, load_rig_file
+    from mocap_gt.process import camera_for_video, load_camera, load_rig_file
     from mocap_gt.video import VideoReader
 
     camera = load_camera(Path(camera_file))
     rig = load_rig_file(Path(rig_file))
     with VideoReader(video) as r:
         info = r.info
-    if camera.resolution != (info.width, info.height):
-        camera = camera.scaled((info.width, info.height))
+    camera = camera_for_video(camera, (info.width, info.height), Path(video))
     gt = None
     if gt_file is not None:
         try:

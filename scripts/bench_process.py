@@ -47,6 +47,8 @@ from mocap_gt.bop import read_scene
 from mocap_gt.process import ProcessOptions, load_camera, load_rig_file, process_video
 from mocap_gt.video import VideoReader
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 BANDS = [(1.0, 2.0), (2.0, 4.0), (4.0, 6.0)]
 
 
@@ -257,25 +259,25 @@ def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | Non
 def accuracy(poses: dict, gt: dict, frames_subset=None) -> dict:
     """Per distance band: median translation error [mm] and [% of distance], median and max
     rotation error [deg], labelled share of frames with a tag of >= 30 px."""
+    from eval_pose import frame_errors
+
     rows = {}
     keep = None if frames_subset is None else set(int(i) for i in frames_subset)
     frames = {int(f["index"]): f for f in gt["frames"] if keep is None or int(f["index"]) in keep}
+    errors = frame_errors(poses, frames)
     for lo, hi in BANDS + [(0.0, 1e9)]:
         et, er, dist, n30, l30, nlab, nfr = [], [], [], 0, 0, 0, 0
-        for i, f in frames.items():
-            T_true = np.asarray(f["T_cam_object"], float).reshape(4, 4)
-            d = float(np.linalg.norm(T_true[:3, 3]))
+        for d, px, err in errors:
             if not lo <= d < hi:
                 continue
             nfr += 1
-            big = any(float(v) >= 30.0 for v in f.get("visible_tags", {}).values())
+            big = px >= 30.0
             n30 += big
-            T = poses.get(i)
-            if T is None:
+            if err is None:
                 continue
             nlab += 1
             l30 += big
-            t_err, r_err = geo.pose_error(T, T_true)
+            t_err, r_err = err
             et.append(t_err)
             er.append(r_err)
             dist.append(d)

@@ -47,6 +47,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 CROP = 704                      # crop edge [px] (even: H.264 4:2:0)
 TAG = 0.13                      # tag edge (outer edge of the black border) [m]
 FACE = 0.15                     # cube face edge [m]: white quiet zone of 1 cm around the tag
@@ -396,6 +398,7 @@ def part1b() -> dict:
 
 # ------------------------------------------------------------------------------ part 2
 def part2(rec: Path, max_frames: int | None) -> dict:
+    from eval_pose import load_gt, true_tag_poses
     from mocap_gt.detect import TagDetector
     from mocap_gt.fusion import joint_pnp
     from mocap_gt.geometry import invert, pose_error
@@ -405,13 +408,11 @@ def part2(rec: Path, max_frames: int | None) -> dict:
 
     cam = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
-    gt = json.loads((rec / "gt.json").read_text())
-    frames = {int(f["index"]): f for f in gt["frames"]}
-    errs = {int(k): np.array(v["T_true_nominal"], float).reshape(4, 4)
-            for k, v in gt.get("tag_placement_errors", {}).items()}
+    gt, frames = load_gt(rec)
     # PnP with the TRUE tag placement: only the corners' error is measured
-    true_tag = {t.id: t.T_cube_tag @ invert(errs.get(t.id, np.eye(4))) for t in rig.tags}
+    true_tag = true_tag_poses(rig, gt)
     c_tag = {t.id: np.column_stack([t.corners_tag(), np.ones(4)]) for t in rig.tags}
+    T_cube_object = invert(rig.T_object_cube)
     det = TagDetector(cam, rig)
     out = {"raw": [], "corrected": []}
     corner = {"raw": [], "corrected": []}
@@ -427,17 +428,19 @@ def part2(rec: Path, max_frames: int | None) -> dict:
             T_co = np.array(g["T_cam_object"], float).reshape(4, 4)
             dist = float(np.linalg.norm(T_co[:3, 3]))
             obj = np.vstack([(true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3] for d in dets])
+            # the true corners (projected) and the true tag size [px], the same for both kinds
+            truth = []
+            for d in dets:
+                uv, _ = cam.project((T_cc @ true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3])
+                truth.append((uv, float(np.linalg.norm(uv - np.roll(uv, 1, 0), axis=1).max())))
             for kind in ("raw", "corrected"):
                 norms = []
-                for d in dets:
+                for d, (uv, size) in zip(dets, truth):
                     c = d.corners_px if kind == "raw" else correct_edge_curvature(cam, d.corners_px)
-                    p = (T_cc @ true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3]
-                    uv, _ = cam.project(p)
-                    size = float(np.linalg.norm(uv - np.roll(uv, 1, 0), axis=1).max())
                     corner[kind].append((size, (c - uv).mean(0), rms(c - uv)))
                     norms.append(cam.normalize(c)[0])
                 T, _ = joint_pnp(obj, np.vstack(norms))
-                T_obj = T @ invert(rig.T_object_cube)
+                T_obj = T @ T_cube_object
                 dt, dr = pose_error(T_obj, T_co)
                 out[kind].append((dist, dt * 1e3, np.degrees(dr)))
     bands = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.5))

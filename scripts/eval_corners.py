@@ -33,11 +33,14 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
 BANDS = ((30.0, 60.0), (60.0, 110.0), (110.0, 300.0), (300.0, 1e9))
 
 
 def extract(rec: Path, max_frames=None, stride=1):
     """[(frame, tag_id, corners_px (4,2), true corners (4,2), crop uint8, (x0, y0))]."""
+    from eval_pose import load_gt
     from mocap_gt.detect import TagDetector
     from mocap_gt.kalibr import read_camchain
     from mocap_gt.rig import load_rig
@@ -45,15 +48,13 @@ def extract(rec: Path, max_frames=None, stride=1):
 
     camera = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
-    gt = json.loads((rec / "gt.json").read_text())
-    frames = {int(f["index"]): f for f in gt["frames"]}
+    gt, frames = load_gt(rec)
     errs = {int(k): np.array(v["T_true_nominal"], float).reshape(4, 4)
             for k, v in gt.get("tag_placement_errors", {}).items()}
     true_tag = {t.id: t.T_cube_tag @ np.linalg.inv(errs.get(t.id, np.eye(4))) for t in rig.tags}
     corners_tag = {t.id: np.column_stack([t.corners_tag(), np.ones(4)]) for t in rig.tags}
     # the detector's own corners: no ECC refinement, no edge-curvature correction
-    det = TagDetector(camera, rig, **{k: v for k, v in (("refine", "none"), ("curvature", False))
-                                      if k in _detector_params()})
+    det = TagDetector(camera, rig, refine="none", curvature=False)
     out, n = [], 0
     with VideoReader(rec / "video.mp4") as vr:
         for fr in vr.frames(gray=True, stride=stride):
@@ -78,19 +79,11 @@ def extract(rec: Path, max_frames=None, stride=1):
     return camera, out, n
 
 
-def _detector_params() -> set:
-    import inspect
-
-    from mocap_gt.detect import TagDetector
-
-    return set(inspect.signature(TagDetector.__init__).parameters)
-
-
 def time_detect(rec: Path, max_frames=None, stride=1, json_out=None) -> int:
     """Detection CPU time per frame [ms] (time.thread_time: the decoder threads excluded) with
     refine none vs ecc, on the same frames, interleaved frame by frame (so machine load affects
-    all alike); with the edge-curvature correction off (the refinement's own cost) and, when
-    the detector has it, on (the production default, where refined tags skip the correction)."""
+    all alike); with the edge-curvature correction off (the refinement's own cost) and on (the
+    production default, where refined tags skip the correction)."""
     from mocap_gt.detect import TagDetector
     from mocap_gt.kalibr import read_camchain
     from mocap_gt.rig import load_rig
@@ -98,10 +91,9 @@ def time_detect(rec: Path, max_frames=None, stride=1, json_out=None) -> int:
 
     camera = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
-    curv = [False, True] if "curvature" in _detector_params() else [None]
+    curv = [False, True]
     arms = [(m, c) for c in curv for m in ("none", "ecc")]
-    dets = {a: TagDetector(camera, rig, refine=a[0],
-                           **({} if a[1] is None else {"curvature": a[1]})) for a in arms}
+    dets = {a: TagDetector(camera, rig, refine=a[0], curvature=a[1]) for a in arms}
     times = {a: [] for a in arms}
     inside = {"s": 0.0, "tags": 0}      # thread CPU inside the refinement itself (curvature off)
     det_ecc = dets[("ecc", curv[0])]
@@ -132,10 +124,10 @@ def time_detect(rec: Path, max_frames=None, stride=1, json_out=None) -> int:
     print(f"{rec}: {n} frames, CPU time of the detecting thread per frame [ms]")
     for c in curv:
         d = t[("ecc", c)] - t[("none", c)]
-        name = {None: "", False: "curvature off", True: "curvature on"}[c]
+        name = "curvature on" if c else "curvature off"
         print(f"  {name}: refine none {t[('none', c)].mean():.2f}, ecc {t[('ecc', c)].mean():.2f}; "
               f"refinement cost mean {d.mean():.2f} ms/frame (median {np.median(d):.2f})")
-        out[f"cost_ms_{name or 'all'}".replace(" ", "_")] = float(d.mean())
+        out[f"cost_ms_{name}".replace(" ", "_")] = float(d.mean())
     print(f"  inside the refinement: {out['inside_ms_per_frame']:.2f} ms/frame, {inside['tags']} "
           f"tags, {inside['s'] * 1e3 / max(inside['tags'], 1):.2f} ms/tag")
     if json_out:
@@ -212,12 +204,17 @@ def _curvature_variant(camera, tags):
     return res, np.zeros(len(tags), bool), np.array(secs)
 
 
-def stats(tags, corners, rejected=None):
+def band_indices(tags) -> list:
+    """[(lo, hi, indices of the tags in that size band)] of the non-empty BANDS."""
+    size = [_size(t) for t in tags]
+    out = [(lo, hi, [i for i, s in enumerate(size) if lo <= s < hi]) for lo, hi in BANDS]
+    return [b for b in out if b[2]]
+
+
+def stats(tags, corners, rejected, bands):
+    """bands: band_indices(tags)."""
     rows = []
-    for lo, hi in BANDS:
-        idx = [i for i, t in enumerate(tags) if lo <= _size(t) < hi]
-        if not idx:
-            continue
+    for lo, hi, idx in bands:
         d = np.concatenate([corners[i] - tags[i]["true_px"] for i in idx])
         e = np.linalg.norm(d, axis=1)
         row = dict(band=f"{lo:g}-{hi:g}" if hi < 1e8 else f">{lo:g}", tags=len(idx),
@@ -265,8 +262,9 @@ def main(argv=None) -> int:
     for spec in filter(None, args.variants.split(",")):
         c, rej, secs = run_variant(camera, rig, tags, spec)
         variants.append((spec, c, rej, secs))
+    bands = band_indices(tags)
     for name, c, rej, secs in variants:
-        rows = stats(tags, c, rej)
+        rows = stats(tags, c, rej, bands)
         line = f"\n== {name}"
         if secs is not None:
             line += (f"  ({secs.mean() * 1e3:.2f} ms/tag, {secs.sum() * 1e3 / max(nframes, 1):.2f} ms/frame "
@@ -279,11 +277,7 @@ def main(argv=None) -> int:
                   + (f"{r['rejected']:>6.1%}" if 'rejected' in r else ""))
         out["variants"][name] = dict(rows=rows, ms_per_tag=None if secs is None else float(secs.mean() * 1e3))
         if secs is not None:
-            by_band = {}
-            for lo, hi in BANDS:
-                idx = [i for i, t in enumerate(tags) if lo <= _size(t) < hi]
-                if idx:
-                    by_band[f"{lo:g}-{hi:g}"] = float(secs[idx].mean() * 1e3)
+            by_band = {f"{lo:g}-{hi:g}": float(secs[idx].mean() * 1e3) for lo, hi, idx in bands}
             out["variants"][name]["ms_per_tag_by_band"] = by_band
             print("   ms/tag by band:", ", ".join(f"{k} {v:.2f}" for k, v in by_band.items()))
     if args.json:

@@ -28,9 +28,49 @@ BANDS = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 99.0))
 
 
 def load_gt(rec: Path):
+    """(parsed REC/gt.json, {frame index: its gt frame})."""
     gt = json.loads((rec / "gt.json").read_text())
     frames = {int(f["index"]): f for f in gt["frames"]}
     return gt, frames
+
+
+def rec_camera(rec: Path):
+    """(REC's true camera at the video's resolution, (width, height) of REC/video.mp4)."""
+    from mocap_gt.kalibr import read_camchain
+    from mocap_gt.process import camera_for_video
+    from mocap_gt.video import VideoReader
+
+    camera = read_camchain(rec / "camchain.yaml")
+    with VideoReader(rec / "video.mp4") as vr:
+        size = (vr.info.width, vr.info.height)
+    return camera_for_video(camera, size, rec / "video.mp4"), size
+
+
+def true_tag_poses(rig, gt) -> dict:
+    """True T_cube_tag (4, 4) [m] per tag id from gt.json's placement errors
+    (nominal @ inv(T_true_nominal); the nominal pose where gt.json lists no error)."""
+    from mocap_gt import geometry as geo
+
+    out = {t.id: t.T_cube_tag for t in rig.tags}
+    for k, v in gt.get("tag_placement_errors", {}).items():
+        out[int(k)] = rig.tag(int(k)).T_cube_tag @ geo.invert(np.array(v["T_true_nominal"], float).reshape(4, 4))
+    return out
+
+
+def frame_errors(poses: dict, gt_frames: dict) -> list:
+    """Per gt frame, in gt_frames' order: (distance of the true object origin from the camera [m],
+    largest visible tag [px] (0 when none), (translation [m], rotation [rad]) error of
+    poses[frame] (T_cam_object (4, 4) [m]) or None when it has no pose (absent or None))."""
+    from mocap_gt import geometry as geo
+
+    rows = []
+    for i, g in gt_frames.items():
+        T_true = np.array(g["T_cam_object"], float).reshape(4, 4)
+        T = poses.get(i)
+        rows.append((float(np.linalg.norm(T_true[:3, 3])),
+                     max([float(v) for v in g.get("visible_tags", {}).values()] or [0.0]),
+                     None if T is None else geo.pose_error(T, T_true)))
+    return rows
 
 
 def _placement(gt) -> str:
@@ -90,22 +130,11 @@ def run_track(dets, camera, rig, method, smooth):
 
 
 def table(ests, gt_frames, label):
-    from mocap_gt import geometry as geo
-
+    ests = [e for e in ests if e.frame in gt_frames]
+    errs = frame_errors({e.frame: e.T_cam_object for e in ests}, {e.frame: gt_frames[e.frame] for e in ests})
+    recs = [(dist, px, None if err is None else (err[0], np.degrees(err[1])), e.gate)
+            for e, (dist, px, err) in zip(ests, errs)]
     rows = []
-    recs = []
-    for e in ests:
-        g = gt_frames.get(e.frame)
-        if g is None:
-            continue
-        T_true = np.array(g["T_cam_object"], float).reshape(4, 4)
-        dist = float(np.linalg.norm(T_true[:3, 3]))
-        px = max([float(v) for v in g.get("visible_tags", {}).values()] or [0.0])
-        err = None
-        if e.T_cam_object is not None:
-            dt, dr = geo.pose_error(e.T_cam_object, T_true)
-            err = (dt, np.degrees(dr))
-        recs.append((dist, px, err, e.gate))
     print(f"\n== {label}")
     print(f"{'band [m]':>9} {'frames':>6} {'labelled':>8} {'lab|30px':>8} {'t med':>7} {'t 95%':>7} "
           f"{'t med %':>7} {'r med':>6} {'r 95%':>6} {'r max':>6} {'flips':>5}")
@@ -159,18 +188,13 @@ def main(argv=None) -> int:
                     help="detections pickle: read when it exists, else written after detecting")
     args = ap.parse_args(argv)
 
-    from mocap_gt.kalibr import read_camchain
     from mocap_gt.rig import load_rig
     from mocap_gt.video import VideoReader
 
     rec = args.rec
-    camera = read_camchain(rec / "camchain.yaml")
+    camera, size = rec_camera(rec)
     rig = load_rig(args.rig or rec / "rig.yaml")
     gt, gt_frames = load_gt(rec)
-    with VideoReader(rec / "video.mp4") as vr:
-        size = (vr.info.width, vr.info.height)
-    if tuple(camera.resolution) != size:
-        camera = camera.scaled(size)
     print(f"recording {rec}: {size[0]}x{size[1]}, {len(gt_frames)} gt frames, rig {args.rig or 'nominal'}",
           "placement errors:", _placement(gt))
 

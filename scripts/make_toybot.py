@@ -78,7 +78,7 @@ LEG = """  <joint name="{leg}_HAA" type="revolute">
   </link>
   <joint name="{leg}_HFE" type="revolute">
     <parent link="{leg}_HIP"/><child link="{leg}_THIGH"/>
-    <origin xyz="{hx2} {ty} 0" rpy="0 0 0"/>
+    <origin xyz="{hx} {ty} 0" rpy="0 0 0"/>
     <axis xyz="0 1 0"/>
     <limit lower="-1.5" upper="1.5" effort="80" velocity="7.5"/>
   </joint>
@@ -116,7 +116,7 @@ def urdf_text() -> str:
     legs = []
     for leg, sx, sy in (("LF", 1, 1), ("RF", 1, -1), ("LH", -1, 1), ("RH", -1, -1)):
         legs.append(LEG.format(leg=leg, x=sx * HIP_X, y=sy * HIP_Y, hx=sx * HIP_L / 2,
-                               hx2=sx * HIP_L / 2, ty=sy * (HIP_R + THIGH_R), tz=-THIGH_L / 2))
+                               ty=sy * (HIP_R + THIGH_R), tz=-THIGH_L / 2))
     return URDF.format(legs="".join(legs))
 
 

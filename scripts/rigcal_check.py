@@ -38,16 +38,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 BANDS = ("1-2", "2-3", "3-4", "4-6")
 
 
-def true_tag_poses(rig, gt) -> dict:
-    """True T_cube_tag (4, 4) [m] per tag id from gt.json's placement errors."""
-    from mocap_gt import geometry as geo
-
-    out = {t.id: t.T_cube_tag for t in rig.tags}
-    for k, v in gt.get("tag_placement_errors", {}).items():
-        out[int(k)] = rig.tag(int(k)).T_cube_tag @ geo.invert(np.array(v["T_true_nominal"], float).reshape(4, 4))
-    return out
-
-
 def tag_errors(rig, true: dict) -> dict:
     """Per tag (translation [mm], rotation [deg], largest corner error [mm]) against the truth,
     and the pairwise rotation errors [deg] of the tag-to-tag poses."""
@@ -86,14 +76,8 @@ def pose_table(rec: Path, rig, cache: Path | None) -> dict:
     import io
 
     import eval_pose
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.video import VideoReader
 
-    camera = read_camchain(rec / "camchain.yaml")
-    with VideoReader(rec / "video.mp4") as vr:
-        size = (vr.info.width, vr.info.height)
-    if tuple(camera.resolution) != size:
-        camera = camera.scaled(size)
+    camera, _ = eval_pose.rec_camera(rec)
     if cache is not None and cache.exists():
         dets = pickle.loads(cache.read_bytes())
     else:
@@ -124,12 +108,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write all figures as JSON")
     args = ap.parse_args(argv)
 
+    from eval_pose import load_gt, true_tag_poses
     from mocap_gt.cli import main as cli_main
     from mocap_gt.rig import load_rig, save_rig
 
     rec = args.rec
     args.out.mkdir(parents=True, exist_ok=True)
-    gt = json.loads((rec / "gt.json").read_text())
+    gt, _ = load_gt(rec)
     rig_file = load_rig(rec / "rig.yaml")
     true = true_tag_poses(rig_file, gt)
     true_rig = rig_file.replace_tags([type(t)(t.id, t.size, true[t.id]) for t in rig_file.tags])
