@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt import bop, evaluate
 from mocap_gt.cli import main
+from mocap_gt.geometry import make_T
 
 HALF = 50.0                      # box half edge [mm]
 DIAM = 2 * HALF * np.sqrt(3)     # 173.205 mm
@@ -19,10 +20,8 @@ def _gt_poses():
     rng = np.random.default_rng(3)
     out = {}
     for im in range(5):
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
-        T[:3, 3] = [0.05 * im, -0.02, 0.8 + 0.1 * im]
-        out[im] = T
+        out[im] = make_T(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(),
+                         [0.05 * im, -0.02, 0.8 + 0.1 * im])
     return out
 
 
@@ -68,7 +67,7 @@ def test_add_hand_computed(tmp_path):
     gt = evaluate.load_targets(tmp_path / "ds")
     assert sorted(gt) == [(2, 0, 1), (2, 1, 1), (2, 2, 1), (2, 3, 1)]
     res = evaluate.evaluate(evaluate.read_results_csv(tmp_path / "r.csv"), gt, pts, DIAM)
-    errs = {k[1]: e for *k, e in [(s, i, o, e) for s, i, o, e in res.per_target]}
+    errs = {i: e for _, i, _, e in res.per_target}
     rot = 2 * np.hypot(HALF, HALF)   # |Rz(180) p - p| = 2 sqrt(x^2 + y^2) for every box corner
     assert errs[0] == pytest.approx(10.0) and errs[1] == pytest.approx(6.0)
     assert errs[2] == pytest.approx(rot) and errs[3] is None
