@@ -587,15 +587,6 @@ class PoseTracker:
         return sols_per_tag[0][scores[0][1][0]][0]
 
 
-def average_fusion(camera, rig, detections, T_pred=None):
-    """One-shot ``average`` fusion of one frame: T_cam_cube (4, 4) or None."""
-    tr = PoseTracker(camera, rig, method="average")
-    obs = tr._observations(detections)
-    if obs is None:
-        return None
-    return tr._solve_average(obs, T_pred)[0]
-
-
 # ----------------------------------------------------------------------------- backward pass
 
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,

@@ -14,7 +14,7 @@ def add_arguments(p):
                    help="recording resolution WxH [px] (default 1920x1080; the benchmarks use 3840x2160)")
     p.add_argument("--frames", type=int, default=150, help="frames per robot recording (default 150)")
     p.add_argument("--seed", type=int, default=1, help="random seed of the synthetic world (default 1)")
-    p.add_argument("--keep", action="store_true", help="reuse finished stages of a previous demo run in --out")
+    p.add_argument("--keep", action="store_true", help="do not empty --out first (every stage still runs and overwrites its own files)")
 
 
 def run(args) -> int:
