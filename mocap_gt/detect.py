@@ -24,6 +24,7 @@ One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector acros
 """
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,6 +69,57 @@ class DetectStats:
     mode: str                 # "roi" | "roi+dec" (the ROI again, decimated 2x) | "full" | "roi+full"
     roi: tuple[int, int, int, int] | None   # (x0, y0, x1, y1) [px] of the ROI searched
     decimate: float           # effective quad decimation (0.5 = the ROI was upsampled 2x)
+
+
+class _QuadThreshParams(ctypes.Structure):
+    """apriltag's ``apriltag_quad_thresh_params`` (``td->qtp``), which pupil-apriltags' ctypes
+    wrapper does not expose. It follows the six fields pupil does declare (nthreads,
+    quad_decimate, quad_sigma, refine_edges, decode_sharpening, debug: 28 bytes)."""
+
+    _fields_ = [("min_cluster_pixels", ctypes.c_int), ("max_nmaxima", ctypes.c_int),
+                ("critical_rad", ctypes.c_float), ("cos_critical_rad", ctypes.c_float),
+                ("max_line_fit_mse", ctypes.c_float), ("min_white_black_diff", ctypes.c_int),
+                ("deglitch", ctypes.c_int)]
+
+
+_QTP_OFFSET = 28
+
+
+def quad_thresh_params(det) -> "_QuadThreshParams | None":
+    """The live ``qtp`` struct of a pupil Detector, or None when its memory does not hold
+    apriltag 3's defaults (another library version: the thresholds are then left alone)."""
+    q = _QuadThreshParams.from_address(ctypes.addressof(det.tag_detector_ptr.contents) + _QTP_OFFSET)
+    ok = (q.min_cluster_pixels == 5 and q.max_nmaxima == 10 and abs(q.max_line_fit_mse - 10.0) < 1e-6
+          and q.min_white_black_diff == 5 and abs(q.cos_critical_rad - np.cos(np.radians(10))) < 1e-6)
+    return q if ok else None
+
+
+def tag_contrast(gray: np.ndarray, corners_px: np.ndarray, tag_id: int) -> float:
+    """White minus black grey level [0-255] of one detected tag36h11: the median of its white
+    cells' centres minus that of its black cells' (the tag's bitmap mapped onto the image by
+    the corners' homography). gray (H, W) uint8; corners_px (4, 2) [px, OpenCV centres, pupil
+    order]. NaN when a cell centre falls outside the image."""
+    import cv2
+
+    from .synth.tags import tag36h11_bits
+
+    bits = tag36h11_bits(tag_id)   # InputError for ids outside the family
+    n = bits.shape[0]
+    H = cv2.getPerspectiveTransform(_BITS_SQUARE * n, np.asarray(corners_px, np.float32))
+    p = cv2.perspectiveTransform(_CELL_CENTRES[n][None], H)[0]
+    xi, yi = np.rint(p[:, 0]).astype(np.int64), np.rint(p[:, 1]).astype(np.int64)
+    h, w = gray.shape
+    if xi.min() < 0 or yi.min() < 0 or xi.max() >= w or yi.max() >= h:
+        return float("nan")
+    v = gray[yi, xi].astype(np.float64)
+    b = bits.ravel()
+    return float(np.median(v[b]) - np.median(v[~b]))
+
+
+# the tag square in bit units, pupil corner order (BL, BR, TR, TL of the upright tag; y down)
+_BITS_SQUARE = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+_CELL_CENTRES = {8: np.stack(np.meshgrid(np.arange(8) + 0.5, np.arange(8) + 0.5), -1)
+                 .reshape(-1, 2).astype(np.float32)}
 
 
 def pupil_detector(**kwargs):
@@ -148,6 +200,20 @@ class TagDetector:
         frame is searched on the first missed frame and then on every ``full_every``-th
         (1 = every missed frame). Measured on a 600-frame 4K recording: the same 586 frames
         labelled with 3 as with 1, full-frame searches 18 -> 6 (5 ms/frame less detection).
+    roi_contrast_frac: region searches ignore image tiles whose grey-level range is below this
+        fraction of the dimmest tag's contrast in the last frame (``tag_contrast``; apriltag's
+        ``qtp.min_white_black_diff``, default 5 grey levels, which pupil does not expose): noise
+        and texture then form no quad candidates. Measured on the regions of a 600-frame 4K
+        recording (tag contrast 43-119): pupil 3.35 -> 1.0 s with 0.3, the same tags found with
+        the same corners (bit-identical) at any fraction up to 0.9. A search that finds nothing
+        is repeated at pupil's default before any other fallback, and every
+        ``contrast_reset_every``-th region search uses the default (a face that comes into view
+        much darker than the tracked ones is found there). 0 = always pupil's default.
+    contrast_reset_every: see ``roi_contrast_frac``.
+    full_default_every: full-frame searches use the same threshold, from the contrast of the
+        last tags seen (kept while the cube is lost: it is the footage's, not the frame's),
+        except every ``full_default_every``-th, which uses pupil's default (a 4K full frame:
+        ~300 ms at the default, 20-100 ms at the threshold on the synthetic recordings).
     curvature: correct the corners not refined by ECC for the lens's edge curvature
         (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
         measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
@@ -160,7 +226,8 @@ class TagDetector:
                  refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
                  nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
                  refine_raw_below_px: float = 110.0,
-                 curvature: bool = True, full_every: int = 3):
+                 curvature: bool = True, full_every: int = 3, roi_contrast_frac: float = 0.3,
+                 contrast_reset_every: int = 10, full_default_every: int = 3):
         if refine not in ("none", "ecc"):
             raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
@@ -188,6 +255,13 @@ class TagDetector:
                                    refine_edges=int(bool(refine_edges)))
         # pupil's constructor applies int() to decode_sharpening: write the struct field
         self._det.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
+        self._qtp = quad_thresh_params(self._det) if family == "tag36h11" else None
+        self.roi_contrast_frac = float(roi_contrast_frac) if self._qtp is not None else 0.0
+        self.contrast_reset_every = max(1, int(contrast_reset_every))
+        self._contrast: float | None = None   # dimmest tag of the last frame with tags [grey levels]
+        self.full_default_every = max(1, int(full_default_every))
+        self._n_roi = 0                       # region searches so far
+        self._n_full = 0                      # full-frame searches so far
         self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
         self._velocity = np.zeros(2)                        # px / call, of the tags' centroid
         self._missed = 0                                    # calls since the last detection
@@ -200,12 +274,15 @@ class TagDetector:
         self._missed = 0
 
     # ---------------------------------------------------------------------------------------
-    def _run(self, img: np.ndarray, scale: float, x0: int = 0, y0: int = 0) -> list:
+    def _run(self, img: np.ndarray, scale: float, x0: int = 0, y0: int = 0, min_diff: int = 5) -> list:
         """Detect in img; scale < 1 decimates the quad search (pupil quad_decimate = 1/scale),
-        scale 2 upsamples the image first. Returns [(id, corners_px (4, 2), hamming, margin)]
-        in OpenCV pixel centres of the full frame."""
+        scale 2 upsamples the image first; min_diff: apriltag's min_white_black_diff [grey
+        levels]. Returns [(id, corners_px (4, 2), hamming, margin)] in OpenCV pixel centres of
+        the full frame."""
         import cv2
 
+        if self._qtp is not None:
+            self._qtp.min_white_black_diff = int(min_diff)
         img = np.ascontiguousarray(img)
         if scale > 1.0:
             # upsampling helps the quad segmentation of small tags whose white quiet zone is
@@ -260,8 +337,11 @@ class TagDetector:
         if pred is not None:
             (x0, y0, x1, y1), scale = pred
             roi = (x0, y0, x1, y1)
-            raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)
+            thr = self._roi_threshold()
+            raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0, min_diff=thr)
             mode = "roi"
+            if not raw and thr > 5:
+                raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)   # pupil's default threshold
             if not raw and scale > 0.5:
                 # the same region decimated 2x before the full frame (~300 ms at 4K): a
                 # motion-blurred small tag that the upsampled search misses is often found
@@ -276,7 +356,11 @@ class TagDetector:
             if pred is not None:
                 mode = "roi+full"
             scale = 1.0 / self.full_decimate
-            raw = self._run(gray, scale)
+            self._n_full += 1
+            thr = 5
+            if self.roi_contrast_frac > 0 and self._contrast is not None and self._n_full % self.full_default_every:
+                thr = int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
+            raw = self._run(gray, scale, min_diff=thr)
         # one detection per id (the larger decision margin wins)
         best: dict[int, tuple] = {}
         for r in raw:
@@ -305,9 +389,21 @@ class TagDetector:
                 r[1], r[2] = c, xy
         dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
                 if np.all(np.isfinite(xy))]
+        if self.roi_contrast_frac > 0 and dets:
+            cs = [tag_contrast(gray, d.corners_px, d.tag_id) for d in dets]
+            cs = [c for c in cs if np.isfinite(c)]
+            self._contrast = min(cs) if cs else None
         self._track(dets)
         self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
+
+    def _roi_threshold(self) -> int:
+        """min_white_black_diff [grey levels] of the next region search (5 = pupil's default)."""
+        self._n_roi += 1
+        if (self.roi_contrast_frac <= 0 or self._contrast is None or self._missed
+                or self._n_roi % self.contrast_reset_every == 0):
+            return 5
+        return int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
 
     def _track(self, dets: list[TagDetection]):
         if not dets:

@@ -1,6 +1,8 @@
 """Tag detection: corner convention, undistortion, id/hamming filtering, region-of-interest tracking."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -198,3 +200,109 @@ def test_detector_is_destroyed_without_crash():
             "print('done')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "done" in r.stdout, (r.returncode, r.stderr[-500:])
+
+
+# ------------------------------------------------------------------ contrast-adaptive threshold
+REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
+
+
+def test_quad_thresh_params_are_apriltags_and_reach_the_detector():
+    """The qtp struct read through ctypes holds apriltag's defaults, and writing its
+    min_white_black_diff changes what pupil finds: a tag of contrast 40 is found at 5 and
+    missed at 60 (its tiles' grey-level range is below the threshold)."""
+    from mocap_gt.detect import pupil_detector, quad_thresh_params
+
+    det = pupil_detector(families="tag36h11")
+    q = quad_thresh_params(det)
+    assert q is not None and q.min_white_black_diff == 5 and q.min_cluster_pixels == 5
+    img = render((320, 240), [(0, square(160, 120, 40))])
+    dim = (np.round(100 + (img.astype(float) - 15) * 40 / 230)).astype(np.uint8)  # black 100, white 140
+    assert [d.tag_id for d in det.detect(dim)] == [0]
+    q.min_white_black_diff = 60
+    assert det.detect(dim) == []
+
+
+def test_tag_contrast_measures_white_minus_black():
+    from mocap_gt.detect import tag_contrast
+
+    c = square(200, 150, 40, 20.0)
+    img = render((400, 300), [(3, c)])                    # the renderer's black 15, white 245
+    assert tag_contrast(img, c, 3) == pytest.approx(230, abs=3)
+    assert np.isnan(tag_contrast(img, c + [300, 0], 3))  # cells outside the image
+
+
+def test_region_threshold_from_contrast_keeps_detections_identical():
+    """Tracking with the contrast-derived threshold finds the same tags with bit-identical
+    corners as pupil's default on a noisy synthetic sequence, and uses the raised threshold."""
+    base = TagDetector(CAM, _rig(), roi_contrast_frac=0.0)
+    fast = TagDetector(CAM, _rig())
+    thresholds = []
+    run = fast._run
+
+    def spy(img, scale, x0=0, y0=0, min_diff=5):
+        thresholds.append(min_diff)
+        return run(img, scale, x0, y0, min_diff)
+
+    fast._run = spy
+    for k in range(12):
+        img = render((960, 540), [(0, square(300 + 6 * k, 250, 40, 3 * k)), (5, square(400 + 6 * k, 260, 30))],
+                     blur=0.8, noise=4.0, seed=k)
+        a, b = base.detect(img), fast.detect(img)
+        assert [d.tag_id for d in a] == [d.tag_id for d in b] == [0, 5], k
+        for da, db in zip(a, b):
+            assert np.array_equal(da.corners_px, db.corners_px)
+    assert fast._contrast == pytest.approx(230, abs=25)
+    assert max(thresholds) >= 60 and thresholds[0] == 5     # the first (full) search: default
+
+
+def test_region_search_repeated_at_default_threshold_when_contrast_drops():
+    """The tag's contrast falls from 230 to 40 between two frames: the region search at the
+    old contrast's threshold misses it and is repeated at pupil's default, which finds it."""
+    det = TagDetector(CAM, _rig())
+    c = square(300, 250, 40)
+    det.detect(render((960, 540), [(0, c)]))
+    det.detect(render((960, 540), [(0, c)]))
+    assert det._roi_threshold() > 40   # (also counts as a region search: fine here)
+    img = render((960, 540), [(0, c)]).astype(float)
+    dim = np.round(100 + (img - 15) * 40 / 230).astype(np.uint8)
+    found = det.detect(dim)
+    assert det.stats.mode == "roi" and [d.tag_id for d in found] == [0]
+
+
+@pytest.mark.parametrize("folder", ["PhotonVision_photonvision/test-resources/testimages/2024",
+                                    "AprilRobotics_apriltag/test/data"])
+def test_contrast_threshold_on_real_photos(folder):
+    """Real photos (FRC 2024 field tags, NASA Swarmathon rovers): around every tag pupil finds
+    at its defaults, a region search with the threshold at 0.3 x (and 0.7 x) the tag's measured
+    contrast finds the same tag with bit-identical corners."""
+    from mocap_gt.detect import pupil_detector, quad_thresh_params, tag_contrast
+
+    d = REAL / folder
+    if not d.exists():
+        pytest.skip(f"../shared/realdata not found: {d}")
+    det = pupil_detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
+    q = quad_thresh_params(det)
+    n = 0
+    for f in sorted(d.glob("*.jpg")):
+        g = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        q.min_white_black_diff = 5
+        for t in [t for t in det.detect(g) if t.hamming == 0]:
+            c = np.asarray(t.corners) - 0.5
+            con = tag_contrast(g, c, t.tag_id)
+            if not np.isfinite(con):
+                continue
+            m = max(0.2 * np.ptp(c, 0).max(), 32)
+            x0, y0 = (int(max(0, v)) for v in c.min(0) - m)
+            x1, y1 = (int(v) for v in c.max(0) + m)
+            roi = np.ascontiguousarray(g[y0:y1, x0:x1])
+            q.min_white_black_diff = 5
+            ref = [e for e in det.detect(roi) if e.tag_id == t.tag_id and e.hamming == 0]
+            if not ref:
+                continue
+            for frac in (0.3, 0.7):
+                q.min_white_black_diff = int(max(5, frac * con))
+                got = [e for e in det.detect(roi) if e.tag_id == t.tag_id and e.hamming == 0]
+                assert got, (f.name, t.tag_id, frac, con)
+                assert np.array_equal(np.asarray(got[0].corners), np.asarray(ref[0].corners)), (f.name, t.tag_id)
+            n += 1
+    assert n >= 3
