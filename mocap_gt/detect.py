@@ -211,9 +211,11 @@ class TagDetector:
         much darker than the tracked ones is found there). 0 = always pupil's default.
     contrast_reset_every: see ``roi_contrast_frac``.
     full_default_every: full-frame searches use the same threshold, from the contrast of the
-        last tags seen (kept while the cube is lost: it is the footage's, not the frame's),
-        except every ``full_default_every``-th, which uses pupil's default (a 4K full frame:
-        ~300 ms at the default, 20-100 ms at the threshold on the synthetic recordings).
+        last tags seen (kept while the cube is lost: it is the footage's, not the frame's); once
+        the region is given up (``keep_lost``), every ``full_default_every``-th full search uses
+        pupil's default (a cube back in much dimmer light). A 4K full frame: ~300 ms at the
+        default, 20-100 ms at the threshold on the synthetic recordings. While the region is
+        kept, the region itself is searched at the default (a blurred tag has less contrast).
     curvature: correct the corners not refined by ECC for the lens's edge curvature
         (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
         measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
@@ -358,7 +360,8 @@ class TagDetector:
             scale = 1.0 / self.full_decimate
             self._n_full += 1
             thr = 5
-            if self.roi_contrast_frac > 0 and self._contrast is not None and self._n_full % self.full_default_every:
+            if (self.roi_contrast_frac > 0 and self._contrast is not None
+                    and (pred is not None or self._n_full % self.full_default_every)):
                 thr = int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
             raw = self._run(gray, scale, min_diff=thr)
         # one detection per id (the larger decision margin wins)

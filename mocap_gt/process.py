@@ -481,15 +481,6 @@ def _render_mask(renderer, T_cam_obj, size, vertices=None):
     full = _as_bool(canvas)
     w, h = size
     m = full[oy:oy + h, ox:ox + w]
-    # mask_info scans its whole canvas (np.nonzero, ~0.5 ms on a 640x480 one): give it the
-    # silhouette's bounding block of the canvas (offset moved with it) and the in-image mask
-    # explicitly; bbox_obj and the counts are the same numbers.
-    rows, cols = np.flatnonzero(full.any(axis=1)), np.flatnonzero(full.any(axis=0))
-    if rows.size:
-        r0, c0 = int(rows[0]), int(cols[0])
-        full, ox, oy = full[r0:int(rows[-1]) + 1, c0:int(cols[-1]) + 1], ox - c0, oy - r0
-    else:
-        full = full[:0, :0]
     return m, mask_info(full, size, (ox, oy), mask_visib=m)
 
 

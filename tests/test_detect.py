@@ -306,3 +306,25 @@ def test_contrast_threshold_on_real_photos(folder):
                 assert np.array_equal(np.asarray(got[0].corners), np.asarray(ref[0].corners)), (f.name, t.tag_id)
             n += 1
     assert n >= 3
+
+
+def test_lost_cube_in_dimmer_light_is_found_by_a_default_full_search():
+    """After the region is given up, full-frame searches use the last contrast's threshold,
+    and every full_default_every-th one pupil's default: a tag back at a sixth of its contrast
+    is found within full_default_every frames."""
+    det = TagDetector(CAM, _rig())
+    bright = render((960, 540), [(0, square(300, 250, 40))])
+    det.detect(bright)
+    det.detect(bright)
+    empty = np.full((540, 960), 200, np.uint8)
+    for _ in range(det.keep_lost + 1):
+        det.detect(empty)
+    assert det.predicted_roi(empty.shape) is None and det._contrast > 200
+    dim = np.round(100 + (render((960, 540), [(0, square(700, 300, 40))]).astype(float) - 15) * 40 / 230)
+    dim = dim.astype(np.uint8)
+    found_at = None
+    for k in range(det.full_default_every):
+        if det.detect(dim):
+            found_at = k
+            break
+    assert found_at is not None and det.stats.mode == "full"
