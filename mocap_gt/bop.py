@@ -153,14 +153,17 @@ class SceneWriter:
     def image_path(self, im_id: int) -> Path:
         return self.scene_dir / "rgb" / f"{int(im_id):06d}.{self.image_ext}"
 
-    def write_image(self, im_id: int, image: np.ndarray):
-        """Write the frame's image only (thread-safe: touches no label dict), BGR uint8."""
+    def write_image(self, im_id: int, image: np.ndarray, bgr: bool = True):
+        """Write the frame's image only (thread-safe: touches no label dict): (H, W, 3) uint8,
+        BGR (``bgr=False``: RGB)."""
         if self.image_ext == "jpg":
             path = self.image_path(im_id)
+            if not bgr:
+                image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
             if not cv2.imwrite(str(path), image, [cv2.IMWRITE_JPEG_QUALITY, self.jpg_quality]):
                 raise OSError(f"cv2.imwrite failed for {path}")
         else:
-            write_png(self.image_path(im_id), image)
+            write_png(self.image_path(im_id), image, bgr=bgr)
 
     def finish(self, source: dict):
         save_json(self.scene_dir / "scene_camera.json", self.camera)

@@ -270,8 +270,9 @@ class FrameRectifier:
         cy = cv2.resize(hy, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         self._c = cv2.convertMaps(cx, cy, cv2.CV_16SC2)
 
-    def __call__(self, frame) -> np.ndarray:
-        """frame: av.VideoFrame at the source resolution -> BGR uint8 (h, w, 3) at output size."""
+    def __call__(self, frame, rgb: bool = False) -> np.ndarray:
+        """frame: av.VideoFrame at the source resolution -> BGR (``rgb``: RGB) uint8 (h, w, 3)
+        at output size."""
         import cv2
 
         fmt = frame.format.name
@@ -295,8 +296,8 @@ class FrameRectifier:
             v = cv2.remap(planes[2], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=128)
             i420 = np.concatenate([y, u.reshape(-1, w), v.reshape(-1, w)])
-            return cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420)
-        return self.rect.rectify(frame.to_ndarray(format="bgr24"))
+            return cv2.cvtColor(i420, cv2.COLOR_YUV2RGB_I420 if rgb else cv2.COLOR_YUV2BGR_I420)
+        return self.rect.rectify(frame.to_ndarray(format="rgb24" if rgb else "bgr24"))
 
 
 # ----------------------------------------------------------------------------- one video
@@ -374,6 +375,9 @@ class _Writers:
     def _run(self):
         tt = time.thread_time
         cpu = {"rectify": 0.0, "encode": 0.0}
+        # PNG rows are RGB: the rectifier converts to RGB directly (saves the encoder's channel
+        # swap, ~1 ms per 640x480 frame); OpenCV's JPEG encoder takes BGR
+        rgb = self.scene.image_ext == "png"
         try:
             while True:
                 item = self.q.get()
@@ -384,10 +388,10 @@ class _Writers:
                 try:
                     im_id, frame = item
                     c0 = tt()
-                    img = self.rectify(frame)
+                    img = self.rectify(frame, rgb=rgb)
                     del frame, item  # release the decoder's 4K buffer early
                     c1 = tt()
-                    self.scene.write_image(im_id, img)   # rgb/ made by SceneWriter
+                    self.scene.write_image(im_id, img, bgr=not rgb)   # rgb/ made by SceneWriter
                     cpu["rectify"] += c1 - c0
                     cpu["encode"] += tt() - c1
                 except BaseException as e:  # noqa: BLE001 - reported by the consumer

@@ -129,6 +129,7 @@ def test_output_frame_is_the_rectified_frame(synth_rig_small, size):
         cam = cam.scaled((fr.width, fr.height))
         rect = FrameRectifier(cam, output_camera(cam, size))
         fast = rect(fr)
+        assert np.array_equal(rect(fr, rgb=True), fast[..., ::-1])   # the PNG writers' RGB path
         full = _bgr_exact(fr)
     assert rect.halve == (size == (96, 72))
     if rect.halve:
