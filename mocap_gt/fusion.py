@@ -250,13 +250,17 @@ class PoseTracker:
     max_speed [m/s], max_rate [rad/s]: plausible motion of the object relative to the camera.
     max_rot_std: largest rotation standard deviation [rad] of a labelled frame (None = no limit).
     history_s: how old the last pose may be to serve as a prediction [s].
+    multi_face_shortcut: with two or more faces seen and SQPnP's pose equal to the minimum the
+        prediction converges to (0.5 deg, 1 mm per m), skip the search of the faces' planar
+        flips. Measured on four 4K recordings: tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same
+        frames labelled, poses within 34 um / 1.5e-4 deg of the full search (LM stopping).
     """
 
     def __init__(self, camera, rig, method: str = "joint", *, corner_sigma_px: float = 0.3,
                  max_reproj_px: float = 3.0, decisive_chi2: float = 25.0,
                  max_speed: float = 5.0, max_rate: float = np.radians(720.0),
                  history_s: float = 0.5, reset_after: int = 5, max_hyp_chi2: float = 100.0,
-                 max_rot_std: float | None = np.radians(1.0)):
+                 max_rot_std: float | None = np.radians(1.0), multi_face_shortcut: bool = True):
         if method not in ("joint", "average"):
             raise ValueError(f"unknown fusion method {method!r}")
         self.camera = camera
@@ -273,6 +277,7 @@ class PoseTracker:
         self.reset_after = reset_after
         self.max_hyp_chi2 = max_hyp_chi2
         self.max_rot_std = max_rot_std
+        self.multi_face_shortcut = bool(multi_face_shortcut)
         self.T_object_cube = np.asarray(rig.T_object_cube, float)
         self.T_cube_object = geo.invert(self.T_object_cube)
         self._tags = {t.id: t for t in rig.tags}
@@ -350,7 +355,19 @@ class PoseTracker:
             cands.append(joint_pnp(obs.obj, obs.norm))
         except (ValueError, cv2.error):
             pass
-        for g in self._faces(obs):
+        groups = self._faces(obs)
+        if self.multi_face_shortcut and len(groups) >= 2 and T_pred is not None and cands:
+            # two or more faces, and the global solution is the minimum the motion predicts:
+            # the planar flips of single faces are not searched (they matter when one face
+            # dominates the fit; then SQPnP and the prediction disagree or a face is missing)
+            T_p = joint_pnp(obs.obj, obs.norm, T_init=T_pred)
+            T_s = cands[0][0]
+            if (_rot_angle(T_s[:3, :3], T_p[0][:3, :3]) < np.radians(0.5)
+                    and np.linalg.norm(T_s[:3, 3] - T_p[0][:3, 3]) < 1e-3 * max(1.0, T_s[2, 3])):
+                return [min(cands[0], T_p, key=lambda c: c[1])]
+            cands.append(T_p)
+            T_pred = None   # already added
+        for g in groups:
             T_plane_cube = self._T_tag_cube[obs.per_tag[g[0]][0]]
             obj_plane = geo.transform_points(T_plane_cube, np.vstack([obs.per_tag[i][1] for i in g]))
             obj_plane[:, 2] = 0.0

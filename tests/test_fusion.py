@@ -281,3 +281,34 @@ def test_pose_covariance_jacobian_matches_finite_differences():
         ref = 1e-6 * np.linalg.inv(J.T @ J)
         cov = pose_covariance(T, obj, norm, 1e-6)
         assert np.allclose(cov, ref, rtol=1e-5, atol=1e-6 * np.abs(ref).max())
+
+
+def test_multi_face_shortcut_gives_the_full_search_poses():
+    """With two or more faces and a prediction that agrees with SQPnP, the planar flips are not
+    searched: the same frames are labelled with the same poses as with the full candidate
+    search, on a noisy 1-6 m trajectory: within 1e-4 m / 1e-3 deg (LM stopping; the pose
+    errors themselves are 0.3-10 mm / 0.01-0.2 deg here; a flip is degrees)."""
+    rig = make_rig()
+    for dist in (1.5, 4.0, 6.0):
+        truth = trajectory(60, dist, seed=int(dist * 10))
+        rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+        full = PoseTracker(CAM, rig, multi_face_shortcut=False)
+        fast = PoseTracker(CAM, rig)
+        shortcuts = 0
+        cands = fast._candidates
+
+        def spy(obs, T_pred):
+            nonlocal shortcuts
+            out = cands(obs, T_pred)
+            shortcuts += len(fast._faces(obs)) >= 2 and len(out) == 1 and T_pred is not None
+            return out
+
+        fast._candidates = spy
+        for k, (t, T) in enumerate(truth):
+            a = full.update(k, t, detections(rig, T, 0.3, rng_a))
+            b = fast.update(k, t, detections(rig, T, 0.3, rng_b))
+            assert (a.T_cam_cube is None) == (b.T_cam_cube is None), (dist, k)
+            if a.T_cam_cube is not None:
+                dt, dr = geo.pose_error(a.T_cam_cube, b.T_cam_cube)
+                assert dt < 1e-4 and np.degrees(dr) < 1e-3, (dist, k, dt, np.degrees(dr))
+        assert shortcuts > 20, dist
