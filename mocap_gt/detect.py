@@ -423,8 +423,10 @@ class TagDetector:
             # lagged behind a fast tag, missed it again and forced a full search every frame)
             self._velocity = np.mean([new[i].mean(0) - self._last[i].mean(0) for i in common], 0) / (
                 self._missed + 1)
-        else:
-            self._velocity = np.zeros(2)   # other tags than before: no motion estimate
+        # else: other tags than before (the cube turned a new face to the camera): their
+        # centroid jumps, so the last velocity is kept (set to zero, the region stayed put while
+        # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
+        # after a face change)
         self._last = new
         self._missed = 0
 

@@ -328,3 +328,18 @@ def test_lost_cube_in_dimmer_light_is_found_by_a_default_full_search():
             found_at = k
             break
     assert found_at is not None and det.stats.mode == "full"
+
+
+def test_velocity_kept_when_the_cube_shows_another_face():
+    """Frame to frame the cube moves 30 px right and turns: tag 0 is replaced by tag 5. The
+    centroids of different tags say nothing about the motion, so the last velocity is kept
+    (reset to zero, the region stayed behind a fast cube and lost it)."""
+    det = TagDetector(CAM, _rig())
+    det.detect(render((960, 540), [(0, square(300, 250, 30))]))
+    det.detect(render((960, 540), [(0, square(330, 250, 30))]))
+    assert np.allclose(det._velocity, [30, 0], atol=0.5)
+    found = det.detect(render((960, 540), [(5, square(360, 252, 30))]))
+    assert [d.tag_id for d in found] == [5] and det.stats.mode == "roi"
+    assert np.allclose(det._velocity, [30, 0], atol=0.5)
+    (x0, y0, x1, y1), _ = det.predicted_roi((540, 960))
+    assert x1 >= 470   # the region leads the tag by the velocity (at rest it would end at ~422)
