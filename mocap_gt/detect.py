@@ -18,7 +18,10 @@ they were found (measured on 4K synth frames: 35-45 px tags next to another face
 resolution, found 2x upsampled, corner error 0.1-0.3 px). Quads are found on the decimated
 image; ``refine_edges`` fits the edges on the full-resolution image, so corner accuracy does not
 depend on the decimation. When the ROI yields no rig tag the full frame is searched (decimated
-by ``full_decimate``); the last region stays in use for ``keep_lost`` frames.
+by ``full_decimate``); the last region stays in use for ``keep_lost`` frames. Searches ignore
+image tiles whose grey-level range is below 0.3 x the tracked tags' measured contrast
+(``roi_contrast_frac``): noise forms no quad candidates (pupil 3x cheaper on the regions, a 4K
+full frame 300 -> 20-100 ms, the same detections).
 
 One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector across threads.
 """
@@ -91,7 +94,10 @@ def quad_thresh_params(det) -> "_QuadThreshParams | None":
     q = _QuadThreshParams.from_address(ctypes.addressof(det.tag_detector_ptr.contents) + _QTP_OFFSET)
     ok = (q.min_cluster_pixels == 5 and q.max_nmaxima == 10 and abs(q.max_line_fit_mse - 10.0) < 1e-6
           and q.min_white_black_diff == 5 and abs(q.cos_critical_rad - np.cos(np.radians(10))) < 1e-6)
-    return q if ok else None
+    if not ok:
+        return None
+    q.detector = det   # keeps the C struct's owner alive as long as this view
+    return q
 
 
 def tag_contrast(gray: np.ndarray, corners_px: np.ndarray, tag_id: int) -> float:
