@@ -222,6 +222,9 @@ class TagDetector:
         pupil's default (a cube back in much dimmer light). A 4K full frame: ~300 ms at the
         default, 20-100 ms at the threshold on the synthetic recordings. While the region is
         kept, the region itself is searched at the default (a blurred tag has less contrast).
+    first_min_diff: before any tag has been seen (no contrast known), the full frame is first
+        searched at this threshold [grey levels], and again at the default when that finds no
+        rig tag (tags of less contrast). 5 = the default only.
     curvature: correct the corners not refined by ECC for the lens's edge curvature
         (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
         measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
@@ -235,7 +238,8 @@ class TagDetector:
                  nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
                  refine_raw_below_px: float = 110.0,
                  curvature: bool = True, full_every: int = 3, roi_contrast_frac: float = 0.3,
-                 contrast_reset_every: int = 10, full_default_every: int = 3):
+                 contrast_reset_every: int = 10, full_default_every: int = 3,
+                 first_min_diff: int = 20):
         if refine not in ("none", "ecc"):
             raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
@@ -268,6 +272,7 @@ class TagDetector:
         self.contrast_reset_every = max(1, int(contrast_reset_every))
         self._contrast: float | None = None   # dimmest tag of the last frame with tags [grey levels]
         self.full_default_every = max(1, int(full_default_every))
+        self.first_min_diff = int(first_min_diff) if self._qtp is not None else 5
         self._n_roi = 0                       # region searches so far
         self._n_full = 0                      # full-frame searches so far
         self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
@@ -369,7 +374,12 @@ class TagDetector:
             if (self.roi_contrast_frac > 0 and self._contrast is not None
                     and (pred is not None or self._n_full % self.full_default_every)):
                 thr = int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
-            raw = self._run(gray, scale, min_diff=thr)
+            if thr == 5 and self._contrast is None and self.first_min_diff > 5:
+                # no tag seen yet (the first frame): a search at a moderate threshold first,
+                # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
+                raw = self._run(gray, scale, min_diff=self.first_min_diff)
+            if not raw:
+                raw = self._run(gray, scale, min_diff=thr)
         # one detection per id (the larger decision margin wins)
         best: dict[int, tuple] = {}
         for r in raw:

@@ -252,7 +252,7 @@ def test_region_threshold_from_contrast_keeps_detections_identical():
         for da, db in zip(a, b):
             assert np.array_equal(da.corners_px, db.corners_px)
     assert fast._contrast == pytest.approx(230, abs=25)
-    assert max(thresholds) >= 60 and thresholds[0] == 5     # the first (full) search: default
+    assert max(thresholds) >= 60 and thresholds[0] == fast.first_min_diff   # first full search: the probe
 
 
 def test_region_search_repeated_at_default_threshold_when_contrast_drops():
@@ -343,3 +343,28 @@ def test_velocity_kept_when_the_cube_shows_another_face():
     assert np.allclose(det._velocity, [30, 0], atol=0.5)
     (x0, y0, x1, y1), _ = det.predicted_roi((540, 960))
     assert x1 >= 470   # the region leads the tag by the velocity (at rest it would end at ~422)
+
+
+def test_first_frame_probe_threshold_falls_back_to_the_default():
+    """No tag seen yet: the full frame is searched at first_min_diff first; a tag of contrast
+    12 (below it) is still found, by the repeated search at pupil's default; a tag of full
+    contrast is found by the probe alone."""
+    calls = []
+    det = TagDetector(CAM, _rig())
+    run = det._run
+
+    def spy(img, scale, x0=0, y0=0, min_diff=5):
+        out = run(img, scale, x0, y0, min_diff)
+        calls.append((min_diff, len(out)))
+        return out
+
+    det._run = spy
+    img = render((960, 540), [(2, square(400, 300, 40))]).astype(float)
+    dim = np.round(120 + (img - 15) * 12 / 230).astype(np.uint8)
+    assert [d.tag_id for d in det.detect(dim)] == [2]
+    assert calls == [(det.first_min_diff, 0), (5, 1)]
+    calls.clear()
+    det.reset()
+    det._contrast = None
+    assert [d.tag_id for d in det.detect(img.astype(np.uint8))] == [2]
+    assert calls == [(det.first_min_diff, 1)]
