@@ -349,8 +349,9 @@ class _Writers:
     ``cpu_s``: thread CPU time [s] spent rectifying and encoding (summed over the threads).
     """
 
-    def __init__(self, scene, rectify: FrameRectifier, n: int = 2, maxsize: int = 8):
-        self.scene, self.rectify = scene, rectify
+    def __init__(self, scene, rectify, n: int = 2, maxsize: int = 8):
+        """rectify: a FrameRectifier, or a Future of one (waited for at the first frame)."""
+        self.scene, self._rectify = scene, rectify
         self.q: queue.Queue = queue.Queue(maxsize)
         self.error: BaseException | None = None
         self.cpu_s = {"rectify": 0.0, "encode": 0.0}
@@ -388,7 +389,8 @@ class _Writers:
                 try:
                     im_id, frame = item
                     c0 = tt()
-                    img = self.rectify(frame, rgb=rgb)
+                    rectify = self._rectify.result() if hasattr(self._rectify, "result") else self._rectify
+                    img = rectify(frame, rgb=rgb)
                     del frame, item  # release the decoder's 4K buffer early
                     c1 = tt()
                     self.scene.write_image(im_id, img, bgr=not rgb)   # rgb/ made by SceneWriter
@@ -537,9 +539,11 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
 
             js = load_joint_states(Path(options.joint_states))
         masks_future = pool.submit(_mask_tools, rig, out_cam, options, js)
+        # the rectification tables (~70 ms) are built beside the detector set-up; the writer
+        # threads wait for them at their first frame
+        rect_future = pool.submit(FrameRectifier, cam, out_cam)
         detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
         tracker = PoseTracker(cam, rig, method=options.fusion)
-        rectify = FrameRectifier(cam, out_cam)
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
         js_time = js if js is not None and js.key == "time_s" else None
@@ -552,7 +556,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     if on_start:
         on_start(-(-info.n_frames // options.stride) if info.n_frames else 0)
 
-    wr = _Writers(writer, rectify, n=writer_threads)
+    wr = _Writers(writer, rect_future, n=writer_threads)
     wr.start()
     estimates = []
     tt = time.thread_time
@@ -597,6 +601,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         renderer, mask_msg = masks_future.result()
         if dec.error is not None:
             raise dec.error
+        if rect_future.exception() is not None:
+            raise rect_future.exception()
         if wr.error is not None:
             raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
         warnings: list[str] = [mask_msg] if mask_msg else []

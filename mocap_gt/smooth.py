@@ -202,22 +202,23 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
         xf[k], Pf[k] = x, P
     xs = xf.copy()
     Ps = Pf.copy()
+    if n > 1:   # the smoother gains Pf F^T Pp^-1 of all frames in one batched solve
+        Cs = np.transpose(np.linalg.solve(Pp[1:], Fs[1:] @ Pf[:-1]), (0, 2, 1))
     for k in range(n - 2, -1, -1):
-        C = np.linalg.solve(Pp[k + 1], Fs[k + 1] @ Pf[k]).T   # Pf F^T Pp^-1
+        C = Cs[k]
         xs[k] = xf[k] + C @ (xs[k + 1] - xp[k + 1])
         Ps[k] = Pf[k] + C @ (Ps[k + 1] - Pp[k + 1]) @ C.T
     # leave-one-out test of each measurement: for a used one the smoothed residual r has
     # covariance R - H P_s H^T, and r^T (R - H P_s H^T)^-1 r equals the squared Mahalanobis
     # distance of z_k from the track smoothed without it; an unused one is compared with
     # covariance R + H P_s H^T
-    d2 = np.empty(n)
-    for k in range(n):
-        r = z_all[k] - H @ xs[k]
-        HPH = H @ Ps[k] @ H.T
-        A = covs[k] - HPH if use[k] else covs[k] + HPH
-        w, V = np.linalg.eigh(0.5 * (A + A.T))
-        w = np.maximum(w, 1e-6 * max(w.max(), 1e-300))
-        d2[k] = float(((V.T @ r) ** 2 / w).sum())
+    # (all frames at once: batched eigh)
+    r = z_all - xs @ H.T
+    HPH = H @ Ps @ H.T
+    A = np.where(use[:, None, None], covs - HPH, covs + HPH)
+    w, V = np.linalg.eigh(0.5 * (A + np.transpose(A, (0, 2, 1))))
+    w = np.maximum(w, 1e-6 * np.maximum(w.max(axis=1), 1e-300)[:, None])
+    d2 = ((np.einsum("nji,nj->ni", V, r) ** 2) / w).sum(axis=1)
     R_s = _exp(xs[:, 0:3]) @ R_bar
     return R_s, xs[:, 6:9].copy(), Ps, d2
 
