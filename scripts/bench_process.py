@@ -375,7 +375,10 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", type=Path, default=Path("..") / "bench_cache",
                     help="where the synthetic recording is rendered once and reused (default ../bench_cache, "
                          "outside the repository)")
-    ap.add_argument("--frames", type=int, default=150, help="frames of the synthetic video (default 150)")
+    ap.add_argument("--frames", type=int, default=600,
+                    help="frames of the synthetic video (default 600 = 20 s at 30 fps; a run of "
+                         "process pays ~0.3 s of set-up and ~1.7 ms/frame after its frame loop per "
+                         "video, which weigh more on shorter clips: 150 frames measure ~0.05 lower)")
     ap.add_argument("--resolution", default="3840x2160", help="synthetic video size (default 3840x2160)")
     ap.add_argument("--work", type=Path, help="work folder (default: a temporary one)")
     ap.add_argument("--image-format", choices=("png", "jpg"), default="png", help="process output (default png)")
