@@ -4,8 +4,9 @@
 One run, one machine, one 3840x2160 video (synthetic by default: ``mocap-gt synth rig``, rendered
 once into --cache and reused; or a user's with --video/--camera/--rig [--gt]):
 
-- decode-only frames/s (PyAV threaded, grey luma plane), measured before AND after the process
-  run (the machine is shared): the physical limit of the job here;
+- decode-only frames/s (PyAV threaded, grey luma plane), measured before AND after each process
+  run (the machine is shared; --repeat process runs, the one of median ratio reported, all
+  ratios listed): the physical limit of the job here;
 - ``process`` frames/s (the real pipeline: detection, fusion, rectified 640x480 output frames,
   labels, masks when the rig has an object model), its ratio to decode-only (wall clock) and
   the CPU-time ratio (CPU ms per frame of decode-only / of process: what the ratio would be on a
@@ -318,6 +319,10 @@ def markdown(out: dict) -> str:
          "| method | frames/s | ratio to decode-only | CPU ms/frame | CPU-time ratio | labelled |",
          "|---|---:|---:|---:|---:|---:|"]
     d = out["decode_only"]
+    rep = out.get("repeat")
+    if rep and len(rep["ratios"]) > 1:
+        L[0] += (f"; {len(rep['ratios'])} process runs, each between two decode-only runs, ratios "
+                 f"{', '.join(f'{r:.2f}' for r in rep['ratios'])}: the run of median ratio below")
     L.append(f"| decode only (grey), before / after | {d[0]['fps']:.1f} / {d[1]['fps']:.1f} | 1.00 | "
              f"{d[0]['cpu_ms_per_frame']:.1f} / {d[1]['cpu_ms_per_frame']:.1f} | 1.00 | - |")
     p, o = out["process"], out["options"]
@@ -395,6 +400,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cold", action="store_true",
                     help="time process including the first import of its stages' libraries (pupil-apriltags, "
                          "scipy, trimesh, yourdfpy: paid once per mocap-gt run, not per video)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="process runs, each bracketed by decode-only runs; the run of median ratio is "
+                         "reported and all ratios listed (default 3)")
     ap.add_argument("--json", type=Path, help="write the results here")
     a = ap.parse_args(argv)
 
@@ -420,14 +428,26 @@ def main(argv=None) -> int:
     if not a.cold:
         imports_s = import_stages()
         print(f"imports of the stages (once per mocap-gt run, not timed below): {imports_s:.2f} s", file=sys.stderr)
-    print("decode-only ...", file=sys.stderr)
-    dec = decode_only(video)
-    print(f"  {dec['fps']:.1f} frames/s, {dec['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
-    print("process ...", file=sys.stderr)
-    proc = run_process(video, camera_file, rig_file, work, opts)
-    print(f"  {proc['fps']:.1f} frames/s, {proc['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
-    dec2 = decode_only(video)  # again: the machine is shared, bracket the process run
-    print(f"decode-only again: {dec2['fps']:.1f} frames/s", file=sys.stderr)
+    # decode-only and process interleaved (D P D P ... D): the machine is shared and its speed
+    # drifts within minutes, so each process run is compared with the decode-only runs just
+    # before and after it, and the run of median ratio is reported (all ratios are listed)
+    decs = []
+    runs = []
+    for k in range(max(1, a.repeat)):
+        if not decs:
+            print("decode-only ...", file=sys.stderr)
+            decs.append(decode_only(video))
+            print(f"  {decs[-1]['fps']:.1f} frames/s, {decs[-1]['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
+        print(f"process (run {k + 1} of {max(1, a.repeat)}) ...", file=sys.stderr)
+        pr = run_process(video, camera_file, rig_file, work, opts)
+        print(f"  {pr['fps']:.1f} frames/s, {pr['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
+        decs.append(decode_only(video))
+        print(f"decode-only again: {decs[-1]['fps']:.1f} frames/s", file=sys.stderr)
+        d0, d1 = decs[-2], decs[-1]
+        runs.append((pr["fps"] / ((d0["fps"] + d1["fps"]) / 2), k, pr))
+    ratios = [r for r, _, _ in runs]
+    _, k_med, proc = sorted(runs, key=lambda r: r[0])[(len(runs) - 1) // 2]
+    dec, dec2 = decs[k_med], decs[k_med + 1]
     dec_fps = (dec["fps"] + dec2["fps"]) / 2
     dcpu = (dec["cpu_ms_per_frame"] + dec2["cpu_ms_per_frame"]) / 2
     base = None
@@ -448,6 +468,8 @@ def main(argv=None) -> int:
                   "codec": info.codec},
         "options": opts.to_dict(), "imports_s": imports_s, "masks_rendered": bool(opts.masks and rig.object is not None),
         "decode_only": [dec, dec2], "decode_only_fps": dec_fps,
+        "repeat": {"ratios": ratios, "median_run": k_med, "decode_only_fps": [d["fps"] for d in decs],
+                   "process_fps": [r[2]["fps"] for r in runs]},
         "process": {k: v for k, v in proc.items() if k != "poses"},
         "process_fps": proc["fps"], "process_ratio": proc["fps"] / dec_fps,
         # CPU time of all threads per frame: what the ratio is when every core is busy
