@@ -224,7 +224,8 @@ class TagDetector:
         kept, the region itself is searched at the default (a blurred tag has less contrast).
     first_min_diff: before any tag has been seen (no contrast known), the full frame is first
         searched at this threshold [grey levels], and again at the default when that finds no
-        rig tag (tags of less contrast). 5 = the default only.
+        rig tag (tags of less contrast). 5 = the default only (as is roi_contrast_frac = 0). On
+        the first frames of six 4K recordings the probe returns the default's detections to the bit.
     curvature: correct the corners not refined by ECC for the lens's edge curvature
         (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
         measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
@@ -272,7 +273,7 @@ class TagDetector:
         self.contrast_reset_every = max(1, int(contrast_reset_every))
         self._contrast: float | None = None   # dimmest tag of the last frame with tags [grey levels]
         self.full_default_every = max(1, int(full_default_every))
-        self.first_min_diff = int(first_min_diff) if self._qtp is not None else 5
+        self.first_min_diff = int(first_min_diff) if self.roi_contrast_frac > 0 else 5
         self._n_roi = 0                       # region searches so far
         self._n_full = 0                      # full-frame searches so far
         self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
