@@ -221,6 +221,13 @@ def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return geo.rotation_angle(Ra.T @ Rb)
 
 
+def _same_minimum(T: np.ndarray, U: np.ndarray) -> bool:
+    """Two poses (4, 4) [m] are the same minimum of the reprojection error: within 0.5 deg and
+    1 mm per metre of T's depth (at least 1 mm)."""
+    return bool(_rot_angle(T[:3, :3], U[:3, :3]) <= np.radians(0.5)
+                and np.linalg.norm(T[:3, 3] - U[:3, 3]) <= 1e-3 * max(1.0, T[2, 3]))
+
+
 def _unlabelled(est: PoseEstimate, gate: str, **changes) -> PoseEstimate:
     """est without its pose (gate != "ok"): what ``PoseTracker._estimate`` gives for that gate."""
     return replace(est, T_cam_object=None, T_cam_cube=None, cov=None, gate=gate, **changes)
@@ -356,17 +363,13 @@ class PoseTracker:
         except (ValueError, cv2.error):
             pass
         groups = self._faces(obs)
-        if self.multi_face_shortcut and len(groups) >= 2 and T_pred is not None and cands:
+        pred = joint_pnp(obs.obj, obs.norm, T_init=T_pred) if T_pred is not None else None
+        if (self.multi_face_shortcut and len(groups) >= 2 and pred is not None and cands
+                and _same_minimum(cands[0][0], pred[0])):
             # two or more faces, and the global solution is the minimum the motion predicts:
             # the planar flips of single faces are not searched (they matter when one face
             # dominates the fit; then SQPnP and the prediction disagree or a face is missing)
-            T_p = joint_pnp(obs.obj, obs.norm, T_init=T_pred)
-            T_s = cands[0][0]
-            if (_rot_angle(T_s[:3, :3], T_p[0][:3, :3]) < np.radians(0.5)
-                    and np.linalg.norm(T_s[:3, 3] - T_p[0][:3, 3]) < 1e-3 * max(1.0, T_s[2, 3])):
-                return [min(cands[0], T_p, key=lambda c: c[1])]
-            cands.append(T_p)
-            T_pred = None   # already added
+            return [min(cands[0], pred, key=lambda c: c[1])]
         for g in groups:
             T_plane_cube = self._T_tag_cube[obs.per_tag[g[0]][0]]
             obj_plane = geo.transform_points(T_plane_cube, np.vstack([obs.per_tag[i][1] for i in g]))
@@ -378,14 +381,13 @@ class PoseTracker:
                 continue
             for T_cam_plane, _ in sols:
                 cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_cam_plane @ T_plane_cube))
-        if T_pred is not None:
-            cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_pred))
+        if pred is not None:
+            cands.append(pred)
         cands = [c for c in cands if np.all(geo.transform_points(c[0], obs.obj)[:, 2] > 0)]
         cands.sort(key=lambda c: c[1])
         out: list[tuple[np.ndarray, float]] = []
         for T, rss in cands:
-            if all(_rot_angle(T[:3, :3], U[:3, :3]) > np.radians(0.5)
-                   or np.linalg.norm(T[:3, 3] - U[:3, 3]) > 1e-3 * max(1.0, T[2, 3]) for U, _ in out):
+            if not any(_same_minimum(T, U) for U, _ in out):
                 out.append((T, rss))
         return out
 
