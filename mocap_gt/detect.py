@@ -371,11 +371,10 @@ class TagDetector:
                 mode = "roi+full"
             scale = 1.0 / self.full_decimate
             self._n_full += 1
-            thr = 5
-            if (self.roi_contrast_frac > 0 and self._contrast is not None
-                    and (pred is not None or self._n_full % self.full_default_every)):
-                thr = int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
-            if thr == 5 and self._contrast is None and self.first_min_diff > 5:
+            # once the region is given up, every full_default_every-th search at the default
+            keep = pred is not None or self._n_full % self.full_default_every
+            thr = self._contrast_threshold() if keep else 5
+            if self._contrast is None and self.first_min_diff > 5:
                 # no tag seen yet (the first frame): a search at a moderate threshold first,
                 # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
                 raw = self._run(gray, scale, min_diff=self.first_min_diff)
@@ -417,13 +416,19 @@ class TagDetector:
         self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
 
+    def _contrast_threshold(self) -> int:
+        """min_white_black_diff [grey levels] from the last tags' contrast (5 = pupil's default:
+        no contrast known, or the threshold turned off)."""
+        if self.roi_contrast_frac <= 0 or self._contrast is None:
+            return 5
+        return int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
+
     def _roi_threshold(self) -> int:
         """min_white_black_diff [grey levels] of the next region search (5 = pupil's default)."""
         self._n_roi += 1
-        if (self.roi_contrast_frac <= 0 or self._contrast is None or self._missed
-                or self._n_roi % self.contrast_reset_every == 0):
+        if self._missed or self._n_roi % self.contrast_reset_every == 0:
             return 5
-        return int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
+        return self._contrast_threshold()
 
     def _track(self, dets: list[TagDetection]):
         if not dets:
