@@ -349,9 +349,10 @@ class _Writers:
     ``cpu_s``: thread CPU time [s] spent rectifying and encoding (summed over the threads).
     """
 
-    def __init__(self, scene, rectify, n: int = 2, maxsize: int = 8):
-        """rectify: a FrameRectifier, or a Future of one (waited for at the first frame)."""
-        self.scene, self._rectify = scene, rectify
+    def __init__(self, scene, rectifier_future, n: int = 2, maxsize: int = 8):
+        """rectifier_future: a Future of the FrameRectifier (each thread waits for it at its
+        first frame)."""
+        self.scene, self._rectifier = scene, rectifier_future
         self.q: queue.Queue = queue.Queue(maxsize)
         self.error: BaseException | None = None
         self.cpu_s = {"rectify": 0.0, "encode": 0.0}
@@ -379,6 +380,7 @@ class _Writers:
         # PNG rows are RGB: the rectifier converts to RGB directly (saves the encoder's channel
         # swap, ~1 ms per 640x480 frame); OpenCV's JPEG encoder takes BGR
         rgb = self.scene.image_ext == "png"
+        rectify = None
         try:
             while True:
                 item = self.q.get()
@@ -389,7 +391,8 @@ class _Writers:
                 try:
                     im_id, frame = item
                     c0 = tt()
-                    rectify = self._rectify.result() if hasattr(self._rectify, "result") else self._rectify
+                    if rectify is None:
+                        rectify = self._rectifier.result()   # raises the build's error
                     img = rectify(frame, rgb=rgb)
                     del frame, item  # release the decoder's 4K buffer early
                     c1 = tt()
