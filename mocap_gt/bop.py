@@ -129,6 +129,7 @@ class SceneWriter:
         self.scene_dir = Path(self.scene_dir)
         (self.scene_dir / "rgb").mkdir(parents=True, exist_ok=True)
         self._cam_K = [float(v) for v in np.asarray(self.K).reshape(-1)]   # every frame's cam_K
+        self._mask_dirs = False   # mask/ and mask_visib/ made
 
     def add(self, im_id: int, image: np.ndarray | None, T_cam_obj: np.ndarray | None,
             quality: dict, mask: np.ndarray | None = None, info: dict | None = None,
@@ -142,10 +143,13 @@ class SceneWriter:
         self.info[im_id] = [info] if T_cam_obj is not None and info is not None else []
         self.quality[im_id] = quality
         if mask is not None and T_cam_obj is not None:
+            if not self._mask_dirs:   # once per scene (a race of two threads is harmless)
+                for sub in ("mask", "mask_visib"):
+                    (self.scene_dir / sub).mkdir(exist_ok=True)
+                self._mask_dirs = True
             png = None
             for sub, m in (("mask", mask), ("mask_visib", mask_visib)):
                 d = self.scene_dir / sub
-                d.mkdir(exist_ok=True)
                 if m is not None or png is None:  # mask_visib None = the mask: encode once
                     png = encode_png(np.asarray(m) > 0)
                 (d / f"{im_id:06d}_000000.png").write_bytes(png)
