@@ -345,41 +345,9 @@ class TagDetector:
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
-        raw = []
         pred = self.predicted_roi(gray.shape) if self.roi else None
-        mode, roi, scale = "full", None, 1.0 / self.full_decimate
-        if pred is not None:
-            (x0, y0, x1, y1), scale = pred
-            roi = (x0, y0, x1, y1)
-            thr = self._roi_threshold()
-            raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0, min_diff=thr)
-            mode = "roi"
-            if not raw and thr > 5:
-                raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)   # pupil's default threshold
-            if not raw and scale > 0.5:
-                # the same region decimated 2x before the full frame (~300 ms at 4K): a
-                # motion-blurred small tag that the upsampled search misses is often found
-                # there (measured on a 4K recording: 40 px tags moving 40 px/frame)
-                scale = 0.5
-                raw = self._run(gray[y0:y1, x0:x1], scale, x0, y0)
-                mode = "roi+dec"
-        if not raw and (pred is None or self._missed % self.full_every == 0):
-            # a full-frame search costs ~300 ms at 4K (30x a region): while the region is still
-            # kept (a few frames after the tags were last seen), only every full_every-th
-            # missed frame searches the whole frame
-            if pred is not None:
-                mode = "roi+full"
-            scale = 1.0 / self.full_decimate
-            self._n_full += 1
-            # once the region is given up, every full_default_every-th search at the default
-            keep = pred is not None or self._n_full % self.full_default_every
-            thr = self._contrast_threshold() if keep else 5
-            if self._contrast is None and self.first_min_diff > 5:
-                # no tag seen yet (the first frame): a search at a moderate threshold first,
-                # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
-                raw = self._run(gray, scale, min_diff=self.first_min_diff)
-            if not raw:
-                raw = self._run(gray, scale, min_diff=thr)
+        raw, mode, scale = self._search(gray, pred)
+        roi = pred[0] if pred is not None else None
         # one detection per id (the larger decision margin wins)
         best: dict[int, tuple] = {}
         for r in raw:
@@ -415,6 +383,46 @@ class TagDetector:
         self._track(dets)
         self.stats = DetectStats(mode, roi, 1.0 / scale)
         return dets
+
+    def _search(self, gray: np.ndarray, pred) -> tuple[list, str, float]:
+        """The search cascade of one frame: the predicted region (``pred`` from
+        ``predicted_roi``, None = lost) at the contrast threshold, again at pupil's default, again
+        decimated 2x, then the full frame. Returns (raw detections of ``_run``, mode, scale)."""
+        raw = []
+        mode, scale = "full", 1.0 / self.full_decimate
+        if pred is not None:
+            (x0, y0, x1, y1), scale = pred
+            crop = gray[y0:y1, x0:x1]
+            thr = self._roi_threshold()
+            raw = self._run(crop, scale, x0, y0, min_diff=thr)
+            mode = "roi"
+            if not raw and thr > 5:
+                raw = self._run(crop, scale, x0, y0)   # pupil's default threshold
+            if not raw and scale > 0.5:
+                # the same region decimated 2x before the full frame (~300 ms at 4K): a
+                # motion-blurred small tag that the upsampled search misses is often found
+                # there (measured on a 4K recording: 40 px tags moving 40 px/frame)
+                scale = 0.5
+                raw = self._run(crop, scale, x0, y0)
+                mode = "roi+dec"
+        if not raw and (pred is None or self._missed % self.full_every == 0):
+            # a full-frame search costs ~300 ms at 4K (30x a region): while the region is still
+            # kept (a few frames after the tags were last seen), only every full_every-th
+            # missed frame searches the whole frame
+            if pred is not None:
+                mode = "roi+full"
+            scale = 1.0 / self.full_decimate
+            self._n_full += 1
+            # once the region is given up, every full_default_every-th search at the default
+            keep = pred is not None or self._n_full % self.full_default_every
+            thr = self._contrast_threshold() if keep else 5
+            if self._contrast is None and self.first_min_diff > 5:
+                # no tag seen yet (the first frame): a search at a moderate threshold first,
+                # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
+                raw = self._run(gray, scale, min_diff=self.first_min_diff)
+            if not raw:
+                raw = self._run(gray, scale, min_diff=thr)
+        return raw, mode, scale
 
     def _contrast_threshold(self) -> int:
         """min_white_black_diff [grey levels] from the last tags' contrast (5 = pupil's default:
