@@ -197,9 +197,8 @@ def load_rig_file(path: Path):
 
 def camera_for_video(camera, video_size: tuple[int, int], video: Path):
     """The camera at the video's resolution (scaled when calibrated at another resolution of the
-    same aspect ratio); InputError naming the video otherwise."""
-    if tuple(camera.resolution) == tuple(video_size):
-        return camera
+    same aspect ratio; ``Camera.scaled`` returns the camera itself at its own resolution);
+    InputError naming the video otherwise."""
     try:
         return camera.scaled(tuple(video_size))
     except InputError as e:
