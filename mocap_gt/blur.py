@@ -369,7 +369,7 @@ def blur_video(video: Path, poses: dict, camera, rig, out_video: Path, *, margin
     parts = marker_parts(rig)
     reader = VideoReader(video)
     info = reader.info
-    cam = camera if tuple(camera.resolution) == (info.width, info.height) else camera.scaled((info.width, info.height))
+    cam = camera.scaled((info.width, info.height))   # itself at its own resolution
     pinhole = cam.model == "pinhole"
     out_video.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_video.with_name("." + out_video.stem + ".tmp" + out_video.suffix)

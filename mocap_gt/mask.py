@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .geometry import transform_points
 
 
 class MaskRenderer:
@@ -221,7 +222,7 @@ class MaskRenderer:
         if V.shape != (self.n_vertices, 3):
             raise InputError(f"vertices shape {V.shape} != model ({self.n_vertices}, 3)")
         pts = self._pts if V is self.vertices else self._sample_points(V)
-        P = pts @ T[:3, :3].T + T[:3, 3]
+        P = transform_points(T, pts)
         P = P[P[:, 2] > self.z_near]
         W, H = self.size
         if len(P) == 0:

@@ -253,7 +253,7 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     for t in rig.tags:
         if t.id in tag_col:
             d = dt[tag_col[t.id]]
-            cal[t.id] = t.T_cube_tag @ geo.make_T(Rotation.from_rotvec(d[:3]).as_matrix(), d[3:])
+            cal[t.id] = t.T_cube_tag @ geo.T_from_rvec(d[:3], d[3:])
         elif t.id == reference:
             cal[t.id] = t.T_cube_tag
     if gauge == "reference" and not hold_reference:
@@ -305,7 +305,7 @@ def _align_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.n
         return np.einsum("ij,ij->i", p - dst, normals)
 
     x = least_squares(res, np.zeros(6), method="lm").x
-    return geo.make_T(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:])
+    return geo.T_from_rvec(x[:3], x[3:])
 
 
 def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int = 0,

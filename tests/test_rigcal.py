@@ -209,16 +209,21 @@ def random_views(true, n, seed, sigma_px=0.3, dist=(1.0, 2.5)):
     return views(true, n, np.random.default_rng(seed), seed * 1000, sigma_px, dist)
 
 
+def in_plane_case(seed, n_views):
+    """(nominal, true, frames): the nominal rig, in_plane_errors of it drawn from ``seed`` and
+    n_views random_views of the true rig."""
+    nominal = make_rig()
+    true = in_plane_errors(nominal, np.random.default_rng(seed))
+    return nominal, true, random_views(true, n_views, seed)
+
+
 def absolute_errors(rig, true):
     """Per tag (mm, deg) of the calibrated tag pose against the true one (same cube frame)."""
     return {t.id: mm_deg(rig.tag(t.id).T_cube_tag, t.T_cube_tag) for t in true.tags}
 
 
 def test_in_plane_tags_stay_on_their_faces_and_beat_free_tags():
-    rng = np.random.default_rng(5)
-    nominal = make_rig()
-    true = in_plane_errors(nominal, rng)
-    frames = random_views(true, 150, 5)
+    nominal, true, frames = in_plane_case(5, 150)
     inp = calibrate_rig(CAM, nominal, frames, view_weight=0.0)
     free = calibrate_rig(CAM, nominal, frames, tag_motion="free", view_weight=0.0)
     assert inp.tag_motion == "in-plane" and inp.gauge == "planes"
@@ -264,10 +269,7 @@ def test_view_weight_discounts_foreshortened_tags():
 
 
 def test_reference_gauge_with_in_plane_tags_keeps_the_reference_nominal():
-    rng = np.random.default_rng(7)
-    nominal = make_rig()
-    true = in_plane_errors(nominal, rng)
-    frames = random_views(true, 40, 7)
+    nominal, true, frames = in_plane_case(7, 40)
     planes = calibrate_rig(CAM, nominal, frames, reference=2)
     ref = calibrate_rig(CAM, nominal, frames, reference=2, gauge="reference")
     np.testing.assert_allclose(ref.rig.tag(2).T_cube_tag, nominal.tag(2).T_cube_tag, atol=1e-12)
@@ -278,10 +280,8 @@ def test_reference_gauge_with_in_plane_tags_keeps_the_reference_nominal():
 
 
 def test_in_plane_needs_three_faces_else_falls_back_to_free_tags():
-    nominal = make_rig()
-    rng = np.random.default_rng(8)
-    true = in_plane_errors(nominal, rng)
-    frames = [[d for d in f if d.tag_id in (0, 2)] for f in random_views(true, 300, 8)]
+    nominal, true, frames = in_plane_case(8, 300)
+    frames = [[d for d in f if d.tag_id in (0, 2)] for f in frames]
     with pytest.warns(RuntimeWarning, match="fewer than three"):
         res = calibrate_rig(CAM, nominal, frames, reference=0)
     assert res.tag_motion == "free" and res.gauge == "reference"
