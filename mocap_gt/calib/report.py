@@ -150,7 +150,7 @@ def summary_lines(result) -> list[str]:
         out.append(f"  frames examined {st['n_frames_examined']} ({how}every {st['every']}), with target "
                    f"{st['n_frames_with_target']}, usable {st['n_views_usable']}, used "
                    f"{st['n_views_used']}")
-    rule = getattr(result, "outlier_rule", "applied")
+    rule = result.outlier_rule
     removed = (f"{result.n_outliers} outlier corners removed" if rule == "applied"
                else f"outlier rejection {rule}")
     out.append("  reprojection error [%.4f, %.4f] +- [%.4f, %.4f] px, rms %.4f px, %s"
@@ -208,7 +208,7 @@ def report_figures(result) -> dict:
                                   "p95_norm": float(np.percentile(en, 95)),
                                   "max_norm": float(en.max())},
         "corners_used": int(inl.sum()), "outlier_corners_removed": int(result.n_outliers),
-        "outlier_rule": getattr(result, "outlier_rule", "applied"),
+        "outlier_rule": result.outlier_rule,
         "views_used": len(result.views), "views_usable": int(result.n_usable),
         "view_frames": [int(v.frame) for v in result.views],
         "view_rms_px": [round(float(x), 4) for x in view_rms(result)],

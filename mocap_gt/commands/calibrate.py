@@ -71,7 +71,6 @@ def run(args) -> int:
     target = read_target(args.target)
     opts = CalibrationOptions(model=args.model, max_views=args.max_views,
                               min_views=args.min_views, outlier_sigma=args.outlier_sigma,
-                              outlier_rounds=5 if args.outlier_sigma > 0 else 0,
                               min_views_outlier=args.min_views_outlier)
     res = calibrate_recording(args.recording, target, opts, every=args.every,
                               max_frames=args.max_frames, workers=args.workers,
