@@ -343,12 +343,12 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     import cv2
 
     c = np.asarray(corners_px, float).reshape(4, 2)
+    xy = J = None
+    if camera is not None:
+        xy, J = _local_lens(camera, c)
+        if J is None:
+            return None
     if camera is None or not undistort:
-        xy = J = None
-        if camera is not None:
-            xy, J = _local_lens(camera, c)
-            if J is None:
-                return None
         r = _ecc(gray, c, bits, config)
         if r is None:
             return None
@@ -362,9 +362,6 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         # p = J (xy - xy_c) + p0, J ~ the lens's Jacobian d(uv)/d(xy) over the tag. An affine
         # image of the undistorted plane, so a plane still maps by a homography, and it matches
         # the raw image to first order (same pixel density and blur in every direction).
-        xy, J = _local_lens(camera, c)
-        if J is None:
-            return None
         xy_c = xy.mean(0)
         Ji = np.linalg.inv(J)
         n = bits.shape[0]
