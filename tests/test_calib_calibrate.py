@@ -173,12 +173,8 @@ def _realdata(rel):
     return p
 
 
-def test_lifecam_radtan8_meets_acceptance():
-    """Issue 3 item 3 with the real pipeline (the project's detector, default options = Kalibr's
-    outlier rule, which needs more than 20 views and so is off for these 14), model
-    pinhole-radtan8 (mrcal's OPENCV8): fx, fy within 0.5 % of mrcal, principal point within 6 px
-    (measured -0.11 %, -0.10 %, (-3.9, +3.4) px). Kalibr's 4-coefficient pinhole-radtan does not
-    fit this lens (fx +1.15 %): scripts/lifecam_check.py."""
+def _lifecam_observations():
+    """(board, the project's detections in the 14 LifeCam images img0..img13)."""
     from mocap_gt.calib.target_detect import TargetDetector
     from mocap_gt.kalibr import CheckerboardTarget
     from mocap_gt.video import read_image
@@ -186,7 +182,16 @@ def test_lifecam_radtan8_meets_acceptance():
     d = _realdata(_LIFECAM)
     board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
     det = TargetDetector(board)
-    obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
+    return board, [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
+
+
+def test_lifecam_radtan8_meets_acceptance():
+    """Issue 3 item 3 with the real pipeline (the project's detector, default options = Kalibr's
+    outlier rule, which needs more than 20 views and so is off for these 14), model
+    pinhole-radtan8 (mrcal's OPENCV8): fx, fy within 0.5 % of mrcal, principal point within 6 px
+    (measured -0.11 %, -0.10 %, (-3.9, +3.4) px). Kalibr's 4-coefficient pinhole-radtan does not
+    fit this lens (fx +1.15 %): scripts/lifecam_check.py."""
+    board, obs = _lifecam_observations()
     res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
     assert len(res.views) == 14 and res.n_outliers == 0
     assert res.outlier_rule.startswith("off (14 views <= 20")
@@ -204,16 +209,10 @@ def test_radial_misfit_hint():
     """The summary suggests a richer model when the residuals vary with the radius: LifeCam with
     pinhole-radtan (ring means -0.26 .. +0.24 px); never on an exact synthetic radtan fit."""
     from mocap_gt.calib.report import radial_misfit, summary_lines
-    from mocap_gt.calib.target_detect import TargetDetector
-    from mocap_gt.kalibr import CheckerboardTarget
-    from mocap_gt.video import read_image
 
     syn = calibrate_observations(synthetic_views(TRUE["pinhole-radtan"], 30, 0.1, seed=10), GRID, (W, H))
     assert radial_misfit(syn) is None and not any("hint:" in line for line in summary_lines(syn))
-    d = _realdata(_LIFECAM)
-    board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
-    det = TargetDetector(board)
-    obs = [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
+    board, obs = _lifecam_observations()
     res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan"))
     mis = radial_misfit(res)
     assert mis is not None and mis > 0.2, mis

@@ -1,6 +1,5 @@
 """mocap_gt.curvature: pupil's straight-edge corners through a distorting lens, and their inverse."""
 import numpy as np
-import pytest
 
 from mocap_gt.camera import Camera
 from mocap_gt.curvature import correct_edge_curvature, straight_fit_corners
