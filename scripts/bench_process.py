@@ -431,14 +431,13 @@ def main(argv=None) -> int:
     # decode-only and process interleaved (D P D P ... D): the machine is shared and its speed
     # drifts within minutes, so each process run is compared with the decode-only runs just
     # before and after it, and the run of median ratio is reported (all ratios are listed)
-    decs = []
+    n_runs = max(1, a.repeat)
+    print("decode-only ...", file=sys.stderr)
+    decs = [decode_only(video)]
+    print(f"  {decs[-1]['fps']:.1f} frames/s, {decs[-1]['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
     runs = []
-    for k in range(max(1, a.repeat)):
-        if not decs:
-            print("decode-only ...", file=sys.stderr)
-            decs.append(decode_only(video))
-            print(f"  {decs[-1]['fps']:.1f} frames/s, {decs[-1]['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
-        print(f"process (run {k + 1} of {max(1, a.repeat)}) ...", file=sys.stderr)
+    for k in range(n_runs):
+        print(f"process (run {k + 1} of {n_runs}) ...", file=sys.stderr)
         pr = run_process(video, camera_file, rig_file, work, opts)
         print(f"  {pr['fps']:.1f} frames/s, {pr['cpu_ms_per_frame']:.1f} CPU ms/frame", file=sys.stderr)
         decs.append(decode_only(video))
