@@ -70,21 +70,25 @@ def print_tag_table(rows: dict) -> None:
         print(f"{name:<20}{cells}{max(pw):>11.3f}/{np.median(pw):.3f}")
 
 
-def pose_table(rec: Path, rig, cache: Path | None) -> dict:
+def detections(rec: Path, camera, rig, cache: Path | None) -> list:
+    """eval_pose.detect_all of REC/video.mp4, read from / written to the pickle cache when given."""
+    import eval_pose
+
+    if cache is not None and cache.exists():
+        return pickle.loads(cache.read_bytes())
+    dets, _, _ = eval_pose.detect_all(rec / "video.mp4", camera, rig)
+    if cache is not None:
+        cache.write_bytes(pickle.dumps(dets))
+    return dets
+
+
+def pose_table(rec: Path, camera, dets: list, rig) -> dict:
     """Median translation [mm] / rotation [deg] error per band of joint fusion, no smoothing."""
     import contextlib
     import io
 
     import eval_pose
 
-    camera, _ = eval_pose.rec_camera(rec)
-    if cache is not None and cache.exists():
-        dets = pickle.loads(cache.read_bytes())
-    else:
-        # the detector uses the rig's tag ids and sizes only, so one detection run serves all rigs
-        dets, _, _ = eval_pose.detect_all(rec / "video.mp4", camera, rig)
-        if cache is not None:
-            cache.write_bytes(pickle.dumps(dets))
     _, gt_frames = eval_pose.load_gt(rec)
     ests = eval_pose.run_track(dets, camera, rig, "joint", "none")
     with contextlib.redirect_stdout(io.StringIO()):
@@ -108,7 +112,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write all figures as JSON")
     args = ap.parse_args(argv)
 
-    from eval_pose import load_gt, true_tag_poses
+    from eval_pose import load_gt, rec_camera, true_tag_poses
     from mocap_gt.cli import main as cli_main
     from mocap_gt.rig import load_rig, save_rig
 
@@ -146,12 +150,18 @@ def main(argv=None) -> int:
         args.cache_dir.mkdir(parents=True, exist_ok=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        poses = {"rec nominal": pose_table(rec, nominal, cache(rec.name)),
-                 "rec calibrated": pose_table(rec, cal, cache(rec.name)),
-                 "rec true rig": pose_table(rec, true_rig, cache(rec.name))}
+        # the detector uses the rig's tag ids, sizes and cube edge only (not the tag poses), so
+        # one detection run of REC serves all three rigs
+        camera, _ = rec_camera(rec)
+        dets = detections(rec, camera, nominal, cache(rec.name))
+        poses = {"rec nominal": pose_table(rec, camera, dets, nominal),
+                 "rec calibrated": pose_table(rec, camera, dets, cal),
+                 "rec true rig": pose_table(rec, camera, dets, true_rig)}
         if args.clean:
             clean_rig = load_rig(args.clean / "rig.yaml")
-            poses["clean"] = pose_table(args.clean, clean_rig, cache(args.clean.name))
+            camera, _ = rec_camera(args.clean)
+            dets = detections(args.clean, camera, clean_rig, cache(args.clean.name))
+            poses["clean"] = pose_table(args.clean, camera, dets, clean_rig)
     print("\nmedian pose error (joint fusion, no smoothing): translation [mm] / rotation [deg]")
     print(f"{'band [m]':<16}" + "".join(f"{b:>16}" for b in BANDS))
     for name, p in poses.items():
