@@ -399,7 +399,7 @@ def part1b() -> dict:
 # ------------------------------------------------------------------------------ part 2
 def part2(rec: Path, max_frames: int | None) -> dict:
     from eval_pose import load_gt, true_tag_poses
-    from mocap_gt.detect import TagDetector
+    from mocap_gt.detect import TagDetector, _longest_edge
     from mocap_gt.fusion import joint_pnp
     from mocap_gt.geometry import invert, pose_error
     from mocap_gt.kalibr import read_camchain
@@ -432,7 +432,7 @@ def part2(rec: Path, max_frames: int | None) -> dict:
             truth = []
             for d in dets:
                 uv, _ = cam.project((T_cc @ true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3])
-                truth.append((uv, float(np.linalg.norm(uv - np.roll(uv, 1, 0), axis=1).max())))
+                truth.append((uv, _longest_edge(uv)))
             for kind in ("raw", "corrected"):
                 norms = []
                 for d, (uv, size) in zip(dets, truth):

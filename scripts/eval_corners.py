@@ -41,7 +41,7 @@ BANDS = ((30.0, 60.0), (60.0, 110.0), (110.0, 300.0), (300.0, 1e9))
 def extract(rec: Path, max_frames=None, stride=1):
     """[(frame, tag_id, corners_px (4,2), true corners (4,2), crop uint8, (x0, y0))]."""
     from eval_pose import load_gt
-    from mocap_gt.detect import TagDetector
+    from mocap_gt.detect import TagDetector, _longest_edge
     from mocap_gt.kalibr import read_camchain
     from mocap_gt.rig import load_rig
     from mocap_gt.video import VideoReader
@@ -69,8 +69,7 @@ def extract(rec: Path, max_frames=None, stride=1):
                 p = (T_cc @ true_tag[d.tag_id] @ corners_tag[d.tag_id].T).T[:, :3]
                 uv, _ = camera.project(p)
                 c = d.corners_px
-                edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
-                m = 0.6 * edge + 24
+                m = 0.6 * _longest_edge(c) + 24
                 h, w = fr.image.shape
                 x0, y0 = int(max(0, np.floor(c[:, 0].min() - m))), int(max(0, np.floor(c[:, 1].min() - m)))
                 x1, y1 = int(min(w, np.ceil(c[:, 0].max() + m))), int(min(h, np.ceil(c[:, 1].max() + m)))
@@ -205,8 +204,11 @@ def _curvature_variant(camera, tags):
 
 
 def band_indices(tags) -> list:
-    """[(lo, hi, indices of the tags in that size band)] of the non-empty BANDS."""
-    size = [_size(t) for t in tags]
+    """[(lo, hi, indices of the tags in that size band)] of the non-empty BANDS (size: longest
+    edge of the true tag outline [px])."""
+    from mocap_gt.detect import _longest_edge
+
+    size = [_longest_edge(t["true_px"]) for t in tags]
     out = [(lo, hi, [i for i, s in enumerate(size) if lo <= s < hi]) for lo, hi in BANDS]
     return [b for b in out if b[2]]
 
@@ -224,11 +226,6 @@ def stats(tags, corners, rejected, bands):
             row["rejected"] = float(np.mean(rejected[idx]))
         rows.append(row)
     return rows
-
-
-def _size(t) -> float:
-    c = t["true_px"]
-    return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
 def main(argv=None) -> int:

@@ -159,12 +159,13 @@ def main(argv=None) -> int:
                 try:
                     r = calibrate_observations(obs, board, (W, H),
                                                CalibrationOptions(model=model, min_views_outlier=mvo))
-                    print(row(label, model, r.camera.fu_fv_pu_pv, r.reproj_rms))
                 except Exception as e:  # report and go on with the next model
                     print(f"{label:<14} {model:<16} failed: {e}")
                     continue
+                line = row(label, model, r.camera.fu_fv_pu_pv, r.reproj_rms)
+                print(line)
                 if src == "project" and rule == "kalibr" and model == "pinhole-radtan8":
-                    acceptance = row(label, model, r.camera.fu_fv_pu_pv, r.reproj_rms)
+                    acceptance = line
                 if model == "pinhole-radtan8":
                     si = r.sigma_intrinsics
                     print(f"{'':<14} {'  (1-sigma)':<16} {si[0]:9.2f} {si[1]:9.2f} {si[2]:8.2f} {si[3]:8.2f}"
