@@ -96,7 +96,7 @@ def aprilcube_config(rig) -> dict:
     is within 20 deg of a cube axis (so its flipped-solution check applies), else "tag<id>"
     (check skipped for that tag). ConfigError for a family cv2.aruco lacks.
     """
-    from mocap_gt.errors import ConfigError
+    from mocap_gt.core.errors import ConfigError
 
     if rig.tag_family not in DICT_OF_FAMILY:
         raise ConfigError(f"aprilcube (cv2.aruco) has no dictionary for tag family "
@@ -147,12 +147,12 @@ def camera_for_aprilcube(camera, work: Path) -> dict:
     pinhole / pinhole-radtan: K and (k1, k2, p1, p2, 0) as they are (aprilcube passes them to
     solvePnP and detects on the raw image, its intended use). equi / ds / eucm: OpenCV's solvePnP
     has no such model, so frames are remapped to a pinhole camera of the same size and optical
-    axis (mocap_gt.camera.Rectifier, "keep-fov" so that no tag near the border is cut off;
+    axis (mocap_gt.core.camera.Rectifier, "keep-fov" so that no tag near the border is cut off;
     "fit" when the field of view is too wide for a pinhole) and aprilcube gets that K, no
     distortion; the pose holds unchanged (identity rotation).
     """
-    from mocap_gt.camera import Rectifier, output_camera
-    from mocap_gt.errors import InputError
+    from mocap_gt.core.camera import Rectifier, output_camera
+    from mocap_gt.core.errors import InputError
 
     if camera.model in ("pinhole", "pinhole-radtan"):
         K, d = camera.cv_K_dist()
@@ -193,7 +193,7 @@ def compare(estimates: dict, gt: dict, T_object_cube: np.ndarray, bands=BANDS,
     "t_max_mm", "t_median_pct" (of the distance), "r_median_deg", "r_p90_deg", "r_max_deg"}};
     error keys are None when nothing in the band is labelled.
     """
-    from mocap_gt import geometry as geo
+    from mocap_gt.core import geometry as geo
 
     predicted = predicted or set()
     T_cube_object = geo.invert(np.asarray(T_object_cube, float))
@@ -332,9 +332,9 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     """The whole baseline; returns the result dict (``{"skipped": reason, ...}`` when the venv
     cannot be set up). Raises mocap_gt errors for bad inputs, ProcessingError when the runner
     fails on valid input."""
-    from mocap_gt.errors import InputError, ProcessingError
-    from mocap_gt.process import camera_for_video, load_camera, load_rig_file
-    from mocap_gt.video import VideoReader
+    from mocap_gt.core.errors import InputError, ProcessingError
+    from mocap_gt.marker.process import camera_for_video, load_camera, load_rig_file
+    from mocap_gt.io.video import VideoReader
 
     camera = load_camera(Path(camera_file))
     rig = load_rig_file(Path(rig_file))
@@ -383,7 +383,7 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     for T in estimates.values():
         T[:3, 3] /= 1000.0  # aprilcube's mm -> m
     predicted = {f["index"] for f in res["frames"] if f["predicted"] and f["T_cam_cube_mm"]}
-    from mocap_gt.geometry import invert
+    from mocap_gt.core.geometry import invert
 
     T_cube_object = invert(rig.T_object_cube)
     out = {
@@ -441,7 +441,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, help="write the result JSON here")
     a = ap.parse_args(argv)
 
-    from mocap_gt.errors import MocapGtError
+    from mocap_gt.core.errors import MocapGtError
 
     try:
         bands = tuple(tuple(float(x) for x in b.split("-")) for b in a.bands.split(","))

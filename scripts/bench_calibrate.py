@@ -37,7 +37,7 @@ def build_video(source: Path, out: Path, fps: float = 30.0, seconds: float = 120
     import av
     import numpy as np
 
-    from mocap_gt.video import VideoReader
+    from mocap_gt.io.video import VideoReader
 
     with VideoReader(source / "video.mp4") as r:
         frames = [f.image.copy() for f in r.frames(gray=True)]
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
            and proc.returncode == 0}
     if proc.returncode == 0 and truth and Path(truth).exists():
         from mocap_gt.calib.calibrate import model_disagreement
-        from mocap_gt.kalibr import read_camchain
+        from mocap_gt.io.kalibr import read_camchain
 
         est, tru = read_camchain(out), read_camchain(truth)
         fi, ft = est.intrinsics[-4:], tru.intrinsics[-4:]

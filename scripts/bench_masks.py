@@ -21,9 +21,9 @@ import numpy as np
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.geometry import make_T
-from mocap_gt.mask import MaskRenderer
-from mocap_gt.model import load_object_model, toybot_urdf
+from mocap_gt.core.geometry import make_T
+from mocap_gt.robot.mask import MaskRenderer
+from mocap_gt.robot.model import load_object_model, toybot_urdf
 
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])
 SIZE = (640, 480)

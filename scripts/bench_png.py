@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""PNG encoding time of output frames: mocap_gt.png.encode_png (ISA-L deflate) against
+"""PNG encoding time of output frames: mocap_gt.io.png.encode_png (ISA-L deflate) against
 cv2.imencode (libpng + zlib) with its default and its fastest settings.
 
 Frames: a 640x480 frame rendered by ``mocap-gt synth rig`` (rectified, as ``process`` writes it)
@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mocap_gt.png import _LEVEL, _deflate, encode_png
+from mocap_gt.io.png import _LEVEL, _deflate, encode_png
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 
@@ -60,7 +60,7 @@ def main():
         "cv2.imencode default": lambda im: cv2.imencode(".png", im)[1].tobytes(),
         "cv2.imencode level 1, Up filter": lambda im: cv2.imencode(
             ".png", im, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP])[1].tobytes(),
-        f"mocap_gt.png ({_deflate.__name__} level {_LEVEL})": encode_png,
+        f"mocap_gt.io.png ({_deflate.__name__} level {_LEVEL})": encode_png,
     }
     rows = []
     for fname, im in frames().items():

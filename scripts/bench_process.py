@@ -43,10 +43,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mocap_gt import geometry as geo
-from mocap_gt.bop import read_scene
-from mocap_gt.process import ProcessOptions, load_camera, load_rig_file, process_video
-from mocap_gt.video import VideoReader
+from mocap_gt.core import geometry as geo
+from mocap_gt.io.bop import read_scene
+from mocap_gt.marker.process import ProcessOptions, load_camera, load_rig_file, process_video
+from mocap_gt.io.video import VideoReader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -83,8 +83,8 @@ def import_stages() -> float:
     import importlib
 
     t0 = time.perf_counter()
-    for m in ("pupil_apriltags", "scipy.spatial.transform", "trimesh", "yourdfpy", "mocap_gt.detect",
-              "mocap_gt.fusion", "mocap_gt.smooth", "mocap_gt.mask", "mocap_gt.model", "mocap_gt.bop"):
+    for m in ("pupil_apriltags", "scipy.spatial.transform", "trimesh", "yourdfpy", "mocap_gt.tags.detect",
+              "mocap_gt.marker.fusion", "mocap_gt.marker.smooth", "mocap_gt.robot.mask", "mocap_gt.robot.model", "mocap_gt.io.bop"):
         importlib.import_module(m)
     return time.perf_counter() - t0
 
@@ -146,7 +146,7 @@ def check_ippe_order(size: float = 0.13) -> float:
 
 def naive_baseline(video: Path, camera, rig) -> dict:
     """pupil on every full frame (its default settings), per-tag IPPE pose, unweighted average."""
-    from mocap_gt.detect import pupil_detector  # pupil's Detector with a destructor that does not crash
+    from mocap_gt.tags.detect import pupil_detector
 
     det = pupil_detector(families=rig.tag_family or "tag36h11")
     tags = {t.id: t for t in rig.tags}

@@ -13,7 +13,7 @@ one factor at a time: lens distortion (pinhole vs radtan), position in the image
 in-plane rotation by 90 deg steps, tilt, lens blur + noise, motion blur, H.264, pupil's
 quad_decimate and the production ``TagDetector``. Per row, in OpenCV pixel centres [px]:
 
-* ``pupil``: mean (du, dv) of pupil's 4 corners (-0.5 px, as mocap_gt.detect) minus the truth
+* ``pupil``: mean (du, dv) of pupil's 4 corners (-0.5 px, as mocap_gt.tags.detect) minus the truth
   (the tag's corners projected with the true camera), its radial component (+ = away from the
   principal point) and the corner RMS;
 * ``edge``: an independent check of the renderer: the signed position of the rendered outer
@@ -31,7 +31,7 @@ quad_decimate and the production ``TagDetector``. Per row, in OpenCV pixel centr
 * ``corrected``: corner RMS after the proposed correction (``correct_edge_curvature``).
 
 Part 2 (``--recording REC``, a ``mocap-gt synth rig`` folder): every frame detected with the
-production ``TagDetector``; joint PnP (``mocap_gt.fusion.joint_pnp``, all corners of all tags)
+production ``TagDetector``; joint PnP (``mocap_gt.marker.fusion.joint_pnp``, all corners of all tags)
 with pupil's corners as they are and after the correction; errors of T_cam_object against
 gt.json per distance band (median translation [mm], median rotation [deg]).
 """
@@ -61,7 +61,7 @@ POSITIONS = {"A": (2244.0, 771.0), "B": (1500.0, 1450.0), "C": (1925.0, 1072.0),
 # ------------------------------------------------------------------------------ geometry
 def crop_camera(cam, x0: int, y0: int, size: int = CROP):
     """The same lens seen through a size x size window at (x0, y0) [px] of cam's image."""
-    from mocap_gt.camera import Camera
+    from mocap_gt.core.camera import Camera
 
     intr = list(cam.intrinsics)
     intr[-2] -= x0
@@ -87,15 +87,15 @@ def _intersect(lines) -> np.ndarray:
 
 def straight_edge_corners(camera, corners_px: np.ndarray) -> np.ndarray:
     """The geometric model of a straight-edge quad fit (4, 2) [px] of the tag whose true
-    corners are corners_px (4, 2): mocap_gt.curvature.straight_fit_corners of one tag."""
-    from mocap_gt.curvature import straight_fit_corners
+    corners are corners_px (4, 2): mocap_gt.tags.curvature.straight_fit_corners of one tag."""
+    from mocap_gt.tags.curvature import straight_fit_corners
 
     return straight_fit_corners(camera, np.asarray(corners_px, float)[None])[0]
 
 
 def correct_edge_curvature(camera, corners_px: np.ndarray) -> np.ndarray:
-    """The correction of one tag's pupil corners (4, 2) [px]: mocap_gt.curvature's."""
-    from mocap_gt import curvature
+    """The correction of one tag's pupil corners (4, 2) [px]: mocap_gt.tags.curvature's."""
+    from mocap_gt.tags import curvature
 
     return curvature.correct_edge_curvature(camera, np.asarray(corners_px, float)[None])[0][0]
 
@@ -106,7 +106,7 @@ def tag_pose(cam4k, centre_px, size_px: float, rot_deg: float = 0.0, tilt_deg: f
     makes its edge ~size_px [px] (f * size / Z), turned rot_deg in-plane, tilted about its x."""
     from scipy.spatial.transform import Rotation
 
-    from mocap_gt.geometry import make_T
+    from mocap_gt.core.geometry import make_T
 
     fu = cam4k.fu_fv_pu_pv[0]
     Z = fu * TAG / size_px
@@ -157,7 +157,7 @@ def h264_roundtrip(img: np.ndarray, tmp: Path) -> np.ndarray:
     (luma plane, as mocap-gt process reads it)."""
     import cv2
 
-    from mocap_gt.video import VideoReader, VideoWriter
+    from mocap_gt.io.video import VideoReader, VideoWriter
 
     p = tmp / "f.mp4"
     with VideoWriter(p, 30.0, (img.shape[1], img.shape[0]), crf=18, preset="ultrafast") as vw:
@@ -170,7 +170,7 @@ def h264_roundtrip(img: np.ndarray, tmp: Path) -> np.ndarray:
 # ------------------------------------------------------------------------------ measuring
 def pupil_corners(img: np.ndarray, decimate: float = 1.0):
     """pupil-apriltags corners (4, 2) of TAG_ID [px, OpenCV centres], or None."""
-    from mocap_gt.detect import pupil_detector
+    from mocap_gt.tags.detect import pupil_detector
 
     det = pupil_detector(families="tag36h11", quad_decimate=float(decimate), refine_edges=1)
     det.tag_detector_ptr.contents.decode_sharpening = 0.25
@@ -182,7 +182,7 @@ def pupil_corners(img: np.ndarray, decimate: float = 1.0):
 
 def pipeline_corners(img: np.ndarray, cam):
     """Corners from the production TagDetector (second call: ROI path with its decimation)."""
-    from mocap_gt.detect import TagDetector
+    from mocap_gt.tags.detect import TagDetector
 
     rig = SimpleNamespace(tag_family="tag36h11", tags=[SimpleNamespace(id=TAG_ID)])
     det = TagDetector(cam, rig)
@@ -399,12 +399,12 @@ def part1b() -> dict:
 # ------------------------------------------------------------------------------ part 2
 def part2(rec: Path, max_frames: int | None) -> dict:
     from eval_pose import load_gt, true_tag_poses
-    from mocap_gt.detect import TagDetector, _longest_edge
-    from mocap_gt.fusion import joint_pnp
-    from mocap_gt.geometry import invert, pose_error
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.rig import load_rig
-    from mocap_gt.video import VideoReader
+    from mocap_gt.tags.detect import TagDetector, _longest_edge
+    from mocap_gt.marker.fusion import joint_pnp
+    from mocap_gt.core.geometry import invert, pose_error
+    from mocap_gt.io.kalibr import read_camchain
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.io.video import VideoReader
 
     cam = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")

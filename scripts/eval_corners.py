@@ -41,10 +41,10 @@ BANDS = ((30.0, 60.0), (60.0, 110.0), (110.0, 300.0), (300.0, 1e9))
 def extract(rec: Path, max_frames=None, stride=1):
     """[(frame, tag_id, corners_px (4,2), true corners (4,2), crop uint8, (x0, y0))]."""
     from eval_pose import load_gt
-    from mocap_gt.detect import TagDetector, _longest_edge
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.rig import load_rig
-    from mocap_gt.video import VideoReader
+    from mocap_gt.tags.detect import TagDetector, _longest_edge
+    from mocap_gt.io.kalibr import read_camchain
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.io.video import VideoReader
 
     camera = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
@@ -83,10 +83,10 @@ def time_detect(rec: Path, max_frames=None, stride=1, json_out=None) -> int:
     refine none vs ecc, on the same frames, interleaved frame by frame (so machine load affects
     all alike); with the edge-curvature correction off (the refinement's own cost) and on (the
     production default, where refined tags skip the correction)."""
-    from mocap_gt.detect import TagDetector
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.rig import load_rig
-    from mocap_gt.video import VideoReader
+    from mocap_gt.tags.detect import TagDetector
+    from mocap_gt.io.kalibr import read_camchain
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.io.video import VideoReader
 
     camera = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
@@ -136,7 +136,7 @@ def time_detect(rec: Path, max_frames=None, stride=1, json_out=None) -> int:
 
 def shifted(camera, x0: int, y0: int):
     """The camera of a crop whose pixel (0, 0) is the full image's (x0, y0)."""
-    from mocap_gt.camera import Camera
+    from mocap_gt.core.camera import Camera
 
     intr = list(camera.intrinsics)
     intr[-2] -= x0
@@ -146,7 +146,7 @@ def shifted(camera, x0: int, y0: int):
 
 def parse_variant(spec: str):
     """"ecc:key=value;..." -> ("ecc", {EccConfig field: value})."""
-    from mocap_gt.refine import EccConfig
+    from mocap_gt.tags.refine import EccConfig
 
     name, _, opts = spec.partition(":")
     kw = {}
@@ -164,9 +164,9 @@ def run_variant(camera, rig, tags, spec: str):
     the spec's fields."""
     from dataclasses import replace
 
-    from mocap_gt.detect import _ecc_config
-    from mocap_gt.refine import refine_tag_ecc
-    from mocap_gt.synth.tags import tag36h11_bits
+    from mocap_gt.tags.detect import _ecc_config
+    from mocap_gt.tags.refine import refine_tag_ecc
+    from mocap_gt.tags.family import tag36h11_bits
 
     if spec == "curvature":
         return _curvature_variant(camera, tags)
@@ -191,8 +191,8 @@ def run_variant(camera, rig, tags, spec: str):
 
 
 def _curvature_variant(camera, tags):
-    """The detector's corners corrected for the lens's edge curvature (mocap_gt.curvature)."""
-    from mocap_gt.curvature import correct_edge_curvature
+    """The detector's corners corrected for the lens's edge curvature (mocap_gt.tags.curvature)."""
+    from mocap_gt.tags.curvature import correct_edge_curvature
 
     res, secs = [], []
     for t in tags:
@@ -206,7 +206,7 @@ def _curvature_variant(camera, tags):
 def band_indices(tags) -> list:
     """[(lo, hi, indices of the tags in that size band)] of the non-empty BANDS (size: longest
     edge of the true tag outline [px])."""
-    from mocap_gt.detect import _longest_edge
+    from mocap_gt.tags.detect import _longest_edge
 
     size = [_longest_edge(t["true_px"]) for t in tags]
     out = [(lo, hi, [i for i, s in enumerate(size) if lo <= s < hi]) for lo, hi in BANDS]
@@ -252,7 +252,7 @@ def main(argv=None) -> int:
             args.crops.write_bytes(pickle.dumps((camera, tags, nframes)))
     print(f"{args.rec}: {nframes} frames, {len(tags)} detected tags")
     out = {"frames": nframes, "tags": len(tags), "variants": {}}
-    from mocap_gt.rig import load_rig
+    from mocap_gt.marker.rig import load_rig
 
     rig = load_rig(args.rec / "rig.yaml")
     variants = [("pupil", [t["corners_px"] for t in tags], None, None)]

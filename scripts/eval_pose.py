@@ -36,9 +36,9 @@ def load_gt(rec: Path):
 
 def rec_camera(rec: Path):
     """(REC's true camera at the video's resolution, (width, height) of REC/video.mp4)."""
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.process import camera_for_video
-    from mocap_gt.video import VideoReader
+    from mocap_gt.io.kalibr import read_camchain
+    from mocap_gt.marker.process import camera_for_video
+    from mocap_gt.io.video import VideoReader
 
     camera = read_camchain(rec / "camchain.yaml")
     with VideoReader(rec / "video.mp4") as vr:
@@ -49,7 +49,7 @@ def rec_camera(rec: Path):
 def true_tag_poses(rig, gt) -> dict:
     """True T_cube_tag (4, 4) [m] per tag id from gt.json's placement errors
     (nominal @ inv(T_true_nominal); the nominal pose where gt.json lists no error)."""
-    from mocap_gt import geometry as geo
+    from mocap_gt.core import geometry as geo
 
     out = {t.id: t.T_cube_tag for t in rig.tags}
     for k, v in gt.get("tag_placement_errors", {}).items():
@@ -61,7 +61,7 @@ def frame_errors(poses: dict, gt_frames: dict) -> list:
     """Per gt frame, in gt_frames' order: (distance of the true object origin from the camera [m],
     largest visible tag [px] (0 when none), (translation [m], rotation [rad]) error of
     poses[frame] (T_cam_object (4, 4) [m]) or None when it has no pose (absent or None))."""
-    from mocap_gt import geometry as geo
+    from mocap_gt.core import geometry as geo
 
     rows = []
     for i, g in gt_frames.items():
@@ -74,7 +74,7 @@ def frame_errors(poses: dict, gt_frames: dict) -> list:
 
 
 def _placement(gt) -> str:
-    from mocap_gt import geometry as geo
+    from mocap_gt.core import geometry as geo
 
     errs = [geo.pose_error(np.array(v["T_true_nominal"]).reshape(4, 4), np.eye(4))
             for v in gt.get("tag_placement_errors", {}).values()]
@@ -85,8 +85,8 @@ def _placement(gt) -> str:
 
 def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1, options=None):
     """options: more TagDetector keyword arguments (e.g. {"refine": "none"})."""
-    from mocap_gt.detect import TagDetector
-    from mocap_gt.video import VideoReader
+    from mocap_gt.tags.detect import TagDetector
+    from mocap_gt.io.video import VideoReader
 
     det = TagDetector(camera, rig, roi=roi, subpix=subpix, **(options or {}))
     out, times, modes = [], [], {}
@@ -118,8 +118,8 @@ def _detector_options(spec: str) -> dict:
 
 
 def run_track(dets, camera, rig, method, smooth):
-    from mocap_gt.fusion import PoseTracker, resolve_backward
-    from mocap_gt.smooth import smooth_track
+    from mocap_gt.marker.fusion import PoseTracker, resolve_backward
+    from mocap_gt.marker.smooth import smooth_track
 
     tr = PoseTracker(camera, rig, method=method)
     ests = [tr.update(i, t, d) for i, t, d in dets]
@@ -188,8 +188,8 @@ def main(argv=None) -> int:
                     help="detections pickle: read when it exists, else written after detecting")
     args = ap.parse_args(argv)
 
-    from mocap_gt.rig import load_rig
-    from mocap_gt.video import VideoReader
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.io.video import VideoReader
 
     rec = args.rec
     camera, size = rec_camera(rec)

@@ -100,8 +100,8 @@ def main(argv=None) -> int:
 
     from mocap_gt.calib.calibrate import CalibrationOptions, calibrate_observations
     from mocap_gt.calib.target_detect import TargetDetector, TargetObservation
-    from mocap_gt.kalibr import CheckerboardTarget
-    from mocap_gt.video import read_image
+    from mocap_gt.io.kalibr import CheckerboardTarget
+    from mocap_gt.io.video import read_image
 
     board = CheckerboardTarget(N, N, 0.0254, 0.0254)
     obj = board.object_points()

@@ -41,7 +41,7 @@ BANDS = ("1-2", "2-3", "3-4", "4-6")
 def tag_errors(rig, true: dict) -> dict:
     """Per tag (translation [mm], rotation [deg], largest corner error [mm]) against the truth,
     and the pairwise rotation errors [deg] of the tag-to-tag poses."""
-    from mocap_gt import geometry as geo
+    from mocap_gt.core import geometry as geo
 
     per = {}
     for t in rig.tags:
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
 
     from eval_pose import load_gt, rec_camera, true_tag_poses
     from mocap_gt.cli import main as cli_main
-    from mocap_gt.rig import load_rig, save_rig
+    from mocap_gt.marker.rig import load_rig, save_rig
 
     rec = args.rec
     args.out.mkdir(parents=True, exist_ok=True)

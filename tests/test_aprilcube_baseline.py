@@ -16,9 +16,9 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt import geometry as geo
-from mocap_gt.rig import Rig, RigTag, rig_from_dict
-from mocap_gt.synth.tags import tag36h11_bits
+from mocap_gt.core import geometry as geo
+from mocap_gt.marker.rig import Rig, RigTag, rig_from_dict
+from mocap_gt.tags.family import tag36h11_bits
 
 _SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "aprilcube_baseline.py"
 _spec = importlib.util.spec_from_file_location("aprilcube_baseline", _SCRIPT)
@@ -121,7 +121,7 @@ def test_face_names_of_tilted_and_odd_tags():
 
 
 def test_config_rejects_family_without_aruco_dictionary():
-    from mocap_gt.errors import ConfigError
+    from mocap_gt.core.errors import ConfigError
 
     rig = Rig(None, "tagStandard41h12", _rig().tags, np.eye(4))
     with pytest.raises(ConfigError, match="tagStandard41h12"):
@@ -238,9 +238,9 @@ def test_skip_when_venv_cannot_be_made(tmp_path, monkeypatch):
 
 def test_main_writes_skip_json_and_exits_0(tmp_path, monkeypatch, capsys):
     """The CLI path when the venv cannot be set up: exit 0, {"skipped": reason} JSON, one line."""
-    from mocap_gt.camera import pinhole_camera
-    from mocap_gt.kalibr import write_camchain
-    from mocap_gt.video import VideoWriter
+    from mocap_gt.core.camera import pinhole_camera
+    from mocap_gt.io.kalibr import write_camchain
+    from mocap_gt.io.video import VideoWriter
 
     with VideoWriter(tmp_path / "v.mp4", 30.0, (320, 240)) as vw:
         for _ in range(3):

@@ -8,14 +8,14 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt.arm.handeye import read_handeye_yaml
 from mocap_gt.arm.label import read_first_pose, write_first_pose
-from mocap_gt.bop import load_json, read_scene
+from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.cli import main
-from mocap_gt.geometry import pose_error, rotation_angle
+from mocap_gt.core.geometry import pose_error, rotation_angle
 
 
 @pytest.mark.slow
 def test_acceptance_on_default_synth_arm(tmp_path):
-    from mocap_gt.model import load_mesh_model
+    from mocap_gt.robot.model import load_mesh_model
     d = tmp_path / "world"
     assert main(["synth", "arm", "--out", str(d)]) == 0
     gt = load_json(d / "gt.json", keys_to_int=False)

@@ -10,10 +10,10 @@ from mocap_gt.arm.handeye import HandEyeResult, write_handeye_yaml
 from mocap_gt.arm.plan import make_plan
 from mocap_gt.arm.robot import load_robot, read_pose_log
 from mocap_gt.arm.sim import SimArm, SimCamera
-from mocap_gt.bop import load_json, read_scene
+from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.cli import main
-from mocap_gt.errors import ProcessingError
-from mocap_gt.geometry import pose_error
+from mocap_gt.core.errors import ProcessingError
+from mocap_gt.core.geometry import pose_error
 
 
 def test_collect_loop_records_what_the_arm_reports(tmp_path):

@@ -4,13 +4,12 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.arm.handeye import (initial_hand_eye, read_handeye_yaml, read_target_pose_csv,
-                                  solve_hand_eye, write_handeye_yaml)
+from mocap_gt.arm.handeye import initial_hand_eye, read_handeye_yaml, read_target_pose_csv, solve_hand_eye, write_handeye_yaml
 from mocap_gt.arm.robot import write_pose_log
-from mocap_gt.bop import load_json
+from mocap_gt.io.bop import load_json
 from mocap_gt.cli import main
-from mocap_gt.errors import CalibrationError, ConfigError, InputError
-from mocap_gt.geometry import make_T, pose_error
+from mocap_gt.core.errors import CalibrationError, ConfigError, InputError
+from mocap_gt.core.geometry import make_T, pose_error
 
 X_TRUE = make_T(Rotation.from_euler("xyz", [100, 5, -80], degrees=True).as_matrix(), [0.1, 0.7, 1.4])
 Y_TRUE = make_T(Rotation.from_euler("xyz", [2, 3, 40], degrees=True).as_matrix(), [0.01, 0.02, 0.05])
@@ -117,7 +116,7 @@ def test_cli_from_rendered_images_within_acceptance(recording, tmp_path):
 
 def test_unflip_checkerboard_makes_views_consistent():
     from mocap_gt.arm.handeye import checkerboard_flip, unflip_checkerboard
-    from mocap_gt.kalibr import CheckerboardTarget
+    from mocap_gt.io.kalibr import CheckerboardTarget
     tg = CheckerboardTarget(6, 8, 0.02, 0.02)
     F, Fx, Fy = (checkerboard_flip(tg, a) for a in "zxy")
     pts = tg.object_points()
@@ -142,7 +141,7 @@ def test_checkerboard_recording(tmp_path):
     """Checkerboard on the end-effector: T_cam_base as accurate as with the aprilgrid; the board's
     own frame is only defined up to the half turn F (symmetric pattern)."""
     from mocap_gt.arm.handeye import checkerboard_flip
-    from mocap_gt.kalibr import read_target
+    from mocap_gt.io.kalibr import read_target
     from mocap_gt.synth.arm import render_arm_recording
     render_arm_recording(tmp_path, ranges=((0, 0, 1), (0, 0, 1), (0, 0, 1)), n_handeye=8,
                          target_kind="checkerboard", progress=False)

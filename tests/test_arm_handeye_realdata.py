@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from mocap_gt.arm.handeye import TargetObservation, solve_hand_eye
-from mocap_gt.geometry import invert, make_T
+from mocap_gt.core.geometry import invert, make_T
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "chutsu_yac" / "yac" / "tests" / "test_data" / "mocap_data"
 

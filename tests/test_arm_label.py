@@ -6,11 +6,11 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from mocap_gt.arm.label import label_poses, object_in_ee, read_first_pose, write_first_pose
-from mocap_gt.model import load_mesh_model
-from mocap_gt.bop import load_json, read_scene
+from mocap_gt.robot.model import load_mesh_model
+from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.cli import main
-from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.geometry import invert, make_T, pose_error
+from mocap_gt.core.errors import ConfigError, InputError
+from mocap_gt.core.geometry import invert, make_T, pose_error
 
 
 def _rand_T(rng, s=0.3):

@@ -4,7 +4,7 @@ import pytest
 
 from mocap_gt.arm.plan import AxisRange, describe_plan, make_plan, read_plan, write_plan
 from mocap_gt.cli import main
-from mocap_gt.errors import InputError
+from mocap_gt.core.errors import InputError
 
 
 def test_default_plan_matches_original_ranges():

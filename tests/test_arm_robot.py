@@ -3,9 +3,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.arm.robot import (euler_matrix, load_robot, matrix_to_euler, read_pose_log,
-                                write_pose_log)
-from mocap_gt.errors import ConfigError, InputError
+from mocap_gt.arm.robot import euler_matrix, load_robot, matrix_to_euler, read_pose_log, write_pose_log
+from mocap_gt.core.errors import ConfigError, InputError
 
 
 def Rx(a):

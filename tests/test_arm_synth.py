@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from mocap_gt.arm.robot import load_robot, read_pose_log
-from mocap_gt.bop import load_json
-from mocap_gt.camera import Rectifier, output_camera
+from mocap_gt.io.bop import load_json
+from mocap_gt.core.camera import Rectifier, output_camera
 from mocap_gt.cli import main
-from mocap_gt.kalibr import read_camchain
+from mocap_gt.io.kalibr import read_camchain
 from mocap_gt.synth import arm as synth_arm
 
 
@@ -29,8 +29,8 @@ def test_synth_arm_command_and_ground_truth(tmp_path, capsys):
     for k, i in enumerate(log.im_ids):
         assert np.allclose(np.asarray(gt["session"][str(i)]).reshape(4, 4), X @ robot.forward(log.pulses[k]) @ Y_obj)
     # the jig is drawn where its ground-truth silhouette is (rectified image vs mask of the mesh)
-    from mocap_gt.model import load_mesh_model
-    from mocap_gt.mask import MaskRenderer
+    from mocap_gt.robot.model import load_mesh_model
+    from mocap_gt.robot.mask import MaskRenderer
     cam = read_camchain(tmp_path / "camchain.yaml")
     out = output_camera(cam, cam.resolution, "fit")
     rect = Rectifier(cam, out)

@@ -5,14 +5,15 @@ import json
 
 import cv2
 import numpy as np
-from mocap_gt.detect import pupil_detector
+from mocap_gt.tags.detect import pupil_detector
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import blur, bop
+from mocap_gt.tools import blur
+from mocap_gt.io import bop
 from mocap_gt.cli import main
-from mocap_gt.geometry import make_T, transform_points
-from mocap_gt.rig import load_rig
+from mocap_gt.core.geometry import make_T, transform_points
+from mocap_gt.marker.rig import load_rig
 
 W, H = 640, 360
 K = np.array([[520.0, 0, 319.5], [0, 520.0, 179.5], [0, 0, 1]])
@@ -215,7 +216,7 @@ def test_cli_bad_inputs(tmp_path, capsys):
 
 
 def test_region_with_distortion(tmp_path):
-    from mocap_gt.camera import Camera
+    from mocap_gt.core.camera import Camera
 
     rig = write_rig(tmp_path / "rig.yaml")
     cam = Camera("pinhole-radtan", (520.0, 520.0, 319.5, 179.5), (-0.25, 0.06, 0.001, -0.001), (W, H))
@@ -229,9 +230,9 @@ def test_region_with_distortion(tmp_path):
 
 
 def test_cli_blur_video(tmp_path, capsys):
-    from mocap_gt.camera import pinhole_camera
-    from mocap_gt.kalibr import write_camchain
-    from mocap_gt.video import VideoReader, VideoWriter
+    from mocap_gt.core.camera import pinhole_camera
+    from mocap_gt.io.kalibr import write_camchain
+    from mocap_gt.io.video import VideoReader, VideoWriter
 
     rig = write_rig(tmp_path / "rig.yaml")
     ps = poses()

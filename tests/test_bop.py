@@ -7,8 +7,8 @@ import stat
 import numpy as np
 import pytest
 
-from mocap_gt import bop
-from mocap_gt.errors import InputError
+from mocap_gt.io import bop
+from mocap_gt.core.errors import InputError
 
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])
 

@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.calib.calibrate import (CalibrationOptions, calibrate_observations,
-                                      model_disagreement, select_views)
+from mocap_gt.calib.calibrate import CalibrationOptions, calibrate_observations, model_disagreement, select_views
 from mocap_gt.calib.target_detect import TargetObservation
-from mocap_gt.camera import Camera
-from mocap_gt.errors import CalibrationError
-from mocap_gt.kalibr import AprilGridTarget
+from mocap_gt.core.camera import Camera
+from mocap_gt.core.errors import CalibrationError
+from mocap_gt.io.kalibr import AprilGridTarget
 
 GRID = AprilGridTarget(6, 6, 0.083, 0.3)
 W, H = 3840, 2160
@@ -176,8 +175,8 @@ def _realdata(rel):
 def _lifecam_observations():
     """(board, the project's detections in the 14 LifeCam images img0..img13)."""
     from mocap_gt.calib.target_detect import TargetDetector
-    from mocap_gt.kalibr import CheckerboardTarget
-    from mocap_gt.video import read_image
+    from mocap_gt.io.kalibr import CheckerboardTarget
+    from mocap_gt.io.video import read_image
 
     d = _realdata(_LIFECAM)
     board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
@@ -226,7 +225,7 @@ def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
     principal point within 6 px (measured +0.20%, +0.22%, (+1.3, -3.5) px; without the rule
     (-5.6, +9.2) px: this set fixes the principal point only to about +-8 px)."""
     from mocap_gt.calib.target_detect import TargetObservation
-    from mocap_gt.kalibr import CheckerboardTarget
+    from mocap_gt.io.kalibr import CheckerboardTarget
 
     vnl = _realdata(_LIFECAM_VNL)
     board = CheckerboardTarget(10, 10, 0.0254, 0.0254)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mocap_gt.cli import main
-from mocap_gt.kalibr import read_camchain
+from mocap_gt.io.kalibr import read_camchain
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,7 @@ def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
 
 
 def test_calibrate_kalibr_image_folder(rec, tmp_path, capsys):
-    from mocap_gt.video import VideoReader
+    from mocap_gt.io.video import VideoReader
 
     cam0 = tmp_path / "kalibr" / "cam0"
     cam0.mkdir(parents=True)
@@ -101,7 +101,7 @@ def test_target_detect_json(rec, tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- bad inputs
 def _noise_video(path: Path, n: int):
-    from mocap_gt.video import VideoWriter
+    from mocap_gt.io.video import VideoWriter
 
     rng = np.random.default_rng(0)
     with VideoWriter(path, 10, (320, 180)) as w:
@@ -129,7 +129,7 @@ def test_too_few_views(rec, tmp_path, capsys):
 
 
 def test_truncated_video_uses_frames_before_damage(rec, tmp_path, capsys):
-    from mocap_gt.video import VideoReader, VideoWriter
+    from mocap_gt.io.video import VideoReader, VideoWriter
 
     mkv = tmp_path / "rec.mkv"
     with VideoReader(rec.video) as r, VideoWriter(mkv, 3.0, (640, 360)) as w:
@@ -179,8 +179,8 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     import av
 
     from mocap_gt.calib.calibrate import scan_recording
-    from mocap_gt.kalibr import read_target
-    from mocap_gt.video import VideoReader
+    from mocap_gt.io.kalibr import read_target
+    from mocap_gt.io.video import VideoReader
 
     v = tmp_path / "k2.mp4"
     with VideoReader(rec.video) as r, av.open(str(v), "w") as c:
@@ -203,7 +203,7 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
         assert abs(o.time_s - full[o.frame].time_s) < 1e-9
     # the demuxing fallback (containers that cannot seek) gives the same frames
     from mocap_gt.calib.calibrate import _keyframes
-    from mocap_gt.video import VideoReader as VR
+    from mocap_gt.io.video import VideoReader as VR
 
     imgs = {f.index: f.image for f in VR(v).frames(gray=True)}
     got = list(_keyframes(v, 2, 3.0, []))

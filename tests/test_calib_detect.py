@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mocap_gt.calib.target_detect import TargetDetector
-from mocap_gt.camera import Camera
-from mocap_gt.kalibr import AprilGridTarget, CheckerboardTarget
+from mocap_gt.core.camera import Camera
+from mocap_gt.io.kalibr import AprilGridTarget, CheckerboardTarget
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 EUROC_K = {  # EuRoC mav0 sensor.yaml (INDEX.md §7)
@@ -38,7 +38,7 @@ def _pose(rx, ry, rz, centre, dist):
 
 def render_target(cam: Camera, target, T_cam_target, seed=0):
     """One exact synthetic frame (mocap_gt.synth) of ``target`` at T_cam_target, no motion."""
-    from mocap_gt.geometry import invert
+    from mocap_gt.core.geometry import invert
     from mocap_gt.synth.calibration import target_texture
     from mocap_gt.synth.render import FrameSynth, Patch, SensorConfig
 
@@ -136,7 +136,7 @@ def test_checkerboard_synthetic():
     ("powei-lin_aprilgrid-rs/tests/data/EuRoC.png", "cam0"),
 ])
 def test_euroc_all_tags_and_pnp_rms(rel, cam):
-    from mocap_gt.video import read_image
+    from mocap_gt.io.video import read_image
 
     img = read_image(_real(rel))
     tgt = AprilGridTarget(6, 6, 0.088, 0.3)
@@ -152,7 +152,7 @@ def test_euroc_all_tags_and_pnp_rms(rel, cam):
 
 
 def test_tum_vi_16bit_all_tags():
-    from mocap_gt.video import read_image
+    from mocap_gt.io.video import read_image
 
     p = _real("powei-lin_aprilgrid-rs/tests/data/TUM_VI.png")
     assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).dtype == np.uint16
@@ -161,7 +161,7 @@ def test_tum_vi_16bit_all_tags():
 
 
 def test_lifecam_checkerboard_all_boards():
-    from mocap_gt.video import read_image
+    from mocap_gt.io.video import read_image
 
     d = _real("PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280")
     det = TargetDetector(CheckerboardTarget(10, 10, 0.0254, 0.0254))
@@ -218,7 +218,7 @@ def test_lifecam_corners_close_to_mrgingham():
     published mrcal result used), 12 images: median distance < 0.25 px (measured 0.20; 0.40
     with the former fixed window on the raw image) and mean per-image offset < 0.1 px per axis
     (measured 0.04, 0.05; former 0.18, 0.22)."""
-    from mocap_gt.video import read_image
+    from mocap_gt.io.video import read_image
 
     d = _real("PhotonVision_photonvision/test-resources/calibrationSquaresImg/lifecam/2024-01-02_lifecam_1280")
     vnl = _real("wpilibsuite_allwpilib/tools/wpical/src/main/native/assets/lifecam_1280p_10x10.vnl")

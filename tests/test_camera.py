@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt.camera import Camera, Rectifier, output_camera, pinhole_camera
-from mocap_gt.errors import InputError
+from mocap_gt.core.camera import Camera, Rectifier, output_camera, pinhole_camera
+from mocap_gt.core.errors import InputError
 
 # EuRoC MAV cam0 (realdata INDEX.md §7, mav0/cam0/sensor.yaml): a real radtan calibration
 EUROC_CAM0 = Camera("pinhole-radtan", (458.654, 457.296, 367.215, 248.375),
@@ -321,7 +321,7 @@ def test_real_euroc_frame_pnp_on_normalised_coordinates():
     aprilgrid = pytest.importorskip("aprilgrid")
     gray = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
     dets = aprilgrid.Detector("t36h11").detect(gray)
-    from mocap_gt.kalibr import AprilGridTarget
+    from mocap_gt.io.kalibr import AprilGridTarget
     target = AprilGridTarget(6, 6, 0.088, 0.3)
     obj, px = [], []
     for d in dets:

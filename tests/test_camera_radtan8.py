@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import yaml
 
-from mocap_gt.camera import Camera, Rectifier, output_camera
-from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.kalibr import read_camchain, write_camchain
+from mocap_gt.core.camera import Camera, Rectifier, output_camera
+from mocap_gt.core.errors import ConfigError, InputError
+from mocap_gt.io.kalibr import read_camchain, write_camchain
 
 # the published mrcal LENSMODEL_OPENCV8 result for the PhotonVision LifeCam (realdata INDEX.md §3)
 LIFECAM = Camera("pinhole-radtan8", (1131.171517, 1129.437477, 609.574878, 349.7414005),
@@ -118,7 +118,7 @@ def test_calibrate_radtan8_end_to_end_on_exact_corners():
 
     from mocap_gt.calib.calibrate import CalibrationOptions, calibrate_observations, model_disagreement
     from mocap_gt.calib.target_detect import TargetObservation
-    from mocap_gt.kalibr import CheckerboardTarget
+    from mocap_gt.io.kalibr import CheckerboardTarget
 
     board = CheckerboardTarget(10, 10, 0.0254, 0.0254)
     obj = board.object_points()

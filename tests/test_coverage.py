@@ -6,9 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from mocap_gt import bop, coverage
+from mocap_gt.io import bop
+from mocap_gt.tools import coverage
 from mocap_gt.cli import main
-from mocap_gt.geometry import invert, make_T
+from mocap_gt.core.geometry import invert, make_T
 
 K = np.array([[500.0, 0, 320], [0, 500, 180], [0, 0, 1]])
 

@@ -1,9 +1,9 @@
-"""mocap_gt.curvature: pupil's straight-edge corners through a distorting lens, and their inverse."""
+"""mocap_gt.tags.curvature: pupil's straight-edge corners through a distorting lens, and their inverse."""
 import numpy as np
 
-from mocap_gt.camera import Camera
-from mocap_gt.curvature import correct_edge_curvature, straight_fit_corners
-from mocap_gt.geometry import make_T
+from mocap_gt.core.camera import Camera
+from mocap_gt.tags.curvature import correct_edge_curvature, straight_fit_corners
+from mocap_gt.core.geometry import make_T
 from mocap_gt.synth.render import Patch, Renderer, UniformTexture, gopro_camera, tag_texture
 
 GOPRO = gopro_camera("pinhole-radtan", (3840, 2160))
@@ -50,7 +50,7 @@ def test_rendered_big_tag_through_the_gopro_lens():
     """A 300 px tag 800 px from the principal point, rendered exactly through the lens (crop of
     the 4K camera: same lens), detected by pupil-apriltags: its corners are ~0.5 px off outwards;
     corrected they are within 0.1 px of the truth."""
-    from mocap_gt.detect import pupil_detector
+    from mocap_gt.tags.detect import pupil_detector
 
     size, ctr = 448, np.array([2630.0, 600.0])             # crop size, tag centre in the 4K frame
     fu, fv, pu, pv = GOPRO.intrinsics

@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt.camera import Camera, pinhole_camera
-from mocap_gt.detect import TagDetector
-from mocap_gt.rig import Rig, cube_tags
-from mocap_gt.synth.tags import tag36h11_bits
+from mocap_gt.core.camera import Camera, pinhole_camera
+from mocap_gt.tags.detect import TagDetector
+from mocap_gt.marker.rig import Rig, cube_tags
+from mocap_gt.tags.family import tag36h11_bits
 
 SS = 4  # supersampling of the test renderer
 
@@ -191,7 +191,7 @@ def test_detector_is_destroyed_without_crash():
     import sys
 
     code = ("import gc, numpy as np\n"
-            "from mocap_gt.detect import pupil_detector\n"
+            "from mocap_gt.tags.detect import pupil_detector\n"
             "img = np.random.default_rng(0).integers(0, 255, (2160, 3840), dtype=np.uint8)\n"
             "d = pupil_detector(families='tag36h11', quad_decimate=2.0)\n"
             "d.detect(img)\n"
@@ -210,7 +210,7 @@ def test_quad_thresh_params_are_apriltags_and_reach_the_detector():
     """The qtp struct read through ctypes holds apriltag's defaults, and writing its
     min_white_black_diff changes what pupil finds: a tag of contrast 40 is found at 5 and
     missed at 60 (its tiles' grey-level range is below the threshold)."""
-    from mocap_gt.detect import pupil_detector, quad_thresh_params
+    from mocap_gt.tags.detect import pupil_detector, quad_thresh_params
 
     det = pupil_detector(families="tag36h11")
     q = quad_thresh_params(det)
@@ -223,7 +223,7 @@ def test_quad_thresh_params_are_apriltags_and_reach_the_detector():
 
 
 def test_tag_contrast_measures_white_minus_black():
-    from mocap_gt.detect import tag_contrast
+    from mocap_gt.tags.detect import tag_contrast
 
     c = square(200, 150, 40, 20.0)
     img = render((400, 300), [(3, c)])                    # the renderer's black 15, white 245
@@ -275,7 +275,7 @@ def test_contrast_threshold_on_real_photos(folder):
     """Real photos (FRC 2024 field tags, NASA Swarmathon rovers): around every tag pupil finds
     at its defaults, a region search with the threshold at 0.3 x (and 0.7 x) the tag's measured
     contrast finds the same tag with bit-identical corners."""
-    from mocap_gt.detect import pupil_detector, quad_thresh_params, tag_contrast
+    from mocap_gt.tags.detect import pupil_detector, quad_thresh_params, tag_contrast
 
     d = REAL / folder
     if not d.exists():

@@ -8,9 +8,10 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import bop, evaluate
+from mocap_gt.io import bop
+from mocap_gt.tools import evaluate
 from mocap_gt.cli import main
-from mocap_gt.geometry import make_T
+from mocap_gt.core.geometry import make_T
 
 HALF = 50.0                      # box half edge [mm]
 DIAM = 2 * HALF * np.sqrt(3)     # 173.205 mm

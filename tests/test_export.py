@@ -11,9 +11,10 @@ import trimesh
 import yaml
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import bop, export
+from mocap_gt.io import bop
+from mocap_gt.tools import export
 from mocap_gt.cli import main
-from mocap_gt.geometry import make_T, transform_points
+from mocap_gt.core.geometry import make_T, transform_points
 
 W, H = 320, 240
 K = np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]])

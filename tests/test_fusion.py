@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import geometry as geo
-from mocap_gt.camera import pinhole_camera
-from mocap_gt.detect import TagDetection
-from mocap_gt.fusion import PoseTracker, joint_pnp, planar_pnp, resolve_backward
-from mocap_gt.rig import Rig, cube_tags
+from mocap_gt.core import geometry as geo
+from mocap_gt.core.camera import pinhole_camera
+from mocap_gt.tags.detect import TagDetection
+from mocap_gt.marker.fusion import PoseTracker, joint_pnp, planar_pnp, resolve_backward
+from mocap_gt.marker.rig import Rig, cube_tags
 
 CAM = pinhole_camera(1800.0, 1798.0, 1925.3, 1071.8, (3840, 2160))
 T_OBJECT_CUBE = geo.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, 0.0, 0.35])
@@ -248,8 +248,8 @@ def test_far_single_face_labelled_from_the_track_without_flips():
 
 
 def test_every_gate_in_use_is_documented():
-    from mocap_gt.fusion import GATE_REASONS, GATES
-    from mocap_gt.smooth import smooth_track
+    from mocap_gt.marker.fusion import GATE_REASONS, GATES
+    from mocap_gt.marker.smooth import smooth_track
 
     truth, ests = _far_swing(n=60)
     seen = {e.gate for e in ests} | {e.gate for e in resolve_backward(ests)}
@@ -264,8 +264,8 @@ def test_every_gate_in_use_is_documented():
 def test_pose_covariance_jacobian_matches_finite_differences():
     """The analytic Jacobian in pose_covariance equals central differences of the residuals in
     the (dtheta, dt) left perturbation."""
-    from mocap_gt import geometry as geo
-    from mocap_gt.fusion import _perturb, _residuals, pose_covariance
+    from mocap_gt.core import geometry as geo
+    from mocap_gt.marker.fusion import _perturb, _residuals, pose_covariance
 
     rng = np.random.default_rng(7)
     for _ in range(5):

@@ -6,10 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.errors import AmbiguousAverageError
-from mocap_gt.geometry import (R_to_quat_wxyz, T_from_rvec, T_from_xyz_quat, T_to_rvec, T_to_xyz_quat,
-                               average_poses, average_quaternions, compose, invert, make_T, pose_error,
-                               quat_wxyz_to_R, rotation_angle, transform_points)
+from mocap_gt.core.errors import AmbiguousAverageError
+from mocap_gt.core.geometry import R_to_quat_wxyz, T_from_rvec, T_from_xyz_quat, T_to_rvec, T_to_xyz_quat, average_poses, average_quaternions, compose, invert, make_T, pose_error, quat_wxyz_to_R, rotation_angle, transform_points
 
 
 def _random_T(rng, n=None):

@@ -7,10 +7,9 @@ import numpy as np
 import pytest
 import yaml
 
-from mocap_gt.camera import Camera
-from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.kalibr import (AprilGridTarget, CheckerboardTarget, read_camchain,
-                             read_camchain_entries, read_target, write_camchain, write_target)
+from mocap_gt.core.camera import Camera
+from mocap_gt.core.errors import ConfigError, InputError
+from mocap_gt.io.kalibr import AprilGridTarget, CheckerboardTarget, read_camchain, read_camchain_entries, read_target, write_camchain, write_target
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import bop, laser
+from mocap_gt.io import bop
+from mocap_gt.tools import laser
 from mocap_gt.cli import main
-from mocap_gt.geometry import make_T, transform_points
-from mocap_gt.rig import load_rig
+from mocap_gt.core.geometry import make_T, transform_points
+from mocap_gt.marker.rig import load_rig
 
 K = np.array([[500.0, 0, 320], [0, 500, 180], [0, 0, 1]])
 RIG = """\
@@ -122,9 +123,9 @@ def test_pipeline_labels_against_laser(tmp_path):
     truth; laser readings = truth + 1 mm noise: the reported RMSE matches the labels' true error."""
     from test_blur import H as RH, W as RW, render, write_rig
 
-    from mocap_gt.camera import pinhole_camera
-    from mocap_gt.kalibr import write_camchain
-    from mocap_gt.video import VideoWriter
+    from mocap_gt.core.camera import pinhole_camera
+    from mocap_gt.io.kalibr import write_camchain
+    from mocap_gt.io.video import VideoWriter
 
     rig = write_rig(tmp_path / "rig.yaml")
     rng = np.random.default_rng(4)

@@ -8,10 +8,10 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.bop import mask_info
-from mocap_gt.geometry import make_T
-from mocap_gt.mask import MaskRenderer
-from mocap_gt.model import ArticulatedModel, ObjectModel, load_object_model, toybot_urdf
+from mocap_gt.io.bop import mask_info
+from mocap_gt.core.geometry import make_T
+from mocap_gt.robot.mask import MaskRenderer
+from mocap_gt.robot.model import ArticulatedModel, ObjectModel, load_object_model, toybot_urdf
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 K = np.array([[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]])

@@ -11,9 +11,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mocap_gt.cli import main
-from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.model import (ArticulatedModel, diameter, load_joint_states, load_object_model,
-                            load_rig_model, resolve_uri, sample_surface, toybot_urdf, write_bop_models)
+from mocap_gt.core.errors import ConfigError, InputError
+from mocap_gt.robot.model import ArticulatedModel, diameter, load_joint_states, load_object_model, load_rig_model, resolve_uri, sample_surface, toybot_urdf, write_bop_models
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 TOY_PKG = toybot_urdf().parents[1]
@@ -219,7 +218,7 @@ def test_box_diameter_extent_and_bop_files(tmp_path, ext):
     np.testing.assert_allclose(np.sort(back.vertices, 0), np.sort(m.vertices * 1000.0, 0), atol=1e-3)
     assert b"property float nx" in ply.read_bytes()[:600]
     assert len(back.faces) == 12
-    from mocap_gt.bop import load_json
+    from mocap_gt.io.bop import load_json
     info = load_json(tmp_path / "ds" / "models" / "models_info.json")[1]
     assert info["diameter"] == pytest.approx(1000 * np.sqrt(0.77), abs=1e-9)
     assert [info[k] for k in ("min_x", "min_y", "min_z")] == pytest.approx([-300.0, -350.0, -50.0], abs=1e-9)
@@ -283,7 +282,7 @@ cube: {edge: 0.15, tag_size: 0.13, faces: {+x: 0, -x: 1, +y: 2, -y: 3, +z: 4}}
 mount: {xyz: [0.0, 0.0, 0.3], quat_wxyz: [1.0, 0.0, 0.0, 0.0]}
 object: {urdf: "builtin:toybot", frame: base, links: [base, battery]}
 """)
-    from mocap_gt.rig import load_rig
+    from mocap_gt.marker.rig import load_rig
     m = load_rig_model(load_rig(rig_yaml))
     assert m.links == ("base", "battery")
     assert main(["model", "info", "--rig", str(rig_yaml)]) == 0

@@ -1,11 +1,11 @@
-"""mocap_gt.png: the PNG bytes decode (OpenCV, and Pillow when installed) to exactly the input."""
+"""mocap_gt.io.png: the PNG bytes decode (OpenCV, and Pillow when installed) to exactly the input."""
 import io
 
 import cv2
 import numpy as np
 import pytest
 
-from mocap_gt import png
+from mocap_gt.io import png
 
 
 def _decode(b: bytes) -> np.ndarray:

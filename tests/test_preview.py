@@ -1,14 +1,14 @@
-"""mocap_gt.preview / `mocap-gt preview`: labels drawn over a processed scene's frames."""
+"""mocap_gt.tools.preview / `mocap-gt preview`: labels drawn over a processed scene's frames."""
 from __future__ import annotations
 
 import av
 import cv2
 import numpy as np
 
-from mocap_gt import geometry as geo
-from mocap_gt.bop import read_scene
+from mocap_gt.core import geometry as geo
+from mocap_gt.io.bop import read_scene
 from mocap_gt.cli import main
-from mocap_gt.preview import _EDGES, box_corners, draw_frame
+from mocap_gt.tools.preview import _EDGES, box_corners, draw_frame
 
 
 def test_box_corners_and_edges():

@@ -1,4 +1,4 @@
-"""mocap_gt.process / `mocap-gt process`: end-to-end runs of the real CLI on small synthetic videos."""
+"""mocap_gt.marker.process / `mocap-gt process`: end-to-end runs of the real CLI on small synthetic videos."""
 from __future__ import annotations
 
 import json
@@ -15,13 +15,13 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt import geometry as geo
-from mocap_gt.bop import load_json, read_scene
-from mocap_gt.camera import output_camera
+from mocap_gt.core import geometry as geo
+from mocap_gt.io.bop import load_json, read_scene
+from mocap_gt.core.camera import output_camera
 from mocap_gt.cli import main
-from mocap_gt.kalibr import read_camchain, write_camchain
-from mocap_gt.process import FrameRectifier, ProcessOptions, input_hash, list_videos
-from mocap_gt.video import VideoReader, sha256_file
+from mocap_gt.io.kalibr import read_camchain, write_camchain
+from mocap_gt.marker.process import FrameRectifier, ProcessOptions, input_hash, list_videos
+from mocap_gt.io.video import VideoReader, sha256_file
 
 
 def _args(rec: Path, inp, out: Path, *extra):
@@ -134,7 +134,7 @@ def test_output_frame_is_the_rectified_frame(synth_rig_small, size):
     assert rect.halve == (size == (96, 72))
     if rect.halve:
         half = cam.scaled((fr.width // 2, fr.height // 2))
-        from mocap_gt.camera import Rectifier
+        from mocap_gt.core.camera import Rectifier
 
         ref = Rectifier(half, output_camera(cam, size)).rectify(
             cv2.resize(full, (fr.width // 2, fr.height // 2), interpolation=cv2.INTER_LINEAR))
@@ -290,7 +290,7 @@ def test_camera_scaled_and_other_aspect_rejected(synth_rig_small, tmp_path, caps
         dt, dr = geo.pose_error(a.poses[i], b.poses[i])
         assert dt < 1e-6 and dr < 1e-6
     # another aspect ratio: one-line input error before any work (nothing written)
-    from mocap_gt.camera import Camera
+    from mocap_gt.core.camera import Camera
 
     write_camchain(rec / "camchain.yaml", Camera(cam.model, cam.intrinsics, cam.distortion, (w, w * 3 // 4)))
     capsys.readouterr()
@@ -386,9 +386,9 @@ def _write_js(path: Path, rows, joints=("LF_HFE",), key="frame") -> Path:
 
 
 def test_joint_states_whole_robot_masks(processed, synth_rig_small, tmp_path, capsys):
-    from mocap_gt.mask import MaskRenderer
-    from mocap_gt.model import rig_articulated_model
-    from mocap_gt.rig import load_rig
+    from mocap_gt.robot.mask import MaskRenderer
+    from mocap_gt.robot.model import rig_articulated_model
+    from mocap_gt.marker.rig import load_rig
 
     out, _ = processed
     base_scene = out / "train" / "000001"
@@ -462,9 +462,9 @@ def test_bad_joint_states_give_one_line_errors(synth_rig_small, tmp_path, capsys
 
 
 def test_joint_states_by_time_are_interpolated(synth_rig_small, tmp_path):
-    from mocap_gt.mask import MaskRenderer
-    from mocap_gt.model import rig_articulated_model
-    from mocap_gt.rig import load_rig
+    from mocap_gt.robot.mask import MaskRenderer
+    from mocap_gt.robot.model import rig_articulated_model
+    from mocap_gt.marker.rig import load_rig
 
     with VideoReader(synth_rig_small / "video.mp4") as r:
         t_end = (r.info.n_frames - 1) / r.info.fps
@@ -511,8 +511,8 @@ class _CanvasRenderer:
 def test_render_mask_info_equals_full_canvas_mask_info(case):
     """_render_mask hands mask_info only the silhouette's block of the canvas: the numbers must
     be those of the whole canvas (truncated parts included in bbox_obj / px_count_all)."""
-    from mocap_gt.bop import mask_info
-    from mocap_gt.process import _render_mask
+    from mocap_gt.io.bop import mask_info
+    from mocap_gt.marker.process import _render_mask
 
     rng = np.random.default_rng(3)
     size = (64, 48)
@@ -534,10 +534,10 @@ def test_render_mask_info_equals_full_canvas_mask_info(case):
 
 
 def test_scene_gt_info_equals_masks_rendered_directly(processed, synth_rig_small):
-    from mocap_gt.bop import mask_info
-    from mocap_gt.mask import MaskRenderer
-    from mocap_gt.model import load_rig_model
-    from mocap_gt.rig import load_rig
+    from mocap_gt.io.bop import mask_info
+    from mocap_gt.robot.mask import MaskRenderer
+    from mocap_gt.robot.model import load_rig_model
+    from mocap_gt.marker.rig import load_rig
 
     out, _ = processed
     scene_dir = out / "train" / "000001"

@@ -8,14 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt.camera import Camera, pinhole_camera
-from mocap_gt.detect import TagDetector
-from mocap_gt.geometry import invert
-from mocap_gt.refine import EccConfig, refine_tag_ecc, tag_template
-from mocap_gt.rig import Rig, cube_tags
+from mocap_gt.core.camera import Camera, pinhole_camera
+from mocap_gt.tags.detect import TagDetector
+from mocap_gt.core.geometry import invert
+from mocap_gt.tags.refine import EccConfig, refine_tag_ecc, tag_template
+from mocap_gt.marker.rig import Rig, cube_tags
 from mocap_gt.synth.render import Patch, Renderer, UniformTexture, tag_texture
 from mocap_gt.synth.rig import _cube_faces
-from mocap_gt.synth.tags import tag36h11_bits
+from mocap_gt.tags.family import tag36h11_bits
 from mocap_gt.synth.trajectory import look_at
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
@@ -188,9 +188,9 @@ def test_end_to_end_on_a_cli_recording(synth_rig_small):
     are closer to the truth than the detector's."""
     import json
 
-    from mocap_gt.kalibr import read_camchain
-    from mocap_gt.rig import load_rig
-    from mocap_gt.video import VideoReader
+    from mocap_gt.io.kalibr import read_camchain
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.io.video import VideoReader
 
     rec = synth_rig_small
     cam = read_camchain(rec / "camchain.yaml")

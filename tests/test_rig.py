@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import yaml
 
-from mocap_gt.errors import ConfigError, InputError
-from mocap_gt.geometry import T_from_xyz_quat
-from mocap_gt.rig import load_rig, save_rig
+from mocap_gt.core.errors import ConfigError, InputError
+from mocap_gt.core.geometry import T_from_xyz_quat
+from mocap_gt.marker.rig import load_rig, save_rig
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -236,8 +236,8 @@ def test_non_unit_quaternion_normalised_with_warning(tmp_path):
 def test_cli_bad_rig_one_line_error(tmp_path, capsys):
     """End to end through the real CLI: exit code 2, one stderr line naming file and key."""
     from mocap_gt.cli import main
-    from mocap_gt.kalibr import write_camchain
-    from mocap_gt.camera import pinhole_camera
+    from mocap_gt.io.kalibr import write_camchain
+    from mocap_gt.core.camera import pinhole_camera
 
     cc = write_camchain(tmp_path / "camchain.yaml", pinhole_camera(500.0, 500.0, 319.5, 179.5, (640, 360)))
     rig = _rig(tmp_path, "tags:\n  - {id: 0, size: 0.1}\n  - {id: 0, size: 0.1}\n", "dup.yaml")

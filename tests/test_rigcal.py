@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import geometry as geo
-from mocap_gt.camera import pinhole_camera
+from mocap_gt.core import geometry as geo
+from mocap_gt.core.camera import pinhole_camera
 from mocap_gt.cli import main
-from mocap_gt.errors import CalibrationError
-from mocap_gt.rig import RigTag, load_rig, save_rig
-from mocap_gt.rigcal import calibrate_rig
+from mocap_gt.core.errors import CalibrationError
+from mocap_gt.marker.rig import RigTag, load_rig, save_rig
+from mocap_gt.marker.rigcal import calibrate_rig
 
 from test_detect import render
 from test_fusion import CAM, detections, make_rig
@@ -89,7 +89,7 @@ def test_no_frames_with_two_tags_is_an_error():
 
 
 def _render_video(path, true_rig, cam, n=60):
-    from mocap_gt.video import VideoWriter
+    from mocap_gt.io.video import VideoWriter
 
     truth = []
     with VideoWriter(path, 30.0, cam.resolution, crf=12) as vw:
@@ -112,7 +112,7 @@ def _render_video(path, true_rig, cam, n=60):
 
 
 def test_rig_calibrate_cli_end_to_end(tmp_path, capsys):
-    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.io.kalibr import write_camchain
 
     cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
     rng = np.random.default_rng(2)
@@ -149,7 +149,7 @@ def test_rig_calibrate_cli_errors(tmp_path, capsys):
 
 
 def test_gauge_all_aligns_the_layout_to_the_nominal_one():
-    from mocap_gt.rigcal import _align
+    from mocap_gt.marker.rigcal import _align
 
     rng = np.random.default_rng(3)
     nominal = make_rig()
@@ -294,7 +294,7 @@ def test_rig_calibrate_cli_defaults_recover_in_plane_gluing_errors(tmp_path, cap
     """End to end on a rendered video: every tag (none held) glued off by up to 3 mm / 2 deg
     within its face; the default in-plane adjustment with the planes gauge recovers the true
     tag poses in the nominal cube frame."""
-    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.io.kalibr import write_camchain
 
     cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
     rng = np.random.default_rng(9)
@@ -317,7 +317,7 @@ def test_rig_calibrate_cli_defaults_recover_in_plane_gluing_errors(tmp_path, cap
 
 
 def test_rig_calibrate_cli_rejects_negative_view_weight(tmp_path, capsys):
-    from mocap_gt.kalibr import write_camchain
+    from mocap_gt.io.kalibr import write_camchain
 
     cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
     write_camchain(tmp_path / "camchain.yaml", cam)

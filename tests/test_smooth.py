@@ -6,9 +6,9 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from mocap_gt import geometry as geo
-from mocap_gt.fusion import PoseTracker
-from mocap_gt.smooth import smooth_track
+from mocap_gt.core import geometry as geo
+from mocap_gt.marker.fusion import PoseTracker
+from mocap_gt.marker.smooth import smooth_track
 
 from test_fusion import CAM, detections, errors, make_rig, trajectory
 
@@ -115,7 +115,7 @@ def test_line_of_sight_frame_removes_camera_shake():
     """A still cube far away (one ~40 px face) seen by a panning, shaking camera: the object
     rotates quickly in the camera frame, but with the line of sight; smoothing in the
     line-of-sight frame is more accurate than in the camera frame."""
-    from mocap_gt.smooth import _los_frames, _to_frames
+    from mocap_gt.marker.smooth import _los_frames, _to_frames
 
     rig = make_rig()
     rng = np.random.default_rng(5)

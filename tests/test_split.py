@@ -7,9 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt import bop, split
+from mocap_gt.io import bop
+from mocap_gt.tools import split
 from mocap_gt.cli import main
-from mocap_gt.geometry import make_T
+from mocap_gt.core.geometry import make_T
 
 K = np.array([[500.0, 0, 320], [0, 500, 180], [0, 0, 1]])
 

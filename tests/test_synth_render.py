@@ -6,14 +6,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.camera import Camera
-from mocap_gt.geometry import invert, make_T, transform_points
-from mocap_gt.kalibr import AprilGridTarget, CheckerboardTarget
-from mocap_gt.rig import load_rig
+from mocap_gt.core.camera import Camera
+from mocap_gt.core.geometry import invert, make_T, transform_points
+from mocap_gt.io.kalibr import AprilGridTarget, CheckerboardTarget
+from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.calibration import target_texture
-from mocap_gt.synth.render import (BLACK, AprilGridTexture, BitsTexture, CheckerboardTexture, Mesh,
-                                   Patch, Renderer, UniformTexture, fibonacci_offsets,
-                                   lattice_texture, tag_texture)
+from mocap_gt.synth.render import BLACK, AprilGridTexture, BitsTexture, CheckerboardTexture, Mesh, Patch, Renderer, UniformTexture, fibonacci_offsets, lattice_texture, tag_texture
 from mocap_gt.synth.rig import _cube_faces
 from mocap_gt.synth.trajectory import look_at
 
@@ -62,7 +60,7 @@ def test_subpixel_rays_match_exact_unprojection(cam):
 
 def _pixel_shift(r, gx, gy):
     """The per-pixel lattice shift, read back from sample points of a pinhole twin camera."""
-    from mocap_gt.camera import pinhole_camera
+    from mocap_gt.core.camera import pinhole_camera
 
     twin = Renderer(pinhole_camera(1.0, 1.0, 0.0, 0.0, r.camera.resolution))
     p = twin._subpixel_xy(gx, gy, np.zeros((1, 2)))[:, 0]   # = (gx + a, gy + b) exactly
@@ -178,7 +176,7 @@ def _cube_patches(rig, T_cam_cube, edge=0.15):
 
 @pytest.fixture(scope="module")
 def detector():
-    from mocap_gt.detect import pupil_detector
+    from mocap_gt.tags.detect import pupil_detector
 
     return pupil_detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
 

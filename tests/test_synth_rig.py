@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.bop import load_json
+from mocap_gt.io.bop import load_json
 from mocap_gt.cli import main
-from mocap_gt.geometry import invert, transform_points
-from mocap_gt.kalibr import read_camchain
-from mocap_gt.rig import load_rig
+from mocap_gt.core.geometry import invert, transform_points
+from mocap_gt.io.kalibr import read_camchain
+from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.render import SensorConfig, gopro_camera
 from mocap_gt.synth.rig import default_rig_path, render_rig_recording
-from mocap_gt.video import VideoReader
+from mocap_gt.io.video import VideoReader
 
 
 def _T(v):
@@ -74,7 +74,7 @@ def test_placement_errors_have_the_requested_size(rec):
 
 def test_tags_are_rendered_at_their_true_poses(tmp_path):
     """Detected corners match the TRUE (glued-off) tag corners, not the nominal rig's."""
-    from mocap_gt.detect import pupil_detector
+    from mocap_gt.tags.detect import pupil_detector
 
     out = render_rig_recording(tmp_path / "r", resolution=(960, 540), frames=3, distance=(1.0, 1.2),
                                placement_error=(6.0, 2.0), seed=1, sensor=SensorConfig(exposure_s=0.0),

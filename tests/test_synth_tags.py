@@ -5,8 +5,8 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt.errors import InputError
-from mocap_gt.synth.tags import kalibr_tag_bits, tag36h11_bits
+from mocap_gt.core.errors import InputError
+from mocap_gt.tags.family import kalibr_tag_bits, tag36h11_bits
 
 IMGS = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "AprilRobotics_apriltag-imgs" / "tag36h11"
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocap_gt.errors import VideoError
-from mocap_gt.video import VideoReader, VideoWriter
+from mocap_gt.core.errors import VideoError
+from mocap_gt.io.video import VideoReader, VideoWriter
 
 
 def test_writer_round_trip(tmp_path):

@@ -30,7 +30,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..errors import ProcessingError
+from ..core.errors import ProcessingError
 
 
 class ArmDriver(abc.ABC):

@@ -24,9 +24,9 @@ import yaml
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from ..errors import CalibrationError, ConfigError, InputError
-from ..fileio import atomic_write
-from ..geometry import T_from_rvec, T_to_rvec, invert, make_T, rotation_angle, transform_points
+from ..core.errors import CalibrationError, ConfigError, InputError
+from ..io.fileio import atomic_write
+from ..core.geometry import T_from_rvec, T_to_rvec, invert, make_T, rotation_angle, transform_points
 
 MIN_POSES = 3
 
@@ -237,7 +237,7 @@ def read_target_pose_csv(path: str | Path) -> tuple[list[int], np.ndarray]:
     ``im_id,x,y,z,qw,qx,qy,qz`` ([m], quaternion w x y z). Returns (im_ids, (N, 4, 4))."""
     import csv
 
-    from ..geometry import T_from_xyz_quat
+    from ..core.geometry import T_from_xyz_quat
     path = Path(path)
     if not path.exists():
         raise InputError("target pose CSV not found", file=path)
@@ -268,12 +268,12 @@ def read_target_pose_csv(path: str | Path) -> tuple[list[int], np.ndarray]:
 def observe_target(image: np.ndarray, camera, target, detector=None, min_points: int = 8):
     """Detect the calibration target in one image and solve its pose.
 
-    image: (H, W) or (H, W, 3) uint8 at the camera's resolution; camera: mocap_gt.camera.Camera;
+    image: (H, W) or (H, W, 3) uint8 at the camera's resolution; camera: mocap_gt.core.camera.Camera;
     target: kalibr AprilGridTarget/CheckerboardTarget. Returns (T_cam_target (4, 4) [m],
     TargetObservation, rms [px]) or None when fewer than ``min_points`` corners are found.
     """
     from ..calib.target_detect import TargetDetector
-    from ..fusion import joint_pnp, planar_pnp
+    from ..marker.fusion import joint_pnp, planar_pnp
     det = (detector or TargetDetector(target)).detect(image)
     if det.n_points < min_points:
         return None
@@ -297,7 +297,7 @@ def observe_target_images(paths, camera, target, *, progress: bool = True, min_p
     from tqdm import tqdm
 
     from ..calib.target_detect import TargetDetector
-    from ..video import read_image
+    from ..io.video import read_image
     detector = TargetDetector(target)
     idx, Ts, obs, rms = [], [], [], []
     for k, p in enumerate(tqdm(list(paths), desc="target", unit="image", disable=not progress)):

@@ -16,7 +16,7 @@ First-pose YAML (from any annotation tool)::
     T_cam_obj: [16 floats]           # row-major 4x4, translation [m]
     # or BOP style: cam_R_m2c: [9 floats], cam_t_m2c: [3 floats] [mm]
 
-The scene is written with :class:`mocap_gt.bop.SceneWriter` (same layout as the marker labeller:
+The scene is written with :class:`mocap_gt.io.bop.SceneWriter` (same layout as the marker labeller:
 rgb/, mask/, mask_visib/, scene_camera/gt/gt_info/quality/source JSON, models/) into a temporary
 folder and moved into place when complete.
 """
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..errors import ConfigError, InputError, ProcessingError
-from ..geometry import invert, make_T, transform_points
+from ..core.errors import ConfigError, InputError, ProcessingError
+from ..core.geometry import invert, make_T, transform_points
 
 
 def object_in_ee(T_cam_base: np.ndarray, T_base_ee_0: np.ndarray, T_cam_obj_0: np.ndarray) -> np.ndarray:
@@ -113,8 +113,8 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
 
-    from ..detect import TagDetector
-    from ..fusion import joint_pnp, planar_pnp
+    from ..tags.detect import TagDetector
+    from ..marker.fusion import joint_pnp, planar_pnp
     from .handeye import TargetObservation, _reproj_residuals
     det = TagDetector(camera, rig, roi=False)
     first = _tag_corners(frames[0][0], rig, det)
@@ -201,11 +201,11 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     """
     from tqdm import tqdm
 
-    from ..bop import SceneWriter, install_scene, mask_info
-    from ..camera import Rectifier, output_camera
-    from ..mask import MaskRenderer
-    from ..model import write_bop_models
-    from ..video import read_image
+    from ..io.bop import SceneWriter, install_scene, mask_info
+    from ..core.camera import Rectifier, output_camera
+    from ..robot.mask import MaskRenderer
+    from ..robot.model import write_bop_models
+    from ..io.video import read_image
     images_dir = Path(images_dir)
     dataset = Path(dataset)
     ids = list(pose_log.im_ids)

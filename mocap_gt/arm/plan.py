@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from ..fileio import atomic_write
+from ..core.errors import InputError
+from ..io.fileio import atomic_write
 
 # (start, stop, step) [pulses] of axes 4, 5, 6 in the original work
 DEFAULT_RANGES = ((-40_000, 40_000, 4_000), (-40_000, 60_000, 4_000), (0, 100_000, 10_000))

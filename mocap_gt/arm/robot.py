@@ -35,8 +35,8 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from ..errors import ConfigError, InputError
-from ..geometry import make_T
+from ..core.errors import ConfigError, InputError
+from ..core.geometry import make_T
 
 N_AXES = 6
 CART_COLS = ("x", "y", "z", "rx", "ry", "rz")

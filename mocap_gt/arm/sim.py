@@ -42,7 +42,7 @@ class SimArm(ArmDriver):
 class SimCamera(CameraTrigger):
     """Fixed camera filming what is on the end-effector of ``arm``.
 
-    camera: mocap_gt.camera.Camera (true lens); T_cam_base (4, 4) [m]; patches: [(render.Patch,
+    camera: mocap_gt.core.camera.Camera (true lens); T_cam_base (4, 4) [m]; patches: [(render.Patch,
     T_ee_patch (4, 4))]; meshes: [(render.Mesh, T_ee_mesh (4, 4))]; background: grey reflectance
     in [0, 1]; noise: std of Gaussian image noise [grey levels] (fixed seed). trigger() returns
     a BGR uint8 image (H, W, 3).

@@ -41,9 +41,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from ..camera import Camera
-from ..errors import CalibrationError, InputError
-from ..geometry import T_from_rvec, transform_points
+from ..core.camera import Camera
+from ..core.errors import CalibrationError, InputError
+from ..core.geometry import T_from_rvec, transform_points
 from .target_detect import TargetDetector, is_aprilgrid, target_description
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
@@ -606,7 +606,7 @@ class RecordingScan:
 
 def _image_folder(path: Path) -> list[Path]:
     """Images of a folder; a Kalibr bagcreater layout (DIR/cam0/<ns>.png) is accepted too."""
-    from ..video import IMAGE_EXTS, list_images
+    from ..io.video import IMAGE_EXTS, list_images
 
     if not any(p.suffix.lower() in IMAGE_EXTS for p in path.iterdir()) and (path / "cam0").is_dir():
         path = path / "cam0"
@@ -649,7 +649,7 @@ def _keyframes_by_seek(path, n_target: int, fps: float):
     skipped. Frame indices are round(t * fps) from the stream start."""
     import av
 
-    from ..video import luma
+    from ..io.video import luma
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
@@ -683,7 +683,7 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
     round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
     import av
 
-    from ..video import luma
+    from ..io.video import luma
 
     with av.open(str(path)) as c:
         s = c.streams.video[0]
@@ -730,8 +730,8 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     import av
     from tqdm import tqdm
 
-    from ..errors import VideoError
-    from ..video import VideoReader, is_video, read_image
+    from ..core.errors import VideoError
+    from ..io.video import VideoReader, is_video, read_image
 
     src = Path(source)
     if not src.exists():

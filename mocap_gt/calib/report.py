@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
-from ..geometry import transform_points
+from ..core.camera import Camera
+from ..core.geometry import transform_points
 from .target_detect import is_aprilgrid
 
 _KALIBR_TYPE = {

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 
 #: Tag family and border of Kalibr's aprilgrid (the only one Kalibr detects).
 APRILGRID_FAMILY = "tag36h11"

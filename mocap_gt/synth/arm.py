@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 
 JIG_STL = Path(__file__).resolve().parents[1] / "data" / "jig" / "jig.stl"
 JIG_TAG_ID = 0
@@ -78,8 +78,8 @@ def default_world():
     aprilgrid centred on the flange, 10 mm in front of it, turned by 10 deg and tilted by 3 deg."""
     from scipy.spatial.transform import Rotation
 
-    from ..camera import Camera
-    from ..geometry import make_T
+    from ..core.camera import Camera
+    from ..core.geometry import make_T
     camera = Camera("pinhole-radtan", (650.0, 650.0, 319.5, 239.5), (-0.08, 0.03, 2e-4, -1e-4), (640, 480))
     T_cam_base = look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81))
     T_ee_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), (0.005, -0.004, 0.002))
@@ -91,7 +91,7 @@ def default_world():
 
 def _handeye_plan(robot, n, rng, camera, T_cam_base, T_ee_target, target):
     """Random pulse targets near home where the whole aprilgrid is in the image, facing the camera."""
-    from ..geometry import transform_points
+    from ..core.geometry import transform_points
 
     corners = _target_points(target)
     spread_deg = np.array([6, 5, 5, 30, 30, 40])
@@ -136,7 +136,7 @@ def write_world_files(out: str | Path, target_kind: str = "aprilgrid"):
     import shutil
 
     from ..arm.robot import load_robot
-    from ..kalibr import write_camchain, write_target
+    from ..io.kalibr import write_camchain, write_target
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(load_robot().path, out / "robot.yaml")
@@ -153,7 +153,7 @@ def write_world_files(out: str | Path, target_kind: str = "aprilgrid"):
 def grid_target(kind: str = "aprilgrid"):
     """The target of the hand-eye recording: an aprilgrid of 4 x 5 tags of 30 mm, spacing 0.3, or
     a checkerboard of 6 x 8 inner corners, 20 mm squares."""
-    from ..kalibr import AprilGridTarget, CheckerboardTarget
+    from ..io.kalibr import AprilGridTarget, CheckerboardTarget
     if kind == "aprilgrid":
         return AprilGridTarget(4, 5, 0.03, 0.3)
     if kind == "checkerboard":
@@ -192,7 +192,7 @@ def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, s
     exact = {i: T_cam_base @ robot.forward(plan[i]) @ T_ee_obj for i in range(len(plan)) if i not in res.skipped}
     first = min(exact)
     write_first_pose(out / "first_pose.yaml", exact[first], im_id=first)
-    from ..bop import save_json
+    from ..io.bop import save_json
     save_json(out / "gt.json", {"T_cam_base": _flat(T_cam_base), "T_ee_obj": _flat(T_ee_obj),
                                 "session": {str(i): _flat(T) for i, T in exact.items()}}, int_keys_sorted=False)
     return exact
@@ -207,8 +207,8 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.plan import make_plan, write_plan
     from ..arm.robot import load_robot
     from ..arm.sim import SimArm, SimCamera
-    from ..bop import save_json
-    from ..geometry import make_T
+    from ..io.bop import save_json
+    from ..core.geometry import make_T
     from .render import AprilGridTexture, CheckerboardTexture, Patch
     out = Path(out)
     write_world_files(out, target_kind)

@@ -7,7 +7,7 @@ Output folder: ``video.mp4`` (H.264), ``camchain.yaml`` (the true camera, Kalibr
     {"camera": "camchain.yaml", "target": "target.yaml", "fps": 30.0, "resolution": [w, h],
      "frames": [{"index": 0, "time_s": 0.0, "T_cam_target": [16 floats, row-major, m]}]}
 
-T_cam_target is the target frame of ``mocap_gt.kalibr`` (aprilgrid: origin at the outer
+T_cam_target is the target frame of ``mocap_gt.io.kalibr`` (aprilgrid: origin at the outer
 bottom-left corner of tag 0, x right, y up; checkerboard: CheckerboardTarget.object_points) in
 the camera frame at the frame's time stamp (middle of the exposure).
 """
@@ -23,12 +23,11 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..camera import Camera
-from ..errors import InputError
-from ..geometry import invert, make_T
-from ..kalibr import AprilGridTarget, CheckerboardTarget, write_camchain, write_target
-from .render import (AprilGridTexture, CheckerboardTexture, FrameSynth, Patch, SensorConfig,
-                     gopro_camera, lattice_texture)
+from ..core.camera import Camera
+from ..core.errors import InputError
+from ..core.geometry import invert, make_T
+from ..io.kalibr import AprilGridTarget, CheckerboardTarget, write_camchain, write_target
+from .render import AprilGridTexture, CheckerboardTexture, FrameSynth, Patch, SensorConfig, gopro_camera, lattice_texture
 from .trajectory import KeyframePath, SmoothNoise, jitter
 
 
@@ -169,7 +168,7 @@ def _encode_recording(tmp_video: Path, frames: int, fps: float, cam: Camera, syn
 
     record(i, t, stats) -> the frame's gt.json entry. Returns (records, wall seconds per frame).
     """
-    from ..video import VideoWriter
+    from ..io.video import VideoWriter
 
     records = []
     t_start = time.perf_counter()
@@ -201,7 +200,7 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
     The outputs are written under temporary names and renamed at the end, so an interrupted
     run leaves earlier results in ``out`` intact.
     """
-    from ..bop import save_json
+    from ..io.bop import save_json
 
     _check_frames_fps(frames, fps)
     cam = _resolve_camera(model, resolution, camera)

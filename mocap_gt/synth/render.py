@@ -45,10 +45,10 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from ..camera import Camera
-from ..errors import InputError
-from ..geometry import transform_points
-from .tags import kalibr_tag_bits, tag36h11_bits
+from ..core.camera import Camera
+from ..core.errors import InputError
+from ..core.geometry import transform_points
+from ..tags.family import kalibr_tag_bits, tag36h11_bits
 
 BLACK = 0.06   # reflectance of printed black
 WHITE = 0.90   # reflectance of paper white
@@ -192,7 +192,7 @@ class AprilGridTexture(Texture):
 @dataclass(frozen=True, eq=False)
 class CheckerboardTexture(Texture):
     """A checkerboard of ``rows`` x ``cols`` inner corners in the frame of
-    ``mocap_gt.kalibr.CheckerboardTarget.object_points``: corner r * cols + c at
+    ``mocap_gt.io.kalibr.CheckerboardTarget.object_points``: corner r * cols + c at
     (c * col_spacing, r * row_spacing, 0); the squares around the inner corners complete the
     board ((cols + 1) x (rows + 1) squares); a white margin of ``margin_squares`` squares."""
 

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..camera import Camera
-from ..errors import InputError
-from ..geometry import invert, make_T, transform_points
-from ..rig import Rig, RigTag, load_rig, save_rig
+from ..core.camera import Camera
+from ..core.errors import InputError
+from ..core.geometry import invert, make_T, transform_points
+from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
 from .trajectory import SmoothNoise, jitter, look_at
@@ -179,7 +179,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
-    from ..bop import save_json
+    from ..io.bop import save_json
 
     _check_frames_fps(frames, fps)
     d0, d1 = (float(v) for v in distance)
@@ -210,7 +210,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                   t.T_cube_tag) for t in true_tags]
     meshes = []
     if draw_object and nominal.object is not None:
-        from ..model import load_rig_model
+        from ..robot.model import load_rig_model
 
         om = load_rig_model(nominal)
         meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
@@ -256,7 +256,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     tmp_video = _tmp(paths["video"])
     records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
                                      desc="synth rig", progress=progress, crf=crf, preset=preset)
-    from ..kalibr import write_camchain
+    from ..io.kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])

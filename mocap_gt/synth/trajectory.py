@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from ..geometry import make_T
+from ..core.geometry import make_T
 
 
 class SmoothNoise:

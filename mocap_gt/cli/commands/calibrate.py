@@ -1,0 +1,94 @@
+"""Kalibr-compatible intrinsic calibration from a recording of a calibration target.
+
+RECORDING is a video file (MP4/MOV/..., any resolution, H.264/HEVC), a folder of images, or a
+Kalibr-style folder of nanosecond-named images (DIR/ or DIR/cam0/). The target is a Kalibr
+target YAML (aprilgrid tag36h11 with 2-bit border, or checkerboard). Writes the camchain YAML
+(--out) exactly as Kalibr does, <out>-results-cam.txt next to it, and with --report DIR the PNG
+plots + report.json. Units: pixels (OpenCV convention: integer = pixel centre), metres.
+
+Exit codes: 0 ok; 2 bad input (missing file, bad target YAML, unreadable video) -- also when
+the video is damaged part-way: the frames before the damage are used, the results written and
+the damage reported; 3 calibration impossible (no target, too few views).
+
+Example:
+  mocap-gt calibrate gopro.mp4 --target calib/targets/aprilgrid_6x6_83mm.yaml \\
+      --model pinhole-radtan --out calib/gopro.yaml --report calib/gopro_report
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="video file, image folder or Kalibr image folder")
+    p.add_argument("--target", required=True, help="Kalibr target YAML (aprilgrid or checkerboard)")
+    p.add_argument("--model", default="pinhole-radtan",
+                   choices=["pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8"],
+                   help="camera model, Kalibr's names (default: pinhole-radtan); pinhole-radtan8 "
+                        "= OpenCV's 8-coefficient rational model, an extension written as "
+                        "distortion_model radtan8 that Kalibr itself does NOT read; use it for "
+                        "lenses with strong higher-order radial distortion (on the LifeCam "
+                        "webcam set pinhole-radtan is 1.2 %% off in focal length, radtan8 0.1 %%)")
+    p.add_argument("--out", required=True, help="camchain YAML to write (Kalibr format)")
+    p.add_argument("--report", metavar="DIR", help="write PNG plots and report.json into DIR")
+    p.add_argument("--every", type=int, default=None, metavar="N",
+                   help="examine every N-th frame (default: 1 for image folders; for videos the "
+                        "stride that examines at most --auto-frames frames)")
+    p.add_argument("--auto-frames", type=int, default=150, metavar="N",
+                   help="frames examined by the default video scan (default: 150); videos with "
+                        ">= 60 key frames are scanned by decoding key frames only")
+    p.add_argument("--max-frames", type=int, default=None, metavar="N",
+                   help="stop after examining N frames (default: all)")
+    p.add_argument("--max-views", type=int, default=60,
+                   help="well-spread views kept for the refinement (default: 60)")
+    p.add_argument("--min-views", type=int, default=5,
+                   help="fewer usable views is an error (default: 5)")
+    p.add_argument("--outlier-sigma", type=float, default=4.0,
+                   help="remove corners with |error| > this many sigma per axis [px/px], as "
+                        "Kalibr (default: 4; 0 = keep all)")
+    p.add_argument("--min-views-outlier", type=int, default=20, metavar="N",
+                   help="apply the outlier rule only with more than N views, as Kalibr's option "
+                        "of the same name (default: 20; 0 = always)")
+    p.add_argument("--workers", type=int, default=2, help="detection threads (default: 2)")
+    p.add_argument("--rostopic", default="/cam0/image_raw",
+                   help="rostopic written into the camchain (default: /cam0/image_raw)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args) -> int:
+    from ...calib.calibrate import CalibrationOptions, calibrate_recording
+    from ...calib.report import results_path_for, summary_lines, write_report, write_results_txt
+    from ...core.errors import InputError, VideoError
+    from ...io.kalibr import read_target, write_camchain
+
+    for name in ("every", "max_frames", "max_views", "min_views", "workers", "auto_frames"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+    if args.min_views_outlier < 0:
+        raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
+    target = read_target(args.target)
+    opts = CalibrationOptions(model=args.model, max_views=args.max_views,
+                              min_views=args.min_views, outlier_sigma=args.outlier_sigma,
+                              min_views_outlier=args.min_views_outlier)
+    res = calibrate_recording(args.recording, target, opts, every=args.every,
+                              max_frames=args.max_frames, workers=args.workers,
+                              progress=not args.no_progress and sys.stderr.isatty(),
+                              max_auto_frames=args.auto_frames)
+    out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
+    txt = write_results_txt(results_path_for(out), res, target, args.rostopic)
+    for line in summary_lines(res):
+        print(line)
+    print(f"wrote {out} and {txt}")
+    if args.report:
+        files = write_report(args.report, res, target)
+        print(f"wrote report: {len(files)} files in {args.report}")
+    damage = res.stats.get("damage")
+    if damage:
+        err = VideoError(f"recording damaged ({damage}); calibrated from the "
+                         f"{res.stats['n_frames_examined']} frames read before it",
+                         file=args.recording)
+        print(f"mocap-gt calibrate: warning: {err}", file=sys.stderr)
+        return err.exit_code
+    return 0

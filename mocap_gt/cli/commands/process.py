@@ -1,0 +1,87 @@
+"""Label videos of the tag cube into a BOP dataset (the marker labeller).
+
+INPUT is one video or a folder of videos (sorted by name); video k becomes scene k
+(DATASET/<split>/000001, 000002, ...). Per frame: AprilTag (tag36h11) detection on the
+full-resolution grey image, fused pose of the rig's object in the camera, output frame rectified
+into a distortion-free pinhole camera of --size. Poses in scene_gt.json are in millimetres
+(BOP); everything else in metres, radians and pixels (OpenCV pixel centres).
+
+A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Exit code 4
+when a video failed or was damaged (its frames before the damage are kept), 2 for bad input.
+
+example:
+  mocap-gt process videos/ --camera calib/gopro.yaml --rig rigs/anymal_c_cube.yaml --out dataset
+"""
+from __future__ import annotations
+
+import argparse
+
+
+def _size(s: str) -> tuple[int, int]:
+    try:
+        w, h = s.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {s!r}") from None
+
+
+def add_arguments(p: argparse.ArgumentParser):
+    p.add_argument("input", metavar="INPUT", help="a video file or a folder of videos")
+    p.add_argument("--camera", required=True, metavar="CAMCHAIN",
+                   help="Kalibr camchain YAML of the camera (scaled automatically when calibrated "
+                        "at another resolution of the same aspect ratio)")
+    p.add_argument("--rig", required=True, metavar="RIG", help="rig YAML (tag poses on the cube, object)")
+    p.add_argument("--out", required=True, metavar="DATASET", help="output dataset folder (BOP layout)")
+    p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
+                   help="output image size [px], even numbers (default: 640x480)")
+    p.add_argument("--stride", type=int, default=1, metavar="N",
+                   help="label every N-th frame (default: 1 = every frame)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="videos processed in parallel, one process each (default: 1)")
+    p.add_argument("--fusion", choices=("joint", "average"), default="joint",
+                   help="joint: one PnP over all tag corners (default); average: per-tag poses "
+                        "averaged (the original method)")
+    p.add_argument("--smooth", choices=("none", "rts"), default="none",
+                   help="fixed-interval (RTS) smoothing of the whole track on SE(3), with outlier "
+                        "rejection (default: none; frames labelled from the track itself, e.g. "
+                        "uncertain single faces, are smoothed in either mode)")
+    p.add_argument("--split", default="train", help="BOP split folder name (default: train)")
+    p.add_argument("--image-format", choices=("png", "jpg"), default="png",
+                   help="output frame format (default: png; jpg quality 95)")
+    p.add_argument("--no-masks", action="store_true",
+                   help="do not render masks / scene_gt_info even when the rig has an object model")
+    p.add_argument("--max-hamming", type=int, default=0, metavar="BITS",
+                   help="accept tag detections with up to this many corrected bits (default: 0)")
+    p.add_argument("--mask-method", choices=("raster", "points"), default="raster",
+                   help="raster: the mesh triangles projected and filled, exact silhouettes "
+                        "(default); points: the original work's projection of 20000 sampled "
+                        "surface points dilated by 2 px (for comparison)")
+    p.add_argument("--joint-states", metavar="CSV", default=None,
+                   help="joint positions of the recording (header: a 'frame' column = source-video "
+                        "frame index, or 'time_s' = video timestamp [s], interpolated linearly; then "
+                        "one column per URDF joint [rad or m]; 'frame' wins when both exist): masks "
+                        "of the whole robot, legs included, by forward kinematics. The pose label "
+                        "stays the object frame's. One video as INPUT (default: none = masks of "
+                        "the rig's object links only)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    import sys
+
+    from ...core.errors import ProcessingError
+    from ...marker.process import ProcessOptions, process_videos, summary_table
+
+    opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
+                          smooth=args.smooth, split=args.split, image_format=args.image_format,
+                          masks=not args.no_masks, max_hamming=args.max_hamming,
+                          mask_method=args.mask_method, joint_states=args.joint_states)
+    progress = not args.no_progress and sys.stderr.isatty()
+    results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
+                             progress=progress, log=lambda s: print(s, file=sys.stderr))
+    print(summary_table(results))
+    failed = [r for r in results if r.failed]
+    if failed:
+        raise ProcessingError(f"{len(failed)} of {len(results)} videos failed or were damaged: "
+                              + ", ".join(f"{r.scene} ({r.error or r.damage})" for r in failed))
+    return 0

@@ -1,0 +1,255 @@
+"""The built-in demo: the whole product on synthetic recordings, end to end through the real CLI.
+
+Each stage is a call of ``mocap_gt.cli.main`` with the arguments a user would type, so the demo
+exercises exactly what users run. Figures are read back from the stages' own output files and
+compared with the synthetic truth.
+"""
+from __future__ import annotations
+
+import csv
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..io.bop import list_scenes, load_json, read_scene
+from ..core.errors import ProcessingError
+from ..core.geometry import pose_error
+
+
+@dataclass
+class Stage:
+    name: str
+    argv: list[str]
+    seconds: float = 0.0
+    code: int | None = None
+
+
+@dataclass
+class DemoRun:
+    out: Path
+    stages: list[Stage] = field(default_factory=list)
+    figures: list[tuple[str, str]] = field(default_factory=list)
+    plots: list[tuple[str, Path]] = field(default_factory=list)
+
+    def cli(self, name: str, *argv: str) -> Stage:
+        from . import main
+        st = Stage(name, [str(a) for a in argv])
+        print(f"\n=== [{len(self.stages) + 1}] mocap-gt {' '.join(st.argv)}", flush=True)
+        t0 = time.perf_counter()
+        st.code = main(st.argv)
+        st.seconds = time.perf_counter() - t0
+        self.stages.append(st)
+        if st.code != 0:
+            raise ProcessingError(f"demo stage '{name}' failed with exit code {st.code} "
+                                  f"(command: mocap-gt {' '.join(st.argv)})")
+        return st
+
+    def figure(self, what: str, value: str):
+        self.figures.append((what, value))
+
+
+def _T(flat) -> np.ndarray:
+    return np.asarray(flat, float).reshape(4, 4)
+
+
+def _label_errors(dataset: Path, recordings: dict[int, Path]) -> dict:
+    """Translation [mm] / rotation [deg] errors of the labels of every scene against gt.json,
+    banded by the distance of the object from the camera."""
+    rows = []
+    for scene_dir in list_scenes(dataset):
+        sid = int(scene_dir.name)
+        if sid not in recordings:
+            continue
+        gt = load_json(recordings[sid] / "gt.json", keys_to_int=False)
+        truth = {f["index"]: _T(f["T_cam_object"]) for f in gt["frames"]}
+        sc = read_scene(scene_dir)
+        for im_id in sc.im_ids:
+            if im_id not in truth:
+                continue
+            d = float(np.linalg.norm(truth[im_id][:3, 3]))
+            if im_id in sc.poses:
+                dt, dr = pose_error(sc.poses[im_id], truth[im_id])
+                rows.append((d, dt * 1000, np.degrees(dr), True))
+            else:
+                rows.append((d, np.nan, np.nan, False))
+    out = {}
+    for lo, hi in ((0, 2), (2, 4), (4, 7)):
+        sel = [r for r in rows if lo <= r[0] < hi]
+        lab = [r for r in sel if r[3]]
+        if not sel:
+            continue
+        out[f"{lo}-{hi:g} m"] = {
+            "frames": len(sel), "labelled": len(lab),
+            "median_t_mm": float(np.median([r[1] for r in lab])) if lab else None,
+            "median_r_deg": float(np.median([r[2] for r in lab])) if lab else None,
+            "max_r_deg": float(np.max([r[2] for r in lab])) if lab else None}
+    return out
+
+
+def _write_laser_csv(rec: Path, path: Path, rng, noise_m=0.001, every=3):
+    """What a user with a laser meter at the camera would measure: the distance to the cube
+    centre at some frames, with 1 mm noise."""
+    gt = load_json(rec / "gt.json", keys_to_int=False)
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["frame", "distance_m", "target"])
+        for fr in gt["frames"][::every]:
+            d = np.linalg.norm(_T(fr["T_cam_cube"])[:3, 3]) + rng.normal(0, noise_m)
+            w.writerow([fr["index"], f"{d:.4f}", "cube_center"])
+
+
+def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=15.0, r_sigma_deg=2.0, miss=0.05):
+    """Perturbed 'network' predictions in the BOP results CSV format (R row-major, t in mm)."""
+    from scipy.spatial.transform import Rotation
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
+        for scene_dir in list_scenes(dataset):
+            sc = read_scene(scene_dir)
+            for im_id, T in sorted(sc.poses.items()):
+                if rng.random() < miss:
+                    continue
+                dR = Rotation.from_rotvec(rng.normal(0, np.radians(r_sigma_deg), 3)).as_matrix()
+                R = dR @ T[:3, :3]
+                t = T[:3, 3] * 1000 + rng.normal(0, t_sigma_mm, 3)
+                w.writerow([int(scene_dir.name), im_id, 1, 1.0, " ".join(f"{v:.8f}" for v in R.ravel()),
+                            " ".join(f"{v:.4f}" for v in t), -1])
+
+
+def run_demo(args) -> int:
+    out = Path(args.out).resolve()
+    if out.exists() and not args.keep:
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run = DemoRun(out)
+    rng = np.random.default_rng(args.seed)
+    res = args.resolution
+    t_start = time.perf_counter()
+
+    # 1. calibration recording and calibration
+    cal = out / "calibration_recording"
+    run.cli("synth calibration", "synth", "calibration", "--out", cal, "--resolution", res,
+            "--frames", "120", "--seed", args.seed, "--model", "pinhole-radtan")
+    run.cli("calibrate", "calibrate", cal / "video.mp4", "--target", cal / "target.yaml",
+            "--model", "pinhole-radtan", "--out", out / "calib" / "camera.yaml",
+            "--report", out / "calib" / "report", "--no-progress")
+    _calibration_figures(run, cal / "camchain.yaml", out / "calib" / "camera.yaml")
+
+    # 2. two robot recordings of the same cube, its tags glued up to 3 mm / 2 deg off
+    videos = out / "videos"
+    videos.mkdir(exist_ok=True)
+    recs = {}
+    for i in (1, 2):
+        rec = out / f"robot_recording_{i}"
+        run.cli(f"synth rig {i}", "synth", "rig", "--out", rec, "--resolution", res,
+                "--frames", args.frames, "--seed", args.seed + i, "--placement-error", "3,2",
+                "--placement-seed", args.seed)
+        shutil.copy(rec / "video.mp4", videos / f"walk_{i}.mp4")
+        recs[i] = rec
+    rig = recs[1] / "rig.yaml"
+    cam = out / "calib" / "camera.yaml"
+
+    # 3. tag-bundle self-calibration, then labelling
+    run.cli("rig calibrate", "rig", "calibrate", videos / "walk_1.mp4", videos / "walk_2.mp4",
+            "--camera", cam, "--rig", rig, "--out", out / "rig_calibrated.yaml")
+    nominal = out / "dataset_nominal_rig"
+    run.cli("process (nominal rig)", "process", videos, "--camera", cam, "--rig", rig,
+            "--out", nominal, "--smooth", "rts", "--no-masks", "--no-progress")
+    dataset = out / "dataset"
+    run.cli("process", "process", videos, "--camera", cam, "--rig", out / "rig_calibrated.yaml",
+            "--out", dataset, "--smooth", "rts", "--no-progress")
+    for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset)):
+        for band, e in _label_errors(ds, recs).items():
+            if e["median_t_mm"] is not None:
+                run.figure(f"label error, {name}, {band} (median t / median r / max r)",
+                           f"{e['median_t_mm']:.2f} mm / {e['median_r_deg']:.3f}° / {e['max_r_deg']:.2f}° "
+                           f"({e['labelled']}/{e['frames']} labelled)")
+
+    # 4. split with blurred validation frames, laser check, evaluation, export, coverage
+    run.cli("split", "split", dataset, "--blur-validation", "--rig", rig,
+            "--blur-out", out / "dataset_val_blurred")
+    laser = out / "laser.csv"
+    _write_laser_csv(recs[1], laser, rng)
+    run.cli("verify-laser", "verify-laser", dataset / "train" / "000001", laser, "--rig", rig,
+            "--out", out / "laser_check")
+    rep = load_json(out / "laser_check" / "report.json", keys_to_int=False)
+    run.figure("laser check (1 mm meter noise)", _laser_text(rep))
+    run.plots.append(("laser error vs distance", out / "laser_check" / "laser_error.png"))
+    preds = out / "predictions.csv"
+    _write_predictions(dataset, preds, rng)
+    run.cli("eval", "eval", dataset, preds, "--out", out / "eval.json")
+    ev = load_json(out / "eval.json", keys_to_int=False)
+    run.figure("eval of perturbed predictions (15 mm, 2° noise, 5% missing)", _eval_text(ev))
+    for fmt in ("linemod", "pvnet", "coco"):
+        run.cli(f"export {fmt}", "export", dataset, "--format", fmt, "--out", out / f"export_{fmt}",
+                "--overwrite")
+    run.cli("coverage", "coverage", dataset, "--out", out / "coverage")
+    for p in sorted((out / "coverage").glob("*.png")):
+        run.plots.append((p.stem, p))
+    for p in sorted((out / "calib" / "report").glob("*.png")):
+        run.plots.append((f"calibration: {p.stem}", p))
+
+    total = time.perf_counter() - t_start
+    run.figure("total demo time", f"{total:.0f} s")
+    _print_summary(run)
+    _write_markdown(run)
+    return 0
+
+
+def _calibration_figures(run: DemoRun, true_yaml: Path, est_yaml: Path):
+    from ..io.kalibr import read_camchain
+    true, est = read_camchain(true_yaml), read_camchain(est_yaml)
+    ft, fe = np.array(true.intrinsics[-4:]), np.array(est.intrinsics[-4:])
+    run.figure("calibration focal error fu/fv", f"{100 * (fe[0] / ft[0] - 1):+.3f}% / {100 * (fe[1] / ft[1] - 1):+.3f}%")
+    run.figure("calibration principal point error", f"{fe[2] - ft[2]:+.2f}, {fe[3] - ft[3]:+.2f} px")
+    try:
+        from ..calib.calibrate import model_disagreement
+        run.figure("calibration max model disagreement over the image", f"{model_disagreement(est, true):.3f} px")
+    except ImportError:
+        pass
+
+
+def _laser_text(rep: dict) -> str:
+    o = rep.get("overall", rep)
+    return (f"n={o.get('n')}, bias {o.get('bias_mm', float('nan')):.2f} mm, "
+            f"RMSE {o.get('rmse_mm', float('nan')):.2f} mm, max {o.get('max_abs_mm', float('nan')):.2f} mm")
+
+
+def _eval_text(ev: dict) -> str:
+    acc = ev.get("accuracy", {})
+    parts = [f"ADD<{k}d {100 * v:.1f}%" for k, v in acc.items()]
+    if ev.get("mean_error_mm") is not None:
+        parts.append(f"mean {ev.get('metric', 'add').upper()} {ev['mean_error_mm']:.1f} mm")
+    parts.append(f"{100 * ev.get('missing_share', 0):.0f}% without prediction")
+    return ", ".join(parts)
+
+
+def _print_summary(run: DemoRun):
+    print("\n## mocap-gt demo: where everything is\n")
+    print(f"output folder: {run.out}")
+    print(f"summary with plots: {run.out / 'summary.md'}\n")
+    print("| stage | seconds |\n|---|---:|")
+    for st in run.stages:
+        print(f"| {st.name} | {st.seconds:.1f} |")
+    print("\n| figure | value |\n|---|---|")
+    for k, v in run.figures:
+        print(f"| {k} | {v} |")
+    sys.stdout.flush()
+
+
+def _write_markdown(run: DemoRun):
+    lines = ["# mocap-gt demo summary", "", f"Output folder: `{run.out}`", "", "## Stages", "",
+             "| # | command | seconds |", "|---|---|---:|"]
+    for i, st in enumerate(run.stages, 1):
+        lines.append(f"| {i} | `mocap-gt {' '.join(Path(a).name if '/' in a else a for a in st.argv)}` | {st.seconds:.1f} |")
+    lines += ["", "## Figures", "", "| figure | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in run.figures]
+    lines += ["", "## Plots", ""]
+    for title, p in run.plots:
+        if p.exists():
+            lines += [f"### {title}", "", f"![{title}]({p.relative_to(run.out)})", ""]
+    (run.out / "summary.md").write_text("\n".join(lines) + "\n")

@@ -1,0 +1,203 @@
+"""Video and image-sequence input/output through PyAV (its wheels ship FFmpeg).
+
+Frames are numbered from 0 in decode order; ``time_s`` is the presentation time [s].
+Grey frames are the luma plane (uint8, H x W) read straight from the decoder, without a
+colour conversion; colour frames are BGR uint8 (H x W x 3), OpenCV's order.
+"""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+from typing import Iterator
+
+import av
+import cv2
+import numpy as np
+
+from ..core.errors import VideoError
+
+VIDEO_EXTS = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm"}
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm"}
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    path: str
+    width: int
+    height: int
+    fps: float
+    n_frames: int  # as reported by the container (0 if unknown)
+    codec: str
+
+
+@dataclass(frozen=True)
+class Frame:
+    index: int
+    time_s: float
+    image: np.ndarray  # grey (H, W) uint8 or BGR (H, W, 3) uint8
+
+
+def is_video(path: Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_EXTS
+
+
+def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while b := f.read(chunk):
+            h.update(b)
+    return h.hexdigest()
+
+
+def luma(frame: "av.VideoFrame") -> np.ndarray:
+    """The Y plane as (H, W) uint8 without a colour conversion when the format allows."""
+    if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
+                             "nv12", "gray"):
+        plane = frame.planes[0]
+        buf = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+        return buf[:, : frame.width]
+    return frame.to_ndarray(format="gray")
+
+
+class VideoReader:
+    """Read a video with threaded decoding. Damage after some frames is recorded, not raised.
+
+    >>> r = VideoReader("a.mp4"); for f in r.frames(gray=True): ...; r.damage  # None or a message
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not self.path.exists():
+            raise VideoError("video not found", file=self.path)
+        try:
+            self._container = av.open(str(self.path))
+            self._stream = self._container.streams.video[0]
+        except (av.error.FFmpegError, IndexError) as e:
+            raise VideoError(f"cannot open video ({e})", file=self.path) from None
+        s = self._stream
+        rate = s.average_rate or s.guessed_rate or Fraction(30)
+        cc = s.codec_context
+        self.info = VideoInfo(str(self.path), int(cc.width), int(cc.height), float(rate),
+                              int(s.frames or 0), cc.name)
+        self.damage: str | None = None
+
+    def frames(self, gray: bool = True, stride: int = 1, threads: bool = True,
+               start: int = 0) -> Iterator[Frame]:
+        """Yield frames (every ``stride``-th from ``start``) as grey luma or BGR arrays. Stops at
+        the first decode error, recording it in ``self.damage``."""
+        for idx, t, fr in self.raw_frames(stride=stride, threads=threads, start=start):
+            yield Frame(idx, t, luma(fr) if gray else fr.to_ndarray(format="bgr24"))
+
+    def raw_frames(self, stride: int = 1, threads: bool = True,
+                   start: int = 0) -> Iterator[tuple[int, float, "av.VideoFrame"]]:
+        """Like :meth:`frames` but yield ``(index, time_s, av.VideoFrame)`` without converting,
+        for callers that read the planes themselves (e.g. luma for detection, chroma for a
+        small colour output). Damage is recorded in ``self.damage`` the same way."""
+        s = self._stream
+        if threads:
+            s.thread_type = "AUTO"
+        idx, t = -1, None
+        tb = float(s.time_base) if s.time_base else 1.0 / self.info.fps
+        try:
+            for packet in self._container.demux(s):
+                for fr in packet.decode():
+                    idx += 1
+                    t = float(fr.pts * tb) if fr.pts is not None else idx / self.info.fps
+                    if idx < start or (idx - start) % stride:
+                        continue
+                    yield idx, t, fr
+        except av.error.FFmpegError as e:
+            self.damage = f"decode error after frame {idx}: {e}"
+        if idx < 0 and self.damage is None:
+            self.damage = "no frame could be decoded"
+        elif self.info.n_frames and idx + 1 < self.info.n_frames and self.damage is None:
+            self.damage = f"video ends after {idx + 1} of {self.info.n_frames} frames (truncated?)"
+        elif self.damage is None:
+            self.damage = self.truncation(t)
+
+    def duration_s(self) -> float | None:
+        """Duration [s] the file's header states: the video stream's, else the container's."""
+        s = self._stream
+        if s.duration and s.time_base:
+            return float(s.duration * s.time_base)
+        c = self._container.duration
+        return c / 1e6 if c else None
+
+    def truncation(self, last_t: float | None, slack_frames: float = 1.5) -> str | None:
+        """A damage message when the last decoded frame (time ``last_t`` [s]) ends well before
+        the duration the header states: containers without a frame count (MKV, ...) still
+        state their duration, so a cut-off file is found there. None when it looks complete."""
+        dur = self.duration_s()
+        if last_t is None or not dur or last_t + slack_frames / self.info.fps >= dur:
+            return None
+        return f"video ends at {last_t:.2f} s of the {dur:.2f} s its header states (truncated?)"
+
+    def close(self):
+        self._container.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        self.close()
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Images of a folder sorted by name (Kalibr's nanosecond names sort by time)."""
+    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXTS)
+    if not files:
+        raise VideoError("no images in folder", file=folder)
+    return files
+
+
+def read_image(path: Path, gray: bool = True) -> np.ndarray:
+    """Read an image as uint8 (16-bit input scaled by >> 8)."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise VideoError("cannot read image", file=path)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    if gray and img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    elif not gray and img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return img
+
+
+class VideoWriter:
+    """Write BGR uint8 frames to H.264 (libx264, yuv420p) or another PyAV codec."""
+
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: str = "libx264",
+                 crf: int = 18, preset: str = "veryfast"):
+        self.path = Path(path)
+        if self.path.is_dir():
+            raise VideoError("is a folder; give the video file to write", file=self.path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._c = av.open(str(self.path), "w")
+        except (ValueError, av.error.FFmpegError) as e:  # e.g. "Could not determine output format"
+            raise VideoError(f"cannot create video ({e}); name it .mp4, .mkv or .mov",
+                             file=self.path) from None
+        self._s = self._c.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
+        self._s.width, self._s.height = size
+        self._s.pix_fmt = "yuv420p"
+        if codec in ("libx264", "libx265"):
+            self._s.options = {"crf": str(crf), "preset": preset}
+
+    def write(self, bgr: np.ndarray):
+        fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(bgr), format="bgr24")
+        for p in self._s.encode(fr):
+            self._c.mux(p)
+
+    def close(self):
+        for p in self._s.encode():
+            self._c.mux(p)
+        self._c.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        self.close()

@@ -1,0 +1,490 @@
+"""tag36h11 detection with pupil-apriltags, with region-of-interest tracking for 4K video.
+
+Corners come out in OpenCV's pixel convention (pupil's corners minus 0.5 px: AprilTag puts pixel
+centres at +0.5) and in undistorted normalised coordinates (``camera.normalize``: pupil-apriltags
+knows no lens distortion). Ids that are not in the rig and detections with more corrected bits
+than ``max_hamming`` are dropped.
+
+Speed. A 4K frame is expensive to search for quads (measured, busy machine: ~0.45-0.9 s at
+quad_decimate 2, 2.5-4 s at 1). After a detection the detector predicts where the cube will be
+in the next frame (last corners shifted by their velocity in px/frame), crops a region of
+interest around it (margin ``roi_margin`` x the cube's pixel extent, at least
+``roi_min_margin_px``) and detects there (measured 6-15 ms). The scale follows the largest tag
+of the last frame: big tags are searched decimated (``decimate_px`` px of tag edge per
+decimation step: a neighbouring face seen at a grazing angle must still be found), small ones
+(< ``upsample_below_px``) on a 2x upsampled crop: far away the white quiet zone of a 13 cm tag
+on a 15 cm cube is 1-2 px wide and the quad segmentation merges neighbouring tags; upsampled
+they were found (measured on 4K synth frames: 35-45 px tags next to another face missed at full
+resolution, found 2x upsampled, corner error 0.1-0.3 px). Quads are found on the decimated
+image; ``refine_edges`` fits the edges on the full-resolution image, so corner accuracy does not
+depend on the decimation. When the ROI yields no rig tag the full frame is searched (decimated
+by ``full_decimate``); the last region stays in use for ``keep_lost`` frames. Searches ignore
+image tiles whose grey-level range is below 0.3 x the tracked tags' measured contrast
+(``roi_contrast_frac``): noise forms no quad candidates (pupil 3x cheaper on the regions, a 4K
+full frame 300 -> 20-100 ms, the same detections).
+
+One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector across threads.
+"""
+from __future__ import annotations
+
+import ctypes
+from dataclasses import dataclass
+
+import numpy as np
+
+from .curvature import correct_edge_curvature
+
+
+@dataclass(frozen=True)
+class TagDetection:
+    """One tag. corners_px (4, 2) distorted image [px], OpenCV pixel centres, pupil order
+    (tag's bottom-left, bottom-right, top-right, top-left); corners_norm (4, 2) undistorted
+    normalised coordinates; hamming: corrected bits; decision_margin: pupil's margin."""
+
+    tag_id: int
+    corners_px: np.ndarray
+    corners_norm: np.ndarray
+    hamming: int
+    decision_margin: float
+
+
+def _longest_edge(c: np.ndarray) -> float:
+    """Longest side [px] of a quad c (4, 2)."""
+    return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
+
+
+def _ecc_config(rig, tag):
+    """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
+    when the rig gives the cube's edge, else the official tag image's 1 bit."""
+    from .refine import EccConfig
+
+    quiet = 1.0
+    cube_edge = getattr(rig, "cube_edge", None)
+    if cube_edge:
+        quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
+    return EccConfig(quiet_bits=quiet)
+
+
+@dataclass(frozen=True)
+class DetectStats:
+    """How the last ``detect`` call searched (for logs and the speed measurement)."""
+
+    mode: str                 # "roi" | "roi+dec" (the ROI again, decimated 2x) | "full" | "roi+full"
+    roi: tuple[int, int, int, int] | None   # (x0, y0, x1, y1) [px] of the ROI searched
+    decimate: float           # effective quad decimation (0.5 = the ROI was upsampled 2x)
+
+
+class _QuadThreshParams(ctypes.Structure):
+    """apriltag's ``apriltag_quad_thresh_params`` (``td->qtp``), which pupil-apriltags' ctypes
+    wrapper does not expose. It follows the six fields pupil does declare (nthreads,
+    quad_decimate, quad_sigma, refine_edges, decode_sharpening, debug: 28 bytes)."""
+
+    _fields_ = [("min_cluster_pixels", ctypes.c_int), ("max_nmaxima", ctypes.c_int),
+                ("critical_rad", ctypes.c_float), ("cos_critical_rad", ctypes.c_float),
+                ("max_line_fit_mse", ctypes.c_float), ("min_white_black_diff", ctypes.c_int),
+                ("deglitch", ctypes.c_int)]
+
+
+_QTP_OFFSET = 28
+
+
+def quad_thresh_params(det) -> "_QuadThreshParams | None":
+    """The live ``qtp`` struct of a pupil Detector, or None when its memory does not hold
+    apriltag 3's defaults (another library version: the thresholds are then left alone)."""
+    q = _QuadThreshParams.from_address(ctypes.addressof(det.tag_detector_ptr.contents) + _QTP_OFFSET)
+    ok = (q.min_cluster_pixels == 5 and q.max_nmaxima == 10 and abs(q.max_line_fit_mse - 10.0) < 1e-6
+          and q.min_white_black_diff == 5 and abs(q.cos_critical_rad - np.cos(np.radians(10))) < 1e-6)
+    if not ok:
+        return None
+    q.detector = det   # keeps the C struct's owner alive as long as this view
+    return q
+
+
+def tag_contrast(gray: np.ndarray, corners_px: np.ndarray, tag_id: int) -> float:
+    """White minus black grey level [0-255] of one detected tag36h11: the median of its white
+    cells' centres minus that of its black cells' (the tag's bitmap mapped onto the image by
+    the corners' homography). gray (H, W) uint8; corners_px (4, 2) [px, OpenCV centres, pupil
+    order]. NaN when a cell centre falls outside the image."""
+    import cv2
+
+    from .family import tag36h11_bits
+
+    bits = tag36h11_bits(tag_id)   # InputError for ids outside the family
+    n = bits.shape[0]
+    H = cv2.getPerspectiveTransform(_BITS_SQUARE * n, np.asarray(corners_px, np.float32))
+    p = cv2.perspectiveTransform(_CELL_CENTRES[n][None], H)[0]
+    xi, yi = np.rint(p[:, 0]).astype(np.int64), np.rint(p[:, 1]).astype(np.int64)
+    h, w = gray.shape
+    if xi.min() < 0 or yi.min() < 0 or xi.max() >= w or yi.max() >= h:
+        return float("nan")
+    v = gray[yi, xi].astype(np.float64)
+    b = bits.ravel()
+    return float(np.median(v[b]) - np.median(v[~b]))
+
+
+# the tag square in bit units, pupil corner order (BL, BR, TR, TL of the upright tag; y down)
+_BITS_SQUARE = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+_CELL_CENTRES = {8: np.stack(np.meshgrid(np.arange(8) + 0.5, np.arange(8) + 0.5), -1)
+                 .reshape(-1, 2).astype(np.float32)}
+
+
+def pupil_detector(**kwargs):
+    """A ``pupil_apriltags.Detector`` whose destructor frees in the right order.
+
+    pupil-apriltags' ``Detector.__del__`` destroys the tag family first and the detector after
+    it, but ``apriltag_detector_destroy`` still walks the family's decode tables (use after
+    free): after a frame with many quad candidates this segfaults at garbage collection or at
+    interpreter exit (measured: a 4K noise frame, exit code 139 every time; with this order 0).
+    """
+    import pupil_apriltags
+
+    class _Detector(pupil_apriltags.Detector):
+        def __del__(self):
+            if getattr(self, "tag_detector_ptr", None) is None:
+                return
+            self.libc.apriltag_detector_destroy.restype = None
+            self.libc.apriltag_detector_destroy(self.tag_detector_ptr)
+            self.tag_detector_ptr = None
+            for family, tf in self.tag_families.items():
+                destroy = getattr(self.libc, f"{family}_destroy")
+                destroy.restype = None
+                destroy(tf)
+
+    return _Detector(**kwargs)
+
+
+class TagDetector:
+    """Stateful tag detector for one video (one per thread).
+
+    camera: ``camera.Camera`` of the frames (resolution must match the images).
+    rig: ``rig.Rig``; only its tag ids are reported.
+    max_hamming: reject detections with more corrected bits (pupil corrects up to 2).
+    roi: track the cube with a region of interest (False = always the full frame).
+    full_decimate: quad_decimate of full-frame searches.
+    upsample_below_px: when the largest tag of the last frame is shorter than this [px], the ROI
+        is upsampled 2x (bicubic) and mildly sharpened before detection. 60 px: with the ECC
+        refinement fixing the corners of tags below ``refine_below_px`` on the raw image, the
+        upsampling is only needed to find small tags; measured on two 4K recordings against
+        110 px: detection 12.3 -> 9.5 CPU ms/frame, all frames still labelled, median rotation
+        per band within 0.02 deg of it (all bands <= 0.2 deg).
+    decimate_px: otherwise the ROI is decimated by floor(largest tag edge / decimate_px) [px].
+    max_decimate: cap of the ROI decimation.
+    roi_margin: ROI margin as a fraction of the predicted cube extent [px/px] (0.2 measured
+        ~45 % cheaper than 0.6 at 4K; accuracy moved only within the spread that the ROI's
+        pixel offset alone causes, see the issue notes).
+    roi_min_margin_px: minimum ROI margin [px].
+    keep_lost: frames for which the last region is still searched (growing) after a miss.
+    quad_sigma: Gaussian blur of the segmentation [px] (0 = none).
+    refine_edges: pupil's edge refinement on the full-resolution image.
+    subpix: additionally refine the corners with cv2.cornerSubPix on the full-resolution image.
+        Off by default: measured on rendered tags (960x540, blur 0.5-1.5 px, noise 2), pupil's
+        refine_edges gave 0.085 px median / 0.28 px 90 % corner error, cornerSubPix 1.8 / 3.5 px
+        (a tag corner is an L-corner, where cornerSubPix is biased).
+    decode_sharpening: set in the C struct directly (pupil's constructor truncates it with int()).
+    nthreads: pupil's worker threads.
+    refine: "ecc" (default) or "none": align the tag's bitmap to the image
+        (``refine.refine_tag_ecc``: all interior bit edges fix the corners, not just the four
+        outer edges) for tags whose longest edge is below ``refine_below_px`` [px]; when the
+        alignment is refused the detector's corners are kept. tag36h11 only. The white quiet
+        zone around each tag is (rig cube_edge - tag size) / 2 when the rig gives the cube's
+        edge, else the official image's 1 bit. Measured on three 3840x2160 synthetic
+        recordings (scripts/eval_corners.py, scripts/eval_pose.py): median corner error of
+        30-60 px tags 0.08-0.11 -> 0.05-0.06 px, 60-110 px 0.08-0.18 -> 0.08-0.10 px; median
+        rotation (joint, none and rts) at 3-6 m 0.11-0.28 deg (5 of 12 band figures > 0.2)
+        -> 0.06-0.17 deg, 2-3 m 0.04-0.20 -> 0.03-0.17 deg.
+    refine_below_px: size limit of the refinement [px]: its cost grows with the tag's area
+        (measured ~2 ms per 30-110 px tag in the pipeline, 35-90 ms per 110-300 px tag at full
+        template resolution) and near range gains nothing in pose (1-2 m: 0.03 deg either way).
+    refine_raw_below_px: tags shorter than this [px] are aligned in the raw image, bigger ones
+        in a local undistorted view (``refine_tag_ecc(undistort=...)``). Default: all refined
+        tags raw. Measured on clean4k: raw vs view 0.049 vs 0.047 px median corner error on
+        30-60 px tags, 0.084 vs 0.063 on 60-110 px; 4-6 m median rotation on three recordings
+        0.14 / 0.10 / 0.14 deg raw vs 0.13 / 0.09 / 0.11 view (both well inside 0.2); raw is
+        cheaper (inside the refinement 2.7 vs 3.3 ms/frame on clean4k, measured under load)
+        and the throughput budget of the refinement is ~2 ms/frame. Set it to 0 for accuracy.
+    full_every: while the region of a lost cube is kept (``keep_lost`` frames), the full
+        frame is searched on the first missed frame and then on every ``full_every``-th
+        (1 = every missed frame). Measured on a 600-frame 4K recording: the same 586 frames
+        labelled with 3 as with 1, full-frame searches 18 -> 6 (5 ms/frame less detection).
+    roi_contrast_frac: region searches ignore image tiles whose grey-level range is below this
+        fraction of the dimmest tag's contrast in the last frame (``tag_contrast``; apriltag's
+        ``qtp.min_white_black_diff``, default 5 grey levels, which pupil does not expose): noise
+        and texture then form no quad candidates. Measured on the regions of a 600-frame 4K
+        recording (tag contrast 43-119): pupil 3.35 -> 1.0 s with 0.3, the same tags found with
+        the same corners (bit-identical) at any fraction up to 0.9. A search that finds nothing
+        is repeated at pupil's default before any other fallback, and every
+        ``contrast_reset_every``-th region search uses the default (a face that comes into view
+        much darker than the tracked ones is found there). 0 = always pupil's default.
+    contrast_reset_every: see ``roi_contrast_frac``.
+    full_default_every: full-frame searches use the same threshold, from the contrast of the
+        last tags seen (kept while the cube is lost: it is the footage's, not the frame's); once
+        the region is given up (``keep_lost``), every ``full_default_every``-th full search uses
+        pupil's default (a cube back in much dimmer light). A 4K full frame: ~300 ms at the
+        default, 20-100 ms at the threshold on the synthetic recordings. While the region is
+        kept, the region itself is searched at the default (a blurred tag has less contrast).
+    first_min_diff: before any tag has been seen (no contrast known), the full frame is first
+        searched at this threshold [grey levels], and again at the default when that finds no
+        rig tag (tags of less contrast). 5 = the default only (as is roi_contrast_frac = 0). On
+        the first frames of six 4K recordings the probe returns the default's detections to the bit.
+    curvature: correct the corners not refined by ECC for the lens's edge curvature
+        (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
+        measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
+    """
+
+    def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
+                 full_decimate: float = 2.0, upsample_below_px: float = 60.0,
+                 decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.2,
+                 roi_min_margin_px: int = 32, keep_lost: int = 10, quad_sigma: float = 0.0,
+                 refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
+                 nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
+                 refine_raw_below_px: float = 110.0,
+                 curvature: bool = True, full_every: int = 3, roi_contrast_frac: float = 0.3,
+                 contrast_reset_every: int = 10, full_default_every: int = 3,
+                 first_min_diff: int = 20):
+        if refine not in ("none", "ecc"):
+            raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
+        family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
+        self.camera = camera
+        self.ids = frozenset(int(t.id) for t in rig.tags)
+        self.max_hamming = int(max_hamming)
+        self.roi = bool(roi)
+        self.full_decimate = float(full_decimate)
+        self.upsample_below_px = float(upsample_below_px)
+        self.decimate_px = float(decimate_px)
+        self.max_decimate = float(max_decimate)
+        self.roi_margin = float(roi_margin)
+        self.roi_min_margin_px = int(roi_min_margin_px)
+        self.keep_lost = int(keep_lost)
+        self.subpix = bool(subpix)
+        self.curvature = bool(curvature)
+        self.full_every = max(1, int(full_every))
+        # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
+        self.refine = refine if family == "tag36h11" else "none"
+        self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
+        self.refine_below_px = float(refine_below_px)
+        self.refine_raw_below_px = float(refine_raw_below_px)
+        self._det = pupil_detector(families=family, nthreads=int(nthreads),
+                                   quad_decimate=self.full_decimate, quad_sigma=float(quad_sigma),
+                                   refine_edges=int(bool(refine_edges)))
+        # pupil's constructor applies int() to decode_sharpening: write the struct field
+        self._det.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
+        self._qtp = quad_thresh_params(self._det) if family == "tag36h11" else None
+        self.roi_contrast_frac = float(roi_contrast_frac) if self._qtp is not None else 0.0
+        self.contrast_reset_every = max(1, int(contrast_reset_every))
+        self._contrast: float | None = None   # dimmest tag of the last frame with tags [grey levels]
+        self.full_default_every = max(1, int(full_default_every))
+        self.first_min_diff = int(first_min_diff) if self.roi_contrast_frac > 0 else 5
+        self._n_roi = 0                       # region searches so far
+        self._n_full = 0                      # full-frame searches so far
+        self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
+        self._velocity = np.zeros(2)                        # px / call, of the tags' centroid
+        self._missed = 0                                    # calls since the last detection
+        self.stats: DetectStats | None = None
+
+    def reset(self):
+        """Forget the tracked region (next call searches the full frame)."""
+        self._last = None
+        self._velocity = np.zeros(2)
+        self._missed = 0
+
+    # ---------------------------------------------------------------------------------------
+    def _run(self, img: np.ndarray, scale: float, x0: int = 0, y0: int = 0, min_diff: int = 5) -> list:
+        """Detect in img; scale < 1 decimates the quad search (pupil quad_decimate = 1/scale),
+        scale 2 upsamples the image first; min_diff: apriltag's min_white_black_diff [grey
+        levels]. Returns [(id, corners_px (4, 2), hamming, margin)] in OpenCV pixel centres of
+        the full frame."""
+        import cv2
+
+        if self._qtp is not None:
+            self._qtp.min_white_black_diff = int(min_diff)
+        img = np.ascontiguousarray(img)
+        if scale > 1.0:
+            # upsampling helps the quad segmentation of small tags whose white quiet zone is
+            # only 1-2 px wide (a 13 cm tag on a 15 cm cube); a mild unsharp mask restores the
+            # contrast the lens blur took from those thin gaps
+            blur = cv2.GaussianBlur(img, (0, 0), 1.5)
+            img = cv2.addWeighted(img, 2.0, blur, -1.0, 0)
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_CUBIC)
+            self._det.tag_detector_ptr.contents.quad_decimate = 1.0
+        else:
+            self._det.tag_detector_ptr.contents.quad_decimate = float(1.0 / scale)
+        out = []
+        for d in self._det.detect(img):
+            if d.tag_id not in self.ids or d.hamming > self.max_hamming:
+                continue
+            c = np.asarray(d.corners, float)
+            # pupil centres are at +0.5; cv2.resize maps OpenCV centres x' -> (x' + 0.5)/s - 0.5
+            c = (c / scale - 0.5) if scale > 1.0 else (c - 0.5)
+            out.append((int(d.tag_id), c + np.array([x0, y0], float), int(d.hamming),
+                        float(d.decision_margin)))
+        return out
+
+    def predicted_roi(self, shape) -> tuple[tuple[int, int, int, int], float] | None:
+        """((x0, y0, x1, y1) [px], scale) predicted for the next frame, or None (lost).
+        scale: 2 = upsampled, 1 = full resolution, 1/n = quads searched decimated by n."""
+        if not self._last:
+            return None
+        h, w = shape
+        pts = np.vstack(list(self._last.values())) + self._velocity
+        lo, hi = pts.min(0), pts.max(0)
+        extent = float(max(hi - lo))
+        m = (max(self.roi_margin * extent, self.roi_min_margin_px) * (1.0 + 0.5 * self._missed)
+             + float(np.abs(self._velocity).max()))
+        x0, y0 = int(max(0, np.floor(lo[0] - m))), int(max(0, np.floor(lo[1] - m)))
+        x1, y1 = int(min(w, np.ceil(hi[0] + m))), int(min(h, np.ceil(hi[1] + m)))
+        if x1 - x0 < 16 or y1 - y0 < 16:
+            return None
+        longest = max(_longest_edge(c) for c in self._last.values())
+        if longest < self.upsample_below_px:
+            return (x0, y0, x1, y1), 2.0
+        dec = float(np.clip(np.floor(longest / self.decimate_px), 1.0, self.max_decimate))
+        return (x0, y0, x1, y1), 1.0 / dec
+
+    def detect(self, gray: np.ndarray) -> list[TagDetection]:
+        """Tags in one frame. gray (H, W) uint8 at the camera's resolution."""
+        gray = np.asarray(gray)
+        if gray.ndim != 2 or gray.dtype != np.uint8:
+            raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
+        pred = self.predicted_roi(gray.shape) if self.roi else None
+        raw, mode, scale = self._search(gray, pred)
+        roi = pred[0] if pred is not None else None
+        # one detection per id (the larger decision margin wins)
+        best: dict[int, tuple] = {}
+        for r in raw:
+            if r[0] not in best or r[3] > best[r[0]][3]:
+                best[r[0]] = r
+        raw = [best[k] for k in sorted(best)]
+        if self.subpix and raw:
+            raw = [(i, self._subpix(gray, c), h, m) for i, c, h, m in raw]
+        refined = []
+        for tid, c, ham, margin in raw:
+            xy = None
+            edge = _longest_edge(c)
+            if self.refine == "ecc" and edge < self.refine_below_px:
+                c, xy = self._refine_ecc(gray, tid, c, edge)
+            refined.append([tid, c, xy, ham, margin])
+        # the others: pupil's straight-edge corners corrected for the lens's edge curvature
+        # (all tags of the frame in one call; see mocap_gt.tags.curvature)
+        todo = [r for r in refined if r[2] is None]
+        if todo:
+            if self.curvature:
+                cs, xys = correct_edge_curvature(self.camera, np.array([r[1] for r in todo]))
+            else:
+                cs = np.array([r[1] for r in todo])
+                xys = self.camera.normalize(cs.reshape(-1, 2))[0].reshape(-1, 4, 2)
+            for r, c, xy in zip(todo, cs, xys):
+                r[1], r[2] = c, xy
+        dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
+                if np.all(np.isfinite(xy))]
+        if self.roi_contrast_frac > 0 and dets:
+            cs = [tag_contrast(gray, d.corners_px, d.tag_id) for d in dets]
+            cs = [c for c in cs if np.isfinite(c)]
+            self._contrast = min(cs) if cs else None
+        self._track(dets)
+        self.stats = DetectStats(mode, roi, 1.0 / scale)
+        return dets
+
+    def _search(self, gray: np.ndarray, pred) -> tuple[list, str, float]:
+        """The search cascade of one frame: the predicted region (``pred`` from
+        ``predicted_roi``, None = lost) at the contrast threshold, again at pupil's default, again
+        decimated 2x, then the full frame. Returns (raw detections of ``_run``, mode, scale)."""
+        raw = []
+        mode, scale = "full", 1.0 / self.full_decimate
+        if pred is not None:
+            (x0, y0, x1, y1), scale = pred
+            crop = gray[y0:y1, x0:x1]
+            thr = self._roi_threshold()
+            raw = self._run(crop, scale, x0, y0, min_diff=thr)
+            mode = "roi"
+            if not raw and thr > 5:
+                raw = self._run(crop, scale, x0, y0)   # pupil's default threshold
+            if not raw and scale > 0.5:
+                # the same region decimated 2x before the full frame (~300 ms at 4K): a
+                # motion-blurred small tag that the upsampled search misses is often found
+                # there (measured on a 4K recording: 40 px tags moving 40 px/frame)
+                scale = 0.5
+                raw = self._run(crop, scale, x0, y0)
+                mode = "roi+dec"
+        if not raw and (pred is None or self._missed % self.full_every == 0):
+            # a full-frame search costs ~300 ms at 4K (30x a region): while the region is still
+            # kept (a few frames after the tags were last seen), only every full_every-th
+            # missed frame searches the whole frame
+            if pred is not None:
+                mode = "roi+full"
+            scale = 1.0 / self.full_decimate
+            self._n_full += 1
+            # once the region is given up, every full_default_every-th search at the default
+            keep = pred is not None or self._n_full % self.full_default_every
+            thr = self._contrast_threshold() if keep else 5
+            if self._contrast is None and self.first_min_diff > 5:
+                # no tag seen yet (the first frame): a search at a moderate threshold first,
+                # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
+                raw = self._run(gray, scale, min_diff=self.first_min_diff)
+            if not raw:
+                raw = self._run(gray, scale, min_diff=thr)
+        return raw, mode, scale
+
+    def _contrast_threshold(self) -> int:
+        """min_white_black_diff [grey levels] from the last tags' contrast (5 = pupil's default:
+        no contrast known, or the threshold turned off)."""
+        if self.roi_contrast_frac <= 0 or self._contrast is None:
+            return 5
+        return int(max(5, np.floor(self.roi_contrast_frac * self._contrast)))
+
+    def _roi_threshold(self) -> int:
+        """min_white_black_diff [grey levels] of the next region search (5 = pupil's default)."""
+        self._n_roi += 1
+        if self._missed or self._n_roi % self.contrast_reset_every == 0:
+            return 5
+        return self._contrast_threshold()
+
+    def _track(self, dets: list[TagDetection]):
+        if not dets:
+            # keep searching around the last place for a few frames (blur, a tag edge-on)
+            self._missed += 1
+            if self._missed > self.keep_lost:
+                self.reset()
+            return
+        new = {d.tag_id: d.corners_px for d in dets}
+        common = [i for i in new if i in self._last] if self._last else []
+        if common:
+            # also after a miss or a full-frame search: the displacement since the tags were
+            # last seen, per frame (with zero velocity after every reacquisition the region
+            # lagged behind a fast tag, missed it again and forced a full search every frame)
+            self._velocity = np.mean([new[i].mean(0) - self._last[i].mean(0) for i in common], 0) / (
+                self._missed + 1)
+        # else: other tags than before (the cube turned a new face to the camera): their
+        # centroid jumps, so the last velocity is kept (set to zero, the region stayed put while
+        # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
+        # after a face change)
+        self._last = new
+        self._missed = 0
+
+    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
+        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
+        edge: longest side of c [px]."""
+        from .refine import refine_tag_ecc
+        from .family import tag36h11_bits
+
+        r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
+                           undistort=edge >= self.refine_raw_below_px,
+                           config=self._ecc_config[tag_id])
+        if r is None:
+            return c, None
+        return r.corners_px, r.corners_norm
+
+    @staticmethod
+    def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """cv2.cornerSubPix on the full-resolution image; window ~1/8 of the tag edge."""
+        import cv2
+
+        edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min())
+        win = int(np.clip(edge / 8.0, 2, 10))
+        pts = c.astype(np.float32).reshape(-1, 1, 2).copy()
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
+        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), crit)
+        out = pts.reshape(4, 2).astype(float)
+        # cornerSubPix may wander to another corner on a blurred image: keep the pupil corner then
+        bad = np.linalg.norm(out - c, axis=1) > max(1.5, 0.1 * edge)
+        out[bad] = c[bad]
+        return out

@@ -1,0 +1,358 @@
+"""Export a BOP dataset to the layouts other training code reads.
+
+* ``linemod``: the DenseFusion "Linemod_preprocessed" layout EfficientPose's Linemod generator reads:
+  ``data/<XX>/rgb/0000.png``, ``mask/0000.png`` (foreground exactly 255), ``gt.yml``, ``info.yml``,
+  ``train.txt`` / ``test.txt`` (stems), ``models/obj_<XX>.ply`` + ``models/models_info.yml``; mm.
+  The generator finds a mask by replacing "rgb" with "mask" in the whole image path, so an output
+  path containing "rgb" anywhere else is refused (``allow_rgb_path`` only warns).
+* ``pvnet``: clean-pvnet's custom layout: ``rgb/{i}.jpg``, ``mask/{i}.png``, ``pose/pose{i}.npy``
+  (3x4 [R|t], metres), ASCII ``model.ply`` (metres), ``camera.txt`` (K), ``diameter.txt`` (m);
+  frames 0..N-1 without gaps.
+* ``coco``: COCO instance annotations (boxes, uncompressed RLE masks of mask_visib) referencing the
+  dataset's images; ``file_name`` is relative to the dataset folder (``image_root`` in ``info``).
+
+Only labelled frames are exported. Train/test membership comes from BOP target lists
+(``DATASET/train_targets.json`` / ``val_targets.json`` by default, see ``mocap-gt split``).
+Output is built in a temporary sibling folder and renamed when complete.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..io import bop
+from ..core.errors import InputError
+from ..io.png import write_png
+
+FORMATS = ("linemod", "pvnet", "coco")
+
+
+@dataclass(frozen=True)
+class ExportFrame:
+    """One labelled frame. K (3, 3) [px]; T_cam_object (4, 4) [m]; part 'train' | 'test'."""
+
+    split: str
+    scene_id: int
+    im_id: int
+    rgb: Path
+    mask: Path | None          # mask_visib if present, else mask; None = no mask
+    K: np.ndarray
+    T_cam_object: np.ndarray
+    part: str
+
+
+def _read_target_keys(path: Path) -> set:
+    lst = bop.load_json(path, keys_to_int=False)
+    if not isinstance(lst, list):
+        raise InputError("target list must be a JSON list", file=path)
+    keys = set()
+    for n, t in enumerate(lst):
+        try:
+            keys.add((t.get("split"), int(t["scene_id"]), int(t["im_id"])))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise InputError("entry needs scene_id and im_id", file=path, key=f"[{n}]") from None
+    return keys
+
+
+def collect_frames(dataset: Path, split: str | None = None, train_targets: Path | None = None,
+                   test_targets: Path | None = None) -> list[ExportFrame]:
+    """Labelled frames of the dataset, each marked train or test.
+
+    Default target lists: DATASET/train_targets.json and val_targets.json when both exist (then only
+    the listed frames are exported); otherwise every labelled frame is 'train'.
+    """
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise InputError("dataset folder not found", file=dataset)
+    if train_targets is None and test_targets is None:
+        a, b = dataset / "train_targets.json", dataset / "val_targets.json"
+        if a.exists() and b.exists():
+            train_targets, test_targets = a, b
+    tr = _read_target_keys(train_targets) if train_targets else None
+    te = _read_target_keys(test_targets) if test_targets else set()
+    scenes = bop.list_scenes(dataset, split)
+    if not scenes:
+        raise InputError("no scenes found" + (f" in split folder '{split}'" if split else ""), file=dataset)
+
+    def member(keys, sp, sid, im):
+        return (sp, sid, im) in keys or (None, sid, im) in keys
+
+    out, seen = [], set()
+    for sd in scenes:
+        try:
+            sid = int(sd.name)
+        except ValueError:
+            raise InputError("scene folder name is not a number", file=sd) from None
+        sc = bop.read_scene(sd)
+        for im in sorted(sc.poses):
+            if member(te, sd.parent.name, sid, im):
+                part = "test"
+            elif tr is None or member(tr, sd.parent.name, sid, im):
+                part = "train"
+            else:
+                continue
+            m = None
+            for visib in (True, False):
+                p = sc.mask_path(im, visib)
+                if p.exists():
+                    m = p
+                    break
+            out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], sc.poses[im], part))
+            seen.add((sd.parent.name, sid, im))
+    if split is None:  # every listed target must be a labelled frame of the dataset
+        seen_any_split = {k[1:] for k in seen}
+        for path, keys in ((train_targets, tr or set()), (test_targets, te)):
+            for sp, sid, im in sorted(keys, key=lambda k: (str(k[0]), k[1], k[2])):
+                if (sp, sid, im) not in seen and not (sp is None and (sid, im) in seen_any_split):
+                    raise InputError(f"target scene {sid} image {im} is not a labelled frame of "
+                                     f"{dataset}", file=path)
+    if not out:
+        raise InputError("no labelled frames to export", file=dataset)
+    return out
+
+
+def _load_mask(f: ExportFrame) -> np.ndarray:
+    """(H, W) bool silhouette of a frame (any non-zero pixel = object)."""
+    if f.mask is None:
+        raise InputError("no mask for a labelled frame (render masks first: `mocap-gt model masks`)",
+                         file=f.rgb.parent.parent / "mask_visib", frame=f.im_id)
+    m = cv2.imread(str(f.mask), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise InputError("cannot read mask", file=f.mask, frame=f.im_id)
+    return m > 0
+
+
+def _read_rgb(f: ExportFrame) -> np.ndarray:
+    img = cv2.imread(str(f.rgb), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError("cannot read image", file=f.rgb, frame=f.im_id)
+    return img
+
+
+def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
+    """(vertices (N, 3) [mm], faces (M, 3), models_info entry with extents [mm], PLY path)."""
+    from .evaluate import load_model_mesh
+
+    pts, faces, info = load_model_mesh(dataset)
+    info = dict(info)
+    lo, hi = pts.min(0), pts.max(0)
+    for k, v in zip(("min_x", "min_y", "min_z"), lo):
+        info.setdefault(k, float(v))
+    for k, v in zip(("size_x", "size_y", "size_z"), hi - lo):
+        info.setdefault(k, float(v))
+    return pts, faces, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
+
+
+class _Staging:
+    """Build output in a temporary sibling folder; rename over ``out`` only when complete.
+
+    ``with _Staging(...) as st:`` fills ``st.dir``; leaving the block normally commits, an
+    exception removes the temporary folder."""
+
+    def __init__(self, out: Path, overwrite: bool, dataset: Path | None = None):
+        self.out = Path(out)
+        if dataset is not None:
+            o, d = self.out.resolve(), Path(dataset).resolve()
+            if o == d or o in d.parents or d in o.parents:
+                # --overwrite would replace (part of) the input dataset
+                raise InputError("output folder must be outside the input dataset "
+                                 f"{dataset}", file=self.out, key="--out")
+        if self.out.exists() and any(self.out.iterdir()) and not overwrite:
+            raise InputError("output folder exists and is not empty (use --overwrite)", file=self.out)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.dir = Path(tempfile.mkdtemp(dir=self.out.parent, prefix="." + self.out.name + ".tmp"))
+        os.chmod(self.dir, 0o755)  # mkdtemp creates 0700; the renamed output keeps the mode
+
+    def commit(self):
+        old = None
+        if self.out.exists():
+            old = self.out.with_name("." + self.out.name + ".old")
+            if old.exists():
+                shutil.rmtree(old)
+            os.replace(self.out, old)
+        os.replace(self.dir, self.out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+    def abort(self):
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            try:
+                self.commit()
+            except BaseException:
+                self.abort()
+                raise
+        else:
+            self.abort()
+
+
+def _yaml_dump(path: Path, data):
+    import yaml
+    with open(path, "w") as f:
+        yaml.safe_dump(data, f, default_flow_style=None, sort_keys=True, width=2147483647)
+
+
+def _bbox_xywh_inclusive(mask: np.ndarray) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def check_linemod_path(out: Path, allow: bool = False):
+    """EfficientPose replaces 'rgb' by 'mask' in the whole image path: refuse paths with 'rgb'."""
+    for p in {str(Path(out)), str(Path(out).resolve())}:
+        if "rgb" in p:
+            msg = (f"output path contains 'rgb' ({p}): EfficientPose's Linemod generator replaces every "
+                   "'rgb' in the image path by 'mask' and would not find the masks")
+            if not allow:
+                raise InputError(msg + " (choose another path or pass --allow-rgb-path)", file=out)
+            warnings.warn(msg)
+
+
+def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: int = 1,
+                   overwrite: bool = False, allow_rgb_path: bool = False) -> dict:
+    """Write the Linemod_preprocessed layout. Returns {'n_train', 'n_test', 'map': [...]}."""
+    check_linemod_path(out, allow_rgb_path)
+    if not 1 <= obj_id <= 99:
+        raise InputError(f"object id must be 1..99 for the XX folder, got {obj_id}", key="--obj-id")
+    _, _, info, ply = _model_info(dataset)
+    with _Staging(out, overwrite, dataset) as st:
+        d = st.dir / "data" / f"{obj_id:02d}"
+        (d / "rgb").mkdir(parents=True)
+        (d / "mask").mkdir()
+        digits = max(4, len(str(len(frames) - 1)))
+        gt, cam, parts, mapping = {}, {}, {"train": [], "test": []}, []
+        for n, f in enumerate(frames):
+            stem = f"{n:0{digits}d}"
+            img = _read_rgb(f)
+            m = _load_mask(f)
+            if m.shape != img.shape[:2]:
+                raise InputError(f"mask size {m.shape[::-1]} differs from the image {img.shape[1::-1]}",
+                                 file=f.mask, frame=f.im_id)
+            if not m.any():
+                raise InputError("mask is empty for a labelled frame", file=f.mask, frame=f.im_id)
+            if n == 0 and abs(img.shape[1] * 3 - img.shape[0] * 4) > 4:
+                warnings.warn(f"images are {img.shape[1]}x{img.shape[0]}: EfficientPose's Linemod generator "
+                              "assumes the 640/480 aspect ratio (image_aspect_ratio)")
+            if f.rgb.suffix.lower() == ".png":
+                shutil.copy2(f.rgb, d / "rgb" / f"{stem}.png")
+            else:
+                write_png(d / "rgb" / f"{stem}.png", img)
+            write_png(d / "mask" / f"{stem}.png", m)
+            T = f.T_cam_object
+            gt[n] = [{"cam_R_m2c": [float(v) for v in T[:3, :3].reshape(-1)],
+                      "cam_t_m2c": [float(v) * 1000.0 for v in T[:3, 3]],
+                      "obj_bb": _bbox_xywh_inclusive(m), "obj_id": int(obj_id)}]
+            cam[n] = {"cam_K": [float(v) for v in f.K.reshape(-1)], "depth_scale": 1.0}
+            parts[f.part].append(stem)
+            mapping.append({"index": n, "split": f.split, "scene_id": f.scene_id, "im_id": f.im_id, "part": f.part})
+        _yaml_dump(d / "gt.yml", gt)
+        _yaml_dump(d / "info.yml", cam)
+        for part in ("train", "test"):
+            (d / f"{part}.txt").write_text("".join(s + "\n" for s in parts[part]))
+        (st.dir / "models").mkdir()
+        shutil.copy2(ply, st.dir / "models" / f"obj_{obj_id:02d}.ply")
+        keys = ("diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z")
+        _yaml_dump(st.dir / "models" / "models_info.yml", {int(obj_id): {k: float(info[k]) for k in keys}})
+        bop.save_json(st.dir / "export_map.json", {"format": "linemod", "frames": mapping}, int_keys_sorted=False)
+    return {"n_train": len(parts["train"]), "n_test": len(parts["test"]), "map": mapping}
+
+
+def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: bool = False,
+                 jpg_quality: int = 95) -> dict:
+    """Write clean-pvnet's custom layout (metres). All frames, numbered 0..N-1."""
+    import trimesh
+
+    K0 = frames[0].K
+    for f in frames:
+        if not np.allclose(f.K, K0, rtol=0, atol=1e-9):
+            raise InputError("PVNet's camera.txt holds one K but the frames' cam_K differ "
+                             f"(scene {f.scene_id} image {f.im_id})", key="cam_K")
+    pts, faces, info, _ = _model_info(dataset)
+    with _Staging(out, overwrite, dataset) as st:
+        for sub in ("rgb", "mask", "pose"):
+            (st.dir / sub).mkdir()
+        mapping = []
+        for n, f in enumerate(frames):
+            m = _load_mask(f)
+            if f.rgb.suffix.lower() in (".jpg", ".jpeg"):
+                shutil.copy2(f.rgb, st.dir / "rgb" / f"{n}.jpg")
+            else:
+                cv2.imwrite(str(st.dir / "rgb" / f"{n}.jpg"), _read_rgb(f), [cv2.IMWRITE_JPEG_QUALITY, jpg_quality])
+            write_png(st.dir / "mask" / f"{n}.png", m)
+            np.save(st.dir / "pose" / f"pose{n}.npy", np.asarray(f.T_cam_object[:3, :4], np.float64))
+            mapping.append({"index": n, "split": f.split, "scene_id": f.scene_id, "im_id": f.im_id})
+        mesh = trimesh.Trimesh(pts / 1000.0, faces, process=False)
+        mesh.export(st.dir / "model.ply", encoding="ascii")
+        np.savetxt(st.dir / "camera.txt", K0)
+        (st.dir / "diameter.txt").write_text(f"{float(info['diameter']) / 1000.0:.9g}\n")
+        bop.save_json(st.dir / "export_map.json", {"format": "pvnet", "frames": mapping}, int_keys_sorted=False)
+    return {"n": len(frames), "map": mapping}
+
+
+def rle_encode(mask: np.ndarray) -> dict:
+    """Uncompressed COCO RLE of a (H, W) bool mask: run lengths over the column-major (Fortran)
+    flattening, the first run counting zeros (0 when the first pixel is set). Written by hand so
+    pycocotools stays optional; numpy run-length via the change points."""
+    m = np.asarray(mask, bool)
+    flat = m.reshape(-1, order="F").astype(np.int8)
+    change = np.flatnonzero(np.diff(flat)) + 1
+    bounds = np.concatenate([[0], change, [flat.size]])
+    counts = np.diff(bounds).tolist()
+    if flat.size and flat[0] == 1:
+        counts = [0] + counts
+    return {"counts": [int(c) for c in counts], "size": [int(m.shape[0]), int(m.shape[1])]}
+
+
+def rle_decode(rle: dict) -> np.ndarray:
+    """Inverse of rle_encode: (H, W) bool."""
+    H, W = rle["size"]
+    vals = np.zeros(len(rle["counts"]), bool)
+    vals[1::2] = True
+    flat = np.repeat(vals, rle["counts"])
+    if flat.size != H * W:
+        raise InputError(f"RLE counts sum to {flat.size}, expected {H * W}")
+    return flat.reshape((H, W), order="F")
+
+
+def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: bool = False,
+                category: str = "object") -> dict:
+    """Write COCO instance annotations: OUT/train.json (+ OUT/val.json when test frames exist)."""
+    dataset = Path(dataset)
+    with _Staging(out, overwrite, dataset) as st:
+        root = os.path.relpath(dataset.resolve(), Path(out).resolve())
+        result, skipped = {}, []
+        for part, name in (("train", "train"), ("test", "val")):
+            fs = [f for f in frames if f.part == part]
+            if not fs and part == "test":
+                continue
+            images, anns = [], []
+            for f in fs:
+                m = _load_mask(f)
+                H, W = m.shape
+                img_id = len(images) + 1
+                images.append({"id": img_id, "file_name": f.rgb.resolve().relative_to(dataset.resolve()).as_posix(),
+                               "width": int(W), "height": int(H), "scene_id": f.scene_id, "im_id": f.im_id})
+                if not m.any():
+                    skipped.append({"scene_id": f.scene_id, "im_id": f.im_id})
+                    continue
+                anns.append({"id": len(anns) + 1, "image_id": img_id, "category_id": bop.OBJ_ID, "iscrowd": 0,
+                             "area": int(m.sum()), "bbox": _bbox_xywh_inclusive(m), "segmentation": rle_encode(m)})
+            doc = {"info": {"description": "mocap_gt export", "image_root": root},
+                   "licenses": [], "categories": [{"id": bop.OBJ_ID, "name": category, "supercategory": category}],
+                   "images": images, "annotations": anns}
+            bop.save_json(st.dir / f"{name}.json", doc, int_keys_sorted=False)
+            result[name] = {"images": len(images), "annotations": len(anns)}
+        result["skipped_empty_masks"] = skipped
+    return result
