@@ -54,6 +54,7 @@ import numpy as np
 from .. import __version__
 from ..io.bop import install_scene
 from ..core.errors import InputError, MocapGtError, ProcessingError, VideoError
+from ..io.gopro import inspect_footage
 from ..io.video import VIDEO_EXTS, VideoReader, is_video, luma, sha256_file
 
 MANIFEST = "manifest.json"
@@ -71,6 +72,7 @@ class ProcessOptions:
     work's projected surface samples); joint_states: path of a joint-states CSV (``frame`` or
     ``time_s`` column + one column per URDF joint, rad or m) -> masks of the whole robot (every
     URDF link, legs by forward kinematics); the pose label stays the object frame's (the base).
+    allow_stabilised: label GoPro footage whose image the camera stabilised (refused otherwise).
     """
 
     size: tuple[int, int] = (640, 480)
@@ -83,6 +85,7 @@ class ProcessOptions:
     max_hamming: int = 0
     mask_method: str = "raster"
     joint_states: str | None = None
+    allow_stabilised: bool = False
 
     def __post_init__(self):
         w, h = self.size
@@ -219,6 +222,8 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
         d["mask_method"] = options.mask_method
     if d.pop("joint_states") is not None:
         d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
+    if d.pop("allow_stabilised"):
+        d["allow_stabilised"] = True
     h.update(json.dumps(d, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -544,8 +549,12 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         # the rectification tables (~70 ms) are built beside the detector set-up; the writer
         # threads wait for them at their first frame
         rect_future = pool.submit(FrameRectifier, cam, out_cam)
+        # GoPro metadata + the checks that the calibration applies (InputError before the loop)
+        gopro_future = pool.submit(inspect_footage, video, camera_file,
+                                   allow_stabilised=options.allow_stabilised)
         detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
         tracker = PoseTracker(cam, rig, method=options.fusion)
+        gopro, gopro_warnings = gopro_future.result()
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
         js_time = js if js is not None and js.key == "time_s" else None
@@ -607,7 +616,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
             raise rect_future.exception()
         if wr.error is not None:
             raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
-        warnings: list[str] = [mask_msg] if mask_msg else []
+        warnings: list[str] = ([mask_msg] if mask_msg else []) + gopro_warnings
         cpu.update(wr.cpu_s)
         t_loop, p_loop = time.perf_counter(), time.process_time()
 
@@ -658,6 +667,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         "output_camera": {"K": [float(v) for v in np.asarray(out_cam.K).reshape(-1)],
                           "resolution": list(size)},
         "options": options.to_dict(), "mocap_gt_version": __version__,
+        "gopro": gopro.to_json([e.frame for e in estimates]) if gopro is not None else None,
     }
     if options.joint_states:
         js_path = Path(options.joint_states)
@@ -830,7 +840,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
 
     Checks all inputs before any work starts: InputError for a missing input/camera/rig, a bad
-    rig, or a video whose aspect ratio differs from the calibration. Videos that cannot be
+    rig, a video whose aspect ratio differs from the calibration, or GoPro footage the
+    calibration does not apply to (``io.gopro.check_footage``: stabilised, SuperView/HyperView,
+    another lens mode or sensor crop than the calibration recording's). Videos that cannot be
     decoded (or only partly) are reported in their VideoResult; the caller decides the exit code
     (``any(r.failed for r in results)``). Scenes finished by an earlier run with the same inputs
     are skipped (``skipped=True``).
@@ -859,6 +871,7 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     for i, v in enumerate(videos):
         try:
             with VideoReader(v) as r:
+                inspect_footage(v, camera_file, allow_stabilised=options.allow_stabilised)
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
                 if js is not None and js.key == "frame":

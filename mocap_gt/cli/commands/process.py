@@ -63,6 +63,10 @@ def add_arguments(p: argparse.ArgumentParser):
                         "of the whole robot, legs included, by forward kinematics. The pose label "
                         "stays the object frame's. One video as INPUT (default: none = masks of "
                         "the rig's object links only)")
+    p.add_argument("--allow-stabilised", action="store_true",
+                   help="label GoPro footage recorded with HyperSmooth / electronic stabilisation "
+                        "(refused by default: the camera rotates and crops each frame, so the "
+                        "calibration does not hold; errors grow with the rotation)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -75,7 +79,8 @@ def run(args) -> int:
     opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
                           smooth=args.smooth, split=args.split, image_format=args.image_format,
                           masks=not args.no_masks, max_hamming=args.max_hamming,
-                          mask_method=args.mask_method, joint_states=args.joint_states)
+                          mask_method=args.mask_method, joint_states=args.joint_states,
+                          allow_stabilised=args.allow_stabilised)
     progress = not args.no_progress and sys.stderr.isatty()
     results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
                              progress=progress, log=lambda s: print(s, file=sys.stderr))
