@@ -350,6 +350,23 @@ def write_calibration_sidecar(camchain: str | Path, meta: GoProMetadata,
     return path
 
 
+def summary_lines(meta: GoProMetadata) -> list[str]:
+    """Human-readable lines of the settings that decide whether a calibration applies (for
+    results-cam.txt and the console)."""
+    def f(v, fmt):
+        return "unknown" if v is None else format(v, fmt)
+
+    mode = "unknown" if meta.lens_mode is None else f"{meta.lens_mode_name} (VFOV {meta.lens_mode})"
+    stab = {True: "on", False: "off", None: "unknown"}[meta.stabilised]
+    if meta.eis_applied:
+        stab += f" (EISA {meta.eis_applied})"
+    return [f"  camera: {meta.camera or 'unknown'}, firmware {meta.firmware or 'unknown'}",
+            f"  lens mode: {mode}, diagonal field of view {f(meta.fov_diag_deg, '.2f')} deg",
+            "  sensor read-out time: " + ("unknown" if meta.readout_s is None
+                                          else f"{meta.readout_s * 1000:.2f} ms"),
+            f"  stabilisation: {stab}"]
+
+
 def read_calibration_sidecar(camchain: str | Path) -> CalibrationRecording | None:
     """The sidecar of a camchain, None when there is none. ConfigError when malformed."""
     path = sidecar_path_for(camchain)

@@ -10,6 +10,11 @@ Exit codes: 0 ok; 2 bad input (missing file, bad target YAML, unreadable video) 
 the video is damaged part-way: the frames before the damage are used, the results written and
 the damage reported; 3 calibration impossible (no target, too few views).
 
+A GoPro video's settings (lens mode, field of view, sensor read-out time, resolution) are written
+to <out>-gopro.yaml beside the camchain and listed in results-cam.txt; `mocap-gt process`
+refuses videos recorded in another lens mode or sensor crop. Stabilised (HyperSmooth) and
+SuperView/HyperView recordings are refused.
+
 Example:
   mocap-gt calibrate gopro.mp4 --target calib/targets/aprilgrid_6x6_83mm.yaml \\
       --model pinhole-radtan --out calib/gopro.yaml --report calib/gopro_report
@@ -53,6 +58,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=2, help="detection threads (default: 2)")
     p.add_argument("--rostopic", default="/cam0/image_raw",
                    help="rostopic written into the camchain (default: /cam0/image_raw)")
+    p.add_argument("--allow-stabilised", action="store_true",
+                   help="calibrate from GoPro footage recorded with HyperSmooth / electronic "
+                        "stabilisation (refused by default: each frame is rotated and cropped)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -69,6 +77,7 @@ def run(args) -> int:
     if args.min_views_outlier < 0:
         raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
     target = read_target(args.target)
+    gopro = _gopro_recording(args.recording, args.allow_stabilised)
     opts = CalibrationOptions(model=args.model, max_views=args.max_views,
                               min_views=args.min_views, outlier_sigma=args.outlier_sigma,
                               min_views_outlier=args.min_views_outlier)
@@ -78,9 +87,10 @@ def run(args) -> int:
                               max_auto_frames=args.auto_frames)
     out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
     txt = write_results_txt(results_path_for(out), res, target, args.rostopic)
+    sidecar = _write_gopro_sidecar(out, txt, gopro, res.camera.resolution)
     for line in summary_lines(res):
         print(line)
-    print(f"wrote {out} and {txt}")
+    print(f"wrote {out} and {txt}" + (f" and {sidecar}" if sidecar else ""))
     if args.report:
         files = write_report(args.report, res, target)
         print(f"wrote report: {len(files)} files in {args.report}")
@@ -92,3 +102,33 @@ def run(args) -> int:
         print(f"mocap-gt calibrate: warning: {err}", file=sys.stderr)
         return err.exit_code
     return 0
+
+
+def _gopro_recording(recording, allow_stabilised: bool):
+    """GoProMetadata of a GoPro video recording (None otherwise), after refusing stabilised
+    (unless allowed) and SuperView/HyperView footage; warnings go to stderr."""
+    from pathlib import Path
+
+    from ...io.gopro import check_footage, read_gopro_metadata
+
+    if not Path(recording).is_file():
+        return None
+    meta = read_gopro_metadata(recording)
+    for w in check_footage(meta, recording, allow_stabilised=allow_stabilised):
+        print(f"mocap-gt calibrate: warning: {recording}: {w}", file=sys.stderr)
+    return meta
+
+
+def _write_gopro_sidecar(camchain, results_txt, meta, resolution):
+    """<out>-gopro.yaml + lines in results-cam.txt for a GoPro recording; otherwise remove a
+    sidecar left by an earlier calibration to the same --out (it would describe another one)."""
+    from ...io.gopro import sidecar_path_for, summary_lines, write_calibration_sidecar
+
+    if meta is None:
+        sidecar_path_for(camchain).unlink(missing_ok=True)
+        return None
+    path = write_calibration_sidecar(camchain, meta, resolution)
+    with open(results_txt, "a") as f:
+        f.write(f"\nGoPro recording (mocap-gt, from the video's metadata; also in {path.name}):\n"
+                + "\n".join(summary_lines(meta)) + "\n")
+    return path
