@@ -333,11 +333,13 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     cannot be set up). Raises mocap_gt errors for bad inputs, ProcessingError when the runner
     fails on valid input."""
     from mocap_gt.core.errors import InputError, ProcessingError
-    from mocap_gt.marker.process import camera_for_video, load_camera, load_rig_file
+    from mocap_gt.io.kalibr import load_camera
+    from mocap_gt.marker.inputs import camera_for_video
+    from mocap_gt.marker.rig import load_rig
     from mocap_gt.io.video import VideoReader
 
     camera = load_camera(Path(camera_file))
-    rig = load_rig_file(Path(rig_file))
+    rig = load_rig(Path(rig_file))
     with VideoReader(video) as r:
         info = r.info
     camera = camera_for_video(camera, (info.width, info.height), Path(video))

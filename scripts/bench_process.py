@@ -45,7 +45,10 @@ import numpy as np
 
 from mocap_gt.core import geometry as geo
 from mocap_gt.io.bop import read_scene
-from mocap_gt.marker.process import ProcessOptions, load_camera, load_rig_file, process_video
+from mocap_gt.io.kalibr import load_camera
+from mocap_gt.marker.options import ProcessOptions
+from mocap_gt.marker.pipeline import process_video
+from mocap_gt.marker.rig import load_rig
 from mocap_gt.io.video import VideoReader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -92,7 +95,7 @@ def import_stages() -> float:
 def run_process(video: Path, camera_file: Path, rig_file: Path, work: Path, opts: ProcessOptions) -> dict:
     """process_video as ``mocap-gt process`` runs it (the input hash is not timed: the CLI
     computes it once per video before the work)."""
-    camera, rig = load_camera(camera_file), load_rig_file(rig_file)
+    camera, rig = load_camera(camera_file), load_rig(rig_file)
     scene_dir = work / "scene"
     shutil.rmtree(scene_dir, ignore_errors=True)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -419,7 +422,7 @@ def main(argv=None) -> int:
             ap.error("--video needs --camera and --rig")
     gt = json.loads(Path(gt_file).read_text()) if gt_file and Path(gt_file).exists() else None
     camera = load_camera(camera_file)
-    rig = load_rig_file(rig_file)
+    rig = load_rig(rig_file)
     with VideoReader(video) as r:
         info = r.info
 

@@ -400,7 +400,7 @@ def part1b() -> dict:
 def part2(rec: Path, max_frames: int | None) -> dict:
     from eval_pose import load_gt, true_tag_poses
     from mocap_gt.tags.detect import TagDetector, _longest_edge
-    from mocap_gt.marker.fusion import joint_pnp
+    from mocap_gt.core.pnp import joint_pnp
     from mocap_gt.core.geometry import invert, pose_error
     from mocap_gt.io.kalibr import read_camchain
     from mocap_gt.marker.rig import load_rig

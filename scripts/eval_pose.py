@@ -37,7 +37,7 @@ def load_gt(rec: Path):
 def rec_camera(rec: Path):
     """(REC's true camera at the video's resolution, (width, height) of REC/video.mp4)."""
     from mocap_gt.io.kalibr import read_camchain
-    from mocap_gt.marker.process import camera_for_video
+    from mocap_gt.marker.inputs import camera_for_video
     from mocap_gt.io.video import VideoReader
 
     camera = read_camchain(rec / "camchain.yaml")
@@ -118,7 +118,8 @@ def _detector_options(spec: str) -> dict:
 
 
 def run_track(dets, camera, rig, method, smooth):
-    from mocap_gt.marker.fusion import PoseTracker, resolve_backward
+    from mocap_gt.marker.fusion import PoseTracker
+    from mocap_gt.marker.passes import resolve_backward
     from mocap_gt.marker.smooth import smooth_track
 
     tr = PoseTracker(camera, rig, method=method)

@@ -7,7 +7,9 @@ from scipy.spatial.transform import Rotation
 from mocap_gt.core import geometry as geo
 from mocap_gt.core.camera import pinhole_camera
 from mocap_gt.tags.detect import TagDetection
-from mocap_gt.marker.fusion import PoseTracker, joint_pnp, planar_pnp, resolve_backward
+from mocap_gt.core.pnp import joint_pnp, planar_pnp
+from mocap_gt.marker.fusion import PoseTracker
+from mocap_gt.marker.passes import resolve_backward
 from mocap_gt.marker.rig import Rig, cube_tags
 
 CAM = pinhole_camera(1800.0, 1798.0, 1925.3, 1071.8, (3840, 2160))
@@ -248,7 +250,7 @@ def test_far_single_face_labelled_from_the_track_without_flips():
 
 
 def test_every_gate_in_use_is_documented():
-    from mocap_gt.marker.fusion import GATE_REASONS, GATES
+    from mocap_gt.marker.track import GATE_REASONS, GATES
     from mocap_gt.marker.smooth import smooth_track
 
     truth, ests = _far_swing(n=60)
@@ -265,7 +267,7 @@ def test_pose_covariance_jacobian_matches_finite_differences():
     """The analytic Jacobian in pose_covariance equals central differences of the residuals in
     the (dtheta, dt) left perturbation."""
     from mocap_gt.core import geometry as geo
-    from mocap_gt.marker.fusion import _perturb, _residuals, pose_covariance
+    from mocap_gt.core.pnp import perturb as _perturb, pose_covariance, residuals as _residuals
 
     rng = np.random.default_rng(7)
     for _ in range(5):

@@ -20,7 +20,9 @@ from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.core.camera import output_camera
 from mocap_gt.cli import main
 from mocap_gt.io.kalibr import read_camchain, write_camchain
-from mocap_gt.marker.process import FrameRectifier, ProcessOptions, input_hash, list_videos
+from mocap_gt.core.rectify import FrameRectifier
+from mocap_gt.marker.inputs import input_hash, list_videos
+from mocap_gt.marker.options import ProcessOptions
 from mocap_gt.io.video import VideoReader, sha256_file
 
 
@@ -512,7 +514,7 @@ def test_render_mask_info_equals_full_canvas_mask_info(case):
     """_render_mask hands mask_info only the silhouette's block of the canvas: the numbers must
     be those of the whole canvas (truncated parts included in bbox_obj / px_count_all)."""
     from mocap_gt.io.bop import mask_info
-    from mocap_gt.marker.process import _render_mask
+    from mocap_gt.marker.masks import _render_mask
 
     rng = np.random.default_rng(3)
     size = (64, 48)

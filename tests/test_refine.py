@@ -16,7 +16,7 @@ from mocap_gt.marker.rig import Rig, cube_tags
 from mocap_gt.synth.render import Patch, Renderer, UniformTexture, tag_texture
 from mocap_gt.synth.rig import _cube_faces
 from mocap_gt.tags.family import tag36h11_bits
-from mocap_gt.synth.trajectory import look_at
+from mocap_gt.core.geometry import look_at
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 # GoPro-like distortion on a small image (the tag edges bow by ~1 px over 200 px near the corners)

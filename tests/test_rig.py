@@ -117,17 +117,27 @@ def test_save_keeps_relative_urdf_and_package_paths(tmp_path):
     assert load_rig(out).object == rig.object
 
 
-def test_unknown_keys_are_kept_with_a_warning(tmp_path):
+def test_unknown_keys_are_errors_by_default(tmp_path):
+    # a typo such as ``mout:`` must stop every command that reads the rig, not only process
+    p = _rig(tmp_path, ISSUE_FORM + "camera_hint: {fps: 60}\n")
+    with pytest.raises(ConfigError, match="camera_hint"):
+        load_rig(p)
+    q = _rig(tmp_path, ISSUE_FORM.replace("mount:", "mout:") if "mount:" in ISSUE_FORM else ISSUE_FORM + "mout: {}\n")
+    with pytest.raises(ConfigError, match="mout"):
+        load_rig(q)
+
+
+def test_unknown_keys_are_kept_with_a_warning_when_lenient(tmp_path):
     p = _rig(tmp_path, ISSUE_FORM + "camera_hint: {fps: 60}\nnotes: glued 2026-01-05\n")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        rig = load_rig(p)
+        rig = load_rig(p, strict=False)
     msgs = [str(w.message) for w in caught]
     assert any("unknown key 'camera_hint'" in m and str(p) in m for m in msgs), msgs
     assert any("unknown key 'notes'" in m for m in msgs), msgs
     assert rig.extra == {"camera_hint": {"fps": 60}, "notes": "glued 2026-01-05"}
     with pytest.warns(UserWarning):
-        back = load_rig(save_rig(rig, tmp_path / "o.yaml"))
+        back = load_rig(save_rig(rig, tmp_path / "o.yaml"), strict=False)
     assert back.extra == rig.extra
 
 

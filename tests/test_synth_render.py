@@ -13,7 +13,7 @@ from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.calibration import target_texture
 from mocap_gt.synth.render import BLACK, AprilGridTexture, BitsTexture, CheckerboardTexture, Mesh, Patch, Renderer, UniformTexture, fibonacci_offsets, lattice_texture, tag_texture
 from mocap_gt.synth.rig import _cube_faces
-from mocap_gt.synth.trajectory import look_at
+from mocap_gt.core.geometry import look_at
 
 ROOT = Path(__file__).resolve().parents[1]
 # strongly distorted lenses of every model (small images keep the ray caches cheap)

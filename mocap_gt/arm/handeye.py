@@ -273,7 +273,7 @@ def observe_target(image: np.ndarray, camera, target, detector=None, min_points:
     TargetObservation, rms [px]) or None when fewer than ``min_points`` corners are found.
     """
     from ..calib.target_detect import TargetDetector
-    from ..marker.fusion import joint_pnp, planar_pnp
+    from ..core.pnp import joint_pnp, planar_pnp
     det = (detector or TargetDetector(target)).detect(image)
     if det.n_points < min_points:
         return None

@@ -114,7 +114,7 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     from scipy.spatial.transform import Rotation
 
     from ..tags.detect import TagDetector
-    from ..marker.fusion import joint_pnp, planar_pnp
+    from ..core.pnp import joint_pnp, planar_pnp
     from .handeye import TargetObservation, _reproj_residuals
     det = TagDetector(camera, rig, roi=False)
     first = _tag_corners(frames[0][0], rig, det)

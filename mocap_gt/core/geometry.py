@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import warnings
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -71,14 +72,55 @@ def T_to_xyz_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T[:3, 3].copy(), R_to_quat_wxyz(T[:3, :3])
 
 
+def so3_exp(w) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector w (3,) [rad], or matrices (N, 3, 3) of (N, 3).
+    The one SO(3) exponential of the package: one rotation by cv2.Rodrigues (~10x faster than
+    scipy's Rotation for a single rotation, which matters at several calls per frame), several
+    by scipy (vectorised)."""
+    w = np.asarray(w, np.float64)
+    if w.ndim == 1 or w.shape == (3, 1):
+        return cv2.Rodrigues(w.reshape(3, 1))[0]
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def so3_log(R) -> np.ndarray:
+    """Rotation vector (3,) [rad] of a rotation matrix (3, 3), or (N, 3) of (N, 3, 3): the
+    inverse of :func:`so3_exp` (angle in [0, pi])."""
+    R = np.asarray(R, np.float64)
+    if R.ndim == 2:
+        return cv2.Rodrigues(np.ascontiguousarray(R))[0].ravel()
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def scaled_rotation(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """exp(s * log(R1 R0^T)) (3, 3): the rotation R0 -> R1 (left, e.g. camera frame) scaled by s,
+    for constant-rate inter- and extrapolation (s in units of the R0 -> R1 interval)."""
+    return so3_exp(s * so3_log(R1 @ R0.T))
+
+
 def T_from_rvec(rvec, tvec) -> np.ndarray:
     """4x4 transform from an OpenCV Rodrigues vector (3,) [rad] and translation (3,) [m]."""
-    return make_T(Rotation.from_rotvec(np.asarray(rvec, float).reshape(3)).as_matrix(), tvec)
+    return make_T(so3_exp(np.asarray(rvec, float).reshape(3)), np.ravel(tvec))
 
 
 def T_to_rvec(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rvec (3,) [rad], tvec (3,) [m]) of a 4x4 transform, as OpenCV's solvePnP returns."""
-    return Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3].copy()
+    return so3_log(T[:3, :3]), T[:3, 3].copy()
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """T_world_cam (4, 4) of an OpenCV camera (x right, y down, z forward) at ``eye`` (3,) [m]
+    looking at ``target`` (3,) [m], image "up" (-y) towards ``up`` (3,) (world); the one look_at
+    of the package (T_cam_world is ``invert(look_at(...))``)."""
+    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:  # looking along up: any x
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_T(np.stack([x, y, z], axis=1), eye)
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -87,6 +129,11 @@ def rotation_angle(R: np.ndarray) -> float:
     c = (np.trace(R) - 1.0) / 2.0
     s = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     return float(np.arctan2(s, c))
+
+
+def relative_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Angle [rad] of the rotation between two rotation matrices (3, 3), in [0, pi]."""
+    return rotation_angle(Ra.T @ Rb)
 
 
 def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:

@@ -410,3 +410,12 @@ def read_target(path: str | Path) -> AprilGridTarget | CheckerboardTarget:
 def write_target(target: AprilGridTarget | CheckerboardTarget, path: str | Path) -> Path:
     """Write a target YAML with Kalibr's keys."""
     return _dump_yaml(target.to_kalibr(), Path(path))
+
+
+def load_camera(path: Path):
+    """cam0 of a Kalibr camchain YAML; InputError when the file is missing or malformed."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("camera file not found", file=path)
+    return read_camchain(path)
+

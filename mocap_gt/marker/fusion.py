@@ -17,7 +17,7 @@ it is *decisively* better: ``(RSS_2 - RSS_1) / sigma^2 > decisive_chi2`` (RSS in
 units, sigma^2 the corner noise variance). Otherwise the candidate nearest to the rotation
 predicted from the previous frames' motion is taken; without usable history the frame is marked
 ambiguous and left unlabelled, keeping both hypotheses for a backward pass
-(:func:`resolve_backward`).
+(:func:`passes.resolve_backward`).
 
 Gating (``PoseEstimate.gate``): ``"ok"``, ``"no-tags"``, ``"ambiguous"``, ``"reproj"`` (RMS
 reprojection error above ``max_reproj_px`` even after dropping the worst tag), ``"jump"``
@@ -26,7 +26,7 @@ reprojection error above ``max_reproj_px`` even after dropping the worst tag), `
 ``"outlier"`` (rejected by the smoother's Mahalanobis gate); described in ``GATE_REASONS``.
 "uncertain" and "ambiguous" are the tracker's per-frame verdicts, not final: such a frame keeps
 its hypotheses (translation good, rotation poorly fixed or two-fold), and the post-pass
-:func:`resolve_backward` labels it from the track (:func:`label_from_track`: the hypothesis
+:func:`passes.resolve_backward` labels it from the track (:func:`passes.label_from_track`: the hypothesis
 chosen along the track, the rotation fused with the neighbouring frames by covariance;
 ``ambiguous``/``smoothed`` record it). Only a frame whose track has no frame that decides the
 ambiguity, or whose track-fused rotation is still too uncertain, stays unlabelled.
@@ -38,193 +38,23 @@ matrix of the corner residuals. The smoother (``smooth.py``) weights frames with
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import itertools
+from dataclasses import astuple, dataclass, replace
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ..core import geometry as geo
+from ..core import pnp
+from .track import Hypothesis, PoseEstimate, rot_std
 
-GATE_REASONS: dict[str, str] = {
-    "ok": "labelled (by this frame's own fit, or -- ``ambiguous``/``smoothed`` set -- by the track: "
-          "the hypothesis chosen by the motion, with the track-fused pose when the frame alone "
-          "does not determine the rotation)",
-    "no-tags": "no detection of a rig tag in the frame (never labelled, not even by the smoother)",
-    "ambiguous": "two or more minima of the reprojection error fit comparably well (planar two-fold "
-                 "ambiguity) and no motion history (forwards, backwards or along the smoothed "
-                 "track) decides between them",
-    "reproj": "RMS reprojection error above max_reproj_px even after leaving one tag out",
-    "jump": "the pose moved faster than max_speed / max_rate from the motion prediction",
-    "uncertain": "the rotation standard deviation is above the limit (a small far single face) "
-                 "and the track could not support it: tracker output before the backward pass, or "
-                 "left so when the smoothed rotation is still too uncertain",
-    "outlier": "rejected by the smoother's Mahalanobis gate (inconsistent with the track)",
-}
-"""Why a frame is (un)labelled: ``PoseEstimate.gate`` -> description (the quality file's ``gate``)."""
-GATES = tuple(GATE_REASONS)
-
-
-@dataclass(frozen=True)
-class PoseEstimate:
-    """Pose of one frame. T_* are (4, 4) [m]; ``None`` = unlabelled (see ``gate``)."""
-
-    frame: int
-    time_s: float
-    T_cam_object: np.ndarray | None
-    T_cam_cube: np.ndarray | None
-    tags_used: tuple[int, ...]
-    reproj_rms_px: float
-    ambiguous: bool
-    gate: str
-    # optional additions (not in the original contract)
-    cov: np.ndarray | None = None              # (6, 6) [rad, m]^2 of T_cam_cube, see module doc
-    hypotheses: tuple["Hypothesis", ...] = ()  # competing minima (best first), for the smoother
-    smoothed: bool = False
-    max_tag_px: float = 0.0                    # longest edge of the largest tag used [px]
-    T_object_cube: np.ndarray | None = field(default=None, repr=False)  # (4, 4) the rig's
-
-
-@dataclass(frozen=True)
-class Hypothesis:
-    """One local minimum of a frame's reprojection error: T_cam_cube (4, 4) [m], its RSS excess
-    over the best minimum in units of the corner noise variance (chi^2, 0 for the best) and its
-    covariance (6, 6) (see module doc)."""
-
-    T_cam_cube: np.ndarray
-    dchi2: float
-    cov: np.ndarray
-
-
-# ----------------------------------------------------------------------------- PnP building blocks
-
-_LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 50, 1e-14)
 _COPLANAR_COS = np.cos(np.radians(5.0))   # tags whose normals are within 5 deg share a face
-
-
-def _residuals(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
-    """Normalised reprojection residuals (2N,) of obj (N, 3) [m] under T (4, 4) vs norm (N, 2)."""
-    p = geo.transform_points(T, obj)
-    z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
-    return (p[:, :2] / z[:, None] - norm).ravel()
-
-
-def _rss(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> float:
-    """Residual sum of squares [normalised units^2] of :func:`_residuals`."""
-    r = _residuals(T, obj, norm)
-    return float(r @ r)
-
-
-def _scaled_motion(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
-    """exp(s * log(R1 R0^T)): the rotation R0 -> R1 (camera frame) scaled by s, for
-    constant-rate extrapolation (s in units of the R0 -> R1 interval; negative = backwards)."""
-    return Rotation.from_rotvec(s * Rotation.from_matrix(R1 @ R0.T).as_rotvec()).as_matrix()
-
-
-def _rodrigues(v: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) of a rotation vector (3,) [rad] (cv2.Rodrigues: ~10x faster than
-    scipy's Rotation for a single rotation, which matters at several calls per frame)."""
-    return cv2.Rodrigues(np.asarray(v, np.float64).reshape(3, 1))[0]
-
-
-def _rvec(R: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.ascontiguousarray(R, np.float64))[0].ravel()
-
-
-def _T(rvec, tvec) -> np.ndarray:
-    return geo.make_T(_rodrigues(rvec), np.ravel(tvec))
-
-
-def _perturb(T: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """T with the left rotation perturbation d[:3] [rad] (camera frame) and translation d[3:] [m]."""
-    out = T.copy()
-    out[:3, :3] = _rodrigues(d[:3]) @ T[:3, :3]
-    out[:3, 3] = T[:3, 3] + d[3:]
-    return out
-
-
-def pose_covariance(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, sigma2: float) -> np.ndarray:
-    """Covariance (6, 6) of the pose T (4, 4) fitted to obj (N, 3) / norm (N, 2), corner noise
-    variance sigma2 [normalised units^2]: sigma2 * (J^T J)^-1 with J the Jacobian of the
-    residuals in the (dtheta, dt) parametrisation of the module doc (see :func:`_perturb`),
-    analytic: for p = R X + t, d p / d dtheta = -[R X]_x, d p / d dt = I, and the residual
-    (p_x / p_z, p_y / p_z) has d/dp = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]."""
-    RX = np.asarray(obj, float) @ T[:3, :3].T
-    p = RX + T[:3, 3]
-    z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
-    n = len(p)
-    D = np.zeros((n, 2, 3))
-    D[:, 0, 0] = D[:, 1, 1] = 1.0 / z
-    D[:, 0, 2] = -p[:, 0] / z ** 2
-    D[:, 1, 2] = -p[:, 1] / z ** 2
-    skew = np.zeros((n, 3, 3))          # -[RX]_x
-    skew[:, 0, 1], skew[:, 0, 2] = RX[:, 2], -RX[:, 1]
-    skew[:, 1, 0], skew[:, 1, 2] = -RX[:, 2], RX[:, 0]
-    skew[:, 2, 0], skew[:, 2, 1] = RX[:, 1], -RX[:, 0]
-    J = np.concatenate([D @ skew, D], axis=2).reshape(2 * n, 6)
-    try:
-        return sigma2 * np.linalg.inv(J.T @ J)
-    except np.linalg.LinAlgError:
-        return np.eye(6) * 1e6
-
-
-def refine_lm(T: np.ndarray, obj: np.ndarray, norm: np.ndarray) -> np.ndarray:
-    """Levenberg-Marquardt refinement (cv2.solvePnPRefineLM, K = I) of T_cam_cube (4, 4)."""
-    rvec = _rvec(T[:3, :3]).reshape(3, 1)
-    tvec = T[:3, 3].reshape(3, 1).copy()
-    rvec, tvec = cv2.solvePnPRefineLM(obj.astype(np.float64), norm.astype(np.float64), np.eye(3),
-                                      None, rvec, tvec, _LM_CRITERIA)
-    return _T(rvec, tvec)
-
-
-def joint_pnp(obj: np.ndarray, norm: np.ndarray, T_init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
-    """One PnP over all corners: obj (N, 3) [m] in the cube frame, norm (N, 2) undistorted
-    normalised image coordinates. SQPnP (global) then LM; with ``T_init`` (4, 4) LM starts there
-    instead. Returns (T_cam_cube (4, 4), residual sum of squares [normalised units^2])."""
-    obj = np.ascontiguousarray(obj, np.float64).reshape(-1, 3)
-    norm = np.ascontiguousarray(norm, np.float64).reshape(-1, 2)
-    if T_init is None:
-        ok, rvec, tvec = cv2.solvePnP(obj, norm, np.eye(3), None, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            raise ValueError("SQPnP failed")
-        T_init = _T(rvec, tvec)
-    T = refine_lm(T_init, obj, norm)
-    return T, _rss(T, obj, norm)
-
-
-def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray, float]]:
-    """Both IPPE solutions for coplanar points obj_plane (N, 3) with z = 0 [m] (the plane's
-    frame). Uses SOLVEPNP_IPPE_SQUARE for one square tag (4 points in IPPE order is not required
-    here: the generic SOLVEPNP_IPPE takes any coplanar layout). Returns [(T_cam_plane, RSS), ...]
-    sorted by RSS (normalised units^2)."""
-    obj_plane = np.ascontiguousarray(obj_plane, np.float64).reshape(-1, 3)
-    norm = np.ascontiguousarray(norm, np.float64).reshape(-1, 2)
-    n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj_plane, norm, np.eye(3), None,
-                                            flags=cv2.SOLVEPNP_IPPE)
-    out = []
-    for rv, tv in zip(rvecs[:n], tvecs[:n]):
-        T = _T(rv, tv)
-        if T[2, 3] <= 0:
-            continue
-        out.append((T, _rss(T, obj_plane, norm)))
-    return sorted(out, key=lambda x: x[1])
-
-
-def _rot_std(cov: np.ndarray | None) -> float:
-    """Largest standard deviation [rad] of the rotation part of a pose covariance (6, 6)."""
-    if cov is None:
-        return float("inf")
-    return float(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0)))
-
-
-def _rot_angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    return geo.rotation_angle(Ra.T @ Rb)
 
 
 def _same_minimum(T: np.ndarray, U: np.ndarray) -> bool:
     """Two poses (4, 4) [m] are the same minimum of the reprojection error: within 0.5 deg and
     1 mm per metre of T's depth (at least 1 mm)."""
-    return bool(_rot_angle(T[:3, :3], U[:3, :3]) <= np.radians(0.5)
+    return bool(geo.relative_angle(T[:3, :3], U[:3, :3]) <= np.radians(0.5)
                 and np.linalg.norm(T[:3, 3] - U[:3, 3]) <= 1e-3 * max(1.0, T[2, 3]))
 
 
@@ -244,32 +74,47 @@ class _Obs:
     per_tag: tuple         # ((id, obj (4,3), norm (4,2), px (4,2)), ...)
 
 
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of :class:`PoseTracker` (see the module doc for the gates)."""
+
+    method: str = "joint"                           # "joint" (one PnP over all corners) | "average"
+    corner_sigma_px: float = 0.3                    # assumed corner noise [px] (floor of the per-frame estimate)
+    max_reproj_px: float = 3.0                      # gate on the RMS reprojection error [px]
+    decisive_chi2: float = 25.0                     # a candidate wins without history when better by this many sigma^2
+    max_speed: float = 5.0                          # plausible object speed relative to the camera [m/s]
+    max_rate: float = float(np.radians(720.0))      # plausible rotation rate relative to the camera [rad/s]
+    history_s: float = 0.5                          # how old the last pose may be to serve as a prediction [s]
+    reset_after: int = 5                            # consecutive gated frames after which the history is dropped
+    max_hyp_chi2: float = 100.0                     # hypotheses kept within this chi^2 of the best minimum
+    max_rot_std: float | None = float(np.radians(1.0))  # largest rotation std of a labelled frame [rad] (None: no limit)
+    multi_face_shortcut: bool = True                # >= 2 faces and SQPnP = predicted minimum: skip the planar flips
+
+    def __post_init__(self):
+        if self.method not in ("joint", "average"):
+            raise ValueError(f"unknown fusion method {self.method!r}")
+
+
 class PoseTracker:
     """Frame-by-frame pose of the object from tag detections; keeps the recent motion to resolve
     ambiguities and gate jumps. One tracker per video (stateful), frames in time order.
 
     camera: ``camera.Camera`` (its focal length converts normalised residuals to px).
     rig: ``rig.Rig`` (tag poses on the cube, T_object_cube).
-    method: "joint" or "average".
-    corner_sigma_px: assumed corner noise [px] (floor of the per-frame estimate).
-    max_reproj_px: gate on the RMS reprojection error [px].
-    decisive_chi2: a candidate wins without history when its RSS is lower by this many sigma^2.
-    max_speed [m/s], max_rate [rad/s]: plausible motion of the object relative to the camera.
-    max_rot_std: largest rotation standard deviation [rad] of a labelled frame (None = no limit).
-    history_s: how old the last pose may be to serve as a prediction [s].
-    multi_face_shortcut: with two or more faces seen and SQPnP's pose equal to the minimum the
-        prediction converges to (0.5 deg, 1 mm per m), skip the search of the faces' planar
-        flips. Measured on four 4K recordings: tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same
-        frames labelled, poses within 34 um / 1.5e-4 deg of the full search (LM stopping).
+    method: overrides ``config.method`` when given; config: :class:`TrackerConfig`, keyword
+    overrides replace its fields. ``multi_face_shortcut`` measured on four 4K recordings:
+    tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same frames labelled, poses within 34 um /
+    1.5e-4 deg of the full search (LM stopping).
     """
 
-    def __init__(self, camera, rig, method: str = "joint", *, corner_sigma_px: float = 0.3,
-                 max_reproj_px: float = 3.0, decisive_chi2: float = 25.0,
-                 max_speed: float = 5.0, max_rate: float = np.radians(720.0),
-                 history_s: float = 0.5, reset_after: int = 5, max_hyp_chi2: float = 100.0,
-                 max_rot_std: float | None = np.radians(1.0), multi_face_shortcut: bool = True):
-        if method not in ("joint", "average"):
-            raise ValueError(f"unknown fusion method {method!r}")
+    def __init__(self, camera, rig, method: str | None = None, config: TrackerConfig | None = None,
+                 **overrides):
+        if method is not None:
+            overrides["method"] = method
+        c = replace(config or TrackerConfig(), **overrides)
+        self.config = c
+        (method, corner_sigma_px, max_reproj_px, decisive_chi2, max_speed, max_rate, history_s,
+         reset_after, max_hyp_chi2, max_rot_std, multi_face_shortcut) = astuple(c)
         self.camera = camera
         self.rig = rig
         self.method = method
@@ -310,7 +155,7 @@ class PoseTracker:
             return T1
         s = (time_s - t1) / (t1 - t0)
         # constant velocity in the camera frame: rotation and translation extrapolated
-        return geo.make_T(_scaled_motion(T0[:3, :3], T1[:3, :3], s) @ T1[:3, :3],
+        return geo.make_T(geo.scaled_rotation(T0[:3, :3], T1[:3, :3], s) @ T1[:3, :3],
                           T1[:3, 3] + s * (T1[:3, 3] - T0[:3, 3]))
 
     def reset(self):
@@ -359,11 +204,11 @@ class PoseTracker:
         """Local minima of the joint reprojection error: [(T_cam_cube, RSS)], sorted, deduplicated."""
         cands = []
         try:
-            cands.append(joint_pnp(obs.obj, obs.norm))
+            cands.append(pnp.joint_pnp(obs.obj, obs.norm))
         except (ValueError, cv2.error):
             pass
         groups = self._faces(obs)
-        pred = joint_pnp(obs.obj, obs.norm, T_init=T_pred) if T_pred is not None else None
+        pred = pnp.joint_pnp(obs.obj, obs.norm, T_init=T_pred) if T_pred is not None else None
         if (self.multi_face_shortcut and len(groups) >= 2 and pred is not None and cands
                 and _same_minimum(cands[0][0], pred[0])):
             # two or more faces, and the global solution is the minimum the motion predicts:
@@ -376,11 +221,11 @@ class PoseTracker:
             obj_plane[:, 2] = 0.0
             norm = np.vstack([obs.per_tag[i][2] for i in g])
             try:
-                sols = planar_pnp(obj_plane, norm)
+                sols = pnp.planar_pnp(obj_plane, norm)
             except cv2.error:
                 continue
             for T_cam_plane, _ in sols:
-                cands.append(joint_pnp(obs.obj, obs.norm, T_init=T_cam_plane @ T_plane_cube))
+                cands.append(pnp.joint_pnp(obs.obj, obs.norm, T_init=T_cam_plane @ T_plane_cube))
         if pred is not None:
             cands.append(pred)
         cands = [c for c in cands if np.all(geo.transform_points(c[0], obs.obj)[:, 2] > 0)]
@@ -405,7 +250,7 @@ class PoseTracker:
         if T_pred is not None:
             # only minima that fit the corners comparably well compete
             plausible = [c for c in cands if (c[1] - rss1) / sigma2 <= self.decisive_chi2]
-            ang = [_rot_angle(c[0][:3, :3], T_pred[:3, :3]) for c in plausible]
+            ang = [geo.relative_angle(c[0][:3, :3], T_pred[:3, :3]) for c in plausible]
             order = np.argsort(ang)
             return plausible[order[0]][0], False
         return None, True
@@ -420,7 +265,7 @@ class PoseTracker:
         for T, rss in cands:
             d = (rss - cands[0][1]) / sigma2
             if d <= self.max_hyp_chi2:
-                out.append(Hypothesis(T, float(d), pose_covariance(T, obs.obj, obs.norm, sigma2)))
+                out.append(Hypothesis(T, float(d), pnp.pose_covariance(T, obs.obj, obs.norm, sigma2)))
         return tuple(out)
 
     def _estimate(self, frame, time_s, T_cube, obs: _Obs, ids, gate="ok", ambiguous=False,
@@ -435,9 +280,9 @@ class PoseTracker:
         if T_cube is not None:
             obj = np.vstack([p[1] for p in sel])
             norm = np.vstack([p[2] for p in sel])
-            rss_norm = _rss(T_cube, obj, norm)
+            rss_norm = pnp.rss(T_cube, obj, norm)
             rms = float(np.sqrt(rss_norm / len(obj))) * self.f_px
-            cov = pose_covariance(T_cube, obj, norm, self._sigma2(rss_norm, len(obj)))
+            cov = pnp.pose_covariance(T_cube, obj, norm, self._sigma2(rss_norm, len(obj)))
         labelled = gate == "ok" and T_cube is not None
         return PoseEstimate(
             frame=int(frame), time_s=float(time_s),
@@ -462,13 +307,13 @@ class PoseTracker:
                     np.vstack([p[2] for p in pt]), pt)
 
     def _rms_px(self, T, obs: _Obs) -> float:
-        return float(np.sqrt(_rss(T, obs.obj, obs.norm) / len(obs.obj))) * self.f_px
+        return float(np.sqrt(pnp.rss(T, obs.obj, obs.norm) / len(obs.obj))) * self.f_px
 
     def _is_jump(self, T: np.ndarray, T_pred: np.ndarray | None, time_s: float) -> bool:
         if T_pred is None:
             return False
         dt = max(time_s - self._history[-1][0], 1e-3)
-        d_ang = _rot_angle(T[:3, :3], T_pred[:3, :3])
+        d_ang = geo.relative_angle(T[:3, :3], T_pred[:3, :3])
         d_pos = float(np.linalg.norm(T[:3, 3] - T_pred[:3, 3]))
         # allowance: plausible motion plus the depth uncertainty of a small target far away
         return bool(d_ang > self.max_rate * dt + np.radians(10.0)
@@ -509,7 +354,7 @@ class PoseTracker:
         hyps = hyps if len(hyps) > 1 else ()
         # residuals and covariance once; the gates below only unlabel this estimate
         est = self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps)
-        if self.max_rot_std is not None and _rot_std(est.cov) > self.max_rot_std:
+        if self.max_rot_std is not None and rot_std(est.cov) > self.max_rot_std:
             # a small, far, single face: the rotation is not determined well enough to label;
             # the smoother may still use it (with its covariance) between better frames
             hyps = hyps or self._hypotheses(cands[:1], used)
@@ -541,11 +386,11 @@ class PoseTracker:
             obj_tag = geo.transform_points(T_tag_cube, obj_cube)
             obj_tag[:, 2] = 0.0
             try:
-                sols = planar_pnp(obj_tag, norm)
+                sols = pnp.planar_pnp(obj_tag, norm)
             except cv2.error:
                 continue
-            sols = [refine_lm(T, obj_tag, norm) for T, _ in sols]
-            sols = sorted(((T, _rss(T, obj_tag, norm)) for T in sols), key=lambda x: x[1])
+            sols = [pnp.refine_lm(T, obj_tag, norm) for T, _ in sols]
+            sols = sorted(((T, pnp.rss(T, obj_tag, norm)) for T in sols), key=lambda x: x[1])
             if not sols:
                 continue
             decisive = len(sols) == 1 or (sols[1][1] - sols[0][1]) / self._sigma2(sols[0][1], 4) \
@@ -568,7 +413,7 @@ class PoseTracker:
             if decisive:
                 chosen.append((tid, sols[0], area))
             elif ref is not None:
-                k = int(np.argmin([_rot_angle(s[0][:3, :3], ref[:3, :3]) for s in sols]))
+                k = int(np.argmin([geo.relative_angle(s[0][:3, :3], ref[:3, :3]) for s in sols]))
                 chosen.append((tid, sols[k], area))
         if not chosen:
             hyps = [(s[0], s[2]) for s in per[0][1]]
@@ -586,103 +431,19 @@ class PoseTracker:
         used_ids = [c[0] for c in chosen]
         if len(used_ids) != len(obs.ids):
             obs = self._subset(obs, [i for i, p in enumerate(obs.per_tag) if p[0] in used_ids])
-        return T_cube, False, [(T_cube, _rss(T_cube, obs.obj, obs.norm))]
+        return T_cube, False, [(T_cube, pnp.rss(T_cube, obs.obj, obs.norm))]
 
     @staticmethod
     def _consensus(sols_per_tag, max_spread=np.radians(5.0), margin=np.radians(10.0)):
         """Cube pose on which one solution of every tag agrees: the combination of per-tag
         solutions with the smallest largest pairwise rotation difference, accepted when that
         spread is below ``max_spread`` and the next combination's is ``margin`` larger."""
-        import itertools
-
         scores = []
         for combo in itertools.product(*[range(len(s)) for s in sols_per_tag]):
             Rs = [sols_per_tag[i][k][0][:3, :3] for i, k in enumerate(combo)]
-            spread = max(_rot_angle(a, b) for a, b in itertools.combinations(Rs, 2))
+            spread = max(geo.relative_angle(a, b) for a, b in itertools.combinations(Rs, 2))
             scores.append((spread, combo))
         scores.sort(key=lambda x: x[0])
         if scores[0][0] > max_spread or (len(scores) > 1 and scores[1][0] < scores[0][0] + margin):
             return None
         return sols_per_tag[0][scores[0][1][0]][0]
-
-
-# ----------------------------------------------------------------------------- backward pass
-
-def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
-                     max_dev: float = np.radians(20.0), margin: float = np.radians(3.0),
-                     max_rot_std: float | None = np.radians(1.0),
-                     from_track: bool = True) -> list[PoseEstimate]:
-    """Label ambiguous frames (typically the start of a track, before any decisive frame) with
-    the hypothesis nearest to the motion extrapolated backwards from the following labelled
-    frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
-    hypothesis is within ``max_dev`` [rad] of the prediction and every other one is ``margin``
-    [rad] further away (or within ``margin`` of the chosen one, so that either is as good), and
-    its rotation standard deviation is at most ``max_rot_std`` [rad] (as the tracker's gate).
-    estimates: in time order. Returns a new list (resolved frames get gate "ok"; ``ambiguous``
-    stays True as a record that motion resolved them).
-
-    from_track: then label the frames still gated "uncertain" or "ambiguous" from the track
-    (:func:`label_from_track`): their own fit fixes the translation but not the rotation."""
-    out = list(estimates)
-    nxt: list[tuple[float, np.ndarray]] = []   # the two following accepted (time, T_cam_cube)
-    for i in range(len(out) - 1, -1, -1):
-        e = out[i]
-        if e.T_cam_cube is not None:
-            nxt = [(e.time_s, e.T_cam_cube)] + nxt[:1]
-            continue
-        if not (e.gate == "ambiguous" and e.hypotheses and nxt):
-            continue
-        t1, T1 = nxt[0]
-        if t1 - e.time_s > max_gap_s:
-            continue
-        R_pred = T1[:3, :3]
-        if len(nxt) > 1 and 0 < nxt[1][0] - t1 <= max_gap_s:
-            s = (e.time_s - t1) / (nxt[1][0] - t1)   # negative: backwards
-            R_pred = _scaled_motion(T1[:3, :3], nxt[1][1][:3, :3], s) @ T1[:3, :3]
-        ang = [_rot_angle(h.T_cam_cube[:3, :3], R_pred) for h in e.hypotheses]
-        k = int(np.argmin(ang))
-        if ang[k] > max_dev:
-            continue
-        if max_rot_std is not None and _rot_std(e.hypotheses[k].cov) > max_rot_std:
-            continue
-        Rk = e.hypotheses[k].T_cam_cube[:3, :3]
-        if not all(a > ang[k] + margin or _rot_angle(h.T_cam_cube[:3, :3], Rk) < margin
-                   for j, (a, h) in enumerate(zip(ang, e.hypotheses)) if j != k):
-            continue
-        T = e.hypotheses[k].T_cam_cube
-        T_oc = e.T_object_cube if e.T_object_cube is not None else np.eye(4)
-        out[i] = replace(e, T_cam_cube=T, T_cam_object=T @ geo.invert(T_oc), gate="ok",
-                         cov=e.hypotheses[k].cov)
-        nxt = [(e.time_s, T)] + nxt[:1]
-    return label_from_track(out) if from_track else out
-
-
-def label_from_track(estimates: list[PoseEstimate], **smooth_kwargs) -> list[PoseEstimate]:
-    """Label the frames gated "uncertain" or "ambiguous" (with hypotheses) from the track.
-
-    Such a frame (typically one small face far away) has a good translation but a rotation the
-    corners alone do not fix (standard deviation above the tracker's limit; two-fold ambiguity).
-    The fixed-interval smoother (``smooth.smooth_track``, with ``smooth_kwargs``) chooses its
-    hypothesis along the track (Viterbi over the minima, anchored by decisive frames) and fuses
-    its rotation with the neighbouring frames by their covariances; the frame takes that smoothed
-    pose (``smoothed=True``, ``ambiguous`` kept as recorded) when the smoother labels it. Frames
-    labelled by their own fit are returned unchanged (no smoothing of them here), and a frame the
-    smoother leaves unlabelled (no decisive frame in its track, outlier, smoothed rotation still
-    too uncertain) keeps the smoother's gate. Only the tracks that contain such frames are
-    smoothed. estimates: one video's frames in time order. Returns a new list.
-    """
-    from .smooth import smooth_track, track_indices
-
-    todo = {i for i, e in enumerate(estimates)
-            if e.T_cam_cube is None and e.hypotheses and e.gate in ("uncertain", "ambiguous")}
-    if not todo:
-        return list(estimates)
-    tracks = [tr for tr in track_indices(estimates, smooth_kwargs.get("max_gap_s", 0.5))
-              if todo.intersection(tr)]
-    sel = [i for tr in tracks for i in tr]
-    sm = smooth_track([estimates[i] for i in sel], **smooth_kwargs)
-    out = list(estimates)
-    for i, e in zip(sel, sm):
-        if i in todo:
-            out[i] = e if e.T_cam_cube is not None else replace(estimates[i], gate=e.gate)
-    return out

@@ -38,8 +38,10 @@ Per face the tag frame (apriltag_ros: x right, y up, z out of the face) is, in c
 ``-z: (x, -y, -z)`` as (tag x, tag y, tag z): the side faces have the tag's "up" along cube +z.
 ``rot_deg`` (0/90/180/270) turns a tag about its face normal (counter-clockwise seen from outside).
 
-Unknown top-level keys are kept in :attr:`Rig.extra` with a warning (they may belong to newer
-tools); wrong values raise ConfigError naming the file and the key. URDF existence is checked
+Unknown keys are errors (ConfigError naming the file and the key): a mistyped key such as
+``mout:`` would otherwise label every frame with a wrong object pose. ``strict=False`` (for
+files of newer tools) keeps unknown top-level keys in :attr:`Rig.extra` with a warning instead.
+Wrong values raise ConfigError naming the file and the key. URDF existence is checked
 when the model is loaded (mocap_gt.robot.model), not here.
 """
 from __future__ import annotations
@@ -51,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ..core.errors import ConfigError, InputError
 from ..io.fileio import atomic_write
@@ -155,8 +158,14 @@ class Rig:
 
 # ---------------------------------------------------------------------------- parsing helpers
 class _Ctx:
-    def __init__(self, path):
-        self.path = path
+    def __init__(self, path, strict: bool = True):
+        self.path, self.strict = path, strict
+
+    def unknown_key(self, key: str, what: str):
+        """ConfigError for an unknown key (strict), else a warning that it is ``what``."""
+        if self.strict:
+            raise self.err(key, "unknown key (a typo would change the labels; remove or fix it)")
+        warnings.warn(f"{self.path}: unknown key '{key}' {what}", stacklevel=5)
 
     def err(self, key: str, msg: str) -> ConfigError:
         return ConfigError(msg, file=self.path, key=key)
@@ -197,7 +206,7 @@ class _Ctx:
     def unknown(self, d: dict, allowed, key: str):
         for k in d:
             if k not in allowed:
-                warnings.warn(f"{self.path}: unknown key '{key}.{k}' ignored", stacklevel=4)
+                self.unknown_key(f"{key}.{k}", "ignored")
 
     def pose(self, d: dict, key: str, *, required: bool) -> np.ndarray:
         if "xyz" not in d and "quat_wxyz" not in d and required:
@@ -352,15 +361,16 @@ def _parse_shaft(c: _Ctx, d) -> ShaftSpec:
                      length=c.num(d["length"], "shaft.length", positive=True))
 
 
-def rig_from_dict(data, path: str | Path | None = None) -> Rig:
-    """Build a Rig from the parsed YAML mapping (relative paths resolve against path's folder)."""
-    c = _Ctx(path if path is not None else "<rig>")
+def rig_from_dict(data, path: str | Path | None = None, *, strict: bool = True) -> Rig:
+    """Build a Rig from the parsed YAML mapping (relative paths resolve against path's folder).
+    strict: unknown keys are ConfigErrors (else warnings, top-level ones kept in ``extra``)."""
+    c = _Ctx(path if path is not None else "<rig>", strict)
     base = Path(path).resolve().parent if path is not None else Path.cwd()
     if not isinstance(data, dict):
         raise ConfigError("rig file must be a YAML mapping", file=c.path)
     extra = {k: v for k, v in data.items() if k not in _TOP_KEYS}
     for k in extra:
-        warnings.warn(f"{c.path}: unknown key '{k}' kept but not used", stacklevel=3)
+        c.unknown_key(k, "kept but not used")
     family = data.get("tag_family", "tag36h11")
     if family not in TAG_FAMILIES:
         raise c.err("tag_family", f"unknown family {family!r} (expected one of {', '.join(TAG_FAMILIES)})")
@@ -397,10 +407,9 @@ def rig_from_dict(data, path: str | Path | None = None) -> Rig:
                cube_edge, extra)
 
 
-def load_rig(path: str | Path) -> Rig:
-    """Read a rig YAML file; ConfigError (file, key) on bad content, InputError if unreadable."""
-    import yaml
-
+def load_rig(path: str | Path, *, strict: bool = True) -> Rig:
+    """Read a rig YAML file; ConfigError (file, key) on bad content or an unknown key (strict),
+    InputError if missing or unreadable."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -414,7 +423,7 @@ def load_rig(path: str | Path) -> Rig:
         line = getattr(getattr(e, "problem_mark", None), "line", None)
         raise ConfigError(f"not valid YAML: {getattr(e, 'problem', e)}", file=path,
                           line=None if line is None else line + 1) from None
-    return rig_from_dict(data, path)
+    return rig_from_dict(data, path, strict=strict)
 
 
 def _rel(p: Path, base: Path) -> str:

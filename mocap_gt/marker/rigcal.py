@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from ..core import geometry as geo
 from ..core.errors import CalibrationError
-from .fusion import joint_pnp
+from ..core.pnp import joint_pnp
 
 
 @dataclass(frozen=True)

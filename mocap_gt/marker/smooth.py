@@ -44,21 +44,15 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
 """
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import astuple, dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..core import geometry as geo
-from .fusion import PoseEstimate, _rot_std
+from .track import PoseEstimate, rot_std
 
 
-def _log(R: np.ndarray) -> np.ndarray:
-    return Rotation.from_matrix(R).as_rotvec()
-
-
-def _exp(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(w).as_matrix()
 
 
 def _candidates(e: PoseEstimate) -> list[tuple[np.ndarray, float, np.ndarray]]:
@@ -161,10 +155,10 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     Pp = np.zeros((n, 12, 12))
     Fs = np.zeros((n, 12, 12))
     # rotations in one scipy call each (per-frame Rotation objects cost ~0.1 ms apiece)
-    z_all = np.hstack([_log(Rm @ np.transpose(R_bar, (0, 2, 1))), pm])
+    z_all = np.hstack([geo.so3_log(Rm @ np.transpose(R_bar, (0, 2, 1))), pm])
     u_rot = np.zeros((n, 3))
     if n > 1:
-        u_rot[1:] = -_log(R_bar[1:] @ np.transpose(R_bar[:-1], (0, 2, 1)))
+        u_rot[1:] = -geo.so3_log(R_bar[1:] @ np.transpose(R_bar[:-1], (0, 2, 1)))
     q_diag = [(sl, np.diag(np.broadcast_to(np.asarray(q, float), (3,))))   # per axis
               for sl, q in ((slice(0, 6), q_alpha), (slice(6, 12), q_acc))]
     FQ_of_dt: dict[float, tuple[np.ndarray, np.ndarray]] = {}
@@ -219,16 +213,28 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     w, V = np.linalg.eigh(0.5 * (A + np.transpose(A, (0, 2, 1))))
     w = np.maximum(w, 1e-6 * np.maximum(w.max(axis=1), 1e-300)[:, None])
     d2 = ((np.einsum("nji,nj->ni", V, r) ** 2) / w).sum(axis=1)
-    R_s = _exp(xs[:, 0:3]) @ R_bar
+    R_s = geo.so3_exp(xs[:, 0:3]) @ R_bar
     return R_s, xs[:, 6:9].copy(), Ps, d2
 
 
-def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: float = 1.0,
-                 q_tilt: float | None = 0.1,
-                 gate_chi2: float = 22.5, max_gap_s: float = 0.5, rate_sigma: float = np.radians(90.0),
-                 iterations: int = 2, choose_hypotheses: bool = True,
-                 max_rot_std: float | None = np.radians(2.0),
-                 decisive_chi2: float = 25.0) -> list[PoseEstimate]:
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Settings of :func:`smooth_track` (the model: module doc)."""
+
+    q_acc: float = 0.5                            # white-noise acceleration spectral density [m^2/s^3]
+    q_alpha: float = 1.0                          # angular acceleration density [rad^2/s^3] (about the line of sight)
+    q_tilt: float | None = 0.1                    # across the line of sight [rad^2/s^3]; None: one q_alpha for all axes
+    gate_chi2: float = 22.5                       # Mahalanobis gate, 6 dof (22.5 = 99.9 %)
+    max_gap_s: float = 0.5                        # longer gaps start a new track [s]
+    rate_sigma: float = float(np.radians(90.0))   # typical rotation rate for the hypothesis choice [rad/s]
+    iterations: int = 2                           # relinearisations of the rotation
+    choose_hypotheses: bool = True                # re-decide ambiguous frames along the track
+    max_rot_std: float | None = float(np.radians(2.0))  # smoothed rotation std above this [rad]: "uncertain"
+    decisive_chi2: float = 25.0                   # a track needs one frame deciding the ambiguity by this chi^2
+
+
+def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = None,
+                 **overrides) -> list[PoseEstimate]:
     """Smooth a track (see module doc). estimates: one video's frames in time order.
 
     q_acc: white-noise acceleration spectral density [m^2/s^3]; q_alpha: same for the angular
@@ -246,7 +252,11 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
     single minimum, or the best minimum better than the next by this chi^2, as the tracker's
     ``decisive_chi2``); the frames of a track without one stay unlabelled (gate "ambiguous").
     Returns a new list of the same length; smoothed frames have ``smoothed=True``.
+    config: :class:`SmootherConfig`; keyword overrides replace its fields.
     """
+    c = replace(config or SmootherConfig(), **overrides)
+    (q_acc, q_alpha, q_tilt, gate_chi2, max_gap_s, rate_sigma, iterations, choose_hypotheses,
+     max_rot_std, decisive_chi2) = astuple(c)
     out = list(estimates)
     for tr in track_indices(estimates, max_gap_s, choose_hypotheses):
         if choose_hypotheses and not _anchored([estimates[i] for i in tr], decisive_chi2):
@@ -307,7 +317,7 @@ def smooth_track(estimates: list[PoseEstimate], *, q_acc: float = 0.5, q_alpha: 
                 geo.invert(e.T_cam_object) @ e.T_cam_cube if e.T_cam_object is not None else np.eye(4))
             T = geo.make_T(R_s[k], p_s[k])
             cov = P_s[k][pose_rows]
-            if max_rot_std is not None and _rot_std(cov) > max_rot_std:
+            if max_rot_std is not None and rot_std(cov) > max_rot_std:
                 out[i] = replace(e, T_cam_object=None, T_cam_cube=None, gate="uncertain",
                                  smoothed=True, cov=cov)
                 continue

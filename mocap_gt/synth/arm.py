@@ -54,20 +54,6 @@ def jig_mesh_path() -> Path:
     return JIG_STL
 
 
-def look_at(eye, target, down=(0.0, 0.0, -1.0)) -> np.ndarray:
-    """T_cam_world (4, 4) of an OpenCV camera at ``eye`` looking at ``target`` (world [m]),
-    image y as close as possible to ``down``."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    y = np.asarray(down, float) - z * (z @ np.asarray(down, float))
-    y /= np.linalg.norm(y)
-    x = np.cross(y, z)
-    R_world_cam = np.stack([x, y, z], 1)
-    T = np.eye(4)
-    T[:3, :3] = R_world_cam.T
-    T[:3, 3] = -R_world_cam.T @ eye
-    return T
 
 
 def default_world():
@@ -79,9 +65,9 @@ def default_world():
     from scipy.spatial.transform import Rotation
 
     from ..core.camera import Camera
-    from ..core.geometry import make_T
+    from ..core.geometry import invert, look_at, make_T
     camera = Camera("pinhole-radtan", (650.0, 650.0, 319.5, 239.5), (-0.08, 0.03, 2e-4, -1e-4), (640, 480))
-    T_cam_base = look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81))
+    T_cam_base = invert(look_at((1.08, 0.16, 0.93), (0.62, 0.0, 0.81), up=(0.0, 0.0, 1.0)))
     T_ee_obj = make_T(Rotation.from_euler("z", 25, degrees=True).as_matrix(), (0.005, -0.004, 0.002))
     # (the aprilgrid's centre; render_arm_recording re-centres other targets)
     T_ee_target = make_T(Rotation.from_euler("zx", [10, 3], degrees=True).as_matrix(), (0, 0, 0.01)) \
@@ -208,7 +194,7 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.robot import load_robot
     from ..arm.sim import SimArm, SimCamera
     from ..io.bop import save_json
-    from ..core.geometry import make_T
+    from ..core.geometry import invert, look_at, make_T
     from .render import AprilGridTexture, CheckerboardTexture, Patch
     out = Path(out)
     write_world_files(out, target_kind)

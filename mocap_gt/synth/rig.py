@@ -32,7 +32,8 @@ from ..core.geometry import invert, make_T, transform_points
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import SmoothNoise, jitter, look_at
+from ..core.geometry import look_at
+from .trajectory import SmoothNoise, jitter
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
                          "corners (outer edge of the black border)")

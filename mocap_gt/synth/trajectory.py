@@ -26,18 +26,6 @@ class SmoothNoise:
         return (self.amp * np.sin(2 * np.pi * self.f * t + self.phase)).sum(1)
 
 
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """T_world_cam (4, 4) of an OpenCV camera at ``eye`` (3,) [m] looking at ``target`` (3,),
-    image "up" (-y) towards ``up`` (3,) (world)."""
-    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:  # looking along up: any x
-        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return make_T(np.stack([x, y, z], axis=1), eye)
 
 
 def smoothstep(u):

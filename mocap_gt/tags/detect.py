@@ -28,7 +28,7 @@ One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector acros
 from __future__ import annotations
 
 import ctypes
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass, replace
 
 import numpy as np
 
@@ -153,96 +153,57 @@ def pupil_detector(**kwargs):
     return _Detector(**kwargs)
 
 
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Settings of :class:`TagDetector` (the measurements behind the defaults:
+    ``docs/decisions/detector.md``). Sizes are tag edge lengths in source-image pixels."""
+
+    max_hamming: int = 0                 # reject detections with more corrected bits (pupil corrects up to 2)
+    roi: bool = True                     # track the cube with a region of interest (False: always the full frame)
+    full_decimate: float = 2.0           # pupil quad_decimate of full-frame searches
+    upsample_below_px: float = 60.0      # largest tag of the last frame below this [px]: region upsampled 2x
+    decimate_px: float = 80.0            # else the region is decimated by floor(largest tag edge / this) [px]
+    max_decimate: float = 4.0            # cap of the region decimation
+    roi_margin: float = 0.2              # region margin as a fraction of the predicted cube extent [px/px]
+    roi_min_margin_px: int = 32          # minimum region margin [px]
+    keep_lost: int = 10                  # frames the last region is still searched (growing) after a miss
+    quad_sigma: float = 0.0              # Gaussian blur of pupil's segmentation [px] (0 = none)
+    refine_edges: bool = True            # pupil's edge refinement on the full-resolution image
+    subpix: bool = False                 # also cv2.cornerSubPix the corners (biased on L-corners: off)
+    decode_sharpening: float = 0.25      # pupil's decode sharpening (written to the C struct: its int() cast)
+    nthreads: int = 1                    # pupil's worker threads
+    refine: str = "ecc"                  # "ecc": align the tag bitmap (refine.refine_tag_ecc) | "none"
+    refine_below_px: float = 110.0       # tags shorter than this [px] are ECC-aligned
+    refine_raw_below_px: float = 110.0   # ECC on the raw image below this [px], in a local undistorted view above
+    curvature: bool = True               # correct non-ECC corners for the lens's edge curvature (curvature.py)
+    full_every: int = 3                  # while a lost region is kept: full-frame search every n-th missed frame
+    roi_contrast_frac: float = 0.3       # region tiles below this x the dimmest tag's contrast are skipped (0 = off)
+    contrast_reset_every: int = 10       # every n-th region search at pupil's default threshold
+    full_default_every: int = 3          # once the region is given up: every n-th full search at the default
+    first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
+
+    def __post_init__(self):
+        if self.refine not in ("none", "ecc"):
+            raise ValueError(f"refine must be 'none' or 'ecc', got {self.refine!r}")
+
+
 class TagDetector:
     """Stateful tag detector for one video (one per thread).
 
     camera: ``camera.Camera`` of the frames (resolution must match the images).
     rig: ``rig.Rig``; only its tag ids are reported.
-    max_hamming: reject detections with more corrected bits (pupil corrects up to 2).
-    roi: track the cube with a region of interest (False = always the full frame).
-    full_decimate: quad_decimate of full-frame searches.
-    upsample_below_px: when the largest tag of the last frame is shorter than this [px], the ROI
-        is upsampled 2x (bicubic) and mildly sharpened before detection. 60 px: with the ECC
-        refinement fixing the corners of tags below ``refine_below_px`` on the raw image, the
-        upsampling is only needed to find small tags; measured on two 4K recordings against
-        110 px: detection 12.3 -> 9.5 CPU ms/frame, all frames still labelled, median rotation
-        per band within 0.02 deg of it (all bands <= 0.2 deg).
-    decimate_px: otherwise the ROI is decimated by floor(largest tag edge / decimate_px) [px].
-    max_decimate: cap of the ROI decimation.
-    roi_margin: ROI margin as a fraction of the predicted cube extent [px/px] (0.2 measured
-        ~45 % cheaper than 0.6 at 4K; accuracy moved only within the spread that the ROI's
-        pixel offset alone causes, see the issue notes).
-    roi_min_margin_px: minimum ROI margin [px].
-    keep_lost: frames for which the last region is still searched (growing) after a miss.
-    quad_sigma: Gaussian blur of the segmentation [px] (0 = none).
-    refine_edges: pupil's edge refinement on the full-resolution image.
-    subpix: additionally refine the corners with cv2.cornerSubPix on the full-resolution image.
-        Off by default: measured on rendered tags (960x540, blur 0.5-1.5 px, noise 2), pupil's
-        refine_edges gave 0.085 px median / 0.28 px 90 % corner error, cornerSubPix 1.8 / 3.5 px
-        (a tag corner is an L-corner, where cornerSubPix is biased).
-    decode_sharpening: set in the C struct directly (pupil's constructor truncates it with int()).
-    nthreads: pupil's worker threads.
-    refine: "ecc" (default) or "none": align the tag's bitmap to the image
-        (``refine.refine_tag_ecc``: all interior bit edges fix the corners, not just the four
-        outer edges) for tags whose longest edge is below ``refine_below_px`` [px]; when the
-        alignment is refused the detector's corners are kept. tag36h11 only. The white quiet
-        zone around each tag is (rig cube_edge - tag size) / 2 when the rig gives the cube's
-        edge, else the official image's 1 bit. Measured on three 3840x2160 synthetic
-        recordings (scripts/eval_corners.py, scripts/eval_pose.py): median corner error of
-        30-60 px tags 0.08-0.11 -> 0.05-0.06 px, 60-110 px 0.08-0.18 -> 0.08-0.10 px; median
-        rotation (joint, none and rts) at 3-6 m 0.11-0.28 deg (5 of 12 band figures > 0.2)
-        -> 0.06-0.17 deg, 2-3 m 0.04-0.20 -> 0.03-0.17 deg.
-    refine_below_px: size limit of the refinement [px]: its cost grows with the tag's area
-        (measured ~2 ms per 30-110 px tag in the pipeline, 35-90 ms per 110-300 px tag at full
-        template resolution) and near range gains nothing in pose (1-2 m: 0.03 deg either way).
-    refine_raw_below_px: tags shorter than this [px] are aligned in the raw image, bigger ones
-        in a local undistorted view (``refine_tag_ecc(undistort=...)``). Default: all refined
-        tags raw. Measured on clean4k: raw vs view 0.049 vs 0.047 px median corner error on
-        30-60 px tags, 0.084 vs 0.063 on 60-110 px; 4-6 m median rotation on three recordings
-        0.14 / 0.10 / 0.14 deg raw vs 0.13 / 0.09 / 0.11 view (both well inside 0.2); raw is
-        cheaper (inside the refinement 2.7 vs 3.3 ms/frame on clean4k, measured under load)
-        and the throughput budget of the refinement is ~2 ms/frame. Set it to 0 for accuracy.
-    full_every: while the region of a lost cube is kept (``keep_lost`` frames), the full
-        frame is searched on the first missed frame and then on every ``full_every``-th
-        (1 = every missed frame). Measured on a 600-frame 4K recording: the same 586 frames
-        labelled with 3 as with 1, full-frame searches 18 -> 6 (5 ms/frame less detection).
-    roi_contrast_frac: region searches ignore image tiles whose grey-level range is below this
-        fraction of the dimmest tag's contrast in the last frame (``tag_contrast``; apriltag's
-        ``qtp.min_white_black_diff``, default 5 grey levels, which pupil does not expose): noise
-        and texture then form no quad candidates. Measured on the regions of a 600-frame 4K
-        recording (tag contrast 43-119): pupil 3.35 -> 1.0 s with 0.3, the same tags found with
-        the same corners (bit-identical) at any fraction up to 0.9. A search that finds nothing
-        is repeated at pupil's default before any other fallback, and every
-        ``contrast_reset_every``-th region search uses the default (a face that comes into view
-        much darker than the tracked ones is found there). 0 = always pupil's default.
-    contrast_reset_every: see ``roi_contrast_frac``.
-    full_default_every: full-frame searches use the same threshold, from the contrast of the
-        last tags seen (kept while the cube is lost: it is the footage's, not the frame's); once
-        the region is given up (``keep_lost``), every ``full_default_every``-th full search uses
-        pupil's default (a cube back in much dimmer light). A 4K full frame: ~300 ms at the
-        default, 20-100 ms at the threshold on the synthetic recordings. While the region is
-        kept, the region itself is searched at the default (a blurred tag has less contrast).
-    first_min_diff: before any tag has been seen (no contrast known), the full frame is first
-        searched at this threshold [grey levels], and again at the default when that finds no
-        rig tag (tags of less contrast). 5 = the default only (as is roi_contrast_frac = 0). On
-        the first frames of six 4K recordings the probe returns the default's detections to the bit.
-    curvature: correct the corners not refined by ECC for the lens's edge curvature
-        (``curvature.correct_edge_curvature``: pupil fits straight lines to edges the lens bends;
-        measured 0.5-1 px on 300 px tags of the 4K GoPro-like lens, < 0.03 px after).
+    config: :class:`DetectorConfig`; keyword overrides replace its fields
+    (``TagDetector(cam, rig, roi=False)``). How the region of interest, thresholds and
+    refinement work: the module doc; why the defaults: ``docs/decisions/detector.md``.
     """
 
-    def __init__(self, camera, rig, *, max_hamming: int = 0, roi: bool = True,
-                 full_decimate: float = 2.0, upsample_below_px: float = 60.0,
-                 decimate_px: float = 80.0, max_decimate: float = 4.0, roi_margin: float = 0.2,
-                 roi_min_margin_px: int = 32, keep_lost: int = 10, quad_sigma: float = 0.0,
-                 refine_edges: bool = True, subpix: bool = False, decode_sharpening: float = 0.25,
-                 nthreads: int = 1, refine: str = "ecc", refine_below_px: float = 110.0,
-                 refine_raw_below_px: float = 110.0,
-                 curvature: bool = True, full_every: int = 3, roi_contrast_frac: float = 0.3,
-                 contrast_reset_every: int = 10, full_default_every: int = 3,
-                 first_min_diff: int = 20):
-        if refine not in ("none", "ecc"):
-            raise ValueError(f"refine must be 'none' or 'ecc', got {refine!r}")
+    def __init__(self, camera, rig, config: DetectorConfig | None = None, **overrides):
+        c = replace(config or DetectorConfig(), **overrides)
+        self.config = c
+        (max_hamming, roi, full_decimate, upsample_below_px, decimate_px, max_decimate, roi_margin,
+         roi_min_margin_px, keep_lost, quad_sigma, refine_edges, subpix, decode_sharpening, nthreads,
+         refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
+         contrast_reset_every, full_default_every, first_min_diff) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)

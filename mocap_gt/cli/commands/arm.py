@@ -154,7 +154,7 @@ def _handeye(args) -> int:
         if not (args.images and args.camchain and args.target):
             raise InputError("give --images, --camchain and --target, or --target-poses")
         from ...io.kalibr import read_target
-        from ...marker.process import load_camera
+        from ...io.kalibr import load_camera
         cam = load_camera(Path(args.camchain))
         target = read_target(args.target)
         paths = [_image_path(Path(args.images), n, i) for i, n in zip(log.im_ids, log.images)]
@@ -196,7 +196,7 @@ def _label(args) -> int:
     from ...arm.handeye import read_handeye_yaml
     from ...arm.label import label_session, read_first_pose
     from ...robot.model import load_mesh_model
-    from ...marker.process import load_camera
+    from ...io.kalibr import load_camera
     from ...core.errors import InputError
     if args.scene_id < 0:
         raise InputError(f"scene number must be >= 0, got {args.scene_id}", key="--scene-id")

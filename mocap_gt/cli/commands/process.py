@@ -70,7 +70,8 @@ def run(args) -> int:
     import sys
 
     from ...core.errors import ProcessingError
-    from ...marker.process import ProcessOptions, process_videos, summary_table
+    from ...marker.batch import process_videos, summary_table
+    from ...marker.options import ProcessOptions
 
     opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
                           smooth=args.smooth, split=args.split, image_format=args.image_format,

@@ -1,0 +1,54 @@
+"""Inputs of ``process``: the videos of a folder, the camera at a video's resolution, the hash of
+everything that determines a scene."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from ..core.errors import InputError
+from ..io.video import VIDEO_EXTS, is_video, sha256_file
+from .options import ProcessOptions
+
+def list_videos(input_path: Path) -> list[Path]:
+    """One video, or the videos of a folder sorted by name. InputError when there are none."""
+    p = Path(input_path)
+    if not p.exists():
+        raise InputError("input not found", file=p)
+    if p.is_dir():
+        vids = sorted(q for q in p.iterdir() if q.is_file() and is_video(q))
+        if not vids:
+            raise InputError(f"no videos ({', '.join(sorted(VIDEO_EXTS))}) in folder", file=p)
+        return vids
+    if not is_video(p):
+        raise InputError(f"not a video file (expected {', '.join(sorted(VIDEO_EXTS))})", file=p)
+    return [p]
+
+
+
+def camera_for_video(camera, video_size: tuple[int, int], video: Path):
+    """The camera at the video's resolution (scaled when calibrated at another resolution of the
+    same aspect ratio; ``Camera.scaled`` returns the camera itself at its own resolution);
+    InputError naming the video otherwise."""
+    try:
+        return camera.scaled(tuple(video_size))
+    except InputError as e:
+        raise InputError(e.message, file=video) from None
+
+
+def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: ProcessOptions) -> str:
+    """sha256 over everything that determines a scene's content."""
+    h = hashlib.sha256()
+    h.update(b"mocap-gt process v1\n")
+    h.update(video_sha256.encode() + b"\n")
+    h.update(sha256_file(Path(camera_path)).encode() + b"\n")
+    h.update(sha256_file(Path(rig_path)).encode() + b"\n")
+    d = options.to_dict()
+    # options added later are hashed only when set, so manifests of earlier runs stay valid;
+    # the joint-states CSV by its content (a different CSV at the same path reprocesses)
+    if d.pop("mask_method") != "raster":
+        d["mask_method"] = options.mask_method
+    if d.pop("joint_states") is not None:
+        d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
+    h.update(json.dumps(d, sort_keys=True).encode())
+    return h.hexdigest()

@@ -1,0 +1,91 @@
+"""Options of a ``process`` run and the record of one video's outcome."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+from ..core.errors import InputError
+
+IMAGE_FORMATS = ("png", "jpg")
+
+
+@dataclass(frozen=True)
+class ProcessOptions:
+    """Options of one ``process`` run (everything that changes the output is hashed).
+
+    size: output (width, height) [px]; stride: label every stride-th frame; fusion: "joint" |
+    "average"; smooth: "none" | "rts"; split: BOP split folder; image_format: "png" | "jpg";
+    masks: write masks + scene_gt_info when the rig has an object model; max_hamming: accepted
+    tag bit errors; mask_method: "raster" (exact mesh silhouettes) | "points" (the original
+    work's projected surface samples); joint_states: path of a joint-states CSV (``frame`` or
+    ``time_s`` column + one column per URDF joint, rad or m) -> masks of the whole robot (every
+    URDF link, legs by forward kinematics); the pose label stays the object frame's (the base).
+    """
+
+    size: tuple[int, int] = (640, 480)
+    stride: int = 1
+    fusion: str = "joint"
+    smooth: str = "none"
+    split: str = "train"
+    image_format: str = "png"
+    masks: bool = True
+    max_hamming: int = 0
+    mask_method: str = "raster"
+    joint_states: str | None = None
+
+    def __post_init__(self):
+        w, h = self.size
+        if w <= 0 or h <= 0 or w % 2 or h % 2:
+            raise InputError(f"--size must be two positive even numbers WxH, got {w}x{h}")
+        if self.stride < 1:
+            raise InputError(f"--stride must be >= 1, got {self.stride}")
+        if self.fusion not in ("joint", "average"):
+            raise InputError(f"--fusion must be joint or average, got {self.fusion!r}")
+        if self.smooth not in ("none", "rts"):
+            raise InputError(f"--smooth must be none or rts, got {self.smooth!r}")
+        if self.image_format not in IMAGE_FORMATS:
+            raise InputError(f"--image-format must be png or jpg, got {self.image_format!r}")
+        if self.mask_method not in ("raster", "points"):
+            raise InputError(f"--mask-method must be raster or points, got {self.mask_method!r}")
+        if not self.split or "/" in self.split or self.split.startswith("."):
+            raise InputError(f"--split must be a plain folder name, got {self.split!r}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["size"] = list(self.size)
+        return d
+
+
+@dataclass(frozen=True)
+class VideoResult:
+    """Outcome of one video. ``error``: the video failed (nothing or a partial scene written);
+    ``damage``: decoding stopped early (the frames before are labelled)."""
+
+    video: str
+    scene: str                     # "<split>/<scene:06d>"
+    frames: int = 0                # frames processed (after stride)
+    labelled: int = 0
+    median_tags: float = float("nan")
+    median_reproj_px: float = float("nan")
+    warnings: tuple[str, ...] = ()
+    damage: str | None = None
+    error: str | None = None
+    skipped: bool = False          # finished by an earlier run with the same inputs
+    seconds: float = 0.0
+    fps: float = 0.0
+    timing: dict | None = None     # set-up / loop / after-loop seconds, CPU ms per frame by stage
+
+    @property
+    def failed(self) -> bool:
+        return self.error is not None or self.damage is not None
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["warnings"] = list(self.warnings)
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "VideoResult":
+        d = dict(d)
+        d["warnings"] = tuple(d.get("warnings", ()))
+        known = VideoResult.__dataclass_fields__
+        return VideoResult(**{k: v for k, v in d.items() if k in known})
