@@ -2,7 +2,12 @@
 
 Frames are numbered from 0 in decode order; ``time_s`` is the presentation time [s].
 Grey frames are the luma plane (uint8, H x W) read straight from the decoder, without a
-colour conversion; colour frames are BGR uint8 (H x W x 3), OpenCV's order.
+colour conversion and without level changes: the Y code values as the file stores them
+(limited-range video keeps its 16-235, full-range its 0-255; a swscale grey conversion would
+stretch limited to full range). 10/12-bit luma is scaled to 8 bits by its bit depth only
+(x / 4 for 10-bit limited range, x * 255 / 1023 for full range, rounded): the same grey levels
+as an 8-bit encode of the same pictures, within one level. Colour frames are BGR uint8
+(H x W x 3), OpenCV's order.
 """
 from __future__ import annotations
 
@@ -30,6 +35,8 @@ class VideoInfo:
     fps: float
     n_frames: int  # as reported by the container (0 if unknown)
     codec: str
+    pix_fmt: str = ""              # decoder pixel format, e.g. yuv420p, yuvj420p, yuv420p10le
+    color_range: str = "unknown"   # "limited" (16-235), "full" (0-255) or "unknown"
 
 
 @dataclass(frozen=True)
@@ -51,13 +58,37 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+# pixel formats whose first plane is 8-bit luma, and those with 16-bit words of N-bit luma
+Y8_FORMATS = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
+                        "nv12", "nv21", "gray"})
+Y16_FORMATS = {"yuv420p10le": 10, "yuv422p10le": 10, "yuv444p10le": 10, "gray10le": 10,
+               "yuv420p12le": 12, "yuv422p12le": 12, "yuv444p12le": 12, "gray12le": 12,
+               "p010le": 16}   # p010: 10 bits in the high bits of each 16-bit word
+FULL_RANGE = 2                  # av.VideoFrame.color_range of full-range (JPEG) video
+
+
+def is_full_range(frame_or_format, color_range: int | None = None) -> bool:
+    """Full-range (0-255) luma: a yuvj* format or a frame tagged full range."""
+    name = getattr(getattr(frame_or_format, "format", None), "name", frame_or_format)
+    if color_range is None:
+        color_range = getattr(frame_or_format, "color_range", 0)
+    return str(name).startswith("yuvj") or int(color_range or 0) == FULL_RANGE
+
+
 def luma(frame: "av.VideoFrame") -> np.ndarray:
-    """The Y plane as (H, W) uint8 without a colour conversion when the format allows."""
-    if frame.format.name in ("yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p",
-                             "nv12", "gray"):
-        plane = frame.planes[0]
+    """The Y plane as (H, W) uint8, code values without level changes (module docstring): a
+    view of the decoder's buffer for 8-bit formats, one scaling pass (cv2.convertScaleAbs:
+    rounded, saturated) for 10/12/16-bit ones; other formats through FFmpeg's grey conversion."""
+    name = frame.format.name
+    plane = frame.planes[0]
+    if name in Y8_FORMATS:
         buf = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
         return buf[:, : frame.width]
+    bits = Y16_FORMATS.get(name)
+    if bits:
+        y = np.frombuffer(plane, "<u2").reshape(frame.height, plane.line_size // 2)[:, : frame.width]
+        alpha = 255.0 / ((1 << bits) - 1) if is_full_range(frame) else 2.0 ** (8 - bits)
+        return cv2.convertScaleAbs(y, alpha=alpha)
     return frame.to_ndarray(format="gray")
 
 
@@ -79,8 +110,11 @@ class VideoReader:
         s = self._stream
         rate = s.average_rate or s.guessed_rate or Fraction(30)
         cc = s.codec_context
+        pix = cc.pix_fmt or ""
+        rng = int(getattr(cc, "color_range", 0) or 0)
+        color_range = "full" if is_full_range(pix, rng) else "limited" if rng == 1 else "unknown"
         self.info = VideoInfo(str(self.path), int(cc.width), int(cc.height), float(rate),
-                              int(s.frames or 0), cc.name)
+                              int(s.frames or 0), cc.name, pix, color_range)
         self.damage: str | None = None
 
     def frames(self, gray: bool = True, stride: int = 1, threads: bool = True,
