@@ -24,13 +24,16 @@ pulses), so ``mocap-gt arm label`` reads it directly.
 from __future__ import annotations
 
 import abc
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from ..core.errors import ProcessingError
+from .robot import PoseLogWriter
 
 
 class ArmDriver(abc.ABC):
@@ -82,11 +85,6 @@ def collect(driver: ArmDriver, camera: CameraTrigger, plan: np.ndarray, out_dir:
     Images go to out_dir/images/, the log to out_dir/poses.csv.partial, row by row, renamed to
     out_dir/poses.csv when the loop ends (an interrupted run keeps its rows in the .partial file).
     """
-    import time
-
-    from tqdm import tqdm
-
-    from .robot import PoseLogWriter
     out_dir = Path(out_dir)
     img_dir = out_dir / "images"
     img_dir.mkdir(parents=True, exist_ok=True)

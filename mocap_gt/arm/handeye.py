@@ -15,6 +15,7 @@ rejected and the solve repeated.
 """
 from __future__ import annotations
 
+import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,10 +24,23 @@ import numpy as np
 import yaml
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from ..calib.target_detect import TargetDetector
 from ..core.errors import CalibrationError, ConfigError, InputError
+from ..core.geometry import (
+    T_from_rvec,
+    T_from_xyz_quat,
+    T_to_rvec,
+    invert,
+    make_T,
+    rotation_angle,
+    transform_points,
+)
+from ..core.pnp import joint_pnp, planar_pnp
 from ..io.fileio import atomic_write
-from ..core.geometry import T_from_rvec, T_to_rvec, invert, make_T, rotation_angle, transform_points
+from ..io.video import read_image
+from .robot import read_csv_lines, read_yaml
 
 MIN_POSES = 3
 
@@ -89,7 +103,10 @@ def pose_errors(X, Y, T_cam_target, T_base_ee) -> tuple[np.ndarray, np.ndarray]:
     return et, er
 
 
-def _reproj_residuals(X, Y, B, obs, focal):
+def reproj_residuals(X, Y, B, obs, focal):
+    """Per-pose reprojection residuals [px] of the target points under the eye-to-hand chain
+    T_cam_target = X @ B_k @ Y (X: T_cam_base, B_k: T_base_ee (4, 4) [m], Y: T_ee_target);
+    obs: TargetObservation per pose; focal: [px] per normalised unit. Returns a list of (2N,)."""
     out = []
     for b, o in zip(B, obs):
         p = transform_points(X @ b @ Y, o.points_target)
@@ -102,7 +119,7 @@ def _refine(X0, Y0, A, B, obs, focal, rot_scale):
     def fun(p):
         X, Y = _params_to_T(p[:6]), _params_to_T(p[6:])
         if obs is not None:
-            return np.concatenate(_reproj_residuals(X, Y, B, obs, focal))
+            return np.concatenate(reproj_residuals(X, Y, B, obs, focal))
         pred = X @ B @ Y
         dt = (pred[:, :3, 3] - A[:, :3, 3]).ravel()
         dr = Rotation.from_matrix(np.swapaxes(A[:, :3, :3], 1, 2) @ pred[:, :3, :3]).as_rotvec().ravel()
@@ -156,7 +173,7 @@ def solve_hand_eye(T_cam_target, T_base_ee, observations=None, *, focal: float =
         X, Y = _refine(Xi, Yi, A[idx], B[idx], obs, focal, rot_scale)
         et, er = pose_errors(X, Y, A, B)
         if observations is not None:
-            res = _reproj_residuals(X, Y, B, observations, focal)
+            res = reproj_residuals(X, Y, B, observations, focal)
             rms = np.array([np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2) if len(r) else np.inf for r in res])
         if not reject:
             break
@@ -217,7 +234,6 @@ def read_handeye_yaml(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError("hand-eye YAML not found", file=path)
-    from .robot import read_yaml
     data = read_yaml(path)
     out = []
     for key in ("T_cam_base", "T_ee_target"):
@@ -235,13 +251,9 @@ def read_handeye_yaml(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def read_target_pose_csv(path: str | Path) -> tuple[list[int], np.ndarray]:
     """Target poses in the camera from a CSV ``im_id,t00..t33`` (translation [m]) or
     ``im_id,x,y,z,qw,qx,qy,qz`` ([m], quaternion w x y z). Returns (im_ids, (N, 4, 4))."""
-    import csv
-
-    from ..core.geometry import T_from_xyz_quat
     path = Path(path)
     if not path.exists():
         raise InputError("target pose CSV not found", file=path)
-    from .robot import read_csv_lines
     reader = csv.DictReader(read_csv_lines(path))
     cols = [c.strip().lower() for c in (reader.fieldnames or [])]
     mat = [f"t{r}{c}" for r in range(4) for c in range(4)]
@@ -272,8 +284,6 @@ def observe_target(image: np.ndarray, camera, target, detector=None, min_points:
     target: kalibr AprilGridTarget/CheckerboardTarget. Returns (T_cam_target (4, 4) [m],
     TargetObservation, rms [px]) or None when fewer than ``min_points`` corners are found.
     """
-    from ..calib.target_detect import TargetDetector
-    from ..core.pnp import joint_pnp, planar_pnp
     det = (detector or TargetDetector(target)).detect(image)
     if det.n_points < min_points:
         return None
@@ -294,10 +304,6 @@ def observe_target(image: np.ndarray, camera, target, detector=None, min_points:
 def observe_target_images(paths, camera, target, *, progress: bool = True, min_points: int = 8):
     """observe_target over image files. Returns (indices of the paths with a pose, (K, 4, 4)
     T_cam_target [m], list of TargetObservation, (K,) PnP RMS [px])."""
-    from tqdm import tqdm
-
-    from ..calib.target_detect import TargetDetector
-    from ..io.video import read_image
     detector = TargetDetector(target)
     idx, Ts, obs, rms = [], [], [], []
     for k, p in enumerate(tqdm(list(paths), desc="target", unit="image", disable=not progress)):

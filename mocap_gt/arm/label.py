@@ -27,11 +27,24 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import yaml
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
+from ..core.camera import Rectifier, output_camera
 from ..core.errors import ConfigError, InputError, ProcessingError
 from ..core.geometry import invert, make_T, transform_points
+from ..core.pnp import joint_pnp, planar_pnp
+from ..io.bop import SceneWriter, install_scene, mask_info
+from ..io.video import read_image
+from ..robot.mask import MaskRenderer
+from ..robot.model import write_bop_models
+from ..tags.detect import TagDetector
+from .handeye import TargetObservation, reproj_residuals
+from .robot import read_yaml
 
 
 def object_in_ee(T_cam_base: np.ndarray, T_base_ee_0: np.ndarray, T_cam_obj_0: np.ndarray) -> np.ndarray:
@@ -49,7 +62,6 @@ def read_first_pose(path: str | Path) -> tuple[int | None, np.ndarray]:
     path = Path(path)
     if not path.exists():
         raise InputError("first-pose YAML not found", file=path)
-    from .robot import read_yaml
     d = read_yaml(path)
     if not isinstance(d, dict):
         raise ConfigError("expected a mapping", file=path)
@@ -84,7 +96,6 @@ def write_first_pose(path: str | Path, T_cam_obj: np.ndarray, im_id: int | None 
 
 def _tag_corners(image, rig, detector):
     """(obj (N, 3) [m, object frame], norm (N, 2), ids) of the rig's tags found in one image."""
-    import cv2
     gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     dets = detector.detect(gray)
     T_oc = np.asarray(rig.T_object_cube, float)
@@ -110,12 +121,6 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     by least squares on all corners (T_ee_obj, 6 parameters; hand-eye held fixed).
     Returns (T_cam_obj_0, quality dict).
     """
-    from scipy.optimize import least_squares
-    from scipy.spatial.transform import Rotation
-
-    from ..tags.detect import TagDetector
-    from ..core.pnp import joint_pnp, planar_pnp
-    from .handeye import TargetObservation, _reproj_residuals
     det = TagDetector(camera, rig, roi=False)
     first = _tag_corners(frames[0][0], rig, det)
     if first is None:
@@ -141,7 +146,7 @@ def first_pose_from_tags(frames, camera, rig, T_cam_base: np.ndarray):
     obs = [TargetObservation(obj, norm) for _, obj, norm in data]
 
     def resid(T_ee_obj):  # normalised-coordinate corner residuals over all frames
-        return np.concatenate(_reproj_residuals(T_cam_base, T_ee_obj, Bs, obs, 1.0))
+        return np.concatenate(reproj_residuals(T_cam_base, T_ee_obj, Bs, obs, 1.0))
     scored = sorted(((float(np.sum(resid(object_in_ee(T_cam_base, B0, c)) ** 2)), c) for c in cands),
                     key=lambda x: x[0])
     if len(scored) > 1 and scored[1][0] < 4.0 * scored[0][0]:
@@ -176,7 +181,8 @@ class LabelResult:
     missing_images: tuple[int, ...]
 
 
-def _image_path(images_dir: Path, name: str, im_id: int) -> Path:
+def image_path(images_dir: Path, name: str, im_id: int) -> Path:
+    """The image file of a pose-log row: its ``name`` in images_dir, else ``<im_id:06d>.<png|jpg|jpeg>``."""
     if name:
         return images_dir / name
     for ext in ("png", "jpg", "jpeg"):
@@ -199,13 +205,6 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     ``first_im_id`` (default the first logged frame), or ``first_from_tags``: a Rig with tags on
     the object.
     """
-    from tqdm import tqdm
-
-    from ..io.bop import SceneWriter, install_scene, mask_info
-    from ..core.camera import Rectifier, output_camera
-    from ..robot.mask import MaskRenderer
-    from ..robot.model import write_bop_models
-    from ..io.video import read_image
     images_dir = Path(images_dir)
     dataset = Path(dataset)
     ids = list(pose_log.im_ids)
@@ -219,10 +218,10 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
     out_cam = output_camera(camera, camera.resolution, "fit") if distorted else camera
     rect = Rectifier(camera, out_cam) if distorted else None
     size = tuple(int(v) for v in out_cam.resolution)
-    missing = [i for i, n in zip(ids, pose_log.images) if not _image_path(images_dir, n, i).exists()]
+    missing = [i for i, n in zip(ids, pose_log.images) if not image_path(images_dir, n, i).exists()]
     missing_set = set(missing)
     if ids[k0] in missing:
-        raise InputError("image of the first-pose frame is missing", file=_image_path(images_dir, pose_log.images[k0], first))
+        raise InputError("image of the first-pose frame is missing", file=image_path(images_dir, pose_log.images[k0], first))
     first_quality = {}
     if T_cam_obj_0 is None:
         if first_from_tags is None:
@@ -231,7 +230,7 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
         # the first frame plus up to 12 others spread over the session (see first_pose_from_tags)
         rest = [rest[int(j)] for j in np.unique(np.linspace(0, len(rest) - 1, 12).round())] if rest else []
         order = [k0] + rest
-        frames = [(read_image(_image_path(images_dir, pose_log.images[k], ids[k])), pose_log.T_base_ee[k])
+        frames = [(read_image(image_path(images_dir, pose_log.images[k], ids[k])), pose_log.T_base_ee[k])
                   for k in order]
         T_cam_obj_0, first_quality = first_pose_from_tags(frames, camera, first_from_tags, T_cam_base)
     T_ee_obj = object_in_ee(T_cam_base, pose_log.T_base_ee[k0], T_cam_obj_0)
@@ -248,7 +247,7 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
                                              disable=not progress)):
             if im_id in missing_set:
                 continue
-            p = _image_path(images_dir, name, im_id)
+            p = image_path(images_dir, name, im_id)
             img = read_image(p, gray=False)
             if img.shape[1] != camera.resolution[0] or img.shape[0] != camera.resolution[1]:
                 raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, camera is "

@@ -28,6 +28,7 @@ Pose log (CSV with a header; one row per frame; ``#`` lines are comments). Colum
 from __future__ import annotations
 
 import csv
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,7 +195,6 @@ def euler_matrix(rx_ry_rz_deg, euler: str = DEFAULT_EULER) -> np.ndarray:
 
 def matrix_to_euler(R: np.ndarray, euler: str = DEFAULT_EULER) -> np.ndarray:
     """(rx, ry, rz) [deg] of a rotation (3, 3) or (N, 3, 3) in the given convention (inverse of euler_matrix)."""
-    import warnings
     seq = str(euler)
     with warnings.catch_warnings():
         # at gimbal lock scipy sets the third angle to 0: still an exact representation of R

@@ -8,8 +8,10 @@ meshes such as the jig).
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
+from ..synth.render import Renderer
 from .driver import ArmDriver, CameraTrigger
 from .robot import Robot
 
@@ -51,7 +53,6 @@ class SimCamera(CameraTrigger):
     def __init__(self, arm: SimArm, camera, T_cam_base: np.ndarray, patches=(), meshes=(), *,
                  background: float = 0.12, samples: int = 21, noise: float = 0.0, seed: int = 0,
                  light_cam=(0.3, 0.5, 1.0)):
-        from ..synth.render import Renderer
         self.arm, self.camera, self.T_cam_base = arm, camera, np.asarray(T_cam_base, float)
         self.patches, self.meshes = list(patches), list(meshes)
         self.background, self.noise, self.light_cam = float(background), float(noise), light_cam
@@ -59,7 +60,6 @@ class SimCamera(CameraTrigger):
         self._rng = np.random.default_rng(seed)
 
     def trigger(self) -> np.ndarray:
-        import cv2
         T_cam_ee = self.T_cam_base @ self.arm.read_pose()
         w, h = self.camera.resolution
         img = np.full((h, w), self.background, np.float32)

@@ -31,19 +31,26 @@ Every corner counts equally; partial views are used like full ones.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from pathlib import Path
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import SimpleNamespace
 
+import av
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core.camera import Camera
-from ..core.errors import CalibrationError, InputError
+from ..core.errors import CalibrationError, InputError, VideoError
 from ..core.geometry import T_from_rvec, transform_points
+from ..io.video import IMAGE_EXTS, VideoReader, is_video, list_images, luma, read_image
 from .target_detect import TargetDetector, is_aprilgrid, target_description
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
@@ -606,8 +613,6 @@ class RecordingScan:
 
 def _image_folder(path: Path) -> list[Path]:
     """Images of a folder; a Kalibr bagcreater layout (DIR/cam0/<ns>.png) is accepted too."""
-    from ..io.video import IMAGE_EXTS, list_images
-
     if not any(p.suffix.lower() in IMAGE_EXTS for p in path.iterdir()) and (path / "cam0").is_dir():
         path = path / "cam0"
     return list_images(path)
@@ -622,8 +627,6 @@ def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
 def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
     """Estimated key frames of the first video stream: key-frame packets among the first
     ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
-    import av
-
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
@@ -647,10 +650,6 @@ def _keyframes_by_seek(path, n_target: int, fps: float):
     evenly over the video, by seeking to each (backward to the key frame at or before the
     target time) and decoding that one packet. Duplicates (two targets, one key frame) are
     skipped. Frame indices are round(t * fps) from the stream start."""
-    import av
-
-    from ..io.video import luma
-
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type = "SLICE"  # frame threads would delay the single frame we decode
@@ -681,10 +680,6 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
     """Yield (frame index, time [s], grey (H, W) uint8) of every ``kstep``-th key frame,
     decoding only those packets (key frames decode on their own). Frame indices are
     round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
-    import av
-
-    from ..io.video import luma
-
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type = "AUTO"
@@ -723,16 +718,6 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     ``max_auto_frames``). max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """
-    import threading
-    import time
-    from concurrent.futures import ThreadPoolExecutor
-
-    import av
-    from tqdm import tqdm
-
-    from ..core.errors import VideoError
-    from ..io.video import VideoReader, is_video, read_image
-
     src = Path(source)
     if not src.exists():
         raise InputError("recording not found", file=src)
@@ -842,9 +827,6 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")
     or too few usable views exist. The scan figures are in ``result.stats``."""
-    import dataclasses
-    import time
-
     scan = scan_recording(source, target, every=every, max_frames=max_frames, workers=workers,
                           progress=progress, max_auto_frames=max_auto_frames)
     n = len(scan.observations)

@@ -17,6 +17,8 @@ import json
 import math
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 from ..core.camera import Camera
@@ -224,10 +226,7 @@ def report_figures(result) -> dict:
 
 def write_report(out_dir, result, target=None) -> list[Path]:
     """Write the PNG plots and report.json into ``out_dir``; returns the paths written."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

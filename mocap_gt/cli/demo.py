@@ -14,10 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from ..io.bop import list_scenes, load_json, read_scene
 from ..core.errors import ProcessingError
 from ..core.geometry import pose_error
+from ..io.bop import list_scenes, load_json, read_scene
+from ..io.kalibr import read_camchain
+from . import main
 
 
 @dataclass
@@ -36,7 +39,6 @@ class DemoRun:
     plots: list[tuple[str, Path]] = field(default_factory=list)
 
     def cli(self, name: str, *argv: str) -> Stage:
-        from . import main
         st = Stage(name, [str(a) for a in argv])
         print(f"\n=== [{len(self.stages) + 1}] mocap-gt {' '.join(st.argv)}", flush=True)
         t0 = time.perf_counter()
@@ -104,7 +106,6 @@ def _write_laser_csv(rec: Path, path: Path, rng, noise_m=0.001, every=3):
 
 def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=15.0, r_sigma_deg=2.0, miss=0.05):
     """Perturbed 'network' predictions in the BOP results CSV format (R row-major, t in mm)."""
-    from scipy.spatial.transform import Rotation
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["scene_id", "im_id", "obj_id", "score", "R", "t", "time"])
@@ -201,7 +202,6 @@ def run_demo(args) -> int:
 
 
 def _calibration_figures(run: DemoRun, true_yaml: Path, est_yaml: Path):
-    from ..io.kalibr import read_camchain
     true, est = read_camchain(true_yaml), read_camchain(est_yaml)
     ft, fe = np.array(true.intrinsics[-4:]), np.array(est.intrinsics[-4:])
     run.figure("calibration focal error fu/fv", f"{100 * (fe[0] / ft[0] - 1):+.3f}% / {100 * (fe[1] / ft[1] - 1):+.3f}%")

@@ -34,9 +34,9 @@ to match cv2.projectPoints / cv2.fisheye.projectPoints to 1e-9 px.
 from __future__ import annotations
 
 import functools
-
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .errors import InputError
@@ -504,8 +504,6 @@ class Rectifier:
     """
 
     def __init__(self, src: Camera, dst: Camera, *, interpolation: int | None = None):
-        import cv2
-
         self.src, self.dst = src, dst
         self.interpolation = cv2.INTER_LINEAR if interpolation is None else interpolation
         w, h = dst.resolution
@@ -558,8 +556,6 @@ class Rectifier:
 
     def rectify(self, img: np.ndarray) -> np.ndarray:
         """img (H, W[, C]) at src resolution -> image at dst resolution (black outside)."""
-        import cv2
-
         if img.shape[1] != self.src.width or img.shape[0] != self.src.height:
             raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the camera is "
                              f"{self.src.width}x{self.src.height}")

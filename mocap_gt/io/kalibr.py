@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ..core.camera import Camera
 from ..core.errors import ConfigError, InputError
@@ -44,8 +45,6 @@ _N_DIST = {"radtan": 4, "equidistant": 4, "fov": 1, "none": 0, "radtan8": 8}
 
 
 def _load_yaml(path: Path, what: str):
-    import yaml
-
     try:
         text = Path(path).read_text()
     except OSError as e:
@@ -65,8 +64,6 @@ def _load_yaml(path: Path, what: str):
 
 def _dump_yaml(data: dict, path: Path, header: str | None = None) -> Path:
     """Write like Kalibr (yaml.dump, sorted keys, flow lists, no wrapping), via a temp file."""
-    import yaml
-
     path = Path(path)
     with atomic_write(path) as f:
         if header:

@@ -8,7 +8,11 @@ from pathlib import Path
 
 from ..core.errors import InputError
 from ..io.video import VIDEO_EXTS, is_video, sha256_file
+from ..tags.detect import DetectorConfig
+from .fusion import TrackerConfig
 from .options import ProcessOptions
+from .smooth import SmootherConfig
+
 
 def list_videos(input_path: Path) -> list[Path]:
     """One video, or the videos of a folder sorted by name. InputError when there are none."""
@@ -50,5 +54,11 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
         d["mask_method"] = options.mask_method
     if d.pop("joint_states") is not None:
         d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
+    for name, default in (("detector", DetectorConfig()), ("tracker", TrackerConfig()),
+                          ("smoother", SmootherConfig())):
+        if getattr(options, name) != default:
+            d[name] = d.pop(name)   # stage configs hashed only when changed
+        else:
+            d.pop(name)
     h.update(json.dumps(d, sort_keys=True).encode())
     return h.hexdigest()

@@ -13,6 +13,7 @@ from ..robot.mask import MaskRenderer
 from ..robot.model import load_joint_states, load_rig_model, rig_articulated_model
 from .options import ProcessOptions
 
+
 class _JointStateMasks:
     """Whole-robot masks: a MaskRenderer of every URDF link, rendered with the vertices of each
     frame's joint configuration. The configuration is looked up by the frame's source-video index

@@ -1,9 +1,12 @@
 """Options of a ``process`` run and the record of one video's outcome."""
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 from ..core.errors import InputError
+from ..tags.detect import DetectorConfig
+from .fusion import TrackerConfig
+from .smooth import SmootherConfig
 
 IMAGE_FORMATS = ("png", "jpg")
 
@@ -19,6 +22,8 @@ class ProcessOptions:
     work's projected surface samples); joint_states: path of a joint-states CSV (``frame`` or
     ``time_s`` column + one column per URDF joint, rad or m) -> masks of the whole robot (every
     URDF link, legs by forward kinematics); the pose label stays the object frame's (the base).
+    detector / tracker / smoother: the stages' configs (``max_hamming`` and ``fusion`` above win
+    over ``detector.max_hamming`` and ``tracker.method``).
     """
 
     size: tuple[int, int] = (640, 480)
@@ -31,6 +36,9 @@ class ProcessOptions:
     max_hamming: int = 0
     mask_method: str = "raster"
     joint_states: str | None = None
+    detector: DetectorConfig = field(default_factory=DetectorConfig)   # advanced detector settings
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)      # advanced tracker settings (method = fusion)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)   # smoother settings (with --smooth rts)
 
     def __post_init__(self):
         w, h = self.size

@@ -10,6 +10,7 @@ from ..core import geometry as geo
 from .smooth import smooth_track, track_indices
 from .track import PoseEstimate, rot_std
 
+
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
                      max_dev: float = np.radians(20.0), margin: float = np.radians(3.0),
                      max_rot_std: float | None = np.radians(1.0),

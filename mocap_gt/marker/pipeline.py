@@ -37,8 +37,6 @@ and is reported as failed.
 """
 from __future__ import annotations
 
-from __future__ import annotations
-
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -56,12 +54,13 @@ from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
 from .fusion import PoseTracker
-from .passes import resolve_backward
 from .inputs import camera_for_video
 from .masks import _JointStateMasks, _mask_tools, _render_mask
 from .options import ProcessOptions, VideoResult
+from .passes import resolve_backward
 from .smooth import smooth_track
 from .stream import _END, _Decoder, _stop_decoder, _Writers
+
 
 def _quality(est, smoothed: bool) -> dict:
     rms = float(est.reproj_rms_px)
@@ -109,8 +108,8 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, opti
             js = load_joint_states(Path(options.joint_states))
         masks_future = pool.submit(_mask_tools, rig, out_cam, options, js)
         rect_future = pool.submit(FrameRectifier, cam, out_cam)
-        detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
-        tracker = PoseTracker(cam, rig, method=options.fusion)
+        detector = TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming)
+        tracker = PoseTracker(cam, rig, method=options.fusion, config=options.tracker)
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
         js_time = js if js is not None and js.key == "time_s" else None
@@ -267,7 +266,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
 
         estimates = resolve_backward(estimates)
         if options.smooth == "rts":
-            estimates = smooth_track(estimates)
+            estimates = smooth_track(estimates, options.smoother)
         n_tags, rms = _write_labels(run, estimates, renderer, pool)
     labelled = sum(e.T_cam_object is not None for e in estimates)
     if reader.damage:

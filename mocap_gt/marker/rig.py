@@ -49,15 +49,15 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from ..core.errors import ConfigError, InputError
-from ..io.fileio import atomic_write
 from ..core.geometry import T_from_xyz_quat, T_to_xyz_quat, make_T, transform_points
+from ..io.fileio import atomic_write
 
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
                 "tagStandard41h12", "tagStandard52h13", "tagCustom48h12")
@@ -152,7 +152,6 @@ class Rig:
 
     def replace_tags(self, tags) -> "Rig":
         """A copy with other tags (e.g. after bundle self-calibration)."""
-        from dataclasses import replace
         return replace(self, tags=tuple(tags))
 
 
@@ -482,8 +481,6 @@ def save_rig(rig: Rig, path: str | Path) -> Path:
     Written to a temporary file first and renamed, so an existing file is never half-written.
     Floats are written with repr precision: load_rig(save_rig(r)) reproduces r.
     """
-    import yaml
-
     path = Path(path)
     data = rig_to_dict(rig, path.resolve().parent)
     with atomic_write(path) as f:   # creates the folder

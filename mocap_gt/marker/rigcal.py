@@ -31,10 +31,13 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core import geometry as geo
 from ..core.errors import CalibrationError
 from ..core.pnp import joint_pnp
+from ..io.video import VideoReader
+from ..tags.detect import TagDetector
 
 
 @dataclass(frozen=True)
@@ -313,9 +316,6 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
     """Tag detections of every ``stride``-th frame of each video: list (per frame) of lists of
     ``detect.TagDetection``. The camera is scaled to each video's resolution (same aspect
     ratio) as ``Camera.scaled`` allows."""
-    from ..tags.detect import TagDetector
-    from ..io.video import VideoReader
-
     out = []
     for path in videos:
         with VideoReader(path) as vr:
@@ -323,7 +323,6 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
             det = TagDetector(cam, rig, max_hamming=max_hamming)
             it = vr.frames(gray=True, stride=stride)
             if progress:
-                from tqdm import tqdm
                 it = tqdm(it, desc=str(path), unit="frame",
                           total=(vr.info.n_frames // max(stride, 1)) or None)
             for fr in it:

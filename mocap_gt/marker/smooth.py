@@ -53,8 +53,6 @@ from ..core import geometry as geo
 from .track import PoseEstimate, rot_std
 
 
-
-
 def _candidates(e: PoseEstimate) -> list[tuple[np.ndarray, float, np.ndarray]]:
     """[(T_cam_cube, dchi2, cov)] of a frame; the tracker's choice first."""
     if e.hypotheses:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import trimesh
 
 from ..core.errors import InputError
 from ..core.geometry import transform_points
@@ -50,7 +51,6 @@ class MaskRenderer:
         self.vertices = np.asarray(model.vertices, float)
         self.n_vertices = len(self.vertices)
         if method == "points":
-            import trimesh
             # samples kept as (face, barycentric) so they follow a vertices override
             _, self._pt_face, self._pt_bary = trimesh.sample.sample_surface(
                 trimesh.Trimesh(self.vertices, self.faces, process=False), int(n_points), seed=seed,

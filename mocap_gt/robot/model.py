@@ -23,10 +23,14 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+import trimesh
+import yourdfpy
+from scipy.spatial import ConvexHull, QhullError
 
 from ..core.errors import ConfigError, InputError
-from ..io.fileio import atomic_write
 from ..core.geometry import transform_points
+from ..io.bop import load_json, save_json
+from ..io.fileio import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +72,6 @@ class ObjectModel:
         return b[1] - b[0]
 
     def to_trimesh(self):
-        import trimesh
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
 
 
@@ -123,7 +126,6 @@ def resolve_uri(uri: str, urdf_path: Path, package_paths: dict | None = None) ->
 @lru_cache(maxsize=64)
 def _load_mesh_file(path: str, mtime: float) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (N, 3) in file units, faces (M, 3)) of a mesh file, vertices merged by position."""
-    import trimesh
     # force='mesh' concatenates COLLADA scenes (ANYmal C base.dae has 6 geometries) in the
     # file's own frame, applying its node transforms.
     m = trimesh.load(path, force="mesh")
@@ -137,7 +139,6 @@ def _load_mesh_file(path: str, mtime: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _primitive(geometry) -> tuple[np.ndarray, np.ndarray] | None:
-    import trimesh
     if geometry.box is not None:
         m = trimesh.creation.box(extents=np.asarray(geometry.box.size, float))
     elif geometry.cylinder is not None:
@@ -198,7 +199,6 @@ def _merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.n
 # ----------------------------------------------------------------------------- URDF
 
 def _load_urdf(urdf: Path):
-    import yourdfpy
     urdf = Path(urdf)
     if not urdf.is_file():
         raise InputError("URDF not found", file=urdf)
@@ -441,8 +441,6 @@ def load_mesh_model(path: str | Path, *, scale: float = 1.0):
     """ObjectModel from one mesh file (STL/PLY/OBJ), vertices times ``scale`` (e.g. 0.001 for
     a mm file -> metres; 1 keeps the file's unit). Missing, unreadable or empty files are
     InputErrors naming the file."""
-    import trimesh
-
     path = Path(path)
     if not path.exists():
         raise InputError("object mesh not found", file=path)
@@ -458,7 +456,6 @@ def load_mesh_model(path: str | Path, *, scale: float = 1.0):
 
 def sample_surface(model: ObjectModel, n: int, seed: int = 0) -> np.ndarray:
     """(n, 3) [m, object frame] points sampled uniformly on the surface (area-weighted), seeded."""
-    import trimesh
     pts, _ = trimesh.sample.sample_surface(model.to_trimesh(), int(n), seed=seed)
     return np.asarray(pts, float)
 
@@ -469,7 +466,6 @@ def diameter(vertices: np.ndarray) -> float:
     The farthest pair lies on the convex hull, so the exact pairwise maximum is taken over the
     hull vertices only (in chunks); degenerate (flat) sets fall back to all vertices.
     """
-    from scipy.spatial import ConvexHull, QhullError
     v = np.unique(np.asarray(vertices, float).reshape(-1, 3), axis=0)
     if len(v) < 2:
         return 0.0
@@ -495,8 +491,6 @@ def models_info_entry(model: ObjectModel) -> dict:
 def write_bop_models(dataset_dir: Path, model: ObjectModel, obj_id: int = 1) -> Path:
     """Write ``DATASET/models/obj_<id:06d>.ply`` (binary PLY, millimetres, vertex normals) and
     update ``models_info.json``. Files are replaced atomically. Returns the PLY path."""
-    import trimesh
-    from ..io.bop import load_json, save_json
     if int(obj_id) < 1:
         raise InputError(f"BOP object ids (--obj-id) are positive integers, got {obj_id}")
     models = Path(dataset_dir) / "models"

@@ -7,24 +7,24 @@
 - ``synth.render``: the renderer (rays traced through the true lens model onto planar
   textured targets, adaptive super-sampling, meshes, background, blur, noise).
 - ``synth.arm`` (robot-arm scenes) plugs into ``mocap-gt synth arm`` when present.
-
-Imports are lazy so that ``import mocap_gt.synth`` stays light.
 """
 from __future__ import annotations
 
 
+# lazy: the CLI looks up ``mocap_gt.synth.arm`` at start-up, which imports this package; the
+# renderer (scipy, trimesh) would add ~1-4 s to every ``mocap-gt`` command
 def render_calibration_recording(*args, **kwargs):
     """See :func:`mocap_gt.synth.calibration.render_calibration_recording`."""
-    from .calibration import render_calibration_recording as f
+    from .calibration import render_calibration_recording as render
 
-    return f(*args, **kwargs)
+    return render(*args, **kwargs)
 
 
 def render_rig_recording(*args, **kwargs):
     """See :func:`mocap_gt.synth.rig.render_rig_recording`."""
-    from .rig import render_rig_recording as f
+    from .rig import render_rig_recording as render
 
-    return f(*args, **kwargs)
+    return render(*args, **kwargs)
 
 
 __all__ = ["render_calibration_recording", "render_rig_recording"]

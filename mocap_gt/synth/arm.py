@@ -19,6 +19,9 @@ tag facing the camera) put before the plan, where a first pose is easy to annota
 """
 from __future__ import annotations
 
+# Imports inside the functions on purpose: ``mocap-gt synth`` imports this module at start-up
+# (for its ``add_arguments``) and the renderer/arm modules would add seconds to every command.
+
 from pathlib import Path
 
 import numpy as np

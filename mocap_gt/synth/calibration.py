@@ -22,12 +22,28 @@ from pathlib import Path
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.geometry import invert, make_T
-from ..io.kalibr import AprilGridTarget, CheckerboardTarget, write_camchain, write_target
-from .render import AprilGridTexture, CheckerboardTexture, FrameSynth, Patch, SensorConfig, gopro_camera, lattice_texture
+from ..io.bop import save_json
+from ..io.kalibr import (
+    AprilGridTarget,
+    CheckerboardTarget,
+    write_camchain,
+    write_target,
+)
+from ..io.video import VideoWriter
+from .render import (
+    AprilGridTexture,
+    CheckerboardTexture,
+    FrameSynth,
+    Patch,
+    SensorConfig,
+    gopro_camera,
+    lattice_texture,
+)
 from .trajectory import KeyframePath, SmoothNoise, jitter
 
 
@@ -143,8 +159,6 @@ def _resolve_camera(model: str, resolution, camera: Camera | None) -> Camera:
 
 
 def _progress(n: int, desc: str, progress: bool | None):
-    from tqdm import tqdm
-
     disable = (not sys.stderr.isatty()) if progress is None else not progress
     return tqdm(range(n), desc=desc, file=sys.stderr, disable=disable, unit="frame")
 
@@ -168,8 +182,6 @@ def _encode_recording(tmp_video: Path, frames: int, fps: float, cam: Camera, syn
 
     record(i, t, stats) -> the frame's gt.json entry. Returns (records, wall seconds per frame).
     """
-    from ..io.video import VideoWriter
-
     records = []
     t_start = time.perf_counter()
     try:
@@ -200,8 +212,6 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
     The outputs are written under temporary names and renamed at the end, so an interrupted
     run leaves earlier results in ``out`` intact.
     """
-    from ..io.bop import save_json
-
     _check_frames_fps(frames, fps)
     cam = _resolve_camera(model, resolution, camera)
     tgt = default_target(target) if isinstance(target, str) else target

@@ -44,6 +44,8 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+import trimesh
+import trimesh.remesh
 
 from ..core.camera import Camera
 from ..core.errors import InputError
@@ -249,13 +251,9 @@ class Mesh:
     def from_arrays(vertices, faces, albedo: float = 0.55, max_edge: float | None = 0.04) -> "Mesh":
         """Subdivide (trimesh) until no edge is longer than ``max_edge`` [m], so that straight
         triangle edges stay close to their curved images under lens distortion."""
-        import trimesh
-
         v = np.asarray(vertices, float).reshape(-1, 3)
         f = np.asarray(faces, np.int64).reshape(-1, 3)
         if max_edge:
-            import trimesh.remesh
-
             v, f = trimesh.remesh.subdivide_to_size(v, f, max_edge=max_edge, max_iter=12)
         tm = trimesh.Trimesh(v, f, process=False)
         closed = bool(tm.is_watertight and tm.is_winding_consistent and tm.volume > 0)

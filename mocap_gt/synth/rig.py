@@ -24,15 +24,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from ..core.camera import Camera
 from ..core.errors import InputError
-from ..core.geometry import invert, make_T, transform_points
+from ..core.geometry import invert, look_at, make_T, transform_points
+from ..io.bop import save_json
+from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
-from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
+from ..robot.model import load_rig_model
+from .calibration import (
+    _check_frames_fps,
+    _encode_recording,
+    _output_paths,
+    _resolve_camera,
+    _tmp,
+)
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from ..core.geometry import look_at
 from .trajectory import SmoothNoise, jitter
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -108,8 +117,6 @@ def _cube_faces(edge: float) -> list[tuple[str, np.ndarray]]:
 
 
 def _shaft_mesh(rig: Rig) -> Mesh | None:
-    import trimesh
-
     s = rig.shaft
     if s is None:
         return None
@@ -180,8 +187,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
-    from ..io.bop import save_json
-
     _check_frames_fps(frames, fps)
     d0, d1 = (float(v) for v in distance)
     if not 0.2 <= d0 <= d1:
@@ -211,8 +216,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                   t.T_cube_tag) for t in true_tags]
     meshes = []
     if draw_object and nominal.object is not None:
-        from ..robot.model import load_rig_model
-
         om = load_rig_model(nominal)
         meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
     shaft = _shaft_mesh(nominal)
@@ -257,7 +260,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     tmp_video = _tmp(paths["video"])
     records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
                                      desc="synth rig", progress=progress, crf=crf, preset=preset)
-    from ..io.kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])

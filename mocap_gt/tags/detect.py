@@ -30,9 +30,13 @@ from __future__ import annotations
 import ctypes
 from dataclasses import astuple, dataclass, replace
 
+import cv2
 import numpy as np
+import pupil_apriltags
 
 from .curvature import correct_edge_curvature
+from .family import tag36h11_bits
+from .refine import EccConfig, refine_tag_ecc
 
 
 @dataclass(frozen=True)
@@ -56,8 +60,6 @@ def _longest_edge(c: np.ndarray) -> float:
 def _ecc_config(rig, tag):
     """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
     when the rig gives the cube's edge, else the official tag image's 1 bit."""
-    from .refine import EccConfig
-
     quiet = 1.0
     cube_edge = getattr(rig, "cube_edge", None)
     if cube_edge:
@@ -105,10 +107,6 @@ def tag_contrast(gray: np.ndarray, corners_px: np.ndarray, tag_id: int) -> float
     cells' centres minus that of its black cells' (the tag's bitmap mapped onto the image by
     the corners' homography). gray (H, W) uint8; corners_px (4, 2) [px, OpenCV centres, pupil
     order]. NaN when a cell centre falls outside the image."""
-    import cv2
-
-    from .family import tag36h11_bits
-
     bits = tag36h11_bits(tag_id)   # InputError for ids outside the family
     n = bits.shape[0]
     H = cv2.getPerspectiveTransform(_BITS_SQUARE * n, np.asarray(corners_px, np.float32))
@@ -136,8 +134,6 @@ def pupil_detector(**kwargs):
     free): after a frame with many quad candidates this segfaults at garbage collection or at
     interpreter exit (measured: a 4K noise frame, exit code 139 every time; with this order 0).
     """
-    import pupil_apriltags
-
     class _Detector(pupil_apriltags.Detector):
         def __del__(self):
             if getattr(self, "tag_detector_ptr", None) is None:
@@ -254,8 +250,6 @@ class TagDetector:
         scale 2 upsamples the image first; min_diff: apriltag's min_white_black_diff [grey
         levels]. Returns [(id, corners_px (4, 2), hamming, margin)] in OpenCV pixel centres of
         the full frame."""
-        import cv2
-
         if self._qtp is not None:
             self._qtp.min_white_black_diff = int(min_diff)
         img = np.ascontiguousarray(img)
@@ -424,9 +418,6 @@ class TagDetector:
     def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
         """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
         edge: longest side of c [px]."""
-        from .refine import refine_tag_ecc
-        from .family import tag36h11_bits
-
         r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                            undistort=edge >= self.refine_raw_below_px,
                            config=self._ecc_config[tag_id])
@@ -437,8 +428,6 @@ class TagDetector:
     @staticmethod
     def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
         """cv2.cornerSubPix on the full-resolution image; window ~1/8 of the tag edge."""
-        import cv2
-
         edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min())
         win = int(np.clip(edge / 8.0, 2, 10))
         pts = c.astype(np.float32).reshape(-1, 1, 2).copy()

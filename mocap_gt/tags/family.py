@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from ..core.errors import InputError
@@ -29,8 +30,6 @@ def _check_id(tag_id: int) -> int:
 
 @lru_cache(maxsize=None)
 def _pattern(tag_id: int, border_bits: int) -> np.ndarray:
-    import cv2
-
     d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
     n = 6 + 2 * border_bits
     img = cv2.aruco.generateImageMarker(d, tag_id, n, borderBits=border_bits)

@@ -47,6 +47,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 _MAP_STEP = 4   # [view px] spacing of the exactly projected lens-map samples
@@ -126,8 +127,6 @@ class EccResult:
 def _template_parts(bits_key: bytes, n: int, ppb: int, margin_px: int):
     """(tag (S, S) float32: black 0 / white 1 inside the tag, 0 in the margin; margin (S, S)
     float32: 1 in the margin, 0 inside the tag)."""
-    import cv2
-
     bits = np.frombuffer(bits_key, dtype=bool).reshape(n, n)
     cells = np.where(bits, 1.0, 0.0).astype(np.float32)
     # each bit is a block of ppb x ppb template pixels: the bit edges fall on pixel boundaries,
@@ -143,8 +142,6 @@ def _template_parts(bits_key: bytes, n: int, ppb: int, margin_px: int):
 
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    import cv2
-
     if sigma <= 0:
         return img
     return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
@@ -224,8 +221,6 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
     """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
     [img px].
     Returns (refined quad (4, 2), rho, blur sigma [img px], margin level) or None."""
-    import cv2
-
     edge = float(np.mean(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
     n = bits.shape[0]
     ppb = cfg.px_per_bit or int(np.clip(np.ceil(edge / n), 3, cfg.max_px_per_bit))
@@ -340,8 +335,6 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     normalised coordinates moved by the local lens Jacobian. Returns None for the refusals
     listed in the module docstring; the caller then keeps the detected corners.
     """
-    import cv2
-
     c = np.asarray(corners_px, float).reshape(4, 2)
     xy = J = None
     if camera is not None:

@@ -24,11 +24,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
-from ..io import bop
 from ..core.errors import InputError
-from ..io.fileio import atomic_write
 from ..core.geometry import transform_points
+from ..io import bop
+from ..io.fileio import atomic_write
+from ..io.video import VideoReader, VideoWriter
+from ..tags.detect import pupil_detector
 
 METHODS = ("gaussian", "inpaint")
 UNLABELLED = ("drop", "full", "copy")
@@ -211,8 +214,6 @@ class TagCheck:
     """Runs pupil-apriltags on output frames and returns the rig tags that still decode."""
 
     def __init__(self, rig):
-        from ..tags.detect import pupil_detector
-
         self.ids = rig.ids
         self.det = pupil_detector(families=rig.tag_family)
 
@@ -233,8 +234,6 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     verify: run the tag detector on every written labelled frame (also those left unchanged) and
     list frames where a rig tag still decodes (e.g. a wrong label put the region off the marker).
     """
-    from tqdm import tqdm
-
     _check_method(method)
     if unlabelled not in UNLABELLED:
         raise InputError(f"unknown policy '{unlabelled}' (one of {', '.join(UNLABELLED)})", key="--unlabelled")
@@ -353,10 +352,6 @@ def blur_video(video: Path, poses: dict, camera, rig, out_video: Path, *, margin
     is re-encoded H.264 (lossy: pixels outside the region are not byte-identical; use a dataset scene
     for that), written to a temporary file and renamed when complete.
     """
-    from tqdm import tqdm
-
-    from ..io.video import VideoReader, VideoWriter
-
     _check_method(method)
     if unlabelled not in ("full", "copy"):
         raise InputError("for a video, unlabelled frames must be 'full' or 'copy' (dropping frames would "

@@ -11,10 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
-from ..io import bop
 from ..core.errors import InputError
+from ..io import bop
 from ..io.fileio import atomic_write
 
 N_AZ, N_Z = 12, 6
@@ -88,9 +90,7 @@ def compute(dataset: Path, split: str | None = None) -> Coverage:
 
 def plot(cov: Coverage, path: Path, title: str = ""):
     """PNG with the viewing sphere (3D), the equal-area cell counts, distance and tag histograms."""
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     fig = plt.figure(figsize=(12, 9), dpi=100)
     ax = fig.add_subplot(2, 2, 1, projection="3d")

@@ -19,10 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
 
-from ..io import bop
 from ..core.errors import InputError
 from ..core.geometry import make_T, transform_points
+from ..io import bop
 
 THRESHOLDS = (0.1, 0.05, 0.04, 0.03)
 RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
@@ -126,8 +128,6 @@ def load_model(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, dic
 def load_model_mesh(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, np.ndarray, dict]:
     """Model vertices (N, 3) [mm], faces (M, 3) (M may be 0: ADD needs only the points) and the
     models_info entry (diameter etc. [mm]) of a BOP dataset."""
-    import trimesh
-
     dataset = Path(dataset)
     ply = dataset / "models" / f"obj_{obj_id:06d}.ply"
     if not ply.exists():
@@ -157,8 +157,6 @@ def add_error(R_est, t_est, R_gt, t_gt, pts) -> float:
 
 def adds_error(R_est, t_est, R_gt, t_gt, pts) -> float:
     """ADD-S (BOP 'adi'): mean distance from each GT-posed point to the nearest estimated-posed point."""
-    from scipy.spatial import cKDTree
-
     e = transform_points(make_T(R_est, t_est), pts)
     g = transform_points(make_T(R_gt, t_gt), pts)
     d, _ = cKDTree(e).query(g, k=1)

@@ -26,10 +26,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import trimesh
+import yaml
 
-from ..io import bop
 from ..core.errors import InputError
+from ..io import bop
 from ..io.png import write_png
+from .evaluate import load_model_mesh
 
 FORMATS = ("linemod", "pvnet", "coco")
 
@@ -138,8 +141,6 @@ def _read_rgb(f: ExportFrame) -> np.ndarray:
 
 def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
     """(vertices (N, 3) [mm], faces (M, 3), models_info entry with extents [mm], PLY path)."""
-    from .evaluate import load_model_mesh
-
     pts, faces, info = load_model_mesh(dataset)
     info = dict(info)
     lo, hi = pts.min(0), pts.max(0)
@@ -199,7 +200,6 @@ class _Staging:
 
 
 def _yaml_dump(path: Path, data):
-    import yaml
     with open(path, "w") as f:
         yaml.safe_dump(data, f, default_flow_style=None, sort_keys=True, width=2147483647)
 
@@ -272,8 +272,6 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
 def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: bool = False,
                  jpg_quality: int = 95) -> dict:
     """Write clean-pvnet's custom layout (metres). All frames, numbered 0..N-1."""
-    import trimesh
-
     K0 = frames[0].K
     for f in frames:
         if not np.allclose(f.K, K0, rtol=0, atol=1e-9):

@@ -18,12 +18,14 @@ import csv
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
-from ..io import bop
 from ..core.errors import InputError
-from ..io.fileio import atomic_write
 from ..core.geometry import transform_points
+from ..io import bop
+from ..io.fileio import atomic_write
 
 BANDS_M = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0))
 
@@ -221,9 +223,7 @@ def verify(measurements: list[Measurement], labels: Labels, rig, offset=(0.0, 0.
 
 def plot(report: dict, path: Path):
     """PNG: error [mm] against measured distance [m]."""
-    import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     rows = report["measurements"]
     fig, ax = plt.subplots(figsize=(7, 4), dpi=110)

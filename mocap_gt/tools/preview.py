@@ -12,10 +12,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
-from ..io.bop import load_json, read_scene
 from ..core.errors import InputError
 from ..core.geometry import transform_points
+from ..io.bop import load_json, read_scene
+from ..io.video import VideoWriter, read_image
+from ..marker.rig import load_rig
 
 _RED, _GREEN, _BLUE = (0, 0, 255), (0, 200, 0), (255, 0, 0)
 _BOX = (0, 255, 255)
@@ -50,8 +53,6 @@ def object_box(scene_dir: Path, source: dict) -> tuple[np.ndarray | None, str]:
             return np.stack([lo, lo + np.array([e["size_x"], e["size_y"], e["size_z"]]) / 1000.0]), "models_info"
     rig_file = source.get("rig_file")
     if rig_file and Path(rig_file).exists():
-        from ..marker.rig import load_rig
-
         rig = load_rig(rig_file)
         pts = np.vstack([transform_points(rig.T_object_cube, t.corners_cube()) for t in rig.tags])
         return np.stack([pts.min(0), pts.max(0)]), "rig"
@@ -115,10 +116,6 @@ def render_preview(scene_dir: Path, out: Path, *, fps: float | None = None,
 
     fps: output frame rate (default: the source's fps divided by the processing stride).
     """
-    from tqdm import tqdm
-
-    from ..io.video import VideoWriter, read_image
-
     scene_dir = Path(scene_dir)
     if not scene_dir.is_dir():
         raise InputError("scene folder not found", file=scene_dir)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import bop
 from ..core.errors import InputError
+from ..io import bop
 from ..io.fileio import atomic_write
 
 

@@ -136,7 +136,7 @@ def _handeye(args) -> int:
     import numpy as np
 
     from ...arm.handeye import MIN_POSES, handeye_summary, observe_target_images, read_target_pose_csv, solve_hand_eye, write_handeye_yaml
-    from ...arm.label import _image_path
+    from ...arm.label import image_path
     from ...core.errors import CalibrationError, InputError
     if Path(args.out).is_dir():  # before the (slow) calibration
         raise InputError("is a folder; give the hand-eye YAML file", file=args.out, key="--out")
@@ -157,7 +157,7 @@ def _handeye(args) -> int:
         from ...io.kalibr import load_camera
         cam = load_camera(Path(args.camchain))
         target = read_target(args.target)
-        paths = [_image_path(Path(args.images), n, i) for i, n in zip(log.im_ids, log.images)]
+        paths = [image_path(Path(args.images), n, i) for i, n in zip(log.im_ids, log.images)]
         for p in paths:
             if not p.exists():
                 raise InputError("image missing", file=p)

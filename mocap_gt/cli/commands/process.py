@@ -11,10 +11,13 @@ when a video failed or was damaged (its frames before the damage are kept), 2 fo
 
 example:
   mocap-gt process videos/ --camera calib/gopro.yaml --rig rigs/anymal_c_cube.yaml --out dataset
+  mocap-gt process videos/ ... --detector roi_margin=0.4 --smoother q_acc=2.0   # advanced settings
 """
 from __future__ import annotations
 
 import argparse
+
+from ..config_args import add_config_option, config_help, parse_config
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -64,6 +67,22 @@ def add_arguments(p: argparse.ArgumentParser):
                         "stays the object frame's. One video as INPUT (default: none = masks of "
                         "the rig's object links only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    g = p.add_argument_group("advanced stage settings (NAME=VALUE, repeatable; changed ones enter the input hash)")
+    add_config_option(g, "--detector", None, "tag detector")
+    add_config_option(g, "--tracker", None, "pose tracker")
+    add_config_option(g, "--smoother", None, "smoother (--smooth rts)")
+    # the settings list imports the stage modules (OpenCV, pupil-apriltags): built only for --help
+    plain = p.format_help
+    p.format_help = lambda: plain() + "\n" + _advanced_epilog() + "\n"
+
+
+def _advanced_epilog() -> str:
+    from ...marker.fusion import TrackerConfig
+    from ...marker.smooth import SmootherConfig
+    from ...tags.detect import DetectorConfig
+
+    return ("--detector settings:\n" + config_help(DetectorConfig) + "\n\n--tracker settings:\n"
+            + config_help(TrackerConfig) + "\n\n--smoother settings:\n" + config_help(SmootherConfig))
 
 
 def run(args) -> int:
@@ -73,10 +92,21 @@ def run(args) -> int:
     from ...marker.batch import process_videos, summary_table
     from ...marker.options import ProcessOptions
 
+    from ...core.errors import InputError
+    from ...marker.fusion import TrackerConfig
+    from ...marker.smooth import SmootherConfig
+    from ...tags.detect import DetectorConfig
+
+    try:
+        configs = {"detector": parse_config(DetectorConfig, args.detector),
+                   "tracker": parse_config(TrackerConfig, args.tracker),
+                   "smoother": parse_config(SmootherConfig, args.smoother)}
+    except (argparse.ArgumentTypeError, ValueError) as e:
+        raise InputError(f"--detector/--tracker/--smoother: {e}") from None
     opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
                           smooth=args.smooth, split=args.split, image_format=args.image_format,
                           masks=not args.no_masks, max_hamming=args.max_hamming,
-                          mask_method=args.mask_method, joint_states=args.joint_states)
+                          mask_method=args.mask_method, joint_states=args.joint_states, **configs)
     progress = not args.no_progress and sys.stderr.isatty()
     results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
                              progress=progress, log=lambda s: print(s, file=sys.stderr))
