@@ -25,6 +25,7 @@ load average at start and end).
 
   python scripts/bench_process.py --cache ../bench_cache --json bench_process.json
   python scripts/bench_process.py --video V.mp4 --camera cam.yaml --rig rig.yaml --gt gt.json
+  python scripts/bench_process.py --codec hevc --no-baseline --no-aprilcube   # 4K HEVC 10-bit
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ import sys
 import tempfile
 import time
 from datetime import datetime, timezone
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -71,11 +73,13 @@ def machine() -> dict:
 
 
 def decode_only(video: Path) -> dict:
+    """Decoding alone (PyAV threaded): the frames' luma planes touched, not converted (for
+    10-bit video process also scales its luma to 8 bits: counted against process)."""
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     with VideoReader(video) as r:
-        for fr in r.frames(gray=True):
-            n += int(fr.image[0, 0] >= 0)  # touch the plane
+        for _, _, fr in r.raw_frames():
+            n += int(memoryview(fr.planes[0])[0] >= 0)  # touch the plane
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {"frames": n, "seconds": dt, "fps": n / dt, "cpu_ms_per_frame": cpu / n * 1000}
 
@@ -299,6 +303,34 @@ def accuracy(poses: dict, gt: dict, frames_subset=None) -> dict:
     return rows
 
 
+def hevc_copy(video: Path, cache: Path, crf: int = 18) -> Path:
+    """The video re-encoded once (cached) as a GoPro writes HEVC: libx265, 10-bit 4:2:0
+    (yuv420p10le), full range. The pictures are the same up to the encoder's loss, so the
+    accuracy against gt.json still holds."""
+    import av
+
+    out = cache / f"{video.parent.name}_{video.stem}_hevc10_crf{crf}.mkv"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".part.mkv")
+    print(f"+ re-encode {video} -> {out} (libx265 yuv420p10le full range, crf {crf})", file=sys.stderr)
+    with VideoReader(video) as r, av.open(str(tmp), "w") as oc:
+        st = oc.add_stream("libx265", rate=Fraction(r.info.fps).limit_denominator(1001))
+        st.width, st.height, st.pix_fmt = r.info.width, r.info.height, "yuv420p10le"
+        st.codec_context.color_range = 2
+        st.options = {"crf": str(crf), "preset": "ultrafast", "x265-params": "log-level=error"}
+        for _, _, fr in r.raw_frames():
+            f10 = fr.reformat(format="yuv420p10le", dst_color_range=2)
+            f10.pts = None
+            for pk in st.encode(f10):
+                oc.mux(pk)
+        for pk in st.encode():
+            oc.mux(pk)
+    os.replace(tmp, out)
+    return out
+
+
 def synth_recording(cache: Path, resolution: str, frames: int) -> Path:
     """A `mocap-gt synth rig` recording in cache/<resolution>_<frames> (rendered once)."""
     syn = cache / f"synth_rig_{resolution}_{frames}"
@@ -318,7 +350,8 @@ def markdown(out: dict) -> str:
     m, v = out["machine"], out["video"]
     L = [f"bench_process {out['date']} -- {m['nproc']} CPUs ({m['cpu_model']}), load average "
          f"{' '.join(map(str, m['loadavg']))} at start, {' '.join(map(str, out['loadavg_end']))} at end; "
-         f"{v['resolution'][0]}x{v['resolution'][1]} {v['codec']}, {v['frames']} frames ({v['path']})", "",
+         f"{v['resolution'][0]}x{v['resolution'][1]} {v['codec']} {v.get('pix_fmt', '')} "
+         f"({v.get('color_range', '?')} range), {v['frames']} frames ({v['path']})", "",
          "| method | frames/s | ratio to decode-only | CPU ms/frame | CPU-time ratio | labelled |",
          "|---|---:|---:|---:|---:|---:|"]
     d = out["decode_only"]
@@ -326,7 +359,7 @@ def markdown(out: dict) -> str:
     if rep and len(rep["ratios"]) > 1:
         L[0] += (f"; {len(rep['ratios'])} process runs, each between two decode-only runs, ratios "
                  f"{', '.join(f'{r:.2f}' for r in rep['ratios'])}: the run of median ratio below")
-    L.append(f"| decode only (grey), before / after | {d[0]['fps']:.1f} / {d[1]['fps']:.1f} | 1.00 | "
+    L.append(f"| decode only, before / after | {d[0]['fps']:.1f} / {d[1]['fps']:.1f} | 1.00 | "
              f"{d[0]['cpu_ms_per_frame']:.1f} / {d[1]['cpu_ms_per_frame']:.1f} | 1.00 | - |")
     p, o = out["process"], out["options"]
     L.append(f"| process ({o['image_format']}, {o['size'][0]}x{o['size'][1]}, fusion {o['fusion']}, smooth "
@@ -390,6 +423,10 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", default="3840x2160", help="synthetic video size (default 3840x2160)")
     ap.add_argument("--work", type=Path, help="work folder (default: a temporary one)")
     ap.add_argument("--image-format", choices=("png", "jpg"), default="png", help="process output (default png)")
+    ap.add_argument("--codec", choices=("as-is", "hevc"), default="as-is",
+                    help="as-is: the video as it is (the synthetic one is H.264 8-bit); hevc: re-encoded "
+                         "once into --cache as a GoPro writes HEVC (libx265, 10-bit, full range) and "
+                         "measured on that")
     ap.add_argument("--smooth", choices=("none", "rts"), default=ProcessOptions().smooth,
                     help=f"process --smooth (default: process's default, {ProcessOptions().smooth})")
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
@@ -420,6 +457,8 @@ def main(argv=None) -> int:
         video, camera_file, rig_file, gt_file = a.video, a.camera, a.rig, a.gt
         if camera_file is None or rig_file is None:
             ap.error("--video needs --camera and --rig")
+    if a.codec == "hevc":
+        video = hevc_copy(Path(video), a.cache)
     gt = json.loads(Path(gt_file).read_text()) if gt_file and Path(gt_file).exists() else None
     camera = load_camera(camera_file)
     rig = load_rig(rig_file)
@@ -467,7 +506,7 @@ def main(argv=None) -> int:
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": load0, "loadavg_end": [round(v, 2) for v in os.getloadavg()],
         "video": {"path": str(video), "resolution": [info.width, info.height], "frames": dec["frames"],
-                  "codec": info.codec},
+                  "codec": info.codec, "pix_fmt": info.pix_fmt, "color_range": info.color_range},
         "options": opts.to_dict(), "imports_s": imports_s, "masks_rendered": bool(opts.masks and rig.object is not None),
         "decode_only": [dec, dec2], "decode_only_fps": dec_fps,
         "repeat": {"ratios": ratios, "median_run": k_med, "decode_only_fps": [d["fps"] for d in decs],

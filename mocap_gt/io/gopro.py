@@ -153,11 +153,17 @@ def quat_angle_deg(q_wxyz: np.ndarray) -> np.ndarray:
 
 def has_gpmf_track(path: str | Path) -> bool:
     """True when the file has GoPro's telemetry track (handler "GoPro MET")."""
+    return _probe(path)[0]
+
+
+def _probe(path: str | Path) -> tuple[bool, str | None]:
+    """(has a GoPro telemetry track, the container's firmware tag) in one open."""
     try:
         with av.open(str(path)) as c:
-            return any("GoPro MET" in s.metadata.get("handler_name", "") for s in c.streams.data)
+            return (any("GoPro MET" in s.metadata.get("handler_name", "") for s in c.streams.data),
+                    c.metadata.get("firmware"))
     except (av.error.FFmpegError, OSError):
-        return False
+        return False, None
 
 
 def read_gopro_metadata(path: str | Path) -> GoProMetadata | None:
@@ -166,15 +172,14 @@ def read_gopro_metadata(path: str | Path) -> GoProMetadata | None:
     VideoError when the track is there but cannot be read; InputError naming the install
     command when py-gpmf-parser is missing (a GoPro file must not pass the checks unread)."""
     path = Path(path)
-    if not has_gpmf_track(path):
+    gopro, firmware = _probe(path)
+    if not gopro:
         return None
     if _g is None:
         raise InputError(f"GoPro video: reading its metadata needs py-gpmf-parser ({INSTALL_HINT})",
                          file=path)
     streams, imu, reference = _timed_streams(path)
     settings = _header_settings(path)
-    with av.open(str(path)) as c:
-        firmware = c.metadata.get("firmware")
 
     def s(key):
         v = settings.get(key)
