@@ -221,3 +221,18 @@ def test_calibrate_refuses_a_stabilised_recording(tmp_path, capsys):
                "--out", str(out), "--no-progress"])
     assert rc == 2 and "stabilised footage" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_calibrate_writes_the_sidecar_and_removes_a_stale_one(max_meta, tmp_path):
+    from mocap_gt.cli.commands import calibrate as cmd
+
+    out, txt = tmp_path / "cam.yaml", tmp_path / "cam-results-cam.txt"
+    txt.write_text("Calibration results\n")
+    p = cmd._write_gopro_sidecar(out, txt, max_meta, (848, 480))
+    assert p == tmp_path / "cam-gopro.yaml" and read_calibration_sidecar(out).lens_mode == "W"
+    lines = txt.read_text()
+    assert lines.startswith("Calibration results\n") and "sensor read-out time: 20.60 ms" in lines
+    assert "lens mode: Wide (VFOV W), diagonal field of view 137.39 deg" in lines
+    # a later calibration to the same --out from a non-GoPro recording: the sidecar would lie
+    assert cmd._write_gopro_sidecar(out, txt, None, (848, 480)) is None
+    assert not p.exists()
