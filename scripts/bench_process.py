@@ -309,20 +309,21 @@ def hevc_copy(video: Path, cache: Path, crf: int = 18) -> Path:
     accuracy against gt.json still holds."""
     import av
 
-    out = cache / f"{video.parent.name}_{video.stem}_hevc10_crf{crf}.mkv"
+    out = cache / f"{video.parent.name}_{video.stem}_hevc10_crf{crf}_v2.mkv"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".part.mkv")
     print(f"+ re-encode {video} -> {out} (libx265 yuv420p10le full range, crf {crf})", file=sys.stderr)
     with VideoReader(video) as r, av.open(str(tmp), "w") as oc:
-        st = oc.add_stream("libx265", rate=Fraction(r.info.fps).limit_denominator(1001))
+        rate = Fraction(r.info.fps).limit_denominator(1001)
+        st = oc.add_stream("libx265", rate=rate)
         st.width, st.height, st.pix_fmt = r.info.width, r.info.height, "yuv420p10le"
         st.codec_context.color_range = 2
         st.options = {"crf": str(crf), "preset": "ultrafast", "x265-params": "log-level=error"}
-        for _, _, fr in r.raw_frames():
+        for k, _, fr in r.raw_frames():
             f10 = fr.reformat(format="yuv420p10le", dst_color_range=2)
-            f10.pts = None
+            f10.pts, f10.time_base = k, 1 / rate   # frame k at k / fps
             for pk in st.encode(f10):
                 oc.mux(pk)
         for pk in st.encode():
