@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         parse = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(parse)
     print("| clip | reader | ms (median of 5) | read-out [ms] | lens / FOV [deg] | EIS | SHUT frame 0 [ms] (n) | "
-          "ISO (n) | IORI max [deg] / CORI w0 | GYRO rate [Hz] / start [s] |")
+          "ISO frame 0 (n) | IORI max [deg] / CORI w0 | GYRO rate [Hz] / start [s] |")
     print("|---|---|---:|---|---|---|---|---|---|---|")
     for name in ("karma.mp4", "max-heromode.mp4"):
         path = a.data / name

@@ -236,3 +236,12 @@ def test_calibrate_writes_the_sidecar_and_removes_a_stale_one(max_meta, tmp_path
     # a later calibration to the same --out from a non-GoPro recording: the sidecar would lie
     assert cmd._write_gopro_sidecar(out, txt, None, (848, 480)) is None
     assert not p.exists()
+
+
+def test_readout_time_from_the_video_else_the_calibration(max_meta, tmp_path):
+    assert gopro.readout_time(MAX) == (pytest.approx(0.0206, abs=5e-5), "video (GPMF SROT)")
+    cc = tmp_path / "cam.yaml"
+    assert gopro.readout_time(_need(HERO5), cc) == (None, "unknown")
+    write_calibration_sidecar(cc, max_meta, (848, 480))
+    t, src = gopro.readout_time(HERO5, cc)
+    assert t == pytest.approx(0.0206, abs=5e-5) and "cam-gopro.yaml" in src

@@ -13,8 +13,10 @@ the time of their first sample relative to the first SHUT sample (frame 0) when 
 GPMF time stamps (STMP), else relative to the MP4 track start, estimated from sample counts.
 
 Quaternions are GoPro's, (w, x, y, z) in the camera's IMU axes (not the OpenCV camera axes):
-CORI = camera orientation relative to the start of the capture, IORI = image orientation relative
-to the camera body (the electronic stabilisation's turn of the image against the sensor).
+CORI = camera orientation relative to the start of the capture, IORI = image orientation
+relative to the camera body (the electronic stabilisation's turn of the image against the
+sensor). :func:`readout_time` gives the rolling-shutter read-out (the video's, else the
+calibration recording's).
 """
 from __future__ import annotations
 
@@ -459,3 +461,17 @@ def inspect_footage(video: str | Path, camchain: str | Path | None = None, *,
     cal = read_calibration_sidecar(camchain) if camchain is not None else None
     return meta, check_footage(meta, video, allow_stabilised=allow_stabilised, calibration=cal,
                                camchain=camchain)
+
+
+def readout_time(video: str | Path, camchain: str | Path | None = None) -> tuple[float | None, str]:
+    """(sensor read-out time [s] of the rows top to bottom, where it came from) for rolling-
+    shutter modelling: the video's own SROT, else the calibration recording's (the camchain's
+    sidecar: same lens mode and crop, but the frame-rate mode may differ), else (None,
+    "unknown")."""
+    meta = read_gopro_metadata(video)
+    if meta is not None and meta.readout_s is not None:
+        return meta.readout_s, "video (GPMF SROT)"
+    cal = read_calibration_sidecar(camchain) if camchain is not None else None
+    if cal is not None and cal.readout_s is not None:
+        return cal.readout_s, f"calibration recording ({Path(cal.file).name})"
+    return None, "unknown"
