@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Peer baseline for the benchmark: the aprilcube detector (PyPI ``aprilcube`` 0.3.1) on a video.
 
-  python scripts/aprilcube_baseline.py --video V.mp4 --camera camchain.yaml --rig rig.yaml \\
+  python benchmarks/aprilcube_baseline.py --video V.mp4 --camera camchain.yaml --rig rig.yaml \\
       --gt gt.json [--venv DIR] [--max-frames N] [--no-filter | --independent] [--fast] \\
       --json OUT.json
 
@@ -11,7 +11,7 @@ created here on first use with ``python -m venv`` + ``pip install aprilcube==0.3
 afterwards. When the venv cannot be made (offline, no pip, ...) the JSON says
 ``{"skipped": "<reason>"}`` and the script exits 0, so that the benchmark can report it.
 
-Steps (this file runs in OUR environment; scripts/_aprilcube_runner.py runs in aprilcube's):
+Steps (this file runs in OUR environment; benchmarks/aprilcube_runner.py runs in aprilcube's):
 
 1. Write an aprilcube ``config.json`` for OUR cube: explicit ``markers[].corners_mm`` (its
    generator cannot make a 130 mm tag on a 150 mm cube: whole 16.25 mm cells only), expressed
@@ -20,7 +20,7 @@ Steps (this file runs in OUR environment; scripts/_aprilcube_runner.py runs in a
    (decode excluded) and writes every frame's pose.
 3. Compose T_cam_object = T_cam_cube @ inv(T_object_cube) (the rig's mount) and compare with
    gt.json: translation error [mm], rotation error [deg], labelled share, per distance band of
-   the object from the camera (default 1-2, 2-4, 4-6 m, plus "all").
+   the object from the camera (default mocap_gt.synth.truth.BANDS: 1-2, 2-4, 4-6 m, plus "all").
 
 Settings: aprilcube's defaults for video (accurate detector preset, Kalman filter on, video
 timestamps); ``--no-filter`` / ``--fast`` switch to its other modes; ``--independent`` resets
@@ -51,11 +51,17 @@ from pathlib import Path
 
 import numpy as np
 
+from mocap_gt.core import geometry as geo
+from mocap_gt.core.camera import Rectifier, output_camera
+from mocap_gt.core.errors import ConfigError, InputError, MocapGtError, ProcessingError
+from mocap_gt.io.video import VideoReader
+from mocap_gt.marker.process import camera_for_video, load_camera, load_rig_file
+from mocap_gt.synth.truth import BANDS, band_stats, frame_errors, read_gt
+
 APRILCUBE_VERSION = "0.3.1"
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VENV = REPO_ROOT.parent / ".aprilcube-venv"
-RUNNER = Path(__file__).resolve().parent / "_aprilcube_runner.py"
-BANDS = ((1.0, 2.0), (2.0, 4.0), (4.0, 6.0))
+RUNNER = Path(__file__).resolve().parent / "aprilcube_runner.py"
 
 # Corner order. Our rigs list corners in pupil-apriltags order on the official tag image: BL, BR,
 # TR, TL (tag frame (-s,-s), (s,-s), (s,s), (-s,s), y up). aprilcube uses cv2.aruco's order, which
@@ -96,8 +102,6 @@ def aprilcube_config(rig) -> dict:
     is within 20 deg of a cube axis (so its flipped-solution check applies), else "tag<id>"
     (check skipped for that tag). ConfigError for a family cv2.aruco lacks.
     """
-    from mocap_gt.core.errors import ConfigError
-
     if rig.tag_family not in DICT_OF_FAMILY:
         raise ConfigError(f"aprilcube (cv2.aruco) has no dictionary for tag family "
                           f"'{rig.tag_family}' (supported: {', '.join(DICT_OF_FAMILY)})",
@@ -120,7 +124,7 @@ def aprilcube_config(rig) -> dict:
         box = (2000.0 * np.abs(pts).max(axis=0)).tolist()  # symmetric about the cube origin
     return {
         "schema_version": 2,
-        "generator": "mocap_gt scripts/aprilcube_baseline.py (explicit corners, our cube frame)",
+        "generator": "mocap_gt benchmarks/aprilcube_baseline.py (explicit corners, our cube frame)",
         "dict": dict_name,
         "grid": "1x1x1",
         "tag_ids": [int(t.id) for t in rig.tags],
@@ -151,9 +155,6 @@ def camera_for_aprilcube(camera, work: Path) -> dict:
     "fit" when the field of view is too wide for a pinhole) and aprilcube gets that K, no
     distortion; the pose holds unchanged (identity rotation).
     """
-    from mocap_gt.core.camera import Rectifier, output_camera
-    from mocap_gt.core.errors import InputError
-
     if camera.model in ("pinhole", "pinhole-radtan"):
         K, d = camera.cv_K_dist()
         return {"K": K.tolist(), "dist_coeffs": [float(v) for v in d] + [0.0],
@@ -174,64 +175,33 @@ def camera_for_aprilcube(camera, work: Path) -> dict:
 
 
 # ---------------------------------------------------------------------------- comparison
-def _band_key(lo: float, hi: float) -> str:
-    return f"{lo:g}-{hi:g} m"
-
-
-def compare(estimates: dict, gt: dict, T_object_cube: np.ndarray, bands=BANDS,
+def compare(estimates: dict, truth, T_object_cube: np.ndarray, bands=BANDS,
             predicted: set | None = None) -> dict:
-    """Accuracy of cube poses against gt.json, per distance band.
+    """Accuracy of cube poses against the truth, per distance band.
 
     estimates: {frame index: T_cam_cube (4, 4) [m]} (frames without a pose are absent);
-    gt: parsed gt.json (``frames[].index``, ``T_cam_object`` 16 floats [m], ``visible_tags``);
+    truth: a ``GroundTruth`` (``mocap_gt.synth.truth.read_gt``) or the TruthFrames to compare;
     T_object_cube (4, 4) [m]: the rig's mount; predicted: frame indices whose pose is a filter
     prediction (counted separately). The band of a frame is the true distance ||t_cam_object||
-    [m], lo <= d < hi; "all" holds every gt frame.
+    [m], lo <= d < hi; "all" holds every truth frame.
 
-    Returns {band: {"frames", "frames_visible" (gt lists a visible tag), "labelled",
+    Returns {band: {"frames", "frames_visible" (the truth lists a visible tag), "labelled",
     "predicted", "labelled_share", "labelled_share_visible", "t_median_mm", "t_p90_mm",
     "t_max_mm", "t_median_pct" (of the distance), "r_median_deg", "r_p90_deg", "r_max_deg"}};
     error keys are None when nothing in the band is labelled.
     """
-    from mocap_gt.core import geometry as geo
-
     predicted = predicted or set()
     T_cube_object = geo.invert(np.asarray(T_object_cube, float))
-    rows = []  # (distance, visible, labelled, predicted, t_err m, r_err rad)
-    for f in gt["frames"]:
-        i = int(f["index"])
-        T_true = np.asarray(f["T_cam_object"], float).reshape(4, 4)
-        d = float(np.linalg.norm(T_true[:3, 3]))
-        vis = bool(f.get("visible_tags"))
-        T_cc = estimates.get(i)
-        if T_cc is None:
-            rows.append((d, vis, False, False, np.nan, np.nan))
-            continue
-        t_err, r_err = geo.pose_error(np.asarray(T_cc, float) @ T_cube_object, T_true)
-        rows.append((d, vis, True, i in predicted, t_err, r_err))
+    poses = {i: np.asarray(T, float) @ T_cube_object for i, T in estimates.items() if T is not None}
     out = {}
-    for lo, hi in list(bands) + [(-np.inf, np.inf)]:
-        sel = [r for r in rows if lo <= r[0] < hi]
-        key = "all" if np.isinf(hi) else _band_key(lo, hi)
-        n, nvis = len(sel), sum(r[1] for r in sel)
-        lab = [r for r in sel if r[2]]
-        e = {"frames": n, "frames_visible": nvis, "labelled": len(lab),
-             "predicted": sum(r[3] for r in lab),
-             "labelled_share": (len(lab) / n) if n else None,
-             "labelled_share_visible": (sum(r[1] for r in lab) / nvis) if nvis else None}
-        if lab:
-            dist = np.array([x[0] for x in lab])
-            t_mm = np.array([x[4] for x in lab]) * 1000.0
-            r_deg = np.degrees([x[5] for x in lab])
-            e.update(t_median_mm=float(np.median(t_mm)), t_p90_mm=float(np.percentile(t_mm, 90)),
-                     t_max_mm=float(t_mm.max()),
-                     t_median_pct=float(np.median(t_mm / 10.0 / dist)),  # mm / (m * 1000) * 100
-                     r_median_deg=float(np.median(r_deg)),
-                     r_p90_deg=float(np.percentile(r_deg, 90)), r_max_deg=float(np.max(r_deg)))
-        else:
-            e.update({k: None for k in ("t_median_mm", "t_p90_mm", "t_max_mm", "t_median_pct",
-                                        "r_median_deg", "r_p90_deg", "r_max_deg")})
-        out[key] = e
+    for b in band_stats(frame_errors(poses, truth), bands):
+        out[b.name] = {"frames": b.frames, "frames_visible": b.frames_visible, "labelled": b.labelled,
+                       "predicted": sum(int(i) in predicted for i in b.index),
+                       "labelled_share": b.labelled_share, "labelled_share_visible": b.labelled_share_visible,
+                       "t_median_mm": b.t_median_mm, "t_p90_mm": b.t_percentile_mm(90),
+                       "t_max_mm": b.t_max_mm, "t_median_pct": b.t_median_pct,
+                       "r_median_deg": b.r_median_deg, "r_p90_deg": b.r_percentile_deg(90),
+                       "r_max_deg": b.r_max_deg}
     return out
 
 
@@ -332,22 +302,12 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     """The whole baseline; returns the result dict (``{"skipped": reason, ...}`` when the venv
     cannot be set up). Raises mocap_gt errors for bad inputs, ProcessingError when the runner
     fails on valid input."""
-    from mocap_gt.core.errors import InputError, ProcessingError
-    from mocap_gt.marker.process import camera_for_video, load_camera, load_rig_file
-    from mocap_gt.io.video import VideoReader
-
     camera = load_camera(Path(camera_file))
     rig = load_rig_file(Path(rig_file))
     with VideoReader(video) as r:
         info = r.info
     camera = camera_for_video(camera, (info.width, info.height), Path(video))
-    gt = None
-    if gt_file is not None:
-        try:
-            gt = json.loads(Path(gt_file).read_text())
-            gt["frames"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise InputError(f"cannot read ground truth ({e})", file=gt_file) from None
+    truth = None if gt_file is None else read_gt(gt_file)
     cfg = aprilcube_config(rig)
     base = {"method": "aprilcube", "aprilcube_version": APRILCUBE_VERSION, "venv": str(venv)}
 
@@ -383,9 +343,7 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     for T in estimates.values():
         T[:3, 3] /= 1000.0  # aprilcube's mm -> m
     predicted = {f["index"] for f in res["frames"] if f["predicted"] and f["T_cam_cube_mm"]}
-    from mocap_gt.core.geometry import invert
-
-    T_cube_object = invert(rig.T_object_cube)
+    T_cube_object = geo.invert(rig.T_object_cube)
     out = {
         **base,
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -406,13 +364,13 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
         "poses": {str(i): (T @ T_cube_object).reshape(-1).tolist() for i, T in sorted(estimates.items())},
         "predicted_frames": sorted(predicted),
     }
-    if gt is not None:
+    if truth is not None:
         n = int(ms.size)
-        if max_frames is None and n != len(gt["frames"]):
+        if max_frames is None and n != len(truth.frames):
             print(f"aprilcube baseline: warning: decoded {n} frames, gt.json lists "
-                  f"{len(gt['frames'])}; comparing the first {n}", file=sys.stderr)
-        gt_used = {**gt, "frames": [f for f in gt["frames"] if int(f["index"]) < n]}
-        out["accuracy"] = compare(estimates, gt_used, rig.T_object_cube, bands, predicted)
+                  f"{len(truth.frames)}; comparing the first {n}", file=sys.stderr)
+        used = [f for i, f in truth.frames.items() if i < n]
+        out["accuracy"] = compare(estimates, used, rig.T_object_cube, bands, predicted)
     return out
 
 
@@ -440,8 +398,6 @@ def main(argv=None) -> int:
                     "(default: a temporary folder)")
     ap.add_argument("--json", type=Path, help="write the result JSON here")
     a = ap.parse_args(argv)
-
-    from mocap_gt.core.errors import MocapGtError
 
     try:
         bands = tuple(tuple(float(x) for x in b.split("-")) for b in a.bands.split(","))

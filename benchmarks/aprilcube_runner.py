@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Run the aprilcube detector (PyPI ``aprilcube``) over a video; runs INSIDE aprilcube's own venv.
 
-Started by ``scripts/aprilcube_baseline.py`` as ``<venv>/bin/python -I _aprilcube_runner.py
+Started by ``benchmarks/aprilcube_baseline.py`` as ``<venv>/bin/python -I aprilcube_runner.py
 JOB.json``. aprilcube needs opencv-contrib-python < 5, which conflicts with mocap_gt's OpenCV 5,
 so this file imports only what that venv holds: numpy, cv2 (4.x), aprilcube and the standard
 library; never mocap_gt.
@@ -47,7 +47,7 @@ import time
 
 def main(argv: list[str]) -> int:
     if len(argv) != 1:
-        print("usage: _aprilcube_runner.py JOB.json", file=sys.stderr)
+        print("usage: aprilcube_runner.py JOB.json", file=sys.stderr)
         return 2
     with open(argv[0]) as f:
         job = json.load(f)

@@ -3,8 +3,8 @@
 (issue 3 acceptance: <= 90 s on the 2-core machine), plus the accuracy against the truth.
 
 Usage:
-  python scripts/bench_calibrate.py --video V.mp4 --target T.yaml [--truth camchain.yaml]
-  python scripts/bench_calibrate.py --work DIR [--source SYNTH_DIR] [--model pinhole-radtan]
+  python benchmarks/bench_calibrate.py --video V.mp4 --target T.yaml [--truth camchain.yaml]
+  python benchmarks/bench_calibrate.py --work DIR [--source SYNTH_DIR] [--model pinhole-radtan]
 
 Without --video the recording is made from a synthetic calibration recording (``mocap-gt synth
 calibration``; rendered into DIR/source unless --source names an existing one): exact 4K
@@ -108,13 +108,15 @@ def main(argv=None) -> int:
             ap.error("--target is needed with --video")
 
     out = work / "bench_camchain.yaml"
-    cmd = [sys.executable, "-m", "mocap_gt.cli", "calibrate", str(video), "--target", str(target),
+    # a process of its own, as a user runs it (start-up and imports included in the wall time)
+    cmd = [sys.executable, "-c", "import sys; from mocap_gt.cli import main; sys.exit(main())",
+           "calibrate", str(video), "--target", str(target),
            "--model", a.model, "--out", str(out), "--no-progress", *a.extra]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     sys.stderr.write(proc.stdout + proc.stderr)
-    res = {"video": str(video), "command": " ".join(cmd[2:]), "exit_code": proc.returncode,
+    res = {"video": str(video), "command": "mocap-gt " + " ".join(cmd[3:]), "exit_code": proc.returncode,
            "seconds": round(wall, 2), "goal_seconds": a.limit, "goal_met": wall <= a.limit
            and proc.returncode == 0}
     if proc.returncode == 0 and truth and Path(truth).exists():

@@ -8,7 +8,7 @@ falls back to the built-in toybot when that folder is absent. Random poses: unif
 scaled down). IoU reference: trimesh ray casting through every pixel centre. Wall-clock
 times depend on the machine's load; the CPU time per frame (process time) much less.
 
-usage: python scripts/bench_masks.py [--frames 200] [--iou-frames 5] [--realdata DIR]
+usage: python benchmarks/bench_masks.py [--frames 200] [--iou-frames 5] [--realdata DIR]
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ and, when ../shared/realdata is there, real photos resized to 640x480. Thread CP
 encode [ms] (median of --repeat runs) and the file size [kB]; every encoding is decoded and
 compared with the input (lossless). Prints a Markdown table; --json writes it.
 
-  python scripts/bench_png.py [--repeat 30] [--json png.json]
+  python benchmarks/bench_png.py [--repeat 30] [--json png.json]
 """
 from __future__ import annotations
 

@@ -14,17 +14,18 @@ once into --cache and reused; or a user's with --video/--camera/--rig [--gt]):
 - a naive baseline written here: pupil-apriltags (default settings) on every full frame, one
   IPPE pose per tag, the original unweighted averaging (mean position, eigenvector quaternion
   mean); its frames/s and accuracy;
-- aprilcube (PyPI, its own venv) through scripts/aprilcube_baseline.py --independent on
+- aprilcube (PyPI, its own venv) through benchmarks/aprilcube_baseline.py --independent on
   --aprilcube-frames frames spread over the recording (every k-th frame, re-encoded losslessly
   so that it decodes to the same pixels): frames/s, CPU s/frame, accuracy;
-- accuracy per distance band (1-2, 2-4, 4-6 m of the object from the camera) against gt.json,
+- accuracy per distance band (mocap_gt.synth.truth.BANDS: 1-2, 2-4, 4-6 m of the object from the
+  camera) against gt.json,
   side by side for process, naive and aprilcube (and process on aprilcube's frames).
 
 Writes JSON (--json) and prints a Markdown table with the date and machine (nproc, CPU model,
 load average at start and end).
 
-  python scripts/bench_process.py --cache ../bench_cache --json bench_process.json
-  python scripts/bench_process.py --video V.mp4 --camera cam.yaml --rig rig.yaml --gt gt.json
+  python benchmarks/bench_process.py --cache ../bench_cache --json bench_process.json
+  python benchmarks/bench_process.py --video V.mp4 --camera cam.yaml --rig rig.yaml --gt gt.json
 """
 from __future__ import annotations
 
@@ -45,12 +46,11 @@ import numpy as np
 
 from mocap_gt.core import geometry as geo
 from mocap_gt.io.bop import read_scene
-from mocap_gt.marker.process import ProcessOptions, load_camera, load_rig_file, process_video
 from mocap_gt.io.video import VideoReader
+from mocap_gt.marker.process import ProcessOptions, load_camera, load_rig_file, process_video
+from mocap_gt.synth.truth import BANDS, GroundTruth, band_stats, frame_errors, read_gt, write_gt
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-BANDS = [(1.0, 2.0), (2.0, 4.0), (4.0, 6.0)]
+HERE = Path(__file__).resolve().parent
 
 
 def machine() -> dict:
@@ -174,7 +174,7 @@ def naive_baseline(video: Path, camera, rig) -> dict:
             "cpu_ms_per_frame": cpu / n * 1000, "poses": poses}
 
 
-def subset_video(video: Path, gt: dict | None, n: int, out_dir: Path) -> tuple[Path, Path | None, list[int]]:
+def subset_video(video: Path, gt: GroundTruth | None, n: int, out_dir: Path) -> tuple[Path, Path | None, list[int]]:
     """Every k-th frame of video (k = frames // n) re-encoded losslessly (H.264 qp 0, yuv420p:
     decodes to the same pixels, checked on the first frame), and gt.json of those frames
     renumbered 0..n-1. Returns (video, gt path or None, source frame index of each new frame)."""
@@ -219,16 +219,16 @@ def subset_video(video: Path, gt: dict | None, n: int, out_dir: Path) -> tuple[P
         raise SystemExit(f"re-encoded subset has {n_ok} frames, expected {len(keep)}")
     gt_path = None
     if gt is not None:
-        by_idx = {int(f["index"]): f for f in gt["frames"]}
-        frames = [{**by_idx[i], "index": j} for j, i in enumerate(keep) if i in by_idx]
-        gt_path = out_dir / f"every{k}_{len(keep)}_gt.json"
-        gt_path.write_text(json.dumps({**gt, "frames": frames}))
+        frames = [{**gt.frames[i].data, "index": j} for j, i in enumerate(keep) if i in gt.frames]
+        top = {k: v for k, v in gt.data.items() if k not in ("fps", "resolution", "tag_placement_errors", "frames")}
+        gt_path = write_gt(out_dir / f"every{k}_{len(keep)}_gt.json", frames, fps=gt.fps,
+                           resolution=gt.resolution, placement_errors=gt.placement_errors, **top)
     return vid, gt_path, keep
 
 
-def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | None, work: Path,
+def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: GroundTruth | None, work: Path,
                   venv: Path | None, n_frames: int) -> dict:
-    """aprilcube through scripts/aprilcube_baseline.py --independent (its own venv; each frame
+    """aprilcube through benchmarks/aprilcube_baseline.py --independent (its own venv; each frame
     as a single image, fair on a synthetic sweep that jumps faster than its tracking gate) on
     n_frames frames spread over the recording. Returns {"fps", "cpu_s_per_frame", "frames",
     "labelled", "version", "source_frames", "poses" {source frame index: T_cam_object (4, 4) m}}
@@ -236,7 +236,7 @@ def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | Non
     sub, sub_gt, keep = subset_video(video, gt, n_frames, work / "aprilcube_subset")
     out = work / "aprilcube.json"
     out.unlink(missing_ok=True)
-    cmd = [sys.executable, str(Path(__file__).resolve().parent / "aprilcube_baseline.py"), "--video", str(sub),
+    cmd = [sys.executable, str(HERE / "aprilcube_baseline.py"), "--video", str(sub),
            "--camera", str(camera_file), "--rig", str(rig_file), "--independent",
            "--work", str(work / "aprilcube"), "--json", str(out)]
     if sub_gt is not None:
@@ -245,7 +245,7 @@ def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | Non
         cmd += ["--venv", str(venv)]
     r = subprocess.run(cmd, stdout=subprocess.DEVNULL)
     if r.returncode != 0 or not out.exists():
-        return {"skipped": f"scripts/aprilcube_baseline.py failed (exit {r.returncode})"}
+        return {"skipped": f"benchmarks/aprilcube_baseline.py failed (exit {r.returncode})"}
     res = json.loads(out.read_text())
     if "skipped" in res:
         return {"skipped": res["skipped"]}
@@ -257,42 +257,20 @@ def aprilcube_run(video: Path, camera_file: Path, rig_file: Path, gt: dict | Non
             "note": "frames/s of aprilcube's process_frame alone (decoding excluded), --independent"}
 
 
-def accuracy(poses: dict, gt: dict, frames_subset=None) -> dict:
+def accuracy(poses: dict, gt: GroundTruth, frames_subset=None) -> dict:
     """Per distance band: median translation error [mm] and [% of distance], median and max
     rotation error [deg], labelled share of frames with a tag of >= 30 px."""
-    from eval_pose import frame_errors
-
-    rows = {}
     keep = None if frames_subset is None else set(int(i) for i in frames_subset)
-    frames = {int(f["index"]): f for f in gt["frames"] if keep is None or int(f["index"]) in keep}
-    errors = frame_errors(poses, frames)
-    for lo, hi in BANDS + [(0.0, 1e9)]:
-        et, er, dist, n30, l30, nlab, nfr = [], [], [], 0, 0, 0, 0
-        for d, px, err in errors:
-            if not lo <= d < hi:
-                continue
-            nfr += 1
-            big = px >= 30.0
-            n30 += big
-            if err is None:
-                continue
-            nlab += 1
-            l30 += big
-            t_err, r_err = err
-            et.append(t_err)
-            er.append(r_err)
-            dist.append(d)
-        key = "all" if hi > 1e8 else f"{lo:g}-{hi:g} m"
-        row = {"frames": nfr, "labelled": nlab, "frames_tag30": n30,
-               "labelled_share_tag30": (l30 / n30) if n30 else None}
-        if et:
-            et, er, dist = np.array(et), np.array(er), np.array(dist)
-            row.update({"t_median_mm": float(np.median(et) * 1000),
-                        "t_median_pct": float(np.median(et / dist) * 100),
-                        "r_median_deg": float(np.degrees(np.median(er))),
-                        "r_max_deg": float(np.degrees(er.max())),
-                        "n_r_above_5deg": int(np.sum(np.degrees(er) > 5.0))})
-        rows[key] = row
+    frames = [f for i, f in gt.frames.items() if keep is None or i in keep]
+    rows = {}
+    for b in band_stats(frame_errors(poses, frames), BANDS):
+        row = {"frames": b.frames, "labelled": b.labelled, "frames_tag30": b.frames_tag30,
+               "labelled_share_tag30": b.labelled_share_tag30}
+        if b.labelled:
+            row.update({"t_median_mm": b.t_median_mm, "t_median_pct": b.t_median_pct,
+                        "r_median_deg": b.r_median_deg, "r_max_deg": b.r_max_deg,
+                        "n_r_above_5deg": b.flips})
+        rows[b.name] = row
     return rows
 
 
@@ -300,10 +278,12 @@ def synth_recording(cache: Path, resolution: str, frames: int) -> Path:
     """A `mocap-gt synth rig` recording in cache/<resolution>_<frames> (rendered once)."""
     syn = cache / f"synth_rig_{resolution}_{frames}"
     if not (syn / "gt.json").exists():
-        cmd = [sys.executable, "-m", "mocap_gt.cli", "synth", "rig", "--out", str(syn),
-               "--resolution", resolution, "--frames", str(frames)]
-        print("+", " ".join(cmd), file=sys.stderr)
-        subprocess.run(cmd, check=True)
+        from mocap_gt.cli import main as cli_main
+
+        argv = ["synth", "rig", "--out", str(syn), "--resolution", resolution, "--frames", str(frames)]
+        print("+ mocap-gt", " ".join(argv), file=sys.stderr)
+        if cli_main(argv) != 0:
+            raise SystemExit("mocap-gt synth rig failed")
     return syn
 
 
@@ -392,7 +372,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
     ap.add_argument("--aprilcube-venv", type=Path,
-                    help="aprilcube's venv (default: that of scripts/aprilcube_baseline.py, made on first use)")
+                    help="aprilcube's venv (default: that of benchmarks/aprilcube_baseline.py, made on first use)")
     ap.add_argument("--no-aprilcube", action="store_true", help="skip aprilcube")
     ap.add_argument("--aprilcube-frames", type=int, default=30,
                     help="aprilcube on this many frames spread over the video (default 30; ~1.6 CPU s "
@@ -417,7 +397,7 @@ def main(argv=None) -> int:
         video, camera_file, rig_file, gt_file = a.video, a.camera, a.rig, a.gt
         if camera_file is None or rig_file is None:
             ap.error("--video needs --camera and --rig")
-    gt = json.loads(Path(gt_file).read_text()) if gt_file and Path(gt_file).exists() else None
+    gt = read_gt(gt_file) if gt_file and Path(gt_file).exists() else None
     camera = load_camera(camera_file)
     rig = load_rig_file(rig_file)
     with VideoReader(video) as r:

@@ -1,6 +1,6 @@
 """Measure the synthetic renderer's speed: seconds per frame (render + blur + noise + H.264).
 
-    python scripts/bench_synth.py [--resolution 3840x2160] [--frames 10] [--kind rig|calibration]
+    python benchmarks/bench_synth.py [--resolution 3840x2160] [--frames 10] [--kind rig|calibration]
 
 The one-off set-up (ray cache of the lens, background panorama, noise field) is reported
 separately; "per frame" is the steady-state cost of one output frame.
@@ -13,8 +13,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def main() -> int:

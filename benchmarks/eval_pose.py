@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
 """Accuracy of the pose core (detect -> fusion -> smoothing) on a `mocap-gt synth rig` recording.
 
-    python scripts/eval_pose.py REC [--rig RIG] [--methods joint,average] [--smooth none,rts]
-                                    [--max-frames N] [--compare-full] [--subpix] [--json OUT]
-                                    [--cache DETS.pkl]
+    python benchmarks/eval_pose.py REC [--rig RIG] [--methods joint,average] [--smooth none,rts]
+                                       [--max-frames N] [--compare-full] [--subpix] [--json OUT]
+                                       [--cache DETS.pkl] [--bands fine|standard]
 
 REC is the folder written by `mocap-gt synth rig --out REC` (video.mp4, camchain.yaml, rig.yaml,
 gt.json). --rig replaces the nominal rig (e.g. the output of `mocap-gt rig calibrate`).
-Prints per distance band (distance of the object origin from the camera [m]): frames, share
+Prints per distance band (distance of the object origin from the camera [m]; mocap_gt.synth.truth's
+FINE_BANDS 1-2, 2-3, 3-4, 4-6 m, or its standard BANDS with --bands standard): frames, share
 labelled, share of frames with a tag >= 30 px that are labelled, median / 95 % translation error
 [mm] (and median as % of the distance), median / 95 % rotation error [deg], flips (labelled frames
 with rotation error > 5 deg). --cache stores the detections (pickle) and reuses them on the next
@@ -24,60 +25,29 @@ from pathlib import Path
 
 import numpy as np
 
-BANDS = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.0), (6.0, 99.0))
+from mocap_gt.core import geometry as geo
+from mocap_gt.io.kalibr import read_camchain
+from mocap_gt.io.video import VideoReader
+from mocap_gt.marker.fusion import PoseTracker, resolve_backward
+from mocap_gt.marker.process import camera_for_video
+from mocap_gt.marker.rig import load_rig
+from mocap_gt.marker.smooth import smooth_track
+from mocap_gt.synth.truth import BANDS, FINE_BANDS, GroundTruth, band_stats, frame_errors, read_gt
+from mocap_gt.tags.detect import TagDetector
 
-
-def load_gt(rec: Path):
-    """(parsed REC/gt.json, {frame index: its gt frame})."""
-    gt = json.loads((rec / "gt.json").read_text())
-    frames = {int(f["index"]): f for f in gt["frames"]}
-    return gt, frames
+BAND_SETS = {"fine": FINE_BANDS, "standard": BANDS}
 
 
 def rec_camera(rec: Path):
     """(REC's true camera at the video's resolution, (width, height) of REC/video.mp4)."""
-    from mocap_gt.io.kalibr import read_camchain
-    from mocap_gt.marker.process import camera_for_video
-    from mocap_gt.io.video import VideoReader
-
     camera = read_camchain(rec / "camchain.yaml")
     with VideoReader(rec / "video.mp4") as vr:
         size = (vr.info.width, vr.info.height)
     return camera_for_video(camera, size, rec / "video.mp4"), size
 
 
-def true_tag_poses(rig, gt) -> dict:
-    """True T_cube_tag (4, 4) [m] per tag id from gt.json's placement errors
-    (nominal @ inv(T_true_nominal); the nominal pose where gt.json lists no error)."""
-    from mocap_gt.core import geometry as geo
-
-    out = {t.id: t.T_cube_tag for t in rig.tags}
-    for k, v in gt.get("tag_placement_errors", {}).items():
-        out[int(k)] = rig.tag(int(k)).T_cube_tag @ geo.invert(np.array(v["T_true_nominal"], float).reshape(4, 4))
-    return out
-
-
-def frame_errors(poses: dict, gt_frames: dict) -> list:
-    """Per gt frame, in gt_frames' order: (distance of the true object origin from the camera [m],
-    largest visible tag [px] (0 when none), (translation [m], rotation [rad]) error of
-    poses[frame] (T_cam_object (4, 4) [m]) or None when it has no pose (absent or None))."""
-    from mocap_gt.core import geometry as geo
-
-    rows = []
-    for i, g in gt_frames.items():
-        T_true = np.array(g["T_cam_object"], float).reshape(4, 4)
-        T = poses.get(i)
-        rows.append((float(np.linalg.norm(T_true[:3, 3])),
-                     max([float(v) for v in g.get("visible_tags", {}).values()] or [0.0]),
-                     None if T is None else geo.pose_error(T, T_true)))
-    return rows
-
-
-def _placement(gt) -> str:
-    from mocap_gt.core import geometry as geo
-
-    errs = [geo.pose_error(np.array(v["T_true_nominal"]).reshape(4, 4), np.eye(4))
-            for v in gt.get("tag_placement_errors", {}).values()]
+def _placement(truth: GroundTruth) -> str:
+    errs = [geo.pose_error(T, np.eye(4)) for T in truth.placement_errors.values()]
     if not errs or max(e[0] for e in errs) == 0 and max(e[1] for e in errs) == 0:
         return "none"
     return ", ".join(f"{e[0] * 1e3:.1f} mm/{np.degrees(e[1]):.2f} deg" for e in errs)
@@ -85,9 +55,6 @@ def _placement(gt) -> str:
 
 def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1, options=None):
     """options: more TagDetector keyword arguments (e.g. {"refine": "none"})."""
-    from mocap_gt.tags.detect import TagDetector
-    from mocap_gt.io.video import VideoReader
-
     det = TagDetector(camera, rig, roi=roi, subpix=subpix, **(options or {}))
     out, times, modes = [], [], {}
     with VideoReader(video) as vr:
@@ -118,9 +85,6 @@ def _detector_options(spec: str) -> dict:
 
 
 def run_track(dets, camera, rig, method, smooth):
-    from mocap_gt.marker.fusion import PoseTracker, resolve_backward
-    from mocap_gt.marker.smooth import smooth_track
-
     tr = PoseTracker(camera, rig, method=method)
     ests = [tr.update(i, t, d) for i, t, d in dets]
     ests = resolve_backward(ests)
@@ -129,42 +93,34 @@ def run_track(dets, camera, rig, method, smooth):
     return ests
 
 
-def table(ests, gt_frames, label):
-    ests = [e for e in ests if e.frame in gt_frames]
-    errs = frame_errors({e.frame: e.T_cam_object for e in ests}, {e.frame: gt_frames[e.frame] for e in ests})
-    recs = [(dist, px, None if err is None else (err[0], np.degrees(err[1])), e.gate)
-            for e, (dist, px, err) in zip(ests, errs)]
+def table(ests, truth: GroundTruth, label, bands=FINE_BANDS):
+    """Print and return the per-band rows of the estimates ``ests`` against the truth."""
+    ests = [e for e in ests if e.frame in truth.frames]
+    errs = frame_errors({e.frame: e.T_cam_object for e in ests}, [truth.frames[e.frame] for e in ests])
     rows = []
     print(f"\n== {label}")
     print(f"{'band [m]':>9} {'frames':>6} {'labelled':>8} {'lab|30px':>8} {'t med':>7} {'t 95%':>7} "
           f"{'t med %':>7} {'r med':>6} {'r 95%':>6} {'r max':>6} {'flips':>5}")
-    for lo, hi in BANDS + ((0.0, 99.0),):
-        sel = [r for r in recs if lo <= r[0] < hi]
-        if not sel:
+    for b in band_stats(errs, bands):
+        if not b.frames:
             continue
-        lab = [r for r in sel if r[2] is not None]
-        big = [r for r in sel if r[1] >= 30.0]
-        lab_big = sum(r[2] is not None for r in big) / len(big) if big else float("nan")
-        name = "all" if (lo, hi) == (0.0, 99.0) else f"{lo:g}-{hi:g}"
-        if lab:
-            dt = np.array([r[2][0] for r in lab]) * 1e3
-            dr = np.array([r[2][1] for r in lab])
-            dd = np.array([r[0] for r in lab])
-            row = dict(band=name, frames=len(sel), labelled=len(lab) / len(sel), labelled_30px=lab_big,
-                       t_med_mm=float(np.median(dt)), t_p95_mm=float(np.percentile(dt, 95)),
-                       t_med_pct=float(np.median(dt / (dd * 1e3)) * 100), r_med_deg=float(np.median(dr)),
-                       r_p95_deg=float(np.percentile(dr, 95)), r_max_deg=float(dr.max()),
-                       flips=int((dr > 5.0).sum()))
-            print(f"{name:>9} {len(sel):>6} {row['labelled']:>8.1%} {lab_big:>8.1%} {row['t_med_mm']:>7.2f} "
+        lab_big = b.labelled_share_tag30 if b.frames_tag30 else float("nan")
+        name = "all" if b.name == "all" else f"{b.lo:g}-{b.hi:g}"
+        if b.labelled:
+            row = dict(band=name, frames=b.frames, labelled=b.labelled_share, labelled_30px=lab_big,
+                       t_med_mm=b.t_median_mm, t_p95_mm=b.t_percentile_mm(95), t_med_pct=b.t_median_pct,
+                       r_med_deg=b.r_median_deg, r_p95_deg=b.r_percentile_deg(95), r_max_deg=b.r_max_deg,
+                       flips=b.flips)
+            print(f"{name:>9} {b.frames:>6} {row['labelled']:>8.1%} {lab_big:>8.1%} {row['t_med_mm']:>7.2f} "
                   f"{row['t_p95_mm']:>7.2f} {row['t_med_pct']:>6.3f}% {row['r_med_deg']:>6.3f} "
                   f"{row['r_p95_deg']:>6.3f} {row['r_max_deg']:>6.2f} {row['flips']:>5}")
         else:
-            row = dict(band=name, frames=len(sel), labelled=0.0, labelled_30px=lab_big)
-            print(f"{name:>9} {len(sel):>6} {0:>8.1%} {lab_big:>8.1%}")
+            row = dict(band=name, frames=b.frames, labelled=0.0, labelled_30px=lab_big)
+            print(f"{name:>9} {b.frames:>6} {0:>8.1%} {lab_big:>8.1%}")
         rows.append(row)
     gates = {}
-    for r in recs:
-        gates[r[3]] = gates.get(r[3], 0) + 1
+    for e in ests:
+        gates[e.gate] = gates.get(e.gate, 0) + 1
     print("   gates:", ", ".join(f"{k} {v}" for k, v in sorted(gates.items())))
     return rows
 
@@ -183,20 +139,19 @@ def main(argv=None) -> int:
     ap.add_argument("--detector", default="", metavar="K=V,...",
                     help="TagDetector options, e.g. refine=none,curvature=0,upsample_below_px=60 "
                          "(numbers as float, 0/1 for booleans; default: the detector's defaults)")
+    ap.add_argument("--bands", choices=sorted(BAND_SETS), default="fine",
+                    help="distance bands: fine = 1-2,2-3,3-4,4-6 m (default), standard = 1-2,2-4,4-6 m")
     ap.add_argument("--json", type=Path, default=None, help="write the tables as JSON")
     ap.add_argument("--cache", type=Path, default=None,
                     help="detections pickle: read when it exists, else written after detecting")
     args = ap.parse_args(argv)
 
-    from mocap_gt.marker.rig import load_rig
-    from mocap_gt.io.video import VideoReader
-
     rec = args.rec
     camera, size = rec_camera(rec)
     rig = load_rig(args.rig or rec / "rig.yaml")
-    gt, gt_frames = load_gt(rec)
-    print(f"recording {rec}: {size[0]}x{size[1]}, {len(gt_frames)} gt frames, rig {args.rig or 'nominal'}",
-          "placement errors:", _placement(gt))
+    truth = read_gt(rec)
+    print(f"recording {rec}: {size[0]}x{size[1]}, {len(truth.frames)} gt frames, rig {args.rig or 'nominal'}",
+          "placement errors:", _placement(truth))
 
     if args.cache and args.cache.exists():
         import pickle
@@ -206,7 +161,7 @@ def main(argv=None) -> int:
             dets = dets[:args.max_frames]
         print(f"detections from {args.cache} ({len(dets)} frames)")
         out = {"tables": {}}
-        _tables(args, dets, camera, rig, gt_frames, out)
+        _tables(args, dets, camera, rig, truth, out)
         return 0
     t0 = time.perf_counter()
     with VideoReader(rec / "video.mp4") as vr:
@@ -233,18 +188,18 @@ def main(argv=None) -> int:
         import pickle
 
         args.cache.write_bytes(pickle.dumps(dets))
-    _tables(args, dets, camera, rig, gt_frames, out)
+    _tables(args, dets, camera, rig, truth, out)
     return 0
 
 
-def _tables(args, dets, camera, rig, gt_frames, out) -> None:
+def _tables(args, dets, camera, rig, truth, out) -> None:
     for method in args.methods.split(","):
         for smooth in args.smooth.split(","):
             t1 = time.perf_counter()
             ests = run_track(dets, camera, rig, method, smooth)
             dt = (time.perf_counter() - t1) / max(len(ests), 1)
             label = f"fusion {method}, smooth {smooth} ({dt * 1e3:.1f} ms/frame)"
-            out["tables"][f"{method}/{smooth}"] = table(ests, gt_frames, label)
+            out["tables"][f"{method}/{smooth}"] = table(ests, truth, label, BAND_SETS[args.bands])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
 

@@ -11,7 +11,7 @@ smoothed image), "SB" = cv2.findChessboardCornersSB, "mrgingham" = the reference
 was run on (12 of the 14 images). Outlier rules: "kalibr" = the calibrator's default (Kalibr's
 4-sigma rule, applied only with more than 20 views: off here), "4sig" = the rule forced on.
 
-    python scripts/lifecam_check.py [--realdata ../shared/realdata]
+    python benchmarks/lifecam_check.py [--realdata ../shared/realdata]
 """
 from __future__ import annotations
 

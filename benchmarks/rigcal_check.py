@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Check `mocap-gt rig calibrate` against the truth of a `mocap-gt synth rig` recording.
 
-    python scripts/rigcal_check.py REC [--clean CLEAN_REC] [--out DIR] [--perturb MM,DEG,SEED]
-                                       [--cache-dir DIR] [--json OUT] [-- CALIBRATE_OPTIONS...]
+    python benchmarks/rigcal_check.py REC [--clean CLEAN_REC] [--out DIR] [--perturb MM,DEG,SEED]
+                                          [--cache-dir DIR] [--json OUT] [-- CALIBRATE_OPTIONS...]
 
 REC: a recording whose rig.yaml is the NOMINAL rig and whose gt.json holds the true per-tag
 placement errors ("tag_placement_errors"; true T_cube_tag = nominal @ inv(T_true_nominal)).
@@ -15,9 +15,9 @@ Steps: 1. runs the real CLI `mocap-gt rig calibrate REC/video.mp4 --camera REC/c
 --rig NOMINAL --out DIR/rig_calibrated.yaml` (options after `--` are passed on);
 2. per tag: error of the nominal and of the calibrated pose against the true one (translation
 [mm], rotation [deg], largest corner error [mm]) and the pairwise (tag-to-tag) rotation errors;
-3. pose accuracy of the joint fusion without smoothing (scripts/eval_pose.py) on REC with the
+3. pose accuracy of the joint fusion without smoothing (benchmarks/eval_pose.py) on REC with the
 nominal, the calibrated and the true rig, and on CLEAN_REC (same trajectory without placement
-errors) with its own rig; prints per distance band the median translation [mm] and rotation
+errors) with its own rig; prints per distance band (mocap_gt.synth.truth.FINE_BANDS) the median translation [mm] and rotation
 [deg] errors and the ratios calibrated / clean (the acceptance asks <= 1.5) and true / clean
 (what a perfect calibration would give on REC's own noise). --cache-dir keeps the detections of
 step 3 (pickle per recording) for reruns.
@@ -33,16 +33,19 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+import eval_pose  # benchmarks/eval_pose.py, beside this file (the script's folder is on sys.path)
+from mocap_gt.cli import main as cli_main
+from mocap_gt.core import geometry as geo
+from mocap_gt.marker.rig import load_rig, save_rig
+from mocap_gt.synth.rig import placement_errors
+from mocap_gt.synth.truth import FINE_BANDS, read_gt
 
-BANDS = ("1-2", "2-3", "3-4", "4-6")
+BANDS = tuple(f"{lo:g}-{hi:g}" for lo, hi in FINE_BANDS)
 
 
 def tag_errors(rig, true: dict) -> dict:
     """Per tag (translation [mm], rotation [deg], largest corner error [mm]) against the truth,
     and the pairwise rotation errors [deg] of the tag-to-tag poses."""
-    from mocap_gt.core import geometry as geo
-
     per = {}
     for t in rig.tags:
         dt, dr = geo.pose_error(t.T_cube_tag, true[t.id])
@@ -72,8 +75,6 @@ def print_tag_table(rows: dict) -> None:
 
 def detections(rec: Path, camera, rig, cache: Path | None) -> list:
     """eval_pose.detect_all of REC/video.mp4, read from / written to the pickle cache when given."""
-    import eval_pose
-
     if cache is not None and cache.exists():
         return pickle.loads(cache.read_bytes())
     dets, _, _ = eval_pose.detect_all(rec / "video.mp4", camera, rig)
@@ -87,12 +88,9 @@ def pose_table(rec: Path, camera, dets: list, rig) -> dict:
     import contextlib
     import io
 
-    import eval_pose
-
-    _, gt_frames = eval_pose.load_gt(rec)
     ests = eval_pose.run_track(dets, camera, rig, "joint", "none")
     with contextlib.redirect_stdout(io.StringIO()):
-        rows = eval_pose.table(ests, gt_frames, "")
+        rows = eval_pose.table(ests, read_gt(rec), "", FINE_BANDS)
     return {r["band"]: (r.get("t_med_mm", float("nan")), r.get("r_med_deg", float("nan"))) for r in rows}
 
 
@@ -112,20 +110,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="write all figures as JSON")
     args = ap.parse_args(argv)
 
-    from eval_pose import load_gt, rec_camera, true_tag_poses
-    from mocap_gt.cli import main as cli_main
-    from mocap_gt.marker.rig import load_rig, save_rig
-
     rec = args.rec
     args.out.mkdir(parents=True, exist_ok=True)
-    gt, _ = load_gt(rec)
     rig_file = load_rig(rec / "rig.yaml")
-    true = true_tag_poses(rig_file, gt)
+    true = read_gt(rec).true_tag_poses(rig_file)
     true_rig = rig_file.replace_tags([type(t)(t.id, t.size, true[t.id]) for t in rig_file.tags])
     nominal_path = rec / "rig.yaml"
     if args.perturb:
-        from mocap_gt.synth.rig import placement_errors
-
         mm, deg, seed = (float(x) for x in args.perturb.split(","))
         errs = placement_errors(true_rig, mm, deg, int(seed))
         nominal = true_rig.replace_tags([type(t)(t.id, t.size, t.T_cube_tag @ errs[t.id]) for t in true_rig.tags])
@@ -152,14 +143,14 @@ def main(argv=None) -> int:
         warnings.simplefilter("ignore")
         # the detector uses the rig's tag ids, sizes and cube edge only (not the tag poses), so
         # one detection run of REC serves all three rigs
-        camera, _ = rec_camera(rec)
+        camera, _ = eval_pose.rec_camera(rec)
         dets = detections(rec, camera, nominal, cache(rec.name))
         poses = {"rec nominal": pose_table(rec, camera, dets, nominal),
                  "rec calibrated": pose_table(rec, camera, dets, cal),
                  "rec true rig": pose_table(rec, camera, dets, true_rig)}
         if args.clean:
             clean_rig = load_rig(args.clean / "rig.yaml")
-            camera, _ = rec_camera(args.clean)
+            camera, _ = eval_pose.rec_camera(args.clean)
             dets = detections(args.clean, camera, clean_rig, cache(args.clean.name))
             poses["clean"] = pose_table(args.clean, camera, dets, clean_rig)
     print("\nmedian pose error (joint fusion, no smoothing): translation [mm] / rotation [deg]")

@@ -2,7 +2,7 @@
 """Why pupil-apriltags corners of big near tags sit ~0.4 px off the truth on synthetic 4K GoPro
 frames: a controlled study, one factor at a time.
 
-    python scripts/corner_offset_study.py [--quick] [--recording REC] [--json OUT]
+    python studies/corner_offset_study.py [--quick] [--recording REC] [--json OUT]
 
 Part 1 (renders, a few seconds each): single frames of one tag36h11 tag on a cube face, rendered
 by the project's renderer (``mocap_gt.synth.render.FrameSynth``, the code path of ``mocap-gt
@@ -33,7 +33,8 @@ quad_decimate and the production ``TagDetector``. Per row, in OpenCV pixel centr
 Part 2 (``--recording REC``, a ``mocap-gt synth rig`` folder): every frame detected with the
 production ``TagDetector``; joint PnP (``mocap_gt.marker.fusion.joint_pnp``, all corners of all tags)
 with pupil's corners as they are and after the correction; errors of T_cam_object against
-gt.json per distance band (median translation [mm], median rotation [deg]).
+gt.json per distance band (mocap_gt.synth.truth.FINE_BANDS; median translation [mm], median
+rotation [deg]).
 """
 from __future__ import annotations
 
@@ -46,8 +47,6 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 CROP = 704                      # crop edge [px] (even: H.264 4:2:0)
 TAG = 0.13                      # tag edge (outer edge of the black border) [m]
@@ -398,65 +397,61 @@ def part1b() -> dict:
 
 # ------------------------------------------------------------------------------ part 2
 def part2(rec: Path, max_frames: int | None) -> dict:
-    from eval_pose import load_gt, true_tag_poses
-    from mocap_gt.tags.detect import TagDetector, _longest_edge
-    from mocap_gt.marker.fusion import joint_pnp
-    from mocap_gt.core.geometry import invert, pose_error
+    from mocap_gt.core.geometry import invert
     from mocap_gt.io.kalibr import read_camchain
-    from mocap_gt.marker.rig import load_rig
     from mocap_gt.io.video import VideoReader
+    from mocap_gt.marker.fusion import joint_pnp
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.synth.truth import FINE_BANDS, band_stats, frame_errors, read_gt
+    from mocap_gt.tags.detect import TagDetector, _longest_edge
 
     cam = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
-    gt, frames = load_gt(rec)
+    truth = read_gt(rec)
     # PnP with the TRUE tag placement: only the corners' error is measured
-    true_tag = true_tag_poses(rig, gt)
+    true_tag = truth.true_tag_poses(rig)
     c_tag = {t.id: np.column_stack([t.corners_tag(), np.ones(4)]) for t in rig.tags}
     T_cube_object = invert(rig.T_object_cube)
     det = TagDetector(cam, rig)
-    out = {"raw": [], "corrected": []}
+    poses = {"raw": {}, "corrected": {}}    # frame index -> T_cam_object
+    used = []                               # truth frames with a pose
     corner = {"raw": [], "corrected": []}
     with VideoReader(rec / "video.mp4") as vr:
         for n, fr in enumerate(vr.frames(gray=True)):
             if max_frames and n >= max_frames:
                 break
-            g = frames.get(fr.index)
+            g = truth.frames.get(fr.index)
             dets = det.detect(fr.image)
             if g is None or not dets:
                 continue
-            T_cc = np.array(g["T_cam_cube"], float).reshape(4, 4)
-            T_co = np.array(g["T_cam_object"], float).reshape(4, 4)
-            dist = float(np.linalg.norm(T_co[:3, 3]))
+            used.append(g)
             obj = np.vstack([(true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3] for d in dets])
             # the true corners (projected) and the true tag size [px], the same for both kinds
-            truth = []
+            truth_px = []
             for d in dets:
-                uv, _ = cam.project((T_cc @ true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3])
-                truth.append((uv, _longest_edge(uv)))
+                uv, _ = cam.project((g.T_cam_cube @ true_tag[d.tag_id] @ c_tag[d.tag_id].T).T[:, :3])
+                truth_px.append((uv, _longest_edge(uv)))
             for kind in ("raw", "corrected"):
                 norms = []
-                for d, (uv, size) in zip(dets, truth):
+                for d, (uv, size) in zip(dets, truth_px):
                     c = d.corners_px if kind == "raw" else correct_edge_curvature(cam, d.corners_px)
                     corner[kind].append((size, (c - uv).mean(0), rms(c - uv)))
                     norms.append(cam.normalize(c)[0])
                 T, _ = joint_pnp(obj, np.vstack(norms))
-                T_obj = T @ T_cube_object
-                dt, dr = pose_error(T_obj, T_co)
-                out[kind].append((dist, dt * 1e3, np.degrees(dr)))
-    bands = ((1.0, 2.0), (2.0, 3.0), (3.0, 4.0), (4.0, 6.5))
+                poses[kind][fr.index] = T @ T_cube_object
     print(f"\nPart 2: {rec.name}: joint PnP over all detected tags (true tag placement), "
           "T_cam_object error per distance band")
     print(f"{'band m':>8s} {'frames':>6s} | {'raw t mm':>8s} {'rot deg':>7s} | {'corr t mm':>9s} {'rot deg':>7s}")
     summary = {}
-    for lo, hi in bands:
-        r = np.array([v for v in out["raw"] if lo <= v[0] < hi]).reshape(-1, 3)
-        c = np.array([v for v in out["corrected"] if lo <= v[0] < hi]).reshape(-1, 3)
-        if not len(r):
+    raw = band_stats(frame_errors(poses["raw"], used), FINE_BANDS, include_all=False)
+    cor = band_stats(frame_errors(poses["corrected"], used), FINE_BANDS, include_all=False)
+    for r, c in zip(raw, cor):
+        if not r.labelled:
             continue
-        s = dict(frames=len(r), raw_t_med_mm=float(np.median(r[:, 1])), raw_r_med_deg=float(np.median(r[:, 2])),
-                 corr_t_med_mm=float(np.median(c[:, 1])), corr_r_med_deg=float(np.median(c[:, 2])))
-        summary[f"{lo:g}-{hi:g}"] = s
-        print(f"{lo:3g}-{hi:<4g} {len(r):6d} | {s['raw_t_med_mm']:8.2f} {s['raw_r_med_deg']:7.3f} | "
+        s = dict(frames=r.labelled, raw_t_med_mm=r.t_median_mm, raw_r_med_deg=r.r_median_deg,
+                 corr_t_med_mm=c.t_median_mm, corr_r_med_deg=c.r_median_deg)
+        summary[f"{r.lo:g}-{r.hi:g}"] = s
+        print(f"{r.lo:3g}-{r.hi:<4g} {r.labelled:6d} | {s['raw_t_med_mm']:8.2f} {s['raw_r_med_deg']:7.3f} | "
               f"{s['corr_t_med_mm']:9.2f} {s['corr_r_med_deg']:7.3f}")
     print(f"\n{'tag px':>10s} {'tags':>5s} | {'raw mean du,dv':>15s} {'rms med':>7s} | "
           f"{'corr mean du,dv':>15s} {'rms med':>7s}")

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Per-corner accuracy of the tag detector (and of the ECC refinement) on a `mocap-gt synth rig` recording.
 
-    python scripts/eval_corners.py REC [--crops CROPS.pkl] [--max-frames N] [--stride N]
+    python studies/eval_corners.py REC [--crops CROPS.pkl] [--max-frames N] [--stride N]
                                        [--variants ecc,ecc-raw,curvature] [--json OUT]
-    python scripts/eval_corners.py REC --time-detect [--json OUT]
+    python studies/eval_corners.py REC --time-detect [--json OUT]
 
 Detects every frame with the production ``TagDetector`` (ROI tracking; ECC refinement and
 edge-curvature correction off, i.e. pupil-apriltags' corners) and compares
@@ -33,25 +33,22 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 BANDS = ((30.0, 60.0), (60.0, 110.0), (110.0, 300.0), (300.0, 1e9))
 
 
 def extract(rec: Path, max_frames=None, stride=1):
     """[(frame, tag_id, corners_px (4,2), true corners (4,2), crop uint8, (x0, y0))]."""
-    from eval_pose import load_gt
-    from mocap_gt.tags.detect import TagDetector, _longest_edge
     from mocap_gt.io.kalibr import read_camchain
-    from mocap_gt.marker.rig import load_rig
     from mocap_gt.io.video import VideoReader
+    from mocap_gt.marker.rig import load_rig
+    from mocap_gt.synth.truth import read_gt
+    from mocap_gt.tags.detect import TagDetector, _longest_edge
 
     camera = read_camchain(rec / "camchain.yaml")
     rig = load_rig(rec / "rig.yaml")
-    gt, frames = load_gt(rec)
-    errs = {int(k): np.array(v["T_true_nominal"], float).reshape(4, 4)
-            for k, v in gt.get("tag_placement_errors", {}).items()}
-    true_tag = {t.id: t.T_cube_tag @ np.linalg.inv(errs.get(t.id, np.eye(4))) for t in rig.tags}
+    truth = read_gt(rec)
+    frames = truth.frames
+    true_tag = truth.true_tag_poses(rig)
     corners_tag = {t.id: np.column_stack([t.corners_tag(), np.ones(4)]) for t in rig.tags}
     # the detector's own corners: no ECC refinement, no edge-curvature correction
     det = TagDetector(camera, rig, refine="none", curvature=False)
@@ -64,7 +61,7 @@ def extract(rec: Path, max_frames=None, stride=1):
             g = frames.get(fr.index)
             if g is None:
                 continue
-            T_cc = np.array(g["T_cam_cube"], float).reshape(4, 4)
+            T_cc = g.T_cam_cube
             for d in det.detect(fr.image):
                 p = (T_cc @ true_tag[d.tag_id] @ corners_tag[d.tag_id].T).T[:, :3]
                 uv, _ = camera.project(p)

@@ -1,9 +1,10 @@
-"""scripts/aprilcube_baseline.py: the parts that run in OUR environment (no venv is created here).
+"""benchmarks/aprilcube_baseline.py: the parts that run in OUR environment (no venv is created here).
 
 - the aprilcube config writer: corners in cv2.aruco order, OUR cube frame, mm; round trip;
   and the corner order checked for real: a rendered cube seen by cv2.aruco (the detector
   aprilcube uses) + solvePnP on the config's corners gives back the true T_cam_cube;
-- the comparison/banding function on a made-up ground truth and estimates.
+- the comparison/banding function on a made-up ground truth (a gt.json read back with
+  mocap_gt.synth.truth) and estimates.
 """
 from __future__ import annotations
 
@@ -18,9 +19,11 @@ import pytest
 
 from mocap_gt.core import geometry as geo
 from mocap_gt.marker.rig import Rig, RigTag, rig_from_dict
+from mocap_gt.synth.truth import read_gt
 from mocap_gt.tags.family import tag36h11_bits
 
-_SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "aprilcube_baseline.py"
+# a benchmark script, not a module of the package: loaded from its file
+_SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "aprilcube_baseline.py"
 _spec = importlib.util.spec_from_file_location("aprilcube_baseline", _SCRIPT)
 ab = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(ab)
@@ -173,7 +176,12 @@ def _frame(i, d, visible=True, yaw=0.0):
             "visible_tags": {"0": 40.0} if visible else {}}
 
 
-def test_compare_bands_errors_and_shares():
+def _truth(tmp_path, frames):
+    (tmp_path / "gt.json").write_text(json.dumps({"frames": frames}))
+    return read_gt(tmp_path)
+
+
+def test_compare_bands_errors_and_shares(tmp_path):
     rig = _rig()
     T_oc = rig.T_object_cube
     dists = [0.5, 1.2, 1.8, 2.5, 3.5, 4.5, 5.5, 5.9]
@@ -187,7 +195,7 @@ def test_compare_bands_errors_and_shares():
         T_true = np.asarray(f["T_cam_object"]).reshape(4, 4)
         T_obj = T_true @ off if i in (3, 4) else T_true  # 2 mm + 0.5 deg in the 2-4 m band
         est[i] = T_obj @ T_oc  # the estimator's output is T_cam_cube
-    acc = ab.compare(est, gt, T_oc, predicted={7})
+    acc = ab.compare(est, _truth(tmp_path, gt["frames"]), T_oc, predicted={7})
     assert list(acc) == ["1-2 m", "2-4 m", "4-6 m", "all"]
     b = acc["1-2 m"]
     assert (b["frames"], b["labelled"], b["labelled_share"]) == (2, 1, 0.5)
@@ -205,9 +213,8 @@ def test_compare_bands_errors_and_shares():
     assert a["t_max_mm"] == pytest.approx(2.0, abs=1e-9)
 
 
-def test_compare_empty_band_and_markdown():
-    gt = {"frames": [_frame(0, 1.5), _frame(1, 1.6)]}
-    acc = ab.compare({}, gt, np.eye(4))
+def test_compare_empty_band_and_markdown(tmp_path):
+    acc = ab.compare({}, _truth(tmp_path, [_frame(0, 1.5), _frame(1, 1.6)]), np.eye(4))
     assert acc["1-2 m"]["labelled"] == 0 and acc["1-2 m"]["t_median_mm"] is None
     assert acc["2-4 m"]["frames"] == 0 and acc["2-4 m"]["labelled_share"] is None
     result = {"aprilcube_version": "0.3.1", "cv2_version": "4.x", "cv2_threads": 2,

@@ -189,7 +189,7 @@ def test_lifecam_radtan8_meets_acceptance():
     outlier rule, which needs more than 20 views and so is off for these 14), model
     pinhole-radtan8 (mrcal's OPENCV8): fx, fy within 0.5 % of mrcal, principal point within 6 px
     (measured -0.11 %, -0.10 %, (-3.9, +3.4) px). Kalibr's 4-coefficient pinhole-radtan does not
-    fit this lens (fx +1.15 %): scripts/lifecam_check.py."""
+    fit this lens (fx +1.15 %): benchmarks/lifecam_check.py."""
     board, obs = _lifecam_observations()
     res = calibrate_observations(obs, board, (1280, 720), CalibrationOptions(model="pinhole-radtan8"))
     assert len(res.views) == 14 and res.n_outliers == 0

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io.bop import list_scenes, load_json, read_scene
 from ..core.errors import ProcessingError
-from ..core.geometry import pose_error
+from ..io.bop import list_scenes, load_json, read_scene
+from ..synth.truth import BANDS, band_stats, frame_errors, read_gt
 
 
 @dataclass
@@ -52,54 +52,32 @@ class DemoRun:
         self.figures.append((what, value))
 
 
-def _T(flat) -> np.ndarray:
-    return np.asarray(flat, float).reshape(4, 4)
-
-
 def _label_errors(dataset: Path, recordings: dict[int, Path]) -> dict:
     """Translation [mm] / rotation [deg] errors of the labels of every scene against gt.json,
-    banded by the distance of the object from the camera."""
-    rows = []
+    per distance band of the object from the camera (``synth.truth.BANDS``)."""
+    errors = []
     for scene_dir in list_scenes(dataset):
         sid = int(scene_dir.name)
         if sid not in recordings:
             continue
-        gt = load_json(recordings[sid] / "gt.json", keys_to_int=False)
-        truth = {f["index"]: _T(f["T_cam_object"]) for f in gt["frames"]}
+        truth = read_gt(recordings[sid])
         sc = read_scene(scene_dir)
-        for im_id in sc.im_ids:
-            if im_id not in truth:
-                continue
-            d = float(np.linalg.norm(truth[im_id][:3, 3]))
-            if im_id in sc.poses:
-                dt, dr = pose_error(sc.poses[im_id], truth[im_id])
-                rows.append((d, dt * 1000, np.degrees(dr), True))
-            else:
-                rows.append((d, np.nan, np.nan, False))
-    out = {}
-    for lo, hi in ((0, 2), (2, 4), (4, 7)):
-        sel = [r for r in rows if lo <= r[0] < hi]
-        lab = [r for r in sel if r[3]]
-        if not sel:
-            continue
-        out[f"{lo}-{hi:g} m"] = {
-            "frames": len(sel), "labelled": len(lab),
-            "median_t_mm": float(np.median([r[1] for r in lab])) if lab else None,
-            "median_r_deg": float(np.median([r[2] for r in lab])) if lab else None,
-            "max_r_deg": float(np.max([r[2] for r in lab])) if lab else None}
-    return out
+        errors += frame_errors(sc.poses, [truth.frames[i] for i in sc.im_ids if i in truth.frames])
+    return {b.name: {"frames": b.frames, "labelled": b.labelled, "median_t_mm": b.t_median_mm,
+                     "median_r_deg": b.r_median_deg, "max_r_deg": b.r_max_deg}
+            for b in band_stats(errors, BANDS, include_all=False) if b.frames}
 
 
 def _write_laser_csv(rec: Path, path: Path, rng, noise_m=0.001, every=3):
     """What a user with a laser meter at the camera would measure: the distance to the cube
     centre at some frames, with 1 mm noise."""
-    gt = load_json(rec / "gt.json", keys_to_int=False)
+    frames = list(read_gt(rec).frames.values())
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["frame", "distance_m", "target"])
-        for fr in gt["frames"][::every]:
-            d = np.linalg.norm(_T(fr["T_cam_cube"])[:3, 3]) + rng.normal(0, noise_m)
-            w.writerow([fr["index"], f"{d:.4f}", "cube_center"])
+        for fr in frames[::every]:
+            d = np.linalg.norm(fr.T_cam_cube[:3, 3]) + rng.normal(0, noise_m)
+            w.writerow([fr.index, f"{d:.4f}", "cube_center"])
 
 
 def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=15.0, r_sigma_deg=2.0, miss=0.05):

@@ -6,7 +6,7 @@ filter and strategy (even Huffman-only), imagecodecs' libpng 8-10 ms and its lib
 while the deflate stream itself costs 1.8-2.4 ms with ISA-L (the ``isal`` package, Intel's
 maintained deflate library) and the PNG container around it is three fixed chunks (PNG spec,
 ISO/IEC 15948: signature, IHDR, IDAT, IEND, each with a CRC-32). Measured by
-``scripts/bench_png.py``: 3-4x faster than ``cv2.imencode`` for files of about the same size. Without ``isal`` the standard library's zlib (level 1) is used.
+``benchmarks/bench_png.py``: 3-4x faster than ``cv2.imencode`` for files of about the same size. Without ``isal`` the standard library's zlib (level 1) is used.
 
 Colour rows use the "Up" filter (type 2: each byte minus the byte above it, modulo 256), grey
 rows (masks) none: measured with ISA-L on 640x480 frames, Up gives 165 kB instead of 228 kB on a

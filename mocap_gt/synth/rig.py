@@ -2,7 +2,8 @@
 camera walking around it.
 
 Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true camera),
-``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json``::
+``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json`` (written and read by
+``synth.truth``)::
 
     {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
      "pixel_size": "<definition>",
@@ -33,6 +34,7 @@ from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
 from .trajectory import SmoothNoise, jitter, look_at
+from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
                          "corners (outer edge of the black border)")
@@ -179,8 +181,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
     """
-    from ..io.bop import save_json
-
     _check_frames_fps(frames, fps)
     d0, d1 = (float(v) for v in distance)
     if not 0.2 <= d0 <= d1:
@@ -245,10 +245,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
             uv, ok = cam.project(transform_points(T_cc, corners[tag.id]))
             if ok.all() and cam.in_image(uv).all():
                 visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
-        return {"index": i, "time_s": t,
-                "T_cam_object": [float(v) for v in T_co.ravel()],
-                "T_cam_cube": [float(v) for v in T_cc.ravel()],
-                "visible_tags": visible}
+        return frame_record(i, t, T_co, T_cc, visible)
 
     out = Path(out)
     paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
@@ -260,12 +257,8 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])
-    save_json(paths["gt"], {
-        "camera": "camchain.yaml", "rig": "rig.yaml", "fps": float(fps),
-        "resolution": list(cam.resolution), "pixel_size": PIXEL_SIZE_DEFINITION,
-        "tag_placement_errors": {str(k): {"T_true_nominal": [float(v) for v in T.ravel()]}
-                                 for k, T in errors.items()},
-        "frames": records})
+    write_gt(paths["gt"], records, fps=fps, resolution=cam.resolution, placement_errors=errors,
+             pixel_size=PIXEL_SIZE_DEFINITION)
     os.replace(tmp_video, paths["video"])
     return RigRecording(out, paths["video"], paths["camchain"], paths["rig"], paths["gt"], cam,
                         frames, spf)
