@@ -5,102 +5,13 @@ import json
 
 import cv2
 import numpy as np
-from mocap_gt.tags.detect import pupil_detector
 import pytest
-from scipy.spatial.transform import Rotation
 
+from helpers import SCENE_H as H, SCENE_K as K, SCENE_W as W, detect, make_scene, poses, render_scene, write_rig
 from mocap_gt.tools import blur
 from mocap_gt.io import bop
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import make_T, transform_points
-from mocap_gt.marker.rig import load_rig
-
-W, H = 640, 360
-K = np.array([[520.0, 0, 319.5], [0, 520.0, 179.5], [0, 0, 1]])
-
-RIG_YAML = """\
-tag_family: tag36h11
-cube:
-  edge: 0.15
-  tag_size: 0.12
-  faces: {+x: 0, -x: 1, +y: 2, -y: 3, +z: 4}
-mount: {xyz: [0.0, 0.0, 0.3], quat_wxyz: [1.0, 0.0, 0.0, 0.0]}
-shaft: {shape: cylinder, frame: object, xyz: [0.0, 0.0, 0.11], quat_wxyz: [1.0, 0.0, 0.0, 0.0], radius: 0.012, length: 0.22}
-"""
-
-
-def write_rig(path):
-    path.write_text(RIG_YAML)
-    return load_rig(path)
-
-
-def _tag_texture(tag_id, px=160):
-    # cv2.aruco's APRILTAG_36h11 image is the official tag turned by 180 degrees: turn it back
-    d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    return cv2.rotate(cv2.aruco.generateImageMarker(d, tag_id, px), cv2.ROTATE_180)
-
-
-def render(rig, T_cam_object, rng):
-    """BGR frame: textured noisy background, white cube faces, tags, grey shaft."""
-    img = np.clip(rng.normal(120, 30, (H, W, 3)), 0, 255).astype(np.uint8)
-    img = cv2.GaussianBlur(img, (0, 0), 2)
-    T_cam_cube = T_cam_object @ rig.T_object_cube
-    sh = rig.shaft
-    a = np.linspace(0, 2 * np.pi, 40, endpoint=False)
-    for z in np.linspace(-sh.length / 2, sh.length / 2, 12):
-        ring = np.c_[sh.radius * np.cos(a), sh.radius * np.sin(a), np.full_like(a, z)]
-        p = transform_points(T_cam_object @ sh.T_frame_shaft, ring)
-        uv = p[:, :2] / p[:, 2:] * 520.0 + [319.5, 179.5]
-        cv2.fillConvexPoly(img, cv2.convexHull(np.round(uv).astype(np.int32)), (90, 90, 90))
-    cam_in_cube = transform_points(np.linalg.inv(T_cam_cube), np.zeros((1, 3)))[0]
-    for t in rig.tags:
-        n, c = t.T_cube_tag[:3, 2], t.T_cube_tag[:3, 3]
-        if n @ (cam_in_cube - c) <= 0:
-            continue
-        e = rig.cube_edge / 2
-        face = np.array([[-e, -e, 0], [e, -e, 0], [e, e, 0], [-e, e, 0]]) @ t.T_cube_tag[:3, :3].T + c
-        for pts, tex in ((face, None), (t.corners_cube(), _tag_texture(t.id))):
-            p = transform_points(T_cam_cube, pts)
-            uv = (p[:, :2] / p[:, 2:] * 520.0 + [319.5, 179.5]).astype(np.float32)
-            if tex is None:
-                cv2.fillConvexPoly(img, np.round(uv).astype(np.int32), (255, 255, 255))
-                continue
-            s = tex.shape[0] - 1
-            # texture pixel (0, 0) is the tag's top-left corner = corner TL (index 3)
-            src = np.float32([[0, s], [s, s], [s, 0], [0, 0]])
-            Hm = cv2.getPerspectiveTransform(src, uv)
-            warped = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
-            m = cv2.warpPerspective(np.full_like(tex, 255), Hm, (W, H), flags=cv2.INTER_NEAREST) > 0
-            img[m] = warped[m, None]
-    return img
-
-
-def poses():
-    out = {}
-    for i, (rv, t) in enumerate([((2.2, 0.3, 0.2), (0.0, 0.25, 1.1)), ((2.0, -0.5, 0.6), (-0.15, 0.2, 0.9)),
-                                 ((1.6, 0.6, -0.4), (0.2, 0.3, 1.3)), ((2.4, 0.0, 0.0), (0.0, 0.25, 1.0)),
-                                 ((2.2, 0.3, 0.2), (4.0, 0.25, 1.1))]):
-        out[i] = make_T(Rotation.from_rotvec(rv).as_matrix(), t)
-    return out
-
-
-def make_scene(root, rig, ext="png", unlabelled=(3,), n=5):
-    """Scene DATASET/test/000001 with frames 0..n-1; `unlabelled` frames have no label; frame 4 has
-    the marker far outside the image."""
-    rng = np.random.default_rng(7)
-    w = bop.SceneWriter(root / "test" / "000001", K, image_ext=ext)
-    ps = poses()
-    for i in range(n):
-        img = render(rig, ps[i % len(ps)], rng)
-        w.add(i, img, None if i in unlabelled else ps[i % len(ps)], {"tags": [0, 4]})
-    w.finish({"path": "x.mp4"})
-    return root / "test" / "000001", ps
-
-
-def detect(img):
-    det = pupil_detector(families="tag36h11")
-    return det.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
-
 
 def test_region_covers_cube_and_shaft(tmp_path):
     rig = write_rig(tmp_path / "rig.yaml")
@@ -237,7 +148,7 @@ def test_cli_blur_video(tmp_path, capsys):
     rig = write_rig(tmp_path / "rig.yaml")
     ps = poses()
     rng = np.random.default_rng(3)
-    frames = [render(rig, ps[i], rng) for i in range(4)]
+    frames = [render_scene(rig, ps[i], rng) for i in range(4)]
     with VideoWriter(tmp_path / "rec.mp4", 30.0, (W, H)) as w:
         for f in frames:
             w.write(f)

@@ -173,7 +173,7 @@ def test_camera_is_frozen_and_hashable():
     c = Camera("pinhole-radtan", [1.0, 2.0, 3.0, 4.0], [0, 0, 0, 0], [10, 20])
     assert c.intrinsics == (1.0, 2.0, 3.0, 4.0) and c.resolution == (10, 20)
     assert hash(c) == hash(Camera("pinhole-radtan", (1, 2, 3, 4), (0, 0, 0, 0), (10, 20)))
-    with pytest.raises(Exception):
+    with pytest.raises(AttributeError):
         c.model = "pinhole"
 
 

@@ -116,7 +116,7 @@ def test_calibrate_radtan8_end_to_end_on_exact_corners():
     """Synthetic checkerboard views of the LifeCam lens: the joint refinement recovers the model."""
     from scipy.spatial.transform import Rotation
 
-    from mocap_gt.calib.calibrate import CalibrationOptions, calibrate_observations, model_disagreement
+    from mocap_gt.calib.calibrate import CalibrationOptions, calibrate_observations
     from mocap_gt.calib.target_detect import TargetObservation
     from mocap_gt.io.kalibr import CheckerboardTarget
 

@@ -7,57 +7,14 @@ import cv2
 import numpy as np
 import pytest
 
+from helpers import render_tags as render
 from mocap_gt.core.camera import Camera, pinhole_camera
 from mocap_gt.tags.detect import TagDetector
 from mocap_gt.marker.rig import Rig, cube_tags
-from mocap_gt.tags.family import tag36h11_bits
-
-SS = 4  # supersampling of the test renderer
-
 
 def _rig(ids=(0, 1, 2, 3, 4, 5)):
     faces = dict(zip(("+x", "-x", "+y", "-y", "+z", "-z"), ids))
     return Rig(None, "tag36h11", cube_tags(0.15, faces, 0.13), np.eye(4), cube_edge=0.15)
-
-
-def draw_tag(img_hi: np.ndarray, tag_id: int, corners_px: np.ndarray, flip_bit=None):
-    """Draw tag ``tag_id`` into the SS-times supersampled image so that its outer black corners
-    land on corners_px (4, 2) [px, OpenCV centres of the final image], pupil order BL, BR, TR, TL."""
-    bits = tag36h11_bits(tag_id).copy()
-    if flip_bit is not None:
-        bits[flip_bit] = ~bits[flip_bit]
-    cell = 40
-    tex = np.kron(bits.astype(np.uint8) * 230 + 15, np.ones((cell, cell), np.uint8))
-    n = bits.shape[0] * cell
-    # texture coordinates (OpenCV centres) of the outer black corners: BL, BR, TR, TL
-    src = np.array([[-0.5, n - 0.5], [n - 0.5, n - 0.5], [n - 0.5, -0.5], [-0.5, -0.5]], np.float32)
-    dst = (np.asarray(corners_px, float) * SS + (SS - 1) / 2.0).astype(np.float32)
-    H = cv2.getPerspectiveTransform(src, dst)
-    h, w = img_hi.shape
-    warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderValue=0)
-    mask = cv2.warpPerspective(np.full_like(tex, 255), H, (w, h), flags=cv2.INTER_NEAREST)
-    img_hi[mask > 0] = warped[mask > 0]
-
-
-def render(size, tags, background=200, blur=0.0, noise=0.0, seed=0):
-    """Grey image (h, w) uint8 with tags [(id, corners_px (4, 2)[, flipped bit]), ...]. A white
-    quiet zone (1.15 x the tag) is drawn around each tag first (tags are printed on white)."""
-    w, h = size
-    hi = np.full((h * SS, w * SS), background, np.uint8)
-    for item in tags:
-        c = np.asarray(item[1], float)
-        centre = c.mean(0)
-        white = centre + (c - centre) * 1.15
-        cv2.fillConvexPoly(hi, np.round((white * SS + (SS - 1) / 2.0) * 16).astype(np.int32), 245,
-                           lineType=cv2.LINE_AA, shift=4)
-    for item in tags:
-        draw_tag(hi, item[0], np.asarray(item[1], float), *(item[2:] or ()))
-    img = cv2.resize(hi, (w, h), interpolation=cv2.INTER_AREA).astype(float)
-    if blur:
-        img = cv2.GaussianBlur(img, (0, 0), blur)
-    if noise:
-        img += np.random.default_rng(seed).normal(0, noise, img.shape)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
 
 def square(cx, cy, half, angle_deg=0.0):

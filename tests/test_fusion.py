@@ -4,54 +4,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from helpers import CAM_4K as CAM, T_OBJECT_CUBE, detections, errors, make_rig, trajectory
 from mocap_gt.core import geometry as geo
-from mocap_gt.core.camera import pinhole_camera
 from mocap_gt.tags.detect import TagDetection
 from mocap_gt.marker.fusion import PoseTracker, joint_pnp, planar_pnp, resolve_backward
-from mocap_gt.marker.rig import Rig, cube_tags
-
-CAM = pinhole_camera(1800.0, 1798.0, 1925.3, 1071.8, (3840, 2160))
-T_OBJECT_CUBE = geo.make_T(Rotation.from_euler("z", 30, degrees=True).as_matrix(), [0.1, 0.0, 0.35])
-
-
-def make_rig(tags=None):
-    tags = tags or cube_tags(0.15, {"+x": 0, "-x": 1, "+y": 2, "-y": 3, "+z": 4, "-z": 5}, 0.13)
-    return Rig(None, "tag36h11", tuple(tags), T_OBJECT_CUBE, cube_edge=0.15)
-
-
-def detections(rig, T_cam_cube, sigma_px, rng, min_cos=0.15, only=None, cam=CAM):
-    """Detections of the tags facing the camera: projected corners + Gaussian noise [px]."""
-    out = []
-    for t in rig.tags:
-        if only is not None and t.id not in only:
-            continue
-        T_cam_tag = T_cam_cube @ t.T_cube_tag
-        ray = T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
-        if T_cam_tag[:3, 2] @ ray > -min_cos:
-            continue
-        uv, _ = cam.project(geo.transform_points(T_cam_cube, t.corners_cube()))
-        uv = uv + rng.normal(0.0, sigma_px, uv.shape)
-        xy, _ = cam.normalize(uv)
-        out.append(TagDetection(t.id, uv, xy, 0, 60.0))
-    return out
-
-
-def trajectory(n, dist, seed=0, rate=(0.3, 0.5, -0.2)):
-    """Poses T_cam_cube of a cube turning at constant rate [rad/s] at ~dist [m], 30 fps."""
-    R0 = Rotation.random(random_state=seed)
-    out = []
-    for k in range(n):
-        t = k / 30.0
-        R = Rotation.from_rotvec(np.array(rate) * t) * R0
-        out.append((t, geo.make_T(R.as_matrix(), [0.3 * np.sin(t), 0.1, dist])))
-    return out
-
-
-def errors(ests, truth):
-    e = [geo.pose_error(x.T_cam_cube, T) for x, (_, T) in zip(ests, truth) if x.T_cam_cube is not None]
-    e = np.array(e).reshape(-1, 2)
-    return e[:, 0], np.degrees(e[:, 1])
-
 
 def test_joint_pnp_exact_without_noise():
     rig = make_rig()

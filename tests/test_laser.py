@@ -121,7 +121,7 @@ def test_cli_bad_offset_and_labels(tmp_path, capsys):
 def test_pipeline_labels_against_laser(tmp_path):
     """Labels made by the real pipeline (`mocap-gt process`) on a rendered recording with known
     truth; laser readings = truth + 1 mm noise: the reported RMSE matches the labels' true error."""
-    from test_blur import H as RH, W as RW, render, write_rig
+    from helpers import SCENE_H as RH, SCENE_W as RW, render_scene as render, write_rig
 
     from mocap_gt.core.camera import pinhole_camera
     from mocap_gt.io.kalibr import write_camchain

@@ -12,8 +12,7 @@ from mocap_gt.core.errors import CalibrationError
 from mocap_gt.marker.rig import RigTag, load_rig, save_rig
 from mocap_gt.marker.rigcal import calibrate_rig
 
-from test_detect import render
-from test_fusion import CAM, detections, make_rig
+from helpers import CAM_4K as CAM, detections, make_rig, render_tags as render
 
 
 def perturbed(rig, rng, keep=(0,), t_mm=3.0, r_deg=2.0):

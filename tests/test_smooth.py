@@ -10,7 +10,7 @@ from mocap_gt.core import geometry as geo
 from mocap_gt.marker.fusion import PoseTracker
 from mocap_gt.marker.smooth import smooth_track
 
-from test_fusion import CAM, detections, errors, make_rig, trajectory
+from helpers import CAM_4K as CAM, detections, errors, make_rig, trajectory
 
 
 def _track(dist, n=150, sigma=0.3, seed=0, drop=()):

@@ -82,7 +82,7 @@ def test_cli_bad_inputs(tmp_path, capsys):
 
 
 def test_cli_blur_validation(tmp_path, capsys):
-    from test_blur import detect, make_scene, write_rig
+    from helpers import detect, make_scene, write_rig
 
     rig = write_rig(tmp_path / "rig.yaml")
     sd, _ = make_scene(tmp_path / "ds", rig, unlabelled=())

@@ -38,11 +38,15 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..core.errors import InputError
+from ..core.errors import InputError, MocapGtError
 
 #: Tag family and border of Kalibr's aprilgrid (the only one Kalibr detects).
 APRILGRID_FAMILY = "tag36h11"
 APRILGRID_BORDER_BITS = 2
+#: The install step for the ``aprilgrid`` package. pyproject.toml cannot declare it: its
+#: opencv-python dependency would shadow opencv-contrib-python-headless, so it is installed
+#: without dependencies (dev/install.sh does it).
+APRILGRID_INSTALL = "python -m pip install --no-deps 'aprilgrid>=0.5'"
 
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
 
@@ -153,7 +157,13 @@ class TargetDetector:
         self.max_subpix_disp = float(max_subpix_disp)
         self.detect_max_side = int(detect_max_side)
         if is_aprilgrid(target):
-            from aprilgrid import Detector
+            try:
+                from aprilgrid import Detector  # optional dependency: see APRILGRID_INSTALL
+            except ImportError:
+                raise MocapGtError("aprilgrid targets need the 'aprilgrid' package, which is not "
+                                   f"installed: run  {APRILGRID_INSTALL}  (no dependencies, so that "
+                                   "OpenCV stays the contrib build; dev/install.sh does it)",
+                                   file=getattr(target, "path", None)) from None
 
             self._ag = Detector("t36h11")
             self._obj = {int(k): np.asarray(v, float) for k, v in target.object_points().items()}

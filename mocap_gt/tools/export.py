@@ -217,7 +217,7 @@ def check_linemod_path(out: Path, allow: bool = False):
                    "'rgb' in the image path by 'mask' and would not find the masks")
             if not allow:
                 raise InputError(msg + " (choose another path or pass --allow-rgb-path)", file=out)
-            warnings.warn(msg)
+            warnings.warn(msg, stacklevel=2)
 
 
 def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: int = 1,
@@ -244,7 +244,7 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
                 raise InputError("mask is empty for a labelled frame", file=f.mask, frame=f.im_id)
             if n == 0 and abs(img.shape[1] * 3 - img.shape[0] * 4) > 4:
                 warnings.warn(f"images are {img.shape[1]}x{img.shape[0]}: EfficientPose's Linemod generator "
-                              "assumes the 640/480 aspect ratio (image_aspect_ratio)")
+                              "assumes the 640/480 aspect ratio (image_aspect_ratio)", stacklevel=2)
             if f.rgb.suffix.lower() == ".png":
                 shutil.copy2(f.rgb, d / "rgb" / f"{stem}.png")
             else:
