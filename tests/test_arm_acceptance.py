@@ -12,6 +12,8 @@ from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import pose_error, rotation_angle
 
+pytestmark = pytest.mark.e2e  # every test here drives the mocap-gt CLI
+
 
 @pytest.mark.slow
 def test_acceptance_on_default_synth_arm(tmp_path):

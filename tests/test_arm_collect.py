@@ -45,6 +45,7 @@ def test_collect_loop_records_what_the_arm_reports(tmp_path):
     assert part.im_ids == (0, 1) and (tmp_path / "c" / "images" / "000001.png").exists()
 
 
+@pytest.mark.e2e
 def test_cli_plan_collect_label_and_later_commands(tmp_path, capsys):
     from mocap_gt.synth.arm import default_world
     assert main(["arm", "plan", "--out", str(tmp_path / "plan.csv"), "--axis4", "-20000", "20000", "20000",
@@ -122,6 +123,7 @@ def make_fake(options):
     return LAST["driver"], _FakeCamera()
 
 
+@pytest.mark.e2e
 def test_cli_collect_with_a_plugged_in_driver(tmp_path, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "fake_arm_driver", sys.modules[__name__])
     assert main(["arm", "plan", "--out", str(tmp_path / "plan.csv"), "--axis4", "0", "1", "1",
@@ -138,6 +140,7 @@ def test_cli_collect_with_a_plugged_in_driver(tmp_path, capsys, monkeypatch):
     assert "cannot load driver factory" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_cli_collect_refuses_bad_options_and_a_collected_folder(tmp_path, capsys):
     plan = tmp_path / "plan.csv"
     plan.write_text("step,a1,a2,a3,a4,a5,a6\n0,0,0,0,0,0,0\n")

@@ -71,6 +71,7 @@ def test_yaml_and_csv_files(tmp_path):
     assert ids == list(range(6)) and np.allclose(A2, A)
 
 
+@pytest.mark.e2e
 def test_cli_from_target_pose_csv(tmp_path, capsys):
     A, B = _poses(10, seed=4)
     write_pose_log(tmp_path / "poses.csv", B)
@@ -99,6 +100,7 @@ def recording(tmp_path_factory):
     return out
 
 
+@pytest.mark.e2e
 def test_cli_from_rendered_images_within_acceptance(recording, tmp_path):
     d = recording
     assert main(["arm", "handeye", "--poses", str(d / "handeye/poses.csv"), "--images", str(d / "handeye/images"),
@@ -137,6 +139,7 @@ def test_unflip_checkerboard_makes_views_consistent():
     assert pose_error(r.T_cam_base, X_TRUE)[0] < 1e-9
 
 
+@pytest.mark.e2e
 def test_checkerboard_recording(tmp_path):
     """Checkerboard on the end-effector: T_cam_base as accurate as with the aprilgrid; the board's
     own frame is only defined up to the half turn F (symmetric pattern)."""
@@ -158,6 +161,7 @@ def test_checkerboard_recording(tmp_path):
     assert et < 1e-3 and er < np.radians(0.1)
 
 
+@pytest.mark.e2e
 def test_cli_binary_log_and_folder_out(tmp_path, capsys):
     png = tmp_path / "poses.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))

@@ -80,6 +80,7 @@ def _errors(d, scene_dir):
     return sc, {i: pose_error(T, np.asarray(gt["session"][str(i)]).reshape(4, 4)) for i, T in sc.poses.items()}
 
 
+@pytest.mark.e2e
 def test_labels_within_acceptance_with_exact_first_pose(world, tmp_path):
     assert _label(world, tmp_path / "ds", "--first-pose", str(world / "first_pose.yaml")) == 0
     sc, err = _errors(world, tmp_path / "ds/train/000000")
@@ -103,6 +104,7 @@ def test_labels_within_acceptance_with_exact_first_pose(world, tmp_path):
     assert not list((tmp_path / "ds/train").glob(".*"))
 
 
+@pytest.mark.e2e
 def test_first_pose_error_propagates_unchanged(world, tmp_path):
     _, T0 = read_first_pose(world / "first_pose.yaml")
     Tp = T0.copy()
@@ -117,6 +119,7 @@ def test_first_pose_error_propagates_unchanged(world, tmp_path):
     assert np.all(np.abs(t - 0.002) < 1e-4) and np.all(np.abs(r - 1.0) < 0.02)
 
 
+@pytest.mark.e2e
 def test_first_pose_from_tags(world, tmp_path):
     assert _label(world, tmp_path / "ds", "--first-from-tags", str(world / "jig_tags.yaml")) == 0
     sc, err = _errors(world, tmp_path / "ds/train/000000")
@@ -127,6 +130,7 @@ def test_first_pose_from_tags(world, tmp_path):
     assert max(e[1] for e in err.values()) < np.radians(0.5)
 
 
+@pytest.mark.e2e
 def test_label_errors(world, tmp_path, capsys):
     assert _label(world, tmp_path / "ds", "--first-pose", str(world / "first_pose.yaml"), "--first-im-id", "99") == 2
     assert "not in the pose log" in capsys.readouterr().err
@@ -138,6 +142,7 @@ def test_label_errors(world, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.e2e
 def test_label_bad_split_scene_and_binary_yaml(world, tmp_path, capsys):
     fp = ["--first-pose", str(world / "first_pose.yaml")]
     assert _label(world, tmp_path / "ds", *fp, "--scene-id=-1") == 2

@@ -42,6 +42,7 @@ def test_csv_round_trip(tmp_path):
         read_plan(tmp_path / "bad.csv")
 
 
+@pytest.mark.e2e
 def test_cli_plan(tmp_path, capsys):
     out = tmp_path / "plan.csv"
     assert main(["arm", "plan", "--out", str(out), "--axis5", "0", "8000", "4000", "--home", "1", "2", "3"]) == 0
@@ -54,6 +55,7 @@ def test_cli_plan(tmp_path, capsys):
     assert "step must be > 0" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_cli_plan_bad_files_and_sizes(tmp_path, capsys):
     png = tmp_path / "robot.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))

@@ -11,6 +11,7 @@ from mocap_gt.io.kalibr import read_camchain
 from mocap_gt.synth import arm as synth_arm
 
 
+@pytest.mark.e2e
 def test_synth_arm_command_and_ground_truth(tmp_path, capsys):
     from mocap_gt.cli import main
     assert main(["synth", "arm", "--out", str(tmp_path), "--axis4", "0", "40000", "40000", "--axis5", "0", "0", "1",
@@ -58,6 +59,7 @@ def test_shipped_jig_mesh_is_the_generated_one():
     assert len(shipped.faces) == len(made.faces)
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("args, key", [(["--handeye-poses", "0"], "--handeye-poses"),
                                        (["--axis5", "0", "10", "0"], "--axis5"),
                                        (["--axis4", "10", "0", "5"], "--axis4"),

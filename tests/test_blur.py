@@ -42,6 +42,7 @@ def test_region_camera_inside_cube_bounding(tmp_path):
     assert not behind.any()
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("method", ["gaussian", "inpaint"])
 def test_cli_blur_scene(tmp_path, capsys, method):
     rig = write_rig(tmp_path / "rig.yaml")
@@ -92,6 +93,7 @@ def test_unlabelled_full_and_copy(tmp_path):
     assert (tmp_path / "copy" / "rgb" / "000003.png").read_bytes() == (sd / "rgb" / "000003.png").read_bytes()
 
 
+@pytest.mark.e2e
 def test_in_place(tmp_path):
     rig = write_rig(tmp_path / "rig.yaml")
     sd, _ = make_scene(tmp_path / "ds", rig, n=2, unlabelled=())
@@ -100,6 +102,7 @@ def test_in_place(tmp_path):
     assert (tmp_path / "ds" / "blur_report.json").exists()
 
 
+@pytest.mark.e2e
 def test_cli_bad_inputs(tmp_path, capsys):
     rig = write_rig(tmp_path / "rig.yaml")
     sd, _ = make_scene(tmp_path / "ds", rig, n=2)
@@ -140,6 +143,7 @@ def test_region_with_distortion(tmp_path):
     assert region[uv[:, 1], uv[:, 0]].all()
 
 
+@pytest.mark.e2e
 def test_cli_blur_video(tmp_path, capsys):
     from mocap_gt.core.camera import pinhole_camera
     from mocap_gt.io.kalibr import write_camchain
@@ -178,6 +182,7 @@ def test_cli_blur_video(tmp_path, capsys):
     assert "--labels" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_verify_catches_wrong_label(tmp_path, capsys):
     rig = write_rig(tmp_path / "rig.yaml")
     sd, ps = make_scene(tmp_path / "ds", rig, unlabelled=(), n=2)
@@ -194,6 +199,7 @@ def test_verify_catches_wrong_label(tmp_path, capsys):
     assert [d["im_id"] for d in rep["scenes"][0]["still_detected"]] == [1]
 
 
+@pytest.mark.e2e
 def test_cli_malformed_scene_gt_and_output_mode(tmp_path, capsys):
     import stat
     rig = write_rig(tmp_path / "rig.yaml")

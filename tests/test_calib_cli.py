@@ -30,6 +30,7 @@ def _run(argv, capsys):
     return code, cap.out, cap.err
 
 
+@pytest.mark.e2e
 def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
     out = tmp_path / "calib" / "cam.yaml"
     code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target), "--model",
@@ -64,6 +65,7 @@ def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
     assert rep["views_used"] >= 5 and rep["recording"]["n_frames_examined"] == 36
 
 
+@pytest.mark.e2e
 def test_calibrate_kalibr_image_folder(rec, tmp_path, capsys):
     from mocap_gt.io.video import VideoReader
 
@@ -82,6 +84,7 @@ def test_calibrate_kalibr_image_folder(rec, tmp_path, capsys):
     assert abs(cam.intrinsics[0] / rec.camera.intrinsics[0] - 1) < 0.03
 
 
+@pytest.mark.e2e
 def test_target_detect_json(rec, tmp_path, capsys):
     gt = json.loads(rec.gt.read_text())
     code, so, se = _run(["target", "detect", str(rec.video), "--target", str(rec.target), "--json",
@@ -109,6 +112,7 @@ def _noise_video(path: Path, n: int):
             w.write((rng.random((180, 320, 3)) * 255).astype(np.uint8))
 
 
+@pytest.mark.e2e
 def test_no_target(rec, tmp_path, capsys):
     v = tmp_path / "noise.mp4"
     _noise_video(v, 8)
@@ -120,6 +124,7 @@ def test_no_target(rec, tmp_path, capsys):
     assert not (tmp_path / "c.yaml").exists()
 
 
+@pytest.mark.e2e
 def test_too_few_views(rec, tmp_path, capsys):
     code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target), "--out",
                          str(tmp_path / "c.yaml"), "--max-frames", "3", "--no-progress"], capsys)
@@ -128,6 +133,7 @@ def test_too_few_views(rec, tmp_path, capsys):
                      r"needed", se), se
 
 
+@pytest.mark.e2e
 def test_truncated_video_uses_frames_before_damage(rec, tmp_path, capsys):
     from mocap_gt.io.video import VideoReader, VideoWriter
 
@@ -148,6 +154,7 @@ def test_truncated_video_uses_frames_before_damage(rec, tmp_path, capsys):
     assert 10 <= n < 36
 
 
+@pytest.mark.e2e
 def test_unreadable_video(rec, tmp_path, capsys):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"this is not a video" * 100)
@@ -156,6 +163,7 @@ def test_unreadable_video(rec, tmp_path, capsys):
     assert code == 2 and "bad.mp4" in se and "video" in se
 
 
+@pytest.mark.e2e
 def test_wrong_target_yaml(rec, tmp_path, capsys):
     t = tmp_path / "t.yaml"
     t.write_text("target_type: aprilgrid\ntagCols: 6\ntagRows: 6\ntagSize: 1\ntagSpacing: 0.3\n")
@@ -167,6 +175,7 @@ def test_wrong_target_yaml(rec, tmp_path, capsys):
     assert code == 2 and "key 'tagSpacing'" in se and "missing" in se
 
 
+@pytest.mark.e2e
 def test_missing_recording(rec, tmp_path, capsys):
     code, so, se = _run(["calibrate", str(tmp_path / "nope.mp4"), "--target", str(rec.target),
                          "--out", str(tmp_path / "c.yaml")], capsys)
@@ -211,6 +220,7 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     assert all(np.array_equal(img, imgs[i]) for i, _, img in got)
 
 
+@pytest.mark.e2e
 def test_calibrate_radtan8_writes_the_extension_model(rec, tmp_path, capsys):
     """--model pinhole-radtan8 (OpenCV's rational model, not read by Kalibr) on a radtan lens:
     the camchain says distortion_model radtan8 with 8 coefficients and reads back; the focal
@@ -234,6 +244,7 @@ def test_calibrate_radtan8_writes_the_extension_model(rec, tmp_path, capsys):
     assert "mocap_gt_extension_not_kalibr" in (tmp_path / "r8-results-cam.txt").read_text()
 
 
+@pytest.mark.e2e
 def test_min_views_outlier_option(rec, tmp_path, capsys):
     """--min-views-outlier: Kalibr's outlier rule runs only with more views than N (default 20:
     applied to this recording's views); with a larger N it is skipped and the summary says so;

@@ -63,6 +63,7 @@ def test_hemisphere_coverage_half(tmp_path):
     assert s["elevation_deg"]["min"] >= 0
 
 
+@pytest.mark.e2e
 def test_cli(tmp_path, capsys):
     make_dataset(tmp_path / "ds", quality=False)
     assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / "cov")]) == 0
@@ -72,6 +73,7 @@ def test_cli(tmp_path, capsys):
     assert "sphere coverage 100%" in capsys.readouterr().out
 
 
+@pytest.mark.e2e
 def test_cli_bad_inputs(tmp_path, capsys):
     assert main(["coverage", str(tmp_path / "none"), "--out", str(tmp_path / "o")]) == 2
     assert "not found" in capsys.readouterr().err
@@ -82,6 +84,7 @@ def test_cli_bad_inputs(tmp_path, capsys):
     assert "no labelled frames" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
+@pytest.mark.e2e
 def test_cli_malformed_scene_camera_is_one_line(tmp_path, capsys):
     make_dataset(tmp_path / "ds")
     sd = bop.list_scenes(tmp_path / "ds")[0]

@@ -107,6 +107,7 @@ def test_targets_restrict(tmp_path):
     assert list(gt) == [(2, 1, 1)] and np.allclose(gt[(2, 1, 1)], poses[1])
 
 
+@pytest.mark.e2e
 def test_cli(tmp_path, capsys):
     poses = make_dataset(tmp_path / "ds")
     write_results(tmp_path / "r.csv", poses)
@@ -119,6 +120,7 @@ def test_cli(tmp_path, capsys):
     assert "75.00%" in capsys.readouterr().out
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("bad, msg", [
     ("scene,im\n", "header"),
     ("scene_id,im_id,obj_id,score,R,t,time\n2,0,1,0.9,1 0 0 0 1 0 0 0,0 0 1,-1\n", ":2: R needs 9"),
@@ -135,6 +137,7 @@ def test_cli_bad_csv(tmp_path, capsys, bad, msg):
     assert not (tmp_path / "o.json").exists()
 
 
+@pytest.mark.e2e
 def test_cli_missing_model_and_bad_target(tmp_path, capsys):
     poses = make_dataset(tmp_path / "ds")
     write_results(tmp_path / "r.csv", poses)
@@ -146,6 +149,7 @@ def test_cli_missing_model_and_bad_target(tmp_path, capsys):
     assert "object model missing" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_cli_binary_results_and_folder_out(tmp_path, capsys):
     poses = make_dataset(tmp_path / "ds")
     png = tmp_path / "r.png"

@@ -81,6 +81,7 @@ def read_linemod(base, object_id, train=True):
     return out, models_info[object_id], np.asarray(model.vertices)
 
 
+@pytest.mark.e2e
 def test_linemod_independent_reader(tmp_path, capsys):
     poses = make_dataset(tmp_path / "ds")
     write_targets(tmp_path / "ds")
@@ -109,6 +110,7 @@ def test_linemod_independent_reader(tmp_path, capsys):
     assert [(f["scene_id"], f["im_id"]) for f in m] == [(1, 0), (1, 1), (1, 3), (2, 0), (2, 1), (2, 2)]
 
 
+@pytest.mark.e2e
 def test_linemod_refuses_rgb_path(tmp_path, capsys):
     make_dataset(tmp_path / "ds")
     bad = tmp_path / "myrgbdata"
@@ -120,6 +122,7 @@ def test_linemod_refuses_rgb_path(tmp_path, capsys):
     assert (bad / "data" / "01" / "test.txt").read_text() == ""
 
 
+@pytest.mark.e2e
 def test_pvnet(tmp_path):
     poses = make_dataset(tmp_path / "ds")
     out = tmp_path / "pv"
@@ -141,6 +144,7 @@ def test_pvnet(tmp_path):
     assert np.ptp(v, axis=0) == pytest.approx([0.1, 0.1, 0.1])
 
 
+@pytest.mark.e2e
 def test_pvnet_refuses_mixed_K(tmp_path, capsys):
     K2 = K.copy()
     K2[0, 0] = 310
@@ -162,6 +166,7 @@ def test_rle_round_trip(shape):
     assert export.rle_encode(~m)["counts"] == [0, 2, 3, 1]
 
 
+@pytest.mark.e2e
 def test_coco(tmp_path):
     make_dataset(tmp_path / "ds")
     write_targets(tmp_path / "ds")
@@ -183,6 +188,7 @@ def test_coco(tmp_path):
         assert a["category_id"] == 1 and a["iscrowd"] == 0
 
 
+@pytest.mark.e2e
 def test_bad_inputs(tmp_path, capsys):
     make_dataset(tmp_path / "ds")
     # no masks for a labelled frame -> error, nothing written
@@ -204,6 +210,7 @@ def test_bad_inputs(tmp_path, capsys):
     assert main(["export", str(tmp_path / "nope"), "--format", "coco", "--out", str(tmp_path / "y")]) == 2
 
 
+@pytest.mark.e2e
 def test_out_inside_or_over_the_dataset_is_refused(tmp_path, capsys):
     ds = tmp_path / "ds"
     make_dataset(ds)
@@ -215,6 +222,7 @@ def test_out_inside_or_over_the_dataset_is_refused(tmp_path, capsys):
     assert sorted(p.relative_to(ds) for p in ds.rglob("*")) == before
 
 
+@pytest.mark.e2e
 def test_targets_not_in_the_dataset_and_output_mode(tmp_path, capsys):
     import stat
     ds = tmp_path / "ds"

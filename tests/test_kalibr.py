@@ -317,6 +317,7 @@ def test_real_yac_target_file_uses_other_keys():
             read_target(p)
 
 
+@pytest.mark.e2e
 def test_cli_bad_target_and_camchain_one_line_errors(tmp_path, capsys):
     """End to end through the real CLI: exit code 2 and one stderr line naming file and key."""
     from mocap_gt.cli import main

@@ -55,6 +55,7 @@ def make_case(tmp_path, n=60):
     return rig, np.array(true_err)
 
 
+@pytest.mark.e2e
 def test_rmse_matches_true_label_error(tmp_path, capsys):
     rig, true_err = make_case(tmp_path)
     out = tmp_path / "rep"
@@ -86,6 +87,7 @@ def test_time_column(tmp_path):
     assert ms[0].frame == 3 and ms[0].line == 2
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("body, msg", [
     ("frame,distance_m,target\n0,1.0,cube_center\n999,2.0,cube_center\n", ":3: frame 999 is outside the video"),
     ("frame,distance_m,target\n0,1.0,tag:77\n", ":2: unknown tag 77"),
@@ -108,6 +110,7 @@ def test_cli_bad_rows(tmp_path, capsys, body, msg):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.e2e
 def test_cli_bad_offset_and_labels(tmp_path, capsys):
     make_case(tmp_path, n=8)
     with pytest.raises(SystemExit):
@@ -118,6 +121,7 @@ def test_cli_bad_offset_and_labels(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_pipeline_labels_against_laser(tmp_path):
     """Labels made by the real pipeline (`mocap-gt process`) on a rendered recording with known
     truth; laser readings = truth + 1 mm noise: the reported RMSE matches the labels' true error."""
@@ -163,6 +167,7 @@ def test_pipeline_labels_against_laser(tmp_path):
     assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0
 
 
+@pytest.mark.e2e
 def test_synth_rig_recording(tmp_path):
     """Acceptance: `mocap-gt synth rig` recording -> `mocap-gt process` labels; a laser CSV made from
     gt.json with 1 mm noise gives an RMSE within 1 mm of the labels' true error."""
@@ -196,6 +201,7 @@ def test_synth_rig_recording(tmp_path):
     assert abs(rep["overall"]["rmse_mm"] - np.sqrt(np.mean(true_err ** 2))) < 1.0
 
 
+@pytest.mark.e2e
 def test_cli_binary_csv(tmp_path, capsys):
     make_case(tmp_path, n=8)
     png = tmp_path / "laser.png"

@@ -155,6 +155,7 @@ def test_vertices_override_follows_joint_configuration():
         r.render(T, vertices=art.vertices()[:10])
 
 
+@pytest.mark.e2e
 def test_cli_model_mask_png(tmp_path, capsys):
     import cv2
 

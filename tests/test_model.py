@@ -97,6 +97,7 @@ def test_bad_frame_and_links():
 
 # ------------------------------------------------------------------ package resolution
 
+@pytest.mark.e2e
 def test_package_path_when_folder_is_renamed(tmp_path, monkeypatch):
     monkeypatch.delenv("ROS_PACKAGE_PATH", raising=False)
     pkg = tmp_path / "robot_copy"                    # not named after the package "toybot"
@@ -275,6 +276,7 @@ def test_joint_states_csv(tmp_path):
 
 # ------------------------------------------------------------------ rig + CLI
 
+@pytest.mark.e2e
 def test_rig_model_and_cli_export(tmp_path, capsys):
     rig_yaml = tmp_path / "rig.yaml"
     rig_yaml.write_text("""tag_family: tag36h11
@@ -302,6 +304,7 @@ def _one_line_error(capsys, argv, msg, rc=2):
     assert len(err) == 1 and msg in err[0], (argv, err)
 
 
+@pytest.mark.e2e
 def test_cli_bad_inputs_are_one_line_errors(tmp_path, capsys):
     png = tmp_path / "img.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(40))

@@ -1,6 +1,7 @@
 """mocap_gt.tools.preview / `mocap-gt preview`: labels drawn over a processed scene's frames."""
 from __future__ import annotations
 
+import pytest
 import av
 import cv2
 import numpy as np
@@ -41,6 +42,7 @@ def test_draw_frame_projects_axes_and_marks_unlabelled():
     assert np.array_equal(un[240, 345], img[240, 345])   # nothing drawn in the middle
 
 
+@pytest.mark.e2e
 def test_preview_cli(synth_rig_small, tmp_path, capsys):
     rec = synth_rig_small
     ds = tmp_path / "ds"
@@ -71,6 +73,7 @@ def test_preview_cli(synth_rig_small, tmp_path, capsys):
         assert diff[v - 3:v + 4, u - 3:u + 4].max() > 80
 
 
+@pytest.mark.e2e
 def test_preview_bad_scene(tmp_path, capsys):
     assert main(["preview", str(tmp_path / "nope"), "--out", str(tmp_path / "p.mp4")]) == 2
     err = capsys.readouterr().err.strip()

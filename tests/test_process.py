@@ -46,6 +46,7 @@ def processed(synth_rig_small, tmp_path_factory):
     return out, rc
 
 
+@pytest.mark.e2e
 def test_end_to_end_labels_match_truth(processed, synth_rig_small):
     out, rc = processed
     assert rc == 0
@@ -90,6 +91,7 @@ def test_end_to_end_labels_match_truth(processed, synth_rig_small):
     assert "train/000001" in man["scenes"]
 
 
+@pytest.mark.e2e
 def test_written_frames_are_the_rectified_frames_in_order(processed, synth_rig_small):
     """Every rgb/<im_id>.png (written by several writer threads) is losslessly the rectified
     source frame with that index (catches frames swapped between files or lossy encoding)."""
@@ -119,6 +121,7 @@ def _bgr_exact(fr) -> np.ndarray:
     return cv2.cvtColor(i420, cv2.COLOR_YUV2BGR_I420)
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("size", [(320, 240), (96, 72)])
 def test_output_frame_is_the_rectified_frame(synth_rig_small, size):
     """The YUV-plane rectification equals Rectifier.rectify of the full BGR frame (96x72: the
@@ -148,6 +151,7 @@ def test_output_frame_is_the_rectified_frame(synth_rig_small, size):
     assert ref.std() > 5  # the frame is not blank
 
 
+@pytest.mark.e2e
 def test_rerun_skips_and_option_change_reprocesses(processed, synth_rig_small, capsys):
     out, _ = processed
     scene = out / "train" / "000001"
@@ -167,6 +171,7 @@ def test_rerun_skips_and_option_change_reprocesses(processed, synth_rig_small, c
     assert not list((s2.scene_dir / "rgb").glob("*.png"))   # the old scene was replaced whole
 
 
+@pytest.mark.e2e
 def test_input_hash_depends_on_options(synth_rig_small):
     sha = sha256_file(synth_rig_small / "video.mp4")
     c, r = synth_rig_small / "camchain.yaml", synth_rig_small / "rig.yaml"
@@ -183,6 +188,7 @@ def _folder_of_copies(rec: Path, folder: Path, n: int) -> Path:
     return folder
 
 
+@pytest.mark.e2e
 def test_killed_run_resumes_identical(synth_rig_small, tmp_path):
     vids = _folder_of_copies(synth_rig_small, tmp_path / "vids", 2)
     ref = tmp_path / "ref"
@@ -233,6 +239,7 @@ def _remux_faststart(src: Path, dst: Path):
             o.mux(pkt)
 
 
+@pytest.mark.e2e
 def test_truncated_and_corrupt_videos(synth_rig_small, tmp_path, capsys):
     vids = tmp_path / "vids"
     vids.mkdir()
@@ -266,6 +273,7 @@ def test_truncated_and_corrupt_videos(synth_rig_small, tmp_path, capsys):
     assert "FAILED" in cap.out   # the garbage file is in the summary table
 
 
+@pytest.mark.e2e
 def test_camera_scaled_and_other_aspect_rejected(synth_rig_small, tmp_path, capsys):
     cam = read_camchain(synth_rig_small / "camchain.yaml")
     with VideoReader(synth_rig_small / "video.mp4") as r:
@@ -301,6 +309,7 @@ def test_camera_scaled_and_other_aspect_rejected(synth_rig_small, tmp_path, caps
     assert not out3.exists()
 
 
+@pytest.mark.e2e
 def test_bad_inputs_give_one_line_errors(synth_rig_small, tmp_path, capsys):
     rec = synth_rig_small
     out = tmp_path / "ds"
@@ -334,6 +343,7 @@ def test_list_videos_sorted(tmp_path):
     assert [p.name for p in list_videos(tmp_path)] == ["a.MOV", "b.mp4", "d.mkv"]
 
 
+@pytest.mark.e2e
 def test_fusion_average_and_rts_smoothing(synth_rig_small, tmp_path):
     out = tmp_path / "ds"
     assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out, "--fusion", "average",
@@ -360,6 +370,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max(1, (a | b).sum()))
 
 
+@pytest.mark.e2e
 def test_points_masks_agree_with_raster_masks(processed, synth_rig_small, tmp_path):
     out, _ = processed
     raster = _masks(out / "train" / "000001")
@@ -385,6 +396,7 @@ def _write_js(path: Path, rows, joints=("LF_HFE",), key="frame") -> Path:
     return path
 
 
+@pytest.mark.e2e
 def test_joint_states_whole_robot_masks(processed, synth_rig_small, tmp_path, capsys):
     from mocap_gt.robot.mask import MaskRenderer
     from mocap_gt.robot.model import rig_articulated_model
@@ -429,6 +441,7 @@ def test_joint_states_whole_robot_masks(processed, synth_rig_small, tmp_path, ca
     assert (scene_dir / "mask" / "000015_000000.png").read_bytes() != before
 
 
+@pytest.mark.e2e
 def test_bad_joint_states_give_one_line_errors(synth_rig_small, tmp_path, capsys):
     video = synth_rig_small / "video.mp4"
     cases = [
@@ -461,6 +474,7 @@ def test_bad_joint_states_give_one_line_errors(synth_rig_small, tmp_path, capsys
     assert not (out / "train" / "000001").exists()
 
 
+@pytest.mark.e2e
 def test_joint_states_by_time_are_interpolated(synth_rig_small, tmp_path):
     from mocap_gt.robot.mask import MaskRenderer
     from mocap_gt.robot.model import rig_articulated_model
@@ -533,6 +547,7 @@ def test_render_mask_info_equals_full_canvas_mask_info(case):
         assert info["bbox_obj"][0] < 0 and info["px_count_all"] > info["px_count_visib"] > 0
 
 
+@pytest.mark.e2e
 def test_scene_gt_info_equals_masks_rendered_directly(processed, synth_rig_small):
     from mocap_gt.io.bop import mask_info
     from mocap_gt.robot.mask import MaskRenderer

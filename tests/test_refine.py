@@ -183,6 +183,7 @@ def test_detector_default_is_ecc_and_big_tags_keep_pupil_corners():
 
 
 # ------------------------------------------------------------------------------ end to end
+@pytest.mark.e2e
 def test_end_to_end_on_a_cli_recording(synth_rig_small):
     """Recording made by `mocap-gt synth rig` (640x360, noise, blur, H.264): the refined corners
     are closer to the truth than the detector's."""

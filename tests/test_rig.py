@@ -233,6 +233,7 @@ def test_non_unit_quaternion_normalised_with_warning(tmp_path):
         rig.tag(7)
 
 
+@pytest.mark.e2e
 def test_cli_bad_rig_one_line_error(tmp_path, capsys):
     """End to end through the real CLI: exit code 2, one stderr line naming file and key."""
     from mocap_gt.cli import main

@@ -110,6 +110,7 @@ def _render_video(path, true_rig, cam, n=60):
     return truth
 
 
+@pytest.mark.e2e
 def test_rig_calibrate_cli_end_to_end(tmp_path, capsys):
     from mocap_gt.io.kalibr import write_camchain
 
@@ -139,6 +140,7 @@ def test_rig_calibrate_cli_end_to_end(tmp_path, capsys):
     assert worst_after < 0.5 * worst_before and worst_after < 1.0, (before, after)
 
 
+@pytest.mark.e2e
 def test_rig_calibrate_cli_errors(tmp_path, capsys):
     rc = main(["rig", "calibrate", str(tmp_path / "none.mp4"), "--camera", str(tmp_path / "c.yaml"),
                "--rig", str(tmp_path / "r.yaml"), "--out", str(tmp_path / "o.yaml")])
@@ -289,6 +291,7 @@ def test_in_plane_needs_three_faces_else_falls_back_to_free_tags():
     assert relative_errors(res.rig, true, 0)[2][1] < 0.1
 
 
+@pytest.mark.e2e
 def test_rig_calibrate_cli_defaults_recover_in_plane_gluing_errors(tmp_path, capsys):
     """End to end on a rendered video: every tag (none held) glued off by up to 3 mm / 2 deg
     within its face; the default in-plane adjustment with the planes gauge recovers the true
@@ -315,6 +318,7 @@ def test_rig_calibrate_cli_defaults_recover_in_plane_gluing_errors(tmp_path, cap
     assert max(after[i][0] for i in seen) < 0.5 and max(after[i][1] for i in seen) < 0.2, after
 
 
+@pytest.mark.e2e
 def test_rig_calibrate_cli_rejects_negative_view_weight(tmp_path, capsys):
     from mocap_gt.io.kalibr import write_camchain
 

@@ -53,6 +53,7 @@ def test_random_counts_seeded(tmp_path):
         split.random_split(f, seed=1, train_count=2400, val_count=600)
 
 
+@pytest.mark.e2e
 def test_cli_writes_target_lists(tmp_path, capsys):
     ds = make_dataset(tmp_path / "ds")
     assert main(["split", str(ds)]) == 0
@@ -68,6 +69,7 @@ def test_cli_writes_target_lists(tmp_path, capsys):
     assert len(json.loads((out / "val_targets.json").read_text())) == 6
 
 
+@pytest.mark.e2e
 def test_cli_bad_inputs(tmp_path, capsys):
     ds = make_dataset(tmp_path / "ds")
     assert main(["split", str(ds), "--train-count", "5"]) == 2
@@ -81,6 +83,7 @@ def test_cli_bad_inputs(tmp_path, capsys):
     assert not (ds / "train_targets.json").exists()
 
 
+@pytest.mark.e2e
 def test_cli_blur_validation(tmp_path, capsys):
     from helpers import detect, make_scene, write_rig
 
@@ -98,6 +101,7 @@ def test_cli_blur_validation(tmp_path, capsys):
     assert rep["scenes"][0]["blurred"] == [2, 3] and rep["scenes"][0]["out_of_view"] == [4]
 
 
+@pytest.mark.e2e
 def test_cli_bad_margin_writes_no_target_lists(tmp_path, capsys):
     ds = make_dataset(tmp_path / "ds")
     rig = tmp_path / "rig.yaml"

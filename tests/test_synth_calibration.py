@@ -22,6 +22,7 @@ def small_grid(tmp_path_factory):
     return out
 
 
+@pytest.mark.e2e
 def test_cli_writes_video_truth_camchain_and_target(small_grid):
     for name in ("video.mp4", "camchain.yaml", "target.yaml", "gt.json"):
         assert (small_grid / name).exists()
@@ -36,6 +37,7 @@ def test_cli_writes_video_truth_camchain_and_target(small_grid):
     assert len(list(r.frames())) == 4 and r.damage is None
 
 
+@pytest.mark.e2e
 def test_ground_truth_matches_the_video(small_grid):
     """Kalibr-grid corners detected in the compressed, blurred, noisy video sit where the
     ground-truth T_cam_target projects them."""
@@ -78,6 +80,7 @@ def test_opencv_calibration_recovers_the_true_focal_length(tmp_path):
     assert np.allclose(D.ravel()[:2], cam.distortion[:2], atol=0.01)
 
 
+@pytest.mark.e2e
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["synth", "calibration", "--out", str(tmp_path), "--resolution", "641x360"])

@@ -26,6 +26,7 @@ def rec(tmp_path_factory):
     return out
 
 
+@pytest.mark.e2e
 def test_cli_writes_the_documented_files(rec):
     for name in ("video.mp4", "camchain.yaml", "rig.yaml", "gt.json"):
         assert (rec / name).exists()
@@ -41,6 +42,7 @@ def test_cli_writes_the_documented_files(rec):
     assert written.object is not None and written.object.urdf == nominal.object.urdf
 
 
+@pytest.mark.e2e
 def test_ground_truth_poses_and_visible_tags(rec):
     gt = load_json(rec / "gt.json", keys_to_int=False)
     rig = load_rig(rec / "rig.yaml")
@@ -60,6 +62,7 @@ def test_ground_truth_poses_and_visible_tags(rec):
     assert n_visible >= 6
 
 
+@pytest.mark.e2e
 def test_placement_errors_have_the_requested_size(rec):
     gt = load_json(rec / "gt.json", keys_to_int=False)
     errs = gt["tag_placement_errors"]
@@ -98,6 +101,7 @@ def test_tags_are_rendered_at_their_true_poses(tmp_path):
     assert np.median(np.concatenate(d_nom)) > 1.5
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("args", [["--rig", "no_such_rig.yaml"], ["--distance", "5,1"],
                                   ["--placement-error", "1,20"], ["--fps", "0"]])
 def test_bad_input_is_a_one_line_error(tmp_path, capsys, args):
@@ -109,6 +113,7 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys, args):
     assert not (tmp_path / "x" / "video.mp4").exists()
 
 
+@pytest.mark.e2e
 def test_bad_files_and_out_paths_are_one_line_errors(tmp_path, capsys):
     """A PNG given as the rig YAML, an --out that is a file, a --crf libx264 refuses."""
     png = tmp_path / "img.png"
