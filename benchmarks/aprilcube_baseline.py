@@ -54,8 +54,10 @@ import numpy as np
 from mocap_gt.core import geometry as geo
 from mocap_gt.core.camera import Rectifier, output_camera
 from mocap_gt.core.errors import ConfigError, InputError, MocapGtError, ProcessingError
+from mocap_gt.io.kalibr import load_camera
 from mocap_gt.io.video import VideoReader
-from mocap_gt.marker.process import camera_for_video, load_camera, load_rig_file
+from mocap_gt.marker.inputs import camera_for_video
+from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.truth import BANDS, band_stats, frame_errors, read_gt
 
 APRILCUBE_VERSION = "0.3.1"
@@ -303,7 +305,7 @@ def run_baseline(video: Path, camera_file: Path, rig_file: Path, gt_file: Path |
     cannot be set up). Raises mocap_gt errors for bad inputs, ProcessingError when the runner
     fails on valid input."""
     camera = load_camera(Path(camera_file))
-    rig = load_rig_file(Path(rig_file))
+    rig = load_rig(Path(rig_file))
     with VideoReader(video) as r:
         info = r.info
     camera = camera_for_video(camera, (info.width, info.height), Path(video))

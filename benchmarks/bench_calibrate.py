@@ -109,14 +109,13 @@ def main(argv=None) -> int:
 
     out = work / "bench_camchain.yaml"
     # a process of its own, as a user runs it (start-up and imports included in the wall time)
-    cmd = [sys.executable, "-c", "import sys; from mocap_gt.cli import main; sys.exit(main())",
-           "calibrate", str(video), "--target", str(target),
+    cmd = [sys.executable, "-m", "mocap_gt.cli", "calibrate", str(video), "--target", str(target),
            "--model", a.model, "--out", str(out), "--no-progress", *a.extra]
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     sys.stderr.write(proc.stdout + proc.stderr)
-    res = {"video": str(video), "command": "mocap-gt " + " ".join(cmd[3:]), "exit_code": proc.returncode,
+    res = {"video": str(video), "command": " ".join(cmd[2:]), "exit_code": proc.returncode,
            "seconds": round(wall, 2), "goal_seconds": a.limit, "goal_met": wall <= a.limit
            and proc.returncode == 0}
     if proc.returncode == 0 and truth and Path(truth).exists():

@@ -28,8 +28,9 @@ import numpy as np
 from mocap_gt.core import geometry as geo
 from mocap_gt.io.kalibr import read_camchain
 from mocap_gt.io.video import VideoReader
-from mocap_gt.marker.fusion import PoseTracker, resolve_backward
-from mocap_gt.marker.process import camera_for_video
+from mocap_gt.marker.fusion import PoseTracker
+from mocap_gt.marker.inputs import camera_for_video
+from mocap_gt.marker.passes import resolve_backward
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.marker.smooth import smooth_track
 from mocap_gt.synth.truth import BANDS, FINE_BANDS, GroundTruth, band_stats, frame_errors, read_gt

@@ -400,7 +400,7 @@ def part2(rec: Path, max_frames: int | None) -> dict:
     from mocap_gt.core.geometry import invert
     from mocap_gt.io.kalibr import read_camchain
     from mocap_gt.io.video import VideoReader
-    from mocap_gt.marker.fusion import joint_pnp
+    from mocap_gt.core.pnp import joint_pnp
     from mocap_gt.marker.rig import load_rig
     from mocap_gt.synth.truth import FINE_BANDS, band_stats, frame_errors, read_gt
     from mocap_gt.tags.detect import TagDetector, _longest_edge

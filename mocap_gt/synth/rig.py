@@ -25,15 +25,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from ..core.camera import Camera
 from ..core.errors import InputError
-from ..core.geometry import invert, make_T, transform_points
+from ..core.geometry import invert, look_at, make_T, transform_points
+from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
-from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
+from ..robot.model import load_rig_model
+from .calibration import (
+    _check_frames_fps,
+    _encode_recording,
+    _output_paths,
+    _resolve_camera,
+    _tmp,
+)
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import SmoothNoise, jitter, look_at
+from .trajectory import SmoothNoise, jitter
 from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -109,8 +118,6 @@ def _cube_faces(edge: float) -> list[tuple[str, np.ndarray]]:
 
 
 def _shaft_mesh(rig: Rig) -> Mesh | None:
-    import trimesh
-
     s = rig.shaft
     if s is None:
         return None
@@ -210,8 +217,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                   t.T_cube_tag) for t in true_tags]
     meshes = []
     if draw_object and nominal.object is not None:
-        from ..robot.model import load_rig_model
-
         om = load_rig_model(nominal)
         meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
     shaft = _shaft_mesh(nominal)
@@ -253,7 +258,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     tmp_video = _tmp(paths["video"])
     records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
                                      desc="synth rig", progress=progress, crf=crf, preset=preset)
-    from ..io.kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])
