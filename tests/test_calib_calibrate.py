@@ -52,6 +52,7 @@ def synthetic_views(cam: Camera, n: int, noise_px: float, seed: int) -> list[Tar
     return out
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 @pytest.mark.parametrize("model", ["pinhole-radtan", "pinhole-equi"])
 def test_accuracy_4k(model):
     true = TRUE[model]
@@ -95,6 +96,7 @@ def test_view_selection_drops_near_duplicates():
     assert sorted(dup[i].frame % 6 for i in sel) == list(range(6))
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_outlier_corners_removed():
     true = TRUE["pinhole-radtan"]
     obs = synthetic_views(true, 60, 0.1, seed=4)
@@ -113,6 +115,7 @@ def test_outlier_corners_removed():
     assert np.all(np.abs(np.array(res.camera.intrinsics[:2]) / true.intrinsics[:2] - 1) < 1e-3)
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_outlier_rule_needs_more_than_min_views_outlier_views():
     """Kalibr's rule runs only with more than --min-views-outlier (20) views: with 12 views the
     gross error stays in (and shows in the residuals); forced on (0) it is removed."""
@@ -133,6 +136,7 @@ def test_outlier_rule_needs_more_than_min_views_outlier_views():
     assert on.reproj_rms < off.reproj_rms
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_inconsistent_view_flagged():
     """A view with a smooth 1.5 px misfit (a wobble along the rows, as a shaking hand under a
     rolling shutter) is named in the summary; a clean calibration names none."""
@@ -184,6 +188,7 @@ def _lifecam_observations():
     return board, [det.detect(read_image(d / f"img{i}.png"), frame=i) for i in range(14)]
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_lifecam_radtan8_meets_acceptance():
     """Issue 3 item 3 with the real pipeline (the project's detector, default options = Kalibr's
     outlier rule, which needs more than 20 views and so is off for these 14), model
@@ -204,6 +209,7 @@ def test_lifecam_radtan8_meets_acceptance():
     assert [f for f, _ in inconsistent_views(res)] == [6, 7]   # img6, img7 fit 4x worse
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_radial_misfit_hint():
     """The summary suggests a richer model when the residuals vary with the radius: LifeCam with
     pinhole-radtan (ring means -0.26 .. +0.24 px); never on an exact synthetic radtan fit."""
@@ -218,6 +224,7 @@ def test_radial_misfit_hint():
     assert any("hint:" in line and "try --model pinhole-radtan8" in line for line in summary_lines(res))
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
     """The calibrator alone, on the reference corners mrcal was run on (mrgingham, 12 images),
     with the 4-sigma outlier rule forced on (mrcal rejects outliers too; Kalibr's default would
@@ -250,6 +257,7 @@ def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
     assert np.hypot(cx - _MRCAL[2], cy - _MRCAL[3]) < 6.0, (cx, cy)
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 @pytest.mark.parametrize("model", ["ds", "eucm"])
 def test_ds_eucm(model):
     from mocap_gt.synth.render import gopro_camera

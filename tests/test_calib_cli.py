@@ -182,6 +182,7 @@ def test_missing_recording(rec, tmp_path, capsys):
     assert code == 2 and "not found" in se
 
 
+@pytest.mark.e2e  # a rendered recording through a whole stage
 def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     """Videos with enough key frames are scanned by decoding key frames only; the frames and
     detections are those of a full decode at the same indices."""

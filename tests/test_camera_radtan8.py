@@ -112,6 +112,7 @@ def test_camchain_round_trip_as_radtan8(tmp_path):
         read_camchain(tmp_path / "bad.yaml")
 
 
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
 def test_calibrate_radtan8_end_to_end_on_exact_corners():
     """Synthetic checkerboard views of the LifeCam lens: the joint refinement recovers the model."""
     from scipy.spatial.transform import Rotation

@@ -58,6 +58,7 @@ def test_ground_truth_matches_the_video(small_grid):
     assert np.median(errs) < 0.3 and np.percentile(errs, 95) < 1.0
 
 
+@pytest.mark.e2e  # a rendered recording through a whole stage
 def test_opencv_calibration_recovers_the_true_focal_length(tmp_path):
     rec = render_calibration_recording(tmp_path / "cb", resolution=(960, 540), frames=20, fps=10.0,
                                        seed=3, target="checkerboard", sensor=SensorConfig())
