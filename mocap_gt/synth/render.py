@@ -39,7 +39,7 @@ Image values are float32 in [0, 1] inside, uint8 BGR at the output.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import cv2
@@ -667,12 +667,18 @@ class Panorama:
         self.texture = np.clip(cv2.GaussianBlur(tex, (0, 0), 1.0), 0.02, 0.98)
         self.width, self.height = w, h
 
-    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8, scale: int = 1):
+    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8, scale: int = 1,
+             rows: tuple[int, int] | None = None):
         """(map_x, map_y) float32 (H / scale, W / scale): panorama coordinates of the pixels of
-        the image downscaled by ``scale``."""
+        the image downscaled by ``scale``; rows (r0, r1): only the downscaled rows
+        [r0 // scale * scale, r1) of the image (rolling-shutter bands), r0 a multiple of step."""
         W, H = renderer.width, renderer.height
         gu = np.arange(0, W + step, step).clip(0, W - 1)
-        gv = np.arange(0, H + step, step).clip(0, H - 1)
+        if rows is not None:
+            H = min(H, rows[1] - rows[0])
+            gv = np.arange(rows[0], rows[0] + H + step, step).clip(0, renderer.height - 1)
+        else:
+            gv = np.arange(0, H + step, step).clip(0, H - 1)
         xy = renderer.xy[gv][:, gu].astype(float)
         r = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2)
         r = (r / np.linalg.norm(r, axis=2, keepdims=True)) @ R_world_cam.T
@@ -688,13 +694,17 @@ class Panorama:
         my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
         return mx, my
 
-    def render(self, renderer: Renderer, R_world_cam: np.ndarray, motion_px=(0.0, 0.0)) -> np.ndarray:
+    def render(self, renderer: Renderer, R_world_cam: np.ndarray, motion_px=(0.0, 0.0),
+               rows: tuple[int, int] | None = None) -> np.ndarray:
         """(H, W) float32 background seen by a camera with orientation R_world_cam (3, 3),
         smeared along ``motion_px`` (dx, dy) [px] (motion blur). Rendered at half resolution
-        above 1280 px width (the texture is smooth) and upsampled."""
+        above 1280 px width (the texture is smooth) and upsampled. rows (r0, r1): only those
+        image rows ((r1 - r0, W); r0 a multiple of 8), for rolling-shutter bands."""
         W, H = renderer.width, renderer.height
         scale = 2 if W > 1280 else 1
-        mx, my = self.maps(renderer, R_world_cam, scale=scale)
+        if rows is not None:
+            H = rows[1] - rows[0]
+        mx, my = self.maps(renderer, R_world_cam, scale=scale, rows=rows)
         img = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         k = _line_kernel(motion_px[0] / scale, motion_px[1] / scale)
         if k is not None:
@@ -745,13 +755,27 @@ class SensorConfig:
     """Image degradations. exposure_s [s]: shutter time (motion blur); blur_sigma_px: lens PSF
     (Gaussian sigma [px]); read_noise / shot_noise: noise sigma = sqrt(read^2 + shot^2 * I)
     in grey levels for I in grey levels; max_subframes: cap of the motion-blur sub-frames
-    (one per ~1.5 px of image motion during the exposure, a power of two)."""
+    (one per ~1.5 px of image motion during the exposure, a power of two) of blur_mode "warp".
+    Rolling shutter: row r is exposed around t_start + r / (H - 1) * readout_s."""
 
     exposure_s: float = 1.0 / 240.0
     blur_sigma_px: float = 0.6
     read_noise: float = 1.5
     shot_noise: float = 0.25
     max_subframes: int = 16
+    readout_s: float = 0.0          # rolling-shutter read-out, row 0 to row H-1 [s]; 0 = global shutter
+    blur_mode: str = "warp"         # "warp": one render warped to sub-frames; "exact": re-rendered sub-frames
+    exact_step_px: float = 1.0      # "exact": image motion between two sub-frame renders [px]
+    max_renders: int = 32           # "exact" / rolling shutter: cap of sub-frame renders per frame
+    band_px: float = 0.5            # rolling shutter: image motion between two row bands [px]
+    sharpen_amount: float = 0.0     # unsharp mask after the noise (GoPro sharpening): I + a (I - G*I)
+    sharpen_sigma_px: float = 1.0   # Gaussian sigma of the unsharp mask [px]
+
+    @property
+    def timed(self) -> bool:
+        """Rendered by :func:`mocap_gt.synth.shutter.timed_frame` (exact sub-frames, rows
+        at their own times) rather than the warped single render."""
+        return self.readout_s > 0 or self.blur_mode == "exact"
 
 
 def _line_kernel(dx: float, dy: float) -> np.ndarray | None:
@@ -816,8 +840,13 @@ class FrameSynth:
             return np.zeros((0, 2)), np.zeros(0, bool)
         return np.concatenate(uv), np.concatenate(ok)
 
-    def frame(self, scene, t: float):
+    def frame(self, scene, t: float, exposure_s: float | None = None, as_float: bool = False):
         """Render time t: returns (grey uint8 (H, W), stats of the patches at exactly t).
+
+        exposure_s: this frame's shutter time (default: the sensor's); as_float: return the
+        grey levels as float32 [0, 255] before the 8-bit rounding (10-bit output). With a
+        rolling shutter or blur_mode "exact" the frame is :func:`~mocap_gt.synth.shutter.
+        timed_frame` (t = the frame's start: row 0's mid-exposure). Otherwise:
 
         The scene is rendered exactly (see :class:`Renderer`) at t, the middle of the
         exposure. Motion blur: the exposure is split into n sub-frames (a power of two) so that
@@ -827,8 +856,20 @@ class FrameSynth:
         degradation, the geometry that matters is the frame at t, exact when exposure_s = 0
         or the motion is < 1.5 px). The background gets a directional kernel.
         """
-        cam = self.camera
         sen = self.sensor
+        if exposure_s is not None and exposure_s != sen.exposure_s:
+            sen = replace(sen, exposure_s=float(exposure_s))
+        if sen.timed:
+            from .shutter import timed_frame
+
+            img, stats = timed_frame(self, sen, scene, t)
+            return self._finish(img, sen, as_float), stats
+        img, stats = self._warped_frame(sen, scene, t)
+        return self._finish(img, sen, as_float), stats
+
+    def _warped_frame(self, sen: SensorConfig, scene, t: float):
+        """The frame before noise: (float32 (H, W) in [0, 1], stats) (see :meth:`frame`)."""
+        cam = self.camera
         T_wc_mid, patches_mid, meshes_mid = scene(t)
         R_mid = T_wc_mid[:3, :3]
         motion_bg = (0.0, 0.0)
@@ -903,12 +944,22 @@ class FrameSynth:
             x0, y0, x1, y1 = region
             img = bg.copy()
             img[y0:y1, x0:x1] = P + (1.0 - A) * bg[y0:y1, x0:x1]
-            if sen.blur_sigma_px > 0:
-                # lens blur where the sharp renders are (the background is smooth already)
-                m = int(np.ceil(3 * sen.blur_sigma_px)) + 1
-                X0, Y0 = max(0, x0 - m), max(0, y0 - m)
-                X1, Y1 = min(cam.width, x1 + m), min(cam.height, y1 + m)
-                img[Y0:Y1, X0:X1] = cv2.GaussianBlur(img[Y0:Y1, X0:X1], (0, 0), sen.blur_sigma_px)
+            # lens blur where the sharp renders are (the background is smooth already)
+            self.lens_blur(img, region, sen)
+        return img, stats
+
+    def lens_blur(self, img: np.ndarray, region, sen: SensorConfig) -> None:
+        """Gaussian lens PSF in place, where the sharp renders are (region x0, y0, x1, y1)."""
+        if sen.blur_sigma_px <= 0 or region is None:
+            return
+        x0, y0, x1, y1 = region
+        m = int(np.ceil(3 * sen.blur_sigma_px)) + 1
+        X0, Y0 = max(0, x0 - m), max(0, y0 - m)
+        X1, Y1 = min(self.camera.width, x1 + m), min(self.camera.height, y1 + m)
+        img[Y0:Y1, X0:X1] = cv2.GaussianBlur(img[Y0:Y1, X0:X1], (0, 0), sen.blur_sigma_px)
+
+    def _finish(self, img: np.ndarray, sen: SensorConfig, as_float: bool) -> np.ndarray:
+        """Noise, sharpening, output levels of a frame img (H, W) float32 [0, 1]."""
         # noise: sigma = sqrt(read^2 + shot^2 I) [grey levels] looked up per rounded level; the
         # unit normal field is a random window of a pre-drawn field twice the frame size
         # (drawing 8 M normals per 4K frame is slow); values stay in [0, 1] until the output
@@ -919,4 +970,13 @@ class FrameSynth:
         oy = int(self.rng.integers(0, self._noise.shape[0] - h + 1))
         ox = int(self.rng.integers(0, self._noise.shape[1] - w + 1))
         noise = cv2.multiply(self._noise[oy:oy + h, ox:ox + w], sigma)
-        return cv2.addWeighted(img, 255.0, noise, 255.0, 0.0, dtype=cv2.CV_8U), stats
+        if sen.sharpen_amount <= 0 and not as_float:
+            return cv2.addWeighted(img, 255.0, noise, 255.0, 0.0, dtype=cv2.CV_8U)
+        out = cv2.addWeighted(img, 255.0, noise, 255.0, 0.0, dtype=cv2.CV_32F)
+        if sen.sharpen_amount > 0:   # unsharp mask after the noise, as the camera's ISP does
+            a = float(sen.sharpen_amount)
+            out = cv2.addWeighted(out, 1.0 + a, cv2.GaussianBlur(out, (0, 0), sen.sharpen_sigma_px),
+                                  -a, 0.0)
+        if as_float:
+            return np.clip(out, 0.0, 255.0)
+        return cv2.convertScaleAbs(np.clip(out, 0.0, 255.0))
