@@ -247,3 +247,34 @@ def speed_report(poses: np.ndarray, fps: float) -> dict:
     v, w = pose_speeds(poses, fps)
     return {"m_per_s": _percentiles(v), "deg_per_s": _percentiles(w),
             "max_step_mm": round(float(v.max() / fps * 1e3), 2)}
+
+
+def encode_recording(tmp_video: Path, frames: int, fps: float, camera, synth, scene, record,
+                     exposures: np.ndarray, codec: CodecConfig, *, desc: str,
+                     progress: bool | None) -> tuple[list[dict], float]:
+    """Render frame i of ``scene`` at t = i / fps with shutter ``exposures[i]`` [s] by
+    ``synth`` (a FrameSynth) and encode it into ``tmp_video`` (removed on any error; the
+    caller renames it once its other outputs are written).
+
+    record(i, t, stats) -> the frame's gt.json entry. Returns (records, wall seconds per frame).
+    """
+    import sys
+    import time
+
+    from tqdm import tqdm
+
+    disable = (not sys.stderr.isatty()) if progress is None else not progress
+    as_float = codec.bit_depth > 8
+    records = []
+    t_start = time.perf_counter()
+    try:
+        with GreyVideoWriter(tmp_video, fps, camera.resolution, codec) as vw:
+            for i in tqdm(range(frames), desc=desc, file=sys.stderr, disable=disable, unit="frame"):
+                t = i / fps
+                img, stats = synth.frame(scene, t, exposure_s=float(exposures[i]), as_float=as_float)
+                vw.write(img)
+                records.append(record(i, t, stats))
+    except BaseException:
+        Path(tmp_video).unlink(missing_ok=True)
+        raise
+    return records, (time.perf_counter() - t_start) / frames

@@ -20,7 +20,7 @@ is the square root of the area [px^2] of the quadrilateral of its four projected
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +30,19 @@ from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.geometry import invert, make_T, transform_points
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
-from .calibration import _check_frames_fps, _encode_recording, _output_paths, _resolve_camera, _tmp
+from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import SmoothNoise, jitter, look_at
+from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
+from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter, look_at,
+                         tripod_camera, walking_robot)
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
                          "corners (outer edge of the black border)")
 VISIBLE_FRACTION = 0.9
+TIME_REFERENCE = ("time_s is the frame's start: the middle of row 0's exposure (of every row "
+                  "with a global shutter); row r is exposed around time_s + r / (H - 1) * "
+                  "readout_s; T_cam_object / T_cam_cube are at time_s, *_mid at time_mid_s = "
+                  "time_s + readout_s / 2 (the middle row)")
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,7 @@ class RigRecording:
     camera: Camera
     n_frames: int
     seconds_per_frame: float   # wall time of rendering + encoding per frame [s]
+    speeds: dict = field(default_factory=dict)   # gt.json "speeds" (camera, cube in camera)
 
 
 def default_rig_path() -> Path:
@@ -158,6 +165,42 @@ def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: in
     return T_world_cam
 
 
+MOTIONS = ("orbit", "tripod", "handheld")
+
+
+def rig_motion(motion: str, rig: Rig, camera: Camera, duration: float, distance, seed: int,
+               speed: float = 1.0, ground_z: float = 0.0):
+    """(t -> T_world_cam, t -> T_world_object) of a recording (4, 4) [m].
+
+    orbit: :func:`rig_trajectory` (world = object frame, the object stands still); tripod:
+    the robot walks a loop (:func:`~mocap_gt.synth.trajectory.walking_robot`, near and far
+    ends at ``distance``) before a camera on a tripod 1 m above the ground; handheld: the same
+    robot followed by a person with a hand-held camera
+    (:func:`~mocap_gt.synth.trajectory.handheld_camera`; its loop is stretched so that the
+    camera-to-robot distance spans about ``distance``). speed: time scale of the walk and
+    the person (not of orbit). ground_z [m]: height of the object origin above the ground.
+    """
+    if motion not in MOTIONS:
+        raise InputError(f"unknown motion '{motion}' (expected {', '.join(MOTIONS)})")
+    if not speed > 0:
+        raise InputError(f"motion speed must be > 0, got {speed}")
+    if motion == "orbit":
+        path = rig_trajectory(rig, camera, duration, distance, seed)
+        return path, lambda t: np.eye(4)
+    d0, d1 = (float(v) for v in distance)
+    aim = rig.T_object_cube[:3, 3]
+    if motion == "tripod":
+        robot = walking_robot(WalkSettings(distance=(d0, d1)), speed, ground_z, seed)
+        T_wc = tripod_camera((d0, d1), 1.0, ground_z + aim[2])
+        return (lambda t: T_wc), robot
+    hs = HandheldSettings()
+    # the person stands at follow x the robot's distance: stretch the loop to keep d0..d1
+    k = 1.0 / (1.0 - hs.follow)
+    robot = walking_robot(WalkSettings(distance=(d0 * k, d1 * k * 0.85)), speed, ground_z, seed)
+    half_fov = float(np.arctan(0.5 * camera.width / camera.fu_fv_pu_pv[0]))
+    return handheld_camera(hs, robot, aim, speed, half_fov, duration, seed), robot
+
+
 def _quad_area(uv: np.ndarray) -> float:
     x, y = uv[:, 0], uv[:, 1]
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
@@ -169,7 +212,10 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          placement_seed: int | None = None,
                          camera: Camera | None = None, sensor: SensorConfig | None = None,
                          samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
-                         draw_object: bool = True, progress: bool | None = None) -> RigRecording:
+                         draw_object: bool = True, progress: bool | None = None,
+                         motion: str = "orbit", speed: float = 1.0,
+                         exposure: ExposureSchedule | None = None, codec: CodecConfig | None = None,
+                         extra: dict | None = None) -> RigRecording:
     """Render a rig recording into folder ``out`` (see the module docstring).
 
     rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
@@ -177,7 +223,9 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     camera to the object origin; placement_error: (mm, deg) of the tags' glue errors (see
     :func:`placement_errors`); placement_seed: seed of the glue errors (default: ``seed``; give
     several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
-    sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
+    sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264
+    (ignored when ``codec`` is given). motion, speed: :func:`rig_motion`; exposure: per-frame
+    shutter (default: the sensor's exposure_s every frame); extra: more top-level gt.json keys.
     """
     from ..io.bop import save_json
 
@@ -198,6 +246,12 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
                          file=nominal.path, key="tag_family")
     cam = _resolve_camera(model, resolution, camera)
+    sen = sensor or SensorConfig()
+    codec = codec or CodecConfig(crf=crf, preset=preset)
+    exposures = (exposure or ExposureSchedule("fixed", sen.exposure_s)).per_frame(frames, fps, seed)
+    if sen.readout_s < 0 or sen.readout_s > 1.0 / fps + 1e-12:
+        raise InputError(f"read-out must be in 0..{1e3 / fps:.1f} ms (the frame period), "
+                         f"got {sen.readout_s * 1e3:g} ms")
 
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
@@ -209,31 +263,37 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
                   t.T_cube_tag) for t in true_tags]
     meshes = []
+    ground_z = 0.0
     if draw_object and nominal.object is not None:
         from ..robot.model import load_rig_model
 
         om = load_rig_model(nominal)
         meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
+        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
     shaft = _shaft_mesh(nominal)
     if shaft is not None:
         meshes.append(shaft)
 
     duration = frames / fps
-    path = rig_trajectory(nominal, cam, duration, (d0, d1), seed)
+    cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z)
     T_oc = nominal.T_object_cube
-    synth = FrameSynth(cam, seed, sensor or SensorConfig(), samples=samples)
+    synth = FrameSynth(cam, seed, sen, samples=samples)
+
+    def T_cam_object(t):
+        return invert(cam_path(t)) @ obj_path(t)
 
     def scene(t):
-        T_wc = path(t)
-        T_co = invert(T_wc)                 # world = object frame
+        T_wc = cam_path(t)
+        T_co = invert(T_wc) @ obj_path(t)
         T_cc = T_co @ T_oc
         patches = [(p, T_cc @ T) for p, T in tag_items] + [(p, T_cc @ T) for p, T in items]
         return T_wc, patches, [(m, T_co) for m in meshes]
 
     corners = {tag.id: tag.corners_cube() for tag in true_tags}
+    readout = float(sen.readout_s)
 
     def record(i, t, stats):
-        T_co = invert(path(t))
+        T_co = T_cam_object(t)
         T_cc = T_co @ T_oc
         visible = {}
         for tag in true_tags:
@@ -245,17 +305,25 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
             uv, ok = cam.project(transform_points(T_cc, corners[tag.id]))
             if ok.all() and cam.in_image(uv).all():
                 visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
+        T_co_mid = T_cam_object(t + readout / 2)
         return {"index": i, "time_s": t,
                 "T_cam_object": [float(v) for v in T_co.ravel()],
                 "T_cam_cube": [float(v) for v in T_cc.ravel()],
-                "visible_tags": visible}
+                "visible_tags": visible,
+                "exposure_s": float(exposures[i]), "readout_s": readout,
+                "time_mid_s": t + readout / 2,
+                "T_cam_object_mid": [float(v) for v in T_co_mid.ravel()],
+                "T_cam_cube_mid": [float(v) for v in (T_co_mid @ T_oc).ravel()]}
 
     out = Path(out)
     paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
                                 "rig": "rig.yaml", "gt": "gt.json"})
     tmp_video = _tmp(paths["video"])
-    records, spf = _encode_recording(tmp_video, frames, fps, cam, synth, scene, record,
-                                     desc="synth rig", progress=progress, crf=crf, preset=preset)
+    records, spf = encode_recording(tmp_video, frames, fps, cam, synth, scene, record, exposures,
+                                    codec, desc="synth rig", progress=progress)
+    ts = np.arange(frames) / fps
+    speeds = {"camera": speed_report(np.array([cam_path(t) for t in ts]), fps),
+              "cube_in_camera": speed_report(np.array([T_cam_object(t) @ T_oc for t in ts]), fps)}
     from ..io.kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
@@ -265,7 +333,11 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         "resolution": list(cam.resolution), "pixel_size": PIXEL_SIZE_DEFINITION,
         "tag_placement_errors": {str(k): {"T_true_nominal": [float(v) for v in T.ravel()]}
                                  for k, T in errors.items()},
+        "time_reference": TIME_REFERENCE, "motion": motion, "speed": float(speed),
+        "readout_s": readout, "exposure": (exposure or ExposureSchedule("fixed", sen.exposure_s)).describe(),
+        "sensor": {k: v for k, v in asdict(sen).items()}, "codec": asdict(codec),
+        "speeds": speeds, **(extra or {}),
         "frames": records})
     os.replace(tmp_video, paths["video"])
     return RigRecording(out, paths["video"], paths["camchain"], paths["rig"], paths["gt"], cam,
-                        frames, spf)
+                        frames, spf, speeds)

@@ -44,7 +44,8 @@ def _positive_int(text: str) -> int:
     return v
 
 
-def _common(p: argparse.ArgumentParser, frames: int):
+def _common(p: argparse.ArgumentParser, frames: int, preset: bool = False):
+    """Flags of both kinds; ``preset``: defaults come from --preset (None here)."""
     p.add_argument("--out", required=True, help="output folder (created; files replaced at the end)")
     p.add_argument("--model", choices=MODELS, default="pinhole-radtan",
                    help="Kalibr camera model of the GoPro-like true lens (default: pinhole-radtan, "
@@ -54,11 +55,17 @@ def _common(p: argparse.ArgumentParser, frames: int):
     p.add_argument("--frames", type=_positive_int, default=frames, help=f"number of frames (default: {frames})")
     p.add_argument("--fps", type=float, default=30.0, help="frame rate [Hz] (default: 30)")
     p.add_argument("--seed", type=int, default=0, help="random seed of motion, texture, noise (default: 0)")
-    p.add_argument("--exposure", type=float, default=1.0 / 240.0,
-                   help="shutter time [s] for motion blur, 0 = sharp (default: 1/240)")
-    p.add_argument("--noise", type=float, default=1.5,
-                   help="read noise sigma [grey levels]; shot noise scales with it (default: 1.5)")
-    p.add_argument("--crf", type=int, default=18, help="H.264 quality 0..51, lower = better (default: 18)")
+    dflt = (lambda v, text: None) if preset else (lambda v, text: v)
+    by = "the preset's" if preset else None
+    p.add_argument("--exposure", default=dflt("1/240", ""), metavar="S",
+                   help="shutter time [s] per frame for motion blur (0.0083 or 1/120; 0 = sharp)"
+                        + (", or auto-outdoor (0.6-1.0 ms) / auto-indoor (1/60 s up to the frame "
+                           "period)" if preset else "") + f" (default: {by or '1/240'})")
+    p.add_argument("--noise", type=float, default=dflt(1.5, ""),
+                   help="read noise sigma [grey levels]; shot noise scales with it "
+                        f"(default: {by or '1.5'})")
+    p.add_argument("--crf", type=int, default=dflt(18, ""),
+                   help=f"encoder quality 0..51, lower = better (default: {by or '18'})")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,13 +79,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     _common(c, 300)
     c.add_argument("--target", choices=("aprilgrid", "checkerboard"), default="aprilgrid",
                    help="target kind (default: aprilgrid)")
+    from ...synth.presets import preset_table
+
     r = sub.add_parser("rig", help="the tag cube on its object, filmed walking around it",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Render the tag cube on its mount on the object (the object's "
                                    "mesh drawn) along a smooth hand-held trajectory. Writes "
                                    "video.mp4, camchain.yaml (true camera), rig.yaml (the NOMINAL "
-                                   "rig) and gt.json (per frame T_cam_object, T_cam_cube [m], "
-                                   "visible tags with their pixel size).")
-    _common(r, 300)
+                                   "rig) and gt.json (per frame T_cam_object, T_cam_cube [m] at the "
+                                   "frame's start, the same at mid read-out, exposure, visible "
+                                   "tags with their pixel size; camera speeds).",
+                       epilog="presets (--preset NAME; explicit flags override its settings; "
+                              "motion blur is integrated from the true motion, all presets but "
+                              "legacy sharpen (0.5) on 2 grey levels of noise, full-range YUV):\n"
+                              + preset_table())
+    r.add_argument("--preset", default=None, metavar="NAME",
+                   help="a named envelope recording (listed below; default: legacy)")
+    _common(r, 300, preset=True)
+    r.add_argument("--motion", choices=("orbit", "tripod", "handheld"), default=None,
+                   help="orbit: the camera circles the standing object; tripod: the robot walks a "
+                        "loop before a still camera; handheld: a person follows the walking robot "
+                        "with jerks and brisk turns (default: the preset's)")
+    r.add_argument("--speed", type=float, default=None,
+                   help="time scale of the walk and the person, 1 = normal (default: the preset's)")
+    r.add_argument("--readout-ms", type=float, default=None, metavar="MS",
+                   help="rolling-shutter read-out top to bottom [ms], 0 = global shutter "
+                        "(default: the preset's)")
+    r.add_argument("--blur", choices=("warp", "exact"), default=None,
+                   help="motion blur: warp = one render warped to sub-frames (fast), exact = "
+                        "sub-frames re-rendered at their own times (default: the preset's)")
+    r.add_argument("--sharpen", type=float, default=None, metavar="A",
+                   help="unsharp-mask amount after the noise, sigma 1 px; 0 = off (default: the preset's)")
+    r.add_argument("--codec", choices=("h264", "hevc"), default=None, help="video codec (default: the preset's)")
+    r.add_argument("--bit-depth", type=int, choices=(8, 10), default=None,
+                   help="luma bits; 10 needs hevc (default: the preset's)")
+    r.add_argument("--range", choices=("full", "limited"), default=None, dest="yuv_range",
+                   help="YUV range of the video (default: the preset's)")
+    r.add_argument("--twin", action="store_true",
+                   help="also render the clean twin OUT_clean: same seed and trajectory, sharp "
+                        "(exposure 0), global shutter, no sharpening")
     r.add_argument("--rig", default=None,
                    help="rig YAML (default: rigs/toybot_cube.yaml, the built-in toybot robot)")
     r.add_argument("--distance", type=_pair, default=(1.0, 6.0),
@@ -103,16 +142,81 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _sensor(args):
     from ...core.errors import InputError
+    from ...synth.envelope import ExposureSchedule
     from ...synth.render import SensorConfig
 
-    if args.exposure < 0 or args.noise < 0:
+    exposure = ExposureSchedule.parse(args.exposure)
+    if exposure.mode != "fixed":
+        raise InputError(f"--exposure {args.exposure}: auto exposure is rendered by `synth rig` only")
+    if args.noise < 0:
         raise InputError("--exposure and --noise must be >= 0")
     if not args.fps > 0:
         raise InputError(f"--fps must be > 0, got {args.fps}")
     if not 0 <= args.crf <= 51:
         raise InputError(f"--crf must be in 0..51 (libx264), got {args.crf}")
-    return SensorConfig(exposure_s=args.exposure, read_noise=args.noise,
+    return SensorConfig(exposure_s=exposure.seconds, read_noise=args.noise,
                         shot_noise=args.noise / 6.0)
+
+
+def _rig_settings(args):
+    """(preset, settings with the explicit flags applied)."""
+    from ...synth.presets import get_preset
+
+    p = get_preset(args.preset)
+    over = {"motion": args.motion, "speed": args.speed, "exposure": args.exposure,
+            "readout_ms": args.readout_ms, "blur": args.blur, "noise": args.noise,
+            "sharpen": args.sharpen, "codec": args.codec, "bit_depth": args.bit_depth,
+            "full_range": None if args.yuv_range is None else args.yuv_range == "full",
+            "crf": args.crf}
+    return p, p.with_(**{k: v for k, v in over.items() if v is not None})
+
+
+def _print_rig(rec, settings, name):
+    c, o = rec.speeds["camera"], rec.speeds["cube_in_camera"]
+    print(f"wrote {rec.video}, {rec.camchain.name}, {rec.rig.name}, {rec.gt.name} "
+          f"({rec.n_frames} frames, {rec.seconds_per_frame:.2f} s/frame; {name})")
+    print(f"  camera {c['m_per_s']['median']:.2f} / {c['m_per_s']['p95']:.2f} m/s and "
+          f"{c['deg_per_s']['median']:.0f} / {c['deg_per_s']['p95']:.0f} deg/s (median / p95), "
+          f"largest step {c['max_step_mm']:.0f} mm/frame; cube in camera "
+          f"{o['m_per_s']['median']:.2f} / {o['m_per_s']['p95']:.2f} m/s, "
+          f"{o['deg_per_s']['median']:.0f} / {o['deg_per_s']['p95']:.0f} deg/s")
+
+
+def run_rig(args) -> int:
+    from dataclasses import asdict, replace
+    from pathlib import Path
+
+    from ...core.errors import InputError
+    from ...synth.envelope import CodecConfig, ExposureSchedule
+    from ...synth.render import SensorConfig
+    from ...synth.rig import render_rig_recording
+
+    preset, st = _rig_settings(args)
+    if not args.fps > 0:
+        raise InputError(f"--fps must be > 0, got {args.fps}")
+    if st.noise < 0 or st.sharpen < 0 or st.readout_ms < 0 or not st.speed > 0:
+        raise InputError("--noise, --sharpen and --readout-ms must be >= 0, --speed > 0")
+    exposure = ExposureSchedule.parse(st.exposure)
+    sensor = SensorConfig(exposure_s=exposure.seconds, read_noise=st.noise,
+                          shot_noise=st.noise / 6.0, readout_s=st.readout_ms * 1e-3,
+                          blur_mode=st.blur, sharpen_amount=st.sharpen)
+    codec = CodecConfig(st.codec, st.bit_depth, st.full_range, st.crf)
+    common = dict(rig=args.rig, model=args.model, resolution=args.resolution, frames=args.frames,
+                  fps=args.fps, distance=args.distance, placement_error=args.placement_error,
+                  seed=args.seed, placement_seed=args.placement_seed, codec=codec,
+                  draw_object=not args.no_object, motion=st.motion, speed=st.speed)
+    out = Path(args.out)
+    clean = out.with_name(out.name + "_clean")
+    info = {"preset": preset.name, "settings": asdict(st)}
+    rec = render_rig_recording(out, sensor=sensor, exposure=exposure, **common,
+                               extra=dict(info, clean_twin=clean.name if args.twin else None))
+    _print_rig(rec, st, preset.name)
+    if args.twin:
+        twin = replace(sensor, exposure_s=0.0, readout_s=0.0, sharpen_amount=0.0, blur_mode="warp")
+        rec2 = render_rig_recording(clean, sensor=twin, exposure=ExposureSchedule("fixed", 0.0), **common,
+                                    extra=dict(info, twin_of=out.name))
+        _print_rig(rec2, st, f"clean twin of {out.name}")
+    return 0
 
 
 def run(args) -> int:
@@ -127,13 +231,4 @@ def run(args) -> int:
         print(f"wrote {rec.video}, {rec.camchain.name}, {rec.target.name}, {rec.gt.name} "
               f"({rec.n_frames} frames, {rec.seconds_per_frame:.2f} s/frame)")
         return 0
-    from ...synth.rig import render_rig_recording
-
-    rec = render_rig_recording(args.out, rig=args.rig, model=args.model, resolution=args.resolution,
-                               frames=args.frames, fps=args.fps, distance=args.distance,
-                               placement_error=args.placement_error, seed=args.seed,
-                               placement_seed=args.placement_seed,
-                               sensor=_sensor(args), crf=args.crf, draw_object=not args.no_object)
-    print(f"wrote {rec.video}, {rec.camchain.name}, {rec.rig.name}, {rec.gt.name} "
-          f"({rec.n_frames} frames, {rec.seconds_per_frame:.2f} s/frame)")
-    return 0
+    return run_rig(args)

@@ -1,0 +1,76 @@
+"""Named synthetic recordings of the hand-held GoPro envelope (``mocap-gt synth rig --preset``).
+
+Each preset is a frozen set of settings from which the CLI flags take their defaults (an
+explicit flag wins). "legacy" is what ``mocap-gt synth rig`` renders without a preset (the
+demo and the older tests depend on it bit for bit). The envelope presets are made harder than
+the real footage they stand for (faster motion, jerks, sharpening on the noise); measured
+speeds and blur: docs/decisions/synth-envelope.md.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+from ..core.errors import InputError
+
+
+@dataclass(frozen=True)
+class RigPreset:
+    """Settings of a synthetic rig recording."""
+
+    name: str = "legacy"
+    summary: str = "camera circling the standing object, 1/240 s, global shutter (no preset)"
+    motion: str = "orbit"          # orbit | tripod (robot walks, camera still) | handheld (a person follows)
+    speed: float = 1.0             # time scale of the walk and the person (1 = normal)
+    exposure: str = "1/240"        # shutter [s] per frame, or auto-outdoor (0.6-1 ms) / auto-indoor (>= 1/60 s)
+    readout_ms: float = 0.0        # rolling-shutter read-out, top to bottom [ms]; 0 = global shutter
+    blur: str = "warp"             # motion blur: warp (one render warped, fast) | exact (re-rendered sub-frames)
+    noise: float = 1.5             # read-noise sigma [grey levels]; shot noise = noise / 6 per sqrt(level)
+    sharpen: float = 0.0           # unsharp-mask amount after the noise (GoPro sharpening); 0 = off
+    codec: str = "h264"            # h264 | hevc
+    bit_depth: int = 8             # 8 | 10 (10: hevc only)
+    full_range: bool = False       # full-range YUV (GoPro) instead of limited (TV) range
+    crf: int = 18                  # encoder quality, lower = better
+
+    def with_(self, **kw) -> "RigPreset":
+        return replace(self, **kw)
+
+
+_GOPRO = RigPreset(name="", summary="", motion="handheld", exposure="1/120", blur="exact",
+                   noise=2.0, sharpen=0.5, full_range=True)
+
+PRESETS: dict[str, RigPreset] = {p.name: p for p in (
+    RigPreset(),
+    _GOPRO.with_(name="tripod", motion="tripod",
+                 summary="robot walking a loop before a tripod camera, 1/120 s (2-4 px blur at 4K)"),
+    _GOPRO.with_(name="handheld", summary="a person following the walking robot, jerks and turns, 1/120 s"),
+    _GOPRO.with_(name="handheld-brisk", speed=1.7,
+                 summary="the handheld path 1.7x faster (camera >= 0.9 m/s, >= 85 deg/s at p95), 1/120 s"),
+    _GOPRO.with_(name="indoor", exposure="auto-indoor", noise=3.0,
+                 summary="handheld under indoor light: auto exposure 1/60 s and longer, more noise"),
+    _GOPRO.with_(name="daylight-rs", speed=1.7, exposure="1/1000", readout_ms=20.0,
+                 summary="brisk handheld in daylight: 1/1000 s, 20 ms rolling-shutter read-out"),
+    _GOPRO.with_(name="handheld-rs", readout_ms=20.0,
+                 summary="handheld, 1/120 s, 20 ms rolling-shutter read-out"),
+    _GOPRO.with_(name="brisk-rs", speed=1.7, readout_ms=20.0,
+                 summary="brisk handheld, 1/120 s, 20 ms rolling-shutter read-out"),
+    _GOPRO.with_(name="tripod-rs", motion="tripod", readout_ms=20.0,
+                 summary="tripod, robot walking, 1/120 s, 20 ms rolling-shutter read-out"),
+    _GOPRO.with_(name="hevc10", codec="hevc", bit_depth=10,
+                 summary="handheld, 1/120 s, HEVC 10-bit full range"),
+)}
+
+ENVELOPE = tuple(n for n in PRESETS if n != "legacy")
+FIELDS = tuple(f.name for f in fields(RigPreset) if f.name not in ("name", "summary"))
+
+
+def get_preset(name: str | None) -> RigPreset:
+    if name is None:
+        return PRESETS["legacy"]
+    if name not in PRESETS:
+        raise InputError(f"unknown preset '{name}' (expected one of {', '.join(PRESETS)})")
+    return PRESETS[name]
+
+
+def preset_table() -> str:
+    """One line per preset for ``--help``."""
+    return "\n".join(f"  {p.name:15s} {p.summary}" for p in PRESETS.values())
