@@ -169,7 +169,7 @@ MOTIONS = ("orbit", "tripod", "handheld")
 
 
 def rig_motion(motion: str, rig: Rig, camera: Camera, duration: float, distance, seed: int,
-               speed: float = 1.0, ground_z: float = 0.0):
+               speed: float = 1.0, ground_z: float = 0.0, fps: float = 30.0):
     """(t -> T_world_cam, t -> T_world_object) of a recording (4, 4) [m].
 
     orbit: :func:`rig_trajectory` (world = object frame, the object stands still); tripod:
@@ -178,7 +178,8 @@ def rig_motion(motion: str, rig: Rig, camera: Camera, duration: float, distance,
     robot followed by a person with a hand-held camera
     (:func:`~mocap_gt.synth.trajectory.handheld_camera`; its loop is stretched so that the
     camera-to-robot distance spans about ``distance``). speed: time scale of the walk and
-    the person (not of orbit). ground_z [m]: height of the object origin above the ground.
+    the person (not of orbit). ground_z [m]: height of the object origin above the ground;
+    fps [Hz]: the video's (jerks happen between two frames).
     """
     if motion not in MOTIONS:
         raise InputError(f"unknown motion '{motion}' (expected {', '.join(MOTIONS)})")
@@ -196,9 +197,9 @@ def rig_motion(motion: str, rig: Rig, camera: Camera, duration: float, distance,
     hs = HandheldSettings()
     # the person stands at follow x the robot's distance: stretch the loop to keep d0..d1
     k = 1.0 / (1.0 - hs.follow)
-    robot = walking_robot(WalkSettings(distance=(d0 * k, d1 * k * 0.85)), speed, ground_z, seed)
+    robot = walking_robot(WalkSettings(distance=(0.6 * d0 * k, 0.85 * d1 * k)), speed, ground_z, seed)
     half_fov = float(np.arctan(0.5 * camera.width / camera.fu_fv_pu_pv[0]))
-    return handheld_camera(hs, robot, aim, speed, half_fov, duration, seed), robot
+    return handheld_camera(hs, robot, aim, speed, half_fov, duration, seed, 1.0 / fps), robot
 
 
 def _quad_area(uv: np.ndarray) -> float:
@@ -275,7 +276,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         meshes.append(shaft)
 
     duration = frames / fps
-    cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z)
+    cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z, fps)
     T_oc = nominal.T_object_cube
     synth = FrameSynth(cam, seed, sen, samples=samples)
 

@@ -155,7 +155,7 @@ class HandheldSettings:
     the robot's, ``lag_s`` [s] late, plus a wander of ``wander_m`` [m]; they hold the camera
     at ``height`` [m] (walking bob ``bob_m`` [m] at 2 Hz), aim at the cube with a wandering
     offset of ``aim_frac`` of the half field of view; hand shake ``shake_deg`` [deg] /
-    ``shake_m`` [m]; jerks: ``jerk_rate`` [1/s] sudden moves of jerk_mm [mm] within
+    ``shake_m`` [m]; jerks: about ``jerk_rate`` [1/s] sudden moves of jerk_mm [mm] within
     ``jerk_rise_s`` [s] with a rotation of jerk_deg [deg], let go over 0.4 s; brisk turns:
     ``turn_rate`` [1/s] re-aims of turn_deg [deg] within ``turn_rise_s`` [s], back over 1 s."""
 
@@ -176,19 +176,34 @@ class HandheldSettings:
     turn_rise_s: float = 0.25
 
 
+def _jerk_times(rng, rate: float, duration: float, frame_period: float, rise: float) -> np.ndarray:
+    """Jerk onsets: gaps uniform in [0.5, 1.5] / rate [s]; each rise lies within one frame
+    interval (so the step between two frames is the whole jerk, as a real one looks)."""
+    if rate <= 0:
+        return np.zeros(0)
+    t, out = rng.uniform(0.3, 1.0 / rate), []
+    while t < duration:
+        k = np.floor(t / frame_period)
+        out.append(k * frame_period + rng.uniform(0.0, max(frame_period - rise, 0.0)))
+        t += rng.uniform(0.5, 1.5) / rate
+    return np.array(out)
+
+
 def handheld_camera(settings: HandheldSettings, robot, aim_offset, speed: float, half_fov: float,
-                    duration: float, seed: int):
+                    duration: float, seed: int, frame_period: float = 1.0 / 30.0):
     """t [s] -> T_world_cam (4, 4) of the person following ``robot`` (t -> T_world_object,
     world as :func:`walking_robot`), aiming at ``aim_offset`` (3,) [m] in the object frame
     (the cube). ``speed`` scales the person's and the aim's time (the same path, faster: the
     robot's speed must be the same); shake and jerks are the hand's own and do not scale.
-    half_fov [rad]: half the horizontal field of view; duration [s]: span of the events."""
+    half_fov [rad]: half the horizontal field of view; duration [s]: span of the events;
+    frame_period [s]: the video's, so that each jerk's rise falls between two frames."""
     rng = np.random.default_rng(seed + 57)
     s = settings
     n_w, n_aim = SmoothNoise(rng, 2, 0.03, 0.12), SmoothNoise(rng, 3, 0.1, 0.5)
     shake_r, shake_t = SmoothNoise(rng, 3, 2.0, 8.0), SmoothNoise(rng, 3, 2.0, 8.0)
-    jerk_t = Pulses(rng, s.jerk_rate, duration, 3, s.jerk_mm[0] * 1e-3, s.jerk_mm[1] * 1e-3,
-                    s.jerk_rise_s, 0.4, weights=(1.0, 1.0, 0.4))
+    jerk_t = Pulses(rng, 0.0, duration, 3, s.jerk_mm[0] * 1e-3, s.jerk_mm[1] * 1e-3,
+                    s.jerk_rise_s, 0.4, weights=(1.0, 1.0, 0.4),
+                    times=_jerk_times(rng, s.jerk_rate, duration, frame_period, s.jerk_rise_s))
     jerk_r = Pulses(rng, 0.0, duration, 3, np.radians(s.jerk_deg[0]), np.radians(s.jerk_deg[1]),
                     s.jerk_rise_s, 0.4, times=jerk_t.t0)
     turns = Pulses(rng, s.turn_rate * speed, duration, 2, np.radians(s.turn_deg[0]),
