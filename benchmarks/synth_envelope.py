@@ -115,8 +115,8 @@ def cmd_blur(a) -> None:
     blur = np.array([cube_blur_px(cam, T_cc, t, E, 0.0) for t in ts])
     pick = np.argsort(blur)[::-1][:a.frames]
     base = SensorConfig(exposure_s=E, blur_sigma_px=0.0, read_noise=0.0, shot_noise=0.0)
-    modes = {"warp": replace(base, blur_mode="warp"), "exact 1 px": replace(base, blur_mode="exact"),
-             "reference 0.1 px": replace(base, blur_mode="exact", exact_step_px=0.1, max_renders=256)}
+    modes = {"warp": replace(base, blur_mode="warp"), "exact 1 px": replace(base, blur_mode="exact"), "exact g1": replace(base, blur_mode="exact", warp_group=1),
+             "reference 0.1 px": replace(base, blur_mode="exact", exact_step_px=0.1, max_renders=512, warp_group=1)}
     print(f"{a.preset} at {w}x{h}, exposure {E * 1e3:.2f} ms, frames with the most cube blur")
     for k in pick:
         t = ts[k]
@@ -135,7 +135,7 @@ def cmd_blur(a) -> None:
         x1, y1 = np.ceil(uv.max(0)).astype(int) + m
         ref = imgs["reference 0.1 px"][y0:y1, x0:x1]
         line = f"frame {k:3d} cube blur {blur[k]:5.1f} px:"
-        for name in ("warp", "exact 1 px"):
+        for name in ("warp", "exact 1 px", "exact g1"):
             d = np.abs(imgs[name][y0:y1, x0:x1] - ref)
             line += f"  {name}: max {d.max():5.1f} rms {np.sqrt((d ** 2).mean()):5.2f} grey ({secs[name]:.2f} s)"
         print(line + f"  reference {secs['reference 0.1 px']:.1f} s")

@@ -765,9 +765,9 @@ class SensorConfig:
     max_subframes: int = 16
     readout_s: float = 0.0          # rolling-shutter read-out, row 0 to row H-1 [s]; 0 = global shutter
     blur_mode: str = "warp"         # "warp": one render warped to sub-frames; "exact": re-rendered sub-frames
-    exact_step_px: float = 1.0      # "exact": image motion between two sub-frame renders [px]
-    max_renders: int = 32           # "exact" / rolling shutter: cap of sub-frame renders per frame
-    band_px: float = 0.5            # rolling shutter: image motion between two row bands [px]
+    exact_step_px: float = 1.0      # "exact" / rolling shutter: image motion between two time samples [px]
+    max_renders: int = 64           # "exact" / rolling shutter: cap of exact renders per frame
+    warp_group: int = 4             # "exact" / rolling shutter: time samples per exact render (1 = all exact)
     sharpen_amount: float = 0.0     # unsharp mask after the noise (GoPro sharpening): I + a (I - G*I)
     sharpen_sigma_px: float = 1.0   # Gaussian sigma of the unsharp mask [px]
 

@@ -1,27 +1,29 @@
 """Frames integrated over the true motion: exact sub-frame renders and a rolling shutter.
 
-:func:`timed_frame` renders a frame whose row r is exposed over
-[t_r - E/2, t_r + E/2] with t_r = t_start + r / (H - 1) * readout (readout 0: global shutter):
+:func:`timed_frame` renders a frame whose row r is exposed over [t_r - E/2, t_r + E/2] with
+t_r = t_start + r / (H - 1) * readout (readout 0: a global shutter). The span
+[t_start - E/2, t_start + readout + E/2] is sampled at times tau_k so that the scene's image
+moves at most ``exact_step_px`` between two (its fastest point, probed over the span). Every
+sample is a global image of the scene at tau_k; row r takes the samples inside its own
+exposure window, each weighted by the overlap of its time slot [tau_k -+ step/2] with the
+window (weights of a row sum to 1), so the rolling shutter is exact to the sampling step, with
+no row bands. Groups of ``warp_group`` consecutive samples share one exact render (an
+"anchor", at the group's middle time, of the rows the group's samples need): the other
+samples of the group are the anchor warped by a homography fitted to the scene's projected
+points over that short time (at most ~(group / 2) x step px of motion, so the fit's misfit
+of parallax and rotation stays a small fraction of a pixel); warp_group 1 re-renders every
+sample. Each anchor's super-sampling lattice is shifted (Cranley-Patterson) and has fewer
+rays, so the anchors together sample each edge pixel at least as densely as one sharp
+render. The background panorama is rendered in bands of rows with their own times.
 
-* the exposure is split into n sub-frames (so that the scene's image moves at most
-  ``exact_step_px`` between two), each an exact render of the scene at its own time (no warp:
-  parallax, rotation and occlusion changes of camera and object are all exact), their
-  premultiplied colour and coverage averaged. Each sub-frame's super-sampling lattice is
-  shifted (Cranley-Patterson) and has fewer rays, so the n renders together sample each edge
-  pixel at least as densely as one sharp render;
-* with a rolling shutter the image is cut into bands of rows, each rendered at its band's
-  time (the image moves at most ``band_px`` between two bands); a band is rendered with one
-  row of margin above and below so that edges across band borders are super-sampled; the
-  background panorama gets its own bands (aligned to its 8-row interpolation grid).
-
-Cost: n x (one render of the footprint) plus a per-band overhead; measured in
-docs/decisions/synth-envelope.md.
+Exactness against a dense reference and cost: docs/decisions/synth-envelope.md.
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
-from .render import FrameSynth, PatchStat, SensorConfig, fibonacci_offsets
+from .render import FrameSynth, SensorConfig, fibonacci_offsets
 
 
 def _motion_speed(fs: FrameSynth, scene, t0: float, t1: float, n: int = 9):
@@ -57,17 +59,41 @@ def _bands(n_rows: int, n: int, align: int = 1) -> list[tuple[int, int]]:
 
 
 def plan(fs: FrameSynth, sen: SensorConfig, scene, t: float) -> dict:
-    """Sub-frames and bands of a frame starting at t: {"n_sub", "bands", "bg_bands",
-    "speed_px_s"}."""
+    """Samples of a frame starting at t: {"times" (K,) [s], "slot" [s] (time step),
+    "groups" [[k...]], "bg_bands", "speed_px_s"}."""
     E, R = float(sen.exposure_s), float(sen.readout_s)
     H = fs.camera.height
-    v_px, w_rad = _motion_speed(fs, scene, t - E / 2, t + R + E / 2)
-    n_sub = 1 if E <= 0 else int(np.clip(np.ceil(v_px * E / sen.exact_step_px), 1, sen.max_renders))
-    n_band = 1 if R <= 0 else int(np.ceil(v_px * R / sen.band_px))
+    t0, t1 = t - E / 2, t + R + E / 2
+    v_px, w_rad = _motion_speed(fs, scene, t0, t1)
+    span = t1 - t0
+    n = 1 if span <= 0 or v_px * span <= sen.exact_step_px else int(np.ceil(v_px * span / sen.exact_step_px))
+    n = int(min(n, sen.max_renders * max(1, sen.warp_group)))
+    slot = span / n if n > 1 else max(span, 1e-9)
+    times = t0 + (np.arange(n) + 0.5) * slot if n > 1 else np.array([t + R / 2])
+    g = max(1, int(sen.warp_group))
+    groups = [list(range(a, min(n, a + g))) for a in range(0, n, g)]
     # the background moves with the camera's rotation only: ~fu * w [px/s]
     n_bg = 1 if R <= 0 else int(np.ceil(fs.camera.fu_fv_pu_pv[0] * w_rad * R / 1.0))
-    return {"n_sub": n_sub, "bands": _bands(H, n_band), "bg_bands": _bands(H, n_bg, align=8),
+    return {"times": times, "slot": slot, "groups": groups, "bg_bands": _bands(H, n_bg, align=8),
             "speed_px_s": v_px}
+
+
+def _row_weights(fs: FrameSynth, sen: SensorConfig, t: float, tau: float, slot: float):
+    """(rows r0, r1, weights (r1 - r0,) float32) of the sample at time tau: the overlap of
+    its slot [tau - slot/2, tau + slot/2] with each row's exposure window, / E (a hat of
+    width 2 slot around each row's time when E = 0)."""
+    H = fs.camera.height
+    E, R = float(sen.exposure_s), float(sen.readout_s)
+    tr = t + np.arange(H) / max(H - 1, 1) * R
+    if E > 0:
+        w = np.clip(np.minimum(tau + slot / 2, tr + E / 2) - np.maximum(tau - slot / 2, tr - E / 2), 0, None) / E
+    else:
+        w = np.clip(1.0 - np.abs(tr - tau) / slot, 0, None)
+    nz = np.nonzero(w > 1e-7)[0]
+    if not len(nz):
+        return 0, 0, np.zeros(0, np.float32)
+    r0, r1 = int(nz[0]), int(nz[-1]) + 1
+    return r0, r1, w[r0:r1].astype(np.float32)
 
 
 def _row_time(t: float, r0: int, r1: int, H: int, readout: float) -> float:
@@ -94,51 +120,83 @@ def _background(fs: FrameSynth, sen: SensorConfig, scene, t: float, bands) -> np
     return bg
 
 
+def _fit_warp(fs: FrameSynth, scene, pts, uv_a, ok_a, tau: float):
+    """Homography (3, 3) moving the image at the anchor (projected points uv_a, ok_a) to time
+    tau, or None when fewer than 4 points are seen at both."""
+    _, pp, mm = scene(tau)
+    uv, ok = fs._project_items(list(pp) + list(mm), pts)
+    sel = ok & ok_a
+    if np.count_nonzero(sel) < 4:
+        return None
+    Hm, _ = cv2.findHomography(uv_a[sel], uv[sel], 0)
+    return Hm
+
+
 def timed_frame(fs: FrameSynth, sen: SensorConfig, scene, t: float):
     """(float32 (H, W) in [0, 1] before noise, stats) of the frame starting at t (see the
-    module docstring). stats: per patch the pixel-centre counts of the middle sub-frame
-    summed over the bands (margin rows counted in both bands)."""
+    module docstring). stats: per patch the pixel-centre counts of the anchor nearest to the
+    middle row's time (with a rolling shutter: of that anchor's rows only)."""
     cam = fs.camera
     W, H = cam.resolution
     p = plan(fs, sen, scene, t)
-    n_sub, E = p["n_sub"], float(sen.exposure_s)
+    times, slot, groups = p["times"], p["slot"], p["groups"]
     bg = _background(fs, sen, scene, t, p["bg_bands"])
     accP = np.zeros((H, W), np.float32)
     accA = np.zeros((H, W), np.float32)
     samples = fs.renderer.samples
-    n_rays = samples if n_sub == 1 else max(5, -(-2 * samples // n_sub))
+    n_rays = samples if len(groups) == 1 else max(5, -(-2 * samples // len(groups)))
     base = fibonacci_offsets(n_rays)
     golden = np.array([0.6180339887498949, 0.7548776662466927])
-    stats: dict[str, PatchStat] = {}
-    box = None   # union of the rendered regions (lens blur)
-    for j in range(n_sub):
-        dt = (j + 0.5) / n_sub * E - E / 2
-        offsets = np.mod(base + 0.5 + j * golden, 1.0) - 0.5 if j else base
-        for r0, r1 in p["bands"]:
-            T_wc, pp, mm = scene(_row_time(t, r0, r1, H, sen.readout_s) + dt)
-            fp = fs.renderer.footprint(pp, mm)
-            if fp is None:
+    t_mid = t + sen.readout_s / 2
+    mid_group = int(np.argmin([abs(np.mean(times[g]) - t_mid) for g in groups]))
+    stats: dict = {}
+    box = None   # union of the drawn regions (lens blur)
+    margin = int(np.ceil(p["speed_px_s"] * slot * (max(len(g) for g in groups) / 2 + 0.5))) + 2
+    for gi, grp in enumerate(groups):
+        weights = [_row_weights(fs, sen, t, float(times[k]), slot) for k in grp]
+        weights = [(k, w) for k, w in zip(grp, weights) if len(w[2])]
+        if not weights:
+            continue
+        ta = float(np.mean(times[grp]))
+        T_wc, pp, mm = scene(ta)
+        fp = fs.renderer.footprint(pp, mm)
+        if fp is None:
+            continue
+        ry0 = min(w[0] for _, w in weights)
+        ry1 = max(w[1] for _, w in weights)
+        warped = len(grp) > 1
+        m = margin if warped else 0
+        x0, x1 = max(fp[0] - m, 0), min(fp[2] + m, W)
+        y0, y1 = max(fp[1] - m, ry0 - 1 - m, 0), min(fp[3] + m, ry1 + 1 + m, H)
+        if y1 <= y0 or x1 <= x0:
+            continue
+        offsets = np.mod(base + 0.5 + gi * golden, 1.0) - 0.5 if gi else base
+        res = fs.renderer.render(None, pp, mm, T_wc[:3, :3].T @ fs.light_world, (x0, y0, x1, y1),
+                                 offsets=offsets)
+        if res is None:
+            continue
+        if gi == mid_group:
+            stats = res.stats
+        PA = np.ascontiguousarray(np.stack([res.image, res.alpha], axis=2))
+        if warped:
+            pts = fs._outline_points(pp, mm)
+            uv_a, ok_a = fs._project_items(list(pp) + list(mm), pts)
+            S = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
+            Si = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]])
+        for k, (r0, r1, w) in weights:
+            img = PA
+            if warped and abs(times[k] - ta) > 1e-12:
+                Hm = _fit_warp(fs, scene, pts, uv_a, ok_a, float(times[k]))
+                if Hm is not None:
+                    img = cv2.warpPerspective(PA, Si @ Hm @ S, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+            a, b = max(r0, y0), min(r1, y1)
+            if b <= a:
                 continue
-            y0, y1 = max(fp[1], r0 - 1, 0), min(fp[3], r1 + 1, H)
-            if y1 <= y0:
-                continue
-            region = (fp[0], y0, fp[2], y1)
-            res = fs.renderer.render(None, pp, mm, T_wc[:3, :3].T @ fs.light_world, region,
-                                     offsets=offsets)
-            if res is None:
-                continue
-            a, b = max(y0, r0), min(y1, r1)          # the band's own rows of the crop
-            accP[a:b, fp[0]:fp[2]] += res.image[a - y0:b - y0]
-            accA[a:b, fp[0]:fp[2]] += res.alpha[a - y0:b - y0]
-            box = (fp[0], a, fp[2], b) if box is None else (
-                min(box[0], fp[0]), min(box[1], a), max(box[2], fp[2]), max(box[3], b))
-            if j == n_sub // 2:
-                for name, st in res.stats.items():
-                    old = stats.get(name, PatchStat(False, 0, 0))
-                    stats[name] = PatchStat(old.front_facing or st.front_facing,
-                                            old.pixels_total + st.pixels_total,
-                                            old.pixels_drawn + st.pixels_drawn)
-    inv = np.float32(1.0 / n_sub)
-    img = accP * inv + (1.0 - accA * inv) * bg
+            ww = w[a - r0:b - r0, None]
+            accP[a:b, x0:x1] += img[a - y0:b - y0, :, 0] * ww
+            accA[a:b, x0:x1] += img[a - y0:b - y0, :, 1] * ww
+            box = (x0, a, x1, b) if box is None else (
+                min(box[0], x0), min(box[1], a), max(box[2], x1), max(box[3], b))
+    img = accP + (1.0 - accA) * bg
     fs.lens_blur(img, box, sen)
     return img, stats
