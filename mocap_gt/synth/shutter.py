@@ -3,7 +3,9 @@
 :func:`timed_frame` renders a frame whose row r is exposed over [t_r - E/2, t_r + E/2] with
 t_r = t_start + r / (H - 1) * readout (readout 0: a global shutter). The span
 [t_start - E/2, t_start + readout + E/2] is sampled at times tau_k so that the scene's image
-moves at most ``exact_step_px`` between two (its fastest point, probed over the span). Every
+moves at most ``exact_step_px`` between two (its fastest point, probed over the span; with a
+rolling shutter and a short exposure finer, down to 0.25 px, so that each row's few samples
+do not blend visibly). Every
 sample is a global image of the scene at tau_k; row r takes the samples inside its own
 exposure window, each weighted by the overlap of its time slot [tau_k -+ step/2] with the
 window (weights of a row sum to 1), so the rolling shutter is exact to the sampling step, with
@@ -11,10 +13,11 @@ no row bands. Groups of ``warp_group`` consecutive samples share one exact rende
 "anchor", at the group's middle time, of the rows the group's samples need): the other
 samples of the group are the anchor warped by a homography fitted to the scene's projected
 points over that short time (at most ~(group / 2) x step px of motion, so the fit's misfit
-of parallax and rotation stays a small fraction of a pixel); warp_group 1 re-renders every
-sample. Each anchor's super-sampling lattice is shifted (Cranley-Patterson) and has fewer
-rays, so the anchors together sample each edge pixel at least as densely as one sharp
-render. The background panorama is rendered in bands of rows with their own times.
+of parallax and rotation stays a small fraction of a pixel); samples are grouped only when a
+row's exposure spans at least 3 groups' worth of them (a cubic warp's resampling smooths a
+little, negligible under a long blur); warp_group 1 re-renders every sample. Each anchor's super-sampling lattice is shifted (Cranley-Patterson) and has fewer
+rays, so the anchors that a row averages together sample each edge pixel at least as
+densely as one sharp render. The background panorama is rendered in bands of rows with their own times.
 
 Exactness against a dense reference and cost: docs/decisions/synth-envelope.md.
 """
@@ -60,17 +63,23 @@ def _bands(n_rows: int, n: int, align: int = 1) -> list[tuple[int, int]]:
 
 def plan(fs: FrameSynth, sen: SensorConfig, scene, t: float) -> dict:
     """Samples of a frame starting at t: {"times" (K,) [s], "slot" [s] (time step),
-    "groups" [[k...]], "bg_bands", "speed_px_s"}."""
+    "groups" [[k...]] (samples sharing one exact render), "bg_bands", "speed_px_s"}."""
     E, R = float(sen.exposure_s), float(sen.readout_s)
     H = fs.camera.height
     t0, t1 = t - E / 2, t + R + E / 2
     v_px, w_rad = _motion_speed(fs, scene, t0, t1)
     span = t1 - t0
-    n = 1 if span <= 0 or v_px * span <= sen.exact_step_px else int(np.ceil(v_px * span / sen.exact_step_px))
-    n = int(min(n, sen.max_renders * max(1, sen.warp_group)))
+    step = float(sen.exact_step_px)
+    if R > 0:   # a short exposure blends the few samples of a row's window: sample finer
+        step = min(step, max(0.25, v_px * E / 4.0))
+    n = 1 if span <= 0 or v_px * span <= step else int(np.ceil(v_px * span / step))
+    n = int(min(n, sen.max_renders * max(1, sen.warp_group)))   # (a cap, rarely reached)
     slot = span / n if n > 1 else max(span, 1e-9)
     times = t0 + (np.arange(n) + 0.5) * slot if n > 1 else np.array([t + R / 2])
-    g = max(1, int(sen.warp_group))
+    # warps resample (cubic): their smoothing is negligible only when a row averages many
+    # samples, so group by warp_group only from 3 samples per group within one exposure
+    per_window = v_px * E / step
+    g = int(np.clip(np.floor(per_window / 3.0), 1, max(1, int(sen.warp_group))))
     groups = [list(range(a, min(n, a + g))) for a in range(0, n, g)]
     # the background moves with the camera's rotation only: ~fu * w [px/s]
     n_bg = 1 if R <= 0 else int(np.ceil(fs.camera.fu_fv_pu_pv[0] * w_rad * R / 1.0))
@@ -144,7 +153,9 @@ def timed_frame(fs: FrameSynth, sen: SensorConfig, scene, t: float):
     accP = np.zeros((H, W), np.float32)
     accA = np.zeros((H, W), np.float32)
     samples = fs.renderer.samples
-    n_rays = samples if len(groups) == 1 else max(5, -(-2 * samples // len(groups)))
+    # exact renders that one row averages (its exposure window over the groups' time span)
+    per_row = int(np.floor(sen.exposure_s / (slot * max(len(g) for g in groups))))
+    n_rays = samples if per_row <= 1 else max(5, -(-2 * samples // per_row))
     base = fibonacci_offsets(n_rays)
     golden = np.array([0.6180339887498949, 0.7548776662466927])
     t_mid = t + sen.readout_s / 2
@@ -188,7 +199,7 @@ def timed_frame(fs: FrameSynth, sen: SensorConfig, scene, t: float):
             if warped and abs(times[k] - ta) > 1e-12:
                 Hm = _fit_warp(fs, scene, pts, uv_a, ok_a, float(times[k]))
                 if Hm is not None:
-                    img = cv2.warpPerspective(PA, Si @ Hm @ S, (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR)
+                    img = cv2.warpPerspective(PA, Si @ Hm @ S, (x1 - x0, y1 - y0), flags=cv2.INTER_CUBIC)
             a, b = max(r0, y0), min(r1, y1)
             if b <= a:
                 continue
