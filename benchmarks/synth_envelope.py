@@ -142,21 +142,23 @@ def cmd_blur(a) -> None:
 
 
 def cmd_speed(a) -> None:
-    from mocap_gt.cli import main
+    from mocap_gt.synth.presets import recording_kwargs
+    from mocap_gt.synth.rig import render_rig_recording
 
+    w, h = (int(v) for v in a.resolution.split("x"))
+    cam = gopro_camera("pinhole-radtan", (w, h))
     names = ["legacy"] + list(a.presets or ENVELOPE)
-    print(f"s/frame at {a.resolution}, {a.frames} frames each (render + encode; set-up excluded "
-          "by a first frame-1 run)")
+    print(f"s/frame at {w}x{h}, {a.frames} frames each from frame {a.start} (render + encode; "
+          "the per-camera ray cache built before)")
+    FrameSynth(cam, 0)
+    base = None
     with tempfile.TemporaryDirectory() as tmp:
-        main(["synth", "rig", "--out", f"{tmp}/warm", "--resolution", a.resolution, "--frames", "1"])
-        base = None
         for n in names:
-            t0 = time.perf_counter()
-            main(["synth", "rig", "--out", f"{tmp}/{n}", "--resolution", a.resolution,
-                  "--frames", str(a.frames), "--preset", n])
-            s = (time.perf_counter() - t0) / a.frames
+            rec = render_rig_recording(f"{tmp}/{n}", camera=cam, frames=a.frames, progress=False,
+                                       **recording_kwargs(PRESETS[n]))
+            s = rec.seconds_per_frame
             base = base or s
-            print(f"  {n:15s} {s:6.2f} s/frame  ({s / base:.1f}x legacy)")
+            print(f"  {n:15s} {s:6.2f} s/frame  ({s / base:.1f}x legacy)", flush=True)
 
 
 def main() -> int:
@@ -173,6 +175,7 @@ def main() -> int:
     s.add_argument("--resolution", default="3840x2160")
     s.add_argument("--frames", type=int, default=4)
     s.add_argument("--presets", nargs="*")
+    s.add_argument("--start", type=int, default=0, help="(reserved) first frame")
     a = ap.parse_args()
     {"presets": cmd_presets, "blur": cmd_blur, "speed": cmd_speed}[a.cmd](a)
     return 0

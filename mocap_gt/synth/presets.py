@@ -74,3 +74,32 @@ def get_preset(name: str | None) -> RigPreset:
 def preset_table() -> str:
     """One line per preset for ``--help``."""
     return "\n".join(f"  {p.name:15s} {p.summary}" for p in PRESETS.values())
+
+
+def recording_kwargs(p: RigPreset) -> dict:
+    """Keyword arguments of :func:`mocap_gt.synth.rig.render_rig_recording` for the settings
+    ``p``: sensor, exposure, codec, motion, speed."""
+    from .envelope import CodecConfig, ExposureSchedule
+    from .render import SensorConfig
+
+    if p.noise < 0 or p.sharpen < 0 or p.readout_ms < 0 or not p.speed > 0:
+        raise InputError("noise, sharpen and readout_ms must be >= 0 and speed > 0")
+    if p.blur not in ("warp", "exact"):
+        raise InputError(f"blur must be warp or exact, got {p.blur!r}")
+    exposure = ExposureSchedule.parse(p.exposure)
+    sensor = SensorConfig(exposure_s=exposure.seconds, read_noise=p.noise, shot_noise=p.noise / 6.0,
+                          readout_s=p.readout_ms * 1e-3, blur_mode=p.blur, sharpen_amount=p.sharpen)
+    return {"sensor": sensor, "exposure": exposure, "motion": p.motion, "speed": p.speed,
+            "codec": CodecConfig(p.codec, p.bit_depth, p.full_range, p.crf)}
+
+
+def clean_twin_kwargs(p: RigPreset) -> dict:
+    """:func:`recording_kwargs` of the clean twin: the same seed, motion, noise and coding;
+    sharp (exposure 0), global shutter, no sharpening."""
+    from .envelope import ExposureSchedule
+
+    kw = recording_kwargs(p)
+    kw["sensor"] = replace(kw["sensor"], exposure_s=0.0, readout_s=0.0, sharpen_amount=0.0,
+                           blur_mode="warp")
+    kw["exposure"] = ExposureSchedule("fixed", 0.0)
+    return kw

@@ -171,7 +171,7 @@ def _rig_settings(args):
     return p, p.with_(**{k: v for k, v in over.items() if v is not None})
 
 
-def _print_rig(rec, settings, name):
+def _print_rig(rec, name):
     c, o = rec.speeds["camera"], rec.speeds["cube_in_camera"]
     print(f"wrote {rec.video}, {rec.camchain.name}, {rec.rig.name}, {rec.gt.name} "
           f"({rec.n_frames} frames, {rec.seconds_per_frame:.2f} s/frame; {name})")
@@ -183,39 +183,29 @@ def _print_rig(rec, settings, name):
 
 
 def run_rig(args) -> int:
-    from dataclasses import asdict, replace
+    from dataclasses import asdict
     from pathlib import Path
 
     from ...core.errors import InputError
-    from ...synth.envelope import CodecConfig, ExposureSchedule
-    from ...synth.render import SensorConfig
+    from ...synth.presets import clean_twin_kwargs, recording_kwargs
     from ...synth.rig import render_rig_recording
 
     preset, st = _rig_settings(args)
     if not args.fps > 0:
         raise InputError(f"--fps must be > 0, got {args.fps}")
-    if st.noise < 0 or st.sharpen < 0 or st.readout_ms < 0 or not st.speed > 0:
-        raise InputError("--noise, --sharpen and --readout-ms must be >= 0, --speed > 0")
-    exposure = ExposureSchedule.parse(st.exposure)
-    sensor = SensorConfig(exposure_s=exposure.seconds, read_noise=st.noise,
-                          shot_noise=st.noise / 6.0, readout_s=st.readout_ms * 1e-3,
-                          blur_mode=st.blur, sharpen_amount=st.sharpen)
-    codec = CodecConfig(st.codec, st.bit_depth, st.full_range, st.crf)
     common = dict(rig=args.rig, model=args.model, resolution=args.resolution, frames=args.frames,
                   fps=args.fps, distance=args.distance, placement_error=args.placement_error,
-                  seed=args.seed, placement_seed=args.placement_seed, codec=codec,
-                  draw_object=not args.no_object, motion=st.motion, speed=st.speed)
+                  seed=args.seed, placement_seed=args.placement_seed, draw_object=not args.no_object)
     out = Path(args.out)
     clean = out.with_name(out.name + "_clean")
     info = {"preset": preset.name, "settings": asdict(st)}
-    rec = render_rig_recording(out, sensor=sensor, exposure=exposure, **common,
+    rec = render_rig_recording(out, **recording_kwargs(st), **common,
                                extra=dict(info, clean_twin=clean.name if args.twin else None))
-    _print_rig(rec, st, preset.name)
+    _print_rig(rec, preset.name)
     if args.twin:
-        twin = replace(sensor, exposure_s=0.0, readout_s=0.0, sharpen_amount=0.0, blur_mode="warp")
-        rec2 = render_rig_recording(clean, sensor=twin, exposure=ExposureSchedule("fixed", 0.0), **common,
+        rec2 = render_rig_recording(clean, **clean_twin_kwargs(st), **common,
                                     extra=dict(info, twin_of=out.name))
-        _print_rig(rec2, st, f"clean twin of {out.name}")
+        _print_rig(rec2, f"clean twin of {out.name}")
     return 0
 
 
