@@ -94,8 +94,11 @@ class CodecConfig:
     full_range: bool = False
     crf: int = 18
     preset: str = "ultrafast"
+    legacy: bool = False   # the pre-envelope coding (8-bit limited, no range flag): see ``GreyVideoWriter``
 
     def __post_init__(self):
+        if self.legacy and (self.bit_depth != 8 or self.full_range):
+            raise InputError("the legacy coding is 8-bit limited range")
         if self.codec not in CODECS:
             raise InputError(f"unknown codec '{self.codec}' (expected h264 or hevc)")
         if self.bit_depth not in (8, 10):
@@ -104,12 +107,6 @@ class CodecConfig:
             raise InputError("10-bit output needs --codec hevc")
         if not 0 <= int(self.crf) <= 51:
             raise InputError(f"crf must be in 0..51, got {self.crf}")
-
-    @property
-    def legacy(self) -> bool:
-        """8-bit limited range: encoded as before (the grey frame as BGR through swscale's
-        BT.601 conversion, so the default recordings stay bit-identical)."""
-        return self.bit_depth == 8 and not self.full_range
 
     def describe(self) -> str:
         return f"{self.codec} {self.bit_depth}-bit {'full' if self.full_range else 'limited'} range crf {self.crf}"
@@ -130,8 +127,10 @@ def luma_codes(grey: np.ndarray, bit_depth: int, full_range: bool) -> np.ndarray
 class GreyVideoWriter:
     """Writes grey frames (H, W) with the coding of a :class:`CodecConfig` (PyAV).
 
-    The luma plane is written directly (chroma neutral) with the colour-range flag set,
-    except for the legacy 8-bit limited-range setting (see ``CodecConfig.legacy``).
+    The luma plane is written directly (chroma neutral) and the stream's colour-range flag
+    is set (full or limited). ``CodecConfig.legacy``: as the recordings before the envelope
+    were written, bit for bit: the grey frame as BGR through swscale's BT.601 conversion
+    (up to 1 level below 16 + 219 g / 255) and no range flag (limited by default).
     """
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: CodecConfig):
@@ -148,8 +147,14 @@ class GreyVideoWriter:
         s.width, s.height = self.width, self.height
         s.pix_fmt = "yuv420p10le" if codec.bit_depth == 10 else "yuv420p"
         opts = {"crf": str(int(codec.crf)), "preset": codec.preset}
+        # the range is signalled with the colour description (BT.709, as GoPro writes), else
+        # the encoders leave a limited range unsignalled
+        vui = "colorprim=bt709:transfer=bt709:colormatrix=bt709"
         if codec.codec == "hevc":
-            opts["x265-params"] = "log-level=error"
+            opts["x265-params"] = "log-level=error" + (
+                "" if codec.legacy else f":range={'full' if codec.full_range else 'limited'}:{vui}")
+        elif not codec.legacy:
+            opts["x264-params"] = f"range={'pc' if codec.full_range else 'tv'}:{vui}"
         s.options = opts
         s.codec_context.color_range = 2 if codec.full_range else 1   # AVCOL_RANGE_JPEG / MPEG
         if codec.codec == "hevc":

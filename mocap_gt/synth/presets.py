@@ -90,7 +90,8 @@ def recording_kwargs(p: RigPreset) -> dict:
     sensor = SensorConfig(exposure_s=exposure.seconds, read_noise=p.noise, shot_noise=p.noise / 6.0,
                           readout_s=p.readout_ms * 1e-3, blur_mode=p.blur, sharpen_amount=p.sharpen)
     return {"sensor": sensor, "exposure": exposure, "motion": p.motion, "speed": p.speed,
-            "codec": CodecConfig(p.codec, p.bit_depth, p.full_range, p.crf)}
+            "codec": CodecConfig(p.codec, p.bit_depth, p.full_range, p.crf,
+                                 legacy=p.name == "legacy" and p.bit_depth == 8 and not p.full_range)}
 
 
 def clean_twin_kwargs(p: RigPreset) -> dict:

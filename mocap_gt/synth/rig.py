@@ -248,7 +248,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          file=nominal.path, key="tag_family")
     cam = _resolve_camera(model, resolution, camera)
     sen = sensor or SensorConfig()
-    codec = codec or CodecConfig(crf=crf, preset=preset)
+    codec = codec or CodecConfig(crf=crf, preset=preset, legacy=True)
     exposures = (exposure or ExposureSchedule("fixed", sen.exposure_s)).per_frame(frames, fps, seed)
     if sen.readout_s < 0 or sen.readout_s > 1.0 / fps + 1e-12:
         raise InputError(f"read-out must be in 0..{1e3 / fps:.1f} ms (the frame period), "
