@@ -85,11 +85,11 @@ def cv_blur(a):
 
 
 def test_luma_codes():
-    g = np.array([0.0, 127.5, 255.0])
-    assert luma_codes(g, 8, True).tolist() == [0, 128, 255]
-    assert luma_codes(g, 8, False).tolist() == [16, 126, 235]
-    assert luma_codes(g, 10, True).tolist() == [0, 512, 1023]
-    assert luma_codes(g, 10, False).tolist() == [64, 502, 940]
+    g = np.array([0.0, 51.0, 255.0])
+    assert luma_codes(g, 8, True).tolist() == [0, 51, 255]
+    assert luma_codes(g, 8, False).tolist() == [16, 60, 235]
+    assert luma_codes(g, 10, True).tolist() == [0, 205, 1023]
+    assert luma_codes(g, 10, False).tolist() == [64, 239, 940]
 
 
 def test_codec_config_refuses_what_cannot_be_written():

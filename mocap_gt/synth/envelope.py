@@ -149,9 +149,10 @@ class GreyVideoWriter:
         opts = {"crf": str(int(codec.crf)), "preset": codec.preset}
         # the range is signalled with the colour description (BT.709, as GoPro writes), else
         # the encoders leave a limited range unsignalled
+        # (x265 without B-frames: with them PyAV's mp4 muxing of a 2-frame clip fails)
         vui = "colorprim=bt709:transfer=bt709:colormatrix=bt709"
         if codec.codec == "hevc":
-            opts["x265-params"] = "log-level=error" + (
+            opts["x265-params"] = "log-level=error:bframes=0" + (
                 "" if codec.legacy else f":range={'full' if codec.full_range else 'limited'}:{vui}")
         elif not codec.legacy:
             opts["x264-params"] = f"range={'pc' if codec.full_range else 'tv'}:{vui}"

@@ -415,22 +415,28 @@ class Renderer:
         # bounding box; one fillPoly over many triangles would use the even-odd rule), then
         # the exact depth of the triangle's plane along each pixel's ray is depth-tested
         val = mesh.albedo * shade
+        err = np.seterr(divide="ignore", invalid="ignore")
+        try:
+            self._fill_triangles(f, pts, lo, hi, d, n, val, xy, img, depth)
+        finally:
+            np.seterr(**err)
+
+    @staticmethod
+    def _fill_triangles(f, pts, lo, hi, d, n, val, xy, img, depth):
+        """z-buffered fill of each triangle k (its 4-bit fixed-point pixel vertices pts[k],
+        box lo[k]..hi[k] in the region, plane n[k] . p = d[k], value val[k])."""
         for k in np.nonzero((hi[:, 0] > lo[:, 0]) & (hi[:, 1] > lo[:, 1]))[0]:
             (bx, by), (ex, ey) = lo[k], hi[k]
             mask = np.zeros((ey - by, ex - bx), np.uint8)
             cv2.fillConvexPoly(mask, pts[k] - np.array([bx * 16, by * 16], np.int32), 1,
                                lineType=cv2.LINE_8, shift=4)
-            ys, xs = np.nonzero(mask)
-            if not len(ys):
-                continue
-            ys += by
-            xs += bx
-            q = xy[ys, xs]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                z = d[k] / (n[k, 0] * q[:, 0] + n[k, 1] * q[:, 1] + n[k, 2])   # ray (x, y, 1)
-            closer = (z > 0) & (z < depth[ys, xs])
-            depth[ys[closer], xs[closer]] = z[closer]
-            img[ys[closer], xs[closer]] = val[k]
+            # dense over the triangle's box (cheaper than gathering the mask's pixels)
+            q = xy[by:ey, bx:ex]
+            z = d[k] / (n[k, 0] * q[..., 0] + n[k, 1] * q[..., 1] + n[k, 2])   # ray (x, y, 1)
+            dz = depth[by:ey, bx:ex]
+            closer = (mask != 0) & (z > 0) & (z < dz)
+            dz[closer] = z[closer]
+            img[by:ey, bx:ex][closer] = val[k]
 
     # ------------------------------------------------------------------ patches
     def _patch_centres(self, patch: Patch, T: np.ndarray, bx0, by0, bx1, by1):
