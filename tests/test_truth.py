@@ -47,10 +47,13 @@ def test_written_file_reads_back(tmp_path):
 
 
 def test_extra_frame_keys_are_kept(tmp_path):
-    frames = [frame_record(0, 0.0, _pose(1.0), _pose(1.0), {}, row_times_s=[0.0, 0.01])]
+    frames = [frame_record(0, 0.0, _pose(1.0), _pose(1.0), {}, row_times_s=[0.0, 0.01], T_mid=_pose(2.0))]
     write_gt(tmp_path / "gt.json", frames, fps=30, resolution=(8, 8), readout_s=0.01)
+    raw = json.loads((tmp_path / "gt.json").read_text())
+    assert list(raw) == ["camera", "rig", "fps", "resolution", "tag_placement_errors", "readout_s", "frames"]
     gt = read_gt(tmp_path)
     assert gt.frames[0].data["row_times_s"] == [0.0, 0.01] and gt.data["readout_s"] == 0.01
+    assert gt.frames[0].data["T_mid"] == [float(v) for v in _pose(2.0).ravel()]
 
 
 @pytest.mark.parametrize("text,key", [
