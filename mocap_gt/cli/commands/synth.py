@@ -193,6 +193,13 @@ def run_rig(args) -> int:
     preset, st = _rig_settings(args)
     if not args.fps > 0:
         raise InputError(f"--fps must be > 0, got {args.fps}")
+    if not 0 <= st.crf <= 51:
+        raise InputError(f"--crf must be in 0..51 (libx264 / libx265), got {st.crf}")
+    for flag, v in (("--noise", st.noise), ("--sharpen", st.sharpen), ("--readout-ms", st.readout_ms)):
+        if not v >= 0:
+            raise InputError(f"{flag} must be >= 0, got {v}")
+    if not st.speed > 0:
+        raise InputError(f"--speed must be > 0, got {st.speed}")
     common = dict(rig=args.rig, model=args.model, resolution=args.resolution, frames=args.frames,
                   fps=args.fps, distance=args.distance, placement_error=args.placement_error,
                   seed=args.seed, placement_seed=args.placement_seed, draw_object=not args.no_object)
