@@ -74,6 +74,10 @@ def test_clean_twin_has_the_same_trajectory_and_is_sharp(twin):
         assert a["exposure_s"] == pytest.approx(1 / 250) and b["exposure_s"] == 0.0
         assert a["readout_s"] == pytest.approx(0.02) and b["readout_s"] == 0.0
     assert g["speeds"] == c["speeds"]
+    # visibility is judged on the whole rolling-shutter frame, not on one band of rows
+    assert sum(len(f["visible_tags"]) for f in c["frames"]) > 0
+    for a, b in zip(g["frames"], c["frames"]):
+        assert abs(len(a["visible_tags"]) - len(b["visible_tags"])) <= 1
     va, _ = read_luma(out / "video.mp4")
     vb, _ = read_luma(clean / "video.mp4")
     assert len(va) == len(vb) == 3 and np.abs(va[1] - vb[1]).mean() > 0.5

@@ -144,7 +144,7 @@ def _fit_warp(fs: FrameSynth, scene, pts, uv_a, ok_a, tau: float):
 def timed_frame(fs: FrameSynth, sen: SensorConfig, scene, t: float):
     """(float32 (H, W) in [0, 1] before noise, stats) of the frame starting at t (see the
     module docstring). stats: per patch the pixel-centre counts of the anchor nearest to the
-    middle row's time (with a rolling shutter: of that anchor's rows only)."""
+    middle row's time (with a rolling shutter: of the scene at the middle row's time)."""
     cam = fs.camera
     W, H = cam.resolution
     p = plan(fs, sen, scene, t)
@@ -208,6 +208,13 @@ def timed_frame(fs: FrameSynth, sen: SensorConfig, scene, t: float):
             accA[a:b, x0:x1] += img[a - y0:b - y0, :, 1] * ww
             box = (x0, a, x1, b) if box is None else (
                 min(box[0], x0), min(box[1], a), max(box[2], x1), max(box[3], b))
+    if sen.readout_s > 0:
+        # an anchor covers only some rows: the statistics are a pixel-centre pass (one ray per
+        # edge pixel) of the whole scene at the middle row's time
+        T_wc, pp, mm = scene(t_mid)
+        res = fs.renderer.render(None, pp, mm, T_wc[:3, :3].T @ fs.light_world,
+                                 offsets=np.zeros((1, 2)))
+        stats = res.stats if res is not None else {}
     img = accP + (1.0 - accA) * bg
     fs.lens_blur(img, box, sen)
     return img, stats
