@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from pathlib import Path
 
 import cv2
@@ -173,6 +174,23 @@ def test_wrong_target_yaml(rec, tmp_path, capsys):
     t.write_text("target_type: aprilgrid\ntagCols: 6\ntagRows: 6\ntagSize: 0.08\n")
     code, so, se = _run(["target", "detect", str(rec.video), "--target", str(t)], capsys)
     assert code == 2 and "key 'tagSpacing'" in se and "missing" in se
+
+
+@pytest.mark.e2e
+def test_missing_aprilgrid_package_names_the_install_step(tmp_path, capsys, monkeypatch):
+    """pyproject.toml cannot declare `aprilgrid` (installed with --no-deps): without it, both
+    commands stop on an aprilgrid target with one line naming the command that installs it."""
+    monkeypatch.setitem(sys.modules, "aprilgrid", None)          # as if not installed
+    img = tmp_path / "frame.png"
+    cv2.imwrite(str(img), np.full((120, 160), 128, np.uint8))
+    target = Path(__file__).resolve().parents[1] / "calib" / "targets" / "aprilgrid_6x6_83mm.yaml"
+    for argv in (["target", "detect", str(img), "--target", str(target)],
+                 ["calibrate", str(tmp_path), "--target", str(target), "--out", str(tmp_path / "c.yaml")]):
+        code, so, se = _run(argv, capsys)
+        lines = se.strip().splitlines()
+        assert code == 1 and len(lines) == 1, se
+        assert "pip install --no-deps 'aprilgrid>=0.5'" in lines[0] and "Traceback" not in se
+    assert not (tmp_path / "c.yaml").exists()
 
 
 @pytest.mark.e2e
