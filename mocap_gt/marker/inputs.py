@@ -54,6 +54,8 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: Pr
         d["mask_method"] = options.mask_method
     if d.pop("joint_states") is not None:
         d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
+    if d.pop("allow_stabilised"):
+        d["allow_stabilised"] = True
     for name, default in (("detector", DetectorConfig()), ("tracker", TrackerConfig()),
                           ("smoother", SmootherConfig())):
         if getattr(options, name) != default:
