@@ -41,10 +41,10 @@ _GOPRO = RigPreset(name="", summary="", motion="handheld", exposure="1/120", blu
 PRESETS: dict[str, RigPreset] = {p.name: p for p in (
     RigPreset(),
     _GOPRO.with_(name="tripod", motion="tripod",
-                 summary="robot walking a loop before a tripod camera, 1/120 s (2-4 px blur at 4K)"),
-    _GOPRO.with_(name="handheld", summary="a person following the walking robot, jerks and turns, 1/120 s"),
+                 summary="robot walking a loop before a still camera, 1/120 s (4K cube blur 1.7 px median, 7 px p95)"),
+    _GOPRO.with_(name="handheld", summary="a person following the walking robot, jerks and turns, 1/120 s (blur 8 / 20 px)"),
     _GOPRO.with_(name="handheld-brisk", speed=1.8,
-                 summary="the handheld path 1.8x faster (camera >= 0.9 m/s, >= 85 deg/s at p95), 1/120 s"),
+                 summary="the handheld path 1.8x faster (camera >= 1 m/s, >= 125 deg/s at p95), 1/120 s"),
     _GOPRO.with_(name="indoor", exposure="auto-indoor", noise=3.0,
                  summary="handheld under indoor light: auto exposure 1/60 s and longer, more noise"),
     _GOPRO.with_(name="daylight-rs", speed=1.8, exposure="1/1000", readout_ms=20.0,
