@@ -8,6 +8,8 @@ frames. Measurements and the choice of the schedules: docs/decisions/synth-envel
 """
 from __future__ import annotations
 
+import sys
+import time
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -16,6 +18,7 @@ import av
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core.errors import InputError, VideoError
 from .trajectory import SmoothNoise
@@ -264,11 +267,6 @@ def encode_recording(tmp_video: Path, frames: int, fps: float, camera, synth, sc
 
     record(i, t, stats) -> the frame's gt.json entry. Returns (records, wall seconds per frame).
     """
-    import sys
-    import time
-
-    from tqdm import tqdm
-
     disable = (not sys.stderr.isatty()) if progress is None else not progress
     as_float = codec.bit_depth > 8
     records = []

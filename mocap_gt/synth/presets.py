@@ -79,6 +79,7 @@ def preset_table() -> str:
 def recording_kwargs(p: RigPreset) -> dict:
     """Keyword arguments of :func:`mocap_gt.synth.rig.render_rig_recording` for the settings
     ``p``: sensor, exposure, codec, motion, speed."""
+    # lazy: the CLI imports this module for --help; the renderer would slow every command
     from .envelope import CodecConfig, ExposureSchedule
     from .render import SensorConfig
 
@@ -97,7 +98,7 @@ def recording_kwargs(p: RigPreset) -> dict:
 def clean_twin_kwargs(p: RigPreset) -> dict:
     """:func:`recording_kwargs` of the clean twin: the same seed, motion, noise and coding;
     sharp (exposure 0), global shutter, no sharpening."""
-    from .envelope import ExposureSchedule
+    from .envelope import ExposureSchedule   # lazy: see recording_kwargs
 
     kw = recording_kwargs(p)
     kw["sensor"] = replace(kw["sensor"], exposure_s=0.0, readout_s=0.0, sharpen_amount=0.0,

@@ -24,16 +24,20 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from ..core.camera import Camera
 from ..core.errors import InputError
-from ..core.geometry import invert, make_T, transform_points
+from ..core.geometry import invert, look_at, make_T, transform_points
+from ..io.bop import save_json
+from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
+from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
 from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
-from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter, look_at,
+from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
+from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter,
                          tripod_camera, walking_robot)
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -114,8 +118,6 @@ def _cube_faces(edge: float) -> list[tuple[str, np.ndarray]]:
 
 
 def _shaft_mesh(rig: Rig) -> Mesh | None:
-    import trimesh
-
     s = rig.shaft
     if s is None:
         return None
@@ -228,8 +230,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     (ignored when ``codec`` is given). motion, speed: :func:`rig_motion`; exposure: per-frame
     shutter (default: the sensor's exposure_s every frame); extra: more top-level gt.json keys.
     """
-    from ..io.bop import save_json
-
     _check_frames_fps(frames, fps)
     d0, d1 = (float(v) for v in distance)
     if not 0.2 <= d0 <= d1:
@@ -266,8 +266,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     meshes = []
     ground_z = 0.0
     if draw_object and nominal.object is not None:
-        from ..robot.model import load_rig_model
-
         om = load_rig_model(nominal)
         meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
         ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
@@ -325,7 +323,6 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     ts = np.arange(frames) / fps
     speeds = {"camera": speed_report(np.array([cam_path(t) for t in ts]), fps),
               "cube_in_camera": speed_report(np.array([T_cam_object(t) @ T_oc for t in ts]), fps)}
-    from ..io.kalibr import write_camchain
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])

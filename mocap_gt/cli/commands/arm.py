@@ -136,7 +136,7 @@ def _handeye(args) -> int:
     import numpy as np
 
     from ...arm.handeye import MIN_POSES, handeye_summary, observe_target_images, read_target_pose_csv, solve_hand_eye, write_handeye_yaml
-    from ...arm.label import _image_path
+    from ...arm.label import image_path
     from ...core.errors import CalibrationError, InputError
     if Path(args.out).is_dir():  # before the (slow) calibration
         raise InputError("is a folder; give the hand-eye YAML file", file=args.out, key="--out")
@@ -154,10 +154,10 @@ def _handeye(args) -> int:
         if not (args.images and args.camchain and args.target):
             raise InputError("give --images, --camchain and --target, or --target-poses")
         from ...io.kalibr import read_target
-        from ...marker.process import load_camera
+        from ...io.kalibr import load_camera
         cam = load_camera(Path(args.camchain))
         target = read_target(args.target)
-        paths = [_image_path(Path(args.images), n, i) for i, n in zip(log.im_ids, log.images)]
+        paths = [image_path(Path(args.images), n, i) for i, n in zip(log.im_ids, log.images)]
         for p in paths:
             if not p.exists():
                 raise InputError("image missing", file=p)
@@ -196,7 +196,7 @@ def _label(args) -> int:
     from ...arm.handeye import read_handeye_yaml
     from ...arm.label import label_session, read_first_pose
     from ...robot.model import load_mesh_model
-    from ...marker.process import load_camera
+    from ...io.kalibr import load_camera
     from ...core.errors import InputError
     if args.scene_id < 0:
         raise InputError(f"scene number must be >= 0, got {args.scene_id}", key="--scene-id")
