@@ -121,3 +121,25 @@ def test_speed_report_of_a_known_motion():
     assert r["m_per_s"]["median"] == pytest.approx(1.0, abs=1e-3)
     assert r["deg_per_s"]["p95"] == pytest.approx(90.0, abs=1e-2)
     assert r["max_step_mm"] == pytest.approx(1000 / 30, abs=0.01)
+
+
+@pytest.mark.parametrize("full", [True, False])
+def test_the_products_reader_gets_the_same_luma_from_8_and_10_bit(tmp_path, full):
+    """synth writes, io.video reads: 10-bit HEVC gives the 8-bit file's codes within 1 level."""
+    from mocap_gt.io.video import VideoReader
+
+    img = np.clip(_bars(160, 120) * 0.6 + cv_blur(np.random.default_rng(1).uniform(0, 255, (120, 160))
+                                                     .astype(np.float32)) * 0.4, 0, 255)
+    got = {}
+    for depth in (8, 10):
+        path = tmp_path / f"d{depth}.mp4"
+        with GreyVideoWriter(path, 30, (160, 120), CodecConfig("hevc", depth, full, crf=4)) as w:
+            for _ in range(3):
+                w.write(img.astype(np.float32))
+        r = VideoReader(path)
+        frames = [f.image.astype(float) for f in r.frames(gray=True)]
+        r.close()
+        assert len(frames) == 3
+        got[depth] = frames[1]
+    d = got[10] - got[8]
+    assert abs(d.mean()) < 0.25 and np.mean(np.abs(d) <= 1.0) >= 0.95
