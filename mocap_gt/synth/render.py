@@ -864,7 +864,7 @@ class FrameSynth:
         if exposure_s is not None and exposure_s != sen.exposure_s:
             sen = replace(sen, exposure_s=float(exposure_s))
         if sen.timed:
-            from .shutter import timed_frame
+            from .shutter import timed_frame   # lazy: synth.shutter builds on this module
 
             img, stats = timed_frame(self, sen, scene, t)
             return self._finish(img, sen, as_float), stats
