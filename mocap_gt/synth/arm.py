@@ -197,7 +197,7 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.robot import load_robot
     from ..arm.sim import SimArm, SimCamera
     from ..io.bop import save_json
-    from ..core.geometry import invert, look_at, make_T
+    from ..core.geometry import make_T
     from .render import AprilGridTexture, CheckerboardTexture, Patch
     out = Path(out)
     write_world_files(out, target_kind)
