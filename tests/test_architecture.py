@@ -37,7 +37,7 @@ def test_modules_and_functions_are_short_or_say_why():
 
 def test_no_product_module_imports_synth():
     # also function-local imports (import-linter sees them too; this test runs without it)
-    allowed = {("cli",), ("synth",), ("arm", "sim.py")}
+    allowed = {("cli",), ("synth",)}
     bad = []
     for path in sorted(PKG.rglob("*.py")):
         parts = path.relative_to(PKG).parts

@@ -9,7 +9,7 @@ from mocap_gt.arm.driver import ArmDriver, CameraTrigger, collect
 from mocap_gt.arm.handeye import HandEyeResult, write_handeye_yaml
 from mocap_gt.arm.plan import make_plan
 from mocap_gt.arm.robot import load_robot, read_pose_log
-from mocap_gt.arm.sim import SimArm, SimCamera
+from mocap_gt.synth.arm_sim import SimArm, SimCamera
 from mocap_gt.io.bop import load_json, read_scene
 from mocap_gt.cli import main
 from mocap_gt.core.errors import ProcessingError

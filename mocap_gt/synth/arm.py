@@ -170,7 +170,7 @@ def simulate_session(plan: np.ndarray, out: str | Path, *, noise: float = 1.0, s
     from ..arm.driver import collect
     from ..arm.label import write_first_pose
     from ..arm.robot import load_robot
-    from ..arm.sim import SimArm, SimCamera
+    from .arm_sim import SimArm, SimCamera
     out = Path(out)
     robot = load_robot()
     camera, T_cam_base, T_ee_obj, _ = default_world()
@@ -195,7 +195,7 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.driver import collect
     from ..arm.plan import make_plan, write_plan
     from ..arm.robot import load_robot
-    from ..arm.sim import SimArm, SimCamera
+    from .arm_sim import SimArm, SimCamera
     from ..io.bop import save_json
     from ..core.geometry import make_T
     from .render import AprilGridTexture, CheckerboardTexture, Patch
