@@ -16,7 +16,7 @@ Per frame (three stages overlapping in threads; cv2, pupil-apriltags and FFmpeg 
 
 Set-up overlaps decoding: the decoder starts first, the mask renderer (mesh loading) is built in
 the background. ``VideoResult.timing`` records set-up / loop / after-loop seconds and the CPU
-time per stage (``scripts/bench_process.py`` prints them).
+time per stage (``benchmarks/bench_process.py`` prints them).
 
 After the track: ambiguous frames are resolved backwards (``fusion.resolve_backward``),
 optionally smoothed (``--smooth rts``), and the labels are written: poses in the output

@@ -16,7 +16,7 @@ fix it by themselves (no tag is held); otherwise one reference tag is held at it
 during the adjustment. Afterwards ``gauge`` moves the whole layout (see :func:`calibrate_rig`)
 so the rig's T_object_cube still applies.
 
-Why in-plane by default (measured, scripts/rigcal_check.py, 4K synth recordings with in-plane
+Why in-plane by default (measured, benchmarks/rigcal_check.py, 4K synth recordings with in-plane
 gluing errors of 3 mm / 2 deg): with free tags the adjustment fits the corners better than the
 true layout does (0.138 vs 0.144 px) by tilting the tags and sinking them into their faces
 (0.1 deg tilts, 0.26 mm), so pairwise tag errors stay 0.1-0.2 deg; in-plane tags leave

@@ -51,7 +51,7 @@ class _Writers:
     the PNG/JPG encoders release the GIL, so on 2 cores encoding overlaps detection).
 
     PNG: :func:`mocap_gt.io.png.write_png` (ISA-L deflate; 2.3 ms and 220 kB per 640x480 frame
-    against 9.2 ms and 293 kB for cv2.imwrite at zlib level 1, see ``scripts/bench_png.py``),
+    against 9.2 ms and 293 kB for cv2.imwrite at zlib level 1, see ``benchmarks/bench_png.py``),
     lossless. JPG: ``SceneWriter.write_image`` (OpenCV, quality 95).
     ``cpu_s``: thread CPU time [s] spent rectifying and encoding (summed over the threads).
     """

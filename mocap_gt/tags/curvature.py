@@ -3,7 +3,7 @@
 pupil-apriltags finds a tag's corners by fitting a straight line to each of its four outer edges
 in the (distorted) image and intersecting neighbouring lines. Through a lens with radial
 distortion the edges are curved, so the fitted lines meet off the true corners: measured on the
-synthetic GoPro-like 4K lens (``scripts/corner_offset_study.py``), a 300 px tag 300-900 px from
+synthetic GoPro-like 4K lens (``studies/corner_offset_study.py``), a 300 px tag 300-900 px from
 the principal point has its corners 0.35-0.9 px off, a 600 px tag up to 7 px, pointing away from
 the image centre; a 100 px tag 0.04-0.11 px. The error is geometric, so it can be undone
 exactly: find the corners whose straight-edge fit gives what the detector reported.
