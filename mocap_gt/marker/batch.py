@@ -22,18 +22,16 @@ import numpy as np
 from tqdm import tqdm
 
 from ..core.errors import InputError, MocapGtError, VideoError
-from ..io.bop import install_scene, load_json, save_json
+from ..io.bop import install_scene
 from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
 from ..robot.model import load_rig_model, write_bop_models
 from .inputs import camera_for_video, input_hash, list_videos
+from .manifest import Manifest, scene_path
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video
 from .rig import load_rig
-
-MANIFEST = "manifest.json"
-
 
 @dataclass(frozen=True)
 class _Task:
@@ -45,10 +43,6 @@ class _Task:
     options: ProcessOptions
     sha256: str
     input_hash: str
-
-
-def _scene_path(dataset: Path, scene: str) -> Path:
-    return Path(dataset) / scene
 
 
 def _tmp_dir(dataset: Path, scene: str) -> Path:
@@ -75,7 +69,7 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    install_scene(tmp, _scene_path(dataset, task.scene))
+    install_scene(tmp, scene_path(dataset, task.scene))
     return res
 
 
@@ -106,37 +100,6 @@ def _run_task_in_worker(i: int, task: _Task) -> dict:
     if q is not None and pending[0]:
         q.put(("frames", i, pending[0]))
     return res.to_dict()
-
-
-class Manifest:
-    """DATASET/manifest.json: finished scenes -> {video, input_hash, result}. Atomic writes."""
-
-    def __init__(self, dataset: Path):
-        self.path = Path(dataset) / MANIFEST
-        self.data = {"version": 1, "scenes": {}}
-        if self.path.exists():
-            d = load_json(self.path, keys_to_int=False)
-            if not isinstance(d, dict) or not isinstance(d.get("scenes"), dict):
-                raise InputError("not a mocap-gt manifest (no 'scenes')", file=self.path)
-            self.data = d
-
-    def finished(self, scene: str, ihash: str, dataset: Path) -> dict | None:
-        e = self.data["scenes"].get(scene)
-        if e and e.get("input_hash") == ihash and (_scene_path(dataset, scene) / "scene_gt.json").exists():
-            return e
-        return None
-
-    def remove(self, scene: str):
-        if self.data["scenes"].pop(scene, None) is not None:
-            self.save()
-
-    def add(self, scene: str, ihash: str, result: VideoResult):
-        self.data["scenes"][scene] = {"video": result.video, "input_hash": ihash,
-                                      "result": result.to_dict()}
-        self.save()
-
-    def save(self):
-        save_json(self.path, self.data)
 
 
 class _Progress:
