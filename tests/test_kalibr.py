@@ -46,7 +46,8 @@ def test_camchain_round_trip_is_exact_for_any_float(tmp_path):
         cam = Camera("pinhole-radtan", tuple(rng.uniform(1, 5000, 2)) + tuple(rng.uniform(0, 5000, 2)),
                      dist, (4000, 3000))
         assert read_camchain(write_camchain(tmp_path / "c.yaml", cam)) == cam
-    odd = Camera("pinhole-radtan", (1e16, 1.0, 0.0, 5e-324), (1e-5, 0.0, -0.0, 1e300), (4, 3))
+    # extreme floats (focal lengths at the accepted bounds, 1 px .. 1e6 px)
+    odd = Camera("pinhole-radtan", (999999.9999999999, 1.0, 0.0, 5e-324), (1e-5, 0.0, -0.0, 1e300), (4, 3))
     assert read_camchain(write_camchain(tmp_path / "c.yaml", odd)) == odd
 
 

@@ -32,11 +32,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation
 
 from ..core.errors import ConfigError, InputError
 from ..core.geometry import make_T
+from ..io.fileio import load_yaml
 
 N_AXES = 6
 CART_COLS = ("x", "y", "z", "rx", "ry", "rz")
@@ -115,19 +115,9 @@ def _floats(data, key, n, path):
 
 
 def read_yaml(path: Path):
-    """yaml.safe_load of a text file; InputError/ConfigError (file, line) in one line."""
-    try:
-        text = Path(path).read_text()
-    except UnicodeDecodeError:
-        raise InputError("not a text (YAML) file", file=path) from None
-    except OSError as e:
-        raise InputError(f"cannot read: {e.strerror}", file=path) from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise ConfigError(f"not valid YAML: {getattr(e, 'problem', None) or e}", file=path,
-                          line=None if mark is None else mark.line + 1) from None
+    """The YAML of a robot/pose/hand-eye file through the project's safe loader (size cap,
+    alias-expansion limit); InputError/ConfigError (file, line) in one line."""
+    return load_yaml(path, "YAML file")
 
 
 def read_csv_lines(path: Path) -> list[str]:

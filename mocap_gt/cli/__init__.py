@@ -11,7 +11,7 @@ import importlib
 import sys
 
 from .. import __version__
-from ..core.errors import MocapGtError
+from ..core.errors import MocapGtError, show_path
 
 # (command name, module in mocap_gt.cli.commands, one-line help)
 COMMANDS = [
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mocap-gt {args.command}: error: {e}", file=sys.stderr)
         return e.exit_code
     except OSError as e:  # safety net: a path that cannot be read/written (exists as a file, read-only, ...)
-        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        where = f"{show_path(e.filename)}: " if getattr(e, "filename", None) else ""
         print(f"mocap-gt {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -8,6 +8,13 @@ from __future__ import annotations
 from pathlib import Path
 
 
+def show_path(path) -> str:
+    """A path (or any name) as it may be printed on a terminal: a name with control characters
+    (newline, terminal escape codes) in repr-like escaped form, others unchanged."""
+    s = str(path)
+    return s if s.isprintable() else repr(s)[1:-1]
+
+
 class MocapGtError(Exception):
     """Base class. ``exit_code`` is what the CLI returns."""
 
@@ -25,7 +32,7 @@ class MocapGtError(Exception):
     def __str__(self) -> str:
         where = []
         if self.file:
-            where.append(self.file + (f":{self.line}" if self.line is not None else ""))
+            where.append(show_path(self.file) + (f":{self.line}" if self.line is not None else ""))
         if self.key:
             where.append(f"key '{self.key}'")
         if self.frame is not None:

@@ -6,6 +6,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from ..core.errors import show_path  # noqa: F401  (re-exported for io users)
+
 
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w"):
@@ -24,3 +26,156 @@ def atomic_write(path: str | Path, mode: str = "w"):
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+# ---------------------------------------------------------------------------- reading inputs
+
+YAML_MAX_BYTES = 1 << 20        # configuration YAML (camchain, rig, target, robot): ~1000x a real one
+YAML_MAX_ALIAS_NODES = 100_000  # nodes that expanding the aliases of a document adds
+
+
+def brief(value, n: int = 60) -> str:
+    """repr of a value for an error message, at most ``n`` characters (large nested values are
+    never expanded in full)."""
+    import reprlib
+
+    r = reprlib.Repr()
+    r.maxlist = r.maxdict = r.maxtuple = r.maxset = 8
+    r.maxstring = r.maxother = n
+    r.maxlevel = 3
+    s = r.repr(value)
+    return s if len(s) <= n else s[: n - 3] + "..."
+
+
+def check_regular_file(path, what: str = "file"):
+    """InputError unless ``path`` is an existing regular file (after symlinks). Checked with
+    stat, before any open: a FIFO, device or socket named like an input would block ``open``
+    or read without end."""
+    import stat
+
+    from ..core.errors import InputError
+
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise InputError(f"is a folder; expected a {what}", file=path)
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
+                "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
+                "a socket" if stat.S_ISSOCK(st.st_mode) else "not a regular file")
+        raise InputError(f"is {kind}, not a regular {what}", file=path)
+    return st
+
+
+def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> str:
+    """The text of a regular input file (UTF-8; a byte-order mark is dropped); InputError when
+    missing, not a regular file, larger than ``max_bytes`` or not text."""
+    from ..core.errors import InputError
+
+    path = Path(path)
+    st = check_regular_file(path, what)
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise InputError(f"{what} is {st.st_size / 1e6:.1f} MB, larger than the {max_bytes / 1e6:.0f} MB "
+                         f"accepted for it (not a {what}?)", file=path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(max_bytes + 1 if max_bytes is not None else -1)
+    except OSError as e:
+        raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
+    if max_bytes is not None and len(data) > max_bytes:   # grew since the stat
+        raise InputError(f"{what} is larger than the {max_bytes / 1e6:.0f} MB accepted for it",
+                         file=path)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise InputError(f"{what} is not a text (UTF-8) file", file=path) from None
+
+
+def _yaml_loader():
+    import yaml
+
+    # libyaml's parser and composer (C) when available: ~10x faster than the pure-Python one
+    return getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def _alias_growth(root, limit: int) -> int | None:
+    """Nodes that expanding the aliases of a composed YAML graph adds (expanded count minus
+    distinct nodes), or None when above ``limit`` or recursive. Memoised per node, so a
+    "billion laughs" document costs only its own size to check."""
+    import yaml
+
+    memo: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(node) -> int | None:
+        k = id(node)
+        if k in memo:
+            return memo[k]
+        if k in active:
+            return None   # an alias to an enclosing node: infinite expansion
+        active.add(k)
+        n = 1
+        if isinstance(node, yaml.SequenceNode):
+            children = node.value
+        elif isinstance(node, yaml.MappingNode):
+            children = [c for kv in node.value for c in kv]
+        else:
+            children = ()
+        for c in children:
+            s = size(c)
+            if s is None:
+                return None
+            n += s
+            if n - len(memo) > limit + len(active):
+                return None
+        active.discard(k)
+        memo[k] = n
+        return n
+
+    import sys
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(old, 10_000))
+    try:
+        n = size(root)
+        return None if n is None or n - len(memo) > limit else n - len(memo)
+    except RecursionError:
+        return None
+    finally:
+        sys.setrecursionlimit(old)
+
+
+def load_yaml(path, what: str = "YAML file", *, max_bytes: int = YAML_MAX_BYTES,
+              max_alias_nodes: int = YAML_MAX_ALIAS_NODES):
+    """The one safe YAML reader of the project (camchain, rig, target, robot files).
+
+    Safe tags only (``!!python/...`` refused), a size cap, and an alias-expansion limit: a
+    document whose aliases expand to more than ``max_alias_nodes`` extra nodes ("billion laughs") or refer
+    to themselves is refused before anything is built, so neither memory nor an error message
+    ever holds the expanded value. InputError/ConfigError (file, line) in one line.
+    """
+    import yaml
+
+    from ..core.errors import ConfigError
+
+    path = Path(path)
+    text = read_text_input(path, what, max_bytes)
+    loader = _yaml_loader()(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        if _alias_growth(node, max_alias_nodes) is None:
+            raise ConfigError(f"{what} refused: its aliases (*name) expand to more than {max_alias_nodes} "
+                              "values or refer to themselves", file=path,
+                              line=node.start_mark.line + 1 if node.start_mark else None)
+        return loader.construct_document(node)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"not valid YAML: {brief(problem, 120)}", file=path,
+                          line=None if mark is None else mark.line + 1) from None
+    finally:
+        loader.dispose()

@@ -32,32 +32,21 @@ import numpy as np
 
 from ..core.camera import Camera
 from ..core.errors import ConfigError, InputError
-from .fileio import atomic_write
+from .fileio import atomic_write, brief, load_yaml, show_path
 
 _TO_MODEL = {("pinhole", "radtan"): "pinhole-radtan", ("pinhole", "equidistant"): "pinhole-equi",
              ("pinhole", "none"): "pinhole", ("ds", "none"): "ds", ("eucm", "none"): "eucm",
              # extension, NOT read by Kalibr: OpenCV's 8-coefficient rational model
              ("pinhole", "radtan8"): "pinhole-radtan8"}
 _FROM_MODEL = {v: k for k, v in _TO_MODEL.items()}
+FOCAL_RANGE_PX = (1.0, 1e6)     # accepted focal lengths fu, fv [px]
+MAX_RESOLUTION_PX = 32768       # accepted image width/height [px]
 _N_INTR = {"pinhole": 4, "omni": 5, "ds": 6, "eucm": 6}
 _N_DIST = {"radtan": 4, "equidistant": 4, "fov": 1, "none": 0, "radtan8": 8}
 
 
 def _load_yaml(path: Path, what: str):
-    import yaml
-
-    try:
-        text = Path(path).read_text()
-    except OSError as e:
-        raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
-    except UnicodeDecodeError:
-        raise InputError(f"{what} is not a text (YAML) file", file=path) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        raise ConfigError(f"not valid YAML: {getattr(e, 'problem', None) or e}", file=path,
-                          line=None if mark is None else mark.line + 1) from None
+    data = load_yaml(path, what)
     if not isinstance(data, dict):
         raise ConfigError(f"{what} must be a YAML mapping", file=path)
     return data
@@ -114,41 +103,49 @@ def camera_from_kalibr(d, *, file=None, name: str = "cam0") -> Camera:
             raise err(k, "missing")
     cm = d["camera_model"]
     if cm not in _N_INTR:
-        raise err("camera_model", f"must be one of pinhole, omni, eucm, ds; got {cm!r}")
+        raise err("camera_model", f"must be one of pinhole, omni, eucm, ds; got {brief(cm)}")
     dm = d.get("distortion_model", "none")
     if dm not in _N_DIST:
         raise err("distortion_model", f"must be one of radtan, equidistant, fov, none, radtan8 "
-                                        f"(radtan8: this project's extension); got {dm!r}")
+                                        f"(radtan8: this project's extension); got {brief(dm)}")
     intr = d["intrinsics"]
     if not isinstance(intr, list) or len(intr) != _N_INTR[cm]:
-        raise err("intrinsics", f"camera_model {cm} needs a list of {_N_INTR[cm]} values, got {intr!r}")
+        raise err("intrinsics", f"camera_model {cm} needs a list of {_N_INTR[cm]} values, got {brief(intr)}")
     if not all(_is_num(v) for v in intr):
-        raise err("intrinsics", f"values must be numbers, got {intr!r}")
+        raise err("intrinsics", f"values must be numbers, got {brief(intr)}")
     # Kalibr: "focal length / principle point" must be floats (isinstance float) and >= 0
     for label, v in zip(("fu", "fv", "pu", "pv"), intr[-4:]):
         if not _is_float(v):
-            raise err("intrinsics", f"{label} must be a YAML float (e.g. {v}.0), got {v!r}")
+            raise err("intrinsics", f"{label} must be a YAML float (e.g. {v}.0), got {brief(v)}")
         if v < 0:
-            raise err("intrinsics", f"{label} must be >= 0, got {v!r}")
+            raise err("intrinsics", f"{label} must be >= 0, got {brief(v)}")
     if intr[-4] == 0 or intr[-3] == 0:
         raise err("intrinsics", "focal lengths must be > 0")
+    for label, v in zip(("fu", "fv"), intr[-4:-2]):
+        # no lens is outside 1 px .. 1e6 px (1e-300 would overflow every projection)
+        if not FOCAL_RANGE_PX[0] <= v <= FOCAL_RANGE_PX[1]:
+            raise err("intrinsics", f"{label} = {v!r} px is not a focal length (expected "
+                                    f"{FOCAL_RANGE_PX[0]:g} to {FOCAL_RANGE_PX[1]:g} px)")
     if cm == "ds" and not 0.0 <= intr[1] < 1.0:
-        raise err("intrinsics", f"ds alpha must be in [0, 1), got {intr[1]!r}")
+        raise err("intrinsics", f"ds alpha must be in [0, 1), got {brief(intr[1])}")
     if cm == "eucm":
         if not 0.0 <= intr[0] < 1.0:
-            raise err("intrinsics", f"eucm alpha must be in [0, 1), got {intr[0]!r}")
+            raise err("intrinsics", f"eucm alpha must be in [0, 1), got {brief(intr[0])}")
         if intr[1] < 0.0:
-            raise err("intrinsics", f"eucm beta must be >= 0, got {intr[1]!r}")
+            raise err("intrinsics", f"eucm beta must be >= 0, got {brief(intr[1])}")
     dist = d.get("distortion_coeffs", [])
     if dist is None:
         dist = []
     if not isinstance(dist, list) or len(dist) != _N_DIST[dm] or not all(_is_num(v) for v in dist):
         raise err("distortion_coeffs",
-                  f"distortion_model {dm} needs a list of {_N_DIST[dm]} numbers, got {dist!r}")
+                  f"distortion_model {dm} needs a list of {_N_DIST[dm]} numbers, got {brief(dist)}")
     res = d["resolution"]
     if (not isinstance(res, list) or len(res) != 2 or not all(_is_int(v) for v in res)
             or min(res) <= 0):
-        raise err("resolution", f"must be [width, height], two positive ints, got {res!r}")
+        raise err("resolution", f"must be [width, height], two positive ints, got {brief(res)}")
+    if max(res) > MAX_RESOLUTION_PX:
+        raise err("resolution", f"{res[0]}x{res[1]} is larger than any camera "
+                                f"(at most {MAX_RESOLUTION_PX} px a side)")
     model = _TO_MODEL.get((cm, dm))
     if model is None:
         raise err("distortion_model" if cm in ("pinhole", "ds", "eucm") else "camera_model",
@@ -197,11 +194,11 @@ def read_camchain_entries(path: str | Path) -> list[CamchainEntry]:
         cam = camera_from_kalibr(d, file=path, name=name)
         topic = d.get("rostopic", f"/{name}/image_raw")
         if not isinstance(topic, str):
-            raise ConfigError(f"must be a string, got {topic!r}", file=path, key=f"{name}.rostopic")
+            raise ConfigError(f"must be a string, got {brief(topic)}", file=path, key=f"{name}.rostopic")
         ov = d.get("cam_overlaps", []) or []
         if not isinstance(ov, list) or not all(_is_int(v) and 0 <= v < len(names) and v != i
                                                for v in ov):
-            raise ConfigError(f"must be a list of other camera indices, got {ov!r}", file=path,
+            raise ConfigError(f"must be a list of other camera indices, got {brief(ov)}", file=path,
                               key=f"{name}.cam_overlaps")
         T = d.get("T_cn_cnm1")
         if T is not None:
@@ -367,7 +364,7 @@ def target_from_dict(data, file=None) -> AprilGridTarget | CheckerboardTarget:
     if tt == "circlegrid":
         raise err("target_type", "circlegrid targets are not supported (use aprilgrid or checkerboard)")
     if tt not in ("aprilgrid", "checkerboard"):
-        raise err("target_type", f"must be aprilgrid or checkerboard, got {tt!r}")
+        raise err("target_type", f"must be aprilgrid or checkerboard, got {brief(tt)}")
     if tt == "aprilgrid":
         keys = ("tagCols", "tagRows", "tagSize", "tagSpacing")
     else:
@@ -382,13 +379,13 @@ def target_from_dict(data, file=None) -> AprilGridTarget | CheckerboardTarget:
         v = data[k]
         if k in ("tagCols", "tagRows", "targetRows", "targetCols"):
             if not _is_int(v):
-                raise err(k, f"must be an integer, got {v!r}")
+                raise err(k, f"must be an integer, got {brief(v)}")
             if v < 3:
                 raise err(k, f"must be >= 3, got {v}")
         else:
             if not _is_float(v):
-                raise err(k, f"must be a YAML float (e.g. {v}.0), got {v!r}"
-                          if _is_int(v) else f"must be a float, got {v!r}")
+                raise err(k, f"must be a YAML float (e.g. {v}.0), got {brief(v)}"
+                          if _is_int(v) else f"must be a float, got {brief(v)}")
             if v <= 0:
                 raise err(k, f"must be > 0, got {v}")
         vals[k] = v

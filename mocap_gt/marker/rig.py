@@ -53,10 +53,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from ..core.errors import ConfigError, InputError
-from ..io.fileio import atomic_write
+from ..io.fileio import atomic_write, brief, load_yaml, show_path
 from ..core.geometry import T_from_xyz_quat, T_to_xyz_quat, make_T, transform_points
 
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
@@ -172,21 +171,21 @@ class _Ctx:
 
     def num(self, v, key: str, *, positive=False, nonneg=False) -> float:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise self.err(key, f"must be a number, got {v!r}")
+            raise self.err(key, f"must be a number, got {brief(v)}")
         if positive and v <= 0:
-            raise self.err(key, f"must be > 0, got {v!r}")
+            raise self.err(key, f"must be > 0, got {brief(v)}")
         if nonneg and v < 0:
-            raise self.err(key, f"must be >= 0, got {v!r}")
+            raise self.err(key, f"must be >= 0, got {brief(v)}")
         return float(v)
 
     def int_(self, v, key: str) -> int:
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise self.err(key, f"must be a non-negative integer, got {v!r}")
+            raise self.err(key, f"must be a non-negative integer, got {brief(v)}")
         return int(v)
 
     def vec(self, v, n: int, key: str) -> np.ndarray:
         if not isinstance(v, (list, tuple)) or len(v) != n:
-            raise self.err(key, f"must be a list of {n} numbers, got {v!r}")
+            raise self.err(key, f"must be a list of {n} numbers, got {brief(v)}")
         return np.array([self.num(x, f"{key}[{i}]") for i, x in enumerate(v)])
 
     def quat(self, q: np.ndarray, key: str) -> np.ndarray:
@@ -280,7 +279,7 @@ def _parse_cube(c: _Ctx, d) -> tuple[float, tuple[RigTag, ...]]:
             size = (c.num(v["size"], f"{key}.size", positive=True) if "size" in v else tag_size)
             rot = c.num(v.get("rot_deg", 0.0), f"{key}.rot_deg")
             if rot % 90 != 0:
-                raise c.err(f"{key}.rot_deg", f"must be a multiple of 90, got {rot!r}")
+                raise c.err(f"{key}.rot_deg", f"must be a multiple of 90, got {brief(rot)}")
         else:
             tid, size, rot = c.int_(v, key), tag_size, 0.0
         if size is None:
@@ -303,7 +302,7 @@ def _parse_object(c: _Ctx, d, base: Path) -> ObjectSpec:
     urdf = d.get("urdf")
     if urdf is not None:
         if not isinstance(urdf, str) or not urdf.strip():
-            raise c.err("object.urdf", f"must be a path string, got {urdf!r}")
+            raise c.err("object.urdf", f"must be a path string, got {brief(urdf)}")
         if urdf.startswith("builtin:"):
             try:
                 urdf = _builtin_urdf(urdf[len("builtin:"):])
@@ -317,12 +316,12 @@ def _parse_object(c: _Ctx, d, base: Path) -> ObjectSpec:
         raise c.err("object.frame", "missing (the URDF link whose pose is labelled)")
     frame = d["frame"]
     if not isinstance(frame, str) or not frame:
-        raise c.err("object.frame", f"must be a link name, got {frame!r}")
+        raise c.err("object.frame", f"must be a link name, got {brief(frame)}")
     links = d.get("links", "rigid")
     if links != "rigid":
         if (not isinstance(links, list) or not links
                 or not all(isinstance(x, str) and x for x in links)):
-            raise c.err("object.links", f"must be a list of link names or 'rigid', got {links!r}")
+            raise c.err("object.links", f"must be a list of link names or 'rigid', got {brief(links)}")
         if len(set(links)) != len(links):
             raise c.err("object.links", "duplicate link names")
         links = tuple(links)
@@ -331,7 +330,7 @@ def _parse_object(c: _Ctx, d, base: Path) -> ObjectSpec:
     pkgs = []
     for name, p in pk.items():
         if not isinstance(p, str) or not p:
-            raise c.err(f"object.package_paths.{name}", f"must be a directory path, got {p!r}")
+            raise c.err(f"object.package_paths.{name}", f"must be a directory path, got {brief(p)}")
         p = Path(p).expanduser()
         pkgs.append((str(name), (p if p.is_absolute() else base / p).resolve()))
     return ObjectSpec(urdf, frame, links, tuple(pkgs))
@@ -342,17 +341,17 @@ def _parse_shaft(c: _Ctx, d) -> ShaftSpec:
     c.unknown(d, ("shape", "frame", "xyz", "quat_wxyz", "size", "radius", "length"), "shaft")
     shape = d.get("shape")
     if shape not in ("box", "cylinder"):
-        raise c.err("shaft.shape", f"must be 'box' or 'cylinder', got {shape!r}")
+        raise c.err("shaft.shape", f"must be 'box' or 'cylinder', got {brief(shape)}")
     frame = d.get("frame", "object")
     if frame not in ("cube", "object"):
-        raise c.err("shaft.frame", f"must be 'cube' or 'object', got {frame!r}")
+        raise c.err("shaft.frame", f"must be 'cube' or 'object', got {brief(frame)}")
     T = c.pose(d, "shaft", required=True)
     if shape == "box":
         if "size" not in d:
             raise c.err("shaft.size", "missing ([sx, sy, sz] in metres)")
         size = c.vec(d["size"], 3, "shaft.size")
         if np.any(size <= 0):
-            raise c.err("shaft.size", f"must be > 0, got {d['size']!r}")
+            raise c.err("shaft.size", f"must be > 0, got {brief(d['size'])}")
         return ShaftSpec("box", frame, T, size=tuple(float(v) for v in size))
     for k in ("radius", "length"):
         if k not in d:
@@ -373,7 +372,7 @@ def rig_from_dict(data, path: str | Path | None = None, *, strict: bool = True) 
         c.unknown_key(k, "kept but not used")
     family = data.get("tag_family", "tag36h11")
     if family not in TAG_FAMILIES:
-        raise c.err("tag_family", f"unknown family {family!r} (expected one of {', '.join(TAG_FAMILIES)})")
+        raise c.err("tag_family", f"unknown family {brief(family)} (expected one of {', '.join(TAG_FAMILIES)})")
     if "tags" in data and "cube" in data:
         raise c.err("cube", "give either tags: or the cube: shorthand, not both")
     cube_edge = None
@@ -411,18 +410,7 @@ def load_rig(path: str | Path, *, strict: bool = True) -> Rig:
     """Read a rig YAML file; ConfigError (file, key) on bad content or an unknown key (strict),
     InputError if missing or unreadable."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise InputError(f"cannot read rig file: {e.strerror}", file=path) from None
-    except UnicodeDecodeError:
-        raise InputError("not a text (YAML) file", file=path) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        line = getattr(getattr(e, "problem_mark", None), "line", None)
-        raise ConfigError(f"not valid YAML: {getattr(e, 'problem', e)}", file=path,
-                          line=None if line is None else line + 1) from None
+    data = load_yaml(path, "rig file")
     return rig_from_dict(data, path, strict=strict)
 
 
