@@ -16,6 +16,7 @@ BOP model files written by ``write_bop_models``.
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import os
 from dataclasses import dataclass, field
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import ConfigError, InputError
-from ..io.fileio import atomic_write
+from ..io.fileio import atomic_write, brief, check_regular_file, read_text_input
 from ..core.geometry import transform_points
 
 log = logging.getLogger(__name__)
@@ -136,6 +137,30 @@ def _load_mesh_file(path: str, mtime: float) -> tuple[np.ndarray, np.ndarray]:
     return v, f
 
 
+def mesh_path(filename: str, link: str, urdf_path: Path, package_paths=None) -> Path:
+    """The checked path of a link's mesh: a regular file of a supported format, else InputError."""
+    path = resolve_uri(filename, urdf_path, package_paths)
+    if not path.exists():
+        raise InputError(f"mesh of link '{link}' not found: {filename}", file=path)
+    check_regular_file(path, f"mesh of link '{link}'")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise InputError(f"mesh of link '{link}' has an unsupported format "
+                         f"(want {'/'.join(MESH_SUFFIXES)})", file=path)
+    return path
+
+
+def link_mesh_files(robot, links, urdf_path: Path, package_paths=None) -> list[Path]:
+    """The mesh files the visuals of ``links`` reference (checked, in link order, no repeats)."""
+    out: list[Path] = []
+    for name in links:
+        for vis in robot.link_map[name].visuals:
+            if vis.geometry is not None and vis.geometry.mesh is not None:
+                p = mesh_path(vis.geometry.mesh.filename, name, urdf_path, package_paths)
+                if p not in out:
+                    out.append(p)
+    return out
+
+
 def _primitive(geometry) -> tuple[np.ndarray, np.ndarray] | None:
     import trimesh
     if geometry.box is not None:
@@ -150,11 +175,22 @@ def _primitive(geometry) -> tuple[np.ndarray, np.ndarray] | None:
     return np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
 
 
-def _scale_vector(scale) -> np.ndarray:
+def _scale_vector(scale, link: str = "?", urdf_path: Path | None = None) -> np.ndarray:
     if scale is None:
         return np.ones(3)
     s = np.atleast_1d(np.asarray(scale, float))
-    return np.full(3, s[0]) if s.size == 1 else s.reshape(3)
+    s = np.full(3, s[0]) if s.size == 1 else s.reshape(3)
+    if not np.all(np.isfinite(s)) or np.any(s == 0):
+        # 0 flattens the mesh (diameter 0, empty masks); NaN/inf poison every vertex
+        raise ConfigError(f"mesh scale of link '{link}' must be finite and non-zero, got "
+                          f"{' '.join(f'{v:g}' for v in s)}", file=urdf_path, key=f"{link}.visual.mesh.scale")
+    return s
+
+
+def _check_origin(T, what: str, urdf_path: Path):
+    """ConfigError unless a URDF origin (4, 4) is finite (yourdfpy accepts 'nan', 'inf')."""
+    if T is not None and not np.all(np.isfinite(np.asarray(T, float))):
+        raise ConfigError("origin must be finite numbers (xyz, rpy)", file=urdf_path, key=f"{what}.origin")
 
 
 def _link_geometry(link, urdf_path: Path, package_paths) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -164,26 +200,29 @@ def _link_geometry(link, urdf_path: Path, package_paths) -> list[tuple[np.ndarra
         g = vis.geometry
         if g is None:
             continue
+        _check_origin(vis.origin, f"{link.name}.visual", urdf_path)
         T_link_vis = np.eye(4) if vis.origin is None else np.asarray(vis.origin, float)
         if g.mesh is not None:
-            path = resolve_uri(g.mesh.filename, urdf_path, package_paths)
-            if not path.is_file():
-                raise InputError(f"mesh of link '{link.name}' not found: {g.mesh.filename}", file=path)
-            if path.suffix.lower() not in MESH_SUFFIXES:
-                raise InputError(f"mesh of link '{link.name}' has an unsupported format "
-                                 f"(want {'/'.join(MESH_SUFFIXES)})", file=path)
+            path = mesh_path(g.mesh.filename, link.name, urdf_path, package_paths)
             try:
                 v, f = _load_mesh_file(str(path), path.stat().st_mtime)
             except Exception as e:  # trimesh/pycollada raise many types on broken files
-                raise InputError(f"cannot read mesh of link '{link.name}': {e}", file=path) from None
-            v = v * _scale_vector(g.mesh.scale)
+                raise InputError(f"cannot read mesh of link '{link.name}': {brief(str(e), 100)}",
+                                 file=path) from None
+            if len(f) == 0 or not np.all(np.isfinite(v)):
+                # trimesh reads a text file or garbage named .stl as an empty mesh: the link
+                # would vanish from every mask without a word
+                raise InputError(f"mesh of link '{link.name}' has no triangles or non-finite "
+                                 "vertices (not a mesh file?)", file=path)
+            v = v * _scale_vector(g.mesh.scale, link.name, urdf_path)
         else:
             prim = _primitive(g)
             if prim is None:
                 continue
             v, f = prim
-        if len(f) == 0:
-            continue
+        if len(f) == 0 or not np.all(np.isfinite(v)):
+            raise ConfigError(f"visual geometry of link '{link.name}' is empty or not finite "
+                              "(box/cylinder/sphere sizes)", file=urdf_path, key=f"{link.name}.visual")
         out.append((transform_points(T_link_vis, v), f))
     return out
 
@@ -200,8 +239,9 @@ def _merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.n
 def _load_urdf(urdf: Path):
     import yourdfpy
     urdf = Path(urdf)
-    if not urdf.is_file():
+    if not urdf.exists():
         raise InputError("URDF not found", file=urdf)
+    check_regular_file(urdf, "URDF")
     # yourdfpy logs its parse errors ("Start tag expected ...") to stderr and then raises a
     # less telling exception: keep its records and name the first one in our one-line error.
     records: list[logging.LogRecord] = []
@@ -222,6 +262,8 @@ def _load_urdf(urdf: Path):
         ylog.propagate = propagate
     for r in records:  # warnings of a URDF that did load
         log.warning("%s: %s", urdf, r.getMessage())
+    for j in robot.robot.joints:
+        _check_origin(j.origin, f"joint {j.name}", urdf)
     return robot
 
 
@@ -287,6 +329,8 @@ class ArticulatedModel:
             log.info("links without visual geometry skipped: %s", ", ".join(self._skipped))
         if not self._links:
             raise InputError(f"no visual geometry in the links {', '.join(selection)}", file=self.urdf_path)
+        # the files whose content determines the model (hashed by ``process`` for resume)
+        self.files = (self.urdf_path,) + tuple(link_mesh_files(self.robot, self._links, self.urdf_path, pp))
         self.faces = _merge(self._meshes)[1].astype(np.int64)
         self.faces.setflags(write=False)
         self._cache: dict = {}
@@ -377,37 +421,49 @@ class JointStates:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        if not self.path.is_file():
+        if not self.path.exists():
             raise InputError("joint-states CSV not found", file=self.path)
-        with open(self.path, newline="") as f:
-            rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
+        # utf-8-sig: spreadsheet programs start CSVs with a byte-order mark
+        text = read_text_input(self.path, "joint-states CSV")
+        rows = [(n, r) for n, r in enumerate(csv.reader(io.StringIO(text, newline="")), start=1)
+                if r and not r[0].lstrip().startswith("#")]
         if len(rows) < 2:
             raise InputError("joint-states CSV needs a header and at least one row", file=self.path)
-        header = [h.strip() for h in rows[0]]
+        hline, header = rows[0][0], [h.strip() for h in rows[0][1]]
+        dup = sorted({h for h in header if header.count(h) > 1})
+        if dup:
+            raise InputError(f"column(s) {', '.join(dup)} appear more than once in the header",
+                             file=self.path, line=hline)
         if "frame" in header:
             self.key = "frame"
         elif "time_s" in header:
             self.key = "time_s"
         else:
-            raise InputError("joint-states CSV needs a 'frame' or 'time_s' column", file=self.path, line=1)
+            raise InputError("joint-states CSV needs a 'frame' or 'time_s' column", file=self.path, line=hline)
         ki = header.index(self.key)
         self.joints = tuple(h for i, h in enumerate(header) if i != ki)
         if not self.joints:
-            raise InputError("joint-states CSV has no joint columns", file=self.path, line=1)
+            raise InputError("joint-states CSV has no joint columns", file=self.path, line=hline)
         data = []
-        for n, r in enumerate(rows[1:], start=2):
+        for n, r in rows[1:]:
             if len(r) != len(header):
                 raise InputError(f"{len(r)} fields, header has {len(header)}", file=self.path, line=n)
             try:
-                data.append([float(x) for x in r])
+                vals = [float(x) for x in r]
             except ValueError:
                 raise InputError("non-numeric value", file=self.path, line=n) from None
+            bad = [header[i] for i, v in enumerate(vals) if not np.isfinite(v)]
+            if bad:
+                raise InputError(f"non-finite value (nan/inf) in column {bad[0]}", file=self.path, line=n)
+            if data and vals[ki] <= data[-1][ki]:
+                # unsorted rows are a wrong or merged log, not something to sort silently
+                what = "duplicate" if vals[ki] == data[-1][ki] else "decreasing"
+                raise InputError(f"{what} {self.key} {vals[ki]:g} (previous row: {data[-1][ki]:g}; "
+                                 "rows must be in increasing order)", file=self.path, line=n)
+            data.append(vals)
         a = np.asarray(data, float)
-        order = np.argsort(a[:, ki], kind="stable")
-        self._k = a[order, ki]
-        self._q = np.delete(a[order], ki, axis=1)
-        if np.any(np.diff(self._k) <= 0):
-            raise InputError(f"duplicate {self.key} values", file=self.path)
+        self._k = a[:, ki]
+        self._q = np.delete(a, ki, axis=1)
         self._frames = {int(round(k)): i for i, k in enumerate(self._k)} if self.key == "frame" else None
         dt = np.diff(self._k)
         self._tol = 0.5 * float(np.median(dt)) if len(dt) else 0.0
@@ -446,6 +502,7 @@ def load_mesh_model(path: str | Path, *, scale: float = 1.0):
     path = Path(path)
     if not path.exists():
         raise InputError("object mesh not found", file=path)
+    check_regular_file(path, "object mesh")
     try:
         mesh = trimesh.load_mesh(str(path), process=False)
     except Exception as e:  # trimesh raises many types for unreadable files
