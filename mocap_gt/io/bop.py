@@ -103,8 +103,11 @@ def mask_info(mask_full: np.ndarray | None, image_size: tuple[int, int], offset=
     vis = crop if mask_visib is None else mask_visib
     n_all = int(np.count_nonzero(mask_full))
     n_vis = int(np.count_nonzero(vis))
+    # BOP: px_count_valid = silhouette pixels in the image with valid depth; without a depth
+    # image every in-image pixel is valid (the truncated part outside the image is not)
+    n_valid = int(np.count_nonzero(crop))
     return {"bbox_obj": bbox(mask_full, ox, oy), "bbox_visib": bbox(vis), "px_count_all": n_all,
-            "px_count_valid": n_all, "px_count_visib": n_vis,
+            "px_count_valid": n_valid, "px_count_visib": n_vis,
             "visib_fract": float(n_vis / n_all) if n_all else 0.0}
 
 
@@ -257,6 +260,16 @@ def read_scene(scene_dir: Path) -> Scene:
                 poses[i] = T
     inf = {i: v[0] for i, v in _frames(info, info_p, list).items() if v}
     return Scene(scene_dir, K, poses, inf, quality, source)
+
+
+def write_camera_json(dataset: Path, K: np.ndarray, size: tuple[int, int]) -> Path:
+    """DATASET/camera.json as bop_toolkit's ``get_camera_params`` reads it (fx, fy, cx, cy,
+    width, height, depth_scale) from the output camera K (3, 3) [px] and size (width, height)."""
+    K = np.asarray(K, float)
+    data = {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": 1.0, "fx": float(K[0, 0]),
+            "fy": float(K[1, 1]), "height": int(size[1]), "width": int(size[0])}
+    save_json(Path(dataset) / "camera.json", data)
+    return Path(dataset) / "camera.json"
 
 
 def install_scene(tmp: Path, final: Path):

@@ -32,7 +32,7 @@ import numpy as np
 
 from ..core.camera import Camera
 from ..core.errors import ConfigError, InputError
-from .fileio import atomic_write, brief, load_yaml, show_path
+from .fileio import atomic_write, brief, load_yaml
 
 _TO_MODEL = {("pinhole", "radtan"): "pinhole-radtan", ("pinhole", "equidistant"): "pinhole-equi",
              ("pinhole", "none"): "pinhole", ("ds", "none"): "ds", ("eucm", "none"): "eucm",

@@ -36,13 +36,18 @@ def camera_for_video(camera, video_size: tuple[int, int], video: Path):
         raise InputError(e.message, file=video) from None
 
 
-def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: ProcessOptions) -> str:
-    """sha256 over everything that determines a scene's content."""
+def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: ProcessOptions,
+               model_files=()) -> str:
+    """sha256 over everything that determines a scene's content: the video, camera and rig
+    files, the options and ``model_files`` (the URDF and every mesh of the object: an edited
+    mesh changes the masks)."""
     h = hashlib.sha256()
     h.update(b"mocap-gt process v1\n")
     h.update(video_sha256.encode() + b"\n")
     h.update(sha256_file(Path(camera_path)).encode() + b"\n")
     h.update(sha256_file(Path(rig_path)).encode() + b"\n")
+    for p in model_files:   # none without masks: hashes of such runs are unchanged
+        h.update(b"model " + sha256_file(Path(p)).encode() + b"\n")
     d = options.to_dict()
     # options added later are hashed only when set, so manifests of earlier runs stay valid;
     # the joint-states CSV by its content (a different CSV at the same path reprocesses)

@@ -54,8 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.errors import ConfigError, InputError
-from ..io.fileio import atomic_write, brief, load_yaml, show_path
+from ..core.errors import ConfigError
+from ..io.fileio import atomic_write, brief, load_yaml
 from ..core.geometry import T_from_xyz_quat, T_to_xyz_quat, make_T, transform_points
 
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
