@@ -36,7 +36,7 @@ from scipy.spatial.transform import Rotation
 
 from ..core.errors import ConfigError, InputError
 from ..core.geometry import make_T
-from ..io.fileio import load_yaml
+from ..io.fileio import check_csv_header, load_yaml, open_text_input
 
 N_AXES = 6
 CART_COLS = ("x", "y", "z", "rx", "ry", "rz")
@@ -123,8 +123,11 @@ def read_yaml(path: Path):
 def read_csv_lines(path: Path) -> list[str]:
     """Non-empty, non-comment lines of a text CSV; InputError if it is not text."""
     try:
-        with open(path, newline="") as f:
-            return [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+        with open_text_input(path, "CSV file") as f:
+            lines = [ln for ln in f if ln.strip() and not ln.lstrip().startswith("#")]
+        if lines:
+            check_csv_header(next(csv.reader(lines[:1])), path)
+        return lines
     except UnicodeDecodeError:
         raise InputError("not a text (CSV) file", file=path) from None
     except OSError as e:

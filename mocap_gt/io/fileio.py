@@ -179,3 +179,23 @@ def load_yaml(path, what: str = "YAML file", *, max_bytes: int = YAML_MAX_BYTES,
                           line=None if mark is None else mark.line + 1) from None
     finally:
         loader.dispose()
+
+
+def check_csv_header(columns, path, line: int = 1) -> list[str]:
+    """The stripped header cells of a CSV; InputError when a column name appears twice (one of
+    them would be silently ignored)."""
+    from ..core.errors import InputError
+
+    cols = [str(c).strip() for c in columns]
+    dup = sorted({c for c in cols if cols.count(c) > 1})
+    if dup:
+        raise InputError(f"column(s) {', '.join(brief(c) for c in dup)} appear more than once in the header",
+                         file=path, line=line)
+    return cols
+
+
+def open_text_input(path, what: str = "CSV file"):
+    """Open a regular text input for reading (UTF-8, a byte-order mark dropped as spreadsheet
+    programs write one; newline='' for the csv module); InputError for FIFOs, devices, ..."""
+    check_regular_file(path, what)
+    return open(path, newline="", encoding="utf-8-sig")

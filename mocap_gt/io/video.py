@@ -16,7 +16,8 @@ import av
 import cv2
 import numpy as np
 
-from ..core.errors import VideoError
+from ..core.errors import InputError, VideoError
+from .fileio import check_regular_file
 
 VIDEO_EXTS = {".mp4", ".mov", ".avi", ".mkv", ".m4v", ".webm"}
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm"}
@@ -72,10 +73,19 @@ class VideoReader:
         if not self.path.exists():
             raise VideoError("video not found", file=self.path)
         try:
+            check_regular_file(self.path, "video")   # a FIFO would block av.open forever
+        except InputError as e:
+            raise VideoError(e.message, file=self.path) from None
+        try:
             self._container = av.open(str(self.path))
-            self._stream = self._container.streams.video[0]
-        except (av.error.FFmpegError, IndexError) as e:
+        except av.error.FFmpegError as e:
             raise VideoError(f"cannot open video ({e})", file=self.path) from None
+        if not self._container.streams.video:
+            kinds = sorted({s.type for s in self._container.streams})
+            self._container.close()
+            raise VideoError("file has no video stream"
+                             + (f" (only {', '.join(kinds)})" if kinds else ""), file=self.path)
+        self._stream = self._container.streams.video[0]
         s = self._stream
         rate = s.average_rate or s.guessed_rate or Fraction(30)
         cc = s.codec_context
@@ -154,6 +164,10 @@ def list_images(folder: Path) -> list[Path]:
 
 def read_image(path: Path, gray: bool = True) -> np.ndarray:
     """Read an image as uint8 (16-bit input scaled by >> 8)."""
+    try:
+        check_regular_file(path, "image")
+    except InputError as e:
+        raise VideoError(e.message, file=path) from None
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise VideoError("cannot read image", file=path)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from ..core.errors import InputError
+from ..io.fileio import check_regular_file
 from ..io.video import VIDEO_EXTS, is_video, sha256_file
 from .options import ProcessOptions
 
@@ -22,6 +23,7 @@ def list_videos(input_path: Path) -> list[Path]:
         return vids
     if not is_video(p):
         raise InputError(f"not a video file (expected {', '.join(sorted(VIDEO_EXTS))})", file=p)
+    check_regular_file(p, "video")   # a FIFO named f.mp4 would block the decoder forever
     return [p]
 
 

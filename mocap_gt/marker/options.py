@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass
 from ..core.errors import InputError
 
 IMAGE_FORMATS = ("png", "jpg")
+MAX_OUTPUT_SIDE = 8192   # --size: larger than any source video's side
+MAX_HAMMING = 3          # the AprilTag library decodes up to 3 corrected bits
 
 
 @dataclass(frozen=True)
@@ -36,8 +38,14 @@ class ProcessOptions:
         w, h = self.size
         if w <= 0 or h <= 0 or w % 2 or h % 2:
             raise InputError(f"--size must be two positive even numbers WxH, got {w}x{h}")
+        if max(w, h) > MAX_OUTPUT_SIDE:
+            # frames, masks and the rectification maps are held per frame in memory
+            raise InputError(f"--size {w}x{h} is too large (at most {MAX_OUTPUT_SIDE} px a side)")
         if self.stride < 1:
             raise InputError(f"--stride must be >= 1, got {self.stride}")
+        if not 0 <= self.max_hamming <= MAX_HAMMING:
+            raise InputError(f"--max-hamming must be 0..{MAX_HAMMING} corrected bits "
+                             f"(the AprilTag decoder's limit), got {self.max_hamming}")
         if self.fusion not in ("joint", "average"):
             raise InputError(f"--fusion must be joint or average, got {self.fusion!r}")
         if self.smooth not in ("none", "rts"):

@@ -61,6 +61,12 @@ from ..core.geometry import T_from_xyz_quat, T_to_xyz_quat, make_T, transform_po
 TAG_FAMILIES = ("tag36h11", "tag25h9", "tag16h5", "tagCircle21h7", "tagCircle49h12",
                 "tagStandard41h12", "tagStandard52h13", "tagCustom48h12")
 
+# number of codes of each family (AprilRobotics apriltag 3): valid ids are 0..n-1
+FAMILY_SIZES = {"tag36h11": 587, "tag25h9": 35, "tag16h5": 30, "tagCircle21h7": 38,
+                "tagCircle49h12": 65535, "tagStandard41h12": 2115, "tagStandard52h13": 48714,
+                "tagCustom48h12": 42211}
+MAX_TAG_SIZE_M = 10.0   # a tags: list without cube_edge: sizes above this are a unit mistake
+
 BUILTIN_URDFS = {"toybot": ("data", "toybot", "urdf", "toybot.urdf")}
 
 # face -> (tag x, tag y, tag z) in cube axes
@@ -390,8 +396,20 @@ def rig_from_dict(data, path: str | Path | None = None, *, strict: bool = True) 
         cube_edge = c.num(data["cube_edge"], "cube_edge", positive=True)
     ids = [t.id for t in tags]
     dup = sorted({i for i in ids if ids.count(i) > 1})
+    tags_key = "tags" if "tags" in data else "cube.faces"
     if dup:
-        raise c.err("tags" if "tags" in data else "cube.faces", f"duplicate tag ids {dup}")
+        raise c.err(tags_key, f"duplicate tag ids {dup}")
+    n_codes = FAMILY_SIZES[family]
+    for k, t in enumerate(tags):
+        if not 0 <= t.id < n_codes:
+            raise c.err(f"tags[{k}].id" if "tags" in data else tags_key,
+                        f"tag id {t.id} is not in {family} (ids 0..{n_codes - 1})")
+    if "tags" in data:   # the cube: shorthand checks its sizes itself
+        for k, t in enumerate(tags):
+            limit, what = ((cube_edge, f"the cube edge {cube_edge:g} m") if cube_edge is not None
+                           else (MAX_TAG_SIZE_M, "any printed tag"))
+            if t.size > limit:
+                raise c.err(f"tags[{k}].size", f"tag size {t.size:g} m is larger than {what}")
     obj = None if data.get("object") is None else _parse_object(c, data["object"], base)
     if data.get("mount") is None:
         if obj is not None:

@@ -23,6 +23,7 @@ import numpy as np
 from ..io import bop
 from ..core.errors import InputError
 from ..core.geometry import make_T, transform_points
+from ..io.fileio import check_csv_header, open_text_input
 
 THRESHOLDS = (0.1, 0.05, 0.04, 0.03)
 RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
@@ -91,10 +92,10 @@ def read_results_csv(path: Path) -> list[Prediction]:
 
 def _read_results_csv(path: Path) -> list[Prediction]:
     out = []
-    with open(path, newline="") as f:
+    with open_text_input(path, "results CSV") as f:
         rows = csv.reader(f)
         header = next(rows, None)
-        if header is None or tuple(h.strip() for h in header) != RESULTS_HEADER:
+        if header is None or tuple(check_csv_header(header, path)) != RESULTS_HEADER:
             raise InputError(f"header must be {','.join(RESULTS_HEADER)}, got {header}", file=path, line=1)
         for row in rows:
             line = rows.line_num

@@ -22,7 +22,7 @@ import numpy as np
 
 from ..io import bop
 from ..core.errors import InputError
-from ..io.fileio import atomic_write
+from ..io.fileio import atomic_write, check_csv_header, open_text_input
 from ..core.geometry import transform_points
 
 BANDS_M = ((0.0, 2.0), (2.0, 4.0), (4.0, 6.0))
@@ -126,9 +126,9 @@ def read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
 
 def _read_csv(path: Path, rig, labels: Labels) -> list[Measurement]:
     out = []
-    with open(path, newline="") as f:
+    with open_text_input(path, "laser CSV") as f:
         reader = csv.reader(f)
-        cols = [c.strip() for c in next(reader, [])]
+        cols = check_csv_header(next(reader, []), path)
         if "distance_m" not in cols or "target" not in cols or ("frame" in cols) == ("time_s" in cols):
             raise InputError(f"header must have distance_m, target and one of frame / time_s; got {cols}",
                              file=path, line=1)
@@ -196,6 +196,10 @@ def _stats(err_mm: np.ndarray) -> dict:
 
 def verify(measurements: list[Measurement], labels: Labels, rig, offset=(0.0, 0.0, 0.0)) -> dict:
     """Report dict: overall and per-band stats (bands by measured distance), rows, unlabelled."""
+    offset = np.asarray(offset, float).reshape(-1)
+    if offset.size != 3 or not np.all(np.isfinite(offset)):
+        raise InputError(f"laser offset must be three finite numbers [m], got {offset.tolist()}",
+                         key="--laser-offset")
     rows, unlabelled = [], []
     for m in measurements:
         T = labels.poses.get(m.frame)

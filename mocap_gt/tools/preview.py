@@ -7,6 +7,8 @@ border and the gate reason. Projection with the scene's cam_K (the frames are di
 """
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,8 +131,8 @@ def render_preview(scene_dir: Path, out: Path, *, fps: float | None = None,
     if fps is None:
         stride = int(scene.source.get("options", {}).get("stride", 1) or 1)
         fps = float(scene.source.get("fps", 30.0)) / stride
-    if fps <= 0:
-        raise InputError(f"--fps must be > 0, got {fps}")
+    if not (math.isfinite(fps) and 0 < fps <= 1000):
+        raise InputError(f"--fps must be a frame rate in (0, 1000] frames/s, got {fps}")
     n_lab = n_mask = 0
     writer = None
     try:

@@ -14,12 +14,13 @@ from pathlib import Path
 
 def _vec3(text: str):
     import argparse
+    import math
     try:
         v = [float(x) for x in text.split(",")]
     except ValueError:
         v = []
-    if len(v) != 3:
-        raise argparse.ArgumentTypeError(f"expected x,y,z in metres, got {text!r}")
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise argparse.ArgumentTypeError(f"expected x,y,z: three finite numbers in metres, got {text!r}")
     return tuple(v)
 
 
