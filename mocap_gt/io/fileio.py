@@ -199,3 +199,19 @@ def open_text_input(path, what: str = "CSV file"):
     programs write one; newline='' for the csv module); InputError for FIFOs, devices, ..."""
     check_regular_file(path, what)
     return open(path, newline="", encoding="utf-8-sig")
+
+
+def pid_alive(pid: int) -> bool:
+    """True when a process with this pid exists (signal 0 probes without signalling): the
+    owner test of lock files and temporary folders named after their process."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # exists, owned by another user
+        return True
+    except OSError:
+        return False
+    return True

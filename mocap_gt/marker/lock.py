@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 from ..core.errors import InputError
+from ..io.fileio import pid_alive
 
 try:
     import fcntl
@@ -20,21 +21,6 @@ except ImportError:  # Windows
     fcntl = None
 
 LOCK_NAME = ".mocap-gt.lock"
-
-
-def pid_alive(pid: int) -> bool:
-    """True when a process with this pid exists (signal 0 probes without signalling)."""
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:   # exists, owned by another user
-        return True
-    except OSError:
-        return False
-    return True
 
 
 def _read_pid(path: Path) -> int | None:

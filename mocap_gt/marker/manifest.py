@@ -18,7 +18,8 @@ from pathlib import Path
 
 from ..core.errors import InputError
 from ..io.bop import load_json, save_json
-from .lock import LOCK_NAME, pid_alive
+from ..io.fileio import pid_alive
+from .lock import LOCK_NAME
 from .options import VideoResult
 
 MANIFEST = "manifest.json"

@@ -323,14 +323,63 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
 
 
 def copy_dataset_files(dataset: Path, out: Path):
-    """Copy what is not per scene (models/, root JSON/TXT files) from a dataset to a blurred copy."""
+    """Copy what is not per scene (models/, camera.json, other root JSON/TXT files) from a
+    dataset to a blurred copy. Call after the scenes are written: target lists
+    (``*_targets.json``, ``<name>.txt`` of ``split/scene/im_id`` lines) keep only the frames the
+    copy holds; the manifest (the source's resume bookkeeping) is not copied."""
     dataset, out = Path(dataset), Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if (dataset / "models").is_dir() and not (out / "models").exists():
         shutil.copytree(dataset / "models", out / "models")
-    for p in dataset.iterdir():
-        if p.is_file() and p.suffix in (".json", ".txt") and not (out / p.name).exists():
-            shutil.copy2(p, out / p.name)
+    have = _frames_of(out)
+    for p in sorted(dataset.iterdir()):
+        if not p.is_file() or p.suffix not in (".json", ".txt") or p.name == "manifest.json":
+            continue
+        if (out / p.name).exists():
+            continue
+        if p.name.endswith("_targets.json"):
+            targets = bop.load_json(p, keys_to_int=False)
+            if isinstance(targets, list):
+                bop.save_json(out / p.name, [t for t in targets if isinstance(t, dict) and _target_key(t) in have])
+                continue
+        if p.suffix == ".txt" and _is_frame_list(p):
+            keep = [ln for ln in p.read_text().splitlines() if _line_key(ln) in have]
+            with atomic_write(out / p.name) as f:
+                f.write("".join(ln + "\n" for ln in keep))
+            continue
+        shutil.copy2(p, out / p.name)
+
+
+def _frames_of(dataset: Path) -> set:
+    """{(split, scene_id, im_id)} of every scene of a dataset (scene_camera.json keys)."""
+    out = set()
+    for sd in bop.list_scenes(dataset):
+        cam = bop.load_json(sd / "scene_camera.json")
+        if sd.name.isdigit() and isinstance(cam, dict):
+            out |= {(sd.parent.name, int(sd.name), int(i)) for i in cam}
+    return out
+
+
+def _target_key(t: dict):
+    try:
+        return (str(t.get("split", "train")), int(t["scene_id"]), int(t["im_id"]))
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def _line_key(line: str):
+    parts = line.strip().split("/")
+    if len(parts) != 3 or not parts[1].isdigit() or not parts[2].isdigit():
+        return None
+    return (parts[0], int(parts[1]), int(parts[2]))
+
+
+def _is_frame_list(p: Path) -> bool:
+    try:
+        lines = [ln for ln in p.read_text().splitlines() if ln.strip()]
+    except (OSError, UnicodeDecodeError):
+        return False
+    return bool(lines) and all(_line_key(ln) is not None for ln in lines)
 
 
 def write_dataset_report(path: Path, rig_path, method: str, margin_px: int, reports: list[dict]) -> dict:

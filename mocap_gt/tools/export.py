@@ -17,7 +17,9 @@ Output is built in a temporary sibling folder and renamed when complete.
 """
 from __future__ import annotations
 
+import errno
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -28,7 +30,8 @@ import cv2
 import numpy as np
 
 from ..io import bop
-from ..core.errors import InputError
+from ..core.errors import InputError, ProcessingError
+from ..io.fileio import pid_alive
 from ..io.png import write_png
 
 FORMATS = ("linemod", "pvnet", "coco")
@@ -150,6 +153,9 @@ def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
     return pts, faces, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
 
 
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EFBIG, errno.EIO}
+
+
 class _Staging:
     """Build output in a temporary sibling folder; rename over ``out`` only when complete.
 
@@ -167,8 +173,20 @@ class _Staging:
         if self.out.exists() and any(self.out.iterdir()) and not overwrite:
             raise InputError("output folder exists and is not empty (use --overwrite)", file=self.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.dir = Path(tempfile.mkdtemp(dir=self.out.parent, prefix="." + self.out.name + ".tmp"))
+        self._remove_leftovers()
+        self.dir = Path(tempfile.mkdtemp(dir=self.out.parent,
+                                         prefix=f".{self.out.name}.tmp-{os.getpid()}-"))
         os.chmod(self.dir, 0o755)  # mkdtemp creates 0700; the renamed output keeps the mode
+
+    def _remove_leftovers(self):
+        """Staging folders of an export that was killed (their pid is gone), and the
+        ``.<out>.old`` of a commit that was cut short; only these exact name patterns."""
+        pat = re.compile(r"^\." + re.escape(self.out.name) + r"\.tmp-(\d+)-[A-Za-z0-9_]+$")
+        for p in self.out.parent.iterdir():
+            m = pat.match(p.name)
+            if m and p.is_dir() and not p.is_symlink() and int(m.group(1)) != os.getpid() \
+                    and not pid_alive(int(m.group(1))):
+                shutil.rmtree(p, ignore_errors=True)
 
     def commit(self):
         old = None
@@ -191,11 +209,20 @@ class _Staging:
         if exc_type is None:
             try:
                 self.commit()
-            except BaseException:
+            except BaseException as e:
                 self.abort()
+                self._name_output(e)
                 raise
         else:
             self.abort()
+            self._name_output(exc)
+
+    def _name_output(self, exc):
+        """A write error (full disk, read-only) names the output folder, not the input file
+        being copied."""
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
+            raise ProcessingError(f"cannot write the export ({exc.strerror}); nothing was written",
+                                  file=self.out) from None
 
 
 def _yaml_dump(path: Path, data):
