@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.bop import list_scenes, load_json, read_scene
-from ..core.errors import ProcessingError
+from ..core.errors import InputError, ProcessingError
 from ..core.geometry import pose_error
 
 
@@ -120,11 +120,21 @@ def _write_predictions(dataset: Path, path: Path, rng, t_sigma_mm=15.0, r_sigma_
                             " ".join(f"{v:.4f}" for v in t), -1])
 
 
+DEMO_MARK = ".mocap-gt-demo"
+
+
 def run_demo(args) -> int:
     out = Path(args.out).resolve()
     if out.exists() and not args.keep:
+        if not out.is_dir():
+            raise InputError("output exists and is not a folder", file=out, key="--out")
+        if any(out.iterdir()) and not (out / DEMO_MARK).is_file():
+            # only a folder an earlier demo made is emptied: never a user's folder
+            raise InputError(f"output folder is not empty and was not made by mocap-gt demo (no "
+                             f"{DEMO_MARK}): choose a new or empty folder", file=out, key="--out")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / DEMO_MARK).write_text("made by mocap-gt demo: the next demo run into this folder empties it\n")
     run = DemoRun(out)
     rng = np.random.default_rng(args.seed)
     res = args.resolution

@@ -16,6 +16,9 @@ Example:
 """
 from __future__ import annotations
 
+import contextlib
+from pathlib import Path
+
 import argparse
 import sys
 
@@ -56,6 +59,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+@contextlib.contextmanager
+def _naming(path: Path, written: Path | None):
+    """A write error (full disk, read-only folder) as one line naming the output being written
+    and what was already written before it."""
+    from ...core.errors import ProcessingError
+
+    try:
+        yield
+    except OSError as e:
+        done = f"; {written} was written" if written is not None else ""
+        raise ProcessingError(f"cannot write ({e.strerror or e}){done}", file=e.filename or path) from None
+
+
 def run(args) -> int:
     from ...calib.calibrate import CalibrationOptions, calibrate_recording
     from ...calib.report import results_path_for, summary_lines, write_report, write_results_txt
@@ -76,13 +92,16 @@ def run(args) -> int:
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
                               max_auto_frames=args.auto_frames)
-    out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
-    txt = write_results_txt(results_path_for(out), res, target, args.rostopic)
+    with _naming(Path(args.out), None):
+        out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
+    with _naming(results_path_for(out), out):
+        txt = write_results_txt(results_path_for(out), res, target, args.rostopic)
     for line in summary_lines(res):
         print(line)
     print(f"wrote {out} and {txt}")
     if args.report:
-        files = write_report(args.report, res, target)
+        with _naming(Path(args.report), out):
+            files = write_report(args.report, res, target)
         print(f"wrote report: {len(files)} files in {args.report}")
     damage = res.stats.get("damage")
     if damage:
