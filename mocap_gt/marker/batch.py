@@ -8,12 +8,10 @@ and is reported as failed.
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
-import queue
+import re
 import shutil
-import threading
-from concurrent.futures import ProcessPoolExecutor, as_completed
+import socket
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -28,10 +26,17 @@ from ..io.video import VideoReader, sha256_file
 from ..robot.model import load_rig_model, write_bop_models
 from .inputs import camera_for_video, input_hash, list_videos
 from .manifest import Manifest, scene_path
+from .executor import ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video
 from .rig import load_rig
+
+# per-task memory declared to Ray (measured peak RSS, see docs/decisions/executors.md)
+_BASE_MEMORY = 600e6        # bytes
+_FRAMES_IN_FLIGHT = 24      # full-resolution BGR frames
+_HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())
+
 
 @dataclass(frozen=True)
 class _Task:
@@ -46,16 +51,26 @@ class _Task:
 
 
 def _tmp_dir(dataset: Path, scene: str) -> Path:
+    """The scene's temporary folder for this process: ``.tmp-<scene id>-<host>-<pid>`` (unique
+    across the nodes of a cluster)."""
     split, sid = scene.split("/")
-    return Path(dataset) / split / f".tmp-{sid}-{os.getpid()}"
+    return Path(dataset) / split / f".tmp-{sid}-{_HOST}-{os.getpid()}"
+
+
+def _remove_tmp_dirs(dataset: Path, scene: str):
+    """Every temporary folder of ``scene`` (left by an attempt whose worker died)."""
+    split, sid = scene.split("/")
+    for p in (Path(dataset) / split).glob(f".tmp-{sid}-*"):
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     """Process one video into a temporary folder and move it into place; errors -> result."""
     dataset = Path(task.dataset)
     tmp = _tmp_dir(dataset, task.scene)
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    # the driver hands a scene to one task at a time: any temporary folder of it is a
+    # dead earlier attempt's (a worker killed, then retried)
+    _remove_tmp_dirs(dataset, task.scene)
     try:
         camera = load_camera(Path(task.camera_file))
         rig = load_rig(Path(task.rig_file))
@@ -73,33 +88,16 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     return res
 
 
-# progress from worker processes: (kind, task index, n) on a multiprocessing queue
-_progress_q = None
+def _video_task(task: _Task, report) -> VideoResult:
+    """The executor task of one video (``report(kind, n)``: see :mod:`.executor`)."""
+    return _run_task(task, on_frames=lambda n: report("frames", n),
+                     on_start=lambda n: report("start", n))
 
 
-def _init_worker(q):
-    global _progress_q
-    _progress_q = q
-
-
-def _run_task_in_worker(i: int, task: _Task) -> dict:
-    q = _progress_q
-    pending = [0]
-
-    def on_frames(n):
-        pending[0] += n
-        if pending[0] >= 10 and q is not None:
-            q.put(("frames", i, pending[0]))
-            pending[0] = 0
-
-    def on_start(n):
-        if q is not None:
-            q.put(("start", i, n))
-
-    res = _run_task(task, on_frames, on_start)
-    if q is not None and pending[0]:
-        q.put(("frames", i, pending[0]))
-    return res.to_dict()
+def _memory_estimate(width: int, height: int) -> int:
+    """RAM one video's task needs [bytes]: a base plus the full-resolution frames in flight
+    (decoder and writer queues, detection, rectification); declared to Ray."""
+    return int(_BASE_MEMORY + _FRAMES_IN_FLIGHT * width * height * 3)
 
 
 class _Progress:
@@ -113,6 +111,9 @@ class _Progress:
         self.bars: dict[int, object] = {}
 
     def start(self, i: int, name: str, n: int):
+        if i in self.bars:   # a retried task starts again: its earlier frames do not count
+            self.overall.update(-self.bars[i].n)
+            self.end(i)
         self.bars[i] = self.tqdm(total=n or None, desc=name, unit="frame", leave=False,
                                  position=1 + len(self.bars) % 8, disable=not self.enabled,
                                  dynamic_ncols=True)
@@ -135,8 +136,13 @@ class _Progress:
 
 def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset: Path,
                    options: ProcessOptions = ProcessOptions(), *, jobs: int = 1,
-                   progress: bool = True, log: Callable[[str], None] | None = None) -> list[VideoResult]:
+                   executor: ExecutorConfig | None = None, progress: bool = True,
+                   log: Callable[[str], None] | None = None) -> list[VideoResult]:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
+
+    executor: where the videos run (default: ``ExecutorConfig(jobs=jobs)``, i.e. in this
+    process, or in ``jobs`` worker processes); the workers write the scenes, this process
+    (the driver) alone writes ``manifest.json`` and ``models/``.
 
     Checks all inputs before any work starts: InputError for a missing input/camera/rig, a bad
     rig, or a video whose aspect ratio differs from the calibration. Videos that cannot be
@@ -148,8 +154,7 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     camera_file, rig_file, dataset = Path(camera_file), Path(rig_file), Path(dataset)
     camera = load_camera(camera_file)
     rig = load_rig(rig_file)
-    if jobs < 1:
-        raise InputError(f"--jobs must be >= 1, got {jobs}")
+    cfg = executor if executor is not None else ExecutorConfig(jobs=jobs)  # checked when made
     if dataset.exists() and not dataset.is_dir():
         raise InputError("output exists and is not a folder", file=dataset)
     js = None
@@ -164,12 +169,14 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
 
     # every video's resolution against the calibration, before any work
     sizes: dict[int, int] = {}
+    memory: dict[int, int] = {}
     open_errors: dict[int, str] = {}
     for i, v in enumerate(videos):
         try:
             with VideoReader(v) as r:
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
+                memory[i] = _memory_estimate(r.info.width, r.info.height)
                 if js is not None and js.key == "frame":
                     for k in range(0, r.info.n_frames, options.stride):
                         js(frame=k)   # InputError naming the CSV and the first frame without a row
@@ -203,60 +210,44 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                          options, sha, ih)
 
     prog = _Progress(progress, sum(sizes.get(i, 0) for i in tasks))
+
+    def on_progress(i, kind, n):
+        if kind == "start":
+            prog.start(i, Path(tasks[i].video).name, n)
+        else:
+            prog.frames(i, n)
+
+    cpus = cfg.ray_cpus or 1.0
+    resources = {i: TaskResources(cpus, int(cfg.ray_memory_gb * 1e9) if cfg.ray_memory_gb
+                                  else memory.get(i)) for i in tasks}
     try:
-        if jobs == 1 or len(tasks) <= 1:
-            for i, task in tasks.items():
-                name = Path(task.video).name
-                res = _run_task(task, on_frames=lambda n, i=i: prog.frames(i, n),
-                                on_start=lambda n, i=i, name=name: prog.start(i, name, n))
+        with _executor_for(cfg, tasks, dataset, camera_file, rig_file, options) as ex:
+            for i, res in ex.map(_video_task, tasks, on_progress, resources):
+                if isinstance(res, TaskLost):
+                    _remove_tmp_dirs(dataset, tasks[i].scene)
+                    res = VideoResult(video=tasks[i].video, scene=tasks[i].scene,
+                                      error=f"its worker died on each of {1 + cfg.max_retries} "
+                                            f"attempts ({res.reason})")
                 prog.end(i)
                 results[i] = res
                 if res.error is None:
-                    manifest.add(task.scene, task.input_hash, res)
+                    manifest.add(tasks[i].scene, tasks[i].input_hash, res)
                 if log:
                     log(_one_line(res))
-        else:
-            _run_parallel(tasks, jobs, prog, results, manifest, log)
     finally:
         prog.close()
     return [results[i] for i in range(len(videos))]
 
 
-def _run_parallel(tasks, jobs, prog, results, manifest, log):
-    ctx = mp.get_context("spawn")  # no fork of a process with decoder/writer threads
-    with ctx.Manager() as mgr:
-        q = mgr.Queue()
-        stop = threading.Event()
-
-        def pump():
-            while not stop.is_set() or not q.empty():
-                try:
-                    kind, i, n = q.get(timeout=0.1)
-                except queue.Empty:
-                    continue
-                if kind == "start":
-                    prog.start(i, Path(tasks[i].video).name, n)
-                else:
-                    prog.frames(i, n)
-
-        th = threading.Thread(target=pump, daemon=True)
-        th.start()
-        try:
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                                     initargs=(q,)) as ex:
-                futs = {ex.submit(_run_task_in_worker, i, t): i for i, t in tasks.items()}
-                for f in as_completed(futs):
-                    i = futs[f]
-                    res = VideoResult.from_dict(f.result())
-                    prog.end(i)
-                    results[i] = res
-                    if res.error is None:
-                        manifest.add(tasks[i].scene, tasks[i].input_hash, res)
-                    if log:
-                        log(_one_line(res))
-        finally:
-            stop.set()
-            th.join()
+def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: Path,
+                  rig_file: Path, options: ProcessOptions):
+    """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here."""
+    if not tasks or (cfg.name != "ray" and len(tasks) == 1):
+        return LocalExecutor()
+    shared = [dataset, camera_file, rig_file] + [Path(t.video) for t in tasks.values()]
+    if options.joint_states:
+        shared.append(Path(options.joint_states))
+    return make_executor(cfg, tuple(shared))
 
 
 def _write_models_once(rig, dataset: Path, options: ProcessOptions, log):
