@@ -217,9 +217,7 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
         else:
             prog.frames(i, n)
 
-    cpus = cfg.ray_cpus or 1.0
-    resources = {i: TaskResources(cpus, int(cfg.ray_memory_gb * 1e9) if cfg.ray_memory_gb
-                                  else memory.get(i)) for i in tasks}
+    resources = {i: TaskResources(memory=memory.get(i)) for i in tasks}
     try:
         with _executor_for(cfg, tasks, dataset, camera_file, rig_file, options) as ex:
             for i, res in ex.map(_video_task, tasks, on_progress, resources):
@@ -244,10 +242,10 @@ def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: 
     """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here."""
     if not tasks or (cfg.name != "ray" and len(tasks) == 1):
         return LocalExecutor()
-    shared = [dataset, camera_file, rig_file] + [Path(t.video) for t in tasks.values()]
+    inputs = [camera_file, rig_file] + [Path(t.video) for t in tasks.values()]
     if options.joint_states:
-        shared.append(Path(options.joint_states))
-    return make_executor(cfg, tuple(shared))
+        inputs.append(Path(options.joint_states))
+    return make_executor(cfg, dataset, tuple(inputs))
 
 
 def _write_models_once(rig, dataset: Path, options: ProcessOptions, log):

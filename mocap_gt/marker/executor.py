@@ -201,9 +201,10 @@ class ExecutorConfig:
 _NO_RAY = '--executor ray needs Ray, which is not installed: pip install "mocap-gt[ray]"'
 
 
-def make_executor(cfg: ExecutorConfig, shared_paths: tuple = ()) -> Executor:
-    """The executor of ``cfg``. shared_paths: the output folder, then the files every Ray
-    worker must see (checked on each node of a cluster of several machines)."""
+def make_executor(cfg: ExecutorConfig, out_dir=None, inputs: tuple = ()) -> Executor:
+    """The executor of ``cfg``. With Ray on several machines, every node must see the folder
+    ``out_dir`` the workers write into (None: they write nothing) and the ``inputs`` paths
+    (checked by a probe task per node)."""
     if cfg.name == "local":
         return LocalExecutor()
     if cfg.name == "processes":
@@ -214,4 +215,4 @@ def make_executor(cfg: ExecutorConfig, shared_paths: tuple = ()) -> Executor:
         if (e.name or "").split(".")[0] != "ray":
             raise
         raise InputError(_NO_RAY) from None
-    return executor_ray.RayExecutor(cfg, shared_paths)
+    return executor_ray.RayExecutor(cfg, out_dir, inputs)

@@ -50,10 +50,11 @@ def _run_remote(fn, key, item, q):
 
 def probe_paths(marker: str, token: str, paths: list[str]) -> list[str]:
     """On one node: what is wrong with the shared paths (empty: nothing). ``marker`` is a file
-    the driver wrote into the output folder holding ``token``; ``paths`` must exist."""
+    the driver wrote into the output folder holding ``token`` (None: no output folder);
+    ``paths`` must exist."""
     problems = []
     try:
-        seen = Path(marker).read_text()
+        seen = Path(marker).read_text() if marker else token
     except OSError:
         seen = None
     if seen != token:
@@ -72,10 +73,10 @@ def _cluster_nodes() -> list[dict]:
     return [n for n in ray.nodes() if n.get("Alive") and n.get("Resources", {}).get("CPU", 0) > 0]
 
 
-def check_shared_storage(out_dir: Path, paths=(), *, force: bool = False):
+def check_shared_storage(out_dir: Path | None, paths=(), *, force: bool = False):
     """InputError unless every CPU node of the cluster sees ``out_dir`` (the driver's folder,
-    by a marker file written here) and ``paths``, and runs this mocap-gt version. Nodes are
-    probed when some node is not the driver's (always with ``force``)."""
+    by a marker file written here; None: not checked) and ``paths``, and runs this mocap-gt
+    version. Nodes are probed when some node is not the driver's (always with ``force``)."""
     nodes = _cluster_nodes()
     try:
         here = ray.get_runtime_context().get_node_id()
@@ -83,21 +84,24 @@ def check_shared_storage(out_dir: Path, paths=(), *, force: bool = False):
         here = None
     if not force and all(n["NodeID"] == here for n in nodes):
         return
-    out_dir = Path(out_dir).absolute()
-    out_dir.mkdir(parents=True, exist_ok=True)
     token = uuid.uuid4().hex
-    marker = out_dir / f".mocap-gt-probe-{token}"
-    marker.write_text(token)
+    marker = None
+    if out_dir is not None:
+        out_dir = Path(out_dir).absolute()
+        out_dir.mkdir(parents=True, exist_ok=True)
+        marker = out_dir / f".mocap-gt-probe-{token}"
+        marker.write_text(token)
     try:
         refs = [_probe_remote.options(scheduling_strategy=NodeAffinitySchedulingStrategy(
-                    n["NodeID"], soft=False)).remote(str(marker), token, [str(Path(p).absolute()) for p in paths])
+                    n["NodeID"], soft=False)).remote(marker and str(marker), token, [str(Path(p).absolute()) for p in paths])
                 for n in nodes]
         try:
             answers = ray.get(refs, timeout=_PROBE_TIMEOUT_S)
         except ray.exceptions.GetTimeoutError:
             raise InputError(f"a Ray node did not run a probe task within {_PROBE_TIMEOUT_S} s") from None
     finally:
-        marker.unlink(missing_ok=True)
+        if marker is not None:
+            marker.unlink(missing_ok=True)
     for n, (host, version, problems) in zip(nodes, answers):
         where = f"Ray node {host} ({n.get('NodeManagerAddress')})"
         if version != __version__:
@@ -119,7 +123,7 @@ class RayExecutor(Executor):
 
     name = "ray"
 
-    def __init__(self, cfg: ExecutorConfig, shared_paths: tuple = ()):
+    def __init__(self, cfg: ExecutorConfig, out_dir=None, inputs: tuple = ()):
         self.cfg = cfg
         self._owns = not ray.is_initialized()
         if self._owns:
@@ -131,11 +135,17 @@ class RayExecutor(Executor):
                 raise InputError(f"cannot start or join {where}: {e}") from None
         self._pending: dict = {}
         try:
-            if shared_paths:
-                check_shared_storage(Path(shared_paths[0]), shared_paths[1:])
+            check_shared_storage(out_dir, inputs)
         except BaseException:
             self.close()
             raise
+
+    def _declared(self, r: TaskResources | None) -> TaskResources:
+        """A task's resources: --ray-cpus / --ray-memory when given win over the estimate."""
+        r = r or TaskResources()
+        cpus = self.cfg.ray_cpus if self.cfg.ray_cpus is not None else r.cpus
+        mem = int(self.cfg.ray_memory_gb * 1e9) if self.cfg.ray_memory_gb is not None else r.memory
+        return TaskResources(cpus, mem)
 
     def _check_fits(self, r: TaskResources):
         nodes = _cluster_nodes()
@@ -148,14 +158,13 @@ class RayExecutor(Executor):
                              f"much (largest: {mem / 1e9:.1f} GB): set --ray-memory")
 
     def map(self, fn, items, on_progress=None, resources=None):
-        resources = resources or {}
-        default = TaskResources(cpus=self.cfg.ray_cpus or 1.0)
-        for r in {resources.get(k, default) for k in items}:
+        resources = {k: self._declared((resources or {}).get(k)) for k in items}
+        for r in set(resources.values()):
             self._check_fits(r)
         q = Queue(actor_options={"num_cpus": 0})
         try:
             for key, item in items.items():
-                r = resources.get(key, default)
+                r = resources[key]
                 opts = {"num_cpus": r.cpus, "max_retries": self.cfg.max_retries,
                         "retry_exceptions": False}
                 if r.memory:

@@ -31,10 +31,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core import geometry as geo
 from ..core.errors import CalibrationError
 from ..core.pnp import joint_pnp
+from .executor import LocalExecutor, TaskLost
 
 
 @dataclass(frozen=True)
@@ -308,26 +310,48 @@ def _align_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.n
     return geo.T_from_rvec(x[:3], x[3:])
 
 
-def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int = 0,
-                     progress: bool = False) -> list:
-    """Tag detections of every ``stride``-th frame of each video: list (per frame) of lists of
-    ``detect.TagDetection``. The camera is scaled to each video's resolution (same aspect
-    ratio) as ``Camera.scaled`` allows."""
-    from ..tags.detect import TagDetector
+def _detect_task(item, report) -> tuple[list, str | None]:
+    """Executor task: the detections of one video (``item``: path, camera, rig, stride,
+    max_hamming) per frame, and its damage (None: decoded to the end)."""
     from ..io.video import VideoReader
+    from ..tags.detect import TagDetector
 
+    path, camera, rig, stride, max_hamming = item
     out = []
-    for path in videos:
-        with VideoReader(path) as vr:
-            cam = camera.scaled((vr.info.width, vr.info.height))   # itself at its resolution
-            det = TagDetector(cam, rig, max_hamming=max_hamming)
-            it = vr.frames(gray=True, stride=stride)
-            if progress:
-                from tqdm import tqdm
-                it = tqdm(it, desc=str(path), unit="frame",
-                          total=(vr.info.n_frames // max(stride, 1)) or None)
-            for fr in it:
-                out.append(det.detect(fr.image))
-            if vr.damage:
-                warnings.warn(f"{path}: {vr.damage}", RuntimeWarning, stacklevel=2)
+    with VideoReader(path) as vr:
+        cam = camera.scaled((vr.info.width, vr.info.height))   # itself at its resolution
+        det = TagDetector(cam, rig, max_hamming=max_hamming)
+        report("start", (vr.info.n_frames // max(stride, 1)) or 0)
+        for fr in vr.frames(gray=True, stride=stride):
+            out.append(det.detect(fr.image))
+            report("frames", 1)
+        return out, vr.damage
+
+
+def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int = 0,
+                     progress: bool = False, executor=None) -> list:
+    """Tag detections of every ``stride``-th frame of each video: list (per frame, videos in
+    order) of lists of ``detect.TagDetection``. The camera is scaled to each video's resolution
+    (same aspect ratio) as ``Camera.scaled`` allows. executor: a ``marker.executor.Executor``
+    running one task per video (default: one after the other in this process)."""
+    items = {k: (str(v), camera, rig, stride, max_hamming) for k, v in enumerate(videos)}
+    bar = tqdm(desc="detecting tags", unit="frame", disable=not progress, dynamic_ncols=True)
+    done = {}
+
+    def on_progress(key, kind, n):
+        if kind == "frames":
+            bar.update(n)
+
+    with bar:
+        for k, res in (executor or LocalExecutor()).map(_detect_task, items, on_progress):
+            if isinstance(res, TaskLost):
+                raise CalibrationError(f"{videos[k]}: tag detection failed: its worker died "
+                                       f"({res.reason})")
+            done[k] = res
+    out = []
+    for k, path in enumerate(videos):
+        frames, damage = done[k]
+        if damage:
+            warnings.warn(f"{path}: {damage}", RuntimeWarning, stacklevel=2)
+        out += frames
     return out

@@ -6,10 +6,11 @@ full-resolution grey image, fused pose of the rig's object in the camera, output
 into a distortion-free pinhole camera of --size. Poses in scene_gt.json are in millimetres
 (BOP); everything else in metres, radians and pixels (OpenCV pixel centres).
 
-A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Videos run
-in this process, in --jobs worker processes, or as Ray tasks on a cluster (--executor ray; the
-workers write the scenes into DATASET, so on several machines it must be a shared folder). Exit code 4
+A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Exit code 4
 when a video failed or was damaged (its frames before the damage are kept), 2 for bad input.
+Videos run in this process, in --jobs worker processes, or as Ray tasks on a cluster
+(--executor ray: the workers read the inputs and write the scenes into DATASET themselves, so
+with several machines all of them must be on a filesystem every node sees at the same path).
 
 example:
   mocap-gt process videos/ --camera calib/gopro.yaml --rig rigs/anymal_c_cube.yaml --out dataset
@@ -19,6 +20,8 @@ example:
 from __future__ import annotations
 
 import argparse
+
+from .executor_args import add_executor_arguments, executor_config
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -40,8 +43,6 @@ def add_arguments(p: argparse.ArgumentParser):
                    help="output image size [px], even numbers (default: 640x480)")
     p.add_argument("--stride", type=int, default=1, metavar="N",
                    help="label every N-th frame (default: 1 = every frame)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="videos processed in parallel, one process each (default: 1)")
     add_executor_arguments(p)
     p.add_argument("--fusion", choices=("joint", "average"), default="joint",
                    help="joint: one PnP over all tag corners (default); average: per-tag poses "
@@ -69,40 +70,6 @@ def add_arguments(p: argparse.ArgumentParser):
                         "stays the object frame's. One video as INPUT (default: none = masks of "
                         "the rig's object links only)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def add_executor_arguments(p: argparse.ArgumentParser, what: str = "video"):
-    """--executor and the Ray options (shared with `rig calibrate`)."""
-    g = p.add_argument_group("where the work runs")
-    g.add_argument("--executor", choices=("local", "processes", "ray"), default=None,
-                   help=f"local: one {what} after the other in this process; processes: --jobs "
-                        f"worker processes on this machine (the default when --jobs > 1); ray: one "
-                        f"Ray task per {what} on a Ray cluster (pip install \"mocap-gt[ray]\"). "
-                        "On a cluster of several machines the inputs and the output must be on "
-                        "storage every node sees at the same path (a shared filesystem, e.g. NFS); "
-                        "the run is refused when a node cannot see them")
-    g.add_argument("--ray-address", metavar="ADDR", default=None,
-                   help="Ray cluster to join, e.g. 10.0.0.5:6379 or ray://head:10001 (default: "
-                        "$RAY_ADDRESS, else a cluster started on this machine with `ray start`, "
-                        "else a local Ray sized to this machine)")
-    g.add_argument("--ray-cpus", type=float, default=None, metavar="N",
-                   help=f"CPUs declared per Ray task (default: 1; a {what} keeps ~2 cores busy "
-                        "with its decoder and writer threads)")
-    g.add_argument("--ray-memory", type=float, default=None, metavar="GB",
-                   help=f"memory declared per Ray task [GB] (default: estimated from the {what}'s "
-                        "resolution, ~1.2 GB at 3840x2160)")
-    g.add_argument("--ray-max-retries", type=int, default=2, metavar="N",
-                   help=f"a Ray task whose worker or node died is retried up to N times, then the "
-                        f"{what} is reported as failed (default: 2)")
-
-
-def executor_config(args):
-    """The ExecutorConfig of the parsed --executor / --jobs / --ray-* arguments."""
-    from ...marker.executor import ExecutorConfig
-
-    return ExecutorConfig(executor=args.executor, jobs=getattr(args, "jobs", 1),
-                          ray_address=args.ray_address, ray_cpus=args.ray_cpus,
-                          ray_memory_gb=args.ray_memory, max_retries=args.ray_max_retries)
 
 
 def run(args) -> int:

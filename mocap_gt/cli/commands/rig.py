@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 
+from .executor_args import add_executor_arguments, executor_config
+
 
 def add_arguments(p: argparse.ArgumentParser):
     sub = p.add_subparsers(dest="rig_command", metavar="ACTION", required=True)
@@ -57,6 +59,7 @@ def add_arguments(p: argparse.ArgumentParser):
     c.add_argument("--huber-px", type=float, default=1.0, metavar="PX",
                    help="robust (Huber) loss scale [px] (default: 1.0)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_executor_arguments(c)
     c.set_defaults(_run=run)
 
 
@@ -69,6 +72,7 @@ def run(args) -> int:
     from ...core.errors import InputError
     from ...io.kalibr import read_camchain
     from ...marker.rig import load_rig, save_rig
+    from ...marker.executor import make_executor
     from ...marker.rigcal import calibrate_rig, detect_in_videos
 
     if args.stride < 1:
@@ -89,8 +93,9 @@ def run(args) -> int:
     if args.reference is not None and args.reference not in rig.ids:
         raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
     progress = not args.no_progress and sys.stderr.isatty()
-    frames = detect_in_videos(videos, camera, rig, stride=args.stride,
-                              max_hamming=args.max_hamming, progress=progress)
+    with make_executor(executor_config(args), inputs=(cam_path, rig_path, *videos)) as ex:
+        frames = detect_in_videos(videos, camera, rig, stride=args.stride,
+                                  max_hamming=args.max_hamming, progress=progress, executor=ex)
     # the detections carry normalised corners, so the (unscaled) camera only sets the px scale;
     # use the video's scaled focal length for it
     from ...io.video import VideoReader
