@@ -33,8 +33,8 @@ from .pipeline import process_video
 from .rig import load_rig
 
 # per-task memory declared to Ray (measured peak RSS, see docs/decisions/executors.md)
-_BASE_MEMORY = 600e6        # bytes
-_FRAMES_IN_FLIGHT = 24      # full-resolution BGR frames
+_BASE_MEMORY = 500e6        # bytes
+_FRAMES_IN_FLIGHT = 12      # full-resolution BGR frames
 _HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())
 
 

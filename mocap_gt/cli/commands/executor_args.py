@@ -26,7 +26,7 @@ def add_executor_arguments(p: argparse.ArgumentParser):
                    help="CPUs declared per Ray task (default: 1)")
     g.add_argument("--ray-memory", type=float, default=None, metavar="GB",
                    help="memory declared per Ray task [GB] (default for process: estimated from "
-                        "the video's resolution, ~1.2 GB at 3840x2160)")
+                        "the video's resolution, ~0.8 GB at 3840x2160)")
     g.add_argument("--ray-max-retries", type=int, default=2, metavar="N",
                    help="a Ray task whose worker or node died is retried up to N times, then its "
                         "video is reported as failed (default: 2)")
