@@ -12,14 +12,10 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import multiprocessing as mp
 import os
-import queue
 import shutil
 import signal
 import threading
-import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -33,13 +29,19 @@ from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
 from ..robot.model import rig_articulated_model, write_bop_models
 from .inputs import camera_for_video, input_hash, list_videos
+from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
+                       parent_alive)
 from .lock import DatasetLock
-from .manifest import (Manifest, check_output_folder, clean_leftovers, foreign_entries, scene_path,
-                       tmp_dir)
+from .manifest import (Manifest, check_output_folder, clean_leftovers, foreign_entries,
+                       remove_tmp_dirs, scene_path, tmp_dir)
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video
 from .rig import load_rig
+
+# per-task memory declared to Ray (measured peak RSS, see docs/decisions/executors.md)
+_BASE_MEMORY = 500e6        # bytes
+_FRAMES_IN_FLIGHT = 12      # full-resolution BGR frames
 
 @dataclass(frozen=True)
 class _Task:
@@ -59,8 +61,9 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     """Process one video into a temporary folder and move it into place; errors -> result."""
     dataset = Path(task.dataset)
     tmp = tmp_dir(dataset, task.scene)
-    if tmp.exists():
-        shutil.rmtree(tmp)   # our own pid's name
+    # the driver hands a scene to one task at a time: any temporary folder of it is a
+    # dead earlier attempt's (a worker killed, then retried)
+    remove_tmp_dirs(dataset, task.scene)
     try:
         camera = task.camera if task.camera is not None else load_camera(Path(task.camera_file))
         rig = task.rig if task.rig is not None else load_rig(Path(task.rig_file))
@@ -78,57 +81,23 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if not _parent_alive():
-        shutil.rmtree(tmp, ignore_errors=True)   # orphaned worker: the run is gone
+    if not parent_alive():
+        shutil.rmtree(tmp, ignore_errors=True)   # orphaned worker: its run is gone
         os._exit(3)
     install_scene(tmp, scene_path(dataset, task.scene))
     return res
 
 
-# progress from worker processes: (kind, task index, n) on a multiprocessing queue
-_progress_q = None
-_parent_pid: int | None = None
+def _video_task(task: _Task, report) -> VideoResult:
+    """The executor task of one video (``report(kind, n)``: see :mod:`.executor`)."""
+    return _run_task(task, on_frames=lambda n: report("frames", n),
+                     on_start=lambda n: report("start", n))
 
 
-def _parent_alive() -> bool:
-    return _parent_pid is None or os.getppid() == _parent_pid
-
-
-def _watch_parent():
-    """Worker thread: exit as soon as the parent process is gone (kill -9 of the run), so no
-    worker finishes a scene into a dataset whose run has ended."""
-    while True:
-        time.sleep(0.25)
-        if not _parent_alive():
-            os._exit(3)
-
-
-def _init_worker(q, parent_pid: int):
-    global _progress_q, _parent_pid
-    # Ctrl-C reaches the whole process group: the parent stops the workers (no traceback here)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _progress_q, _parent_pid = q, parent_pid
-    threading.Thread(target=_watch_parent, daemon=True, name="mocap-gt-parent-watch").start()
-
-
-def _run_task_in_worker(i: int, task: _Task) -> dict:
-    q = _progress_q
-    pending = [0]
-
-    def on_frames(n):
-        pending[0] += n
-        if pending[0] >= 10 and q is not None:
-            q.put(("frames", i, pending[0]))
-            pending[0] = 0
-
-    def on_start(n):
-        if q is not None:
-            q.put(("start", i, n))
-
-    res = _run_task(task, on_frames, on_start)
-    if q is not None and pending[0]:
-        q.put(("frames", i, pending[0]))
-    return res.to_dict()
+def _memory_estimate(width: int, height: int) -> int:
+    """RAM one video's task needs [bytes]: a base plus the full-resolution frames in flight
+    (decoder and writer queues, detection, rectification); declared to Ray."""
+    return int(_BASE_MEMORY + _FRAMES_IN_FLIGHT * width * height * 3)
 
 
 class _Progress:
@@ -142,6 +111,9 @@ class _Progress:
         self.bars: dict[int, object] = {}
 
     def start(self, i: int, name: str, n: int):
+        if i in self.bars:   # a retried task starts again: its earlier frames do not count
+            self.overall.update(-self.bars[i].n)
+            self.end(i)
         self.bars[i] = self.tqdm(total=n or None, desc=name, unit="frame", leave=False,
                                  position=1 + len(self.bars) % 8, disable=not self.enabled,
                                  dynamic_ncols=True)
@@ -162,14 +134,12 @@ class _Progress:
         self.overall.close()
 
 
-def _check_inputs(input_path, camera_file, rig_file, dataset, options, jobs):
+def _check_inputs(input_path, camera_file, rig_file, dataset, options):
     """Everything that can be checked before anything is created: (videos, camera, rig,
-    model files for the hash, object model or None, video sizes, open errors)."""
+    model files for the hash, object model or None, video sizes, task memory, open errors)."""
     videos = list_videos(input_path)
     camera = load_camera(camera_file)
     rig = load_rig(rig_file)
-    if jobs < 1:
-        raise InputError(f"--jobs must be >= 1, got {jobs}")
     check_output_folder(dataset)
     js = model = None
     model_files: tuple = ()
@@ -189,18 +159,20 @@ def _check_inputs(input_path, camera_file, rig_file, dataset, options, jobs):
 
     # every video's resolution against the calibration, before any work
     sizes: dict[int, int] = {}
+    memory: dict[int, int] = {}
     open_errors: dict[int, str] = {}
     for i, v in enumerate(videos):
         try:
             with VideoReader(v) as r:
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
+                memory[i] = _memory_estimate(r.info.width, r.info.height)
                 if js is not None and js.key == "frame":
                     for k in range(0, r.info.n_frames, options.stride):
                         js(frame=k)   # InputError naming the CSV and the first frame without a row
         except VideoError as e:
             open_errors[i] = str(e)
-    return videos, camera, rig, model_files, model, sizes, open_errors
+    return videos, camera, rig, model_files, model, sizes, memory, open_errors
 
 
 def _plan(videos, open_errors, camera, rig, camera_file, rig_file, dataset, options, manifest,
@@ -236,8 +208,13 @@ def _plan(videos, open_errors, camera, rig, camera_file, rig_file, dataset, opti
 
 def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset: Path,
                    options: ProcessOptions = ProcessOptions(), *, jobs: int = 1,
-                   progress: bool = True, log: Callable[[str], None] | None = None) -> list[VideoResult]:
+                   executor: ExecutorConfig | None = None, progress: bool = True,
+                   log: Callable[[str], None] | None = None) -> list[VideoResult]:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
+
+    executor: where the videos run (default: ``ExecutorConfig(jobs=jobs)``, i.e. in this
+    process, or in ``jobs`` worker processes); the workers write the scenes, this process
+    (the driver) alone writes ``manifest.json`` and ``models/``.
 
     Checks all inputs before anything is created: InputError for a missing input/camera/rig, a
     bad rig or URDF, a video whose aspect ratio differs from the calibration, an output folder
@@ -248,8 +225,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     and intact files are skipped (``skipped=True``).
     """
     camera_file, rig_file, dataset = Path(camera_file), Path(rig_file), Path(dataset)
-    videos, camera, rig, model_files, model, sizes, open_errors = _check_inputs(
-        input_path, camera_file, rig_file, dataset, options, jobs)
+    cfg = executor if executor is not None else ExecutorConfig(jobs=jobs)  # checked when made
+    videos, camera, rig, model_files, model, sizes, memory, open_errors = _check_inputs(
+        input_path, camera_file, rig_file, dataset, options)
     created = not dataset.exists()
     dataset.mkdir(parents=True, exist_ok=True)
     try:
@@ -264,7 +242,8 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                 if not results.get(i, VideoResult("", "")).skipped:
                     manifest.remove(f"{options.split}/{i + 1:06d}")  # not finished any more
             _write_models(model, dataset, manifest)
-            _run_all(tasks, jobs, sizes, progress, results, manifest, log)
+            _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log,
+                     (dataset, camera_file, rig_file, options))
             _write_camera_json(dataset, results, options)
     except InputError:
         if created:
@@ -300,82 +279,45 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, old)
 
 
-def _run_all(tasks, jobs, sizes, progress, results, manifest, log):
+def _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log, where):
+    """Run the tasks on the executor of ``cfg``; each finished scene recorded as it ends."""
+    dataset = where[0]
     prog = _Progress(progress, sum(sizes.get(i, 0) for i in tasks))
-    try:
-        if jobs == 1 or len(tasks) <= 1:
-            for i, task in tasks.items():
-                name = show_path(Path(task.video).name)
-                res = _run_task(task, on_frames=lambda n, i=i: prog.frames(i, n),
-                                on_start=lambda n, i=i, name=name: prog.start(i, name, n))
-                prog.end(i)
-                _finish(i, task, res, results, manifest, log)
+
+    def on_progress(i, kind, n):
+        if kind == "start":
+            prog.start(i, show_path(Path(tasks[i].video).name), n)
         else:
-            _run_parallel(tasks, jobs, prog, results, manifest, log)
+            prog.frames(i, n)
+
+    resources = {i: TaskResources(memory=memory.get(i)) for i in tasks}
+    try:
+        with _executor_for(cfg, tasks, *where) as ex:
+            for i, res in ex.map(_video_task, tasks, on_progress, resources):
+                if isinstance(res, TaskLost):
+                    remove_tmp_dirs(dataset, tasks[i].scene)
+                    res = VideoResult(video=tasks[i].video, scene=tasks[i].scene,
+                                      error=f"its worker died on each of {1 + cfg.max_retries} "
+                                            f"attempts ({res.reason})")
+                prog.end(i)
+                results[i] = res
+                if res.error is None:
+                    manifest.add(tasks[i].scene, tasks[i].input_hash, res)
+                if log:
+                    log(_one_line(res))
     finally:
         prog.close()
 
 
-def _finish(i, task, res, results, manifest, log):
-    results[i] = res
-    if res.error is None:
-        manifest.add(task.scene, task.input_hash, res)
-    if log:
-        log(_one_line(res))
-
-
-def _stop_pool(ex: ProcessPoolExecutor):
-    """Stop a pool now (interrupt/termination of the run): pending tasks cancelled, running
-    workers terminated (the executor would otherwise wait for their scenes)."""
-    procs = list((getattr(ex, "_processes", None) or {}).values())
-    ex.shutdown(wait=False, cancel_futures=True)
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.terminate()
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.join(5)
-
-
-def _run_parallel(tasks, jobs, prog, results, manifest, log):
-    ctx = mp.get_context("spawn")  # no fork of a process with decoder/writer threads
-    q = ctx.Queue()   # not a Manager: no server process that could outlive the run
-    stop = threading.Event()
-
-    def pump():
-        while not stop.is_set():
-            try:
-                kind, i, n = q.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            except (EOFError, OSError):
-                return
-            if kind == "start":
-                prog.start(i, show_path(Path(tasks[i].video).name), n)
-            else:
-                prog.frames(i, n)
-
-    th = threading.Thread(target=pump, daemon=True)
-    th.start()
-    ex = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker,
-                             initargs=(q, os.getpid()))
-    try:
-        futs = {ex.submit(_run_task_in_worker, i, t): i for i, t in tasks.items()}
-        for f in as_completed(futs):
-            i = futs[f]
-            res = VideoResult.from_dict(f.result())
-            prog.end(i)
-            _finish(i, tasks[i], res, results, manifest, log)
-    except BaseException:
-        _stop_pool(ex)
-        raise
-    else:
-        ex.shutdown(wait=True)
-    finally:
-        stop.set()
-        th.join()
-        q.close()
-        q.cancel_join_thread()
+def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: Path,
+                  rig_file: Path, options: ProcessOptions):
+    """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here."""
+    if not tasks or (cfg.name != "ray" and len(tasks) == 1):
+        return LocalExecutor()
+    inputs = [camera_file, rig_file] + [Path(t.video) for t in tasks.values()]
+    if options.joint_states:
+        inputs.append(Path(options.joint_states))
+    return make_executor(cfg, dataset, tuple(inputs))
 
 
 def _write_models(model, dataset: Path, manifest: Manifest):

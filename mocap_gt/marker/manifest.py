@@ -14,6 +14,7 @@ import hashlib
 import os
 import re
 import shutil
+import socket
 from pathlib import Path
 
 from ..core.errors import InputError
@@ -29,7 +30,9 @@ _SCENE_SUBDIRS = {"rgb": re.compile(r"^\d{6}\.(png|jpg)$"),
                   "mask": re.compile(r"^\d{6}_\d{6}\.png$"),
                   "mask_visib": re.compile(r"^\d{6}_\d{6}\.png$")}
 _SCENE_NAME = re.compile(r"^\d{6}$")
-_LEFTOVER = re.compile(r"^\.(tmp|old)-(\d{6})-(\d+)$")   # tmp_dir / install_scene names
+# tmp_dir (.tmp-<scene>-<host>-<pid>) and install_scene (.old-<scene>-<pid>) names
+_LEFTOVER = re.compile(r"^\.(tmp|old)-(\d{6})-(?:([A-Za-z0-9_.]+)-)?(\d+)$")
+_HOST = re.sub(r"[^A-Za-z0-9_.]", "_", socket.gethostname())
 _DATASET_FILES = {MANIFEST, LOCK_NAME, "camera.json", "models"}
 _ATOMIC_TMP = re.compile(r"^\..+\.tmp$")                   # fileio.atomic_write leftovers
 
@@ -39,9 +42,22 @@ def scene_path(dataset: Path, scene: str) -> Path:
 
 
 def tmp_dir(dataset: Path, scene: str, pid: int | None = None) -> Path:
-    """The temporary folder a scene is written into before it is renamed into place."""
+    """The temporary folder a scene is written into before it is renamed into place:
+    ``.tmp-<scene id>-<host>-<pid>`` (unique across the nodes of a cluster)."""
     split, sid = scene.split("/")
-    return Path(dataset) / split / f".tmp-{sid}-{os.getpid() if pid is None else pid}"
+    return Path(dataset) / split / f".tmp-{sid}-{_HOST}-{os.getpid() if pid is None else pid}"
+
+
+def remove_tmp_dirs(dataset: Path, scene: str):
+    """Every temporary folder of ``scene`` (left by an attempt whose worker died); only names
+    of the ``tmp_dir`` pattern."""
+    split, sid = scene.split("/")
+    d = Path(dataset) / split
+    if d.is_dir():
+        for p in d.glob(f".tmp-{sid}-*"):
+            m = _LEFTOVER.match(p.name)
+            if m and m.group(1) == "tmp" and p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def foreign_entries(scene_dir: Path, limit: int = 3) -> list[Path]:
@@ -93,7 +109,8 @@ def scene_fingerprint(scene_dir: Path) -> dict:
 
 def clean_leftovers(split_dir: Path) -> list[Path]:
     """Remove the temporary scene folders of processes that are gone (a killed run); only
-    names of the form ``.tmp-NNNNNN-PID`` / ``.old-NNNNNN-PID`` whose PID is not alive."""
+    names of the form ``.tmp-NNNNNN-HOST-PID`` / ``.old-NNNNNN-PID`` whose PID is not alive
+    (call with the dataset lock held)."""
     removed = []
     if not Path(split_dir).is_dir():
         return removed
@@ -101,8 +118,9 @@ def clean_leftovers(split_dir: Path) -> list[Path]:
         m = _LEFTOVER.match(p.name)
         if m is None or not p.is_dir() or p.is_symlink():
             continue
-        pid = int(m.group(3))
-        if pid == os.getpid() or pid_alive(pid):
+        host, pid = m.group(3), int(m.group(4))
+        # under the dataset lock a folder of another host is a dead run's (no pid check there)
+        if (host in (None, _HOST)) and (pid == os.getpid() or pid_alive(pid)):
             continue
         shutil.rmtree(p, ignore_errors=True)
         removed.append(p)

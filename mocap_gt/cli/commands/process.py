@@ -8,13 +8,20 @@ into a distortion-free pinhole camera of --size. Poses in scene_gt.json are in m
 
 A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Exit code 4
 when a video failed or was damaged (its frames before the damage are kept), 2 for bad input.
+Videos run in this process, in --jobs worker processes, or as Ray tasks on a cluster
+(--executor ray: the workers read the inputs and write the scenes into DATASET themselves, so
+with several machines all of them must be on a filesystem every node sees at the same path).
 
 example:
   mocap-gt process videos/ --camera calib/gopro.yaml --rig rigs/anymal_c_cube.yaml --out dataset
+  mocap-gt process /nfs/videos/ --camera /nfs/gopro.yaml --rig /nfs/cube.yaml --out /nfs/dataset \\
+      --executor ray --ray-address 10.0.0.5:6379
 """
 from __future__ import annotations
 
 import argparse
+
+from .executor_args import add_executor_arguments, executor_config
 
 
 def _size(s: str) -> tuple[int, int]:
@@ -36,8 +43,7 @@ def add_arguments(p: argparse.ArgumentParser):
                    help="output image size [px], even numbers (default: 640x480)")
     p.add_argument("--stride", type=int, default=1, metavar="N",
                    help="label every N-th frame (default: 1 = every frame)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="videos processed in parallel, one process each (default: 1)")
+    add_executor_arguments(p)
     p.add_argument("--fusion", choices=("joint", "average"), default="joint",
                    help="joint: one PnP over all tag corners (default); average: per-tag poses "
                         "averaged (the original method)")
@@ -78,8 +84,8 @@ def run(args) -> int:
                           masks=not args.no_masks, max_hamming=args.max_hamming,
                           mask_method=args.mask_method, joint_states=args.joint_states)
     progress = not args.no_progress and sys.stderr.isatty()
-    results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
-                             progress=progress, log=lambda s: print(s, file=sys.stderr))
+    results = process_videos(args.input, args.camera, args.rig, args.out, opts,
+                             executor=executor_config(args), progress=progress, log=lambda s: print(s, file=sys.stderr))
     print(summary_table(results))
     failed = [r for r in results if r.failed]
     if failed:
