@@ -75,6 +75,7 @@ class FrameRectifier:
                           borderValue=128)
             v = cv2.remap(planes[2], *self._c, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=128)
-            i420 = np.concatenate([y, u.reshape(-1, w), v.reshape(-1, w)])
+            # I420: the Y rows, then U and V back to back (h/2 odd: a chroma plane ends mid-row)
+            i420 = np.concatenate([y.reshape(-1), u.reshape(-1), v.reshape(-1)]).reshape(-1, w)
             return cv2.cvtColor(i420, cv2.COLOR_YUV2RGB_I420 if rgb else cv2.COLOR_YUV2BGR_I420)
         return self.rect.rectify(frame.to_ndarray(format="rgb24" if rgb else "bgr24"))
