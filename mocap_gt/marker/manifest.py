@@ -17,7 +17,7 @@ import shutil
 import socket
 from pathlib import Path
 
-from ..core.errors import InputError
+from ..core.errors import InputError, show_path
 from ..io.bop import load_json, save_json
 from ..io.fileio import pid_alive
 from .lock import LOCK_NAME
@@ -143,15 +143,22 @@ def check_output_folder(dataset: Path):
             continue
         if p.is_dir() and not p.is_symlink():
             for q in sorted(p.iterdir()):
-                if _LEFTOVER.match(q.name) or (_SCENE_NAME.match(q.name) and q.is_dir()
-                                               and not foreign_entries(q, 1)):
+                if _LEFTOVER.match(q.name):
                     continue
-                raise InputError(f"output folder is not empty and not a mocap-gt dataset (no {MANIFEST}; "
-                                 f"e.g. {q.relative_to(dataset)}): choose a new or empty folder",
-                                 file=dataset, key="--out")
+                if _SCENE_NAME.match(q.name) and q.is_dir() and not q.is_symlink():
+                    foreign = foreign_entries(q, 1)
+                    if not foreign:
+                        continue
+                    q = foreign[0]
+                raise _not_a_dataset(dataset, q)
             continue
-        raise InputError(f"output folder is not empty and not a mocap-gt dataset (no {MANIFEST}; "
-                         f"e.g. {p.name}): choose a new or empty folder", file=dataset, key="--out")
+        raise _not_a_dataset(dataset, p)
+
+
+def _not_a_dataset(dataset: Path, example: Path) -> InputError:
+    return InputError(f"output folder is not empty and not a mocap-gt dataset (no {MANIFEST}; e.g. "
+                      f"{show_path(example.relative_to(dataset))}): nothing is written or deleted "
+                      "there; choose a new or empty folder", file=dataset, key="--out")
 
 
 class Manifest:
