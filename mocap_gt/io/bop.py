@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ..core.errors import InputError
-from .fileio import atomic_write
+from .fileio import atomic_write, check_regular_file
 from .png import encode_png, write_png
 
 OBJ_ID = 1
@@ -51,8 +51,9 @@ def load_json(path: Path, keys_to_int: bool = True):
     path = Path(path)
     if not path.exists():
         raise InputError("file not found", file=path)
+    check_regular_file(path, "JSON file")   # a FIFO would block open()
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8-sig") as f:
             data = json.load(f)
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON ({e.msg}, line {e.lineno})", file=path) from None

@@ -30,7 +30,7 @@ def atomic_write(path: str | Path, mode: str = "w"):
 
 # ---------------------------------------------------------------------------- reading inputs
 
-YAML_MAX_BYTES = 1 << 20        # configuration YAML (camchain, rig, target, robot): ~1000x a real one
+YAML_MAX_BYTES = 256 << 10       # configuration YAML (camchain, rig, target, robot): >100x a real one
 YAML_MAX_ALIAS_NODES = 100_000  # nodes that expanding the aliases of a document adds
 
 
@@ -70,6 +70,10 @@ def check_regular_file(path, what: str = "file"):
     return st
 
 
+def _size(n: int) -> str:
+    return f"{n / 1e6:.1f} MB" if n >= 1e6 else f"{n / 1e3:.0f} kB"
+
+
 def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> str:
     """The text of a regular input file (UTF-8; a byte-order mark is dropped); InputError when
     missing, not a regular file, larger than ``max_bytes`` or not text."""
@@ -78,7 +82,7 @@ def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> s
     path = Path(path)
     st = check_regular_file(path, what)
     if max_bytes is not None and st.st_size > max_bytes:
-        raise InputError(f"{what} is {st.st_size / 1e6:.1f} MB, larger than the {max_bytes / 1e6:.0f} MB "
+        raise InputError(f"{what} is {_size(st.st_size)}, larger than the {_size(max_bytes)} "
                          f"accepted for it (not a {what}?)", file=path)
     try:
         with open(path, "rb") as f:
@@ -86,7 +90,7 @@ def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> s
     except OSError as e:
         raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
     if max_bytes is not None and len(data) > max_bytes:   # grew since the stat
-        raise InputError(f"{what} is larger than the {max_bytes / 1e6:.0f} MB accepted for it",
+        raise InputError(f"{what} is larger than the {_size(max_bytes)} accepted for it",
                          file=path)
     try:
         return data.decode("utf-8-sig")
