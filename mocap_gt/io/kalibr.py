@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ..core.camera import Camera
 from ..core.errors import ConfigError, InputError
@@ -54,8 +55,6 @@ def _load_yaml(path: Path, what: str):
 
 def _dump_yaml(data: dict, path: Path, header: str | None = None) -> Path:
     """Write like Kalibr (yaml.dump, sorted keys, flow lists, no wrapping), via a temp file."""
-    import yaml
-
     path = Path(path)
     with atomic_write(path) as f:
         if header:

@@ -27,6 +27,7 @@ from ..core.errors import InputError, MocapGtError, VideoError, show_path
 from ..io.bop import install_scene, load_json, write_camera_json
 from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
+from ..io.gopro import inspect_footage
 from ..robot.model import rig_articulated_model, write_bop_models
 from .inputs import camera_for_video, input_hash, list_videos
 from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
@@ -157,13 +158,14 @@ def _check_inputs(input_path, camera_file, rig_file, dataset, options):
         model = art.model()
         model_files = tuple(dict.fromkeys(model_files + art.files))
 
-    # every video's resolution against the calibration, before any work
+    # every video's resolution (and GoPro settings) against the calibration, before any work
     sizes: dict[int, int] = {}
     memory: dict[int, int] = {}
     open_errors: dict[int, str] = {}
     for i, v in enumerate(videos):
         try:
             with VideoReader(v) as r:
+                inspect_footage(v, camera_file, allow_stabilised=options.allow_stabilised)
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
                 memory[i] = _memory_estimate(r.info.width, r.info.height)
@@ -217,7 +219,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     (the driver) alone writes ``manifest.json`` and ``models/``.
 
     Checks all inputs before anything is created: InputError for a missing input/camera/rig, a
-    bad rig or URDF, a video whose aspect ratio differs from the calibration, an output folder
+    bad rig or URDF, a video whose aspect ratio differs from the calibration, GoPro footage the
+    calibration does not apply to (``io.gopro.check_footage``: stabilised, SuperView/HyperView,
+    another lens mode or sensor crop than the calibration recording's), an output folder
     that is neither empty nor a mocap-gt dataset, a scene folder holding a user's files, or a
     dataset another run is writing (``DATASET/.mocap-gt.lock``). Videos that cannot be decoded
     (or only partly) are reported in their VideoResult; the caller decides the exit code

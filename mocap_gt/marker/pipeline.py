@@ -37,8 +37,6 @@ and is reported as failed.
 """
 from __future__ import annotations
 
-from __future__ import annotations
-
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -52,16 +50,18 @@ from ..core.camera import output_camera
 from ..core.errors import ProcessingError
 from ..core.rectify import FrameRectifier
 from ..io.bop import SceneWriter
+from ..io.gopro import GoProMetadata, inspect_footage
 from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
 from .fusion import PoseTracker
-from .passes import resolve_backward
 from .inputs import camera_for_video
 from .masks import _JointStateMasks, _mask_tools, _render_mask
 from .options import ProcessOptions, VideoResult
+from .passes import resolve_backward
 from .smooth import smooth_track
 from .stream import _END, _Decoder, _stop_decoder, _Writers
+
 
 def _quality(est, smoothed: bool) -> dict:
     rms = float(est.reproj_rms_px)
@@ -88,13 +88,16 @@ class _Run:
     detector: TagDetector
     tracker: PoseTracker
     js_time: object           # time-indexed JointStates checked per frame, or None
+    gopro: GoProMetadata | None   # the video's GoPro metadata (None: not a GoPro file)
+    gopro_warnings: list      # what the GoPro checks warn about (one line each)
 
 
 def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, options: ProcessOptions,
-            pool: ThreadPoolExecutor) -> _Run:
+            pool: ThreadPoolExecutor, camera_file=None) -> _Run:
     """Start decoding and build the per-video tools. Decoding starts first; the mask renderer
-    (0.5 s: mesh loading, needed after the loop) and the rectification tables (~70 ms, the
-    writer threads wait for them at their first frame) are built in ``pool`` beside the
+    (0.5 s: mesh loading, needed after the loop), the rectification tables (~70 ms, the
+    writer threads wait for them at their first frame) and the GoPro metadata (its checks
+    against ``camera_file``'s sidecar raise InputError here) are built in ``pool`` beside the
     detector set-up. On an error the decoder is stopped before re-raising."""
     dec = None
     try:
@@ -109,15 +112,19 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, opti
             js = load_joint_states(Path(options.joint_states))
         masks_future = pool.submit(_mask_tools, rig, out_cam, options, js)
         rect_future = pool.submit(FrameRectifier, cam, out_cam)
-        detector = TagDetector(cam, rig, max_hamming=options.max_hamming)
-        tracker = PoseTracker(cam, rig, method=options.fusion)
+        gopro_future = pool.submit(inspect_footage, video, camera_file,
+                                   allow_stabilised=options.allow_stabilised)
+        detector = TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming)
+        tracker = PoseTracker(cam, rig, method=options.fusion, config=options.tracker)
+        gopro, gopro_warnings = gopro_future.result()
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
         js_time = js if js is not None and js.key == "time_s" else None
     except BaseException:
         _stop_decoder(dec)
         raise
-    return _Run(info, cam, out_cam, writer, dec, masks_future, rect_future, detector, tracker, js_time)
+    return _Run(info, cam, out_cam, writer, dec, masks_future, rect_future, detector, tracker, js_time,
+                gopro, gopro_warnings)
 
 
 def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
@@ -184,12 +191,14 @@ def _write_labels(run: _Run, estimates: list, renderer, pool: ThreadPoolExecutor
 def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, renderer,
                   options: ProcessOptions, camera_file, rig_file, video_sha256) -> dict:
     """scene_source.json: the video (path, size, sha256, fps, timestamps), the input files and
-    their hashes, the cameras and the options."""
+    their hashes, the cameras, the options and, for a GoPro file, its metadata (``gopro``:
+    settings and per-frame shutter / ISO / image rotation, ``GoProMetadata.to_json``)."""
     info, cam, out_cam = run.info, run.cam, run.out_cam
     source = {
         "path": str(video.resolve()), "name": video.name, "size": video.stat().st_size,
         "sha256": video_sha256 or sha256_file(video), "fps": info.fps,
         "resolution": [info.width, info.height], "codec": info.codec,
+        "pix_fmt": info.pix_fmt, "color_range": info.color_range,
         "frames_decoded": len(estimates), "damage": reader.damage,
         "timestamps": {str(e.frame): float(e.time_s) for e in estimates},
         "camera_file": str(camera_file) if camera_file else None,
@@ -201,6 +210,7 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
         "output_camera": {"K": [float(v) for v in np.asarray(out_cam.K).reshape(-1)],
                           "resolution": list(out_cam.resolution)},
         "options": options.to_dict(), "mocap_gt_version": __version__,
+        "gopro": run.gopro.to_json([e.frame for e in estimates]) if run.gopro is not None else None,
     }
     if options.joint_states:
         js_path = Path(options.joint_states)
@@ -231,7 +241,7 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     reader = VideoReader(video)
     pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mocap-gt-masks")
     try:
-        run = _set_up(video, reader, scene_dir, camera, rig, options, pool)
+        run = _set_up(video, reader, scene_dir, camera, rig, options, pool, camera_file)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         reader.close()
@@ -261,13 +271,13 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
             raise run.rect_future.exception()
         if wr.error is not None:
             raise ProcessingError(f"cannot write output frame ({wr.error})", file=scene_dir)
-        warnings: list[str] = [mask_msg] if mask_msg else []
+        warnings: list[str] = ([mask_msg] if mask_msg else []) + run.gopro_warnings
         cpu.update(wr.cpu_s)
         t_loop, p_loop = time.perf_counter(), time.process_time()
 
         estimates = resolve_backward(estimates)
         if options.smooth == "rts":
-            estimates = smooth_track(estimates)
+            estimates = smooth_track(estimates, options.smoother)
         n_tags, rms = _write_labels(run, estimates, renderer, pool)
     labelled = sum(e.T_cam_object is not None for e in estimates)
     if reader.damage:

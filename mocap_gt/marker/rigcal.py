@@ -36,6 +36,8 @@ from tqdm import tqdm
 from ..core import geometry as geo
 from ..core.errors import CalibrationError
 from ..core.pnp import joint_pnp
+from ..io.video import VideoReader
+from ..tags.detect import TagDetector
 from .executor import LocalExecutor, TaskLost
 
 
@@ -313,9 +315,6 @@ def _align_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.n
 def _detect_task(item, report) -> tuple[list, str | None]:
     """Executor task: the detections of one video (``item``: path, camera, rig, stride,
     max_hamming) per frame, and its damage (None: decoded to the end)."""
-    from ..io.video import VideoReader
-    from ..tags.detect import TagDetector
-
     path, camera, rig, stride, max_hamming = item
     out = []
     with VideoReader(path) as vr:
