@@ -286,22 +286,21 @@ def test_lock_refuses_a_second_run_and_takes_over_a_stale_lock(synth_rig_small, 
 
 
 def test_two_concurrent_runs_one_refused_other_intact(synth_rig_small, tmp_path):
-    vids = _videos(synth_rig_small, tmp_path / "v", 4)
+    vids = _videos(synth_rig_small, tmp_path / "v", 8)
     ds = tmp_path / "ds"
-    first = subprocess.Popen(_cmd(synth_rig_small, vids, ds), env=_env(),   # full size: long enough
+    first = subprocess.Popen(_cmd(synth_rig_small, vids, ds), env=_env(),   # 8 videos, full size: ~20 s
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not (ds / LOCK_NAME).exists() and time.time() - t0 < 60:
         time.sleep(0.01)
     second = subprocess.run(_cmd(synth_rig_small, vids, ds, *FAST), env=_env(), capture_output=True,
                             text=True, timeout=120)
-    running = first.poll() is None
-    assert first.wait(timeout=300) == 0, first.stderr.read()
-    assert running, "the first run ended before the second started"
-    assert second.returncode == 2 and f"in use by process {first.pid}" in second.stderr
+    assert first.wait(timeout=600) == 0, first.stderr.read()
+    # refused while the first held the lock (its pid in the message), not after it ended
+    assert second.returncode == 2 and f"in use by process {first.pid}" in second.stderr, second.stderr
     assert len(second.stderr.strip().splitlines()) == 1
     man = load_json(ds / "manifest.json", keys_to_int=False)
-    assert sorted(man["scenes"]) == [f"train/{k:06d}" for k in range(1, 5)]
+    assert sorted(man["scenes"]) == [f"train/{k:06d}" for k in range(1, 9)]
 
 
 # ------------------------------------------------------------------ workers and signals

@@ -61,7 +61,7 @@ def check_regular_file(path, what: str = "file"):
     except OSError as e:
         raise InputError(f"cannot read {what}: {e.strerror}", file=path) from None
     if stat.S_ISDIR(st.st_mode):
-        raise InputError(f"is a folder; expected a {what}", file=path)
+        raise InputError(f"cannot read {what}: is a folder", file=path)
     if not stat.S_ISREG(st.st_mode):
         kind = ("a FIFO (named pipe)" if stat.S_ISFIFO(st.st_mode) else
                 "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else
