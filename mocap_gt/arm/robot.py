@@ -118,7 +118,7 @@ def _floats(data, key, n, path):
 def read_yaml(path: Path):
     """The YAML of a robot/pose/hand-eye file through the project's safe loader (size cap,
     alias-expansion limit); InputError/ConfigError (file, line) in one line."""
-    return load_yaml(path, "YAML file")
+    return load_yaml(path, "file")
 
 
 def read_csv_lines(path: Path) -> list[str]:

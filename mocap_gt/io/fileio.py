@@ -74,7 +74,7 @@ def _size(n: int) -> str:
     return f"{n / 1e6:.1f} MB" if n >= 1e6 else f"{n / 1e3:.0f} kB"
 
 
-def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> str:
+def read_text_input(path, what: str = "file", max_bytes: int | None = None, kind: str = "UTF-8") -> str:
     """The text of a regular input file (UTF-8; a byte-order mark is dropped); InputError when
     missing, not a regular file, larger than ``max_bytes`` or not text."""
     from ..core.errors import InputError
@@ -95,7 +95,7 @@ def read_text_input(path, what: str = "file", max_bytes: int | None = None) -> s
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError:
-        raise InputError(f"{what} is not a text (UTF-8) file", file=path) from None
+        raise InputError(f"{what} is not a text ({kind}) file", file=path) from None
 
 
 def _yaml_loader():
@@ -151,7 +151,7 @@ def _alias_growth(root, limit: int) -> int | None:
         sys.setrecursionlimit(old)
 
 
-def load_yaml(path, what: str = "YAML file", *, max_bytes: int = YAML_MAX_BYTES,
+def load_yaml(path, what: str = "file", *, max_bytes: int = YAML_MAX_BYTES,
               max_alias_nodes: int = YAML_MAX_ALIAS_NODES):
     """The one safe YAML reader of the project (camchain, rig, target, robot files).
 
@@ -165,7 +165,7 @@ def load_yaml(path, what: str = "YAML file", *, max_bytes: int = YAML_MAX_BYTES,
     from ..core.errors import ConfigError
 
     path = Path(path)
-    text = read_text_input(path, what, max_bytes)
+    text = read_text_input(path, what, max_bytes, kind="YAML")
     loader = _yaml_loader()(text)
     try:
         node = loader.get_single_node()

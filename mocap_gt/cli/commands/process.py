@@ -6,8 +6,14 @@ full-resolution grey image, fused pose of the rig's object in the camera, output
 into a distortion-free pinhole camera of --size. Poses in scene_gt.json are in millimetres
 (BOP); everything else in metres, radians and pixels (OpenCV pixel centres).
 
-A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Exit code 4
-when a video failed or was damaged (its frames before the damage are kept), 2 for bad input.
+A rerun skips scenes finished earlier with the same inputs (video, camera, rig, URDF and
+meshes, options) whose files are intact (DATASET/manifest.json records their count and a
+checksum; damaged scenes are redone). All inputs are checked before anything is created. DATASET
+must be new, empty or a mocap-gt dataset; a scene folder holding files mocap-gt did not write is
+refused, never replaced. One run at a time per dataset (DATASET/.mocap-gt.lock holds its pid; a
+lock left by a killed run is taken over). Ctrl-C or SIGTERM stop the workers of --jobs N; they
+also exit when their run is killed. Exit code 4 when a video failed or was damaged (its frames
+before the damage are kept), 2 for bad input, 130 when interrupted.
 Videos run in this process, in --jobs worker processes, or as Ray tasks on a cluster
 (--executor ray: the workers read the inputs and write the scenes into DATASET themselves, so
 with several machines all of them must be on a filesystem every node sees at the same path).
