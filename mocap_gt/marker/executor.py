@@ -12,10 +12,14 @@ driver (domain errors belong in the result).
 """
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import multiprocessing as mp
+import os
 import queue
+import signal
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator
@@ -101,13 +105,31 @@ class BatchedReport:
             self.pending = 0
 
 
-# progress from worker processes: (key, kind, n) on a multiprocessing queue
+# in a worker process: progress queue of (key, kind, n) and the pid of the run that started it
 _progress_q = None
+_parent_pid: int | None = None
 
 
-def _init_worker(q):
-    global _progress_q
-    _progress_q = q
+def parent_alive() -> bool:
+    """False in a worker process whose run is gone (True elsewhere): such a worker must not
+    finish a scene into a dataset whose run has ended."""
+    return _parent_pid is None or os.getppid() == _parent_pid
+
+
+def _watch_parent():
+    """Worker thread: exit as soon as the parent process is gone (kill -9 of the run)."""
+    while True:
+        time.sleep(0.25)
+        if not parent_alive():
+            os._exit(3)
+
+
+def _init_worker(q, parent_pid: int):
+    global _progress_q, _parent_pid
+    # Ctrl-C reaches the whole process group: the parent stops the workers (no traceback here)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _progress_q, _parent_pid = q, parent_pid
+    threading.Thread(target=_watch_parent, daemon=True, name="mocap-gt-parent-watch").start()
 
 
 def _call_in_worker(fn, key, item):
@@ -118,9 +140,23 @@ def _call_in_worker(fn, key, item):
     return res
 
 
+def _stop_pool(ex: ProcessPoolExecutor):
+    """Stop a pool now (interrupt/termination of the run): pending tasks cancelled, running
+    workers terminated (the executor would otherwise wait for their tasks)."""
+    procs = list((getattr(ex, "_processes", None) or {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(5)
+
+
 class ProcessExecutor(Executor):
     """Tasks in ``jobs`` worker processes of this machine (spawned: no fork of a process with
-    decoder/writer threads); progress through a manager queue pumped by a driver thread."""
+    decoder/writer threads); progress through a queue pumped by a driver thread. Workers ignore
+    Ctrl-C, exit when the run is gone, and are terminated when the run is interrupted."""
 
     name = "processes"
 
@@ -131,30 +167,38 @@ class ProcessExecutor(Executor):
 
     def map(self, fn, items, on_progress=None, resources=None):
         ctx = mp.get_context("spawn")
-        with ctx.Manager() as mgr:
-            q = mgr.Queue()
-            stop = threading.Event()
+        q = ctx.Queue()   # not a Manager: no server process that could outlive the run
+        stop = threading.Event()
 
-            def pump():
-                while not stop.is_set() or not q.empty():
-                    try:
-                        key, kind, n = q.get(timeout=0.1)
-                    except queue.Empty:
-                        continue
-                    if on_progress is not None:
-                        on_progress(key, kind, n)
+        def pump():
+            while not stop.is_set():
+                try:
+                    key, kind, n = q.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                except (EOFError, OSError):
+                    return
+                if on_progress is not None:
+                    on_progress(key, kind, n)
 
-            th = threading.Thread(target=pump, daemon=True)
-            th.start()
-            try:
-                with ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx,
-                                         initializer=_init_worker, initargs=(q,)) as ex:
-                    futs = {ex.submit(_call_in_worker, fn, key, item): key for key, item in items.items()}
-                    for f in as_completed(futs):
-                        yield futs[f], f.result()
-            finally:
-                stop.set()
-                th.join()
+        th = threading.Thread(target=pump, daemon=True)
+        th.start()
+        ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx, initializer=_init_worker,
+                                 initargs=(q, os.getpid()))
+        try:
+            futs = {ex.submit(_call_in_worker, fn, key, item): key for key, item in items.items()}
+            for f in as_completed(futs):
+                yield futs[f], f.result()
+        except BaseException:
+            _stop_pool(ex)
+            raise
+        else:
+            ex.shutdown(wait=True)
+        finally:
+            stop.set()
+            th.join()
+            q.close()
+            q.cancel_join_thread()
 
 
 @dataclass(frozen=True)
