@@ -200,6 +200,28 @@ def test_corrupt_video_fails_alone_as_with_jobs(local_ray, synth_rig_small, tmp_
     assert not (on_ray / "train" / "000003").exists()
 
 
+def _square(item, report):
+    """A task: reports a start and ``item`` frames one by one, returns item squared."""
+    report("start", item)
+    for _ in range(item):
+        report("frames", 1)
+    return item * item
+
+
+def test_map_results_and_progress_reach_the_driver(local_ray):
+    import sys
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])   # workers cannot import tests/
+    items = {f"k{n}": n for n in (3, 12, 25)}
+    seen: dict = {}
+    with make_executor(ExecutorConfig(executor="ray")) as ex:
+        out = dict(ex.map(_square, items, lambda key, kind, n: seen.setdefault(key, []).append((kind, n))))
+    assert out == {k: n * n for k, n in items.items()}
+    for k, n in items.items():
+        assert seen[k][0] == ("start", n)
+        assert sum(m for kind, m in seen[k][1:] if kind == "frames") == n
+
+
 def test_shared_storage_probe(local_ray, tmp_path):
     # forced on the one-node cluster: a probe task sees the driver's folder and the inputs
     (tmp_path / "in.txt").write_text("x")
