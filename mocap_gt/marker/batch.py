@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import re
 import shutil
 import signal
 import threading
@@ -34,18 +33,16 @@ from .inputs import camera_for_video, input_hash, list_videos
 from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
                        parent_alive)
 from .lock import DatasetLock
-from .manifest import (Manifest, check_output_folder, clean_leftovers, foreign_entries, scene_path,
-                       tmp_dir)
+from .manifest import (Manifest, check_output_folder, clean_leftovers, foreign_entries,
+                       remove_tmp_dirs, scene_path, tmp_dir)
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video
 from .rig import load_rig
 
-# per-task memory declared to Ray: measured peak RSS of one run (docs/decisions/executors.md)
+# per-task memory declared to Ray (measured peak RSS, see docs/decisions/executors.md)
 _BASE_MEMORY = 500e6        # bytes
 _FRAMES_IN_FLIGHT = 12      # full-resolution BGR frames
-_ATTEMPT = re.compile(r"^\.tmp-\d{6}-\d+$")   # manifest.tmp_dir names
-
 
 @dataclass(frozen=True)
 class _Task:
@@ -65,7 +62,9 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     """Process one video into a temporary folder and move it into place; errors -> result."""
     dataset = Path(task.dataset)
     tmp = tmp_dir(dataset, task.scene)
-    _remove_attempts(dataset, task.scene)   # a dead earlier attempt's (or our own pid's name)
+    # the driver hands a scene to one task at a time: any temporary folder of it is a
+    # dead earlier attempt's (a worker killed, then retried)
+    remove_tmp_dirs(dataset, task.scene)
     try:
         camera = task.camera if task.camera is not None else load_camera(Path(task.camera_file))
         rig = task.rig if task.rig is not None else load_rig(Path(task.rig_file))
@@ -84,7 +83,7 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if not parent_alive():
-        shutil.rmtree(tmp, ignore_errors=True)   # orphaned worker: the run is gone
+        shutil.rmtree(tmp, ignore_errors=True)   # orphaned worker: its run is gone
         os._exit(3)
     install_scene(tmp, scene_path(dataset, task.scene))
     return res
@@ -94,16 +93,6 @@ def _video_task(task: _Task, report) -> VideoResult:
     """The executor task of one video (``report(kind, n)``: see :mod:`.executor`)."""
     return _run_task(task, on_frames=lambda n: report("frames", n),
                      on_start=lambda n: report("start", n))
-
-
-def _remove_attempts(dataset: Path, scene: str):
-    """The temporary folders of ``scene`` by name (``.tmp-<id>-<pid>``), whatever the pid: those
-    of attempts whose worker died. Safe under the dataset lock, as the driver hands a scene to
-    one task at a time (the pid of a worker on another node says nothing here)."""
-    split, sid = scene.split("/")
-    for p in (Path(dataset) / split).glob(f".tmp-{sid}-*"):
-        if _ATTEMPT.match(p.name) and p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p, ignore_errors=True)
 
 
 def _memory_estimate(width: int, height: int) -> int:
@@ -148,7 +137,7 @@ class _Progress:
 
 def _check_inputs(input_path, camera_file, rig_file, dataset, options):
     """Everything that can be checked before anything is created: (videos, camera, rig,
-    model files for the hash, object model or None, video sizes, open errors)."""
+    model files for the hash, object model or None, video sizes, task memory, open errors)."""
     videos = list_videos(input_path)
     camera = load_camera(camera_file)
     rig = load_rig(rig_file)
@@ -254,10 +243,8 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                 if not results.get(i, VideoResult("", "")).skipped:
                     manifest.remove(f"{options.split}/{i + 1:06d}")  # not finished any more
             _write_models(model, dataset, manifest)
-            inputs = (camera_file, rig_file, *model_files, *[Path(t.video) for t in tasks.values()],
-                      *([Path(options.joint_states)] if options.joint_states else []))
-            with _executor_for(cfg, tasks, dataset, inputs) as ex:
-                _run_all(ex, tasks, sizes, memory, progress, results, manifest, log)
+            _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log,
+                     (dataset, camera_file, rig_file, options, model_files))
             _write_camera_json(dataset, results, options)
     except InputError:
         if created:
@@ -293,14 +280,9 @@ def _sigterm_as_interrupt():
         signal.signal(signal.SIGTERM, old)
 
 
-def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, inputs: tuple):
-    """The executor of ``cfg`` for these tasks: none or one without Ray run in this process."""
-    if not tasks or (cfg.name != "ray" and len(tasks) == 1):
-        return LocalExecutor()
-    return make_executor(cfg, dataset, inputs)
-
-
-def _run_all(ex, tasks, sizes, memory, progress, results, manifest, log):
+def _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log, where):
+    """Run the tasks on the executor of ``cfg``; each finished scene recorded as it ends."""
+    dataset = where[0]
     prog = _Progress(progress, sum(sizes.get(i, 0) for i in tasks))
 
     def on_progress(i, kind, n):
@@ -311,24 +293,34 @@ def _run_all(ex, tasks, sizes, memory, progress, results, manifest, log):
 
     resources = {i: TaskResources(memory=memory.get(i)) for i in tasks}
     try:
-        with contextlib.closing(ex.map(_video_task, tasks, on_progress, resources)) as done:
+        with _executor_for(cfg, tasks, *where) as ex, \
+                contextlib.closing(ex.map(_video_task, tasks, on_progress, resources)) as done:
             for i, res in done:
                 if isinstance(res, TaskLost):
-                    _remove_attempts(Path(tasks[i].dataset), tasks[i].scene)
+                    remove_tmp_dirs(dataset, tasks[i].scene)
                     res = VideoResult(video=tasks[i].video, scene=tasks[i].scene,
-                                      error=f"its worker died on every attempt ({res.reason})")
+                                      error=f"its worker died on each of {1 + cfg.max_retries} "
+                                            f"attempts ({res.reason})")
                 prog.end(i)
-                _finish(i, tasks[i], res, results, manifest, log)
+                results[i] = res
+                if res.error is None:
+                    manifest.add(tasks[i].scene, tasks[i].input_hash, res)
+                if log:
+                    log(_one_line(res))
     finally:
         prog.close()
 
 
-def _finish(i, task, res, results, manifest, log):
-    results[i] = res
-    if res.error is None:
-        manifest.add(task.scene, task.input_hash, res)
-    if log:
-        log(_one_line(res))
+def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: Path,
+                  rig_file: Path, options: ProcessOptions, model_files: tuple = ()):
+    """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here.
+    The inputs every Ray node must see: camera, rig, URDF and meshes, videos, joint states."""
+    if not tasks or (cfg.name != "ray" and len(tasks) == 1):
+        return LocalExecutor()
+    inputs = [camera_file, rig_file, *model_files] + [Path(t.video) for t in tasks.values()]
+    if options.joint_states:
+        inputs.append(Path(options.joint_states))
+    return make_executor(cfg, dataset, tuple(inputs))
 
 
 def _write_models(model, dataset: Path, manifest: Manifest):

@@ -105,31 +105,32 @@ class BatchedReport:
             self.pending = 0
 
 
-# in a worker process: progress queue of (key, kind, n) and the pid of the run that started it
+# progress from worker processes: (key, kind, n) on a multiprocessing queue
 _progress_q = None
 _parent_pid: int | None = None
 
 
 def parent_alive() -> bool:
-    """False in a worker process whose run is gone (True elsewhere): such a worker must not
-    finish a scene into a dataset whose run has ended."""
+    """False in a worker process whose parent (the run) is gone; True elsewhere."""
     return _parent_pid is None or os.getppid() == _parent_pid
 
 
 def _watch_parent():
-    """Worker thread: exit as soon as the parent process is gone (kill -9 of the run)."""
+    """Worker thread: exit as soon as the parent process is gone (kill -9 of the run), so no
+    worker finishes a scene into a dataset whose run has ended."""
     while True:
         time.sleep(0.25)
         if not parent_alive():
             os._exit(3)
 
 
-def _init_worker(q, parent_pid: int):
+def _init_worker(q, parent_pid: int | None = None):
     global _progress_q, _parent_pid
-    # Ctrl-C reaches the whole process group: the parent stops the workers (no traceback here)
+    # Ctrl-C reaches the whole process group: the driver stops the workers (no traceback here)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _progress_q, _parent_pid = q, parent_pid
-    threading.Thread(target=_watch_parent, daemon=True, name="mocap-gt-parent-watch").start()
+    if parent_pid is not None:
+        threading.Thread(target=_watch_parent, daemon=True, name="mocap-gt-parent-watch").start()
 
 
 def _call_in_worker(fn, key, item):
@@ -141,8 +142,8 @@ def _call_in_worker(fn, key, item):
 
 
 def _stop_pool(ex: ProcessPoolExecutor):
-    """Stop a pool now (interrupt/termination of the run): pending tasks cancelled, running
-    workers terminated (the executor would otherwise wait for their tasks)."""
+    """Stop a pool now (Ctrl-C, SIGTERM of the run, an error in the driver): pending tasks
+    cancelled, running workers terminated (the pool would otherwise wait for their scenes)."""
     procs = list((getattr(ex, "_processes", None) or {}).values())
     ex.shutdown(wait=False, cancel_futures=True)
     for p in procs:
@@ -155,8 +156,9 @@ def _stop_pool(ex: ProcessPoolExecutor):
 
 class ProcessExecutor(Executor):
     """Tasks in ``jobs`` worker processes of this machine (spawned: no fork of a process with
-    decoder/writer threads); progress through a queue pumped by a driver thread. Workers ignore
-    Ctrl-C, exit when the run is gone, and are terminated when the run is interrupted."""
+    decoder/writer threads); progress through a queue pumped by a driver thread (not a
+    Manager: no server process that could outlive the run). Workers ignore Ctrl-C, exit when
+    the driver is gone and are terminated when the driver stops early."""
 
     name = "processes"
 
@@ -167,16 +169,16 @@ class ProcessExecutor(Executor):
 
     def map(self, fn, items, on_progress=None, resources=None):
         ctx = mp.get_context("spawn")
-        q = ctx.Queue()   # not a Manager: no server process that could outlive the run
+        q = ctx.Queue()
         stop = threading.Event()
 
         def pump():
-            while not stop.is_set():
+            while not stop.is_set() or not q.empty():
                 try:
                     key, kind, n = q.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                except (EOFError, OSError):
+                except (EOFError, OSError, ValueError):
                     return
                 if on_progress is not None:
                     on_progress(key, kind, n)
@@ -189,7 +191,7 @@ class ProcessExecutor(Executor):
             futs = {ex.submit(_call_in_worker, fn, key, item): key for key, item in items.items()}
             for f in as_completed(futs):
                 yield futs[f], f.result()
-        except BaseException:
+        except BaseException:   # GeneratorExit included: the driver stopped consuming
             _stop_pool(ex)
             raise
         else:
