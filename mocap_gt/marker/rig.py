@@ -49,10 +49,11 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ..core.errors import ConfigError
 from ..io.fileio import atomic_write, brief, load_yaml
@@ -157,7 +158,6 @@ class Rig:
 
     def replace_tags(self, tags) -> "Rig":
         """A copy with other tags (e.g. after bundle self-calibration)."""
-        from dataclasses import replace
         return replace(self, tags=tuple(tags))
 
 
@@ -488,8 +488,6 @@ def save_rig(rig: Rig, path: str | Path) -> Path:
     Written to a temporary file first and renamed, so an existing file is never half-written.
     Floats are written with repr precision: load_rig(save_rig(r)) reproduces r.
     """
-    import yaml
-
     path = Path(path)
     data = rig_to_dict(rig, path.resolve().parent)
     with atomic_write(path) as f:   # creates the folder
