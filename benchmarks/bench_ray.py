@@ -7,7 +7,9 @@ processes) and with the ``ray`` executor on a local Ray of 2 CPUs, alternately -
 (the machine is shared: the ratio of each pair is reported, and their median). Measured:
 
 - throughput [frames/s] of each executor (wall clock of the whole batch, worker start-up
-  included, Ray's own start-up not: it is reported separately) and the ratio Ray / --jobs;
+  included, Ray's own start-up not: it is reported separately, and the first run's ratio with
+  it included) and the ratio Ray / --jobs. Ray keeps its workers between batches of one
+  session, --jobs spawns new ones per batch;
 - batch overhead [s] of each: wall time minus the summed task times / 2 workers (start-up of
   the worker processes, scheduling, progress and result traffic);
 - Ray's per-task round trip [s]: a trivial task submitted and fetched (median of 50, warm
@@ -135,6 +137,9 @@ def main(argv=None) -> int:
     rt_pool = _round_trip_pool()
 
     ratios = [r["fps"] / p["fps"] for p, r in zip(runs["processes"], runs["ray"])]
+    # a one-off batch on this machine pays Ray's start-up too: first runs, start-up included
+    p1, r1 = runs["processes"][0], runs["ray"][0]
+    ratio_cold = (p1["wall_s"]) / (r1["wall_s"] + ray_start_s)
     report = {
         "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "machine": {"nproc": os.cpu_count(), "cpu": platform.processor() or platform.machine(),
@@ -142,6 +147,7 @@ def main(argv=None) -> int:
         "ray_version": ray.__version__, "videos": a.videos, "resolution": a.resolution,
         "frames_per_video": a.frames, "runs": runs, "fps_ratio_ray_over_jobs": ratios,
         "fps_ratio_median": statistics.median(ratios), "ray_start_s": ray_start_s,
+        "fps_ratio_first_run_with_ray_start": ratio_cold,
         "round_trip_s": {"ray": rt_ray, "process_pool": rt_pool},
         "datasets_identical": same,
     }
@@ -154,7 +160,8 @@ def main(argv=None) -> int:
     for k, (p, r) in enumerate(zip(runs["processes"], runs["ray"])):
         print(f"| {k + 1} | {p['fps']:.2f} | {r['fps']:.2f} | {ratios[k]:.3f} | "
               f"{p['overhead_s']:.2f} | {r['overhead_s']:.2f} |")
-    print(f"\nmedian ratio ray/jobs: {report['fps_ratio_median']:.3f}; Ray start-up: {ray_start_s:.1f} s")
+    print(f"\nmedian ratio ray/jobs: {report['fps_ratio_median']:.3f}; Ray start-up: {ray_start_s:.1f} s; "
+          f"first run with Ray's start-up included: ratio {ratio_cold:.3f}")
     print(f"trivial task round trip: ray {rt_ray * 1e3:.2f} ms, process pool {rt_pool * 1e3:.2f} ms")
     print(f"datasets identical file for file (timings aside): {same}")
     if a.json:
