@@ -222,6 +222,28 @@ def test_map_results_and_progress_reach_the_driver(local_ray):
         assert sum(m for kind, m in seen[k][1:] if kind == "frames") == n
 
 
+def _timed(item, report):
+    """A task sending 100 progress messages over ~1 s: returns its (start, end) time [s]."""
+    t0 = time.time()
+    for _ in range(100):
+        time.sleep(0.01)
+        report("start", 100)   # not batched: each one a message
+    return t0, time.time()
+
+
+def test_progress_never_lets_more_tasks_run_than_cpus(local_ray):
+    """Progress is sent without waiting: a task blocked in ray.get would lend its CPU and Ray
+    would start a third task on the 2 CPUs."""
+    import sys
+
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    with make_executor(ExecutorConfig(executor="ray")) as ex:
+        spans = [v for _, v in ex.map(_timed, {k: k for k in range(6)})]
+    # every task's own mid-point: how many tasks ran then
+    most = max(sum(a <= (s + e) / 2 <= b for a, b in spans) for s, e in spans)
+    assert most <= 2, f"{most} tasks ran at once on 2 CPUs"
+
+
 def test_shared_storage_probe(local_ray, tmp_path):
     # forced on the one-node cluster: a probe task sees the driver's folder and the inputs
     (tmp_path / "in.txt").write_text("x")

@@ -5,8 +5,10 @@ address it joins the cluster named by ``RAY_ADDRESS`` or started on this machine
 ``ray start``, else starts a local Ray sized to the machine (and stops it at the end). Each
 task declares its CPUs and memory (:class:`~.executor.TaskResources`); a task whose worker or
 node dies is retried by Ray up to ``max_retries`` times, then reported as
-:class:`~.executor.TaskLost`. Progress comes back through a ``ray.util.queue.Queue`` (an actor)
-that the driver drains while it waits for results.
+:class:`~.executor.TaskLost`. Progress comes back through a small actor (:class:`_Inbox`) that
+the tasks send to without waiting and the driver drains while it waits for results. (Not
+``ray.util.queue.Queue``: its ``put`` waits for the actor, and a task blocked in ``ray.get``
+lends its CPU to the scheduler, so more tasks than CPUs would run at once.)
 
 Workers read the inputs and write into the output folder themselves, so on a cluster of several
 machines those paths must be on storage every node sees (a shared filesystem):
@@ -22,7 +24,6 @@ import uuid
 from pathlib import Path
 
 import ray
-from ray.util.queue import Queue
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from .. import __version__
@@ -33,18 +34,36 @@ _POLL_S = 0.2          # how often the driver drains the progress queue while it
 _PROBE_TIMEOUT_S = 300  # a node that cannot start a probe worker in this time is an error
 
 
-def _send(q, msg):
-    try:
-        q.put_nowait(msg)
-    except Exception:  # noqa: BLE001 - progress is best effort; it never fails the task
-        pass
+@ray.remote(num_cpus=0)
+class _Inbox:
+    """Progress messages of every task, drained by the driver."""
+
+    def __init__(self):
+        self.msgs: list = []
+
+    def put(self, msg):
+        self.msgs.append(msg)
+
+    def drain(self) -> list:
+        out, self.msgs = self.msgs, []
+        return out
 
 
 @ray.remote
-def _run_remote(fn, key, item, q):
-    report = BatchedReport(lambda msg: _send(q, (key, *msg)))
+def _run_remote(fn, key, item, inbox):
+    last = []
+
+    def send(msg):   # fire and forget: a task never blocks on its progress
+        last[:] = [inbox.put.remote((key, *msg))]
+
+    report = BatchedReport(send)
     res = fn(item, report)
     report.flush()
+    if last:   # calls from one caller run in order: the last one done = all delivered
+        try:
+            ray.get(last[0])
+        except ray.exceptions.RayError:
+            pass   # progress is best effort; it never fails the task
     return res
 
 
@@ -161,7 +180,7 @@ class RayExecutor(Executor):
         resources = {k: self._declared((resources or {}).get(k)) for k in items}
         for r in set(resources.values()):
             self._check_fits(r)
-        q = Queue(actor_options={"num_cpus": 0})
+        inbox = _Inbox.remote()
         try:
             for key, item in items.items():
                 r = resources[key]
@@ -169,18 +188,18 @@ class RayExecutor(Executor):
                         "retry_exceptions": False}
                 if r.memory:
                     opts["memory"] = int(r.memory)
-                self._pending[_run_remote.options(**opts).remote(fn, key, item, q)] = key
+                self._pending[_run_remote.options(**opts).remote(fn, key, item, inbox)] = key
             while self._pending:
                 done, _ = ray.wait(list(self._pending), num_returns=len(self._pending),
                                    timeout=_POLL_S)
-                self._drain(q, on_progress)
+                self._drain(inbox, on_progress)
                 for ref in done:
                     key = self._pending.pop(ref)
                     yield key, self._result(ref)
-            self._drain(q, on_progress)
+            self._drain(inbox, on_progress)
         finally:
             self._cancel()
-            q.shutdown()
+            ray.kill(inbox)
 
     @staticmethod
     def _result(ref):
@@ -192,17 +211,14 @@ class RayExecutor(Executor):
             return TaskLost(_lost_reason(e))
 
     @staticmethod
-    def _drain(q, on_progress):
-        while True:
-            try:
-                msgs = q.get_nowait_batch(q.qsize())
-            except Exception:  # noqa: BLE001 - progress is best effort
-                return
-            if not msgs:
-                return
-            for key, kind, n in msgs:
-                if on_progress is not None:
-                    on_progress(key, kind, n)
+    def _drain(inbox, on_progress):
+        try:
+            msgs = ray.get(inbox.drain.remote())
+        except ray.exceptions.RayError:   # progress is best effort
+            return
+        for key, kind, n in msgs:
+            if on_progress is not None:
+                on_progress(key, kind, n)
 
     def _cancel(self):
         for ref in list(self._pending):
