@@ -1,4 +1,5 @@
-"""Batches of videos: one scene per video, checked inputs, a manifest for resume, worker processes.
+"""Batches of videos: one scene per video, checked inputs, a manifest for resume, an executor
+(this process, worker processes, or Ray tasks: ``executor.py``) running one task per video.
 
 Faults: a scene is written into a temporary folder and renamed into place when complete;
 ``DATASET/manifest.json`` (atomic writes, see ``manifest.py``) lists finished scenes with the
@@ -214,9 +215,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                    log: Callable[[str], None] | None = None) -> list[VideoResult]:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
 
-    executor: where the videos run (default: ``ExecutorConfig(jobs=jobs)``, i.e. in this
-    process, or in ``jobs`` worker processes); the workers write the scenes, this process
-    (the driver) alone writes ``manifest.json`` and ``models/``.
+    executor: where the videos run (default ``ExecutorConfig(jobs=jobs)``: in this process, or
+    in ``jobs`` worker processes; or Ray tasks). The workers write the scenes; this process
+    (the driver) alone writes ``manifest.json``, ``models/`` and ``camera.json``.
 
     Checks all inputs before anything is created: InputError for a missing input/camera/rig, a
     bad rig or URDF, a video whose aspect ratio differs from the calibration, GoPro footage the
@@ -247,7 +248,7 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                     manifest.remove(f"{options.split}/{i + 1:06d}")  # not finished any more
             _write_models(model, dataset, manifest)
             _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log,
-                     (dataset, camera_file, rig_file, options))
+                     (dataset, camera_file, rig_file, options, model_files))
             _write_camera_json(dataset, results, options)
     except InputError:
         if created:
@@ -296,8 +297,9 @@ def _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log, where)
 
     resources = {i: TaskResources(memory=memory.get(i)) for i in tasks}
     try:
-        with _executor_for(cfg, tasks, *where) as ex:
-            for i, res in ex.map(_video_task, tasks, on_progress, resources):
+        with _executor_for(cfg, tasks, *where) as ex, \
+                contextlib.closing(ex.map(_video_task, tasks, on_progress, resources)) as done:
+            for i, res in done:
                 if isinstance(res, TaskLost):
                     remove_tmp_dirs(dataset, tasks[i].scene)
                     res = VideoResult(video=tasks[i].video, scene=tasks[i].scene,
@@ -314,11 +316,12 @@ def _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log, where)
 
 
 def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: Path,
-                  rig_file: Path, options: ProcessOptions):
-    """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here."""
+                  rig_file: Path, options: ProcessOptions, model_files: tuple = ()):
+    """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here.
+    The inputs every Ray node must see: camera, rig, URDF and meshes, videos, joint states."""
     if not tasks or (cfg.name != "ray" and len(tasks) == 1):
         return LocalExecutor()
-    inputs = [camera_file, rig_file] + [Path(t.video) for t in tasks.values()]
+    inputs = [camera_file, rig_file, *model_files] + [Path(t.video) for t in tasks.values()]
     if options.joint_states:
         inputs.append(Path(options.joint_states))
     return make_executor(cfg, dataset, tuple(inputs))
