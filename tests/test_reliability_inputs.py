@@ -283,3 +283,13 @@ def test_names_with_newlines_and_escape_codes_are_escaped(synth_rig_small, tmp_p
     assert rc == 2 and "\x1b" not in err and err.count("\n") == 1
     assert "\\x1b[31m" in err and "evil\\n" in err
     assert show_path("plain/name.yaml") == "plain/name.yaml"
+
+
+def test_degenerate_model_never_reaches_models_info(tmp_path):
+    from mocap_gt.robot.model import ObjectModel, write_bop_models
+    flat = ObjectModel(np.zeros((3, 3)), np.array([[0, 1, 2]]), "flat", ("base",))
+    nan = ObjectModel(np.array([[0.0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "nan", ("base",))
+    for m in (flat, nan):
+        with pytest.raises(InputError, match="diameter 0|non-finite"):
+            write_bop_models(tmp_path / "ds", m)
+    assert not list((tmp_path / "ds" / "models").glob("*"))

@@ -38,7 +38,7 @@ from ..core.camera import Rectifier, output_camera
 from ..core.errors import ConfigError, InputError, ProcessingError
 from ..core.geometry import invert, make_T, transform_points
 from ..core.pnp import joint_pnp, planar_pnp
-from ..io.bop import SceneWriter, install_scene, mask_info
+from ..io.bop import SceneWriter, install_scene, mask_info, write_camera_json
 from ..io.video import read_image
 from ..robot.mask import MaskRenderer
 from ..robot.model import write_bop_models
@@ -284,4 +284,5 @@ def label_session(images_dir: str | Path, pose_log, T_cam_base: np.ndarray, mode
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     write_bop_models(dataset, model)
+    write_camera_json(dataset, out_cam.K, size)   # bop_toolkit's get_camera_params
     return LabelResult(final, len(ids) - len(missing), n_lab, T_ee_obj, first, tuple(missing))

@@ -540,8 +540,13 @@ def diameter(vertices: np.ndarray) -> float:
 def models_info_entry(model: ObjectModel) -> dict:
     """BOP models_info entry [mm]: diameter, min_x/y/z, size_x/y/z."""
     v_mm = model.vertices * 1000.0
+    if not np.all(np.isfinite(v_mm)) or len(v_mm) < 2:
+        raise InputError(f"object model '{model.name}' has non-finite or too few vertices")
     lo, hi = v_mm.min(0), v_mm.max(0)
-    return {"diameter": diameter(v_mm), "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+    d = diameter(v_mm)
+    if not d > 0:   # every ADD threshold is a fraction of the diameter
+        raise InputError(f"object model '{model.name}' has diameter 0 (degenerate mesh or scale)")
+    return {"diameter": d, "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
             "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}
 
 
@@ -557,11 +562,12 @@ def write_bop_models(dataset_dir: Path, model: ObjectModel, obj_id: int = 1) -> 
     info = load_json(info_p, keys_to_int=False) if info_p.exists() else {}
     if not isinstance(info, dict):
         raise ConfigError("models_info.json must be a JSON object {obj_id: info}", file=info_p)
+    entry = models_info_entry(model)   # checked (finite, diameter > 0) before any file is written
     mesh = trimesh.Trimesh(model.vertices * 1000.0, model.faces, process=False)
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=True)
     ply = models / f"obj_{obj_id:06d}.ply"
     with atomic_write(ply, "wb") as f:
         f.write(data)
-    info[str(obj_id)] = models_info_entry(model)
+    info[str(obj_id)] = entry
     save_json(info_p, info)
     return ply
