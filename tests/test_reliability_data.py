@@ -385,3 +385,30 @@ def test_interrupt_with_jobs_2_no_traceback_no_survivors(synth_rig_small, tmp_pa
         time.sleep(0.05)
     assert not [k for k in kids if _alive(k)]
     assert not list((ds / "train").glob(".tmp-*")) and not (ds / LOCK_NAME).exists()
+
+
+@pytest.mark.slow
+def test_sigkill_during_export_leftover_removed_by_rerun(synth_rig_small, tmp_path):
+    ds = tmp_path / "ds"
+    assert main(["process", str(synth_rig_small / "video.mp4"), "--camera", str(synth_rig_small / "camchain.yaml"),
+                 "--rig", str(synth_rig_small / "rig.yaml"), "--out", str(ds), "--no-progress"]) == 0
+    out = tmp_path / "lm"
+    cmd = [sys.executable, "-m", "mocap_gt.cli", "export", str(ds), "--format", "linemod", "--out", str(out)]
+    for _ in range(5):   # kill it while its staging folder fills (retried if it finished first)
+        p = subprocess.Popen(cmd, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        killed = False
+        while p.poll() is None:
+            if [q for q in tmp_path.glob(".lm.tmp-*") if any(f.is_file() for f in q.rglob("*"))]:
+                p.send_signal(signal.SIGKILL)
+                killed = True
+                break
+            time.sleep(0.002)
+        p.wait()
+        if killed:
+            break
+        shutil.rmtree(out, ignore_errors=True)
+    assert killed, "export finished each time before it could be killed"
+    left = list(tmp_path.glob(".lm.tmp-*"))
+    assert left and not out.exists()
+    assert main(["export", str(ds), "--format", "linemod", "--out", str(out)]) == 0
+    assert not list(tmp_path.glob(".lm.tmp-*")) and out.is_dir()
