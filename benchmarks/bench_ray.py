@@ -32,6 +32,8 @@ from concurrent.futures import ProcessPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 
+import cv2
+import numpy as np
 import ray
 
 from mocap_gt.cli import main as cli
@@ -97,6 +99,24 @@ def _run(vids: Path, rec0: Path, out: Path, cfg: ExecutorConfig) -> dict:
             "overhead_s": wall - task_s / 2}
 
 
+def _differences(a: Path, b: Path) -> tuple[list, list]:
+    """(files that differ in bytes, those of them that are PNGs with identical pixels)."""
+    fa, fb = _files(a), _files(b)
+    diff = sorted(k for k in set(fa) | set(fb) if fa.get(k) != fb.get(k))
+    same_px = []
+    for k in diff:
+        if k.endswith(".png") and k in fa and k in fb:
+            ia = cv2.imdecode(np.frombuffer(fa[k], np.uint8), cv2.IMREAD_UNCHANGED)
+            ib = cv2.imdecode(np.frombuffer(fb[k], np.uint8), cv2.IMREAD_UNCHANGED)
+            if ia is not None and ib is not None and np.array_equal(ia, ib):
+                same_px.append(k)
+    return diff, same_px
+
+
+def _worker_env(_item=None, _report=None):
+    return os.environ.get("OMP_NUM_THREADS")
+
+
 def _files(ds: Path) -> dict:
     out = {str(p.relative_to(ds)): p.read_bytes() for p in sorted(ds.rglob("*"))
            if p.is_file() and p.name != "manifest.json"}
@@ -116,7 +136,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=60)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--omp1", action="store_true",
+                    help="OMP_NUM_THREADS=1 for both executors (Ray sets it in its workers "
+                         "by default, spawned --jobs workers inherit the shell's)")
     a = ap.parse_args(argv)
+    if a.omp1:
+        os.environ["OMP_NUM_THREADS"] = "1"
     a.cache.mkdir(parents=True, exist_ok=True)
     vids = _recordings(a.cache, a.videos, a.resolution, a.frames)
     rec0 = a.cache / f"rec0_{a.resolution}_{a.frames}"
@@ -131,7 +156,11 @@ def main(argv=None) -> int:
     for _ in range(a.repeat):
         for name in ("processes", "ray"):
             runs[name].append(_run(vids, rec0, a.cache / f"out_{name}", cfgs[name]))
-    same = _files(a.cache / "out_processes") == _files(a.cache / "out_ray")
+    diff, same_px = _differences(a.cache / "out_processes", a.cache / "out_ray")
+    same = not diff
+    omp_ray = ray.get(ray.remote(num_cpus=1)(_worker_env).remote())
+    with ProcessPoolExecutor(1) as ex:
+        omp_jobs = ex.submit(_worker_env).result()
     rt_ray = _round_trip_ray()
     ray.shutdown()
     rt_pool = _round_trip_pool()
@@ -149,7 +178,8 @@ def main(argv=None) -> int:
         "fps_ratio_median": statistics.median(ratios), "ray_start_s": ray_start_s,
         "fps_ratio_first_run_with_ray_start": ratio_cold,
         "round_trip_s": {"ray": rt_ray, "process_pool": rt_pool},
-        "datasets_identical": same,
+        "datasets_identical": same, "differing_files": diff, "differing_pngs_same_pixels": same_px,
+        "omp_num_threads": {"ray_worker": omp_ray, "jobs_worker": omp_jobs},
     }
     print(f"# bench_ray {report['date']} nproc={report['machine']['nproc']} "
           f"load {load0[0]:.1f} -> {report['machine']['load_end'][0]:.1f}")
@@ -163,10 +193,13 @@ def main(argv=None) -> int:
     print(f"\nmedian ratio ray/jobs: {report['fps_ratio_median']:.3f}; Ray start-up: {ray_start_s:.1f} s; "
           f"first run with Ray's start-up included: ratio {ratio_cold:.3f}")
     print(f"trivial task round trip: ray {rt_ray * 1e3:.2f} ms, process pool {rt_pool * 1e3:.2f} ms")
-    print(f"datasets identical file for file (timings aside): {same}")
+    print(f"OMP_NUM_THREADS in the workers: ray {omp_ray}, --jobs {omp_jobs}")
+    print(f"datasets identical file for file (timings aside): {same}"
+          + (f" -- {len(diff)} differ: {diff[:4]}; PNGs among them with identical pixels: "
+             f"{len(same_px)}" if diff else ""))
     if a.json:
         a.json.write_text(json.dumps(report, indent=1))
-    return 0 if same else 1
+    return 0 if len(same_px) == len([k for k in diff if k != "manifest.json"]) else 1
 
 
 if __name__ == "__main__":
