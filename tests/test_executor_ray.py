@@ -19,7 +19,8 @@ from mocap_gt.core.errors import InputError  # noqa: E402
 from mocap_gt.io.bop import load_json  # noqa: E402
 from mocap_gt.io.kalibr import read_camchain  # noqa: E402
 from mocap_gt.marker import executor_ray  # noqa: E402
-from mocap_gt.marker.executor import ExecutorConfig, make_executor  # noqa: E402
+from mocap_gt.marker.executor import ExecutorConfig  # noqa: E402
+from mocap_gt.marker.executors import make_executor  # noqa: E402
 from mocap_gt.marker.rig import load_rig  # noqa: E402
 from mocap_gt.marker.rigcal import detect_in_videos  # noqa: E402
 

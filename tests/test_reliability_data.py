@@ -3,7 +3,6 @@ or damaged output is redone, one run at a time per dataset, no worker outlives i
 from __future__ import annotations
 
 import errno
-import json
 import os
 import shutil
 import signal

@@ -18,7 +18,6 @@ from scipy.spatial.transform import Rotation
 
 from ..io.bop import list_scenes, load_json, read_scene
 from ..core.errors import InputError, ProcessingError
-from ..core.geometry import pose_error
 from ..io.kalibr import read_camchain
 from ..synth.truth import BANDS, band_stats, frame_errors, read_gt
 from . import main

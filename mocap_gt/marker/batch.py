@@ -26,16 +26,23 @@ from tqdm import tqdm
 
 from ..core.errors import InputError, MocapGtError, VideoError, show_path
 from ..io.bop import install_scene, load_json, write_camera_json
+from ..io.gopro import inspect_footage
 from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
-from ..io.gopro import inspect_footage
 from ..robot.model import rig_articulated_model, write_bop_models
+from .executor import ExecutorConfig, LocalExecutor, TaskLost, TaskResources, parent_alive
+from .executors import make_executor
 from .inputs import camera_for_video, input_hash, list_videos
-from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
-                       parent_alive)
 from .lock import DatasetLock
-from .manifest import (Manifest, check_output_folder, clean_leftovers, foreign_entries,
-                       remove_tmp_dirs, scene_path, tmp_dir)
+from .manifest import (
+    Manifest,
+    check_output_folder,
+    clean_leftovers,
+    foreign_entries,
+    remove_tmp_dirs,
+    scene_path,
+    tmp_dir,
+)
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video

@@ -242,23 +242,3 @@ class ExecutorConfig:
         if self.executor is None:
             return "processes" if self.jobs > 1 else "local"
         return self.executor
-
-
-_NO_RAY = '--executor ray needs Ray, which is not installed: pip install "mocap-gt[ray]"'
-
-
-def make_executor(cfg: ExecutorConfig, out_dir=None, inputs: tuple = ()) -> Executor:
-    """The executor of ``cfg``. With Ray on several machines, every node must see the folder
-    ``out_dir`` the workers write into (None: they write nothing) and the ``inputs`` paths
-    (checked by a probe task per node)."""
-    if cfg.name == "local":
-        return LocalExecutor()
-    if cfg.name == "processes":
-        return ProcessExecutor(cfg.jobs)
-    try:  # the optional extra: imported only when chosen
-        from . import executor_ray
-    except ImportError as e:
-        if (e.name or "").split(".")[0] != "ray":
-            raise
-        raise InputError(_NO_RAY) from None
-    return executor_ray.RayExecutor(cfg, out_dir, inputs)

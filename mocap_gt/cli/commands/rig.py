@@ -72,7 +72,7 @@ def run(args) -> int:
     from ...core.errors import InputError
     from ...io.kalibr import read_camchain
     from ...marker.rig import load_rig, save_rig
-    from ...marker.executor import make_executor
+    from ...marker.executors import make_executor
     from ...marker.rigcal import calibrate_rig, detect_in_videos
 
     if args.stride < 1:
