@@ -26,6 +26,8 @@ from typing import Any, Callable, Iterator
 
 from ..core.errors import InputError
 
+NO_RAY = '--executor ray needs Ray, which is not installed: pip install "mocap-gt[ray]"'
+
 EXECUTORS = ("local", "processes", "ray")
 
 OnProgress = Callable[[Any, str, int], None]   # (task key, kind, n) in the driver
@@ -234,7 +236,7 @@ class ExecutorConfig:
         if self.max_retries < 0:
             raise InputError(f"--max-retries must be >= 0, got {self.max_retries}")
         if importlib.util.find_spec("ray") is None:
-            raise InputError(_NO_RAY)
+            raise InputError(NO_RAY)
 
     @property
     def name(self) -> str:

@@ -4,10 +4,7 @@ which builds on its base classes, is imported only from here (no import cycle)."
 from __future__ import annotations
 
 from ..core.errors import InputError
-from .executor import Executor, ExecutorConfig, LocalExecutor, ProcessExecutor
-
-_NO_RAY = '--executor ray needs Ray, which is not installed: pip install "mocap-gt[ray]"'
-
+from .executor import NO_RAY, Executor, ExecutorConfig, LocalExecutor, ProcessExecutor
 
 def make_executor(cfg: ExecutorConfig, out_dir=None, inputs: tuple = ()) -> Executor:
     """The executor of ``cfg``. With Ray on several machines, every node must see the folder
@@ -22,5 +19,5 @@ def make_executor(cfg: ExecutorConfig, out_dir=None, inputs: tuple = ()) -> Exec
     except ImportError as e:
         if (e.name or "").split(".")[0] != "ray":
             raise
-        raise InputError(_NO_RAY) from None
+        raise InputError(NO_RAY) from None
     return executor_ray.RayExecutor(cfg, out_dir, inputs)
