@@ -30,7 +30,7 @@ from .. import __version__
 from ..core.errors import InputError
 from .executor_base import BatchedReport, Executor, ExecutorConfig, TaskLost, TaskResources
 
-_POLL_S = 0.2          # how often the driver drains the progress queue while it waits
+_POLL_S = 0.2          # how often the driver drains the progress inbox while it waits [s]
 _PROBE_TIMEOUT_S = 300  # a node that cannot start a probe worker in this time is an error
 
 
@@ -199,7 +199,10 @@ class RayExecutor(Executor):
             self._drain(inbox, on_progress)
         finally:
             self._cancel()
-            ray.kill(inbox)
+            try:
+                ray.kill(inbox)
+            except Exception:  # noqa: BLE001 - already gone with the cluster
+                pass
 
     @staticmethod
     def _result(ref):
