@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..io.bop import list_scenes, load_json, read_scene
 from ..core.errors import InputError, ProcessingError
+from ..io.bop import list_scenes, load_json, read_scene
 from ..io.kalibr import read_camchain
 from ..synth.truth import BANDS, band_stats, frame_errors, read_gt
 from . import main

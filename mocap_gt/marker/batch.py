@@ -30,8 +30,8 @@ from ..io.gopro import inspect_footage
 from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
 from ..robot.model import rig_articulated_model, write_bop_models
-from .executor import ExecutorConfig, LocalExecutor, TaskLost, TaskResources, parent_alive
-from .executors import make_executor
+from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
+                       parent_alive)
 from .inputs import camera_for_video, input_hash, list_videos
 from .lock import DatasetLock
 from .manifest import (

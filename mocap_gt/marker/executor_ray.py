@@ -3,9 +3,9 @@
 Imported only when chosen (the optional extra ``pip install "mocap-gt[ray]"``). Without an
 address it joins the cluster named by ``RAY_ADDRESS`` or started on this machine by
 ``ray start``, else starts a local Ray sized to the machine (and stops it at the end). Each
-task declares its CPUs and memory (:class:`~.executor.TaskResources`); a task whose worker or
+task declares its CPUs and memory (:class:`~.executor_base.TaskResources`); a task whose worker or
 node dies is retried by Ray up to ``max_retries`` times, then reported as
-:class:`~.executor.TaskLost`. Progress comes back through a small actor (:class:`_Inbox`) that
+:class:`~.executor_base.TaskLost`. Progress comes back through a small actor (:class:`_Inbox`) that
 the tasks send to without waiting and the driver drains while it waits for results. (Not
 ``ray.util.queue.Queue``: its ``put`` waits for the actor, and a task blocked in ``ray.get``
 lends its CPU to the scheduler, so more tasks than CPUs would run at once.)
@@ -28,9 +28,9 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from .. import __version__
 from ..core.errors import InputError
-from .executor import BatchedReport, Executor, ExecutorConfig, TaskLost, TaskResources
+from .executor_base import BatchedReport, Executor, ExecutorConfig, TaskLost, TaskResources
 
-_POLL_S = 0.2          # how often the driver drains the progress queue while it waits
+_POLL_S = 0.2          # how often the driver drains the progress inbox while it waits [s]
 _PROBE_TIMEOUT_S = 300  # a node that cannot start a probe worker in this time is an error
 
 
@@ -199,7 +199,10 @@ class RayExecutor(Executor):
             self._drain(inbox, on_progress)
         finally:
             self._cancel()
-            ray.kill(inbox)
+            try:
+                ray.kill(inbox)
+            except Exception:  # noqa: BLE001 - already gone with the cluster
+                pass
 
     @staticmethod
     def _result(ref):
