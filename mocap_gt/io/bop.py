@@ -3,15 +3,15 @@
 Layout (one scene per source video or arm session)::
 
     DATASET/<split>/<scene_id:06d>/rgb/<im_id:06d>.<png|jpg>
-                                  /mask/<im_id:06d>_000000.png        (0/255)
-                                  /mask_visib/<im_id:06d>_000000.png  (0/255)
+                                  /mask/<im_id:06d>_<k:06d>.png        (0/255; k = entry in scene_gt[im_id])
+                                  /mask_visib/<im_id:06d>_<k:06d>.png  (0/255; visible part: other objects occlude)
                                   /scene_camera.json   {im_id: {cam_K: 9 floats row-major, depth_scale}}
                                   /scene_gt.json       {im_id: [{obj_id: 1, cam_R_m2c: 9, cam_t_m2c: 3 [mm]}]} ([] = unlabelled)
                                   /scene_gt_info.json  {im_id: [{bbox_obj, bbox_visib, px_count_all, px_count_valid,
                                                                  px_count_visib, visib_fract}]}
                                   /scene_quality.json  {im_id: {...per-frame quality: tags, reprojection, gating...}}
                                   /scene_source.json   {path, size, sha256, fps, resolution, timestamps {im_id: t_s}, ...}
-    DATASET/models/obj_000001.ply (mm), models_info.json
+    DATASET/models/obj_<obj_id:06d>.ply (mm), models_info.json  (obj_id 1, 2, ... = the rigs in order)
     DATASET/manifest.json  finished scenes and their input hashes
 
 im_id is the source video's frame index. Inside the code poses are metres; millimetres only here.
@@ -65,9 +65,20 @@ def load_json(path: Path, keys_to_int: bool = True):
     return data
 
 
-def T_to_gt(T_cam_obj: np.ndarray) -> dict:
+@dataclass(frozen=True)
+class ObjectLabel:
+    """One object's label in one frame (:meth:`SceneWriter.add_objects`)."""
+
+    obj_id: int
+    T_cam_obj: np.ndarray                    # (4, 4) [m], object frame -> camera
+    mask: np.ndarray | None = None           # (H, W) bool full silhouette in the image
+    mask_visib: np.ndarray | None = None     # (H, W) bool visible part (None: the mask)
+    info: dict | None = None                 # scene_gt_info entry (``mask_info``)
+
+
+def T_to_gt(T_cam_obj: np.ndarray, obj_id: int = OBJ_ID) -> dict:
     """A BOP scene_gt entry from T_cam_object (4x4, metres)."""
-    return {"obj_id": OBJ_ID, "cam_R_m2c": [float(v) for v in T_cam_obj[:3, :3].reshape(-1)],
+    return {"obj_id": int(obj_id), "cam_R_m2c": [float(v) for v in T_cam_obj[:3, :3].reshape(-1)],
             "cam_t_m2c": [float(v) * 1000.0 for v in T_cam_obj[:3, 3]]}
 
 
@@ -134,25 +145,35 @@ class SceneWriter:
     def add(self, im_id: int, image: np.ndarray | None, T_cam_obj: np.ndarray | None,
             quality: dict, mask: np.ndarray | None = None, info: dict | None = None,
             mask_visib: np.ndarray | None = None):
-        """Add a frame. T_cam_obj None = unlabelled. mask: (H, W) bool/uint8 in the image."""
-        im_id = int(im_id)
+        """Add a frame of one object (obj_id 1). T_cam_obj None = unlabelled. mask: (H, W)
+        bool/uint8 in the image."""
         if image is not None:
-            self.write_image(im_id, image)
+            self.write_image(int(im_id), image)
+        labels = [] if T_cam_obj is None else [ObjectLabel(OBJ_ID, T_cam_obj, mask, mask_visib, info)]
+        self.add_objects(im_id, labels, quality)
+
+    def add_objects(self, im_id: int, labels: list[ObjectLabel], quality: dict):
+        """Add a frame's labels, one entry per labelled object (unlabelled objects: absent),
+        with its per-frame quality record. Thread-safe across frames: only this frame's
+        entries are set."""
+        im_id = int(im_id)
         self.camera[im_id] = {"cam_K": list(self._cam_K), "depth_scale": 1.0}
-        self.gt[im_id] = [] if T_cam_obj is None else [T_to_gt(T_cam_obj)]
-        self.info[im_id] = [info] if T_cam_obj is not None and info is not None else []
+        self.gt[im_id] = [T_to_gt(lab.T_cam_obj, lab.obj_id) for lab in labels]
+        infos = [lab.info for lab in labels]
+        self.info[im_id] = infos if all(i is not None for i in infos) else []
         self.quality[im_id] = quality
-        if mask is not None and T_cam_obj is not None:
+        for k, lab in enumerate(labels):
+            if lab.mask is None:
+                continue
             if not self._mask_dirs:   # once per scene (a race of two threads is harmless)
                 for sub in ("mask", "mask_visib"):
                     (self.scene_dir / sub).mkdir(exist_ok=True)
                 self._mask_dirs = True
             png = None
-            for sub, m in (("mask", mask), ("mask_visib", mask_visib)):
-                d = self.scene_dir / sub
+            for sub, m in (("mask", lab.mask), ("mask_visib", lab.mask_visib)):
                 if m is not None or png is None:  # mask_visib None = the mask: encode once
                     png = encode_png(np.asarray(m) > 0)
-                (d / f"{im_id:06d}_000000.png").write_bytes(png)
+                (self.scene_dir / sub / f"{im_id:06d}_{k:06d}.png").write_bytes(png)
 
     def image_path(self, im_id: int) -> Path:
         return self.scene_dir / "rgb" / f"{int(im_id):06d}.{self.image_ext}"
@@ -179,14 +200,22 @@ class SceneWriter:
 
 @dataclass(frozen=True)
 class Scene:
-    """A scene read back. poses: im_id -> T_cam_object (4x4, m), only labelled frames."""
+    """A scene read back. poses: im_id -> T_cam_object (4x4, m) of obj_id 1, only labelled
+    frames; objects: every object's (obj_id, T_cam_object) per frame, in scene_gt order (k of
+    the mask files)."""
 
     scene_dir: Path
     K: dict            # im_id -> (3, 3)
-    poses: dict        # im_id -> (4, 4) [m]
-    info: dict         # im_id -> dict (scene_gt_info entry) or absent
+    poses: dict        # im_id -> (4, 4) [m] of obj_id 1
+    info: dict         # im_id -> dict (scene_gt_info entry of obj_id 1) or absent
     quality: dict      # im_id -> dict
     source: dict
+    objects: dict = field(default_factory=dict)   # im_id -> tuple((obj_id, (4, 4) [m]), ...)
+
+    @property
+    def obj_ids(self) -> list[int]:
+        """The object ids labelled anywhere in the scene, sorted."""
+        return sorted({o for objs in self.objects.values() for o, _ in objs})
 
     @property
     def im_ids(self) -> list[int]:
@@ -199,8 +228,9 @@ class Scene:
                 return p
         raise InputError("image missing", file=self.scene_dir / "rgb" / f"{im_id:06d}.png")
 
-    def mask_path(self, im_id: int, visib: bool = False) -> Path:
-        return self.scene_dir / ("mask_visib" if visib else "mask") / f"{im_id:06d}_000000.png"
+    def mask_path(self, im_id: int, visib: bool = False, k: int = 0) -> Path:
+        """The mask of the k-th scene_gt entry of the frame (k = 0: obj_id 1 in one-object scenes)."""
+        return self.scene_dir / ("mask_visib" if visib else "mask") / f"{im_id:06d}_{k:06d}.png"
 
 
 def _frames(data, path: Path, kind: type) -> dict:
@@ -244,19 +274,27 @@ def read_scene(scene_dir: Path) -> Scene:
     K = {}
     for i, v in _frames(cam, scene_dir / "scene_camera.json", dict).items():
         K[i] = _floats(v, "cam_K", 9, scene_dir / "scene_camera.json", i).reshape(3, 3)
-    poses = {}
+    poses, objects, first = {}, {}, {}
     gt_p = scene_dir / "scene_gt.json"
     for i, entries in _frames(gt, gt_p, list).items():
-        for e in entries:
+        objs = []
+        for k, e in enumerate(entries):
             if not isinstance(e, dict):
                 raise InputError("each entry must be a JSON object", file=gt_p, key=str(i))
-            if e.get("obj_id") == OBJ_ID:
-                T = np.eye(4)
-                T[:3, :3] = _floats(e, "cam_R_m2c", 9, gt_p, i).reshape(3, 3)
-                T[:3, 3] = _floats(e, "cam_t_m2c", 3, gt_p, i) / 1000.0
-                poses[i] = T
-    inf = {i: v[0] for i, v in _frames(info, info_p, list).items() if v}
-    return Scene(scene_dir, K, poses, inf, quality, source)
+            obj_id = e.get("obj_id")
+            if isinstance(obj_id, bool) or not isinstance(obj_id, int) or obj_id < 1:
+                raise InputError(f"obj_id must be a positive integer, got {obj_id!r}", file=gt_p,
+                                 key=f"{i}[{k}].obj_id")
+            T = np.eye(4)
+            T[:3, :3] = _floats(e, "cam_R_m2c", 9, gt_p, i).reshape(3, 3)
+            T[:3, 3] = _floats(e, "cam_t_m2c", 3, gt_p, i) / 1000.0
+            objs.append((obj_id, T))
+            if obj_id == OBJ_ID and i not in poses:
+                poses[i], first[i] = T, k
+        if objs:
+            objects[i] = tuple(objs)
+    inf = {i: v[first[i]] for i, v in _frames(info, info_p, list).items() if v and i in first and first[i] < len(v)}
+    return Scene(scene_dir, K, poses, inf, quality, source, objects)
 
 
 def install_scene(tmp: Path, final: Path):

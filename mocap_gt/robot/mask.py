@@ -107,6 +107,59 @@ class MaskRenderer:
         W, H = self.size
         return full[oy:oy + H, ox:ox + W]
 
+    def depth_at(self, T_cam_obj: np.ndarray, pixels: np.ndarray, vertices: np.ndarray | None = None
+                 ) -> np.ndarray:
+        """Depth z [m] (camera frame) of the object's nearest surface along the rays of image
+        pixels (M, 2) [px, OpenCV centres, integer]; inf where the object does not cover the
+        pixel centre. Exact per pixel: each covering triangle's plane is intersected with the
+        pixel's ray. Triangles crossing the near plane are left out. Cost ~ the triangles' pixel
+        area inside the pixels' bounding box (vectorised over triangle-pixel pairs)."""
+        px = np.asarray(pixels, np.int64).reshape(-1, 2)
+        out = np.full(len(px), np.inf)
+        if not len(px):
+            return out
+        V = self.vertices if vertices is None else np.asarray(vertices, float)
+        P = transform_points(np.asarray(T_cam_obj, float), V)
+        tri = P[self.faces]                                   # (F, 3, 3) [m, camera]
+        tri = tri[(tri[:, :, 2] > self.z_near).all(axis=1)]
+        if not len(tri):
+            return out
+        fx, fy, cx, cy, s = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.K[0, 1]
+        u = (fx * tri[..., 0] + s * tri[..., 1]) / tri[..., 2] + cx
+        v = fy * tri[..., 1] / tri[..., 2] + cy
+        x0, y0 = px.min(axis=0)
+        x1, y1 = px.max(axis=0) + 1
+        index = np.full((y1 - y0, x1 - x0), -1, np.int64)       # query pixel -> its row in px
+        index[px[:, 1] - y0, px[:, 0] - x0] = np.arange(len(px))
+        bx0 = np.clip(np.ceil(u.min(1)), x0, x1).astype(np.int64)
+        bx1 = np.clip(np.floor(u.max(1)) + 1, x0, x1).astype(np.int64)
+        by0 = np.clip(np.ceil(v.min(1)), y0, y1).astype(np.int64)
+        by1 = np.clip(np.floor(v.max(1)) + 1, y0, y1).astype(np.int64)
+        w, h = bx1 - bx0, by1 - by0
+        keep = (w > 0) & (h > 0)
+        tri, u, v, bx0, by0, w, h = tri[keep], u[keep], v[keep], bx0[keep], by0[keep], w[keep], h[keep]
+        n = w * h
+        f = np.repeat(np.arange(len(n)), n)                   # triangle of each pair
+        k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        qx, qy = bx0[f] + k % w[f], by0[f] + k // w[f]
+        q = index[qy - y0, qx - x0]
+        sel = q >= 0
+        f, qx, qy, q = f[sel], qx[sel], qy[sel], q[sel]
+        # inside: the three edge functions of the projected triangle share a sign (or are 0)
+        e = [(u[f, (i + 1) % 3] - u[f, i]) * (qy - v[f, i]) - (v[f, (i + 1) % 3] - v[f, i]) * (qx - u[f, i])
+             for i in range(3)]
+        inside = ((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)) | ((e[0] <= 0) & (e[1] <= 0) & (e[2] <= 0))
+        f, qx, qy, q = f[inside], qx[inside], qy[inside], q[inside]
+        A = tri[f, 0]
+        nrm = np.cross(tri[f, 1] - A, tri[f, 2] - A)
+        yn = (qy - cy) / fy
+        xn = (qx - cx - s * yn) / fx
+        den = nrm[:, 0] * xn + nrm[:, 1] * yn + nrm[:, 2]
+        ok = np.abs(den) > 1e-15
+        z = np.where(ok, np.einsum("ij,ij->i", nrm, A) / np.where(ok, den, 1.0), np.inf)
+        np.minimum.at(out, q, np.where(z > 0, z, np.inf))
+        return out
+
     # ------------------------------------------------------------------ raster
     def _canvas(self, x_min, x_max, y_min, y_max):
         """Canvas origin in image pixels (x0, y0) and size (Wc, Hc) covering image + projection."""
@@ -290,3 +343,35 @@ def _fill_edges(x0, y0, x1, y1, w, Wc: int, Hc: int) -> np.ndarray:
     I = cv2.integral(acc.reshape(r1 - r0, wb), sdepth=cv2.CV_64F)
     out[r0:r1, c0:c1] = I[1:, 1:wb] != I[:-1, 1:wb]
     return out
+
+
+def visible_masks(masks: list[np.ndarray], depth_fns: list) -> list[np.ndarray]:
+    """Visible parts of several objects' silhouettes in one image (mutual occlusion).
+
+    masks: per object its (H, W) bool silhouette in the image; depth_fns: per object a function
+    pixels (M, 2) [px] -> depth (M,) [m] of its nearest surface (e.g. ``MaskRenderer.depth_at``
+    bound to the object's pose). Where silhouettes overlap, a pixel is visible for the object
+    with the smallest depth (the lower index on a tie). Returns (H, W) bool per object.
+    """
+    if len(masks) < 2:
+        return [np.asarray(m, bool) for m in masks]
+    stack = np.stack([np.asarray(m, bool) for m in masks])
+    overlap = stack.sum(axis=0) > 1
+    out = [m.copy() for m in stack]
+    if not overlap.any():
+        return out
+    ys, xs = np.nonzero(overlap)
+    pix = np.stack([xs, ys], axis=1)
+    depth = np.full((len(masks), len(pix)), np.inf)
+    for k, (m, fn) in enumerate(zip(stack, depth_fns)):
+        inside = m[ys, xs]
+        if inside.any():
+            d = np.asarray(fn(pix[inside]), float)
+            # a silhouette pixel the depth pass misses (an edge or near-plane triangle) is far,
+            # not absent: it stays visible only where no other object covers it
+            depth[k, inside] = np.where(np.isfinite(d), d, 1e9)
+    nearest = np.argmin(depth, axis=0)
+    for k in range(len(masks)):
+        out[k][ys, xs] = stack[k, ys, xs] & (nearest == k)
+    return out
+

@@ -185,8 +185,9 @@ def load_targets(dataset: Path, split: str | None = None, targets: Path | None =
                              file=dataset)
         where[sid] = sd
         sc = bop.read_scene(sd)
-        for im, T in sc.poses.items():
-            gt[(sid, im, bop.OBJ_ID)] = T
+        for im, objs in sc.objects.items():
+            for obj_id, T in objs:
+                gt.setdefault((sid, im, obj_id), T)   # BOP: one instance per object and frame
     if targets is not None:
         lst = bop.load_json(targets, keys_to_int=False)
         if not isinstance(lst, list):
@@ -237,6 +238,21 @@ def evaluate(predictions: list[Prediction], gt: dict, pts_mm: np.ndarray, diamet
     per = tuple((k[0], k[1], k[2], errors[k]) for k in sorted(errors))
     return EvalResult("adi" if symmetric else "add", n, len(vals), n - len(vals), acc,
                       float(vals.mean()) if len(vals) else float("nan"), float(diameter_mm), unmatched, per)
+
+
+def evaluate_objects(predictions: list[Prediction], gt: dict, models: dict, symmetric: bool = False,
+                     thresholds=THRESHOLDS) -> dict:
+    """:func:`evaluate` per object: models {obj_id: (pts_mm (N, 3), diameter_mm)}; gt and
+    predictions as there. Returns {obj_id: EvalResult} for the objects in gt (predictions of
+    objects without ground truth count as unmatched in the first object's result)."""
+    out = {}
+    obj_ids = sorted({k[2] for k in gt})
+    for n, obj_id in enumerate(obj_ids):
+        pts, diameter = models[obj_id]
+        preds = [p for p in predictions if p.obj_id == obj_id or (n == 0 and p.obj_id not in obj_ids)]
+        out[obj_id] = evaluate(preds, {k: T for k, T in gt.items() if k[2] == obj_id}, pts, diameter,
+                               symmetric, thresholds)
+    return out
 
 
 def format_table(res: EvalResult) -> str:

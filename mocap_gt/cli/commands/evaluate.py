@@ -27,11 +27,19 @@ def run(args) -> int:
     from ...tools import evaluate
 
     preds = evaluate.read_results_csv(args.results)
-    pts, info = evaluate.load_model(args.dataset)
     gt = evaluate.load_targets(args.dataset, args.split, args.targets)
-    res = evaluate.evaluate(preds, gt, pts, float(info["diameter"]), symmetric=args.symmetric)
-    print(evaluate.format_table(res))
+    models = {}
+    for obj_id in sorted({k[2] for k in gt}):
+        pts, info = evaluate.load_model(args.dataset, obj_id)
+        models[obj_id] = (pts, float(info["diameter"]))
+    results = evaluate.evaluate_objects(preds, gt, models, symmetric=args.symmetric)
+    for obj_id, res in results.items():
+        if len(results) > 1:
+            print(f"object {obj_id}:")
+        print(evaluate.format_table(res))
     if args.out is not None:
-        bop.save_json(args.out, res.to_dict(), int_keys_sorted=False)
+        report = (next(iter(results.values())).to_dict() if len(results) == 1
+                  else {"objects": {str(o): r.to_dict() for o, r in results.items()}})
+        bop.save_json(args.out, report, int_keys_sorted=False)
         print(f"report: {args.out}")
     return 0
