@@ -27,7 +27,7 @@ from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
 from ..robot.model import load_rig_model, write_bop_models
 from ..io.gopro import inspect_footage
-from .inputs import camera_for_video, input_hash, list_videos
+from .inputs import camera_for_video, check_disjoint_tags, input_hash, list_videos, rig_paths
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
 from .pipeline import process_video
@@ -42,7 +42,7 @@ class _Task:
     scene: str          # "<split>/<scene:06d>"
     dataset: str
     camera_file: str
-    rig_file: str
+    rig_file: tuple     # rig file paths (str), obj_id k+1 = rig k
     options: ProcessOptions
     sha256: str
     input_hash: str
@@ -65,9 +65,11 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
         shutil.rmtree(tmp)
     try:
         camera = load_camera(Path(task.camera_file))
-        rig = load_rig(Path(task.rig_file))
-        res = process_video(Path(task.video), tmp, camera, rig, task.options,
-                            camera_file=Path(task.camera_file), rig_file=Path(task.rig_file),
+        rig_files = [Path(f) for f in task.rig_file]
+        rigs = [load_rig(f) for f in rig_files]
+        res = process_video(Path(task.video), tmp, camera, rigs if len(rigs) > 1 else rigs[0], task.options,
+                            camera_file=Path(task.camera_file),
+                            rig_file=rig_files if len(rig_files) > 1 else rig_files[0],
                             video_sha256=task.sha256, scene=task.scene,
                             on_frames=on_frames, on_start=on_start)
     except MocapGtError as e:
@@ -171,7 +173,7 @@ class _Progress:
         self.overall.close()
 
 
-def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset: Path,
+def process_videos(input_path: Path, camera_file: Path, rig_file, dataset: Path,
                    options: ProcessOptions = ProcessOptions(), *, jobs: int = 1,
                    progress: bool = True, log: Callable[[str], None] | None = None) -> list[VideoResult]:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
@@ -182,12 +184,19 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     another lens mode or sensor crop than the calibration recording's). Videos that cannot be
     decoded (or only partly) are reported in their VideoResult; the caller decides the exit code
     (``any(r.failed for r in results)``). Scenes finished by an earlier run with the same inputs
-    are skipped (``skipped=True``).
+    are skipped (``skipped=True``). rig_file: one rig YAML, a list of them or a folder of
+    them: several objects, obj_id k+1 = rig k, tag ids distinct (``inputs.rig_paths``).
     """
     videos = list_videos(input_path)
-    camera_file, rig_file, dataset = Path(camera_file), Path(rig_file), Path(dataset)
+    camera_file, dataset = Path(camera_file), Path(dataset)
+    rig_files = rig_paths(rig_file)
     camera = load_camera(camera_file)
-    rig = load_rig(rig_file)
+    rigs = [load_rig(f) for f in rig_files]
+    check_disjoint_tags(rigs, rig_files)
+    rig = rigs[0]
+    if options.joint_states and len(rigs) > 1:
+        raise InputError("--joint-states holds one robot's joints: give one --rig with it",
+                         file=options.joint_states)
     if jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {jobs}")
     if dataset.exists() and not dataset.is_dir():
@@ -222,7 +231,8 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     for p in list(split_dir.glob(".tmp-*")) + list(split_dir.glob(".old-*")):
         shutil.rmtree(p, ignore_errors=True)  # leftovers of a killed run
     manifest = Manifest(dataset)
-    _write_models_once(rig, dataset, options, log)
+    for k, r in enumerate(rigs):
+        _write_models_once(r, dataset, options, log, obj_id=k + 1)
 
     results: dict[int, VideoResult] = {}
     tasks: dict[int, _Task] = {}
@@ -233,14 +243,14 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
             results[i] = VideoResult(video=str(v), scene=scene, error=open_errors[i])
             continue
         sha = sha256_file(v)
-        ih = input_hash(sha, camera_file, rig_file, options)
+        ih = input_hash(sha, camera_file, rig_files if len(rig_files) > 1 else rig_files[0], options)
         done = manifest.finished(scene, ih, dataset)
         if done is not None:
             r = VideoResult.from_dict(done["result"])
             results[i] = replace(r, skipped=True)
             continue
         manifest.remove(scene)  # about to be replaced: not finished any more
-        tasks[i] = _Task(str(v), scene, str(dataset), str(camera_file), str(rig_file),
+        tasks[i] = _Task(str(v), scene, str(dataset), str(camera_file), tuple(str(f) for f in rig_files),
                          options, sha, ih)
 
     prog = _Progress(progress, sum(sizes.get(i, 0) for i in tasks))
@@ -300,15 +310,16 @@ def _run_parallel(tasks, jobs, prog, results, manifest, log):
             th.join()
 
 
-def _write_models_once(rig, dataset: Path, options: ProcessOptions, log):
-    """DATASET/models/obj_000001.ply + models_info.json from the rig's object (once)."""
+def _write_models_once(rig, dataset: Path, options: ProcessOptions, log, obj_id: int = 1):
+    """DATASET/models/obj_<obj_id>.ply + its models_info.json entry from the rig's object (once)."""
     if not options.masks or getattr(rig, "object", None) is None:
         return
     models = dataset / "models"
-    if (models / "models_info.json").exists():
+    info = models / "models_info.json"
+    if (models / f"obj_{obj_id:06d}.ply").exists() and info.exists() and str(obj_id) in load_json(info, keys_to_int=False):
         return
     # each file is replaced atomically and models_info.json is written last
-    write_bop_models(dataset, load_rig_model(rig))
+    write_bop_models(dataset, load_rig_model(rig), obj_id=obj_id)
 
 
 def _one_line(r: VideoResult) -> str:

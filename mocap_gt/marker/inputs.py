@@ -40,13 +40,49 @@ def camera_for_video(camera, video_size: tuple[int, int], video: Path):
         raise InputError(e.message, file=video) from None
 
 
-def input_hash(video_sha256: str, camera_path: Path, rig_path: Path, options: ProcessOptions) -> str:
-    """sha256 over everything that determines a scene's content."""
+def rig_paths(rig) -> list[Path]:
+    """The rig files of a run: one path, a list of paths (``--rig a.yaml --rig b.yaml``), or a
+    folder of rig YAML files (sorted by name); obj_id k+1 is rig k. InputError for a folder
+    without rigs or a path given twice."""
+    items = [rig] if isinstance(rig, (str, Path)) else list(rig)
+    out: list[Path] = []
+    for item in items:
+        q = Path(item)
+        if q.is_dir():
+            found = sorted(f for f in q.iterdir() if f.suffix in (".yaml", ".yml") and f.is_file())
+            if not found:
+                raise InputError("no rig files (*.yaml) in folder", file=q)
+            out += found
+        else:
+            out.append(q)
+    seen = set()
+    for q in out:
+        if q.resolve() in seen:
+            raise InputError("rig file given twice", file=q)
+        seen.add(q.resolve())
+    return out
+
+
+def check_disjoint_tags(rigs: list, paths: list[Path]) -> None:
+    """InputError when two rigs share a tag id (a detection could not be told apart)."""
+    owner: dict[int, Path] = {}
+    for rig, path in zip(rigs, paths):
+        for i in sorted(rig.ids):
+            if i in owner:
+                raise InputError(f"tag id {i} is also on the rig {owner[i]}: the rigs of one run "
+                                 "need distinct tag ids", file=path)
+            owner[i] = path
+
+
+def input_hash(video_sha256: str, camera_path: Path, rig_path, options: ProcessOptions) -> str:
+    """sha256 over everything that determines a scene's content. rig_path: one rig file or the
+    list of rig files (several objects)."""
     h = hashlib.sha256()
     h.update(b"mocap-gt process v1\n")
     h.update(video_sha256.encode() + b"\n")
     h.update(sha256_file(Path(camera_path)).encode() + b"\n")
-    h.update(sha256_file(Path(rig_path)).encode() + b"\n")
+    for rp in ([rig_path] if isinstance(rig_path, (str, Path)) else list(rig_path)):
+        h.update(sha256_file(Path(rp)).encode() + b"\n")
     d = options.to_dict()
     # options added later are hashed only when set, so manifests of earlier runs stay valid;
     # the joint-states CSV by its content (a different CSV at the same path reprocesses)

@@ -49,14 +49,15 @@ from .. import __version__
 from ..core.camera import output_camera
 from ..core.errors import ProcessingError
 from ..core.rectify import FrameRectifier
-from ..io.bop import SceneWriter
+from ..io.bop import ObjectLabel, SceneWriter, mask_info
 from ..io.gopro import GoProMetadata, inspect_footage
 from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
 from .fusion import PoseTracker
 from .inputs import camera_for_video
-from .masks import _JointStateMasks, _mask_tools, _render_mask
+from ..robot.mask import visible_masks
+from .masks import _as_bool, _JointStateMasks, _mask_tools
 from .options import ProcessOptions, VideoResult
 from .passes import resolve_backward
 from .smooth import smooth_track
@@ -83,16 +84,16 @@ class _Run:
     out_cam: object           # output pinhole Camera
     writer: SceneWriter
     dec: _Decoder
-    masks_future: Future      # (renderer | None, message | None)
+    masks_futures: list       # per object: Future of (renderer | None, message | None)
     rect_future: Future       # FrameRectifier
-    detector: TagDetector
-    tracker: PoseTracker
+    detectors: list           # per object (rig): TagDetector (its own region of interest)
+    trackers: list            # per object: PoseTracker
     js_time: object           # time-indexed JointStates checked per frame, or None
     gopro: GoProMetadata | None   # the video's GoPro metadata (None: not a GoPro file)
     gopro_warnings: list      # what the GoPro checks warn about (one line each)
 
 
-def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, options: ProcessOptions,
+def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rigs: list, options: ProcessOptions,
             pool: ThreadPoolExecutor, camera_file=None) -> _Run:
     """Start decoding and build the per-video tools. Decoding starts first; the mask renderer
     (0.5 s: mesh loading, needed after the loop), the rectification tables (~70 ms, the
@@ -110,12 +111,12 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, opti
         js = None   # the joint-states CSV, read once: for the masks and the per-frame check
         if options.joint_states and options.masks:
             js = load_joint_states(Path(options.joint_states))
-        masks_future = pool.submit(_mask_tools, rig, out_cam, options, js)
+        masks_futures = [pool.submit(_mask_tools, rig, out_cam, options, js) for rig in rigs]
         rect_future = pool.submit(FrameRectifier, cam, out_cam)
         gopro_future = pool.submit(inspect_footage, video, camera_file,
                                    allow_stabilised=options.allow_stabilised)
-        detector = TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming)
-        tracker = PoseTracker(cam, rig, method=options.fusion, config=options.tracker)
+        detectors = [TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming) for rig in rigs]
+        trackers = [PoseTracker(cam, rig, method=options.fusion, config=options.tracker) for rig in rigs]
         gopro, gopro_warnings = gopro_future.result()
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
@@ -123,15 +124,16 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rig, opti
     except BaseException:
         _stop_decoder(dec)
         raise
-    return _Run(info, cam, out_cam, writer, dec, masks_future, rect_future, detector, tracker, js_time,
+    return _Run(info, cam, out_cam, writer, dec, masks_futures, rect_future, detectors, trackers, js_time,
                 gopro, gopro_warnings)
 
 
 def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
     """Detect and track every decoded frame (frames handed to the writers on the way).
-    Returns (estimates, detect/track thread CPU seconds, seconds waited for decoder/writers).
-    Stops early when a writer failed or the mask set-up raised (reported by the caller)."""
-    estimates = []
+    Returns (estimates per object (one list per rig), detect/track thread CPU seconds, seconds
+    waited for decoder/writers). Stops early when a writer failed or the mask set-up raised
+    (reported by the caller)."""
+    estimates = [[] for _ in run.trackers]
     tt, pc = time.thread_time, time.perf_counter
     cpu = {"detect": 0.0, "track": 0.0}
     wait = {"decoder": 0.0, "writers": 0.0}   # wall seconds the detection thread waited
@@ -147,49 +149,90 @@ def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
         wr.put((idx, frame))
         wait["decoder"] += w1 - w0
         wait["writers"] += pc() - w1
-        c0 = tt()
-        dets = run.detector.detect(luma(frame))
+        gray = luma(frame)
         del frame, item
-        c1 = tt()
-        estimates.append(run.tracker.update(idx, t, dets))
-        cpu["detect"] += c1 - c0
-        cpu["track"] += tt() - c1
+        for detector, tracker, est in zip(run.detectors, run.trackers, estimates):
+            c0 = tt()
+            dets = detector.detect(gray)
+            c1 = tt()
+            est.append(tracker.update(idx, t, dets))
+            cpu["detect"] += c1 - c0
+            cpu["track"] += tt() - c1
         if on_frames:
             on_frames(1)
         if wr.error is not None:
             break
-        if run.masks_future.done() and run.masks_future.exception() is not None:
+        if any(f.done() and f.exception() is not None for f in run.masks_futures):
             break  # e.g. a bad object model: raised by the caller, before more work
     return estimates, cpu, wait
 
 
-def _write_labels(run: _Run, estimates: list, renderer, pool: ThreadPoolExecutor) -> tuple[list, list]:
-    """Masks and labels of every frame into the SceneWriter. Masks are rendered in the pool's
-    threads (cv2.fillPoly releases the GIL); each thread adds its frame's labels and writes its
-    mask PNGs (SceneWriter.add only sets that frame's entries; label files are written sorted on
-    finish). Returns (tags per labelled frame, finite reprojection RMS [px] per labelled frame)."""
-    size = tuple(run.out_cam.resolution)
+def _frame_quality(ests: list, obj_ids: list) -> dict:
+    """The quality record of a frame: the first object's fields, and with several objects
+    ``objects``: each one's record with its obj_id."""
+    q = _quality(ests[0], bool(getattr(ests[0], "smoothed", False)))
+    if len(ests) > 1:
+        q["objects"] = [{"obj_id": o, **_quality(e, bool(getattr(e, "smoothed", False)))}
+                        for o, e in zip(obj_ids, ests)]
+    return q
 
-    def one_frame(est):
+
+def _frame_labels(ests: list, renderers: list, size) -> list[ObjectLabel]:
+    """The frame's labelled objects with their masks: full silhouettes per object, and with
+    several objects their visible parts from the mutual occlusion (``visible_masks``)."""
+    full, labs = [], []
+    for k, (est, renderer) in enumerate(zip(ests, renderers)):
         T = est.T_cam_object
-        mask = inf = None
-        if renderer is not None and T is not None:
-            V = renderer.vertices(est.frame, est.time_s) if isinstance(renderer, _JointStateMasks) else None
-            mask, inf = _render_mask(renderer, T, size, V)
-        smoothed = bool(getattr(est, "smoothed", False))
-        run.writer.add(est.frame, None, T, _quality(est, smoothed), mask=mask, info=inf)
+        if T is None:
+            continue
+        if renderer is None:
+            labs.append(ObjectLabel(k + 1, T))
+            continue
+        V = renderer.vertices(est.frame, est.time_s) if isinstance(renderer, _JointStateMasks) else None
+        canvas, (ox, oy) = renderer.render(T, V)
+        full.append((k, renderer, T, canvas, (ox, oy)))
+        labs.append(None)
+    if full:
+        W, H = size
+        crops = [c[oy:oy + H, ox:ox + W] for _, _, _, c, (ox, oy) in full]
+        vis = (visible_masks(crops, [(lambda pix, r=r, T=T: r.depth_at(T, pix)) for _, r, T, _, _ in full])
+               if len(full) > 1 else [None])   # one object: its whole silhouette is visible
+        it = iter(zip(full, crops, vis))
+        labs = [lab if lab is not None else _masked_label(*next(it), size) for lab in labs]
+    return labs
+
+
+def _masked_label(item, crop, vis, size) -> ObjectLabel:
+    k, _, T, canvas, offset = item
+    return ObjectLabel(k + 1, T, crop, vis, mask_info(_as_bool(canvas), size, offset, mask_visib=vis))
+
+
+def _write_labels(run: _Run, estimates: list, renderers: list, pool: ThreadPoolExecutor) -> tuple[list, list]:
+    """Masks and labels of every frame into the SceneWriter. estimates: per object its list.
+    Masks are rendered in the pool's threads (cv2.fillPoly releases the GIL); each thread adds
+    its frame's labels and writes its mask PNGs (SceneWriter.add_objects only sets that frame's
+    entries; label files are written sorted on finish). Returns (tags per labelled object-frame,
+    finite reprojection RMS [px] per labelled object-frame)."""
+    size = tuple(run.out_cam.resolution)
+    obj_ids = list(range(1, len(estimates) + 1))
+    frames = list(zip(*estimates))
+
+    def one_frame(ests):
+        run.writer.add_objects(ests[0].frame, _frame_labels(list(ests), renderers, size),
+                               _frame_quality(list(ests), obj_ids))
 
     n_tags, rms = [], []
-    for est, _ in zip(estimates, pool.map(one_frame, estimates)):   # in order; re-raises errors
-        if est.T_cam_object is not None:
-            n_tags.append(len(est.tags_used))
-            if np.isfinite(est.reproj_rms_px):
-                rms.append(float(est.reproj_rms_px))
+    for ests, _ in zip(frames, pool.map(one_frame, frames)):   # in order; re-raises errors
+        for est in ests:
+            if est.T_cam_object is not None:
+                n_tags.append(len(est.tags_used))
+                if np.isfinite(est.reproj_rms_px):
+                    rms.append(float(est.reproj_rms_px))
     return n_tags, rms
 
 
 def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, renderer,
-                  options: ProcessOptions, camera_file, rig_file, video_sha256) -> dict:
+                  options: ProcessOptions, camera_file, rig_files, video_sha256) -> dict:
     """scene_source.json: the video (path, size, sha256, fps, timestamps), the input files and
     their hashes, the cameras, the options and, for a GoPro file, its metadata (``gopro``:
     settings and per-frame shutter / ISO / image rotation, ``GoProMetadata.to_json``)."""
@@ -203,8 +246,8 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
         "timestamps": {str(e.frame): float(e.time_s) for e in estimates},
         "camera_file": str(camera_file) if camera_file else None,
         "camera_file_sha256": sha256_file(camera_file) if camera_file else None,
-        "rig_file": str(rig_file) if rig_file else None,
-        "rig_file_sha256": sha256_file(rig_file) if rig_file else None,
+        "rig_file": str(rig_files[0]) if rig_files else None,
+        "rig_file_sha256": sha256_file(rig_files[0]) if rig_files else None,
         "camera": {"model": cam.model, "intrinsics": list(cam.intrinsics),
                    "distortion": list(cam.distortion), "resolution": list(cam.resolution)},
         "output_camera": {"K": [float(v) for v in np.asarray(out_cam.K).reshape(-1)],
@@ -212,6 +255,9 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
         "options": options.to_dict(), "mocap_gt_version": __version__,
         "gopro": run.gopro.to_json([e.frame for e in estimates]) if run.gopro is not None else None,
     }
+    if rig_files and len(rig_files) > 1:   # several objects: obj_id k+1 = rig k
+        source["objects"] = [{"obj_id": k + 1, "rig_file": str(f), "rig_file_sha256": sha256_file(f)}
+                             for k, f in enumerate(rig_files)]
     if options.joint_states:
         js_path = Path(options.joint_states)
         source["joint_states"] = {"file": str(js_path.resolve()), "sha256": sha256_file(js_path),
@@ -221,14 +267,16 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
 
 
 def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOptions, *,
-                  camera_file: Path | None = None, rig_file: Path | None = None,
+                  camera_file: Path | None = None, rig_file=None,
                   video_sha256: str | None = None, scene: str = "",
                   on_frames: Callable[[int], None] | None = None,
                   on_start: Callable[[int], None] | None = None,
                   writer_threads: int = 2) -> VideoResult:
     """Label one video into ``scene_dir`` (written in place: the caller gives a temporary folder).
 
-    camera: ``Camera`` (scaled to the video's resolution here when needed); rig: ``Rig``.
+    camera: ``Camera`` (scaled to the video's resolution here when needed); rig: a ``Rig``, or
+    a list of rigs (several objects, obj_id k+1 = rig k; their tag ids disjoint); rig_file: its
+    path or the list of paths (recorded in scene_source.json).
     on_start(n_expected_frames) and on_frames(n_new) report progress. writer_threads: threads
     that rectify and encode the output frames.
     The result's ``timing`` holds wall seconds of set-up / frame loop / labels after the loop
@@ -239,9 +287,12 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
     t0, p0 = time.perf_counter(), time.process_time()
     video = Path(video)
     reader = VideoReader(video)
+    rigs = list(rig) if isinstance(rig, (list, tuple)) else [rig]
+    rig_files = ([Path(f) for f in rig_file] if isinstance(rig_file, (list, tuple))
+                 else [Path(rig_file)] if rig_file else [])
     pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="mocap-gt-masks")
     try:
-        run = _set_up(video, reader, scene_dir, camera, rig, options, pool, camera_file)
+        run = _set_up(video, reader, scene_dir, camera, rigs, options, pool, camera_file)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         reader.close()
@@ -264,7 +315,10 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         if not ok:
             pool.shutdown(wait=True, cancel_futures=True)
     with pool:  # shut down on every way out
-        renderer, mask_msg = run.masks_future.result()
+        tools = [f.result() for f in run.masks_futures]
+        renderers = [r for r, _ in tools]
+        renderer = renderers[0]
+        mask_msg = next((m for _, m in tools if m), None)
         if run.dec.error is not None:
             raise run.dec.error
         if run.rect_future.exception() is not None:
@@ -275,17 +329,22 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         cpu.update(wr.cpu_s)
         t_loop, p_loop = time.perf_counter(), time.process_time()
 
-        estimates = resolve_backward(estimates)
+        estimates = [resolve_backward(est) for est in estimates]
         if options.smooth == "rts":
-            estimates = smooth_track(estimates, options.smoother)
-        n_tags, rms = _write_labels(run, estimates, renderer, pool)
-    labelled = sum(e.T_cam_object is not None for e in estimates)
+            estimates = [smooth_track(est, options.smoother) for est in estimates]
+        n_tags, rms = _write_labels(run, estimates, renderers, pool)
+    per_object = [sum(e.T_cam_object is not None for e in est) for est in estimates]
+    if len(estimates) > 1:
+        warnings.append("labelled per object: " + ", ".join(
+            f"obj {k + 1} {n}/{len(estimates[k])}" for k, n in enumerate(per_object)))
+    estimates, all_estimates = estimates[0], estimates
+    labelled = sum(any(e.T_cam_object is not None for e in ests) for ests in zip(*all_estimates))
     if reader.damage:
         warnings.append(f"damaged video: {reader.damage}")
     if estimates and not labelled:
         warnings.append("no frame labelled")
     run.writer.finish(_scene_source(video, run, estimates, reader, renderer, options,
-                                    camera_file, rig_file, video_sha256))
+                                    camera_file, rig_files, video_sha256))
     dt = time.perf_counter() - t0
     n = max(1, len(estimates))
     timing = {"setup_s": t_setup - t0, "loop_s": t_loop - t_setup, "after_loop_s": time.perf_counter() - t_loop,

@@ -33,7 +33,10 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--camera", required=True, metavar="CAMCHAIN",
                    help="Kalibr camchain YAML of the camera (scaled automatically when calibrated "
                         "at another resolution of the same aspect ratio)")
-    p.add_argument("--rig", required=True, metavar="RIG", help="rig YAML (tag poses on the cube, object)")
+    p.add_argument("--rig", required=True, metavar="RIG", action="append",
+                   help="rig YAML (tag poses on the cube, object); repeat it (or give a folder of rig "
+                        "files) for several objects in the same videos: obj_id 1, 2, ... in that "
+                        "order, each rig with its own tag ids")
     p.add_argument("--out", required=True, metavar="DATASET", help="output dataset folder (BOP layout)")
     p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
                    help="output image size [px], even numbers (default: 640x480)")
@@ -113,7 +116,8 @@ def run(args) -> int:
                           mask_method=args.mask_method, joint_states=args.joint_states,
                           allow_stabilised=args.allow_stabilised, **configs)
     progress = not args.no_progress and sys.stderr.isatty()
-    results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
+    rigs = args.rig[0] if len(args.rig) == 1 else args.rig
+    results = process_videos(args.input, args.camera, rigs, args.out, opts, jobs=args.jobs,
                              progress=progress, log=lambda s: print(s, file=sys.stderr))
     print(summary_table(results))
     failed = [r for r in results if r.failed]
