@@ -2,7 +2,8 @@
 camera walking around it.
 
 Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true camera),
-``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json``::
+``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json`` (written and read by
+``synth.truth``)::
 
     {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
      "pixel_size": "<definition>",
@@ -30,7 +31,6 @@ from scipy.spatial.transform import Rotation
 from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.geometry import invert, look_at, make_T, transform_points
-from ..io.bop import save_json
 from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from ..robot.model import load_rig_model
@@ -39,6 +39,7 @@ from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_rep
 from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
 from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter,
                          tripod_camera, walking_robot)
+from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
                          "corners (outer edge of the black border)")
@@ -305,14 +306,9 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
             if ok.all() and cam.in_image(uv).all():
                 visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
         T_co_mid = T_cam_object(t + readout / 2)
-        return {"index": i, "time_s": t,
-                "T_cam_object": [float(v) for v in T_co.ravel()],
-                "T_cam_cube": [float(v) for v in T_cc.ravel()],
-                "visible_tags": visible,
-                "exposure_s": float(exposures[i]), "readout_s": readout,
-                "time_mid_s": t + readout / 2,
-                "T_cam_object_mid": [float(v) for v in T_co_mid.ravel()],
-                "T_cam_cube_mid": [float(v) for v in (T_co_mid @ T_oc).ravel()]}
+        return frame_record(i, t, T_co, T_cc, visible,
+                            exposure_s=float(exposures[i]), readout_s=readout, time_mid_s=t + readout / 2,
+                            T_cam_object_mid=T_co_mid, T_cam_cube_mid=T_co_mid @ T_oc)
 
     out = Path(out)
     paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
@@ -326,16 +322,11 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
 
     write_camchain(paths["camchain"], cam)
     save_rig(nominal, paths["rig"])
-    save_json(paths["gt"], {
-        "camera": "camchain.yaml", "rig": "rig.yaml", "fps": float(fps),
-        "resolution": list(cam.resolution), "pixel_size": PIXEL_SIZE_DEFINITION,
-        "tag_placement_errors": {str(k): {"T_true_nominal": [float(v) for v in T.ravel()]}
-                                 for k, T in errors.items()},
-        "time_reference": TIME_REFERENCE, "motion": motion, "speed": float(speed),
-        "readout_s": readout, "exposure": (exposure or ExposureSchedule("fixed", sen.exposure_s)).describe(),
-        "sensor": {k: v for k, v in asdict(sen).items()}, "codec": asdict(codec),
-        "speeds": speeds, **(extra or {}),
-        "frames": records})
+    write_gt(paths["gt"], records, fps=fps, resolution=cam.resolution, placement_errors=errors,
+             pixel_size=PIXEL_SIZE_DEFINITION, time_reference=TIME_REFERENCE, motion=motion,
+             speed=float(speed), readout_s=readout,
+             exposure=(exposure or ExposureSchedule("fixed", sen.exposure_s)).describe(),
+             sensor=dict(asdict(sen)), codec=asdict(codec), speeds=speeds, **(extra or {}))
     os.replace(tmp_video, paths["video"])
     return RigRecording(out, paths["video"], paths["camchain"], paths["rig"], paths["gt"], cam,
                         frames, spf, speeds)
