@@ -130,6 +130,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="seed of the glue errors (default: --seed); recordings with the same value "
                         "film the same physical cube")
     r.add_argument("--no-object", action="store_true", help="do not draw the object's mesh")
+    m = sub.add_parser("robots", help="several robots with their own tag cubes in one video",
+                       description="Render 2-4 copies of the rig (robot k's tag ids + (k-1) x "
+                                   "--id-offset) walking a loop before a low tripod camera; the near "
+                                   "robot passes in front of the far one. Writes video.mp4, "
+                                   "camchain.yaml, rig_1.yaml, rig_2.yaml, ... (obj_id k) and gt.json "
+                                   "(per frame and object T_cam_object, T_cam_cube [m], visible tags). "
+                                   "Label it with `mocap-gt process video.mp4 --rig rig_1.yaml --rig "
+                                   "rig_2.yaml ...`.")
+    m.add_argument("--out", required=True, help="output folder (created; files replaced at the end)")
+    m.add_argument("--robots", type=_positive_int, default=2, help="number of robots, 1-4 (default: 2)")
+    m.add_argument("--solo", type=_positive_int, default=None, metavar="K",
+                   help="render robot K alone on its trajectory (the twin for accuracy ratios)")
+    m.add_argument("--id-offset", type=_positive_int, default=10,
+                   help="tag-id step between the robots' cubes (default: 10)")
+    m.add_argument("--rig", default=None, help="rig YAML of robot 1 (default: rigs/toybot_cube.yaml)")
+    m.add_argument("--resolution", type=_resolution, default=(1280, 720),
+                   help="image size WxH [px] (default: 1280x720)")
+    m.add_argument("--frames", type=_positive_int, default=60, help="number of frames (default: 60)")
+    m.add_argument("--fps", type=float, default=30.0, help="frame rate [Hz] (default: 30)")
+    m.add_argument("--distance", type=_pair, default=(1.2, 3.5),
+                   help="NEAR,FAR ends of the walking loop [m] (default: 1.2,3.5)")
+    m.add_argument("--seed", type=int, default=0, help="random seed of gait and noise (default: 0)")
+    m.set_defaults(_synth_run=_run_robots)
     # robot-arm scenes: registered when mocap_gt/synth/arm.py provides add_arguments/run
     if importlib.util.find_spec("mocap_gt.synth.arm") is not None:
         from ...synth import arm
@@ -213,6 +236,16 @@ def run_rig(args) -> int:
         rec2 = render_rig_recording(clean, **clean_twin_kwargs(st), **common,
                                     extra=dict(info, twin_of=out.name))
         _print_rig(rec2, f"clean twin of {out.name}")
+    return 0
+
+
+def _run_robots(args) -> int:
+    from ...synth.multi import render_multi_robot_recording
+
+    gt = render_multi_robot_recording(args.out, rig=args.rig, robots=args.robots, id_offset=args.id_offset,
+                                      resolution=args.resolution, frames=args.frames, fps=args.fps,
+                                      distance=args.distance, seed=args.seed, solo=args.solo)
+    print(f"wrote {gt.parent}: video.mp4, camchain.yaml, rig_*.yaml, gt.json ({args.frames} frames)")
     return 0
 
 
