@@ -98,5 +98,6 @@ class FrameRectifier:
             bc = 128.0 - (128 << sh) * ac
             y = cv2.convertScaleAbs(y, alpha=ay, beta=by)
             u, v = (cv2.convertScaleAbs(c, alpha=ac, beta=bc) for c in (u, v))
-        i420 = np.concatenate([y, u.reshape(-1, w), v.reshape(-1, w)])
+        # I420: the Y rows, then U and V back to back (h/2 odd: a chroma plane ends mid-row)
+        i420 = np.concatenate([y.reshape(-1), u.reshape(-1), v.reshape(-1)]).reshape(-1, w)
         return cv2.cvtColor(i420, cv2.COLOR_YUV2RGB_I420 if rgb else cv2.COLOR_YUV2BGR_I420)
