@@ -32,7 +32,7 @@ from ..io.video import VideoReader, sha256_file
 from ..robot.model import rig_articulated_model, write_bop_models
 from .executor import (ExecutorConfig, LocalExecutor, TaskLost, TaskResources, make_executor,
                        parent_alive)
-from .inputs import camera_for_video, input_hash, list_videos
+from .inputs import camera_for_video, check_disjoint_tags, input_hash, list_videos, rig_paths
 from .lock import DatasetLock
 from .manifest import (
     Manifest,
@@ -58,12 +58,12 @@ class _Task:
     scene: str          # "<split>/<scene:06d>"
     dataset: str
     camera_file: str
-    rig_file: str
+    rig_file: tuple     # the rig files (str), obj_id k+1 = rig k
     options: ProcessOptions
     sha256: str
     input_hash: str
-    camera: object = None   # the Camera and Rig parsed once per run (not per video)
-    rig: object = None
+    camera: object = None   # the Camera and Rigs parsed once per run (not per video)
+    rig: object = None      # tuple of Rig
 
 
 def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
@@ -75,9 +75,11 @@ def _run_task(task: _Task, on_frames=None, on_start=None) -> VideoResult:
     remove_tmp_dirs(dataset, task.scene)
     try:
         camera = task.camera if task.camera is not None else load_camera(Path(task.camera_file))
-        rig = task.rig if task.rig is not None else load_rig(Path(task.rig_file))
-        res = process_video(Path(task.video), tmp, camera, rig, task.options,
-                            camera_file=Path(task.camera_file), rig_file=Path(task.rig_file),
+        rig_files = [Path(f) for f in task.rig_file]
+        rigs = list(task.rig) if task.rig is not None else [load_rig(f) for f in rig_files]
+        res = process_video(Path(task.video), tmp, camera, rigs if len(rigs) > 1 else rigs[0], task.options,
+                            camera_file=Path(task.camera_file),
+                            rig_file=rig_files if len(rig_files) > 1 else rig_files[0],
                             video_sha256=task.sha256, scene=task.scene,
                             on_frames=on_frames, on_start=on_start)
     except MocapGtError as e:
@@ -143,15 +145,21 @@ class _Progress:
         self.overall.close()
 
 
-def _check_inputs(input_path, camera_file, rig_file, dataset, options):
-    """Everything that can be checked before anything is created: (videos, camera, rig,
-    model files for the hash, object model or None, video sizes, task memory, open errors)."""
+def _check_inputs(input_path, camera_file, rig_files, dataset, options):
+    """Everything that can be checked before anything is created: (videos, camera, rigs,
+    model files for the hash, object models (None: no model) per rig, video sizes, task
+    memory, open errors). rig_files: one per object, their tag ids distinct."""
     videos = list_videos(input_path)
     camera = load_camera(camera_file)
-    rig = load_rig(rig_file)
+    rigs = [load_rig(f) for f in rig_files]
+    check_disjoint_tags(rigs, rig_files)
+    rig = rigs[0]
     check_output_folder(dataset)
-    js = model = None
+    js = None
     model_files: tuple = ()
+    if options.joint_states and len(rigs) > 1:
+        raise InputError("--joint-states holds one robot's joints: give one --rig with it",
+                         file=options.joint_states)
     if options.joint_states:
         if len(videos) != 1:
             raise InputError("--joint-states holds one recording's joints: give one video as INPUT",
@@ -161,10 +169,14 @@ def _check_inputs(input_path, camera_file, rig_file, dataset, options):
                              file=options.joint_states)
         art, js = check_joint_states(rig, Path(options.joint_states))
         model_files = art.files
-    if options.masks and getattr(rig, "object", None) is not None:
-        art = rig_articulated_model(rig)   # missing URDF, bad link: before the output exists
-        model = art.model()
-        model_files = tuple(dict.fromkeys(model_files + art.files))
+    models = []
+    for r in rigs:
+        model = None
+        if options.masks and getattr(r, "object", None) is not None:
+            art = rig_articulated_model(r)   # missing URDF, bad link: before the output exists
+            model = art.model()
+            model_files = tuple(dict.fromkeys(model_files + art.files))
+        models.append(model)
 
     # every video's resolution (and GoPro settings) against the calibration, before any work
     sizes: dict[int, int] = {}
@@ -182,10 +194,10 @@ def _check_inputs(input_path, camera_file, rig_file, dataset, options):
                         js(frame=k)   # InputError naming the CSV and the first frame without a row
         except VideoError as e:
             open_errors[i] = str(e)
-    return videos, camera, rig, model_files, model, sizes, memory, open_errors
+    return videos, camera, rigs, model_files, models, sizes, memory, open_errors
 
 
-def _plan(videos, open_errors, camera, rig, camera_file, rig_file, dataset, options, manifest,
+def _plan(videos, open_errors, camera, rigs, camera_file, rig_files, dataset, options, manifest,
           model_files, log):
     """(results of skipped/unopenable videos, tasks to run). InputError, before any work, when
     a scene folder to be written holds files this project did not write."""
@@ -197,7 +209,8 @@ def _plan(videos, open_errors, camera, rig, camera_file, rig_file, dataset, opti
             results[i] = VideoResult(video=str(v), scene=scene, error=open_errors[i])
             continue
         sha = sha256_file(v)
-        ih = input_hash(sha, camera_file, rig_file, options, model_files)
+        ih = input_hash(sha, camera_file, rig_files if len(rig_files) > 1 else rig_files[0], options,
+                        model_files)
         done, why = manifest.status(scene, ih)
         if done is not None:
             results[i] = replace(VideoResult.from_dict(done["result"]), skipped=True)
@@ -211,12 +224,12 @@ def _plan(videos, open_errors, camera, rig, camera_file, rig_file, dataset, opti
                 raise InputError(f"scene folder holds files mocap-gt did not write (e.g. "
                                  f"{show_path(foreign[0].relative_to(dataset))}); it would be replaced: move "
                                  "them away or choose another --out", file=d)
-        tasks[i] = _Task(str(v), scene, str(dataset), str(camera_file), str(rig_file),
-                         options, sha, ih, camera, rig)
+        tasks[i] = _Task(str(v), scene, str(dataset), str(camera_file), tuple(str(f) for f in rig_files),
+                         options, sha, ih, camera, tuple(rigs))
     return results, tasks
 
 
-def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset: Path,
+def process_videos(input_path: Path, camera_file: Path, rig_file, dataset: Path,
                    options: ProcessOptions = ProcessOptions(), *, jobs: int = 1,
                    executor: ExecutorConfig | None = None, progress: bool = True,
                    log: Callable[[str], None] | None = None) -> list[VideoResult]:
@@ -234,12 +247,14 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     dataset another run is writing (``DATASET/.mocap-gt.lock``). Videos that cannot be decoded
     (or only partly) are reported in their VideoResult; the caller decides the exit code
     (``any(r.failed for r in results)``). Scenes finished by an earlier run with the same inputs
-    and intact files are skipped (``skipped=True``).
+    and intact files are skipped (``skipped=True``). rig_file: one rig YAML, a list of them or a
+    folder of them: several objects, obj_id k+1 = rig k, tag ids distinct (``inputs.rig_paths``).
     """
-    camera_file, rig_file, dataset = Path(camera_file), Path(rig_file), Path(dataset)
+    camera_file, dataset = Path(camera_file), Path(dataset)
+    rig_files = rig_paths(rig_file)
     cfg = executor if executor is not None else ExecutorConfig(jobs=jobs)  # checked when made
-    videos, camera, rig, model_files, model, sizes, memory, open_errors = _check_inputs(
-        input_path, camera_file, rig_file, dataset, options)
+    videos, camera, rigs, model_files, models, sizes, memory, open_errors = _check_inputs(
+        input_path, camera_file, rig_files, dataset, options)
     created = not dataset.exists()
     dataset.mkdir(parents=True, exist_ok=True)
     try:
@@ -247,15 +262,15 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
             split_dir = dataset / options.split
             clean_leftovers(split_dir)   # temp folders of a killed run
             manifest = Manifest(dataset)
-            results, tasks = _plan(videos, open_errors, camera, rig, camera_file, rig_file,
+            results, tasks = _plan(videos, open_errors, camera, rigs, camera_file, rig_files,
                                    dataset, options, manifest, model_files, log)
             split_dir.mkdir(exist_ok=True)
             for i in list(results) + list(tasks):
                 if not results.get(i, VideoResult("", "")).skipped:
                     manifest.remove(f"{options.split}/{i + 1:06d}")  # not finished any more
-            _write_models(model, dataset, manifest)
+            _write_models(models, dataset, manifest)
             _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log,
-                     (dataset, camera_file, rig_file, options, model_files))
+                     (dataset, camera_file, rig_files, options, model_files))
             _write_camera_json(dataset, results, options)
     except InputError:
         if created:
@@ -323,29 +338,38 @@ def _run_all(cfg, tasks, sizes, memory, progress, results, manifest, log, where)
 
 
 def _executor_for(cfg: ExecutorConfig, tasks: dict, dataset: Path, camera_file: Path,
-                  rig_file: Path, options: ProcessOptions, model_files: tuple = ()):
+                  rig_files: list, options: ProcessOptions, model_files: tuple = ()):
     """The executor of ``cfg`` for these tasks: nothing to do or one video without Ray runs here.
     The inputs every Ray node must see: camera, rig, URDF and meshes, videos, joint states."""
     if not tasks or (cfg.name != "ray" and len(tasks) == 1):
         return LocalExecutor()
-    inputs = [camera_file, rig_file, *model_files] + [Path(t.video) for t in tasks.values()]
+    inputs = [camera_file, *rig_files, *model_files] + [Path(t.video) for t in tasks.values()]
     if options.joint_states:
         inputs.append(Path(options.joint_states))
     return make_executor(cfg, dataset, tuple(inputs))
 
 
-def _write_models(model, dataset: Path, manifest: Manifest):
-    """DATASET/models/obj_000001.ply + models_info.json from the rig's object, rewritten when
-    the model (rig, URDF, meshes) differs from the one written (its sha256 in the manifest)."""
-    if model is None:
+def _write_models(models: list, dataset: Path, manifest: Manifest):
+    """DATASET/models/obj_<k+1>.ply + models_info.json from each rig's object (None: none),
+    rewritten when a model (rig, URDF, meshes) differs from the ones written (their sha256 in
+    the manifest). One model: the sha256 of that model alone (as in earlier manifests)."""
+    if all(m is None for m in models):
         return
-    h = hashlib.sha256(np.ascontiguousarray(model.vertices, np.float64).tobytes())
-    h.update(np.ascontiguousarray(model.faces, np.int64).tobytes())
+    h = hashlib.sha256()
+    for k, model in enumerate(models):
+        if model is None:
+            continue
+        if k:   # more objects: their ids enter the hash too
+            h.update(f"obj {k + 1}\n".encode())
+        h.update(np.ascontiguousarray(model.vertices, np.float64).tobytes())
+        h.update(np.ascontiguousarray(model.faces, np.int64).tobytes())
     sha = h.hexdigest()
     if manifest.models_sha256 == sha and (dataset / "models" / "models_info.json").exists():
         return
     # each file is replaced atomically and models_info.json is written last
-    write_bop_models(dataset, model)
+    for k, model in enumerate(models):
+        if model is not None:
+            write_bop_models(dataset, model, obj_id=k + 1)
     manifest.set_models(sha)
 
 
