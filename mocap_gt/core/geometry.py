@@ -92,6 +92,56 @@ def so3_log(R) -> np.ndarray:
     return Rotation.from_matrix(R).as_rotvec()
 
 
+def _skew(w: np.ndarray) -> np.ndarray:
+    """[w]_x (N, 3, 3) of vectors w (N, 3)."""
+    S = np.zeros((len(w), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    return S
+
+
+def se3_exp(xi) -> np.ndarray:
+    """Transform (4, 4) of a twist xi (6,) = [w (3) rad, v (3) m], or (N, 4, 4) of (N, 6):
+    R = exp(w), t = V(w) v (the SE(3) exponential: constant angular and linear velocity in the
+    frame the transform maps into, for unit time). Small angles by the series."""
+    xi = np.asarray(xi, np.float64)
+    one = xi.ndim == 1
+    xi = xi.reshape(-1, 6)
+    w, v = xi[:, :3], xi[:, 3:]
+    th2 = np.einsum("ij,ij->i", w, w)
+    th = np.sqrt(th2)
+    small = th < 1e-4
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
+    b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
+    W = _skew(w)
+    W2 = W @ W
+    V = np.eye(3) + a[:, None, None] * W + b[:, None, None] * W2
+    T = np.zeros((len(xi), 4, 4))
+    T[:, :3, :3] = so3_exp(w) if len(xi) > 1 else so3_exp(w[0])[None]
+    T[:, :3, 3] = np.einsum("nij,nj->ni", V, v)
+    T[:, 3, 3] = 1.0
+    return T[0] if one else T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Twist (6,) = [w (3) rad, v (3) m] of a transform T (4, 4): the inverse of :func:`se3_exp`
+    (rotation angle below pi)."""
+    R = T[:3, :3]
+    w = so3_log(R)
+    th = float(np.linalg.norm(w))
+    if th < 1e-4:   # cv2.Rodrigues rounds tiny rotations to 0: vee of the skew part, O(th^3)
+        w = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+        th = float(np.linalg.norm(w))
+    W = _skew(w[None])[0]
+    if th < 1e-4:
+        c = 1.0 / 12.0 + th ** 2 / 720.0
+    else:
+        c = (1.0 - th * np.sin(th) / (2.0 * (1.0 - np.cos(th)))) / th ** 2
+    Vinv = np.eye(3) - 0.5 * W + c * (W @ W)
+    return np.concatenate([w, Vinv @ T[:3, 3]])
+
+
 def scaled_rotation(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
     """exp(s * log(R1 R0^T)) (3, 3): the rotation R0 -> R1 (left, e.g. camera frame) scaled by s,
     for constant-rate inter- and extrapolation (s in units of the R0 -> R1 interval)."""

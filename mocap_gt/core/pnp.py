@@ -109,3 +109,86 @@ def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray
             continue
         out.append((T, rss(T, obj_plane, norm)))
     return sorted(out, key=lambda x: x[1])
+
+
+# ----------------------------------------------------------------------------- rolling shutter
+# Corner i is seen at its own time t_i (its sensor row's); the pose is sought at a reference
+# time t_ref, the motion over the read-out is a constant twist xi (6,) = [w rad/s, v m/s] in the
+# camera frame: p_i = Exp((t_i - t_ref) xi) (R X_i + t) (``geometry.se3_exp``). dt (N,) [s] =
+# t_i - t_ref. Written by hand: OpenCV's PnP solvers and LM have no per-point time.
+
+def rs_points(T: np.ndarray, obj: np.ndarray, dt: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3) [m] of obj (N, 3) under T (4, 4) at t_ref moved to their times."""
+    M = geo.se3_exp(np.outer(np.asarray(dt, float), np.asarray(twist, float)).reshape(-1, 6))
+    p = np.asarray(obj, float) @ T[:3, :3].T + T[:3, 3]
+    return np.einsum("nij,nj->ni", M[:, :3, :3], p) + M[:, :3, 3]
+
+
+def rs_residuals(T, obj, norm, dt, twist) -> np.ndarray:
+    """Normalised residuals (2N,) of the rolling-shutter model (see above) vs norm (N, 2)."""
+    p = rs_points(T, obj, dt, twist)
+    z = np.where(p[:, 2] > 1e-9, p[:, 2], 1e-9)
+    return (p[:, :2] / z[:, None] - np.asarray(norm, float)).ravel()
+
+
+def rs_rss(T, obj, norm, dt, twist) -> float:
+    """Residual sum of squares [normalised units^2] of :func:`rs_residuals`."""
+    r = rs_residuals(T, obj, norm, dt, twist)
+    return float(r @ r)
+
+
+def _rs_jacobian(T, obj, norm, dt, twist) -> tuple[np.ndarray, np.ndarray]:
+    """(residuals (2N,), Jacobian (2N, 6)) of the rolling-shutter model in the (dtheta, dt)
+    perturbation of T (module doc): q_i = M_i p_i, dq_i = R_Mi (-[R X_i]_x dtheta + dt)."""
+    obj = np.asarray(obj, float)
+    M = geo.se3_exp(np.outer(np.asarray(dt, float), np.asarray(twist, float)).reshape(-1, 6))
+    RX = obj @ T[:3, :3].T
+    q = np.einsum("nij,nj->ni", M[:, :3, :3], RX + T[:3, 3]) + M[:, :3, 3]
+    z = np.where(q[:, 2] > 1e-9, q[:, 2], 1e-9)
+    n = len(q)
+    D = np.zeros((n, 2, 3))
+    D[:, 0, 0] = D[:, 1, 1] = 1.0 / z
+    D[:, 0, 2] = -q[:, 0] / z ** 2
+    D[:, 1, 2] = -q[:, 1] / z ** 2
+    DR = D @ M[:, :3, :3]
+    J = np.concatenate([DR @ -geo._skew(RX), DR], axis=2).reshape(2 * n, 6)
+    r = (q[:, :2] / z[:, None] - np.asarray(norm, float)).ravel()
+    return r, J
+
+
+def rs_pose_covariance(T, obj, norm, sigma2: float, dt, twist) -> np.ndarray:
+    """:func:`pose_covariance` of the rolling-shutter model (the twist taken as known)."""
+    _, J = _rs_jacobian(T, obj, norm, dt, twist)
+    try:
+        return sigma2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return np.eye(6) * 1e6
+
+
+def refine_rs(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, dt: np.ndarray,
+              twist: np.ndarray, iters: int = 30) -> np.ndarray:
+    """T_cam_cube (4, 4) at t_ref minimising :func:`rs_residuals` from T (the twist fixed):
+    Levenberg-Marquardt on the (dtheta, dt) perturbation, relinearised at each step."""
+    lam = 1e-6
+    r, J = _rs_jacobian(T, obj, norm, dt, twist)
+    cost = float(r @ r)
+    for _ in range(iters):
+        H = J.T @ J
+        g = J.T @ r
+        try:
+            d = -np.linalg.solve(H + lam * np.diag(np.diag(H)), g)
+        except np.linalg.LinAlgError:
+            break
+        T_new = perturb(T, d)
+        r_new, J_new = _rs_jacobian(T_new, obj, norm, dt, twist)
+        c_new = float(r_new @ r_new)
+        if c_new <= cost:
+            T, r, J, cost = T_new, r_new, J_new, c_new
+            lam = max(lam / 10.0, 1e-12)
+            if np.max(np.abs(d)) < 1e-13:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    return T

@@ -102,13 +102,16 @@ class PoseTracker:
     camera: ``camera.Camera`` (its focal length converts normalised residuals to px).
     rig: ``rig.Rig`` (tag poses on the cube, T_object_cube).
     method: overrides ``config.method`` when given; config: :class:`TrackerConfig`, keyword
-    overrides replace its fields. ``multi_face_shortcut`` measured on four 4K recordings:
+    overrides replace its fields. readout_s: rolling-shutter read-out time [s] of the rows top
+    to bottom (0: global shutter, the poses fitted to all corners at once); with a read-out the
+    poses are at each frame's mid read-out (``time_s + readout_s / 2``, docs/conventions.md),
+    see :meth:`_rolling_shutter`. ``multi_face_shortcut`` measured on four 4K recordings:
     tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same frames labelled, poses within 34 um /
     1.5e-4 deg of the full search (LM stopping).
     """
 
     def __init__(self, camera, rig, method: str | None = None, config: TrackerConfig | None = None,
-                 **overrides):
+                 readout_s: float = 0.0, **overrides):
         if method is not None:
             overrides["method"] = method
         c = replace(config or TrackerConfig(), **overrides)
@@ -117,6 +120,11 @@ class PoseTracker:
          reset_after, max_hyp_chi2, max_rot_std, multi_face_shortcut) = astuple(c)
         self.camera = camera
         self.rig = rig
+        if not readout_s >= 0:
+            raise ValueError(f"readout_s must be >= 0, got {readout_s}")
+        self.readout_s = float(readout_s)   # rolling-shutter read-out, row 0 to H-1 [s]; 0 = global
+        self._row_scale = self.readout_s / max(int(camera.resolution[1]) - 1, 1)   # [s/px]
+        self._twist: np.ndarray | None = None   # this frame's motion (6,) while rolling-shutter fitting
         self.method = method
         K = np.asarray(camera.K, float)
         self.f_px = float((K[0, 0] + K[1, 1]) / 2.0)
@@ -265,7 +273,7 @@ class PoseTracker:
         for T, rss in cands:
             d = (rss - cands[0][1]) / sigma2
             if d <= self.max_hyp_chi2:
-                out.append(Hypothesis(T, float(d), pnp.pose_covariance(T, obs.obj, obs.norm, sigma2)))
+                out.append(Hypothesis(T, float(d), self._cov(T, obs.obj, obs.norm, obs.per_tag, sigma2)))
         return tuple(out)
 
     def _estimate(self, frame, time_s, T_cube, obs: _Obs, ids, gate="ok", ambiguous=False,
@@ -280,9 +288,9 @@ class PoseTracker:
         if T_cube is not None:
             obj = np.vstack([p[1] for p in sel])
             norm = np.vstack([p[2] for p in sel])
-            rss_norm = pnp.rss(T_cube, obj, norm)
+            rss_norm = self._rss(T_cube, obj, norm, sel)
             rms = float(np.sqrt(rss_norm / len(obj))) * self.f_px
-            cov = pnp.pose_covariance(T_cube, obj, norm, self._sigma2(rss_norm, len(obj)))
+            cov = self._cov(T_cube, obj, norm, sel, self._sigma2(rss_norm, len(obj)))
         labelled = gate == "ok" and T_cube is not None
         return PoseEstimate(
             frame=int(frame), time_s=float(time_s),
@@ -307,7 +315,50 @@ class PoseTracker:
                     np.vstack([p[2] for p in pt]), pt)
 
     def _rms_px(self, T, obs: _Obs) -> float:
-        return float(np.sqrt(pnp.rss(T, obs.obj, obs.norm) / len(obs.obj))) * self.f_px
+        return float(np.sqrt(self._rss(T, obs.obj, obs.norm, obs.per_tag) / len(obs.obj))) * self.f_px
+
+    # -- rolling shutter -----------------------------------------------------------------------
+    def _dt(self, per_tag) -> np.ndarray:
+        """Times (N,) [s] of the corners of per_tag relative to mid read-out, from their rows."""
+        v = np.concatenate([p[3][:, 1] for p in per_tag])
+        return v * self._row_scale - 0.5 * self.readout_s
+
+    def _rss(self, T, obj, norm, per_tag) -> float:
+        if self._twist is None:
+            return pnp.rss(T, obj, norm)
+        return pnp.rs_rss(T, obj, norm, self._dt(per_tag), self._twist)
+
+    def _cov(self, T, obj, norm, per_tag, sigma2) -> np.ndarray:
+        if self._twist is None:
+            return pnp.pose_covariance(T, obj, norm, sigma2)
+        return pnp.rs_pose_covariance(T, obj, norm, sigma2, self._dt(per_tag), self._twist)
+
+    def _motion_twist(self, T: np.ndarray, time_s: float) -> np.ndarray | None:
+        """Twist (6,) [rad/s, m/s] in the camera frame from the last accepted pose to T (this
+        frame's, at mid read-out), or None without a recent accepted pose."""
+        if not self._history or not 0 < time_s - self._history[-1][0] <= self.history_s:
+            return None
+        t0, T0 = self._history[-1]
+        return geo.se3_log(T @ geo.invert(T0)) / (time_s - t0)
+
+    def _rolling_shutter(self, T, cands, obs: _Obs, time_s):
+        """(T, cands) refitted with each corner at its row's time (``pnp.refine_rs``), the
+        motion over the read-out the twist from the last accepted pose to this frame's (taken
+        from the global-shutter fit, then once more from the refitted pose). Without a recent
+        accepted pose the frame keeps its global-shutter fit (``self._twist`` stays None)."""
+        dt = self._dt(obs.per_tag)
+        T_rs = T
+        for _ in range(2):
+            twist = self._motion_twist(T_rs, time_s)
+            if twist is None:
+                return T, cands
+            T_rs = pnp.refine_rs(T, obs.obj, obs.norm, dt, twist)
+        self._twist = twist
+        out = []
+        for Tc, _ in cands:
+            Tc_rs = T_rs if Tc is T else pnp.refine_rs(Tc, obs.obj, obs.norm, dt, twist)
+            out.append((Tc_rs, pnp.rs_rss(Tc_rs, obs.obj, obs.norm, dt, twist)))
+        return T_rs, out
 
     def _is_jump(self, T: np.ndarray, T_pred: np.ndarray | None, time_s: float) -> bool:
         if T_pred is None:
@@ -321,6 +372,7 @@ class PoseTracker:
 
     def update(self, frame: int, time_s: float, detections) -> PoseEstimate:
         """Pose of one frame from its detections (list of ``detect.TagDetection``)."""
+        self._twist = None
         obs = self._observations(detections)
         if obs is None:
             return PoseEstimate(int(frame), float(time_s), None, None, (), float("nan"), False,
@@ -346,6 +398,9 @@ class PoseTracker:
             return self._estimate(frame, time_s, None, used, used.ids,
                                   gate="ambiguous" if amb else "reproj", ambiguous=amb,
                                   hypotheses=self._hypotheses(cands, used) if amb else ())
+        if self.readout_s > 0:
+            T, cands = self._rolling_shutter(T, cands, used, time_s)
+            rms = self._rms_px(T, used)
         if rms > self.max_reproj_px:
             return self._estimate(frame, time_s, T, used, used.ids, gate="reproj")
         # the chosen pose first, then the other minima (the smoother may choose again)

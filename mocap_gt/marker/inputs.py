@@ -99,6 +99,8 @@ def input_hash(video_sha256: str, camera_path: Path, rig_path, options: ProcessO
         d["joint_states_sha256"] = sha256_file(Path(options.joint_states))
     if d.pop("allow_stabilised"):
         d["allow_stabilised"] = True
+    if d.pop("readout_ms") is not None:
+        d["readout_ms"] = float(options.readout_ms)
     for name, default in (("detector", DetectorConfig()), ("tracker", TrackerConfig()),
                           ("smoother", SmootherConfig())):
         if getattr(options, name) != default:

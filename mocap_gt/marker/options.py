@@ -25,6 +25,9 @@ class ProcessOptions:
     ``time_s`` column + one column per URDF joint, rad or m) -> masks of the whole robot (every
     URDF link, legs by forward kinematics); the pose label stays the object frame's (the base).
     allow_stabilised: label GoPro footage whose image the camera stabilised (refused otherwise).
+    readout_ms: rolling-shutter read-out of the rows top to bottom [ms] (0 = global shutter;
+    None = the GoPro metadata's, else the calibration sidecar's, else 0); with a read-out each
+    corner is fitted at its row's time and the labels are at mid read-out (docs/conventions.md).
     detector / tracker / smoother: the stages' configs (``max_hamming`` and ``fusion`` above win
     over ``detector.max_hamming`` and ``tracker.method``).
     """
@@ -40,6 +43,7 @@ class ProcessOptions:
     mask_method: str = "raster"
     joint_states: str | None = None
     allow_stabilised: bool = False     # label stabilised GoPro footage (refused otherwise)
+    readout_ms: float | None = None    # rolling-shutter read-out [ms]; None = from the GoPro metadata, else 0
     detector: DetectorConfig = field(default_factory=DetectorConfig)   # advanced detector settings
     tracker: TrackerConfig = field(default_factory=TrackerConfig)      # advanced tracker settings (method = fusion)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)   # smoother settings (with --smooth rts)
@@ -64,6 +68,8 @@ class ProcessOptions:
             raise InputError(f"--image-format must be png or jpg, got {self.image_format!r}")
         if self.mask_method not in ("raster", "points"):
             raise InputError(f"--mask-method must be raster or points, got {self.mask_method!r}")
+        if self.readout_ms is not None and not 0 <= self.readout_ms < 1000:
+            raise InputError(f"--readout-ms must be a read-out time in [0, 1000) ms, got {self.readout_ms}")
         if not self.split or "/" in self.split or self.split.startswith("."):
             raise InputError(f"--split must be a plain folder name, got {self.split!r}")
 

@@ -50,7 +50,7 @@ from ..core.camera import output_camera
 from ..core.errors import ProcessingError
 from ..core.rectify import FrameRectifier
 from ..io.bop import ObjectLabel, SceneWriter, mask_info
-from ..io.gopro import GoProMetadata, inspect_footage
+from ..io.gopro import GoProMetadata, inspect_footage, read_calibration_sidecar
 from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
@@ -64,7 +64,7 @@ from .smooth import smooth_track
 from .stream import _END, _Decoder, _stop_decoder, _Writers
 
 
-def _quality(est, smoothed: bool) -> dict:
+def _quality(est, smoothed: bool, readout_s: float = 0.0) -> dict:
     rms = float(est.reproj_rms_px)
     return {"tags": [int(t) for t in est.tags_used],
             "reproj_rms_px": rms if np.isfinite(rms) else None,
@@ -72,7 +72,8 @@ def _quality(est, smoothed: bool) -> dict:
             "smoothed": bool(smoothed),
             "gate": str(est.gate),
             "labelled": est.T_cam_object is not None,
-            "time_s": float(est.time_s)}
+            "time_s": float(est.time_s),
+            "label_time_s": float(est.time_s) + readout_s / 2.0}   # the pose's time: mid read-out
 
 
 @dataclass
@@ -91,6 +92,8 @@ class _Run:
     js_time: object           # time-indexed JointStates checked per frame, or None
     gopro: GoProMetadata | None   # the video's GoPro metadata (None: not a GoPro file)
     gopro_warnings: list      # what the GoPro checks warn about (one line each)
+    readout_s: float          # rolling-shutter read-out [s] the trackers model (0: global shutter)
+    readout_source: str       # where it came from
 
 
 def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rigs: list, options: ProcessOptions,
@@ -116,8 +119,10 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rigs: lis
         gopro_future = pool.submit(inspect_footage, video, camera_file,
                                    allow_stabilised=options.allow_stabilised)
         detectors = [TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming) for rig in rigs]
-        trackers = [PoseTracker(cam, rig, method=options.fusion, config=options.tracker) for rig in rigs]
         gopro, gopro_warnings = gopro_future.result()
+        readout_s, readout_source = _readout(options, gopro, camera_file)
+        trackers = [PoseTracker(cam, rig, method=options.fusion, config=options.tracker,
+                                readout_s=readout_s) for rig in rigs]
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed
         # ones were checked against every frame before any work
         js_time = js if js is not None and js.key == "time_s" else None
@@ -125,7 +130,20 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rigs: lis
         _stop_decoder(dec)
         raise
     return _Run(info, cam, out_cam, writer, dec, masks_futures, rect_future, detectors, trackers, js_time,
-                gopro, gopro_warnings)
+                gopro, gopro_warnings, readout_s, readout_source)
+
+
+def _readout(options: ProcessOptions, gopro: GoProMetadata | None, camera_file) -> tuple[float, str]:
+    """(rolling-shutter read-out [s], its source): ``--readout-ms``, else a GoPro file's SROT,
+    else its calibration recording's (the camchain's sidecar), else 0 (global shutter)."""
+    if options.readout_ms is not None:
+        return options.readout_ms / 1000.0, "--readout-ms"
+    if gopro is not None and gopro.readout_s is not None:
+        return float(gopro.readout_s), "video (GPMF SROT)"
+    cal = read_calibration_sidecar(camera_file) if gopro is not None and camera_file else None
+    if cal is not None and cal.readout_s is not None:
+        return float(cal.readout_s), f"calibration recording ({Path(cal.file).name})"
+    return 0.0, "none (global shutter)"
 
 
 def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
@@ -167,12 +185,12 @@ def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
     return estimates, cpu, wait
 
 
-def _frame_quality(ests: list, obj_ids: list) -> dict:
+def _frame_quality(ests: list, obj_ids: list, readout_s: float = 0.0) -> dict:
     """The quality record of a frame: the first object's fields, and with several objects
     ``objects``: each one's record with its obj_id."""
-    q = _quality(ests[0], bool(getattr(ests[0], "smoothed", False)))
+    q = _quality(ests[0], bool(getattr(ests[0], "smoothed", False)), readout_s)
     if len(ests) > 1:
-        q["objects"] = [{"obj_id": o, **_quality(e, bool(getattr(e, "smoothed", False)))}
+        q["objects"] = [{"obj_id": o, **_quality(e, bool(getattr(e, "smoothed", False)), readout_s)}
                         for o, e in zip(obj_ids, ests)]
     return q
 
@@ -219,7 +237,7 @@ def _write_labels(run: _Run, estimates: list, renderers: list, pool: ThreadPoolE
 
     def one_frame(ests):
         run.writer.add_objects(ests[0].frame, _frame_labels(list(ests), renderers, size),
-                               _frame_quality(list(ests), obj_ids))
+                               _frame_quality(list(ests), obj_ids, run.readout_s))
 
     n_tags, rms = [], []
     for ests, _ in zip(frames, pool.map(one_frame, frames)):   # in order; re-raises errors
@@ -254,6 +272,9 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
                           "resolution": list(out_cam.resolution)},
         "options": options.to_dict(), "mocap_gt_version": __version__,
         "gopro": run.gopro.to_json([e.frame for e in estimates]) if run.gopro is not None else None,
+        "rolling_shutter": {"readout_s": run.readout_s, "source": run.readout_source,
+                            "label_time": "mid read-out: time_s + readout_s / 2 (scene_quality.json "
+                                          "label_time_s; docs/conventions.md, Time of a frame)"},
     }
     if rig_files and len(rig_files) > 1:   # several objects: obj_id k+1 = rig k
         source["objects"] = [{"obj_id": k + 1, "rig_file": str(f), "rig_file_sha256": sha256_file(f)}

@@ -84,6 +84,12 @@ def add_arguments(p: argparse.ArgumentParser):
                    help="label GoPro footage recorded with HyperSmooth / electronic stabilisation "
                         "(refused by default: the camera rotates and crops each frame, so the "
                         "calibration does not hold; errors grow with the rotation)")
+    p.add_argument("--readout-ms", type=float, default=None, metavar="MS",
+                   help="rolling-shutter read-out time of the rows top to bottom [ms]; each tag "
+                        "corner is then fitted at its row's time and the labels are poses at mid "
+                        "read-out (frame time + MS/2; scene_quality.json label_time_s). 0 = global "
+                        "shutter (default: a GoPro file's own read-out (SROT), else the calibration "
+                        "sidecar's, else 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     g = p.add_argument_group("advanced stage settings (NAME=VALUE, repeatable; changed ones enter the input hash)")
     add_config_option(g, "--detector", None, "tag detector")
@@ -125,7 +131,8 @@ def run(args) -> int:
                           smooth=args.smooth, split=args.split, image_format=args.image_format,
                           masks=not args.no_masks, max_hamming=args.max_hamming,
                           mask_method=args.mask_method, joint_states=args.joint_states,
-                          allow_stabilised=args.allow_stabilised, **configs)
+                          allow_stabilised=args.allow_stabilised, readout_ms=args.readout_ms,
+                          **configs)
     progress = not args.no_progress and sys.stderr.isatty()
     rigs = args.rig[0] if len(args.rig) == 1 else args.rig
     results = process_videos(args.input, args.camera, rigs, args.out, opts,
