@@ -124,7 +124,8 @@ class PoseTracker:
             raise ValueError(f"readout_s must be >= 0, got {readout_s}")
         self.readout_s = float(readout_s)   # rolling-shutter read-out, row 0 to H-1 [s]; 0 = global
         self._row_scale = self.readout_s / max(int(camera.resolution[1]) - 1, 1)   # [s/px]
-        self._twist: np.ndarray | None = None   # this frame's motion (6,) while rolling-shutter fitting
+        self._twist: np.ndarray | None = None   # a frame's motion (6,) while rolling-shutter refitting
+        self._rs_obs: dict[int, _Obs] = {}      # frame -> corners of its fit (with a read-out)
         self.method = method
         K = np.asarray(camera.K, float)
         self.f_px = float((K[0, 0] + K[1, 1]) / 2.0)
@@ -333,32 +334,85 @@ class PoseTracker:
             return pnp.pose_covariance(T, obj, norm, sigma2)
         return pnp.rs_pose_covariance(T, obj, norm, sigma2, self._dt(per_tag), self._twist)
 
-    def _motion_twist(self, T: np.ndarray, time_s: float) -> np.ndarray | None:
-        """Twist (6,) [rad/s, m/s] in the camera frame from the last accepted pose to T (this
-        frame's, at mid read-out), or None without a recent accepted pose."""
-        if not self._history or not 0 < time_s - self._history[-1][0] <= self.history_s:
+    def _neighbour_twist(self, ests, poses, i) -> np.ndarray | None:
+        """Twist (6,) [rad/s, m/s] in the camera frame at estimate i from the poses of its
+        neighbours (the previous and the next frame with a pose, each within ``history_s``):
+        central difference, else one-sided with frame i's own pose, else None."""
+        t = ests[i].time_s
+        prev = next((j for j in range(i - 1, -1, -1) if poses[j] is not None), None)
+        nxt = next((j for j in range(i + 1, len(ests)) if poses[j] is not None), None)
+        prev = prev if prev is not None and 0 < t - ests[prev].time_s <= self.history_s else None
+        nxt = nxt if nxt is not None and 0 < ests[nxt].time_s - t <= self.history_s else None
+        a, b = (prev if prev is not None else i), (nxt if nxt is not None else i)
+        if a == b or poses[a] is None or poses[b] is None:
             return None
-        t0, T0 = self._history[-1]
-        return geo.se3_log(T @ geo.invert(T0)) / (time_s - t0)
+        return geo.se3_log(poses[b] @ geo.invert(poses[a])) / (ests[b].time_s - ests[a].time_s)
 
-    def _rolling_shutter(self, T, cands, obs: _Obs, time_s):
-        """(T, cands) refitted with each corner at its row's time (``pnp.refine_rs``), the
-        motion over the read-out the twist from the last accepted pose to this frame's (taken
-        from the global-shutter fit, then once more from the refitted pose). Without a recent
-        accepted pose the frame keeps its global-shutter fit (``self._twist`` stays None)."""
-        dt = self._dt(obs.per_tag)
-        T_rs = T
-        for _ in range(2):
-            twist = self._motion_twist(T_rs, time_s)
-            if twist is None:
-                return T, cands
-            T_rs = pnp.refine_rs(T, obs.obj, obs.norm, dt, twist)
-        self._twist = twist
+    def refine_rolling_shutter(self, estimates: list[PoseEstimate], max_passes: int = 20,
+                               tol: float = 1e-10) -> list[PoseEstimate]:
+        """The track refitted with each corner at its row's time (``pnp.refine_rs``): the poses
+        at mid read-out, the motion over the read-out the twist from the neighbouring frames'
+        poses (central differences). Starts from the global-shutter fits of :meth:`update` and
+        repeats over the whole track (each pass a Jacobi step: the neighbours' poses of the
+        previous pass) until no pose moves by more than ``tol`` [rad, m] or after ``max_passes``.
+        A frame without a neighbour pose keeps its global-shutter fit. Pose, covariance,
+        reprojection RMS and hypotheses are replaced; gates and tags are kept. Readout 0: the
+        estimates unchanged."""
+        ests = list(estimates)
+        if self.readout_s == 0:
+            return ests
+        poses = [e.T_cam_cube for e in ests]
+        twists: list = [None] * len(ests)
+        for _ in range(max_passes):
+            new, change = list(poses), 0.0
+            for i, e in enumerate(ests):
+                obs = self._rs_obs.get(e.frame)
+                if poses[i] is None or obs is None:
+                    continue
+                twists[i] = self._neighbour_twist(ests, poses, i)
+                if twists[i] is not None:
+                    new[i] = pnp.refine_rs(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
+                    change = max(change, *geo.pose_error(new[i], poses[i]))
+            poses = new
+            if change < tol:
+                break
         out = []
-        for Tc, _ in cands:
-            Tc_rs = T_rs if Tc is T else pnp.refine_rs(Tc, obs.obj, obs.norm, dt, twist)
-            out.append((Tc_rs, pnp.rs_rss(Tc_rs, obs.obj, obs.norm, dt, twist)))
-        return T_rs, out
+        for i, e in enumerate(ests):
+            obs = self._rs_obs.get(e.frame)
+            if obs is None:
+                out.append(e)
+                continue
+            if twists[i] is None and e.hypotheses:   # unlabelled: motion from the labelled neighbours
+                twists[i] = self._neighbour_twist(ests, poses, i)
+            out.append(self._rs_estimate(e, obs, poses[i], twists[i]))
+        return out
+
+    def _rs_estimate(self, e: PoseEstimate, obs: _Obs, T, twist) -> PoseEstimate:
+        """e with pose T (4, 4) (or None) fitted under twist, its covariance, RMS, hypotheses."""
+        if twist is None:
+            return e
+        self._twist = twist
+        try:
+            dt = self._dt(obs.per_tag)
+            hyps = tuple(replace(h, T_cam_cube=pnp.refine_rs(h.T_cam_cube, obs.obj, obs.norm, dt, twist))
+                         for h in e.hypotheses)
+            if hyps:
+                sigma2 = self._sigma2(min(self._rss(h.T_cam_cube, obs.obj, obs.norm, obs.per_tag)
+                                          for h in hyps), len(obs.obj))
+                rss = [self._rss(h.T_cam_cube, obs.obj, obs.norm, obs.per_tag) for h in hyps]
+                hyps = tuple(replace(h, dchi2=float((r - min(rss)) / sigma2),
+                                     cov=self._cov(h.T_cam_cube, obs.obj, obs.norm, obs.per_tag, sigma2))
+                             for h, r in zip(hyps, rss))
+            if T is None or e.T_cam_cube is None:
+                return replace(e, hypotheses=hyps)
+            rss_norm = self._rss(T, obs.obj, obs.norm, obs.per_tag)
+            return replace(e, T_cam_cube=T, T_cam_object=T @ self.T_cube_object,
+                           reproj_rms_px=float(np.sqrt(rss_norm / len(obs.obj))) * self.f_px,
+                           cov=self._cov(T, obs.obj, obs.norm, obs.per_tag,
+                                         self._sigma2(rss_norm, len(obs.obj))),
+                           hypotheses=hyps)
+        finally:
+            self._twist = None
 
     def _is_jump(self, T: np.ndarray, T_pred: np.ndarray | None, time_s: float) -> bool:
         if T_pred is None:
@@ -371,12 +425,18 @@ class PoseTracker:
                     or d_pos > self.max_speed * dt + 0.02 * T[2, 3])
 
     def update(self, frame: int, time_s: float, detections) -> PoseEstimate:
-        """Pose of one frame from its detections (list of ``detect.TagDetection``)."""
-        self._twist = None
+        """Pose of one frame from its detections (list of ``detect.TagDetection``), fitted with
+        a global shutter; with a read-out the corners are kept for :meth:`refine_rolling_shutter`."""
+        est, used = self._update(frame, time_s, detections)
+        if self.readout_s > 0 and used is not None and (est.T_cam_cube is not None or est.hypotheses):
+            self._rs_obs[int(frame)] = used
+        return est
+
+    def _update(self, frame: int, time_s: float, detections) -> tuple[PoseEstimate, _Obs | None]:
         obs = self._observations(detections)
         if obs is None:
             return PoseEstimate(int(frame), float(time_s), None, None, (), float("nan"), False,
-                                "no-tags", T_object_cube=self.T_object_cube)
+                                "no-tags", T_object_cube=self.T_object_cube), None
         T_pred = self.predict(time_s)
         solve = self._solve_joint if self.method == "joint" else self._solve_average
         T, amb, cands = solve(obs, T_pred)
@@ -397,12 +457,9 @@ class PoseTracker:
         if T is None:
             return self._estimate(frame, time_s, None, used, used.ids,
                                   gate="ambiguous" if amb else "reproj", ambiguous=amb,
-                                  hypotheses=self._hypotheses(cands, used) if amb else ())
-        if self.readout_s > 0:
-            T, cands = self._rolling_shutter(T, cands, used, time_s)
-            rms = self._rms_px(T, used)
+                                  hypotheses=self._hypotheses(cands, used) if amb else ()), used
         if rms > self.max_reproj_px:
-            return self._estimate(frame, time_s, T, used, used.ids, gate="reproj")
+            return self._estimate(frame, time_s, T, used, used.ids, gate="reproj"), used
         # the chosen pose first, then the other minima (the smoother may choose again)
         hyps = self._hypotheses(cands, used)
         hyps = tuple(sorted(hyps, key=lambda h: not np.allclose(h.T_cam_cube, T)))
@@ -413,15 +470,15 @@ class PoseTracker:
             # a small, far, single face: the rotation is not determined well enough to label;
             # the smoother may still use it (with its covariance) between better frames
             hyps = hyps or self._hypotheses(cands[:1], used)
-            return _unlabelled(est, "uncertain", hypotheses=hyps, ambiguous=not self._decisive(hyps))
+            return _unlabelled(est, "uncertain", hypotheses=hyps, ambiguous=not self._decisive(hyps)), used
         if self._is_jump(T, T_pred, time_s):
             self._n_gated += 1
             if self._n_gated >= self.reset_after:
                 self.reset()  # the history itself was probably wrong: start afresh
-            return _unlabelled(est, "jump")
+            return _unlabelled(est, "jump"), used
         self._n_gated = 0
         self._history = (self._history + [(float(time_s), T)])[-2:]
-        return replace(est, ambiguous=len(hyps) > 1 and not self._decisive(hyps))
+        return replace(est, ambiguous=len(hyps) > 1 and not self._decisive(hyps)), used
 
     # -- average fusion ------------------------------------------------------------------------
     def _solve_average(self, obs: _Obs, T_pred):

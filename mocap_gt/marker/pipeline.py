@@ -18,7 +18,9 @@ Set-up overlaps decoding: the decoder starts first, the mask renderer (mesh load
 the background. ``VideoResult.timing`` records set-up / loop / after-loop seconds and the CPU
 time per stage (``benchmarks/bench_process.py`` prints them).
 
-After the track: ambiguous frames are resolved backwards (``fusion.resolve_backward``),
+After the track: with a rolling-shutter read-out (``--readout-ms``, else the GoPro metadata's)
+the track is refitted with each corner at its row's time (``PoseTracker.refine_rolling_shutter``:
+poses at mid read-out); ambiguous frames are resolved backwards (``fusion.resolve_backward``),
 optionally smoothed (``--smooth rts``), and the labels are written: poses in the output
 camera (identical to the source camera's: identity rotation), its cam_K, masks and
 scene_gt_info when the rig has an object model, a per-frame quality file, and
@@ -350,6 +352,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         cpu.update(wr.cpu_s)
         t_loop, p_loop = time.perf_counter(), time.process_time()
 
+        # rolling shutter: the track refitted with each corner at its row's time (no-op at 0)
+        estimates = [tr.refine_rolling_shutter(est) for tr, est in zip(run.trackers, estimates)]
         estimates = [resolve_backward(est) for est in estimates]
         if options.smooth == "rts":
             estimates = [smooth_track(est, options.smoother) for est in estimates]

@@ -1,0 +1,124 @@
+"""Rolling-shutter pose fitting (``pnp.refine_rs``, ``PoseTracker(readout_s=...)``) on corners
+generated exactly: a cube under a constant twist, each corner seen at its own row's time."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from helpers import CAM_4K as CAM, make_rig
+from mocap_gt.core import geometry as geo
+from mocap_gt.core import pnp
+from mocap_gt.marker.fusion import PoseTracker
+from mocap_gt.tags.detect import TagDetection
+
+READOUT = 0.020                                        # [s], row 0 to row H-1
+H = CAM.resolution[1]
+# hand-held-like motion of the cube in the camera frame: 90 deg/s, 1 m/s
+TWIST = np.concatenate([np.radians([40.0, -75.0, 30.0]), [0.6, -0.5, 0.6]])
+
+
+def _pose(T0, t):
+    """T_cam_cube at time t [s] under the constant twist (a one-parameter group)."""
+    return geo.se3_exp(t * TWIST) @ T0
+
+
+def _rs_detections(rig, T0, t_frame):
+    """Detections of a frame starting at t_frame: each corner at the time of the row it lands
+    on, t = t_frame + v / (H - 1) * READOUT (fixed point; exact to 1e-12 px)."""
+    out = []
+    for tag in rig.tags:
+        X = tag.corners_cube()
+        T_mid = _pose(T0, t_frame + READOUT / 2)
+        T_cam_tag = T_mid @ tag.T_cube_tag
+        if T_cam_tag[:3, 2] @ (T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])) > -0.15:
+            continue
+        uv = np.zeros((4, 2))
+        for i, x in enumerate(X):
+            t = t_frame + READOUT / 2
+            for _ in range(60):
+                p = geo.transform_points(_pose(T0, t), x[None])
+                uv_i, _ = CAM.project(p)
+                t_new = t_frame + uv_i[0, 1] / (H - 1) * READOUT
+                if abs(t_new - t) < 1e-15:
+                    break
+                t = t_new
+            uv[i] = uv_i[0]
+        xy, _ = CAM.normalize(uv)
+        out.append(TagDetection(tag.id, uv, xy, 0, 60.0))
+    return out
+
+
+def _T0():
+    return geo.make_T(Rotation.from_euler("xyz", [25, -35, 10], degrees=True).as_matrix(), [0.15, -0.1, 1.6])
+
+
+def test_refine_rs_recovers_the_pose_at_the_reference_time():
+    rng = np.random.default_rng(0)
+    obj = rng.uniform(-0.075, 0.075, (16, 3))
+    T = _T0()
+    dt = rng.uniform(-READOUT / 2, READOUT / 2, len(obj))
+    p = pnp.rs_points(T, obj, dt, TWIST)
+    norm = p[:, :2] / p[:, 2:]
+    T_gs, _ = pnp.joint_pnp(obj, norm)
+    T_rs = pnp.refine_rs(T_gs, obj, norm, dt, TWIST)
+    gs_t, gs_r = geo.pose_error(T_gs, T)
+    rs_t, rs_r = geo.pose_error(T_rs, T)
+    assert rs_t < 1e-9 and rs_r < 1e-9, (rs_t, rs_r)
+    assert gs_t > 1e-3, gs_t                  # the global-shutter fit is millimetres off
+    assert pnp.rs_rss(T_rs, obj, norm, dt, TWIST) < 1e-20
+
+
+def test_rs_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    obj = rng.uniform(-0.075, 0.075, (12, 3))
+    T, dt = _T0(), rng.uniform(-0.01, 0.01, 12)
+    norm = rng.normal(0, 0.05, (12, 2))
+    r0, J = pnp._rs_jacobian(T, obj, norm, dt, TWIST)
+    e = 1e-7
+    Jn = np.stack([(pnp.rs_residuals(pnp.perturb(T, e * np.eye(6)[k]), obj, norm, dt, TWIST) - r0) / e
+                   for k in range(6)], axis=1)
+    np.testing.assert_allclose(J, Jn, atol=1e-6 * np.abs(J).max())
+
+
+def test_se3_exp_log_round_trip_and_group():
+    rng = np.random.default_rng(2)
+    for scale in (1e-7, 1e-3, 0.3, 2.0):
+        xi = rng.normal(size=6) * scale
+        np.testing.assert_allclose(geo.se3_log(geo.se3_exp(xi)), xi, atol=1e-12 + 1e-9 * scale)
+        half = geo.se3_exp(0.5 * xi)
+        np.testing.assert_allclose(half @ half, geo.se3_exp(xi), atol=1e-12)
+
+
+def _track(readout_s, n=24):
+    rig = make_rig()
+    T0 = _T0()
+    tr = PoseTracker(CAM, rig, readout_s=readout_s)
+    ests = [tr.update(k, k / 30.0, _rs_detections(rig, T0, k / 30.0)) for k in range(n)]
+    ests = tr.refine_rolling_shutter(ests)
+    return [(e, _pose(T0, e.time_s + READOUT / 2)) for e in ests]
+
+
+def test_tracker_models_the_rolling_shutter_exactly():
+    rs = _track(READOUT)
+    gs = _track(0.0)
+    assert all(e.gate == "ok" for e, _ in rs + gs)
+    err_rs = np.array([geo.pose_error(e.T_cam_cube, T) for e, T in rs])
+    err_gs = np.array([geo.pose_error(e.T_cam_cube, T) for e, T in gs])
+    assert np.all(err_rs[:, 0] < 1e-6) and np.all(err_rs[:, 1] < 1e-6), err_rs
+    assert np.median(err_gs[:, 0]) > 2e-3, np.median(err_gs[:, 0])     # ignoring it: mm off
+    assert np.all(err_rs[1:, 0] < err_gs[1:, 0])
+    # the fit's residuals vanish under the model (reported RMS in px)
+    assert max(e.reproj_rms_px for e, _ in rs) < 1e-4
+    assert min(e.reproj_rms_px for e, _ in gs) > 0.05
+
+
+def test_readout_zero_is_the_global_shutter_path():
+    rig = make_rig()
+    T0 = _T0()
+    a, b = PoseTracker(CAM, rig), PoseTracker(CAM, rig, readout_s=0.0)
+    for k in range(6):
+        dets = _rs_detections(rig, T0, k / 30.0)
+        ea, eb = a.update(k, k / 30.0, dets), b.update(k, k / 30.0, dets)
+        assert np.array_equal(ea.T_cam_cube, eb.T_cam_cube) and np.array_equal(ea.cov, eb.cov)
+        assert ea.reproj_rms_px == eb.reproj_rms_px
+    assert b.refine_rolling_shutter([eb]) == [eb]
