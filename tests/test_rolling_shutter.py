@@ -2,7 +2,10 @@
 generated exactly: a cube under a constant twist, each corner seen at its own row's time."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from helpers import CAM_4K as CAM, make_rig
@@ -122,3 +125,51 @@ def test_readout_zero_is_the_global_shutter_path():
         assert np.array_equal(ea.T_cam_cube, eb.T_cam_cube) and np.array_equal(ea.cov, eb.cov)
         assert ea.reproj_rms_px == eb.reproj_rms_px
     assert b.refine_rolling_shutter([eb]) == [eb]
+
+
+def test_readout_option_is_hashed_only_when_set_and_checked(synth_rig_small):
+    from mocap_gt.core.errors import InputError
+    from mocap_gt.marker.inputs import input_hash
+    from mocap_gt.marker.options import ProcessOptions
+
+    c, r = synth_rig_small / "camchain.yaml", synth_rig_small / "rig.yaml"
+    h = input_hash("0" * 64, c, r, ProcessOptions())
+    assert "readout_ms" in ProcessOptions().to_dict()
+    assert h != input_hash("0" * 64, c, r, ProcessOptions(readout_ms=0.0))   # explicit: a choice
+    assert input_hash("0" * 64, c, r, ProcessOptions(readout_ms=20.0)) != \
+        input_hash("0" * 64, c, r, ProcessOptions(readout_ms=10.0))
+    with pytest.raises(InputError, match="--readout-ms"):
+        ProcessOptions(readout_ms=-1.0)
+
+
+@pytest.mark.e2e
+def test_process_records_the_readout_and_the_label_time(tmp_path):
+    import json
+
+    from mocap_gt.cli import main
+    from mocap_gt.io.bop import read_scene
+    from mocap_gt.synth.truth import frame_errors, read_gt
+
+    rec = tmp_path / "rec"
+    assert main(["synth", "rig", "--out", str(rec), "--preset", "tripod-rs", "--resolution", "640x360",
+                 "--frames", "24", "--distance", "0.8,1.2", "--exposure", "0.001"]) == 0
+    errs = {}
+    for ro in ("0", "20"):
+        out = tmp_path / f"ds{ro}"
+        assert main(["process", str(rec / "video.mp4"), "--camera", str(rec / "camchain.yaml"),
+                     "--rig", str(rec / "rig.yaml"), "--out", str(out), "--no-progress",
+                     "--size", "160x90", "--no-masks", "--readout-ms", ro]) == 0
+        sd = out / "train" / "000001"
+        src = json.loads((sd / "scene_source.json").read_text())
+        assert src["rolling_shutter"]["readout_s"] == float(ro) / 1000
+        assert src["rolling_shutter"]["source"] == "--readout-ms"
+        q = json.loads((sd / "scene_quality.json").read_text())
+        for v in q.values():
+            assert v["label_time_s"] == pytest.approx(v["time_s"] + float(ro) / 2000)
+        gt = read_gt(rec)
+        mid = {i: replace(g, T_cam_object=np.asarray(g.data["T_cam_object_mid"]).reshape(4, 4))
+               for i, g in gt.frames.items()}
+        e = [x.t_m for x in frame_errors(read_scene(sd).poses, mid) if x.labelled]
+        assert len(e) >= 16
+        errs[ro] = float(np.median(e))
+    assert errs["20"] < errs["0"], errs     # modelling the read-out brings the labels closer
