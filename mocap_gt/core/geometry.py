@@ -112,13 +112,15 @@ def se3_exp(xi) -> np.ndarray:
     th = np.sqrt(th2)
     small = th < 1e-4
     ths = np.where(small, 1.0, th)
+    c = np.where(small, 1.0 - th2 / 6.0, np.sin(ths) / ths)
     a = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(ths)) / ths ** 2)
     b = np.where(small, 1.0 / 6.0 - th2 / 120.0, (ths - np.sin(ths)) / ths ** 3)
     W = _skew(w)
     W2 = W @ W
     V = np.eye(3) + a[:, None, None] * W + b[:, None, None] * W2
     T = np.zeros((len(xi), 4, 4))
-    T[:, :3, :3] = so3_exp(w) if len(xi) > 1 else so3_exp(w[0])[None]
+    # Rodrigues' formula, vectorised (scipy's Rotation costs more than this for a few dozen)
+    T[:, :3, :3] = np.eye(3) + c[:, None, None] * W + a[:, None, None] * W2
     T[:, :3, 3] = np.einsum("nij,nj->ni", V, v)
     T[:, 3, 3] = 1.0
     return T[0] if one else T

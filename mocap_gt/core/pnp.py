@@ -119,7 +119,7 @@ def planar_pnp(obj_plane: np.ndarray, norm: np.ndarray) -> list[tuple[np.ndarray
 
 def rs_points(T: np.ndarray, obj: np.ndarray, dt: np.ndarray, twist: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) [m] of obj (N, 3) under T (4, 4) at t_ref moved to their times."""
-    M = geo.se3_exp(np.outer(np.asarray(dt, float), np.asarray(twist, float)).reshape(-1, 6))
+    M = _motions(dt, twist)
     p = np.asarray(obj, float) @ T[:3, :3].T + T[:3, 3]
     return np.einsum("nij,nj->ni", M[:, :3, :3], p) + M[:, :3, 3]
 
@@ -137,11 +137,17 @@ def rs_rss(T, obj, norm, dt, twist) -> float:
     return float(r @ r)
 
 
-def _rs_jacobian(T, obj, norm, dt, twist) -> tuple[np.ndarray, np.ndarray]:
+def _motions(dt, twist) -> np.ndarray:
+    """Exp(dt_i twist) (N, 4, 4) of dt (N,) [s] and twist (6,)."""
+    return geo.se3_exp(np.outer(np.asarray(dt, float), np.asarray(twist, float)).reshape(-1, 6))
+
+
+def _rs_jacobian(T, obj, norm, dt, twist, M=None) -> tuple[np.ndarray, np.ndarray]:
     """(residuals (2N,), Jacobian (2N, 6)) of the rolling-shutter model in the (dtheta, dt)
-    perturbation of T (module doc): q_i = M_i p_i, dq_i = R_Mi (-[R X_i]_x dtheta + dt)."""
+    perturbation of T (module doc): q_i = M_i p_i, dq_i = R_Mi (-[R X_i]_x dtheta + dt).
+    M: :func:`_motions` of (dt, twist) when already computed."""
     obj = np.asarray(obj, float)
-    M = geo.se3_exp(np.outer(np.asarray(dt, float), np.asarray(twist, float)).reshape(-1, 6))
+    M = _motions(dt, twist) if M is None else M
     RX = obj @ T[:3, :3].T
     q = np.einsum("nij,nj->ni", M[:, :3, :3], RX + T[:3, 3]) + M[:, :3, 3]
     z = np.where(q[:, 2] > 1e-9, q[:, 2], 1e-9)
@@ -170,7 +176,9 @@ def refine_rs(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, dt: np.ndarray,
     """T_cam_cube (4, 4) at t_ref minimising :func:`rs_residuals` from T (the twist fixed):
     Levenberg-Marquardt on the (dtheta, dt) perturbation, relinearised at each step."""
     lam = 1e-6
-    r, J = _rs_jacobian(T, obj, norm, dt, twist)
+    obj, norm = np.asarray(obj, float), np.asarray(norm, float)
+    M = _motions(dt, twist)
+    r, J = _rs_jacobian(T, obj, norm, dt, twist, M)
     cost = float(r @ r)
     for _ in range(iters):
         H = J.T @ J
@@ -180,12 +188,13 @@ def refine_rs(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, dt: np.ndarray,
         except np.linalg.LinAlgError:
             break
         T_new = perturb(T, d)
-        r_new, J_new = _rs_jacobian(T_new, obj, norm, dt, twist)
+        r_new, J_new = _rs_jacobian(T_new, obj, norm, dt, twist, M)
         c_new = float(r_new @ r_new)
         if c_new <= cost:
+            converged = np.max(np.abs(d)) < 1e-12 or cost - c_new <= 1e-12 * cost
             T, r, J, cost = T_new, r_new, J_new, c_new
             lam = max(lam / 10.0, 1e-12)
-            if np.max(np.abs(d)) < 1e-13:
+            if converged:
                 break
         else:
             lam *= 10.0

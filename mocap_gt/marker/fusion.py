@@ -126,6 +126,7 @@ class PoseTracker:
         self._row_scale = self.readout_s / max(int(camera.resolution[1]) - 1, 1)   # [s/px]
         self._twist: np.ndarray | None = None   # a frame's motion (6,) while rolling-shutter refitting
         self._rs_obs: dict[int, _Obs] = {}      # frame -> corners of its fit (with a read-out)
+        self.rs_passes = 0                      # sweeps the last refine_rolling_shutter took
         self.method = method
         K = np.asarray(camera.K, float)
         self.f_px = float((K[0, 0] + K[1, 1]) / 2.0)
@@ -349,12 +350,13 @@ class PoseTracker:
         return geo.se3_log(poses[b] @ geo.invert(poses[a])) / (ests[b].time_s - ests[a].time_s)
 
     def refine_rolling_shutter(self, estimates: list[PoseEstimate], max_passes: int = 20,
-                               tol: float = 1e-10) -> list[PoseEstimate]:
+                               tol: float = 1e-8) -> list[PoseEstimate]:
         """The track refitted with each corner at its row's time (``pnp.refine_rs``): the poses
         at mid read-out, the motion over the read-out the twist from the neighbouring frames'
         poses (central differences). Starts from the global-shutter fits of :meth:`update` and
-        repeats over the whole track (each pass a Jacobi step: the neighbours' poses of the
-        previous pass) until no pose moves by more than ``tol`` [rad, m] or after ``max_passes``.
+        sweeps the track (Jacobi steps: a frame's twist from its neighbours' poses of the
+        previous sweep; converged faster than Gauss-Seidel on tests/test_rolling_shutter.py)
+        until no pose moves by more than ``tol`` [rad, m] or after ``max_passes``.
         A frame without a neighbour pose keeps its global-shutter fit. Pose, covariance,
         reprojection RMS and hypotheses are replaced; gates and tags are kept. Readout 0: the
         estimates unchanged."""
@@ -363,7 +365,7 @@ class PoseTracker:
             return ests
         poses = [e.T_cam_cube for e in ests]
         twists: list = [None] * len(ests)
-        for _ in range(max_passes):
+        for n in range(max_passes):
             new, change = list(poses), 0.0
             for i, e in enumerate(ests):
                 obs = self._rs_obs.get(e.frame)
@@ -374,6 +376,7 @@ class PoseTracker:
                     new[i] = pnp.refine_rs(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
                     change = max(change, *geo.pose_error(new[i], poses[i]))
             poses = new
+            self.rs_passes = n + 1
             if change < tol:
                 break
         out = []
