@@ -95,9 +95,10 @@ def main() -> int:
     for preset in a.presets.split(","):
         rs = _render(a.cache, preset, a.readout_ms, a.resolution, a.frames, a.seed)
         gs = _render(a.cache, preset, 0.0, a.resolution, a.frames, a.seed)
-        runs = {"twin (global shutter)": (_process(gs, a.cache / "out_gs", 0.0, a.smooth), _truth_mid(gs)),
-                "rolling, ignored": (_process(rs, a.cache / "out_ign", 0.0, a.smooth), _truth_mid(rs)),
-                f"rolling, modelled ({a.readout_ms:g} ms)": (_process(rs, a.cache / "out_rs", a.readout_ms,
+        out = a.cache / "out"
+        runs = {"twin (global shutter)": (_process(gs, out / f"{gs.name}_gs", 0.0, a.smooth), _truth_mid(gs)),
+                "rolling, ignored": (_process(rs, out / f"{rs.name}_ign", 0.0, a.smooth), _truth_mid(rs)),
+                f"rolling, modelled ({a.readout_ms:g} ms)": (_process(rs, out / f"{rs.name}_rs", a.readout_ms,
                                                                        a.smooth), _truth_mid(rs))}
         stats = {k: _stats(p, t) for k, (p, t) in runs.items()}
         twin = stats["twin (global shutter)"]
