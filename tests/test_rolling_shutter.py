@@ -173,3 +173,25 @@ def test_process_records_the_readout_and_the_label_time(tmp_path):
         assert len(e) >= 16
         errs[ro] = float(np.median(e))
     assert errs["20"] < errs["0"], errs     # modelling the read-out brings the labels closer
+
+
+def test_readout_default_comes_from_the_gopro_metadata_then_the_sidecar(tmp_path):
+    from types import SimpleNamespace
+
+    from mocap_gt.io.gopro import write_calibration_sidecar
+    from mocap_gt.marker.options import ProcessOptions
+    from mocap_gt.marker.pipeline import _readout
+
+    srot = SimpleNamespace(readout_s=0.0206)
+    assert _readout(ProcessOptions(), srot, None) == (0.0206, "video (GPMF SROT)")
+    assert _readout(ProcessOptions(readout_ms=0.0), srot, None) == (0.0, "--readout-ms")
+    assert _readout(ProcessOptions(readout_ms=24.0), None, None) == (0.024, "--readout-ms")
+    assert _readout(ProcessOptions(), None, None)[0] == 0.0          # not a GoPro file
+    camchain = tmp_path / "gopro-camchain.yaml"
+    camchain.write_text("cam0: {}\n")
+    cal = SimpleNamespace(path=str(tmp_path / "calib.mp4"), camera="HERO11", firmware="x", lens_mode="W",
+                          lens_mode_name="Wide", fov_diag_deg=120.0, projection=None, readout_s=0.024,
+                          stabilised=False, eis_applied=False)
+    write_calibration_sidecar(camchain, cal, (3840, 2160))
+    ro, src = _readout(ProcessOptions(), SimpleNamespace(readout_s=None), camchain)
+    assert ro == 0.024 and "calibration recording" in src
