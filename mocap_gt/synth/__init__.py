@@ -5,7 +5,10 @@
 - :func:`render_rig_recording` (``synth.rig``): the tag cube on its object, filmed by a
   hand-held camera; writes video, camchain, nominal rig, gt.json.
 - ``synth.render``: the renderer (rays traced through the true lens model onto planar
-  textured targets, adaptive super-sampling, meshes, background, blur, noise).
+  textured targets, adaptive super-sampling, meshes, background, blur, noise);
+  ``synth.shutter``: exact motion blur and rolling shutter; ``synth.envelope``: per-frame
+  exposure, codecs (H.264 / HEVC, 8 / 10 bit, full / limited range), speed reports;
+  ``synth.presets``: the named envelope recordings of ``mocap-gt synth rig --preset``.
 - ``synth.arm`` (robot-arm scenes) plugs into ``mocap-gt synth arm`` when present.
 """
 from __future__ import annotations

@@ -1,21 +1,28 @@
-"""Synthetic rig recordings: the tag cube on its mount on the object, filmed by a hand-held
-camera walking around it.
+"""Synthetic rig recordings: the tag cube on its mount on the object, filmed by a camera
+circling the standing object (motion "orbit"), on a tripod before the walking robot
+("tripod") or hand-held by a person following it ("handheld"; :func:`rig_motion`).
 
 Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true camera),
 ``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json``::
 
     {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
-     "pixel_size": "<definition>",
+     "pixel_size": "<definition>", "time_reference": "<definition>",
      "tag_placement_errors": {"<id>": {"T_true_nominal": [16 floats]}},
+     "motion": ..., "readout_s": ..., "exposure": ..., "sensor": {...}, "codec": {...},
+     "speeds": {"camera": {...}, "cube_in_camera": {...}},
      "frames": [{"index": 0, "time_s": 0.0, "T_cam_object": [16], "T_cam_cube": [16],
-                 "visible_tags": {"<id>": pixel_size_px}}]}
+                 "visible_tags": {"<id>": pixel_size_px}, "exposure_s": ..., "readout_s": ...,
+                 "time_mid_s": ..., "T_cam_object_mid": [16], "T_cam_cube_mid": [16]}]}
 
-Poses are row-major 4x4 [m] at the frame time (the middle of the exposure). The world is the
-object frame (the object stands still, z up); the camera moves. Tags are rendered at their
-TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal); ``rig.yaml`` holds
-the nominal ones. A tag is "visible" when it faces the camera, all four corners project into
-the image and at least 90 % of its pixel centres show the tag (not occluded); its pixel size
-is the square root of the area [px^2] of the quadrilateral of its four projected corners.
+Poses are row-major 4x4 [m] at ``time_s``, the frame's start (row 0's mid-exposure; with a
+global shutter the middle of the whole frame's exposure), ``*_mid`` at the middle row's time
+(docs/conventions.md, "Time of a frame"). Orbit: the world is the object frame (the object
+stands still, z up); tripod / handheld: the world is the ground (z up) and the object walks.
+Tags are rendered at their TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal);
+``rig.yaml`` holds the nominal ones. A tag is "visible" when it faces the camera, all four
+corners project into the image and at least 90 % of its pixel centres show the tag (not
+occluded); its pixel size is the square root of the area [px^2] of the quadrilateral of its
+four projected corners.
 """
 from __future__ import annotations
 
@@ -209,6 +216,28 @@ def _quad_area(uv: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+def _scene_items(nominal: Rig, true_tags, draw_object: bool):
+    """(cube faces [(Patch, T_cube_face)], tags [(Patch, T_cube_tag)], meshes [Mesh] in the
+    object frame, height [m] of the object origin above the ground (its mesh's lowest point))."""
+    edge = _cube_edge(nominal)
+    items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
+             for n, T in _cube_faces(edge)]
+    # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
+    # little in and out of the face plane), and are depth-tested against the meshes
+    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
+                  t.T_cube_tag) for t in true_tags]
+    meshes = []
+    ground_z = 0.0
+    if draw_object and nominal.object is not None:
+        om = load_rig_model(nominal)
+        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
+        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
+    shaft = _shaft_mesh(nominal)
+    if shaft is not None:
+        meshes.append(shaft)
+    return items, tag_items, meshes, ground_z
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -256,22 +285,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
 
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
-    edge = _cube_edge(nominal)
-    items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
-             for n, T in _cube_faces(edge)]
-    # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
-    # little in and out of the face plane), and are depth-tested against the meshes
-    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
-                  t.T_cube_tag) for t in true_tags]
-    meshes = []
-    ground_z = 0.0
-    if draw_object and nominal.object is not None:
-        om = load_rig_model(nominal)
-        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
-        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
-    shaft = _shaft_mesh(nominal)
-    if shaft is not None:
-        meshes.append(shaft)
+    items, tag_items, meshes, ground_z = _scene_items(nominal, true_tags, draw_object)
 
     duration = frames / fps
     cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z, fps)
