@@ -9,9 +9,9 @@
         exactness of the motion blur on the frames with the most motion: "warp" (one render
         warped by fitted homographies) and "exact" (re-rendered sub-frames, 1 px apart)
         against a dense reference (0.1 px apart), grey levels in the cube's box, no noise.
-    python benchmarks/synth_envelope.py speed [--resolution 3840x2160] [--frames 4]
-        seconds per frame of each preset, with the legacy recording as the baseline of the
-        same run.
+    python benchmarks/synth_envelope.py speed [--resolution 3840x2160] [--frames 6]
+        seconds per frame of each preset (frames sampled evenly over a 300-frame recording),
+        with the legacy recording as the baseline of the same run.
 """
 from __future__ import annotations
 
@@ -142,23 +142,37 @@ def cmd_blur(a) -> None:
 
 
 def cmd_speed(a) -> None:
+    from mocap_gt.synth.envelope import GreyVideoWriter
     from mocap_gt.synth.presets import recording_kwargs
-    from mocap_gt.synth.rig import render_rig_recording
 
     w, h = (int(v) for v in a.resolution.split("x"))
     cam = gopro_camera("pinhole-radtan", (w, h))
     names = ["legacy"] + list(a.presets or ENVELOPE)
-    print(f"s/frame at {w}x{h}, {a.frames} frames each from frame {a.start} (render + encode; "
-          "the per-camera ray cache built before)")
+    idx = np.linspace(0, 299, a.frames).round().astype(int)
+    print(f"s/frame at {w}x{h}: render of frames {idx.tolist()} of a 300-frame recording (seed 0) "
+          "+ encoding of those frames; the per-camera ray cache built before")
     FrameSynth(cam, 0)
     base = None
     with tempfile.TemporaryDirectory() as tmp:
         for n in names:
-            rec = render_rig_recording(f"{tmp}/{n}", camera=cam, frames=a.frames, progress=False,
-                                       **recording_kwargs(PRESETS[n]))
-            s = rec.seconds_per_frame
+            p = PRESETS[n]
+            kw = recording_kwargs(p)
+            scene = _scene(p, cam, 300, 0)
+            exp = kw["exposure"].per_frame(300, 30.0, 0)
+            fs = FrameSynth(cam, 0, kw["sensor"])
+            as_float = kw["codec"].bit_depth > 8
+            t0 = time.perf_counter()
+            imgs = [fs.frame(scene, i / 30.0, exposure_s=float(exp[i]), as_float=as_float)[0] for i in idx]
+            t_render = (time.perf_counter() - t0) / len(idx)
+            t0 = time.perf_counter()
+            with GreyVideoWriter(f"{tmp}/{n}.mp4", 30.0, (w, h), kw["codec"]) as vw:
+                for img in imgs:
+                    vw.write(img)
+            t_enc = (time.perf_counter() - t0) / len(idx)
+            s = t_render + t_enc
             base = base or s
-            print(f"  {n:15s} {s:6.2f} s/frame  ({s / base:.1f}x legacy)", flush=True)
+            print(f"  {n:15s} {s:6.2f} s/frame (render {t_render:5.2f}, encode {t_enc:4.2f}; "
+                  f"{s / base:.1f}x legacy)", flush=True)
 
 
 def main() -> int:
@@ -173,9 +187,8 @@ def main() -> int:
     b.add_argument("--frames", type=int, default=3)
     s = sub.add_parser("speed")
     s.add_argument("--resolution", default="3840x2160")
-    s.add_argument("--frames", type=int, default=4)
+    s.add_argument("--frames", type=int, default=6, help="frames sampled evenly over 300")
     s.add_argument("--presets", nargs="*")
-    s.add_argument("--start", type=int, default=0, help="(reserved) first frame")
     a = ap.parse_args()
     {"presets": cmd_presets, "blur": cmd_blur, "speed": cmd_speed}[a.cmd](a)
     return 0

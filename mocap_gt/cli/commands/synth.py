@@ -5,7 +5,9 @@
 
 Geometry is exact: every pixel is traced through the true lens model (pinhole-radtan,
 pinhole-equi, ds, eucm) onto the targets' planes. Units: metres, degrees where stated,
-pixels in the OpenCV convention (integer pixel centres). Videos are H.264 (PyAV/libx264).
+pixels in the OpenCV convention (integer pixel centres). Videos are H.264 (PyAV/libx264); `synth rig`
+also writes HEVC 8/10-bit (libx265), full or limited range, and renders the named envelope presets
+(--preset; mocap_gt/synth/presets.py) with their clean twins (--twin).
 """
 from __future__ import annotations
 
