@@ -91,10 +91,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "rig) and gt.json (per frame T_cam_object, T_cam_cube [m] at the "
                                    "frame's start, the same at mid read-out, exposure, visible "
                                    "tags with their pixel size; camera speeds).",
-                       epilog="presets (--preset NAME; explicit flags override its settings; "
-                              "motion blur is integrated from the true motion, all presets but "
-                              "legacy sharpen (0.5) on 2 grey levels of noise, full-range YUV):\n"
-                              + preset_table())
+                       epilog="presets (--preset NAME; explicit flags override its settings; all but "
+                              "legacy sharpen (0.5) on 2 grey levels of noise (indoor 3), write "
+                              "full-range YUV and integrate the blur exactly):\n" + preset_table())
     r.add_argument("--preset", default=None, metavar="NAME",
                    help="a named envelope recording (listed below; default: legacy)")
     _common(r, 300, preset=True)
