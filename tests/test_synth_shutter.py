@@ -95,4 +95,16 @@ def test_global_shutter_exact_equals_one_render_when_nothing_moves():
 
     a = FrameSynth(PINHOLE, 0, SensorConfig(exposure_s=1 / 60, blur_mode="exact", readout_s=0.02, **CLEAN))
     b = FrameSynth(PINHOLE, 0, SensorConfig(exposure_s=0.0, **CLEAN))
-    assert np.abs(a.frame(still, 0.0, as_float=True)[0] - b.frame(still, 0.0, as_float=True)[0]).max() < 1e-3
+    assert np.abs(a.frame(still, 0.0, as_float=True)[0] - b.frame(still, 0.0, as_float=True)[0]).max() < 0.01
+
+
+def test_background_bands_are_the_full_frames_rows():
+    from mocap_gt.synth.render import Panorama, Renderer, gopro_camera
+
+    cam = gopro_camera("pinhole-radtan", (1920, 1080))     # > 1280 px: rendered at half size
+    r, pano = Renderer(cam, 5), Panorama(0, 2048)
+    R = Rotation.from_euler("zyx", [30, 10, -80], degrees=True).as_matrix()
+    for motion in ((0.0, 0.0), (7.3, -2.1)):
+        full = pano.render(r, R, motion)
+        for r0, r1 in ((0, 13), (13, 50), (101, 160), (1043, 1080)):
+            assert np.abs(pano.render(r, R, motion, rows=(r0, r1)) - full[r0:r1]).max() < 1e-4

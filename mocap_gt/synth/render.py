@@ -671,52 +671,80 @@ class Panorama:
         self.texture = np.clip(cv2.GaussianBlur(tex, (0, 0), 1.0), 0.02, 0.98)
         self.width, self.height = w, h
 
-    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8, scale: int = 1,
-             rows: tuple[int, int] | None = None):
-        """(map_x, map_y) float32 (H / scale, W / scale): panorama coordinates of the pixels of
-        the image downscaled by ``scale``; rows (r0, r1): only the downscaled rows
-        [r0 // scale * scale, r1) of the image (rolling-shutter bands), r0 a multiple of step."""
-        W, H = renderer.width, renderer.height
-        gu = np.arange(0, W + step, step).clip(0, W - 1)
-        if rows is not None:
-            H = min(H, rows[1] - rows[0])
-            gv = np.arange(rows[0], rows[0] + H + step, step).clip(0, renderer.height - 1)
-        else:
-            gv = np.arange(0, H + step, step).clip(0, H - 1)
+    def _grid_maps(self, renderer: Renderer, R_world_cam, gv, gu, lc=None):
+        """Panorama coordinates (mx, my) (len(gv), len(gu)) float64 of the pixels (gv x gu),
+        longitude unwrapped around lc (default: the grid's centre point's)."""
         xy = renderer.xy[gv][:, gu].astype(float)
         r = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2)
         r = (r / np.linalg.norm(r, axis=2, keepdims=True)) @ R_world_cam.T
         lon = np.arctan2(r[..., 1], r[..., 0])
         lat = np.arcsin(np.clip(r[..., 2], -1, 1))
-        lc = lon[len(gv) // 2, len(gu) // 2]
+        if lc is None:
+            lc = lon[len(gv) // 2, len(gu) // 2]
         lon = lc + np.angle(np.exp(1j * (lon - lc)))   # unwrap around the view direction
         mx = (np.mod(lc / (2 * np.pi), 1.0) + (lon - lc) / (2 * np.pi)) * self.width
         my = (0.5 - lat / np.pi) * self.height
-        size = (len(gu) * step // scale, len(gv) * step // scale)
-        h, w = -(-H // scale), -(-W // scale)
-        mx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
-        my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
         return mx, my
+
+    def maps(self, renderer: Renderer, R_world_cam: np.ndarray, step: int = 8, scale: int = 1,
+             rows: tuple[int, int] | None = None):
+        """(map_x, map_y) float32 (H / scale, W / scale): panorama coordinates of the pixels of
+        the image downscaled by ``scale`` (a grid every ``step`` px, bilinearly resized);
+        rows (d0, d1): only those rows of the downscaled maps, the same values (rolling-shutter
+        bands)."""
+        W, H = renderer.width, renderer.height
+        gu = np.arange(0, W + step, step).clip(0, W - 1)
+        gv = np.arange(0, H + step, step).clip(0, H - 1)
+        h, w = -(-H // scale), -(-W // scale)
+        size = (len(gu) * step // scale, len(gv) * step // scale)
+        if rows is None:
+            mx, my = self._grid_maps(renderer, R_world_cam, gv, gu)
+            mx = cv2.resize(mx.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
+            my = cv2.resize(my.astype(np.float32), size, interpolation=cv2.INTER_LINEAR)[:h, :w]
+            return mx, my
+        # cv2.resize's rows: source coordinate (i + 1/2) len(gv) / size[1] - 1/2, clamped
+        i = np.arange(rows[0], rows[1])
+        g = np.clip((i + 0.5) * len(gv) / size[1] - 0.5, 0, len(gv) - 1)
+        k0 = np.floor(g).astype(int)
+        k1 = np.minimum(k0 + 1, len(gv) - 1)
+        a = (g - k0).astype(np.float32)[:, None]
+        lo, hi = int(k0.min()), int(k1.max()) + 1
+        # the longitude of the full grid's centre point, as the full frame unwraps around it
+        c = np.append(renderer.xy[gv[len(gv) // 2], gu[len(gu) // 2]].astype(float), 1.0)
+        c = R_world_cam @ c
+        lc = float(np.arctan2(c[1], c[0]))
+        out = []
+        for m in self._grid_maps(renderer, R_world_cam, gv[lo:hi], gu, lc=lc):
+            m = cv2.resize(m.astype(np.float32), (size[0], hi - lo), interpolation=cv2.INTER_LINEAR)[:, :w]
+            out.append((1 - a) * m[k0 - lo] + a * m[k1 - lo])
+        return out[0], out[1]
 
     def render(self, renderer: Renderer, R_world_cam: np.ndarray, motion_px=(0.0, 0.0),
                rows: tuple[int, int] | None = None) -> np.ndarray:
         """(H, W) float32 background seen by a camera with orientation R_world_cam (3, 3),
         smeared along ``motion_px`` (dx, dy) [px] (motion blur). Rendered at half resolution
         above 1280 px width (the texture is smooth) and upsampled. rows (r0, r1): only those
-        image rows ((r1 - r0, W); r0 a multiple of 8), for rolling-shutter bands."""
+        image rows ((r1 - r0, W)), as the full frame has them (rolling-shutter bands; rendered
+        with margins so that the blur and the upsampling see the rows around)."""
         W, H = renderer.width, renderer.height
         scale = 2 if W > 1280 else 1
-        if rows is not None:
-            H = rows[1] - rows[0]
-        mx, my = self.maps(renderer, R_world_cam, scale=scale, rows=rows)
-        img = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         k = _line_kernel(motion_px[0] / scale, motion_px[1] / scale)
+        if rows is None:
+            mx, my = self.maps(renderer, R_world_cam, scale=scale)
+        else:
+            m = ((0 if k is None else k.shape[0] // 2) + 2) * scale
+            d0 = max(0, rows[0] - m) // scale
+            d1 = min(-(-H // scale), -(-(rows[1] + m) // scale))
+            mx, my = self.maps(renderer, R_world_cam, scale=scale, rows=(d0, d1))
+        img = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         if k is not None:
             img = cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
         if scale > 1:
             img = cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale),
-                             interpolation=cv2.INTER_LINEAR)[:H, :W]
-        return img
+                             interpolation=cv2.INTER_LINEAR)[:, :W]
+        if rows is None:
+            return img[:H]
+        return img[rows[0] - d0 * scale:rows[1] - d0 * scale]
 
 
 # ----------------------------------------------------------------------------- frames

@@ -83,7 +83,7 @@ def plan(fs: FrameSynth, sen: SensorConfig, scene, t: float) -> dict:
     groups = [list(range(a, min(n, a + g))) for a in range(0, n, g)]
     # the background moves with the camera's rotation only: ~fu * w [px/s]
     n_bg = 1 if R <= 0 else int(np.ceil(fs.camera.fu_fv_pu_pv[0] * w_rad * R / 1.0))
-    return {"times": times, "slot": slot, "groups": groups, "bg_bands": _bands(H, n_bg, align=8),
+    return {"times": times, "slot": slot, "groups": groups, "bg_bands": _bands(H, n_bg),
             "speed_px_s": v_px}
 
 
