@@ -7,16 +7,19 @@ compared with the synthetic truth.
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ..core.errors import InputError, ProcessingError
+from ..core.geometry import pose_error
 from ..io.bop import list_scenes, load_json, read_scene
 from ..io.kalibr import read_camchain
 from ..synth.truth import BANDS, band_stats, frame_errors, read_gt
@@ -182,11 +185,51 @@ def run_demo(args) -> int:
     for p in sorted((out / "calib" / "report").glob("*.png")):
         run.plots.append((f"calibration: {p.stem}", p))
 
+    # 5. two robots in one video: one rig each, masks under their mutual occlusion
+    two = out / "two_robots_recording"
+    run.cli("synth robots", "synth", "robots", "--out", two, "--frames", "30", "--seed", args.seed)
+    run.cli("process (two robots)", "process", two / "video.mp4", "--camera", two / "camchain.yaml",
+            "--rig", two / "rig_1.yaml", "--rig", two / "rig_2.yaml", "--out", out / "dataset_two_robots",
+            "--no-progress")
+    _two_robot_figures(run, two, out / "dataset_two_robots")
+
     total = time.perf_counter() - t_start
     run.figure("total demo time", f"{total:.0f} s")
     _print_summary(run)
     _write_markdown(run)
     return 0
+
+
+def _two_robot_figures(run: DemoRun, rec: Path, dataset: Path):
+    """Per object: labelled frames and median errors against the truth; a frame with both
+    objects' visible masks drawn over it (the plot)."""
+    gt = json.loads((rec / "gt.json").read_text())
+    sc = read_scene(dataset / "train" / "000001")
+    for obj in (1, 2):
+        err = []
+        for f in gt["frames"]:
+            labels = dict(sc.objects.get(f["index"], ()))
+            o = next(o for o in f["objects"] if o["obj_id"] == obj)
+            if obj in labels:
+                err.append(pose_error(labels[obj], np.array(o["T_cam_object"]).reshape(4, 4)))
+        e = np.array(err) if err else np.full((1, 2), np.nan)
+        dist = np.median([np.linalg.norm(np.array(f["objects"][obj - 1]["T_cam_object"])[[3, 7, 11]])
+                          for f in gt["frames"]])
+        hidden = "; its cube hidden behind robot 1 in the others" if obj == 2 else ""
+        run.figure(f"two robots in one video, robot {obj} (~{dist:.1f} m; median t / median r)",
+                   f"{1000 * np.median(e[:, 0]):.2f} mm / {np.degrees(np.median(e[:, 1])):.3f}° "
+                   f"({len(err)}/{len(gt['frames'])} labelled{hidden})")
+    both = [i for i, objs in sorted(sc.objects.items()) if len(objs) == 2]
+    if not both:
+        return
+    i = both[len(both) // 2]
+    img = cv2.imread(str(sc.rgb_path(i)))
+    for k, colour in ((0, (0, 0, 255)), (1, (255, 128, 0))):
+        m = cv2.imread(str(sc.mask_path(i, visib=True, k=k)), cv2.IMREAD_GRAYSCALE) > 0
+        img[m] = (0.5 * img[m] + 0.5 * np.array(colour)).astype(np.uint8)
+    path = run.out / "two_robots_masks.png"
+    cv2.imwrite(str(path), img)
+    run.plots.append((f"two robots, frame {i}: visible masks (robot 1 red, robot 2 blue)", path))
 
 
 def _calibration_figures(run: DemoRun, true_yaml: Path, est_yaml: Path):
