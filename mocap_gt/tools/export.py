@@ -17,7 +17,9 @@ Output is built in a temporary sibling folder and renamed when complete.
 """
 from __future__ import annotations
 
+import errno
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -29,8 +31,9 @@ import numpy as np
 import trimesh
 import yaml
 
-from ..core.errors import InputError
+from ..core.errors import InputError, ProcessingError
 from ..io import bop
+from ..io.fileio import pid_alive
 from ..io.png import write_png
 from .evaluate import load_model_mesh
 
@@ -151,6 +154,9 @@ def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
     return pts, faces, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
 
 
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EFBIG, errno.EIO}
+
+
 class _Staging:
     """Build output in a temporary sibling folder; rename over ``out`` only when complete.
 
@@ -168,8 +174,20 @@ class _Staging:
         if self.out.exists() and any(self.out.iterdir()) and not overwrite:
             raise InputError("output folder exists and is not empty (use --overwrite)", file=self.out)
         self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.dir = Path(tempfile.mkdtemp(dir=self.out.parent, prefix="." + self.out.name + ".tmp"))
+        self._remove_leftovers()
+        self.dir = Path(tempfile.mkdtemp(dir=self.out.parent,
+                                         prefix=f".{self.out.name}.tmp-{os.getpid()}-"))
         os.chmod(self.dir, 0o755)  # mkdtemp creates 0700; the renamed output keeps the mode
+
+    def _remove_leftovers(self):
+        """Staging folders of an export that was killed (their pid is gone), and the
+        ``.<out>.old`` of a commit that was cut short; only these exact name patterns."""
+        pat = re.compile(r"^\." + re.escape(self.out.name) + r"\.tmp-(\d+)-[A-Za-z0-9_]+$")
+        for p in self.out.parent.iterdir():
+            m = pat.match(p.name)
+            if m and p.is_dir() and not p.is_symlink() and int(m.group(1)) != os.getpid() \
+                    and not pid_alive(int(m.group(1))):
+                shutil.rmtree(p, ignore_errors=True)
 
     def commit(self):
         old = None
@@ -192,11 +210,20 @@ class _Staging:
         if exc_type is None:
             try:
                 self.commit()
-            except BaseException:
+            except BaseException as e:
                 self.abort()
+                self._name_output(e)
                 raise
         else:
             self.abort()
+            self._name_output(exc)
+
+    def _name_output(self, exc):
+        """A write error (full disk, read-only) names the output folder, not the input file
+        being copied."""
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:
+            raise ProcessingError(f"cannot write the export ({exc.strerror}); nothing was written",
+                                  file=self.out) from None
 
 
 def _yaml_dump(path: Path, data):
@@ -217,7 +244,7 @@ def check_linemod_path(out: Path, allow: bool = False):
                    "'rgb' in the image path by 'mask' and would not find the masks")
             if not allow:
                 raise InputError(msg + " (choose another path or pass --allow-rgb-path)", file=out)
-            warnings.warn(msg)
+            warnings.warn(msg, stacklevel=2)
 
 
 def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: int = 1,
@@ -244,7 +271,7 @@ def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: 
                 raise InputError("mask is empty for a labelled frame", file=f.mask, frame=f.im_id)
             if n == 0 and abs(img.shape[1] * 3 - img.shape[0] * 4) > 4:
                 warnings.warn(f"images are {img.shape[1]}x{img.shape[0]}: EfficientPose's Linemod generator "
-                              "assumes the 640/480 aspect ratio (image_aspect_ratio)")
+                              "assumes the 640/480 aspect ratio (image_aspect_ratio)", stacklevel=2)
             if f.rgb.suffix.lower() == ".png":
                 shutil.copy2(f.rgb, d / "rgb" / f"{stem}.png")
             else:

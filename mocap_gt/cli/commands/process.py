@@ -6,17 +6,29 @@ full-resolution grey image, fused pose of the rig's object in the camera, output
 into a distortion-free pinhole camera of --size. Poses in scene_gt.json are in millimetres
 (BOP); everything else in metres, radians and pixels (OpenCV pixel centres).
 
-A rerun skips scenes finished earlier with the same inputs (DATASET/manifest.json). Exit code 4
-when a video failed or was damaged (its frames before the damage are kept), 2 for bad input.
+A rerun skips scenes finished earlier with the same inputs (video, camera, rig, URDF and
+meshes, options) whose files are intact (DATASET/manifest.json records their count and a
+checksum; damaged scenes are redone). All inputs are checked before anything is created. DATASET
+must be new, empty or a mocap-gt dataset; a scene folder holding files mocap-gt did not write is
+refused, never replaced. One run at a time per dataset (DATASET/.mocap-gt.lock holds its pid; a
+lock left by a killed run is taken over). Ctrl-C or SIGTERM stop the workers of --jobs N; they
+also exit when their run is killed. Exit code 4 when a video failed or was damaged (its frames
+before the damage are kept), 2 for bad input, 130 when interrupted.
+Videos run in this process, in --jobs worker processes, or as Ray tasks on a cluster
+(--executor ray: the workers read the inputs and write the scenes into DATASET themselves, so
+with several machines all of them must be on a filesystem every node sees at the same path).
 
 example:
   mocap-gt process videos/ --camera calib/gopro.yaml --rig rigs/anymal_c_cube.yaml --out dataset
+  mocap-gt process /nfs/videos/ --camera /nfs/gopro.yaml --rig /nfs/cube.yaml --out /nfs/dataset \\
+      --executor ray --ray-address 10.0.0.5:6379
   mocap-gt process videos/ ... --detector roi_margin=0.4 --smoother q_acc=2.0   # advanced settings
 """
 from __future__ import annotations
 
 import argparse
 
+from .executor_args import add_executor_arguments, executor_config
 from ..config_args import add_config_option, config_help, parse_config
 
 
@@ -33,14 +45,16 @@ def add_arguments(p: argparse.ArgumentParser):
     p.add_argument("--camera", required=True, metavar="CAMCHAIN",
                    help="Kalibr camchain YAML of the camera (scaled automatically when calibrated "
                         "at another resolution of the same aspect ratio)")
-    p.add_argument("--rig", required=True, metavar="RIG", help="rig YAML (tag poses on the cube, object)")
+    p.add_argument("--rig", required=True, metavar="RIG", action="append",
+                   help="rig YAML (tag poses on the cube, object); repeat it (or give a folder of rig "
+                        "files) for several objects in the same videos: obj_id 1, 2, ... in that "
+                        "order, each rig with its own tag ids")
     p.add_argument("--out", required=True, metavar="DATASET", help="output dataset folder (BOP layout)")
     p.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
                    help="output image size [px], even numbers (default: 640x480)")
     p.add_argument("--stride", type=int, default=1, metavar="N",
                    help="label every N-th frame (default: 1 = every frame)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="videos processed in parallel, one process each (default: 1)")
+    add_executor_arguments(p)
     p.add_argument("--fusion", choices=("joint", "average"), default="joint",
                    help="joint: one PnP over all tag corners (default); average: per-tag poses "
                         "averaged (the original method)")
@@ -113,8 +127,9 @@ def run(args) -> int:
                           mask_method=args.mask_method, joint_states=args.joint_states,
                           allow_stabilised=args.allow_stabilised, **configs)
     progress = not args.no_progress and sys.stderr.isatty()
-    results = process_videos(args.input, args.camera, args.rig, args.out, opts, jobs=args.jobs,
-                             progress=progress, log=lambda s: print(s, file=sys.stderr))
+    rigs = args.rig[0] if len(args.rig) == 1 else args.rig
+    results = process_videos(args.input, args.camera, rigs, args.out, opts,
+                             executor=executor_config(args), progress=progress, log=lambda s: print(s, file=sys.stderr))
     print(summary_table(results))
     failed = [r for r in results if r.failed]
     if failed:
