@@ -10,7 +10,9 @@ One place for what the demo, the benchmark and study scripts and the tests measu
 - :func:`band_stats`: per distance band of the object from the camera the medians, percentiles and
   labelled shares of those errors.
 
-The file (row-major 4x4 poses [m] at the middle of the exposure; the object frame is the world)::
+The file (row-major 4x4 poses [m] at ``time_s``, the frame's start: the middle of the exposure of
+row 0, of every row with a global shutter; with a rolling shutter ``*_mid`` poses at the middle
+row's ``time_mid_s``, docs/conventions.md "Time of a frame")::
 
     {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
      "pixel_size": "<definition>", "tag_placement_errors": {"<id>": {"T_true_nominal": [16]}},
@@ -62,7 +64,7 @@ class TruthFrame:
     """One frame of the truth."""
 
     index: int                    # source-video frame index
-    time_s: float                 # frame time [s] (middle of the exposure)
+    time_s: float                 # frame time [s] (middle of row 0's exposure: docs/conventions.md)
     T_cam_object: np.ndarray      # (4, 4) [m]
     T_cam_cube: np.ndarray | None  # (4, 4) [m]; None when the file has none
     visible_tags: dict[int, float]  # tag id -> pixel size [px] of the tags the camera sees
