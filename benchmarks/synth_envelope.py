@@ -25,8 +25,8 @@ import numpy as np
 from mocap_gt.core.geometry import invert, transform_points
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.envelope import ExposureSchedule, speed_report
+from mocap_gt.synth.frames import FrameSynth, SensorConfig, gopro_camera
 from mocap_gt.synth.presets import ENVELOPE, PRESETS
-from mocap_gt.synth.render import FrameSynth, SensorConfig, gopro_camera
 from mocap_gt.synth.rig import default_rig_path, rig_motion
 
 

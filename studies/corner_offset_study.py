@@ -121,7 +121,8 @@ class Scene:
     [m/s, camera frame] (for motion blur); the truth is the pose at t = 0 (mid-exposure)."""
 
     def __init__(self, T_cam_tag, vel_mps=(0.0, 0.0, 0.0)):
-        from mocap_gt.synth.render import Patch, UniformTexture, tag_texture
+        from mocap_gt.synth.render import Patch
+        from mocap_gt.synth.textures import UniformTexture, tag_texture
 
         self.T = T_cam_tag
         self.vel = np.asarray(vel_mps, float)
@@ -144,7 +145,7 @@ _SYNTHS: dict = {}
 
 def synth_for(cam):
     """FrameSynth per crop camera (its background panorama costs ~5 s to build)."""
-    from mocap_gt.synth.render import FrameSynth, SensorConfig
+    from mocap_gt.synth.frames import FrameSynth, SensorConfig
 
     if cam not in _SYNTHS:
         _SYNTHS[cam] = FrameSynth(cam, seed=3, sensor=SensorConfig(0.0, 0.0, 0.0, 0.0))
@@ -300,7 +301,7 @@ def conditions(quick: bool):
 
 
 def part1(quick: bool) -> list[dict]:
-    from mocap_gt.synth.render import SensorConfig, gopro_camera
+    from mocap_gt.synth.frames import SensorConfig, gopro_camera
 
     cams4k = {m: gopro_camera(m) for m in ("pinhole", "pinhole-radtan")}
     results = []
@@ -368,7 +369,7 @@ def part1b() -> dict:
     """Size of the straight-edge-fit offset (the geometric model, validated by part 1 against
     pupil) on the 4K GoPro-like radtan lens: tag facing the camera, centred at distance r [px]
     from the principal point towards the image's top-right corner, edge L [px]."""
-    from mocap_gt.synth.render import gopro_camera
+    from mocap_gt.synth.frames import gopro_camera
 
     cam = gopro_camera("pinhole-radtan")
     pu, pv = cam.fu_fv_pu_pv[2:]
@@ -398,9 +399,9 @@ def part1b() -> dict:
 # ------------------------------------------------------------------------------ part 2
 def part2(rec: Path, max_frames: int | None) -> dict:
     from mocap_gt.core.geometry import invert
+    from mocap_gt.core.pnp import joint_pnp
     from mocap_gt.io.kalibr import read_camchain
     from mocap_gt.io.video import VideoReader
-    from mocap_gt.core.pnp import joint_pnp
     from mocap_gt.marker.rig import load_rig
     from mocap_gt.synth.truth import FINE_BANDS, band_stats, frame_errors, read_gt
     from mocap_gt.tags.detect import TagDetector, _longest_edge

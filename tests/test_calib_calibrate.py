@@ -260,7 +260,7 @@ def test_lifecam_radtan8_on_mrgingham_corners_meets_acceptance():
 @pytest.mark.e2e  # a whole calibration run (not through the CLI)
 @pytest.mark.parametrize("model", ["ds", "eucm"])
 def test_ds_eucm(model):
-    from mocap_gt.synth.render import gopro_camera
+    from mocap_gt.synth.frames import gopro_camera
 
     true = gopro_camera(model, (W, H))
     obs = synthetic_views(true, 160, 0.1, seed=7)

@@ -40,7 +40,8 @@ def render_target(cam: Camera, target, T_cam_target, seed=0):
     """One exact synthetic frame (mocap_gt.synth) of ``target`` at T_cam_target, no motion."""
     from mocap_gt.core.geometry import invert
     from mocap_gt.synth.calibration import target_texture
-    from mocap_gt.synth.render import FrameSynth, Patch, SensorConfig
+    from mocap_gt.synth.frames import FrameSynth, SensorConfig
+    from mocap_gt.synth.render import Patch
 
     patch = Patch(target_texture(target), name="target", shaded=True)
     synth = FrameSynth(cam, seed, SensorConfig(exposure_s=0.0), samples=21)

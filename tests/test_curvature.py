@@ -2,9 +2,11 @@
 import numpy as np
 
 from mocap_gt.core.camera import Camera
-from mocap_gt.tags.curvature import correct_edge_curvature, straight_fit_corners
 from mocap_gt.core.geometry import make_T
-from mocap_gt.synth.render import Patch, Renderer, UniformTexture, gopro_camera, tag_texture
+from mocap_gt.synth.frames import gopro_camera
+from mocap_gt.synth.render import Patch, Renderer
+from mocap_gt.synth.textures import UniformTexture, tag_texture
+from mocap_gt.tags.curvature import correct_edge_curvature, straight_fit_corners
 
 GOPRO = gopro_camera("pinhole-radtan", (3840, 2160))
 

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 
 from mocap_gt.core.camera import Camera, pinhole_camera
-from mocap_gt.tags.detect import TagDetector
-from mocap_gt.core.geometry import invert
-from mocap_gt.tags.refine import EccConfig, refine_tag_ecc, tag_template
+from mocap_gt.core.geometry import invert, look_at
 from mocap_gt.marker.rig import Rig, cube_tags
-from mocap_gt.synth.render import Patch, Renderer, UniformTexture, tag_texture
+from mocap_gt.synth.render import Patch, Renderer
 from mocap_gt.synth.rig import _cube_faces
+from mocap_gt.synth.textures import UniformTexture, tag_texture
+from mocap_gt.tags.detect import TagDetector
 from mocap_gt.tags.family import tag36h11_bits
-from mocap_gt.core.geometry import look_at
+from mocap_gt.tags.refine import EccConfig, refine_tag_ecc, tag_template
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 # GoPro-like distortion on a small image (the tag edges bow by ~1 px over 200 px near the corners)
@@ -190,8 +190,8 @@ def test_end_to_end_on_a_cli_recording(synth_rig_small):
     import json
 
     from mocap_gt.io.kalibr import read_camchain
-    from mocap_gt.marker.rig import load_rig
     from mocap_gt.io.video import VideoReader
+    from mocap_gt.marker.rig import load_rig
 
     rec = synth_rig_small
     cam = read_camchain(rec / "camchain.yaml")

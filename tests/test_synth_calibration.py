@@ -4,14 +4,14 @@ import cv2
 import numpy as np
 import pytest
 
-from mocap_gt.io.bop import load_json
 from mocap_gt.cli import main
 from mocap_gt.core.errors import InputError
 from mocap_gt.core.geometry import transform_points
+from mocap_gt.io.bop import load_json
 from mocap_gt.io.kalibr import AprilGridTarget, read_camchain, read_target
-from mocap_gt.synth.calibration import render_calibration_recording
-from mocap_gt.synth.render import SensorConfig, gopro_camera
 from mocap_gt.io.video import VideoReader
+from mocap_gt.synth.calibration import render_calibration_recording
+from mocap_gt.synth.frames import SensorConfig, gopro_camera
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ from mocap_gt.core.geometry import invert
 from mocap_gt.io.bop import load_json
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.envelope import read_luma, speed_report
+from mocap_gt.synth.frames import gopro_camera
 from mocap_gt.synth.presets import ENVELOPE, PRESETS, recording_kwargs
-from mocap_gt.synth.render import gopro_camera
 from mocap_gt.synth.rig import default_rig_path, rig_motion
 
 FPS = 30.0

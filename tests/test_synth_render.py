@@ -7,13 +7,21 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mocap_gt.core.camera import Camera
-from mocap_gt.core.geometry import invert, make_T, transform_points
+from mocap_gt.core.geometry import invert, look_at, make_T, transform_points
 from mocap_gt.io.kalibr import AprilGridTarget, CheckerboardTarget
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.calibration import target_texture
-from mocap_gt.synth.render import BLACK, AprilGridTexture, BitsTexture, CheckerboardTexture, Mesh, Patch, Renderer, UniformTexture, fibonacci_offsets, lattice_texture, tag_texture
+from mocap_gt.synth.render import Mesh, Patch, Renderer, fibonacci_offsets
 from mocap_gt.synth.rig import _cube_faces
-from mocap_gt.core.geometry import look_at
+from mocap_gt.synth.textures import (
+    BLACK,
+    AprilGridTexture,
+    BitsTexture,
+    CheckerboardTexture,
+    UniformTexture,
+    lattice_texture,
+    tag_texture,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 # strongly distorted lenses of every model (small images keep the ray caches cheap)
@@ -242,7 +250,7 @@ def test_mesh_occludes_the_tags_behind_it():
 
 
 def test_motion_blur_smears_along_the_motion_and_keeps_the_centre():
-    from mocap_gt.synth.render import FrameSynth, SensorConfig
+    from mocap_gt.synth.frames import FrameSynth, SensorConfig
 
     s = 0.2
     sq = Patch(BitsTexture(np.zeros((1, 1), bool), (s, s), -s / 2, s / 2), name="sq", shaded=False)
@@ -273,7 +281,7 @@ def test_motion_blur_smears_along_the_motion_and_keeps_the_centre():
 @pytest.mark.parametrize("res", [(642, 362), (638, 360), (640, 480)])
 def test_gopro_camera_near_16_9_sizes(res):
     """Sizes near 16:9 that Camera.scaled refuses take the keep-focal-per-width path, not an error."""
-    from mocap_gt.synth.render import gopro_camera
+    from mocap_gt.synth.frames import gopro_camera
     cam = gopro_camera("pinhole-radtan", res)
     assert cam.resolution == res
     assert cam.intrinsics[0] == pytest.approx(1800.0 * res[0] / 3840.0, rel=1e-9)

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mocap_gt.io.bop import load_json
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import invert, transform_points
+from mocap_gt.io.bop import load_json
 from mocap_gt.io.kalibr import read_camchain
-from mocap_gt.marker.rig import load_rig
-from mocap_gt.synth.render import SensorConfig, gopro_camera
-from mocap_gt.synth.rig import default_rig_path, render_rig_recording
 from mocap_gt.io.video import VideoReader
+from mocap_gt.marker.rig import load_rig
+from mocap_gt.synth.frames import SensorConfig, gopro_camera
+from mocap_gt.synth.rig import default_rig_path, render_rig_recording
 
 
 def _T(v):

@@ -5,7 +5,9 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt.core.camera import Camera
 from mocap_gt.core.geometry import make_T
-from mocap_gt.synth.render import BitsTexture, FrameSynth, Patch, SensorConfig
+from mocap_gt.synth.frames import FrameSynth, SensorConfig
+from mocap_gt.synth.render import Patch
+from mocap_gt.synth.textures import BitsTexture
 
 PINHOLE = Camera("pinhole", (300.0, 300.0, 159.5, 119.5), (), (320, 240))
 FLIP = Rotation.from_euler("x", 180, degrees=True).as_matrix()   # patch normal towards the camera
@@ -99,7 +101,8 @@ def test_global_shutter_exact_equals_one_render_when_nothing_moves():
 
 
 def test_background_bands_are_the_full_frames_rows():
-    from mocap_gt.synth.render import Panorama, Renderer, gopro_camera
+    from mocap_gt.synth.frames import Panorama, gopro_camera
+    from mocap_gt.synth.render import Renderer
 
     cam = gopro_camera("pinhole-radtan", (1920, 1080))     # > 1280 px: rendered at half size
     r, pano = Renderer(cam, 5), Panorama(0, 2048)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 # Imports inside the functions on purpose: ``mocap-gt synth`` imports this module at start-up
 # (for its ``add_arguments``) and the renderer/arm modules would add seconds to every command.
-
 from pathlib import Path
 
 import numpy as np
@@ -109,7 +108,8 @@ def _flat(T):
 def jig_items():
     """(patches, meshes) of the jig on the end-effector (T_ee_obj of default_world()): the mesh and
     its tag (a decal on the plate, with a white quiet zone of one cell)."""
-    from .render import Mesh, Patch, UniformTexture, tag_texture
+    from .render import Mesh, Patch
+    from .textures import UniformTexture, tag_texture
     T_ee_obj = default_world()[2]
     mesh = make_jig_mesh()
     q = JIG_TAG_SIZE / 2 + JIG_TAG_SIZE / 8
@@ -195,10 +195,11 @@ def render_arm_recording(out: str | Path, *, ranges=COARSE_RANGES, n_handeye: in
     from ..arm.driver import collect
     from ..arm.plan import make_plan, write_plan
     from ..arm.robot import load_robot
-    from .arm_sim import SimArm, SimCamera
-    from ..io.bop import save_json
     from ..core.geometry import make_T
-    from .render import AprilGridTexture, CheckerboardTexture, Patch
+    from ..io.bop import save_json
+    from .arm_sim import SimArm, SimCamera
+    from .render import Patch
+    from .textures import AprilGridTexture, CheckerboardTexture
     out = Path(out)
     write_world_files(out, target_kind)
     rng = np.random.default_rng(seed)

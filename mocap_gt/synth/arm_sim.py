@@ -11,9 +11,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .render import Renderer
 from ..arm.driver import ArmDriver, CameraTrigger
 from ..arm.robot import Robot
+from .render import Renderer
 
 
 class SimArm(ArmDriver):

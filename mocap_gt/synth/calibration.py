@@ -35,15 +35,9 @@ from ..io.kalibr import (
     write_target,
 )
 from ..io.video import VideoWriter
-from .render import (
-    AprilGridTexture,
-    CheckerboardTexture,
-    FrameSynth,
-    Patch,
-    SensorConfig,
-    gopro_camera,
-    lattice_texture,
-)
+from .frames import FrameSynth, SensorConfig, gopro_camera
+from .render import Patch
+from .textures import AprilGridTexture, CheckerboardTexture, lattice_texture
 from .trajectory import KeyframePath, SmoothNoise, jitter
 
 

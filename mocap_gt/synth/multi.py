@@ -32,8 +32,10 @@ from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
+from .frames import FrameSynth, SensorConfig
+from .render import Mesh, Patch
 from .rig import VISIBLE_FRACTION, _cube_edge, _cube_faces, _quad_area, _shaft_mesh, default_rig_path
+from .textures import UniformTexture, tag_texture
 from .trajectory import WalkSettings, tripod_camera, walking_robot
 
 

@@ -81,7 +81,7 @@ def recording_kwargs(p: RigPreset) -> dict:
     ``p``: sensor, exposure, codec, motion, speed."""
     # lazy: the CLI imports this module for --help; the renderer would slow every command
     from .envelope import CodecConfig, ExposureSchedule
-    from .render import SensorConfig
+    from .frames import SensorConfig
 
     if p.noise < 0 or p.sharpen < 0 or p.readout_ms < 0 or not p.speed > 0:
         raise InputError("noise, sharpen and readout_ms must be >= 0 and speed > 0")
@@ -98,7 +98,7 @@ def recording_kwargs(p: RigPreset) -> dict:
 def clean_twin_kwargs(p: RigPreset) -> dict:
     """:func:`recording_kwargs` of the clean twin: the same seed, motion, noise and coding;
     sharp (exposure 0), global shutter, no sharpening."""
-    from .envelope import ExposureSchedule   # lazy: see recording_kwargs
+    from .envelope import ExposureSchedule  # lazy: see recording_kwargs
 
     kw = recording_kwargs(p)
     kw["sensor"] = replace(kw["sensor"], exposure_s=0.0, readout_s=0.0, sharpen_amount=0.0,

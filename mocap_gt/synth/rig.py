@@ -43,9 +43,18 @@ from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter,
-                         tripod_camera, walking_robot)
+from .frames import FrameSynth, SensorConfig
+from .render import Mesh, Patch
+from .textures import UniformTexture, tag_texture
+from .trajectory import (
+    HandheldSettings,
+    SmoothNoise,
+    WalkSettings,
+    handheld_camera,
+    jitter,
+    tripod_camera,
+    walking_robot,
+)
 from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "

@@ -26,7 +26,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .render import FrameSynth, SensorConfig, fibonacci_offsets
+from .frames import FrameSynth, SensorConfig
+from .render import fibonacci_offsets
 
 
 def _motion_speed(fs: FrameSynth, scene, t0: float, t1: float, n: int = 9):

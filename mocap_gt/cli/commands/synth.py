@@ -167,7 +167,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _sensor(args):
     from ...core.errors import InputError
     from ...synth.envelope import ExposureSchedule
-    from ...synth.render import SensorConfig
+    from ...synth.frames import SensorConfig
 
     exposure = ExposureSchedule.parse(args.exposure)
     if exposure.mode != "fixed":
