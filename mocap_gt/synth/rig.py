@@ -248,6 +248,27 @@ def _scene_items(nominal: Rig, true_tags, draw_object: bool):
     return items, tag_items, meshes, ground_z
 
 
+def _checked_inputs(rig, distance, placement_error):
+    """(nominal Rig, (min, max) distance [m], (mm, deg) glue error) after checking them
+    (InputError naming the value); rig None: the default rig."""
+    d0, d1 = (float(v) for v in distance)
+    if not 0.2 <= d0 <= d1:
+        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
+    mm, deg = (float(v) for v in placement_error)
+    if mm < 0 or deg < 0 or deg > 10:
+        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
+    if rig is None:
+        rig = default_rig_path()
+        if not rig.exists():
+            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
+                             "source tree?): pass a rig file", file=rig)
+    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
+    if nominal.tag_family != "tag36h11":
+        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
+                         file=nominal.path, key="tag_family")
+    return nominal, (d0, d1), (mm, deg)
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -270,21 +291,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     shutter (default: the sensor's exposure_s every frame); extra: more top-level gt.json keys.
     """
     _check_frames_fps(frames, fps)
-    d0, d1 = (float(v) for v in distance)
-    if not 0.2 <= d0 <= d1:
-        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
-    mm, deg = (float(v) for v in placement_error)
-    if mm < 0 or deg < 0 or deg > 10:
-        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
-    if rig is None:
-        rig = default_rig_path()
-        if not rig.exists():
-            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
-                             "source tree?): pass a rig file", file=rig)
-    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
-    if nominal.tag_family != "tag36h11":
-        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
-                         file=nominal.path, key="tag_family")
+    nominal, (d0, d1), (mm, deg) = _checked_inputs(rig, distance, placement_error)
     cam = _resolve_camera(model, resolution, camera)
     sen = sensor or SensorConfig()
     codec = codec or CodecConfig(crf=crf, preset=preset, legacy=True)
