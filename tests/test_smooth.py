@@ -8,6 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt.core import geometry as geo
 from mocap_gt.marker.fusion import PoseTracker
+from mocap_gt.core.camera import pinhole_camera
+from mocap_gt.marker.rig import Rig, board_tags
 from mocap_gt.marker.smooth import smooth_track
 
 from test_fusion import CAM, detections, errors, make_rig, trajectory
@@ -152,3 +154,81 @@ def test_line_of_sight_frame_removes_camera_shake():
     R2, C2 = _to_frames(A, R, C)
     np.testing.assert_allclose(np.einsum("nij,njk->nik", A, R2), R, atol=1e-12)
     np.testing.assert_allclose(np.linalg.eigvalsh(C2[0][:3, :3]), [1e-4, 4e-4, 9e-4], rtol=1e-9)
+
+
+# -- hand jerks: real motion the constant-velocity model did not expect ------------------------
+
+BOARD_CAM = pinhole_camera(600.0, 600.0, 319.5, 239.5, (640, 480))
+
+
+def _board():
+    """The issue's flat board: 4 x 3 tags of 0.0955 m at 0.12 m pitch."""
+    return Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
+
+
+def _jerk_truth(speed, rot_rad=0.0, n=99, start=60, frames=3):
+    """A board ~1 m away drifting slowly; at ``start`` the hand jerks: ``frames`` frames of
+    ``speed`` [m/frame] sideways (and a turn of rot_rad [rad] in all), then the slow drift
+    again (the displacement stays)."""
+    R0 = Rotation.from_euler("x", 180, degrees=True) * Rotation.from_euler("xy", [15, -10], degrees=True)
+    out = []
+    for k in range(n):
+        t = k / 30.0
+        s = np.clip((k - start) / frames, 0.0, 1.0)
+        p = np.array([0.1 * np.sin(t), 0.05 * np.cos(1.3 * t), 1.0 + 0.1 * np.sin(0.7 * t)])
+        p = p + s * frames * speed * np.array([0.958, 0.287, 0.0])
+        R = Rotation.from_rotvec([0.0, s * rot_rad, 0.0]) * Rotation.from_rotvec(
+            [0.05 * np.sin(t), 0.2 * np.sin(0.5 * t), 0.02 * t]) * R0
+        out.append((t, geo.make_T(R.as_matrix(), p)))
+    return out
+
+
+def _board_track(truth, seed=1, wrong_decode=(), flip=()):
+    """Tracker output on the board; at ``wrong_decode`` frames only tag 5 is seen and read as
+    6 (the pose jumps by one pitch), at ``flip`` frames only tag 5 is seen and the tracker's
+    pose is its mirrored planar minimum with no alternative kept."""
+    rig = _board()
+    rng = np.random.default_rng(seed)
+    tr = PoseTracker(BOARD_CAM, rig)
+    ests = []
+    for k, (t, T) in enumerate(truth):
+        if k in wrong_decode:
+            dets = [replace(d, tag_id=6) for d in detections(rig, T, 0.3, rng, cam=BOARD_CAM, only={5})]
+        else:
+            dets = detections(rig, T, 0.3, rng, cam=BOARD_CAM)
+        ests.append(tr.update(k, t, dets))
+    for k in flip:
+        t, T = truth[k]
+        e = PoseTracker(BOARD_CAM, rig).update(k, t, detections(rig, T, 0.3, rng, cam=BOARD_CAM, only={5}))
+        h = max(e.hypotheses, key=lambda h: geo.pose_error(h.T_cam_cube, T)[1])
+        assert np.degrees(geo.pose_error(h.T_cam_cube, T)[1]) > 20.0   # a real flip
+        ests[k] = replace(e, T_cam_cube=h.T_cam_cube, T_cam_object=h.T_cam_cube, cov=h.cov,
+                          hypotheses=(), gate="ok")
+    return ests
+
+
+def test_hand_jerks_are_not_outliers():
+    """30-60 mm/frame jerks (with turns of up to 9 deg) of a well-fitted board: every frame
+    stays labelled; the fixed model (no maneuver test) rejected real frames there."""
+    for speed, rot in ((0.032, 0.0), (0.045, np.radians(6.0)), (0.06, np.radians(-9.0))):
+        truth = _jerk_truth(speed, rot)
+        ests = _board_track(truth)
+        assert all(e.gate == "ok" for e in ests)
+        sm = smooth_track(ests)
+        assert [e.frame for e in sm if e.gate != "ok"] == [], (speed, rot)
+        dt, dr = errors(sm, truth)
+        assert dt.max() < 0.01 and dr.max() < 1.0
+        fixed = smooth_track(ests, maneuver_rounds=0)
+        assert any(e.gate == "outlier" for e in fixed), (speed, rot)
+
+
+def test_wrong_decodes_and_flips_are_still_rejected_beside_jerks():
+    truth = _jerk_truth(0.045, np.radians(6.0))
+    bad = {30: "decode", 45: "flip", 75: "decode", 94: "flip"}
+    ests = _board_track(truth, wrong_decode=[k for k, v in bad.items() if v == "decode"],
+                        flip=[k for k, v in bad.items() if v == "flip"])
+    sm = smooth_track(ests)
+    assert sorted(e.frame for e in sm if e.gate != "ok") == sorted(bad)
+    assert all(sm[k].gate == "outlier" for k in bad)
+    dt, dr = errors(sm, truth)
+    assert dt.max() < 0.01 and dr.max() < 1.0

@@ -253,6 +253,20 @@ def cube_tags(edge: float, faces: dict, tag_size: float | None = None) -> tuple[
     return tuple(out)
 
 
+def board_tags(rows: int, cols: int, tag_size: float, pitch, first_id: int = 0) -> tuple[RigTag, ...]:
+    """Tags of a flat printed board: rows x cols tags of edge ``tag_size`` [m] with centres
+    ``pitch`` [m] apart (one value, or (along a row, between rows)), ids row by row from
+    ``first_id`` starting top left. The board frame is the tags' common frame (x right, y up, z
+    out of the board, apriltag_ros) with its origin at the board's centre."""
+    px, py = (float(pitch), float(pitch)) if np.isscalar(pitch) else (float(v) for v in pitch)
+    out = []
+    for r in range(rows):
+        for k in range(cols):
+            xy = [(k - (cols - 1) / 2.0) * px, ((rows - 1) / 2.0 - r) * py, 0.0]
+            out.append(RigTag(int(first_id + r * cols + k), float(tag_size), make_T(np.eye(3), xy)))
+    return tuple(out)
+
+
 def _parse_cube(c: _Ctx, d) -> tuple[float, tuple[RigTag, ...]]:
     d = c.mapping(d, "cube")
     c.unknown(d, ("edge", "tag_size", "faces"), "cube")

@@ -39,12 +39,23 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
    Mahalanobis distance from the track smoothed without them (leave-one-out) exceeds
    ``gate_chi2`` (6 dof) are dropped and the track is smoothed again, until the set is stable;
    dropped frames are unlabelled (gate "outlier"); frames whose smoothed rotation is still too
-   uncertain (``max_rot_std``) too (gate "uncertain"). (The filter equations are written out because no installed library
+   uncertain (``max_rot_std``) too (gate "uncertain").
+   Maneuvers (a hand jerk). The white-noise acceleration model expects a hand-held camera to
+   move smoothly; a jerk (30-60 mm/frame for a few frames) is far outside it, so the frames of
+   the jerk -- each well fitted by its own corners -- fail the gate as if they were wrong.
+   Every rejected frame whose own reprojection RMS is within ``maneuver_reproj`` x the track's
+   median is therefore tested again under a maneuver model: the process noise of the steps into
+   and out of it is raised by ``maneuver_q_scale`` (an IMM-like second model, switched on only
+   where the first fails), and the rejection is redone from scratch; what still fails is an
+   outlier. The factor is bounded on purpose: a wrong decode (the pose jumps by a tag pitch) or
+   a planar flip (tens of degrees) jumps away and back within a frame, far more than a hand
+   does (docs/decisions/smoother.md: jerks pass, decodes and flips fail at 100; at 1000 the
+   wrong decodes pass). (The filter equations are written out because no installed library
    smooths on SO(3) x R^3 with per-step tangent-space inputs.)
 """
 from __future__ import annotations
 
-from dataclasses import astuple, dataclass, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -140,11 +151,15 @@ def _to_frames(A: np.ndarray, R: np.ndarray, covs: np.ndarray):
     return R2, B @ covs @ np.transpose(B, (0, 2, 1))
 
 
-def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
+def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2, q_scale=None):
     """One RTS pass. q_alpha: scalar or per axis (3,) [rad^2/s^3]. Rm (n, 3, 3), pm (n, 3) measurements, covs (n, 6, 6) [dtheta, dt],
     R_bar (n, 3, 3) nominal rotations, use (n,) bool: measurements taken (the others are only
-    predicted through). Returns (R_s (n, 3, 3), p_s (n, 3), P_s (n, 12, 12), d2 (n,)) with d2 the
-    leave-one-out squared Mahalanobis distance of each measurement (see below)."""
+    predicted through); q_scale (n, 2): factor on the process noise of the step into frame k,
+    [rotation block, position block] (None: 1). Returns (R_s (n, 3, 3), p_s (n, 3), P_s (n, 12, 12),
+    d2 (n,), m (n, 2)) with d2 the leave-one-out squared Mahalanobis distance of each measurement
+    (see below) and m the squared Mahalanobis size of each step's smoothed process noise (step
+    into frame k; m[0] = 0), standardised under the (scaled) model, [rotation block (6 dof),
+    position block (6 dof)]."""
     n = len(times)
     H = np.zeros((6, 12))
     H[:3, 0:3] = np.eye(3)
@@ -168,6 +183,7 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     x[0:3] = z_all[first, :3]
     x[6:9] = z_all[first, 3:]
     P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
+    Qs = np.zeros((n, 12, 12))
     for k in range(n):
         if k > 0:
             dt = max(times[k] - times[k - 1], 1e-6)
@@ -181,6 +197,11 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
                     Q[sl, sl] = np.block([[q * dt ** 3 / 3, q * dt ** 2 / 2], [q * dt ** 2 / 2, q * dt]])
                 FQ = FQ_of_dt[dt] = (F, Q)
             F, Q = FQ
+            if q_scale is not None and (q_scale[k] != 1.0).any():
+                Q = Q.copy()
+                Q[0:6, 0:6] *= q_scale[k, 0]
+                Q[6:12, 6:12] *= q_scale[k, 1]
+            Qs[k] = Q
             x = F @ x
             x[0:3] += u_rot[k]      # the nominal rotation's step (input on dphi only)
             P = F @ P @ F.T + Q
@@ -213,8 +234,71 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2):
     w, V = np.linalg.eigh(0.5 * (A + np.transpose(A, (0, 2, 1))))
     w = np.maximum(w, 1e-6 * np.maximum(w.max(axis=1), 1e-300)[:, None])
     d2 = ((np.einsum("nji,nj->ni", V, r) ** 2) / w).sum(axis=1)
+    # each step's process noise as the smoothed track implies it, w_k = x_k - F x_{k-1} - u_k,
+    # standardised like d2: E[w|all] has covariance Q - Cov(w|all) under the model, with
+    # Cov(w|all) from P_s and the lag-one smoothed cross covariance Cov(x_{k-1}, x_k) = C P_s,k
+    # (the "auxiliary residuals" of a state-space model: a measurement outlier shows in d2, a
+    # change of motion in m)
+    m = np.zeros((n, 2))
+    if n > 1:
+        w = xs[1:] - np.einsum("nij,nj->ni", Fs[1:], xs[:-1])
+        w[:, 0:3] -= u_rot[1:]
+        F1 = Fs[1:]
+        X = np.einsum("nij,njk->nik", Cs, Ps[1:])              # Cov(x_{k-1}, x_k | all)
+        FX = np.einsum("nij,njk->nik", F1, X)
+        Vw = Ps[1:] + F1 @ Ps[:-1] @ np.transpose(F1, (0, 2, 1)) - FX - np.transpose(FX, (0, 2, 1))
+        for b, sl in enumerate((slice(0, 6), slice(6, 12))):
+            B = Qs[1:, sl, sl] - Vw[:, sl, sl]
+            wv, V = np.linalg.eigh(0.5 * (B + np.transpose(B, (0, 2, 1))))
+            wv = np.maximum(wv, 1e-6 * np.maximum(wv.max(axis=1), 1e-300)[:, None])
+            m[1:, b] = ((np.einsum("nji,nj->ni", V, w[:, sl]) ** 2) / wv).sum(axis=1)
     R_s = geo.so3_exp(xs[:, 0:3]) @ R_bar
-    return R_s, xs[:, 6:9].copy(), Ps, d2
+    return R_s, xs[:, 6:9].copy(), Ps, d2, m
+
+
+def _reject(times, Rm, pm, covs, c, q_scale):
+    """Fixed-interval outlier rejection: smooth, drop measurements far from the track smoothed
+    without them (leave-one-out Mahalanobis > gate_chi2), smooth again (relinearising the
+    rotation each time) until the set is stable. Returns (use (n,) bool, R_bar (n, 3, 3), m (n, 2)
+    process-noise sizes of the last pass, see ``_rts``)."""
+    use = np.ones(len(times), bool)
+    R_bar = Rm.copy()
+    # the outlier test uses q_alpha about all axes: a stiffer model across the line of
+    # sight would reject good frames where the pose changes faster (e.g. when the visible
+    # tag set changes on a rig with placement errors); q_tilt only shapes the final pass
+    for it in range(max(1, c.iterations) + 3):
+        R_s, _p, _P, d2, m = _rts(times, Rm, pm, covs, R_bar, c.q_acc, c.q_alpha, use, q_scale=q_scale)
+        R_bar = R_s
+        new_use = d2 <= c.gate_chi2
+        if not new_use.any():
+            new_use = d2 <= np.min(d2)
+        if it + 1 >= c.iterations and np.array_equal(new_use, use):
+            break
+        use = new_use
+    return use, R_bar, m
+
+
+def _robust_pass(times, Rm, pm, covs, c, eligible):
+    """Outlier rejection with a maneuver alternative (module doc, "Maneuvers"). eligible (n,)
+    bool: frames that may be explained by a maneuver (their own fit is good). Returns (use (n,)
+    bool, R_bar (n, 3, 3) nominal rotations, q_scale (n, 2) process-noise factors per step
+    [rotation, position])."""
+    n = len(times)
+    q_scale = np.ones((n, 2))
+    use, R_bar, _m = _reject(times, Rm, pm, covs, c, q_scale)
+    for _ in range(c.maneuver_rounds):
+        cand = ~use & eligible & (q_scale[:, 0] < c.maneuver_q_scale)
+        if not cand.any():
+            break
+        # the hand may have jerked at the rejected frames: the process noise of the steps from
+        # the frame before each one to the frame after it is raised to the maneuver model's
+        # (bounded: a wrong decode or a flip jumps further than a hand in one frame and back)
+        new = q_scale.copy()
+        for k in np.flatnonzero(cand):
+            new[max(k, 1):min(k + 2, n)] = c.maneuver_q_scale
+        q_scale = new
+        use, R_bar, _m = _reject(times, Rm, pm, covs, c, q_scale)
+    return use, R_bar, q_scale
 
 
 @dataclass(frozen=True)
@@ -231,6 +315,9 @@ class SmootherConfig:
     choose_hypotheses: bool = True                # re-decide ambiguous frames along the track
     max_rot_std: float | None = float(np.radians(2.0))  # smoothed rotation std above this [rad]: "uncertain"
     decisive_chi2: float = 25.0                   # a track needs one frame deciding the ambiguity by this chi^2
+    maneuver_q_scale: float = 100.0               # process noise factor of a maneuver (hand jerk) step (1: none)
+    maneuver_rounds: int = 2                      # rounds of the maneuver test (0: the fixed model)
+    maneuver_reproj: float = 3.0                  # frames fitting worse than this x the track's median RMS are never maneuvers
 
 
 def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = None,
@@ -255,8 +342,9 @@ def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = 
     config: :class:`SmootherConfig`; keyword overrides replace its fields.
     """
     c = replace(config or SmootherConfig(), **overrides)
-    (q_acc, q_alpha, q_tilt, gate_chi2, max_gap_s, rate_sigma, iterations, choose_hypotheses,
-     max_rot_std, decisive_chi2) = astuple(c)
+    q_acc, q_alpha, q_tilt, iterations = c.q_acc, c.q_alpha, c.q_tilt, c.iterations
+    max_gap_s, rate_sigma, choose_hypotheses = c.max_gap_s, c.rate_sigma, c.choose_hypotheses
+    max_rot_std, decisive_chi2 = c.max_rot_std, c.decisive_chi2
     out = list(estimates)
     for tr in track_indices(estimates, max_gap_s, choose_hypotheses):
         if choose_hypotheses and not _anchored([estimates[i] for i in tr], decisive_chi2):
@@ -279,26 +367,15 @@ def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = 
             A = _los_frames(pm)
             Rm, covs = _to_frames(A, Rm, covs)
             q_rot = np.array([q_tilt, q_tilt, q_alpha])
-        # fixed-interval outlier rejection: smooth, drop measurements far from the smoothed
-        # track (Mahalanobis), smooth again without them (relinearising the rotation each time)
-        use = np.ones(len(tr), bool)
-        R_bar = Rm.copy()
-        # the outlier test uses q_alpha about all axes: a stiffer model across the line of
-        # sight would reject good frames where the pose changes faster (e.g. when the visible
-        # tag set changes on a rig with placement errors); q_tilt only shapes the final pass
-        for it in range(max(1, iterations) + 3):
-            R_s, p_s, P_s, d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use)
+        rms = np.array([estimates[i].reproj_rms_px for i in tr], float)
+        ok = np.isfinite(rms)
+        eligible = ok & (rms <= c.maneuver_reproj * (np.median(rms[ok]) if ok.any() else np.inf))
+        use, R_bar, q_scale = _robust_pass(times, Rm, pm, covs, c, eligible)
+        for _ in range(max(1, iterations)):   # the final passes (line-of-sight model)
+            R_s, p_s, P_s, _d2, _m = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use,
+                                          q_scale=q_scale)
             R_bar = R_s
-            new_use = d2 <= gate_chi2
-            if not new_use.any():
-                new_use = d2 <= np.min(d2)
-            if it + 1 >= iterations and np.array_equal(new_use, use):
-                break
-            use = new_use
         if q_tilt is not None:
-            for _ in range(max(1, iterations)):
-                R_s, p_s, P_s, _d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use)
-                R_bar = R_s
             # back to the camera frame: R = A R', dtheta = A dtheta' (rows and columns of the
             # dphi and omega blocks)
             R_s = np.einsum("nij,njk->nik", A, R_s)
