@@ -327,3 +327,71 @@ def test_rig_calibrate_cli_rejects_negative_view_weight(tmp_path, capsys):
                "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o.yaml"), "--view-weight", "-1"])
     assert rc == 2 and "--view-weight" in capsys.readouterr().err
     assert not (tmp_path / "o.yaml").exists()
+
+
+# -- flat boards: the planar gauge ------------------------------------------------------------
+
+BOARD_CAM = pinhole_camera(600.0, 600.0, 319.5, 239.5, (640, 480))
+
+
+def _board_views(true, n, rng, sigma_px=0.3):
+    """Detections of a board rig ~0.8-1.3 m away, tilted up to 35 deg, turned up to 70 deg;
+    tags partly outside the 640x480 image are not seen."""
+    frames, Ts = [], []
+    for _ in range(n):
+        R = Rotation.from_euler("x", 180, degrees=True) * Rotation.from_euler(
+            "xyz", rng.uniform(-35, 35, 3) * [1, 1, 2], degrees=True)
+        T = geo.make_T(R.as_matrix(), [rng.uniform(-0.1, 0.1), rng.uniform(-0.08, 0.08), rng.uniform(0.8, 1.3)])
+        dets = detections(true, T, sigma_px, rng, cam=BOARD_CAM)
+        frames.append([d for d in dets if BOARD_CAM.in_image(d.corners_px).all()])
+        Ts.append(T)
+    return frames, Ts
+
+
+def _label_errors(rig, frames, Ts):
+    from mocap_gt.marker.fusion import PoseTracker
+
+    # independent views: one tracker each (no motion history to gate on)
+    ests = [PoseTracker(BOARD_CAM, rig).update(k, 0.0, f) for k, f in enumerate(frames)]
+    e = np.array([geo.pose_error(x.T_cam_cube, T) for x, T in zip(ests, Ts) if x.T_cam_cube is not None])
+    assert len(e) > 0.9 * len(Ts)
+    return np.median(e[:, 0]), np.median(e[:, 1])
+
+
+def test_flat_board_gets_the_planar_gauge_and_its_print_scale():
+    """4 x 3 tags of 0.0955 m at a nominal 0.12 m pitch, printed 1.3 % too wide and 0.7 % too
+    short: the calibration keeps the tags on one plane, converges without a warning, finds the
+    scale, and labels as well as a board printed exactly."""
+    import warnings
+
+    from mocap_gt.marker.rig import Rig, board_tags
+    from mocap_gt.marker.rigcal import is_planar
+
+    nominal = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
+    true = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, (0.12 * 1.013, 0.12 * 0.993)), np.eye(4))
+    assert is_planar(nominal.tags) and not is_planar(make_rig().tags)
+    frames, _ = _board_views(true, 80, np.random.default_rng(0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")          # no fallback, no convergence warning
+        res = calibrate_rig(BOARD_CAM, nominal, frames)
+    assert res.gauge == "plane" and res.tag_motion == "in-plane" and res.converged
+    c = np.array([t.T_cube_tag[:3, 3] for t in res.rig.tags])
+    n = np.array([t.T_cube_tag[:3, 2] for t in res.rig.tags])
+    assert np.abs(c[:, 2]).max() < 0.5e-3 and np.degrees(np.arccos(n[:, 2].min())) < 0.2
+    sx, sy = res.board_scale
+    assert abs(sx - 1.013) < 0.0005 and abs(sy - 0.993) < 0.0005, (sx, sy)
+    assert res.rms_after_px < 0.7 * res.rms_before_px
+    # labels of new frames: the calibrated rig on the mis-printed board vs the nominal rig on an
+    # exact board (same views, same noise)
+    f_true, T_true = _board_views(true, 150, np.random.default_rng(5))
+    f_exact, T_exact = _board_views(nominal, 150, np.random.default_rng(5))
+    dt_cal, dr_cal = _label_errors(res.rig, f_true, T_true)
+    dt_nom, dr_nom = _label_errors(nominal, f_true, T_true)
+    dt_ex, dr_ex = _label_errors(nominal, f_exact, T_exact)
+    assert dt_cal < 1.3 * dt_ex and dr_cal < 1.3 * dr_ex, (dt_cal, dt_ex, dr_cal, dr_ex)
+    assert dt_nom > 3 * dt_cal                  # uncalibrated: the scale error shows
+    # --tag-motion free stays available (6 unknowns per tag, reference held)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        free = calibrate_rig(BOARD_CAM, nominal, frames, tag_motion="free")
+    assert free.tag_motion == "free" and free.gauge == "reference" and free.board_scale is None

@@ -60,8 +60,11 @@ class RigCalibration:
     rms_after_px: float
     n_frames: int
     n_observations: int
-    gauge: str = "reference"
-    tag_motion: str = "free"
+    gauge: str = "reference"             # "planes" | "plane" (a flat board) | "reference" | "all"
+    tag_motion: str = "free"             # "in-plane" | "free"
+    board_scale: tuple[float, float] | None = None   # planar: per-axis layout scale (x, y of the board)
+    nfev: int = 0                        # residual evaluations of the adjustment
+    converged: bool = True
 
 
 def _frame_obs(rig, detections) -> list:
@@ -69,44 +72,9 @@ def _frame_obs(rig, detections) -> list:
     return [d for d in detections if d.tag_id in ids]
 
 
-def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
-                  min_tags: int = 2, max_frames: int = 400, huber_px: float = 1.0,
-                  max_reproj_px: float = 20.0, gauge: str = "planes",
-                  tag_motion: str = "in-plane", view_weight: float = 2.0) -> RigCalibration:
-    """Bundle-adjust the tag poses of ``rig``.
-
-    camera: ``camera.Camera`` (focal length for the px scale). rig: ``rig.Rig`` (nominal).
-    frames: per frame a list of ``detect.TagDetection``. reference: tag id held at its nominal
-    pose (default: the tag seen together with others most often, lowest id on ties).
-    min_tags: frames with fewer tags are ignored; max_frames: evenly subsampled above this.
-    huber_px: robust loss scale [px]; max_reproj_px: frames whose nominal-rig fit is worse are
-    dropped (false detections).
-    gauge (default "planes"): how the calibrated cube frame is tied to the nominal one.
-    "planes": the calibrated layout lies on the nominal face planes (with in-plane tags on three
-    non-parallel faces this holds by construction; with free tags the layout is aligned to the
-    planes by point-to-plane least squares), so in-plane gluing errors of all tags, the
-    reference's included, are resolved as the truth resolves them; "reference": the reference
-    tag keeps its nominal pose (the cube frame is that tag's nominal placement); "all": the
-    rigid transform that best aligns all calibrated tag corners with their nominal positions
-    (Kabsch), i.e. the cube frame follows the average of the tags.
-    tag_motion: "in-plane" (default; 3 unknowns per tag, see the module docstring) or "free"
-    (6 unknowns). With in-plane tags seen on fewer than three non-parallel faces the face
-    planes do not fix the cube frame: falls back to "free" with gauge "reference" (warning).
-    view_weight: exponent of the cosine of the viewing angle (tag normal vs line of sight, from
-    the nominal fit) weighting each tag observation's residuals (default 2, 0 = unweighted):
-    corners of strongly foreshortened tags are located worse. Measured on five 4K synth
-    recordings (one with gluing errors, four calibrated from a rig perturbed by 3 mm / 2 deg
-    in-plane errors): largest pairwise tag rotation error 0.085/0.042/0.12/0.10/0.031 deg
-    with 0, 0.024/0.040/0.021/0.031/0.033 deg with 2 (1 was between, 3 and 4 no better).
-    Returns reprojection RMS [px] (unweighted) with the nominal and the calibrated rig.
-    Raises CalibrationError when the tags are not connected.
-    """
-    if gauge not in ("reference", "all", "planes"):
-        raise ValueError(f"gauge must be 'reference', 'all' or 'planes', got {gauge!r}")
-    if tag_motion not in ("in-plane", "free"):
-        raise ValueError(f"tag_motion must be 'in-plane' or 'free', got {tag_motion!r}")
-    f_px = float(np.mean(np.diag(np.asarray(camera.K))[:2]))
-    tags = {t.id: t for t in rig.tags}
+def _usable_frames(rig, frames: list, min_tags: int, max_frames: int) -> tuple[list, dict]:
+    """Frames with ``min_tags`` or more distinct rig tags (evenly subsampled to ``max_frames``)
+    and how often each tag is seen in them."""
     usable = []
     for dets in frames:
         dets = _frame_obs(rig, dets)
@@ -122,11 +90,11 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     for dets in usable:
         for d in dets:
             counts[d.tag_id] = counts.get(d.tag_id, 0) + 1
-    if reference is None:
-        reference = sorted(counts, key=lambda i: (-counts[i], i))[0]
-    if reference not in counts:
-        raise CalibrationError(f"reference tag {reference} is never seen with other tags")
-    # connectivity: every calibrated tag must be linked to the reference through shared frames
+    return usable, counts
+
+
+def _linked_tags(usable: list, reference: int) -> set[int]:
+    """Tags linked to the reference through shared frames (connectivity of the bundle)."""
     linked = {reference}
     changed = True
     while changed:
@@ -136,26 +104,51 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
             if s & linked and not s <= linked:
                 linked |= s
                 changed = True
-    unlinked = sorted(set(counts) - linked)
-    normals_linked = np.array([tags[i].T_cube_tag[:3, 2] for i in sorted(linked)])
-    three_faces = np.linalg.matrix_rank(normals_linked, tol=0.1) >= 3
-    if tag_motion == "in-plane" and not three_faces:
+    return linked
+
+
+def is_planar(tags, tol_m: float = 1e-3, tol_deg: float = 1.0) -> bool:
+    """Whether the tags (``rig.RigTag``) lie on one plane: normals within ``tol_deg`` of their
+    mean and centres within ``tol_m`` of the plane through their centroid (a flat board)."""
+    n = np.array([t.T_cube_tag[:3, 2] for t in tags])
+    c = np.array([t.T_cube_tag[:3, 3] for t in tags])
+    m = n.mean(0)
+    m /= np.linalg.norm(m)
+    return bool(np.all(n @ m >= np.cos(np.radians(tol_deg)))
+                and np.all(np.abs((c - c.mean(0)) @ m) <= tol_m))
+
+
+def _choose_model(tags: dict, linked: set, tag_motion: str, gauge: str) -> tuple[str, str, bool, bool]:
+    """(tag_motion, gauge, hold_reference, planar) for the linked tags: in-plane tags on three
+    non-parallel faces fix the cube frame by the face planes; tags all on one plane get the
+    planar gauge (reference held during the adjustment, the in-plane motion aligned after);
+    otherwise in-plane falls back to free tags with the reference gauge (warning)."""
+    normals = np.array([tags[i].T_cube_tag[:3, 2] for i in sorted(linked)])
+    three_faces = np.linalg.matrix_rank(normals, tol=0.1) >= 3
+    planar = not three_faces and len(linked) >= 2 and is_planar([tags[i] for i in linked])
+    if tag_motion == "in-plane" and not three_faces and not planar:
         warnings.warn("tags seen on fewer than three non-parallel faces: the face planes do not "
                       "fix the cube frame, so the tags are adjusted freely (6 unknowns each) "
                       "with the reference tag held at its nominal pose",
-                      RuntimeWarning, stacklevel=2)
+                      RuntimeWarning, stacklevel=3)
         tag_motion, gauge = "free", "reference"
-    if gauge == "planes" and not three_faces:
+    if gauge == "planes" and not three_faces and not (planar and tag_motion == "in-plane"):
         warnings.warn("gauge 'planes' needs calibrated tags on three non-parallel faces: "
                       "the reference tag is held at its nominal pose instead",
-                      RuntimeWarning, stacklevel=2)
+                      RuntimeWarning, stacklevel=3)
         gauge = "reference"
     # in-plane tags on three non-parallel faces: the nominal face planes fix the cube frame by
     # themselves, so no tag is held (the reference is adjusted like the others; the gauge is
-    # applied afterwards as a rigid motion of the whole layout)
-    hold_reference = tag_motion == "free"
-    free = sorted(i for i in counts if i in linked and not (hold_reference and i == reference))
-    # initial per-frame poses from the nominal rig
+    # applied afterwards as a rigid motion of the whole layout). On one plane the turn and
+    # shift of the whole layout within it are free: the reference is held
+    hold_reference = tag_motion == "free" or planar
+    return tag_motion, gauge, hold_reference, bool(planar and tag_motion == "in-plane")
+
+
+def _initial_poses(usable, tags, linked, f_px, max_reproj_px) -> tuple[list, list]:
+    """Per usable frame T_cam_cube (4, 4) from the nominal rig (joint PnP; frames fitting worse
+    than max_reproj_px dropped) and the observations [(frame index, tag id, corners_norm (4, 2),
+    cos of the viewing angle)] of the linked tags."""
     poses, obs = [], []
     for dets in usable:
         obj = np.vstack([tags[d.tag_id].corners_cube() for d in dets])
@@ -174,115 +167,232 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                 T_cam_tag = T @ tags[d.tag_id].T_cube_tag
                 view_cos = -T_cam_tag[:3, 2] @ T_cam_tag[:3, 3] / np.linalg.norm(T_cam_tag[:3, 3])
                 obs.append((fi, d.tag_id, np.asarray(d.corners_norm, float), view_cos))
-    if not poses or not free:
-        raise CalibrationError("not enough frames with several connected tags to calibrate")
-    n_f, n_t = len(poses), len(free)
-    # unknowns per tag: "free" = rotation vector [rad] + translation [m] of the correction in the
-    # tag frame; "in-plane" = turn about the face normal [rad] + shift along tag x, y [m]
-    k_t = 6 if tag_motion == "free" else 3
-    tag_col = {tid: k for k, tid in enumerate(free)}
-    fi = np.array([o[0] for o in obs])
-    tid = np.array([o[1] for o in obs])
-    norm = np.array([o[2] for o in obs])                      # (M, 4, 2)
-    # corners of a foreshortened tag are located worse (and with a bias along the short
-    # direction): each observation's residuals are weighted by cos(viewing angle)^view_weight
-    w_obs = np.clip(np.array([o[3] for o in obs]), 0.05, 1.0) ** view_weight   # (M,)
-    corners_tag = np.array([tags[i].corners_tag() for i in tid])   # (M, 4, 3)
-    T_nom = np.array([tags[i].T_cube_tag for i in tid])         # (M, 4, 4)
-    tcol = np.array([tag_col.get(i, -1) for i in tid])
+    return poses, obs
 
-    # frame unknowns are increments on the initial poses, rotation applied on the cube side
-    # (R = R0 exp(dr), t = t0 + dt): a rotation about the cube rather than the camera centre
-    # keeps rotation and translation nearly uncorrelated, which the trust-region steps need
-    R0 = np.array([T[:3, :3] for T in poses])
-    t0 = np.array([T[:3, 3] for T in poses])
-    x0 = np.zeros(k_t * n_t + 6 * n_f)
 
-    def tag_six(p):
+@dataclass(frozen=True)
+class _Bundle:
+    """The adjustment's data. Unknowns x: k_t per free tag (6 = rotation vector [rad] +
+    translation [m] of the correction in the tag frame; 3 = turn about the face normal [rad] +
+    shift along tag x, y [m]), then 6 per frame (rotation vector [rad], translation [m]
+    increments on the initial pose, rotation on the cube side: a rotation about the cube rather
+    than the camera centre keeps rotation and translation nearly uncorrelated, which the
+    trust-region steps need). Per observation m: frame fi, corners_norm (M, 4, 2), weight
+    cos(viewing angle)^view_weight, the tag's corners (M, 4, 3) and nominal pose (M, 4, 4), its
+    column tcol (-1 = held)."""
+
+    k_t: int
+    n_t: int
+    n_f: int
+    f_px: float
+    fi: np.ndarray
+    norm: np.ndarray
+    w_obs: np.ndarray
+    corners_tag: np.ndarray
+    T_nom: np.ndarray
+    tcol: np.ndarray
+    R0: np.ndarray
+    t0: np.ndarray
+
+    def tag_six(self, p: np.ndarray) -> np.ndarray:
         """(n, k_t) tag unknowns -> (n, 6) rotation vector [rad] + translation [m]."""
-        if k_t == 6:
+        if self.k_t == 6:
             return p
         z = np.zeros((len(p), 1))
         return np.hstack([z, z, p[:, :1], p[:, 1:3], z])
 
-    def unpack(x):
-        dt = tag_six(x[:k_t * n_t].reshape(n_t, k_t))
-        fp = x[k_t * n_t:].reshape(n_f, 6)
-        return dt, fp
+    def unpack(self, x):
+        k = self.k_t * self.n_t
+        return self.tag_six(x[:k].reshape(self.n_t, self.k_t)), x[k:].reshape(self.n_f, 6)
 
-    def residuals(x, weighted=True):
-        dt, fp = unpack(x)
-        # corner positions in the cube frame
-        R_corr = np.tile(np.eye(3), (len(tid), 1, 1))
-        t_corr = np.zeros((len(tid), 3))
+    def residuals(self, x, weighted=True):
+        """Reprojection residuals [px] (M * 8,) of every corner (normalised x focal length)."""
+        dt, fp = self.unpack(x)
+        fi, tcol = self.fi, self.tcol
+        R_corr = np.tile(np.eye(3), (len(fi), 1, 1))
+        t_corr = np.zeros((len(fi), 3))
         m = tcol >= 0
         if m.any():
             R_corr[m] = Rotation.from_rotvec(dt[tcol[m], :3]).as_matrix()
             t_corr[m] = dt[tcol[m], 3:]
-        p_tag = np.einsum("mij,mkj->mki", R_corr, corners_tag) + t_corr[:, None, :]
-        p_cube = np.einsum("mij,mkj->mki", T_nom[:, :3, :3], p_tag) + T_nom[:, None, :3, 3]
-        R_f = R0[fi] @ Rotation.from_rotvec(fp[fi, :3]).as_matrix()
-        p_cam = np.einsum("mij,mkj->mki", R_f, p_cube) + (t0[fi] + fp[fi, 3:])[:, None, :]
+        p_tag = np.einsum("mij,mkj->mki", R_corr, self.corners_tag) + t_corr[:, None, :]
+        p_cube = np.einsum("mij,mkj->mki", self.T_nom[:, :3, :3], p_tag) + self.T_nom[:, None, :3, 3]
+        R_f = self.R0[fi] @ Rotation.from_rotvec(fp[fi, :3]).as_matrix()
+        p_cam = np.einsum("mij,mkj->mki", R_f, p_cube) + (self.t0[fi] + fp[fi, 3:])[:, None, :]
         z = np.maximum(p_cam[..., 2:3], 1e-9)
-        r = (p_cam[..., :2] / z - norm) * f_px
-        return (r * w_obs[:, None, None] if weighted else r).ravel()
+        r = (p_cam[..., :2] / z - self.norm) * self.f_px
+        return (r * self.w_obs[:, None, None] if weighted else r).ravel()
 
-    # sparsity: observation m (8 residuals) depends on its frame's 6 and its tag's k_t unknowns
-    S = lil_matrix((8 * len(obs), len(x0)), dtype=np.int8)
-    for m in range(len(obs)):
-        rows = slice(8 * m, 8 * m + 8)
-        c0 = k_t * n_t + 6 * fi[m]
-        S[rows, c0:c0 + 6] = 1
-        if tcol[m] >= 0:
-            S[rows, k_t * tcol[m]:k_t * tcol[m] + k_t] = 1
-    r0 = residuals(x0, weighted=False)
+    def sparsity(self) -> lil_matrix:
+        """Jacobian pattern: observation m (8 residuals) depends on its frame's 6 and its tag's
+        k_t unknowns."""
+        k = self.k_t * self.n_t
+        S = lil_matrix((8 * len(self.fi), k + 6 * self.n_f), dtype=np.int8)
+        for m in range(len(self.fi)):
+            rows = slice(8 * m, 8 * m + 8)
+            c0 = k + 6 * self.fi[m]
+            S[rows, c0:c0 + 6] = 1
+            if self.tcol[m] >= 0:
+                S[rows, self.k_t * self.tcol[m]:self.k_t * self.tcol[m] + self.k_t] = 1
+        return S
+
+
+def _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight) -> _Bundle:
+    tag_col = {tid: k for k, tid in enumerate(free)}
+    tid = np.array([o[1] for o in obs])
+    # corners of a foreshortened tag are located worse (and with a bias along the short
+    # direction): each observation's residuals are weighted by cos(viewing angle)^view_weight
+    w_obs = np.clip(np.array([o[3] for o in obs]), 0.05, 1.0) ** view_weight   # (M,)
+    return _Bundle(6 if tag_motion == "free" else 3, len(free), len(poses), f_px,
+                   np.array([o[0] for o in obs]), np.array([o[2] for o in obs]), w_obs,
+                   np.array([tags[i].corners_tag() for i in tid]),
+                   np.array([tags[i].T_cube_tag for i in tid]),
+                   np.array([tag_col.get(i, -1) for i in tid]),
+                   np.array([T[:3, :3] for T in poses]), np.array([T[:3, 3] for T in poses]))
+
+
+def _solve(b: _Bundle, huber_px: float, max_nfev: int):
+    """least_squares on the bundle: plain, then Huber. Returns (x, nfev of both, converged)."""
     # plain least squares converges in a few steps from the nominal rig; the robust (Huber)
     # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
     # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
     # unscaled solver stopped at its evaluation limit, 100, before converging on a 4K recording;
     # scaled: 13 evaluations, 0.2 s)
-    opts = dict(jac_sparsity=S, method="trf", x_scale="jac", max_nfev=500)
-    sol = least_squares(residuals, x0, **opts)
-    sol = least_squares(residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
-    if sol.status == 0:
-        warnings.warn(f"bundle adjustment stopped after {sol.nfev} evaluations without "
-                      "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
-    r1 = residuals(sol.x, weighted=False)
-    dt, _ = unpack(sol.x)
-    cal = {}
-    for t in rig.tags:
-        if t.id in tag_col:
-            d = dt[tag_col[t.id]]
-            cal[t.id] = t.T_cube_tag @ geo.T_from_rvec(d[:3], d[3:])
-        elif t.id == reference:
-            cal[t.id] = t.T_cube_tag
+    x0 = np.zeros(b.k_t * b.n_t + 6 * b.n_f)
+    opts = dict(jac_sparsity=b.sparsity(), method="trf", x_scale="jac", max_nfev=max_nfev)
+    sol = least_squares(b.residuals, x0, **opts)
+    nfev = sol.nfev
+    sol = least_squares(b.residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
+    return sol.x, nfev + sol.nfev, sol.status != 0
+
+
+def _apply_gauge(cal: dict, tags: dict, reference: int, gauge: str, hold_reference: bool,
+                 planar: bool) -> dict:
+    """The calibrated tag poses {id: T_cube_tag} moved rigidly so the cube frame is tied to
+    the nominal one as ``gauge`` says (see :func:`calibrate_rig`)."""
     if gauge == "reference" and not hold_reference:
         G = tags[reference].T_cube_tag @ geo.invert(cal[reference])
-        cal = {i: G @ T for i, T in cal.items()}
-    elif gauge == "all" or (gauge == "planes" and hold_reference):
+        return {i: G @ T for i, T in cal.items()}
+    if gauge == "all" or (gauge == "planes" and hold_reference):
         src = np.vstack([geo.transform_points(cal[i], tags[i].corners_tag()) for i in sorted(cal)])
         dst = np.vstack([tags[i].corners_cube() for i in sorted(cal)])
-        normals = np.vstack([np.tile(tags[i].T_cube_tag[:3, 2], (4, 1)) for i in sorted(cal)])
-        G = _align(src, dst) if gauge == "all" else _align_planes(src, dst, normals)
-        cal = {i: G @ T for i, T in cal.items()}
-    new_tags, corr = [], []
-    for t in rig.tags:
-        if t.id in cal:
-            T_new = cal[t.id]
-            T_nt = geo.invert(t.T_cube_tag) @ T_new
-            new_tags.append(type(t)(t.id, t.size, T_new))
-            corr.append(TagCorrection(t.id, float(np.linalg.norm(T_new[:3, 3] - t.T_cube_tag[:3, 3])),
-                                      geo.rotation_angle(T_nt[:3, :3]), counts.get(t.id, 0), T_nt))
+        if gauge == "all" or planar:
+            # one plane: the layout already lies on the nominal plane; the best rigid motion of
+            # all corners onto the nominal ones turns and shifts it within that plane
+            G = _align(src, dst)
         else:
-            new_tags.append(t)
-    corr.sort(key=lambda c: (c.tag_id != reference, c.tag_id))
-    out_rig = rig.replace_tags(new_tags)
+            normals = np.vstack([np.tile(tags[i].T_cube_tag[:3, 2], (4, 1)) for i in sorted(cal)])
+            G = _align_planes(src, dst, normals)
+        return {i: G @ T for i, T in cal.items()}
+    return cal
+
+
+def board_scale(nominal: dict, calibrated: dict) -> tuple[float, float]:
+    """Per-axis scale (along the board's x, y) of a planar layout: the 2-D fit
+    c_cal = R(theta) diag(sx, sy) c_nom + t of the calibrated tag centres onto the nominal ones,
+    in the frame of the first nominal tag (x, y in the plane). nominal, calibrated: {id:
+    T_cube_tag (4, 4)} of the same tags (>= 3, not all on a line). A printer's scale error."""
+    ids = sorted(calibrated)
+    T_plane = nominal[ids[0]]
+    inv = geo.invert(T_plane)
+    cn = geo.transform_points(inv, np.array([nominal[i][:3, 3] for i in ids]))[:, :2]
+    cc = geo.transform_points(inv, np.array([calibrated[i][:3, 3] for i in ids]))[:, :2]
+    cn0, cc0 = cn - cn.mean(0), cc - cc.mean(0)
+
+    def res(x):
+        c, s = np.cos(x[0]), np.sin(x[0])
+        p = (cn0 * x[1:3]) @ np.array([[c, s], [-s, c]])
+        return (p - cc0).ravel()
+
+    x = least_squares(res, np.array([0.0, 1.0, 1.0]), method="lm").x
+    return float(x[1]), float(x[2])
+
+
+def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
+                  min_tags: int = 2, max_frames: int = 400, huber_px: float = 1.0,
+                  max_reproj_px: float = 20.0, gauge: str = "planes",
+                  tag_motion: str = "in-plane", view_weight: float = 2.0,
+                  max_nfev: int = 500) -> RigCalibration:
+    """Bundle-adjust the tag poses of ``rig``.
+
+    camera: ``camera.Camera`` (focal length for the px scale). rig: ``rig.Rig`` (nominal).
+    frames: per frame a list of ``detect.TagDetection``. reference: tag id held at its nominal
+    pose (default: the tag seen together with others most often, lowest id on ties).
+    min_tags: frames with fewer tags are ignored; max_frames: evenly subsampled above this.
+    huber_px: robust loss scale [px]; max_reproj_px: frames whose nominal-rig fit is worse are
+    dropped (false detections); max_nfev: evaluation budget of each least-squares pass.
+    gauge (default "planes"): how the calibrated cube frame is tied to the nominal one.
+    "planes": the calibrated layout lies on the nominal face planes (with in-plane tags on three
+    non-parallel faces this holds by construction; with free tags the layout is aligned to the
+    planes by point-to-plane least squares; tags all on one plane, a flat board: the layout
+    stays on the nominal plane and is turned and shifted within it onto the nominal tags), so
+    in-plane gluing errors of all tags, the reference's included, are resolved as the truth
+    resolves them; "reference": the reference tag keeps its nominal pose (the cube frame is
+    that tag's nominal placement); "all": the rigid transform that best aligns all calibrated
+    tag corners with their nominal positions (Kabsch), i.e. the cube frame follows the average
+    of the tags.
+    tag_motion: "in-plane" (default; 3 unknowns per tag, see the module docstring) or "free"
+    (6 unknowns). In-plane tags need three non-parallel faces or one common plane (the planar
+    gauge); otherwise falls back to "free" with gauge "reference" (warning).
+    view_weight: exponent of the cosine of the viewing angle (tag normal vs line of sight, from
+    the nominal fit) weighting each tag observation's residuals (default 2, 0 = unweighted):
+    corners of strongly foreshortened tags are located worse. Measured on five 4K synth
+    recordings (one with gluing errors, four calibrated from a rig perturbed by 3 mm / 2 deg
+    in-plane errors): largest pairwise tag rotation error 0.085/0.042/0.12/0.10/0.031 deg
+    with 0, 0.024/0.040/0.021/0.031/0.033 deg with 2 (1 was between, 3 and 4 no better).
+    Returns reprojection RMS [px] (unweighted) with the nominal and the calibrated rig.
+    Raises CalibrationError when the tags are not connected.
+    """
+    if gauge not in ("reference", "all", "planes"):
+        raise ValueError(f"gauge must be 'reference', 'all' or 'planes', got {gauge!r}")
+    if tag_motion not in ("in-plane", "free"):
+        raise ValueError(f"tag_motion must be 'in-plane' or 'free', got {tag_motion!r}")
+    f_px = float(np.mean(np.diag(np.asarray(camera.K))[:2]))
+    tags = {t.id: t for t in rig.tags}
+    usable, counts = _usable_frames(rig, frames, min_tags, max_frames)
+    if reference is None:
+        reference = sorted(counts, key=lambda i: (-counts[i], i))[0]
+    if reference not in counts:
+        raise CalibrationError(f"reference tag {reference} is never seen with other tags")
+    linked = _linked_tags(usable, reference)
+    unlinked = sorted(set(counts) - linked)
+    tag_motion, gauge, hold_reference, planar = _choose_model(tags, linked, tag_motion, gauge)
+    free = sorted(i for i in counts if i in linked and not (hold_reference and i == reference))
+    poses, obs = _initial_poses(usable, tags, linked, f_px, max_reproj_px)
+    if not poses or not free:
+        raise CalibrationError("not enough frames with several connected tags to calibrate")
+    b = _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight)
+    x, nfev, converged = _solve(b, huber_px, max_nfev)
+    if not converged:
+        warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without "
+                      "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
+    dt, _ = b.unpack(x)
+    cal = {i: tags[i].T_cube_tag @ geo.T_from_rvec(dt[k, :3], dt[k, 3:]) for k, i in enumerate(free)}
+    if reference not in cal:
+        cal[reference] = tags[reference].T_cube_tag
+    cal = _apply_gauge(cal, tags, reference, gauge, hold_reference, planar)
     if unlinked:
         warnings.warn(f"tags {unlinked} are never seen together with the reference: kept nominal",
                       RuntimeWarning, stacklevel=2)
-    return RigCalibration(out_rig, int(reference), tuple(corr),
-                          float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r1 ** 2))),
-                          n_f, len(obs), gauge, tag_motion)
+    scale = None
+    if planar and len(cal) >= 3:
+        scale = board_scale({i: tags[i].T_cube_tag for i in cal}, cal)
+    new_tags, corr = [], []
+    for t in rig.tags:
+        if t.id not in cal:
+            new_tags.append(t)
+            continue
+        T_new = cal[t.id]
+        T_nt = geo.invert(t.T_cube_tag) @ T_new
+        new_tags.append(type(t)(t.id, t.size, T_new))
+        corr.append(TagCorrection(t.id, float(np.linalg.norm(T_new[:3, 3] - t.T_cube_tag[:3, 3])),
+                                  geo.rotation_angle(T_nt[:3, :3]), counts.get(t.id, 0), T_nt))
+    corr.sort(key=lambda c: (c.tag_id != reference, c.tag_id))
+    return RigCalibration(rig.replace_tags(new_tags), int(reference), tuple(corr),
+                          float(np.sqrt(np.mean(b.residuals(np.zeros_like(x), weighted=False) ** 2))),
+                          float(np.sqrt(np.mean(b.residuals(x, weighted=False) ** 2))),
+                          b.n_f, len(obs), "plane" if planar and gauge == "planes" else gauge, tag_motion,
+                          board_scale=scale, nfev=nfev, converged=converged)
 
 
 def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

@@ -6,7 +6,9 @@ bundle adjustment over the tag corners (Huber loss; residuals weighted by the co
 viewing angle squared). By default each tag may only turn about its face normal and shift
 within its face (a printed tag glued on a flat face; --tag-motion free allows any correction),
 and with tags on three non-parallel faces the nominal face planes fix the cube frame, so the
-rig's mount T_object_cube still applies (--gauge).
+rig's mount T_object_cube still applies (--gauge). A rig whose tags all lie on one plane (a flat
+printed board) keeps them on that plane (each tag shifts and turns within it) and reports the
+board's per-axis scale (a printer's scale error).
 Prints how far each tag was from its nominal pose (translation in mm, rotation in degrees) and
 writes a rig file in the same format with the calibrated tag poses (tags never seen together
 with others keep their nominal pose). Units: metres and quaternions in the rig file.
@@ -108,6 +110,10 @@ def run(args) -> int:
     if unseen:
         print(f"never seen together with other tags (kept nominal): {unseen}")
     print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated")
+    if res.board_scale is not None:
+        sx, sy = res.board_scale
+        print(f"flat board: layout scale along the board's x {100 * (sx - 1):+.3f} %, y {100 * (sy - 1):+.3f} % "
+              "(tag centres against the nominal pitch, in units of the rig's tag size)")
     print(f"{'tag':>5} {'frames':>7} {'moved [mm]':>11} {'turned [deg]':>13}")
     for c in res.corrections:
         note = "  (reference)" if c.tag_id == res.reference and res.gauge == "reference" else ""
