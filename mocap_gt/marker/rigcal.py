@@ -113,6 +113,8 @@ def is_planar(tags, tol_m: float = 1e-3, tol_deg: float = 1.0) -> bool:
     n = np.array([t.T_cube_tag[:3, 2] for t in tags])
     c = np.array([t.T_cube_tag[:3, 3] for t in tags])
     m = n.mean(0)
+    if np.linalg.norm(m) < 0.5:     # normals spread (a cube): not one plane
+        return False
     m /= np.linalg.norm(m)
     return bool(np.all(n @ m >= np.cos(np.radians(tol_deg)))
                 and np.all(np.abs((c - c.mean(0)) @ m) <= tol_m))
