@@ -141,7 +141,8 @@ def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
         wait["decoder"] += w1 - w0
         wait["writers"] += pc() - w1
         c0 = tt()
-        dets = run.detector.detect(luma(frame))
+        # the tracker's predicted pose: the detector searches wherever the rig can be
+        dets = run.detector.detect(luma(frame), T_cam_cube_pred=run.tracker.predict(t))
         del frame, item
         c1 = tt()
         estimates.append(run.tracker.update(idx, t, dets))

@@ -159,6 +159,70 @@ def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: in
     return T_world_cam
 
 
+def board_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: int):
+    """A hand-held camera in front of a flat board rig (tags on one plane): t [s] ->
+    T_world_cam (4, 4). World = object frame. The camera's distance to the board centre sweeps
+    between distance[0] and distance[1], it looks at the board from up to ~35 deg off its
+    normal, and its aim wanders over and beyond the board (parts of the board leave the image
+    and come back: tags enter and leave the view), with a small hand shake."""
+    rng = np.random.default_rng(seed)
+    d0, d1 = (float(v) for v in distance)
+    T_ob = rig.T_object_cube @ _plane_frame(rig)
+    half = 0.5 * np.ptp(np.array([t.T_cube_tag[:3, 3] for t in rig.tags]) @ _plane_frame(rig)[:3, :3], axis=0)
+    n_d, n_view, n_aim = SmoothNoise(rng, 1, 0.05, 0.3), SmoothNoise(rng, 2, 0.05, 0.25), SmoothNoise(rng, 3, 0.1, 0.5)
+    shake_r, shake_t = SmoothNoise(rng, 3, 1.5, 5.0), SmoothNoise(rng, 3, 1.5, 5.0)
+
+    def T_world_cam(t: float) -> np.ndarray:
+        d = d0 + (d1 - d0) * (0.5 + 0.5 * np.tanh(n_d(t)[0]))
+        a = np.radians(30.0) * np.tanh(n_view(t))          # viewing angles about the board's y, x
+        eye = d * np.array([np.sin(a[0]) * np.cos(a[1]), np.sin(a[1]), np.cos(a[0]) * np.cos(a[1])])
+        g = n_aim(t)
+        aim = np.array([(half[0] + 0.15) * np.tanh(g[0]), (half[1] + 0.15) * np.tanh(g[1]), 0.0])
+        up = np.array([np.sin(np.radians(15.0) * g[2]), np.cos(np.radians(15.0) * g[2]), 0.0])
+        Tw = T_ob @ look_at(eye, aim, up)
+        return jitter(Tw, np.radians(0.15) * shake_r(t), 0.002 * shake_t(t))
+
+    return T_world_cam
+
+
+def with_jerks(path, jerks, seed: int, fps: float):
+    """The trajectory ``path`` (t -> T_world_cam) with hand jerks: each (time_s, speed
+    [m/frame], frames) moves the camera by ``speed`` per frame for ``frames`` frames in a random
+    direction across its line of sight, turning it by up to 1 deg per frame, and the hand
+    stays there (a jerk, not a spike)."""
+    rng = np.random.default_rng(seed + 104729)
+    moves = []
+    for t0, speed, n in jerks:
+        phi = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.cos(phi), np.sin(phi), 0.3 * rng.uniform(-1, 1)])
+        rot = np.radians(rng.uniform(-1.0, 1.0, 3)) * n
+        moves.append((float(t0), n / fps, speed * n * d / np.linalg.norm(d), rot))
+
+    def T_world_cam(t: float) -> np.ndarray:
+        T = path(t)
+        for t0, dur, dp, rot in moves:
+            u = float(np.clip((t - t0) / dur, 0.0, 1.0))
+            if u > 0:
+                T = jitter(T, u * rot, u * dp)
+        return T
+
+    return T_world_cam
+
+
+def _plane_frame(rig: Rig) -> np.ndarray:
+    """T_cube_plane (4, 4) of a flat board rig: the first tag's axes at the tags' centroid."""
+    return make_T(rig.tags[0].T_cube_tag[:3, :3], np.mean([t.T_cube_tag[:3, 3] for t in rig.tags], axis=0))
+
+
+def _board_items(rig: Rig, margin: float = 0.03) -> list:
+    """The white sheet under a flat board's tags: [(Patch, T_cube_patch)]."""
+    T_cp = _plane_frame(rig)
+    inv = invert(T_cp)
+    pts = np.vstack([transform_points(inv, t.corners_cube()) for t in rig.tags])
+    lo, hi = pts[:, :2].min(0) - margin, pts[:, :2].max(0) + margin
+    return [(Patch(UniformTexture((lo[0], hi[0], lo[1], hi[1]), 0.85), name="board"), T_cp)]
+
+
 def _quad_area(uv: np.ndarray) -> float:
     x, y = uv[:, 0], uv[:, 1]
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
@@ -170,7 +234,8 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          placement_seed: int | None = None,
                          camera: Camera | None = None, sensor: SensorConfig | None = None,
                          samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
-                         draw_object: bool = True, progress: bool | None = None) -> RigRecording:
+                         draw_object: bool = True, progress: bool | None = None,
+                         jerks=()) -> RigRecording:
     """Render a rig recording into folder ``out`` (see the module docstring).
 
     rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
@@ -179,7 +244,12 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     :func:`placement_errors`); placement_seed: seed of the glue errors (default: ``seed``; give
     several recordings the same value to film the same physical cube); draw_object: draw the object's mesh (needs its URDF); samples:
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264.
+    A rig whose tags all lie on one plane (a flat board, ``rigcal.is_planar``) is drawn as a
+    white sheet under its tags and filmed from in front (:func:`board_trajectory`); jerks:
+    hand jerks [(time_s, speed m/frame, frames)] added to the camera path (:func:`with_jerks`).
     """
+    from ..marker.rigcal import is_planar
+
     from ..io.bop import save_json
 
     _check_frames_fps(frames, fps)
@@ -202,12 +272,17 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
 
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
-    edge = _cube_edge(nominal)
-    items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
-             for n, T in _cube_faces(edge)]
+    planar = len(nominal.tags) >= 2 and is_planar(nominal.tags)
+    if planar:
+        items = _board_items(nominal)
+        edge = 0.0
+    else:
+        edge = _cube_edge(nominal)
+        items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
+                 for n, T in _cube_faces(edge)]
     # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
     # little in and out of the face plane), and are depth-tested against the meshes
-    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
+    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge or 0.01),
                   t.T_cube_tag) for t in true_tags]
     meshes = []
     if draw_object and nominal.object is not None:
@@ -220,7 +295,9 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
         meshes.append(shaft)
 
     duration = frames / fps
-    path = rig_trajectory(nominal, cam, duration, (d0, d1), seed)
+    path = (board_trajectory if planar else rig_trajectory)(nominal, cam, duration, (d0, d1), seed)
+    if jerks:
+        path = with_jerks(path, jerks, seed, fps)
     T_oc = nominal.T_object_cube
     synth = FrameSynth(cam, seed, sensor or SensorConfig(), samples=samples)
 

@@ -69,7 +69,8 @@ def _ecc_config(rig, tag):
 class DetectStats:
     """How the last ``detect`` call searched (for logs and the speed measurement)."""
 
-    mode: str                 # "roi" | "roi+dec" (the ROI again, decimated 2x) | "full" | "roi+full"
+    mode: str                 # "roi" | "roi+dec" (the ROI again, decimated 2x) | "full" | "roi+full";
+                              # "+discover" appended: a discovery search of the whole frame too
     roi: tuple[int, int, int, int] | None   # (x0, y0, x1, y1) [px] of the ROI searched
     decimate: float           # effective quad decimation (0.5 = the ROI was upsampled 2x)
 
@@ -181,6 +182,11 @@ class DetectorConfig:
     contrast_reset_every: int = 10       # every n-th region search at pupil's default threshold
     full_default_every: int = 3          # once the region is given up: every n-th full search at the default
     first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
+    rig_region: bool = True              # with a predicted pose: the region covers every rig tag facing the camera
+    facing_cos: float = 0.05             # a tag faces the camera when cos(normal, line of sight) exceeds this
+    discover_every: int = 30             # frames between discovery searches of the whole frame (0 = never)
+    discover_decimate: float = 4.0       # quad decimation of a discovery search
+    discover_max_region: float = 0.5     # no discovery when the region covers this share of the frame
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -203,7 +209,8 @@ class TagDetector:
         (max_hamming, roi, full_decimate, upsample_below_px, decimate_px, max_decimate, roi_margin,
          roi_min_margin_px, keep_lost, quad_sigma, refine_edges, subpix, decode_sharpening, nthreads,
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
-         contrast_reset_every, full_default_every, first_min_diff) = astuple(c)
+         contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
+         discover_every, discover_decimate, discover_max_region) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -235,6 +242,15 @@ class TagDetector:
         self._contrast: float | None = None   # dimmest tag of the last frame with tags [grey levels]
         self.full_default_every = max(1, int(full_default_every))
         self.first_min_diff = int(first_min_diff) if self.roi_contrast_frac > 0 else 5
+        self.rig_region = bool(rig_region)
+        self.facing_cos = float(facing_cos)
+        self.discover_every = int(discover_every)
+        self.discover_decimate = float(discover_decimate)
+        self.discover_max_region = float(discover_max_region)
+        self._since_full = 0                  # frames since the whole frame was last searched
+        self._tag_corners = {int(t.id): np.asarray(t.corners_cube(), float) for t in rig.tags}
+        self._tag_axes = {int(t.id): (np.asarray(t.T_cube_tag[:3, 3], float),
+                                      np.asarray(t.T_cube_tag[:3, 2], float)) for t in rig.tags}
         self._n_roi = 0                       # region searches so far
         self._n_full = 0                      # full-frame searches so far
         self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
@@ -280,34 +296,80 @@ class TagDetector:
                         float(d.decision_margin)))
         return out
 
-    def predicted_roi(self, shape) -> tuple[tuple[int, int, int, int], float] | None:
-        """((x0, y0, x1, y1) [px], scale) predicted for the next frame, or None (lost).
-        scale: 2 = upsampled, 1 = full resolution, 1/n = quads searched decimated by n."""
-        if not self._last:
+    def _rig_box(self, shape, T_cam_cube: np.ndarray):
+        """(lo (2,), hi (2,), longest edge [px]) of the rig tags facing the camera at the pose
+        T_cam_cube (4, 4) [m] with a corner in the image (box not clipped), or None."""
+        T = np.asarray(T_cam_cube, float)
+        ids = list(self._tag_axes)
+        c = np.array([self._tag_axes[i][0] for i in ids]) @ T[:3, :3].T + T[:3, 3]
+        n = np.array([self._tag_axes[i][1] for i in ids]) @ T[:3, :3].T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            facing = -(n * c).sum(1) / np.linalg.norm(c, axis=1) > self.facing_cos
+        if not facing.any():
             return None
+        P = np.vstack([self._tag_corners[i] for i, f in zip(ids, facing) if f]) @ T[:3, :3].T + T[:3, 3]
+        uv, ok = self.camera.project(P)
+        uv, ok = uv.reshape(-1, 4, 2), ok.reshape(-1, 4).all(1)
+        inside = self.camera.in_image(uv.reshape(-1, 2)).reshape(-1, 4).any(1)
+        uv = uv[ok & inside]
+        if not len(uv):
+            return None
+        pts = uv.reshape(-1, 2)
+        return pts.min(0), pts.max(0), max(_longest_edge(q) for q in uv)
+
+    def predicted_roi(self, shape, T_cam_cube_pred: np.ndarray | None = None
+                      ) -> tuple[tuple[int, int, int, int], float] | None:
+        """((x0, y0, x1, y1) [px], scale) predicted for the next frame, or None (lost).
+        scale: 2 = upsampled, 1 = full resolution, 1/n = quads searched decimated by n.
+        T_cam_cube_pred (4, 4) [m]: the tracker's predicted pose; the region then also covers
+        every rig tag facing the camera there (``rig_region``) -- tags entering the view
+        anywhere on the rig -- with the same margins."""
         h, w = shape
-        pts = np.vstack(list(self._last.values())) + self._velocity
-        lo, hi = pts.min(0), pts.max(0)
+        boxes, longest = [], 0.0
+        speed = float(np.abs(self._velocity).max()) if self._last else 0.0
+        if self._last:
+            pts = np.vstack(list(self._last.values())) + self._velocity
+            boxes.append((pts.min(0), pts.max(0)))
+            longest = max(_longest_edge(c) for c in self._last.values())
+        if T_cam_cube_pred is not None and self.rig_region:
+            rb = self._rig_box(shape, T_cam_cube_pred)
+            if rb is not None:
+                boxes.append(rb[:2])
+                longest = longest or rb[2]
+        if not boxes:
+            return None
+        lo = np.min([b[0] for b in boxes], axis=0)
+        hi = np.max([b[1] for b in boxes], axis=0)
         extent = float(max(hi - lo))
-        m = (max(self.roi_margin * extent, self.roi_min_margin_px) * (1.0 + 0.5 * self._missed)
-             + float(np.abs(self._velocity).max()))
+        # margin: a share of the extent (at least roi_min_margin_px), growing while the tags are
+        # missed, plus one frame's motion (the prediction's uncertainty grows with the speed)
+        m = max(self.roi_margin * extent, self.roi_min_margin_px) * (1.0 + 0.5 * self._missed) + speed
         x0, y0 = int(max(0, np.floor(lo[0] - m))), int(max(0, np.floor(lo[1] - m)))
         x1, y1 = int(min(w, np.ceil(hi[0] + m))), int(min(h, np.ceil(hi[1] + m)))
         if x1 - x0 < 16 or y1 - y0 < 16:
             return None
-        longest = max(_longest_edge(c) for c in self._last.values())
         if longest < self.upsample_below_px:
             return (x0, y0, x1, y1), 2.0
         dec = float(np.clip(np.floor(longest / self.decimate_px), 1.0, self.max_decimate))
         return (x0, y0, x1, y1), 1.0 / dec
 
-    def detect(self, gray: np.ndarray) -> list[TagDetection]:
-        """Tags in one frame. gray (H, W) uint8 at the camera's resolution."""
+    def detect(self, gray: np.ndarray, T_cam_cube_pred: np.ndarray | None = None) -> list[TagDetection]:
+        """Tags in one frame. gray (H, W) uint8 at the camera's resolution; T_cam_cube_pred
+        (4, 4) [m]: the pose the tracker predicts for this frame (``PoseTracker.predict``), or
+        None (the region then follows the last frame's tags only)."""
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
-        pred = self.predicted_roi(gray.shape) if self.roi else None
+        pred = self.predicted_roi(gray.shape, T_cam_cube_pred) if self.roi else None
         raw, mode, scale = self._search(gray, pred)
+        if mode.startswith("roi") and mode != "roi+full":
+            self._since_full += 1
+            extra = self._discover(gray, pred[0], {r[0] for r in raw})
+            if extra is not None:
+                raw = raw + extra
+                mode += "+discover"
+        else:
+            self._since_full = 0
         roi = pred[0] if pred is not None else None
         # one detection per id (the larger decision margin wins)
         best: dict[int, tuple] = {}
@@ -384,6 +446,21 @@ class TagDetector:
             if not raw:
                 raw = self._run(gray, scale, min_diff=thr)
         return raw, mode, scale
+
+    def _discover(self, gray: np.ndarray, roi, found: set) -> list | None:
+        """The budgeted discovery search: every ``discover_every``-th frame searched only in a
+        region, the whole frame decimated by ``discover_decimate`` at the contrast threshold
+        (tags that came into view outside the region: the prediction was wrong, or none). Returns
+        the raw detections of ids not in ``found``, or None when no search was due."""
+        if self.discover_every <= 0 or self._since_full < self.discover_every:
+            return None
+        x0, y0, x1, y1 = roi
+        h, w = gray.shape
+        if (x1 - x0) * (y1 - y0) >= self.discover_max_region * h * w:
+            return None   # the region is most of the frame already
+        self._since_full = 0
+        raw = self._run(gray, 1.0 / self.discover_decimate, min_diff=self._contrast_threshold())
+        return [r for r in raw if r[0] not in found]
 
     def _contrast_threshold(self) -> int:
         """min_white_black_diff [grey levels] from the last tags' contrast (5 = pupil's default:
