@@ -84,19 +84,23 @@ def _placement(gt) -> str:
 
 
 def detect_all(video, camera, rig, *, roi=True, subpix=False, max_frames=None, stride=1, options=None):
-    """options: more TagDetector keyword arguments (e.g. {"refine": "none"})."""
+    """options: more TagDetector keyword arguments (e.g. {"refine": "none"}). As in the
+    pipeline, a joint-fusion tracker runs along and gives the detector its predicted pose."""
+    from mocap_gt.marker.fusion import PoseTracker
     from mocap_gt.tags.detect import TagDetector
     from mocap_gt.io.video import VideoReader
 
     det = TagDetector(camera, rig, roi=roi, subpix=subpix, **(options or {}))
+    tr = PoseTracker(camera, rig)
     out, times, modes = [], [], {}
     with VideoReader(video) as vr:
         for fr in vr.frames(gray=True, stride=stride):
             if max_frames and len(out) >= max_frames:
                 break
             t0 = time.perf_counter()
-            d = det.detect(fr.image)
+            d = det.detect(fr.image, T_cam_cube_pred=tr.predict(fr.time_s))
             times.append(time.perf_counter() - t0)
+            tr.update(fr.index, fr.time_s, d)
             modes[det.stats.mode] = modes.get(det.stats.mode, 0) + 1
             out.append((fr.index, fr.time_s, d))
     return out, np.array(times), modes
@@ -107,13 +111,15 @@ def _detector_options(spec: str) -> dict:
     out = {}
     for item in filter(None, (x.strip() for x in spec.split(","))):
         k, _, v = item.partition("=")
-        if k in ("curvature", "refine_edges", "roi", "subpix"):
+        if k in ("curvature", "refine_edges", "roi", "subpix", "rig_region"):
             out[k] = v.strip() not in ("0", "false", "no")
         else:
             try:
                 out[k] = float(v)
             except ValueError:
                 out[k] = v.strip()
+            if k in ("discover_every",):
+                out[k] = int(out[k])
     return out
 
 

@@ -44,7 +44,7 @@ the same frames; labelled ones replaced by smoothed poses, outliers unlabelled (
    move smoothly; a jerk (30-60 mm/frame for a few frames) is far outside it, so the frames of
    the jerk -- each well fitted by its own corners -- fail the gate as if they were wrong.
    Every rejected frame whose own reprojection RMS is within ``maneuver_reproj`` x the track's
-   median is therefore tested again under a maneuver model: the process noise of the steps into
+   median (or ``maneuver_reproj_px``) is therefore tested again under a maneuver model: the process noise of the steps into
    and out of it is raised by ``maneuver_q_scale`` (an IMM-like second model, switched on only
    where the first fails), and the rejection is redone from scratch; what still fails is an
    outlier. The factor is bounded on purpose: a wrong decode (the pose jumps by a tag pitch) or
@@ -317,7 +317,8 @@ class SmootherConfig:
     decisive_chi2: float = 25.0                   # a track needs one frame deciding the ambiguity by this chi^2
     maneuver_q_scale: float = 100.0               # process noise factor of a maneuver (hand jerk) step (1: none)
     maneuver_rounds: int = 2                      # rounds of the maneuver test (0: the fixed model)
-    maneuver_reproj: float = 3.0                  # frames fitting worse than this x the track's median RMS are never maneuvers
+    maneuver_reproj: float = 3.0                  # frames fitting worse than this x the track's median RMS ...
+    maneuver_reproj_px: float = 1.0               # ... and worse than this [px] are never maneuvers
 
 
 def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = None,
@@ -369,7 +370,8 @@ def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = 
             q_rot = np.array([q_tilt, q_tilt, q_alpha])
         rms = np.array([estimates[i].reproj_rms_px for i in tr], float)
         ok = np.isfinite(rms)
-        eligible = ok & (rms <= c.maneuver_reproj * (np.median(rms[ok]) if ok.any() else np.inf))
+        limit = max(c.maneuver_reproj * (np.median(rms[ok]) if ok.any() else 0.0), c.maneuver_reproj_px)
+        eligible = ok & (rms <= limit)
         use, R_bar, q_scale = _robust_pass(times, Rm, pm, covs, c, eligible)
         for _ in range(max(1, iterations)):   # the final passes (line-of-sight model)
             R_s, p_s, P_s, _d2, _m = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use,
