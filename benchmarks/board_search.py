@@ -12,7 +12,9 @@ one run:
 - last-tags: the detector's previous region (the last frame's tags plus a margin), no discovery;
 - rig-region: the region covers every rig tag facing the camera at the tracker's predicted pose;
 - rig-region+discover: the default (plus the budgeted discovery search);
-- process: ``process_video`` itself (default detector), tags read from scene_quality.json.
+- process: ``process_video`` itself (default detector, no masks, 640x480 PNG output), tags read
+  from scene_quality.json; its frames/s against decode-only frames/s measured just before and
+  after it (the machine is shared).
 
 For each: the share of the (frame, tag) pairs found by the full search that the tracker used
 (``tags_used``), the detection thread's CPU ms/frame, and for process the frames/s.
@@ -94,6 +96,15 @@ def process(rec: Path, cam, rig) -> tuple[dict[int, set[int]], float, float]:
             res.fps)
 
 
+def decode_fps(video: Path) -> tuple[float, float]:
+    """(frames/s, CPU ms/frame) of decoding alone (grey luma plane, PyAV threaded)."""
+    t0, c0, n = time.perf_counter(), time.process_time(), 0
+    with VideoReader(video) as vr:
+        for _ in vr.frames(gray=True):
+            n += 1
+    return n / (time.perf_counter() - t0), 1e3 * (time.process_time() - c0) / max(n, 1)
+
+
 def share(used: dict, ref: dict) -> tuple[int, int]:
     return sum(len(used.get(k, set()) & v) for k, v in ref.items()), sum(len(v) for v in ref.values())
 
@@ -123,10 +134,15 @@ def main(argv=None) -> int:
             k, n = share(used, ref)
             row[name] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms}
             print(f"{name:>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}")
+        dec0 = decode_fps(rec / "video.mp4")
         used, ms, fps = process(rec, cam, rig)
+        dec1 = decode_fps(rec / "video.mp4")
+        dec = 0.5 * (dec0[0] + dec1[0])
         k, n = share(used, ref)
-        row["process"] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms, "fps": fps}
-        print(f"{'process':>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}   ({fps:.1f} frames/s)")
+        row["process"] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms, "fps": fps,
+                          "decode_only_fps": [dec0[0], dec1[0]], "ratio_to_decode": fps / dec}
+        print(f"{'process':>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}   ({fps:.1f} frames/s; decode "
+              f"only {dec0[0]:.1f} before, {dec1[0]:.1f} after: ratio {fps / dec:.2f})")
         out[rec.name] = row
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
