@@ -46,10 +46,10 @@ VARIANTS = {"last-tags": dict(rig_region=False, discover_every=0),
 
 
 def board_recording(cache: Path, seed: int, frames: int) -> Path:
-    from mocap_gt.synth.rig import render_rig_recording
-
     out = cache / f"board_640_s{seed}_{frames}"
     if not (out / "gt.json").exists():
+        from mocap_gt.synth.rig import render_rig_recording   # only to render
+
         rig = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
         cache.mkdir(parents=True, exist_ok=True)
         save_rig(rig, cache / "board.yaml")

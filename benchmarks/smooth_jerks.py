@@ -15,6 +15,9 @@ minimum, no alternative kept), alternating. Prints frames rejected ("outlier"), 
 are real (pose error < 2 cm / 2 deg against gt.json), injected ones caught, the largest frame-to-
 frame motion of the object in the camera [mm/frame], and median errors.
 
+The injected frames are caught when they end unlabelled (the smoother's "outlier", or the
+tracker's own "jump" gate for a wrong decode that jumps too far).
+
   python benchmarks/smooth_jerks.py --cache /tmp/board_cache [--cube4k REC]
 """
 from __future__ import annotations
@@ -53,6 +56,38 @@ def detect(rec: Path):
     return cam, rig, frames
 
 
+def flip_of(cam, rig, i, t, d, T_true):
+    """The mirrored planar minimum of one tag of the frame (PoseEstimate), or None when no tag
+    of it has a minimum more than 10 deg off the truth."""
+    for a in d:
+        one = PoseTracker(cam, rig).update(i, t, [a])
+        if not one.hypotheses:
+            continue
+        h = max(one.hypotheses, key=lambda h: geo.pose_error(h.T_cam_cube, T_true)[1])
+        if geo.pose_error(h.T_cam_cube, T_true)[1] > np.radians(10.0):
+            return replace(one, T_cam_cube=h.T_cam_cube, T_cam_object=h.T_cam_cube @ geo.invert(rig.T_object_cube),
+                           cov=h.cov, hypotheses=(), gate="ok")
+    return None
+
+
+def pick_outliers(cam, rig, frames, truth, n):
+    """{frame: "decode" | "flip"}: n frames spread over the recording, alternating; a flip goes
+    to the next frame from its place that has a real one (a minimum > 10 deg off)."""
+    with_tags = [k for k, (i, t, d) in enumerate(frames) if d]
+    out = {}
+    for m, j in enumerate(np.linspace(5, len(with_tags) - 6, n)):
+        k = with_tags[int(j)]
+        if m % 2 == 0:
+            out[frames[k][0]] = "decode"
+            continue
+        for kk in range(k, len(frames)):
+            i, t, d = frames[kk]
+            if d and i not in out and flip_of(cam, rig, i, t, d, truth[i]) is not None:
+                out[i] = "flip"
+                break
+    return out
+
+
 def track(cam, rig, frames, truth, inject):
     """Tracker estimates; at the frames in ``inject`` ({frame: "decode" | "flip"}) the outlier."""
     ids = sorted(rig.ids)
@@ -66,13 +101,8 @@ def track(cam, rig, frames, truth, inject):
             ests.append(tr.update(i, t, [replace(a, tag_id=wrong)]))
             continue
         e = tr.update(i, t, d)
-        if kind == "flip" and d:
-            one = PoseTracker(cam, rig).update(i, t, d[:1])
-            T_true = truth[i]
-            if one.hypotheses:
-                h = max(one.hypotheses, key=lambda h: geo.pose_error(h.T_cam_cube, T_true)[1])
-                e = replace(one, T_cam_cube=h.T_cam_cube, T_cam_object=h.T_cam_cube @ geo.invert(rig.T_object_cube),
-                            cov=h.cov, hypotheses=(), gate="ok")
+        if kind == "flip":
+            e = flip_of(cam, rig, i, t, d, truth[i])
         ests.append(e)
     return resolve_backward(ests)
 
@@ -80,9 +110,9 @@ def track(cam, rig, frames, truth, inject):
 def report(name, sm, truth, inject):
     rej = [e.frame for e in sm if e.gate == "outlier"]
     real = [k for k in rej if k not in inject]
-    caught = [k for k in inject if k in rej or sm[k].T_cam_cube is None
-              or geo.pose_error(sm[k].T_cam_cube, truth[k])[0] < 0.02 and
-              geo.pose_error(sm[k].T_cam_cube, truth[k])[1] < np.radians(2)]
+    # an injected frame is caught when it is not labelled (rejected by the smoother, or already
+    # gated by the tracker's jump test)
+    caught = [k for k in inject if sm[k].T_cam_cube is None]
     errs = np.array([geo.pose_error(e.T_cam_cube, truth[e.frame]) for e in sm if e.T_cam_cube is not None])
     bad = int(((errs[:, 0] > 0.02) | (errs[:, 1] > np.radians(2))).sum())
     print(f"{name:>28} labelled {sum(e.T_cam_cube is not None for e in sm):>4}  rejected {len(rej):>3} "
@@ -113,11 +143,9 @@ def main(argv=None) -> int:
         ks = sorted(truth)
         step = max(np.linalg.norm(truth[b][:3, 3] - truth[a][:3, 3]) for a, b in zip(ks, ks[1:]))
         cam, rig, frames = detect(rec)
-        with_tags = [i for i, _, d in frames if d]
-        pick = [with_tags[int(j)] for j in np.linspace(5, len(with_tags) - 6, args.inject)]
-        inject = {k: ("decode", "flip")[n % 2] for n, k in enumerate(pick)}
+        inject = pick_outliers(cam, rig, frames, truth, args.inject)
         print(f"\n{rec.name}: largest object motion in the camera {step * 1e3:.0f} mm/frame; "
-              f"injected at {sorted(inject)}")
+              f"injected {dict(sorted(inject.items()))}")
         row = {"max_step_mm": step * 1e3}
         for label, inj in (("clean", {}), ("injected", inject)):
             ests = track(cam, rig, frames, truth, inj)

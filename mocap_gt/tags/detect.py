@@ -9,7 +9,13 @@ Speed. A 4K frame is expensive to search for quads (measured, busy machine: ~0.4
 quad_decimate 2, 2.5-4 s at 1). After a detection the detector predicts where the cube will be
 in the next frame (last corners shifted by their velocity in px/frame), crops a region of
 interest around it (margin ``roi_margin`` x the cube's pixel extent, at least
-``roi_min_margin_px``) and detects there (measured 6-15 ms). The scale follows the largest tag
+``roi_min_margin_px``) and detects there (measured 6-15 ms). Given the tracker's predicted pose
+(``detect(gray, T_cam_cube_pred)``), the region also covers every rig tag that faces the camera
+there (``rig_region``): tags that come into view anywhere on the rig -- a cube face turning
+round, the far side of a board entering the image -- are searched before they are ever seen.
+A budgeted discovery search (the whole frame decimated by ``discover_decimate``, every
+``discover_every``-th frame searched only in a region, skipped when the region covers most of
+the frame) finds tags outside the prediction (docs/decisions/search_region.md). The scale follows the largest tag
 of the last frame: big tags are searched decimated (``decimate_px`` px of tag edge per
 decimation step: a neighbouring face seen at a grazing angle must still be found), small ones
 (< ``upsample_below_px``) on a 2x upsampled crop: far away the white quiet zone of a 13 cm tag
