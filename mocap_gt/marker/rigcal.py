@@ -262,9 +262,13 @@ def _solve(b: _Bundle, huber_px: float, max_nfev: int):
     # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
     # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
     # unscaled solver stopped at its evaluation limit, 100, before converging on a 4K recording;
-    # scaled: 13 evaluations, 0.2 s)
+    # scaled: 13 evaluations, 0.2 s). The inner LSMR solves to 1e-12: a flat board's layout
+    # scale is fixed only by the tags' own sizes (a shallow valley), where LSMR's default 1e-6
+    # left the Huber pass crawling (500 evaluations, not converged, on a 150-frame board
+    # recording; 17 with 1e-12, to a lower cost: docs/decisions/planar_gauge.md)
     x0 = np.zeros(b.k_t * b.n_t + 6 * b.n_f)
-    opts = dict(jac_sparsity=b.sparsity(), method="trf", x_scale="jac", max_nfev=max_nfev)
+    opts = dict(jac_sparsity=b.sparsity(), method="trf", x_scale="jac", max_nfev=max_nfev,
+                tr_options={"atol": 1e-12, "btol": 1e-12})
     sol = least_squares(b.residuals, x0, **opts)
     nfev = sol.nfev
     sol = least_squares(b.residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
