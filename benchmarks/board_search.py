@@ -14,7 +14,10 @@ one run:
 - rig-region+discover: the default (plus the budgeted discovery search);
 - process: ``process_video`` itself (default detector, no masks, 640x480 PNG output), tags read
   from scene_quality.json; its frames/s against decode-only frames/s measured just before and
-  after it (the machine is shared).
+  after it (the machine is shared), and the CPU-time ratio (decode-only CPU ms/frame over
+  process's, all threads: the wall ratio on a machine whose cores are busy). On the 4K cube
+  also with the old region ("process, old region"), and the reference there is gt.json's
+  visible tags of >= 20 px instead of a full-frame search.
 
 For each: the share of the (frame, tag) pairs found by the full search that the tracker used
 (``tags_used``), the detection thread's CPU ms/frame, and for process the frames/s.
@@ -84,16 +87,28 @@ def loop(video: Path, cam, rig, **config) -> tuple[dict[int, set[int]], float]:
     return {e.frame: set(e.tags_used) for e in ests}, 1e3 * cpu / max(1, len(ests))
 
 
-def process(rec: Path, cam, rig) -> tuple[dict[int, set[int]], float, float]:
+def process(rec: Path, cam, rig, **detector) -> tuple[dict[int, set[int]], float, float, float]:
+    """process_video (no masks): (tags per frame, detection CPU ms/frame, frames/s, process CPU
+    ms/frame of all threads)."""
     from mocap_gt.marker.options import ProcessOptions
     from mocap_gt.marker.pipeline import process_video
+    from mocap_gt.tags.detect import DetectorConfig
 
     with tempfile.TemporaryDirectory() as tmp:
         res = process_video(rec / "video.mp4", Path(tmp) / "scene", cam, rig,
-                            ProcessOptions(masks=False))
+                            ProcessOptions(masks=False, detector=DetectorConfig(**detector)))
         q = json.loads((Path(tmp) / "scene" / "scene_quality.json").read_text())
+    cpu = 1e3 * sum(res.timing["cpu_s"].values()) / max(1, res.frames)
     return ({int(k): set(v["tags"]) for k, v in q.items()}, res.timing["cpu_ms_per_frame"]["detect"],
-            res.fps)
+            res.fps, cpu)
+
+
+def gt_reference(rec: Path, min_px: float) -> dict[int, set[int]]:
+    """Tags visible in gt.json with a pixel size >= min_px, per frame (a synthetic recording's
+    reference without a full-frame search)."""
+    gt = json.loads((rec / "gt.json").read_text())
+    return {int(f["index"]): {int(k) for k, v in f["visible_tags"].items() if v >= min_px}
+            for f in gt["frames"]}
 
 
 def decode_fps(video: Path) -> tuple[float, float]:
@@ -125,24 +140,35 @@ def main(argv=None) -> int:
         cam, rig = read_camchain(rec / "camchain.yaml"), load_rig(rec / "rig.yaml")
         with VideoReader(rec / "video.mp4") as vr:
             cam = cam.scaled((vr.info.width, vr.info.height))
-        ref = full_search(rec / "video.mp4", rig)
+        cube = rec == args.cube4k
+        # the 4K cube: gt.json's visible tags of >= 20 px as the reference (a quad_decimate 1
+        # search of 4K frames takes seconds each)
+        ref = gt_reference(rec, 20.0) if cube else full_search(rec / "video.mp4", rig)
         row = {}
-        print(f"\n{rec.name}: full-frame search finds {share(ref, ref)[1]} rig tags in {len(ref)} frames")
+        what = "gt.json lists >= 20 px" if cube else "full-frame search finds"
+        print(f"\n{rec.name}: {what} {share(ref, ref)[1]} rig tags in {len(ref)} frames")
         print(f"{'variant':>22} {'used':>6} {'share':>7} {'detect CPU ms/frame':>20}")
         for name, cfg in VARIANTS.items():
+            if cube and name == "rig-region":
+                continue
             used, ms = loop(rec / "video.mp4", cam, rig, **cfg)
             k, n = share(used, ref)
             row[name] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms}
             print(f"{name:>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}")
-        dec0 = decode_fps(rec / "video.mp4")
-        used, ms, fps = process(rec, cam, rig)
-        dec1 = decode_fps(rec / "video.mp4")
-        dec = 0.5 * (dec0[0] + dec1[0])
-        k, n = share(used, ref)
-        row["process"] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms, "fps": fps,
-                          "decode_only_fps": [dec0[0], dec1[0]], "ratio_to_decode": fps / dec}
-        print(f"{'process':>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}   ({fps:.1f} frames/s; decode "
-              f"only {dec0[0]:.1f} before, {dec1[0]:.1f} after: ratio {fps / dec:.2f})")
+        for name, cfg in (("process, old region", VARIANTS["last-tags"]), ("process", {})):
+            if not cube and name != "process":
+                continue
+            dec0 = decode_fps(rec / "video.mp4")
+            used, ms, fps, cpu = process(rec, cam, rig, **cfg)
+            dec1 = decode_fps(rec / "video.mp4")
+            dec, dec_cpu = 0.5 * (dec0[0] + dec1[0]), 0.5 * (dec0[1] + dec1[1])
+            k, n = share(used, ref)
+            row[name] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms, "fps": fps,
+                         "decode_only_fps": [dec0[0], dec1[0]], "ratio_to_decode": fps / dec,
+                         "process_cpu_ms": cpu, "decode_cpu_ms": dec_cpu, "cpu_ratio": dec_cpu / cpu}
+            print(f"{name:>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}   ({fps:.1f} frames/s; decode "
+                  f"only {dec0[0]:.1f} before, {dec1[0]:.1f} after: ratio {fps / dec:.2f}; CPU "
+                  f"{cpu:.0f} ms/frame against decoding's {dec_cpu:.0f}: ratio {dec_cpu / cpu:.2f})")
         out[rec.name] = row
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))

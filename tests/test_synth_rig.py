@@ -123,3 +123,31 @@ def test_bad_files_and_out_paths_are_one_line_errors(tmp_path, capsys):
         assert rc == 2, args
         assert len(err) == 1 and msg in err[0] and "Traceback" not in err[0], (args, err)
     assert png.read_bytes()[:4] == b"\x89PNG" and not (tmp_path / "x" / "video.mp4").exists()
+
+
+def test_flat_board_rig_is_rendered_from_in_front_with_hand_jerks(tmp_path):
+    """A rig whose tags share one plane is drawn as a sheet and filmed from in front; the jerks
+    move the camera by their speed per frame and the hand stays there."""
+    from mocap_gt.core.camera import pinhole_camera
+    from mocap_gt.marker.rig import Rig, board_tags, save_rig
+    from mocap_gt.synth.rig import with_jerks
+    from mocap_gt.tags.detect import TagDetector
+
+    rig = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
+    save_rig(rig, tmp_path / "board.yaml")
+    cam = pinhole_camera(600.0, 600.0, 319.5, 239.5, (640, 480))
+    r = render_rig_recording(tmp_path / "rec", rig=tmp_path / "board.yaml", camera=cam, frames=4,
+                             distance=(0.9, 1.0), seed=2, progress=False)
+    gt = load_json(r.gt)
+    det = TagDetector(cam, load_rig(r.rig), roi=False)
+    with VideoReader(r.video) as vr:
+        for fr, g in zip(vr.frames(gray=True), gt["frames"]):
+            T = np.array(g["T_cam_cube"]).reshape(4, 4)
+            assert T[2, 2] < -0.5          # the board faces the camera
+            found = {d.tag_id for d in det.detect(fr.image)}
+            assert len(g["visible_tags"]) >= 6 and found >= {int(k) for k in g["visible_tags"]}
+    still = lambda t: np.eye(4)
+    jerked = with_jerks(still, [(1.0, 0.04, 3)], seed=0, fps=30.0)
+    steps = [np.linalg.norm(jerked(1.0 + (k + 1) / 30)[:3, 3] - jerked(1.0 + k / 30)[:3, 3]) for k in range(5)]
+    np.testing.assert_allclose(steps[:3], 0.04, rtol=1e-9)
+    assert steps[3] == steps[4] == 0.0

@@ -77,7 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "mesh drawn) along a smooth hand-held trajectory. Writes "
                                    "video.mp4, camchain.yaml (true camera), rig.yaml (the NOMINAL "
                                    "rig) and gt.json (per frame T_cam_object, T_cam_cube [m], "
-                                   "visible tags with their pixel size).")
+                                   "visible tags with their pixel size). A rig whose tags all lie on "
+                                   "one plane (a flat printed board) is drawn as a white sheet "
+                                   "and filmed hand-held from in front instead.")
     _common(r, 300)
     r.add_argument("--rig", default=None,
                    help="rig YAML (default: rigs/toybot_cube.yaml, the built-in toybot robot)")
