@@ -9,7 +9,7 @@
   because the package's __init__ pulls in gpxpy/geopandas for its GPS plots) on the telemetry
   track demuxed by PyAV. ``pygpmf-oz`` (PyPI 0.3.2) is a fork with the same parser.
 
-  python scripts/gpmf_parsers.py --gpmf-target /tmp/gpmf_pkg
+  python studies/gpmf_parsers.py --gpmf-target /tmp/gpmf_pkg
 """
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def main(argv=None) -> int:
         parse = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(parse)
     print("| clip | reader | ms (median of 5) | read-out [ms] | lens / FOV [deg] | EIS | SHUT frame 0 [ms] (n) | "
-          "ISO (n) | IORI max [deg] / CORI w0 | GYRO rate [Hz] / start [s] |")
+          "ISO frame 0 (n) | IORI max [deg] / CORI w0 | GYRO rate [Hz] / start [s] |")
     print("|---|---|---:|---|---|---|---|---|---|---|")
     for name in ("karma.mp4", "max-heromode.mp4"):
         path = a.data / name
