@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cube4k", type=Path, default=None, help="also a `mocap-gt synth rig` 4K folder")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    recs = [board_recording(args.cache, int(s), args.frames) for s in args.seeds.split(",")]
+    recs = [board_recording(args.cache, int(s), args.frames) for s in args.seeds.split(",") if s]
     if args.cube4k:
         recs.append(args.cube4k)
     out = {}

@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     ap.add_argument("--inject", type=int, default=8, help="outliers injected per recording (default 8)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
-    recs = [board_recording(args.cache, int(s), args.frames) for s in args.seeds.split(",")]
+    recs = [board_recording(args.cache, int(s), args.frames) for s in args.seeds.split(",") if s]
     if args.cube4k:
         recs.append(args.cube4k)
     out = {}
