@@ -62,11 +62,12 @@ def board_recording(cache: Path, seed: int, frames: int) -> Path:
     return out
 
 
-def full_search(video: Path, rig) -> dict[int, set[int]]:
+def full_search(video: Path, rig, stride: int = 1) -> dict[int, set[int]]:
+    """Rig tags plain pupil-apriltags finds on every stride-th whole frame."""
     det = pupil_detector(families="tag36h11", quad_decimate=1.0, refine_edges=1)
     out = {}
     with VideoReader(video) as vr:
-        for fr in vr.frames(gray=True):
+        for fr in vr.frames(gray=True, stride=stride):
             out[fr.index] = {int(d.tag_id) for d in det.detect(fr.image)
                              if d.tag_id in rig.ids and d.hamming == 0}
     return out
@@ -130,6 +131,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="1,2", help="board recording seeds (default 1,2)")
     ap.add_argument("--frames", type=int, default=150, help="frames per board recording (default 150)")
     ap.add_argument("--cube4k", type=Path, default=None, help="also a `mocap-gt synth rig` 4K folder")
+    ap.add_argument("--cube-ref-stride", type=int, default=10,
+                    help="full-frame reference search on every N-th 4K cube frame (default 10)")
+    ap.add_argument("--repeat", type=int, default=2, help="process runs per variant on the 4K cube (default 2)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     recs = [board_recording(args.cache, int(s), args.frames) for s in args.seeds.split(",") if s]
@@ -141,21 +145,31 @@ def main(argv=None) -> int:
         with VideoReader(rec / "video.mp4") as vr:
             cam = cam.scaled((vr.info.width, vr.info.height))
         cube = rec == args.cube4k
-        # the 4K cube: gt.json's visible tags of >= 20 px as the reference (a quad_decimate 1
-        # search of 4K frames takes seconds each)
-        ref = gt_reference(rec, 20.0) if cube else full_search(rec / "video.mp4", rig)
+        # the 4K cube: the full-frame search on every --cube-ref-stride-th frame only (seconds
+        # per 4K frame at quad_decimate 1), and gt.json's visible tags of >= 20 px
+        ref = full_search(rec / "video.mp4", rig, args.cube_ref_stride if cube else 1)
+        refs = {"full-frame search": ref}
+        if cube:
+            refs["gt.json visible >= 20 px"] = gt_reference(rec, 20.0)
         row = {}
-        what = "gt.json lists >= 20 px" if cube else "full-frame search finds"
-        print(f"\n{rec.name}: {what} {share(ref, ref)[1]} rig tags in {len(ref)} frames")
+        for what, r in refs.items():
+            print(f"\n{rec.name}: {what}: {share(r, r)[1]} rig tags in {len(r)} frames")
         print(f"{'variant':>22} {'used':>6} {'share':>7} {'detect CPU ms/frame':>20}")
         for name, cfg in VARIANTS.items():
             if cube and name == "rig-region":
                 continue
             used, ms = loop(rec / "video.mp4", cam, rig, **cfg)
             k, n = share(used, ref)
+            name = name if name not in row else name + " (again)"
             row[name] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms}
-            print(f"{name:>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}")
-        for name, cfg in (("process, old region", VARIANTS["last-tags"]), ("process", {})):
+            extra = ""
+            if cube:
+                kg, ng = share(used, refs["gt.json visible >= 20 px"])
+                row[name]["gt_share"] = kg / max(ng, 1)
+                extra = f"   (of gt.json's visible: {kg}/{ng} = {kg / max(ng, 1):.1%})"
+            print(f"{name:>22} {k:>6} {k / max(n, 1):>7.1%} {ms:>20.1f}{extra}")
+        runs = [("process, old region", VARIANTS["last-tags"]), ("process", {})] * (args.repeat if cube else 1)
+        for name, cfg in runs:
             if not cube and name != "process":
                 continue
             dec0 = decode_fps(rec / "video.mp4")
@@ -163,6 +177,7 @@ def main(argv=None) -> int:
             dec1 = decode_fps(rec / "video.mp4")
             dec, dec_cpu = 0.5 * (dec0[0] + dec1[0]), 0.5 * (dec0[1] + dec1[1])
             k, n = share(used, ref)
+            name = name if name not in row else name + " (again)"
             row[name] = {"used": k, "found_full": n, "share": k / max(n, 1), "detect_cpu_ms": ms, "fps": fps,
                          "decode_only_fps": [dec0[0], dec1[0]], "ratio_to_decode": fps / dec,
                          "process_cpu_ms": cpu, "decode_cpu_ms": dec_cpu, "cpu_ratio": dec_cpu / cpu}
