@@ -154,10 +154,8 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2, q_scale=
     R_bar (n, 3, 3) nominal rotations, use (n,) bool: measurements taken (the others are only
     predicted through); q_scale (n, 2): factor on the process noise of the step into frame k,
     [rotation block, position block] (None: 1). Returns (R_s (n, 3, 3), p_s (n, 3), P_s (n, 12, 12),
-    d2 (n,), m (n, 2)) with d2 the leave-one-out squared Mahalanobis distance of each measurement
-    (see below) and m the squared Mahalanobis size of each step's smoothed process noise (step
-    into frame k; m[0] = 0), standardised under the (scaled) model, [rotation block (6 dof),
-    position block (6 dof)]."""
+    d2 (n,)) with d2 the leave-one-out squared Mahalanobis distance of each measurement (see
+    below)."""
     n = len(times)
     H = np.zeros((6, 12))
     H[:3, 0:3] = np.eye(3)
@@ -181,7 +179,6 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2, q_scale=
     x[0:3] = z_all[first, :3]
     x[6:9] = z_all[first, 3:]
     P = np.diag([p0_scale] * 3 + [10.0] * 3 + [p0_scale] * 3 + [4.0] * 3)
-    Qs = np.zeros((n, 12, 12))
     for k in range(n):
         if k > 0:
             dt = max(times[k] - times[k - 1], 1e-6)
@@ -199,7 +196,6 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2, q_scale=
                 Q = Q.copy()
                 Q[0:6, 0:6] *= q_scale[k, 0]
                 Q[6:12, 6:12] *= q_scale[k, 1]
-            Qs[k] = Q
             x = F @ x
             x[0:3] += u_rot[k]      # the nominal rotation's step (input on dphi only)
             P = F @ P @ F.T + Q
@@ -232,40 +228,21 @@ def _rts(times, Rm, pm, covs, R_bar, q_acc, q_alpha, use, p0_scale=1e2, q_scale=
     w, V = np.linalg.eigh(0.5 * (A + np.transpose(A, (0, 2, 1))))
     w = np.maximum(w, 1e-6 * np.maximum(w.max(axis=1), 1e-300)[:, None])
     d2 = ((np.einsum("nji,nj->ni", V, r) ** 2) / w).sum(axis=1)
-    # each step's process noise as the smoothed track implies it, w_k = x_k - F x_{k-1} - u_k,
-    # standardised like d2: E[w|all] has covariance Q - Cov(w|all) under the model, with
-    # Cov(w|all) from P_s and the lag-one smoothed cross covariance Cov(x_{k-1}, x_k) = C P_s,k
-    # (the "auxiliary residuals" of a state-space model: a measurement outlier shows in d2, a
-    # change of motion in m)
-    m = np.zeros((n, 2))
-    if n > 1:
-        w = xs[1:] - np.einsum("nij,nj->ni", Fs[1:], xs[:-1])
-        w[:, 0:3] -= u_rot[1:]
-        F1 = Fs[1:]
-        X = np.einsum("nij,njk->nik", Cs, Ps[1:])              # Cov(x_{k-1}, x_k | all)
-        FX = np.einsum("nij,njk->nik", F1, X)
-        Vw = Ps[1:] + F1 @ Ps[:-1] @ np.transpose(F1, (0, 2, 1)) - FX - np.transpose(FX, (0, 2, 1))
-        for b, sl in enumerate((slice(0, 6), slice(6, 12))):
-            B = Qs[1:, sl, sl] - Vw[:, sl, sl]
-            wv, V = np.linalg.eigh(0.5 * (B + np.transpose(B, (0, 2, 1))))
-            wv = np.maximum(wv, 1e-6 * np.maximum(wv.max(axis=1), 1e-300)[:, None])
-            m[1:, b] = ((np.einsum("nji,nj->ni", V, w[:, sl]) ** 2) / wv).sum(axis=1)
     R_s = geo.so3_exp(xs[:, 0:3]) @ R_bar
-    return R_s, xs[:, 6:9].copy(), Ps, d2, m
+    return R_s, xs[:, 6:9].copy(), Ps, d2
 
 
 def _reject(times, Rm, pm, covs, c, q_scale):
     """Fixed-interval outlier rejection: smooth, drop measurements far from the track smoothed
     without them (leave-one-out Mahalanobis > gate_chi2), smooth again (relinearising the
-    rotation each time) until the set is stable. Returns (use (n,) bool, R_bar (n, 3, 3), m (n, 2)
-    process-noise sizes of the last pass, see ``_rts``)."""
+    rotation each time) until the set is stable. Returns (use (n,) bool, R_bar (n, 3, 3))."""
     use = np.ones(len(times), bool)
     R_bar = Rm.copy()
     # the outlier test uses q_alpha about all axes: a stiffer model across the line of
     # sight would reject good frames where the pose changes faster (e.g. when the visible
     # tag set changes on a rig with placement errors); q_tilt only shapes the final pass
     for it in range(max(1, c.iterations) + 3):
-        R_s, _p, _P, d2, m = _rts(times, Rm, pm, covs, R_bar, c.q_acc, c.q_alpha, use, q_scale=q_scale)
+        R_s, _p, _P, d2 = _rts(times, Rm, pm, covs, R_bar, c.q_acc, c.q_alpha, use, q_scale=q_scale)
         R_bar = R_s
         new_use = d2 <= c.gate_chi2
         if not new_use.any():
@@ -273,7 +250,7 @@ def _reject(times, Rm, pm, covs, c, q_scale):
         if it + 1 >= c.iterations and np.array_equal(new_use, use):
             break
         use = new_use
-    return use, R_bar, m
+    return use, R_bar
 
 
 def _robust_pass(times, Rm, pm, covs, c, eligible):
@@ -283,7 +260,7 @@ def _robust_pass(times, Rm, pm, covs, c, eligible):
     [rotation, position])."""
     n = len(times)
     q_scale = np.ones((n, 2))
-    use, R_bar, _m = _reject(times, Rm, pm, covs, c, q_scale)
+    use, R_bar = _reject(times, Rm, pm, covs, c, q_scale)
     for _ in range(c.maneuver_rounds):
         cand = ~use & eligible & (q_scale[:, 0] < c.maneuver_q_scale)
         if not cand.any():
@@ -295,7 +272,7 @@ def _robust_pass(times, Rm, pm, covs, c, eligible):
         for k in np.flatnonzero(cand):
             new[max(k, 1):min(k + 2, n)] = c.maneuver_q_scale
         q_scale = new
-        use, R_bar, _m = _reject(times, Rm, pm, covs, c, q_scale)
+        use, R_bar = _reject(times, Rm, pm, covs, c, q_scale)
     return use, R_bar, q_scale
 
 
@@ -372,8 +349,7 @@ def smooth_track(estimates: list[PoseEstimate], config: SmootherConfig | None = 
         eligible = ok & (rms <= limit)
         use, R_bar, q_scale = _robust_pass(times, Rm, pm, covs, c, eligible)
         for _ in range(max(1, iterations)):   # the final passes (line-of-sight model)
-            R_s, p_s, P_s, _d2, _m = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use,
-                                          q_scale=q_scale)
+            R_s, p_s, P_s, _d2 = _rts(times, Rm, pm, covs, R_bar, q_acc, q_rot, use, q_scale=q_scale)
             R_bar = R_s
         if q_tilt is not None:
             # back to the camera frame: R = A R', dtheta = A dtheta' (rows and columns of the
