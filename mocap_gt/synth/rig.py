@@ -1,22 +1,29 @@
-"""Synthetic rig recordings: the tag cube on its mount on the object, filmed by a hand-held
-camera walking around it.
+"""Synthetic rig recordings: the tag cube on its mount on the object, filmed by a camera
+circling the standing object (motion "orbit"), on a tripod before the walking robot
+("tripod") or hand-held by a person following it ("handheld"; :func:`rig_motion`).
 
 Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true camera),
 ``rig.yaml`` (the NOMINAL rig, what the user believes), ``gt.json`` (written and read by
 ``synth.truth``)::
 
     {"camera": "camchain.yaml", "rig": "rig.yaml", "fps": 30.0, "resolution": [w, h],
-     "pixel_size": "<definition>",
+     "pixel_size": "<definition>", "time_reference": "<definition>",
      "tag_placement_errors": {"<id>": {"T_true_nominal": [16 floats]}},
+     "motion": ..., "readout_s": ..., "exposure": ..., "sensor": {...}, "codec": {...},
+     "speeds": {"camera": {...}, "cube_in_camera": {...}},
      "frames": [{"index": 0, "time_s": 0.0, "T_cam_object": [16], "T_cam_cube": [16],
-                 "visible_tags": {"<id>": pixel_size_px}}]}
+                 "visible_tags": {"<id>": pixel_size_px}, "exposure_s": ..., "readout_s": ...,
+                 "time_mid_s": ..., "T_cam_object_mid": [16], "T_cam_cube_mid": [16]}]}
 
-Poses are row-major 4x4 [m] at the frame time (the middle of the exposure). The world is the
-object frame (the object stands still, z up); the camera moves. Tags are rendered at their
-TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal); ``rig.yaml`` holds
-the nominal ones. A tag is "visible" when it faces the camera, all four corners project into
-the image and at least 90 % of its pixel centres show the tag (not occluded); its pixel size
-is the square root of the area [px^2] of the quadrilateral of its four projected corners.
+Poses are row-major 4x4 [m] at ``time_s``, the frame's start (row 0's mid-exposure; with a
+global shutter the middle of the whole frame's exposure), ``*_mid`` at the middle row's time
+(docs/conventions.md, "Time of a frame"). Orbit: the world is the object frame (the object
+stands still, z up); tripod / handheld: the world is the ground (z up) and the object walks.
+Tags are rendered at their TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal);
+``rig.yaml`` holds the nominal ones. A tag is "visible" when it faces the camera, all four
+corners project into the image and at least 90 % of its pixel centres show the tag (not
+occluded); its pixel size is the square root of the area [px^2] of the quadrilateral of its
+four projected corners.
 """
 from __future__ import annotations
 
@@ -37,9 +44,18 @@ from ..marker.rigcal import is_planar
 from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter,
-                         tripod_camera, walking_robot)
+from .frames import FrameSynth, SensorConfig
+from .render import Mesh, Patch
+from .textures import UniformTexture, tag_texture
+from .trajectory import (
+    HandheldSettings,
+    SmoothNoise,
+    WalkSettings,
+    handheld_camera,
+    jitter,
+    tripod_camera,
+    walking_robot,
+)
 from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -275,6 +291,53 @@ def _quad_area(uv: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+def _scene_items(nominal: Rig, true_tags, draw_object: bool, planar: bool = False):
+    """(cube faces [(Patch, T_cube_face)] -- a flat board's sheet when ``planar`` --, tags
+    [(Patch, T_cube_tag)], meshes [Mesh] in the object frame, height [m] of the object origin
+    above the ground (its mesh's lowest point))."""
+    if planar:
+        items, edge = _board_items(nominal), 0.0
+    else:
+        edge = _cube_edge(nominal)
+        items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
+                 for n, T in _cube_faces(edge)]
+    # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
+    # little in and out of the face plane), and are depth-tested against the meshes
+    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge or 0.01),
+                  t.T_cube_tag) for t in true_tags]
+    meshes = []
+    ground_z = 0.0
+    if draw_object and nominal.object is not None:
+        om = load_rig_model(nominal)
+        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
+        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
+    shaft = _shaft_mesh(nominal)
+    if shaft is not None:
+        meshes.append(shaft)
+    return items, tag_items, meshes, ground_z
+
+
+def _checked_inputs(rig, distance, placement_error):
+    """(nominal Rig, (min, max) distance [m], (mm, deg) glue error) after checking them
+    (InputError naming the value); rig None: the default rig."""
+    d0, d1 = (float(v) for v in distance)
+    if not 0.2 <= d0 <= d1:
+        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
+    mm, deg = (float(v) for v in placement_error)
+    if mm < 0 or deg < 0 or deg > 10:
+        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
+    if rig is None:
+        rig = default_rig_path()
+        if not rig.exists():
+            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
+                             "source tree?): pass a rig file", file=rig)
+    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
+    if nominal.tag_family != "tag36h11":
+        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
+                         file=nominal.path, key="tag_family")
+    return nominal, (d0, d1), (mm, deg)
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -301,21 +364,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     camera path (:func:`with_jerks`).
     """
     _check_frames_fps(frames, fps)
-    d0, d1 = (float(v) for v in distance)
-    if not 0.2 <= d0 <= d1:
-        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
-    mm, deg = (float(v) for v in placement_error)
-    if mm < 0 or deg < 0 or deg > 10:
-        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
-    if rig is None:
-        rig = default_rig_path()
-        if not rig.exists():
-            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
-                             "source tree?): pass a rig file", file=rig)
-    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
-    if nominal.tag_family != "tag36h11":
-        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
-                         file=nominal.path, key="tag_family")
+    nominal, (d0, d1), (mm, deg) = _checked_inputs(rig, distance, placement_error)
     cam = _resolve_camera(model, resolution, camera)
     sen = sensor or SensorConfig()
     codec = codec or CodecConfig(crf=crf, preset=preset, legacy=True)
@@ -327,26 +376,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
     planar = len(nominal.tags) >= 2 and is_planar(nominal.tags)
-    if planar:
-        items = _board_items(nominal)
-        edge = 0.0
-    else:
-        edge = _cube_edge(nominal)
-        items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
-                 for n, T in _cube_faces(edge)]
-    # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
-    # little in and out of the face plane), and are depth-tested against the meshes
-    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge or 0.01),
-                  t.T_cube_tag) for t in true_tags]
-    meshes = []
-    ground_z = 0.0
-    if draw_object and nominal.object is not None:
-        om = load_rig_model(nominal)
-        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
-        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
-    shaft = _shaft_mesh(nominal)
-    if shaft is not None:
-        meshes.append(shaft)
+    items, tag_items, meshes, ground_z = _scene_items(nominal, true_tags, draw_object, planar)
 
     duration = frames / fps
     if planar and motion == "orbit":   # a board is filmed from in front, not walked around
