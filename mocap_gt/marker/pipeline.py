@@ -153,7 +153,8 @@ def _frame_loop(run: _Run, wr: _Writers, on_frames) -> tuple[list, dict, dict]:
         del frame, item
         for detector, tracker, est in zip(run.detectors, run.trackers, estimates):
             c0 = tt()
-            dets = detector.detect(gray)
+            # the tracker's predicted pose: the detector searches wherever the rig can be
+            dets = detector.detect(gray, T_cam_cube_pred=tracker.predict(t))
             c1 = tt()
             est.append(tracker.update(idx, t, dets))
             cpu["detect"] += c1 - c0
