@@ -31,7 +31,7 @@ from mocap_gt.io.kalibr import read_camchain
 from mocap_gt.io.video import VideoReader
 from mocap_gt.marker.fusion import PoseTracker
 from mocap_gt.marker.passes import resolve_backward
-from mocap_gt.marker.rig import Rig, board_tags, load_rig, save_rig
+from mocap_gt.marker.rig import Rig, board_tags, save_rig
 from mocap_gt.marker.rigcal import calibrate_rig, detect_in_videos
 from mocap_gt.tags.detect import TagDetector
 

@@ -338,6 +338,19 @@ def _checked_inputs(rig, distance, placement_error):
     return nominal, (d0, d1), (mm, deg)
 
 
+def _paths(nominal, cam, planar, motion, duration, distance, seed, speed, ground_z, fps, jerks):
+    """(t -> T_world_cam, t -> T_world_object) of a recording: a flat board is filmed from in
+    front (``board_trajectory``), anything else moves as ``rig_motion``; jerks: hand jerks
+    added to the camera path (``with_jerks``)."""
+    if planar and motion == "orbit":   # a board is filmed from in front, not walked around
+        cam_path, obj_path = board_trajectory(nominal, cam, duration, distance, seed), (lambda t: np.eye(4))
+    else:
+        cam_path, obj_path = rig_motion(motion, nominal, cam, duration, distance, seed, speed, ground_z, fps)
+    if jerks:
+        cam_path = with_jerks(cam_path, jerks, seed, fps)
+    return cam_path, obj_path
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -378,13 +391,8 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     planar = len(nominal.tags) >= 2 and is_planar(nominal.tags)
     items, tag_items, meshes, ground_z = _scene_items(nominal, true_tags, draw_object, planar)
 
-    duration = frames / fps
-    if planar and motion == "orbit":   # a board is filmed from in front, not walked around
-        cam_path, obj_path = board_trajectory(nominal, cam, duration, (d0, d1), seed), (lambda t: np.eye(4))
-    else:
-        cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z, fps)
-    if jerks:
-        cam_path = with_jerks(cam_path, jerks, seed, fps)
+    cam_path, obj_path = _paths(nominal, cam, planar, motion, frames / fps, (d0, d1), seed, speed,
+                                ground_z, fps, jerks)
     T_oc = nominal.T_object_cube
     synth = FrameSynth(cam, seed, sen, samples=samples)
 
