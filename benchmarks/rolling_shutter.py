@@ -12,7 +12,8 @@ on the rolling-shutter recording twice: ignoring the rolling shutter (`--readout
 modelling it (`--readout-ms R`). Prints per distance band (mocap_gt.synth.truth.BANDS) the
 share labelled and the median translation [mm] / rotation [deg] errors against the truth at
 the label's time (mid read-out, gt.json `T_cam_object_mid`; for the twin the frame's pose),
-and the ratio of each median to the twin's. Acceptance (issue 15): the modelled run within
+and the ratio of each median to the twin's (for the modelled run with a bootstrap 90 % interval:
+a band of 60 frames leaves the ratio uncertain by about +-30 %). Acceptance (issue 15): the modelled run within
 1.2x of the twin in every band.
 """
 from __future__ import annotations
@@ -71,6 +72,13 @@ def _stats(poses, truth):
     return {b.name: b for b in band_stats(frame_errors(poses, truth), BANDS)}
 
 
+def _ratio_ci(a, b, n=2000, seed=0) -> tuple[float, float]:
+    """Bootstrap 90 % interval of median(a) / median(b) (frames resampled independently)."""
+    rng = np.random.default_rng(seed)
+    r = [np.median(rng.choice(a, len(a))) / np.median(rng.choice(b, len(b))) for _ in range(n)]
+    return float(np.percentile(r, 5)), float(np.percentile(r, 95))
+
+
 def _fmt(v, ref=None, digits=2):
     if v is None:
         return "-"
@@ -115,6 +123,8 @@ def main() -> int:
                       f"{_fmt(b.r_median_deg, tb.r_median_deg, 3):>16s}")
                 if name.startswith("rolling, modelled") and band != "all" and b.t_median_mm and tb.t_median_mm:
                     worst = max(worst, b.t_median_mm / tb.t_median_mm)
+                    lo, hi = _ratio_ci(b.t_mm, tb.t_mm)
+                    print(f"{'':34s} {'':7s} translation ratio, bootstrap 90 %: [{lo:.2f}, {hi:.2f}]")
     print(f"\nworst band ratio of the modelled run to the twin (translation median): {worst:.2f}x "
           f"(goal <= 1.2x: {'met' if worst <= 1.2 else 'NOT met'})")
     return 0
