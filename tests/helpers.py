@@ -196,3 +196,17 @@ def make_scene(root, rig, ext="png", unlabelled=(3,), n=5):
 def detect(img):
     det = pupil_detector(families="tag36h11")
     return det.detect(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+
+
+def make_two_object_scene(root, rig, n=4):
+    """Scene DATASET/test/000001 like make_scene, labelling obj_id 1 and a second object (obj_id
+    2) in every frame, frame 0 only the second (its entry first)."""
+    rng = np.random.default_rng(7)
+    w = bop.SceneWriter(root / "test" / "000001", SCENE_K)
+    ps = poses()
+    for i in range(n):
+        w.write_image(i, render_scene(rig, ps[i], rng))
+        second = bop.ObjectLabel(2, make_T(np.eye(3), [0.3, 0.0, 1.5 + 0.1 * i]))
+        w.add_objects(i, [second] if i == 0 else [bop.ObjectLabel(1, ps[i]), second], {"tags": [0, 4]})
+    w.finish({"path": "x.mp4"})
+    return root / "test" / "000001"

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from helpers import SCENE_H as H, SCENE_K as K, SCENE_W as W, detect, make_scene, poses, render_scene, write_rig
+from helpers import SCENE_H as H, SCENE_K as K, SCENE_W as W, detect, make_scene, make_two_object_scene, poses, render_scene, write_rig
 from mocap_gt.tools import blur
 from mocap_gt.io import bop
 from mocap_gt.cli import main
@@ -216,3 +216,13 @@ def test_cli_malformed_scene_gt_and_output_mode(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "scene_gt.json" in err[0] and "0.cam_t_m2c" in err[0]
     assert not (tmp_path / "o2" / "test" / "000001").exists()
+
+
+@pytest.mark.e2e
+def test_cli_two_object_scene_refused(tmp_path, capsys):
+    """blur takes one rig: a second object's marker would stay visible, so such a scene is refused."""
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd = make_two_object_scene(tmp_path / "ds", rig)
+    assert main(["blur", str(sd), "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and not (tmp_path / "o" / "test").exists()

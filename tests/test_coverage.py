@@ -8,6 +8,7 @@ import pytest
 
 from mocap_gt.io import bop
 from mocap_gt.tools import coverage
+from helpers import make_two_object_scene, write_rig
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import invert, make_T
 
@@ -96,3 +97,11 @@ def test_cli_malformed_scene_camera_is_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "scene_camera.json" in err[0] and f"{first}.cam_K" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_two_object_dataset_refused(tmp_path, capsys):
+    rig = write_rig(tmp_path / "rig.yaml")
+    make_two_object_scene(tmp_path / "ds", rig)
+    assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / "cov")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err

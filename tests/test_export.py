@@ -235,3 +235,75 @@ def test_targets_not_in_the_dataset_and_output_mode(tmp_path, capsys):
     assert not (tmp_path / "c").exists()
     assert main(["export", str(ds), "--format", "coco", "--out", str(tmp_path / "c")]) == 0
     assert stat.S_IMODE((tmp_path / "c").stat().st_mode) == 0o755
+
+
+def make_two_object_dataset(root):
+    """Scene 1, frames 0-3, two boxes: frame 0 labels only obj 2 (its entry k = 0), frames 1-3
+    both (obj 1 at k = 0, obj 2 at k = 1). Returns {(obj_id, im_id): (T, mask)}."""
+    (root / "models").mkdir(parents=True)
+    for o in (1, 2):
+        trimesh.creation.box(extents=[100.0] * 3).export(root / "models" / f"obj_{o:06d}.ply")
+    bop.save_json(root / "models" / "models_info.json", {o: {"diameter": 100.0 * np.sqrt(3)} for o in (1, 2)})
+    rng = np.random.default_rng(7)
+    corners = np.array([[x, y, z] for x in (-HALF, HALF) for y in (-HALF, HALF) for z in (-HALF, HALF)])
+    w = bop.SceneWriter(root / "train" / "000001", K)
+    truth = {}
+    for im in range(4):
+        labels = []
+        img = rng.integers(0, 60, (H, W, 3), dtype=np.uint8)
+        for o, x in ((1, -0.12), (2, 0.12)):
+            if o == 1 and im == 0:
+                continue
+            T = make_T(Rotation.from_rotvec(rng.normal(size=3)).as_matrix(), [x, 0.01 * im, 0.7])
+            p = transform_points(T, corners)
+            uv = p[:, :2] / p[:, 2:] * K[0, 0] + K[:2, 2]
+            m = np.zeros((H, W), np.uint8)
+            cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+            img[m > 0] = (40, 180, 220) if o == 1 else (200, 60, 60)
+            labels.append(bop.ObjectLabel(o, T, m > 0, m > 0, bop.mask_info(m > 0, (W, H))))
+            truth[(o, im)] = (T, m > 0)
+        w.write_image(im, img)
+        w.add_objects(im, labels, {})
+    w.finish({})
+    return truth
+
+
+@pytest.mark.e2e
+def test_two_objects_linemod_pvnet_need_obj_id_and_export_its_masks(tmp_path, capsys):
+    ds = tmp_path / "ds"
+    truth = make_two_object_dataset(ds)
+    for fmt in ("linemod", "pvnet"):
+        assert main(["export", str(ds), "--format", fmt, "--out", str(tmp_path / fmt)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "objects 1, 2" in err and "--obj-id" in err and len(err.splitlines()) == 1
+        assert not (tmp_path / fmt).exists()
+    for obj in (1, 2):
+        out = tmp_path / f"lm{obj}"
+        assert main(["export", str(ds), "--format", "linemod", "--out", str(out), "--obj-id", str(obj)]) == 0
+        frames, _, _ = read_linemod(str(out), obj)
+        ims = [m["im_id"] for m in json.loads((out / "export_map.json").read_text())["frames"]]
+        assert ims == ([1, 2, 3] if obj == 1 else [0, 1, 2, 3])
+        for f, im in zip(frames, ims):
+            T, m = truth[(obj, im)]
+            assert np.array_equal(f["mask"][..., 0] > 0, m), (obj, im)   # this object's mask, not entry 0's
+            assert np.allclose(f["t_mm"] / 1000.0, T[:3, 3], atol=1e-9)
+        pv = tmp_path / f"pv{obj}"
+        assert main(["export", str(ds), "--format", "pvnet", "--out", str(pv), "--obj-id", str(obj)]) == 0
+        for n, im in enumerate(ims):
+            m = cv2.imread(str(pv / "mask" / f"{n}.png"), cv2.IMREAD_GRAYSCALE) > 0
+            assert np.array_equal(m, truth[(obj, im)][1])
+            assert np.allclose(np.load(pv / "pose" / f"pose{n}.npy"), truth[(obj, im)][0][:3, :4])
+
+
+@pytest.mark.e2e
+def test_two_objects_coco_annotates_both(tmp_path):
+    ds = tmp_path / "ds"
+    truth = make_two_object_dataset(ds)
+    assert main(["export", str(ds), "--format", "coco", "--out", str(tmp_path / "coco")]) == 0
+    doc = json.loads((tmp_path / "coco" / "train.json").read_text())
+    assert [c["id"] for c in doc["categories"]] == [1, 2]
+    assert len(doc["images"]) == 4 and len(doc["annotations"]) == 7
+    im_of = {i["id"]: i["im_id"] for i in doc["images"]}
+    for a in doc["annotations"]:
+        m = export.rle_decode(a["segmentation"])
+        assert np.array_equal(m, truth[(a["category_id"], im_of[a["image_id"]])][1])

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from mocap_gt.io import bop
 from mocap_gt.tools import laser
+from helpers import make_two_object_scene, write_rig
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import make_T, transform_points
 from mocap_gt.marker.rig import load_rig
@@ -211,3 +212,13 @@ def test_cli_binary_csv(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "laser.png" in err[0] and "not a text (CSV)" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_cli_two_object_scene_refused(tmp_path, capsys):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd = make_two_object_scene(tmp_path / "ds", rig)
+    (tmp_path / "l.csv").write_text("frame,distance_m,target\n1,1.0,cube_center\n")
+    assert main(["verify-laser", str(sd), str(tmp_path / "l.csv"), "--rig", str(tmp_path / "rig.yaml"),
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err

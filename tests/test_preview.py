@@ -8,6 +8,7 @@ import numpy as np
 
 from mocap_gt.core import geometry as geo
 from mocap_gt.io.bop import read_scene
+from helpers import make_two_object_scene, write_rig
 from mocap_gt.cli import main
 from mocap_gt.tools.preview import _EDGES, box_corners, draw_frame
 
@@ -78,3 +79,11 @@ def test_preview_bad_scene(tmp_path, capsys):
     assert main(["preview", str(tmp_path / "nope"), "--out", str(tmp_path / "p.mp4")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "scene folder not found" in err
+
+
+def test_preview_two_object_scene_refused(tmp_path, capsys):
+    rig = write_rig(tmp_path / "rig.yaml")
+    sd = make_two_object_scene(tmp_path / "ds", rig)
+    assert main(["preview", str(sd), "--out", str(tmp_path / "p.mp4")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and not (tmp_path / "p.mp4").exists()

@@ -9,6 +9,7 @@ import pytest
 
 from mocap_gt.io import bop
 from mocap_gt.tools import split
+from helpers import make_two_object_scene, write_rig
 from mocap_gt.cli import main
 from mocap_gt.core.geometry import make_T
 
@@ -111,3 +112,22 @@ def test_cli_bad_margin_writes_no_target_lists(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--margin" in err[0]
     assert not (tmp_path / "lists").exists() and not (tmp_path / "ds_val_blurred").exists()
+
+
+@pytest.mark.e2e
+def test_two_objects_one_target_per_object_and_frame(tmp_path, capsys):
+    """Frame 0 labels only obj 2: still a target; frames 1-3 get one entry per object, both in
+    the same part. --blur-validation (one rig) is refused before any list is written."""
+    rig = write_rig(tmp_path / "rig.yaml")
+    make_two_object_scene(tmp_path / "ds", rig)
+    ds = tmp_path / "ds"
+    assert main(["split", str(ds), "--blur-validation", "--rig", str(tmp_path / "rig.yaml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "several objects" in err
+    assert not (ds / "train_targets.json").exists()
+    assert main(["split", str(ds), "--train-fraction", "0.5"]) == 0
+    tr = json.loads((ds / "train_targets.json").read_text())
+    va = json.loads((ds / "val_targets.json").read_text())
+    assert [(t["im_id"], t["obj_id"]) for t in tr] == [(0, 2), (1, 1), (1, 2)]
+    assert [(t["im_id"], t["obj_id"]) for t in va] == [(2, 1), (2, 2), (3, 1), (3, 2)]
+    assert (ds / "val.txt").read_text().splitlines() == ["test/000001/000002", "test/000001/000003"]

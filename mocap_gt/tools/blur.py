@@ -240,6 +240,7 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     if margin_px < 0:
         raise InputError(f"margin must be >= 0 px, got {margin_px}", key="--margin")
     scene = bop.read_scene(scene_dir)
+    scene.require_one_object("blur (one --rig)")
     ids = scene.im_ids if im_ids is None else sorted(int(i) for i in im_ids)
     missing = [i for i in ids if i not in scene.K]
     if missing:

@@ -68,6 +68,7 @@ def compute(dataset: Path, split: str | None = None) -> Coverage:
     dirs, dist, tags, n, unknown = [], [], {}, 0, 0
     for sd in scenes:
         sc = bop.read_scene(sd)
+        sc.require_one_object("coverage")
         for im in sc.im_ids:
             n += 1
             q = sc.quality.get(im)

@@ -11,7 +11,8 @@
 * ``coco``: COCO instance annotations (boxes, uncompressed RLE masks of mask_visib) referencing the
   dataset's images; ``file_name`` is relative to the dataset folder (``image_root`` in ``info``).
 
-Only labelled frames are exported. Train/test membership comes from BOP target lists
+Only labelled frames are exported. A dataset of several objects: ``coco`` writes every object
+(category_id = obj_id); ``linemod`` and ``pvnet`` hold one object, chosen by ``obj_id``. Train/test membership comes from BOP target lists
 (``DATASET/train_targets.json`` / ``val_targets.json`` by default, see ``mocap-gt split``).
 Output is built in a temporary sibling folder and renamed when complete.
 """
@@ -42,7 +43,7 @@ FORMATS = ("linemod", "pvnet", "coco")
 
 @dataclass(frozen=True)
 class ExportFrame:
-    """One labelled frame. K (3, 3) [px]; T_cam_object (4, 4) [m]; part 'train' | 'test'."""
+    """One labelled object in one frame. K (3, 3) [px]; T_cam_object (4, 4) [m]; part 'train' | 'test'."""
 
     split: str
     scene_id: int
@@ -52,6 +53,7 @@ class ExportFrame:
     K: np.ndarray
     T_cam_object: np.ndarray
     part: str
+    obj_id: int = bop.OBJ_ID
 
 
 def _read_target_keys(path: Path) -> set:
@@ -68,8 +70,10 @@ def _read_target_keys(path: Path) -> set:
 
 
 def collect_frames(dataset: Path, split: str | None = None, train_targets: Path | None = None,
-                   test_targets: Path | None = None) -> list[ExportFrame]:
-    """Labelled frames of the dataset, each marked train or test.
+                   test_targets: Path | None = None, obj_id: int | None = None) -> list[ExportFrame]:
+    """Labelled frames of the dataset, each marked train or test: one ExportFrame per labelled
+    object of a frame (``obj_id``: that object only; None: every object), its mask the one of
+    its scene_gt entry.
 
     Default target lists: DATASET/train_targets.json and val_targets.json when both exist (then only
     the listed frames are exported); otherwise every labelled frame is 'train'.
@@ -97,20 +101,23 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
         except ValueError:
             raise InputError("scene folder name is not a number", file=sd) from None
         sc = bop.read_scene(sd)
-        for im in sorted(sc.poses):
+        for im in sorted(sc.objects):
             if member(te, sd.parent.name, sid, im):
                 part = "test"
             elif tr is None or member(tr, sd.parent.name, sid, im):
                 part = "train"
             else:
                 continue
-            m = None
-            for visib in (True, False):
-                p = sc.mask_path(im, visib)
-                if p.exists():
-                    m = p
-                    break
-            out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], sc.poses[im], part))
+            for k, (o, T) in enumerate(sc.objects[im]):
+                if obj_id is not None and o != obj_id:
+                    continue
+                m = None
+                for visib in (True, False):
+                    p = sc.mask_path(im, visib, k)
+                    if p.exists():
+                        m = p
+                        break
+                out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], T, part, o))
             seen.add((sd.parent.name, sid, im))
     if split is None:  # every listed target must be a labelled frame of the dataset
         seen_any_split = {k[1:] for k in seen}
@@ -120,8 +127,19 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
                     raise InputError(f"target scene {sid} image {im} is not a labelled frame of "
                                      f"{dataset}", file=path)
     if not out:
-        raise InputError("no labelled frames to export", file=dataset)
+        raise InputError("no labelled frames to export" + (f" of obj_id {obj_id}" if obj_id is not None else ""),
+                         file=dataset)
     return out
+
+
+def one_object(frames: list[ExportFrame], fmt: str) -> int:
+    """The obj_id of frames that must hold one object (Linemod/PVNet); InputError naming the
+    objects otherwise."""
+    ids = sorted({f.obj_id for f in frames})
+    if len(ids) > 1:
+        raise InputError(f"the dataset labels objects {', '.join(map(str, ids))}; a {fmt} export holds "
+                         "one: choose it with --obj-id", key="--obj-id")
+    return ids[0]
 
 
 def _load_mask(f: ExportFrame) -> np.ndarray:
@@ -142,16 +160,16 @@ def _read_rgb(f: ExportFrame) -> np.ndarray:
     return img
 
 
-def _model_info(dataset: Path) -> tuple[np.ndarray, np.ndarray, dict, Path]:
+def _model_info(dataset: Path, obj_id: int = bop.OBJ_ID) -> tuple[np.ndarray, np.ndarray, dict, Path]:
     """(vertices (N, 3) [mm], faces (M, 3), models_info entry with extents [mm], PLY path)."""
-    pts, faces, info = load_model_mesh(dataset)
+    pts, faces, info = load_model_mesh(dataset, obj_id)
     info = dict(info)
     lo, hi = pts.min(0), pts.max(0)
     for k, v in zip(("min_x", "min_y", "min_z"), lo):
         info.setdefault(k, float(v))
     for k, v in zip(("size_x", "size_y", "size_z"), hi - lo):
         info.setdefault(k, float(v))
-    return pts, faces, info, Path(dataset) / "models" / f"obj_{bop.OBJ_ID:06d}.ply"
+    return pts, faces, info, Path(dataset) / "models" / f"obj_{obj_id:06d}.ply"
 
 
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EFBIG, errno.EIO}
@@ -247,13 +265,16 @@ def check_linemod_path(out: Path, allow: bool = False):
             warnings.warn(msg, stacklevel=2)
 
 
-def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: int = 1,
+def export_linemod(frames: list[ExportFrame], dataset: Path, out: Path, obj_id: int | None = None,
                    overwrite: bool = False, allow_rgb_path: bool = False) -> dict:
-    """Write the Linemod_preprocessed layout. Returns {'n_train', 'n_test', 'map': [...]}."""
+    """Write the Linemod_preprocessed layout of the frames' one object (data/<obj_id:02d>; obj_id:
+    the folder number, default the object's own id). Returns {'n_train', 'n_test', 'map': [...]}."""
     check_linemod_path(out, allow_rgb_path)
+    src_id = one_object(frames, "linemod")
+    obj_id = src_id if obj_id is None else obj_id
     if not 1 <= obj_id <= 99:
         raise InputError(f"object id must be 1..99 for the XX folder, got {obj_id}", key="--obj-id")
-    _, _, info, ply = _model_info(dataset)
+    _, _, info, ply = _model_info(dataset, src_id)
     with _Staging(out, overwrite, dataset) as st:
         d = st.dir / "data" / f"{obj_id:02d}"
         (d / "rgb").mkdir(parents=True)
@@ -304,7 +325,7 @@ def export_pvnet(frames: list[ExportFrame], dataset: Path, out: Path, overwrite:
         if not np.allclose(f.K, K0, rtol=0, atol=1e-9):
             raise InputError("PVNet's camera.txt holds one K but the frames' cam_K differ "
                              f"(scene {f.scene_id} image {f.im_id})", key="cam_K")
-    pts, faces, info, _ = _model_info(dataset)
+    pts, faces, info, _ = _model_info(dataset, one_object(frames, "pvnet"))
     with _Staging(out, overwrite, dataset) as st:
         for sub in ("rgb", "mask", "pose"):
             (st.dir / sub).mkdir()
@@ -353,8 +374,13 @@ def rle_decode(rle: dict) -> np.ndarray:
 
 def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: bool = False,
                 category: str = "object") -> dict:
-    """Write COCO instance annotations: OUT/train.json (+ OUT/val.json when test frames exist)."""
+    """Write COCO instance annotations: OUT/train.json (+ OUT/val.json when test frames exist).
+    One image per frame, one annotation per labelled object (category_id = obj_id; with several
+    objects the categories are named ``<category>_<obj_id>``)."""
     dataset = Path(dataset)
+    obj_ids = sorted({f.obj_id for f in frames})
+    categories = [{"id": int(o), "name": category if len(obj_ids) == 1 else f"{category}_{o}",
+                   "supercategory": category} for o in obj_ids]
     with _Staging(out, overwrite, dataset) as st:
         root = os.path.relpath(dataset.resolve(), Path(out).resolve())
         result, skipped = {}, []
@@ -362,20 +388,24 @@ def export_coco(frames: list[ExportFrame], dataset: Path, out: Path, overwrite: 
             fs = [f for f in frames if f.part == part]
             if not fs and part == "test":
                 continue
-            images, anns = [], []
+            images, anns, image_ids = [], [], {}
             for f in fs:
                 m = _load_mask(f)
                 H, W = m.shape
-                img_id = len(images) + 1
-                images.append({"id": img_id, "file_name": f.rgb.resolve().relative_to(dataset.resolve()).as_posix(),
-                               "width": int(W), "height": int(H), "scene_id": f.scene_id, "im_id": f.im_id})
+                key = (f.split, f.scene_id, f.im_id)
+                if key not in image_ids:
+                    image_ids[key] = len(images) + 1
+                    images.append({"id": image_ids[key],
+                                   "file_name": f.rgb.resolve().relative_to(dataset.resolve()).as_posix(),
+                                   "width": int(W), "height": int(H), "scene_id": f.scene_id, "im_id": f.im_id})
                 if not m.any():
-                    skipped.append({"scene_id": f.scene_id, "im_id": f.im_id})
+                    skipped.append({"scene_id": f.scene_id, "im_id": f.im_id, "obj_id": f.obj_id})
                     continue
-                anns.append({"id": len(anns) + 1, "image_id": img_id, "category_id": bop.OBJ_ID, "iscrowd": 0,
-                             "area": int(m.sum()), "bbox": _bbox_xywh_inclusive(m), "segmentation": rle_encode(m)})
+                anns.append({"id": len(anns) + 1, "image_id": image_ids[key], "category_id": int(f.obj_id),
+                             "iscrowd": 0, "area": int(m.sum()), "bbox": _bbox_xywh_inclusive(m),
+                             "segmentation": rle_encode(m)})
             doc = {"info": {"description": "mocap_gt export", "image_root": root},
-                   "licenses": [], "categories": [{"id": bop.OBJ_ID, "name": category, "supercategory": category}],
+                   "licenses": [], "categories": categories,
                    "images": images, "annotations": anns}
             bop.save_json(st.dir / f"{name}.json", doc, int_keys_sorted=False)
             result[name] = {"images": len(images), "annotations": len(anns)}

@@ -56,6 +56,7 @@ def load_labels(path: Path) -> Labels:
     path = Path(path)
     if path.is_dir():
         sc = bop.read_scene(path)
+        sc.require_one_object("verify-laser (one --rig)")
         if not sc.K:
             raise InputError("scene has no frames", file=path / "scene_camera.json")
         poses = {i: sc.poses.get(i) for i in sc.im_ids}

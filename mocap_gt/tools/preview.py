@@ -122,6 +122,7 @@ def render_preview(scene_dir: Path, out: Path, *, fps: float | None = None,
     if not scene_dir.is_dir():
         raise InputError("scene folder not found", file=scene_dir)
     scene = read_scene(scene_dir)
+    scene.require_one_object("preview")
     if not scene.im_ids:
         raise InputError("scene has no frames", file=scene_dir)
     box, box_src = object_box(scene_dir, scene.source)

@@ -10,7 +10,8 @@ Two protocols:
 
 Only labelled frames become targets (an unlabelled frame has no ground truth to train or score).
 Target entries are BOP's ``{scene_id, im_id, obj_id, inst_count}`` plus ``split`` (the folder the
-scene is in, since a dataset may have several split folders).
+scene is in, since a dataset may have several split folders): one per object labelled in the
+frame; frames are split whole (all objects of a frame in the same part).
 """
 from __future__ import annotations
 
@@ -29,10 +30,12 @@ class Target:
     split: str        # folder of the scene, e.g. "train"
     scene_id: int
     im_id: int
+    obj_ids: tuple = (bop.OBJ_ID,)   # the objects labelled in the frame (one target entry each)
 
-    def to_dict(self) -> dict:
-        return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": bop.OBJ_ID,
-                "inst_count": 1, "split": self.split}
+    def to_dicts(self) -> list[dict]:
+        """The frame's BOP target entries, one per labelled object."""
+        return [{"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": int(o),
+                 "inst_count": 1, "split": self.split} for o in self.obj_ids]
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,9 @@ class Split:
 
 
 def labelled_frames(dataset: Path, split: str | None = None) -> dict:
-    """{scene folder: [im_id, ...] labelled, sorted} for the scenes of a dataset."""
+    """{scene folder: {im_id: (obj_id, ...)}} of the frames where any object is labelled (im_id
+    sorted; the frame's labelled objects, sorted) for the scenes of a dataset. A frame is split
+    as a whole: all its objects go to the same part."""
     if not Path(dataset).is_dir():
         raise InputError("dataset folder not found", file=dataset)
     scenes = bop.list_scenes(dataset, split)
@@ -54,12 +59,13 @@ def labelled_frames(dataset: Path, split: str | None = None) -> dict:
             int(sd.name)
         except ValueError:
             raise InputError("scene folder name is not a number", file=sd) from None
-        out[sd] = sorted(bop.read_scene(sd).poses)
+        objects = bop.read_scene(sd).objects
+        out[sd] = {im: tuple(sorted({o for o, _ in objects[im]})) for im in sorted(objects)}
     return out
 
 
-def _target(sd: Path, im: int) -> Target:
-    return Target(sd.parent.name, int(sd.name), int(im))
+def _target(sd: Path, im: int, frames: dict) -> Target:
+    return Target(sd.parent.name, int(sd.name), int(im), frames[sd][im])
 
 
 def sequential_split(frames: dict, train_fraction: float = 0.7) -> Split:
@@ -68,16 +74,17 @@ def sequential_split(frames: dict, train_fraction: float = 0.7) -> Split:
         raise InputError(f"train fraction must be in (0, 1), got {train_fraction}", key="--train-fraction")
     train, val = [], []
     for sd, ims in frames.items():
+        ims = sorted(ims)
         n_train = int(round(train_fraction * len(ims)))
-        train += [_target(sd, i) for i in ims[:n_train]]
-        val += [_target(sd, i) for i in ims[n_train:]]
+        train += [_target(sd, i, frames) for i in ims[:n_train]]
+        val += [_target(sd, i, frames) for i in ims[n_train:]]
     return Split(tuple(train), tuple(val))
 
 
 def random_split(frames: dict, seed: int, train_count: int | None = None, val_count: int | None = None,
                  train_fraction: float | None = None) -> Split:
     """Seeded random split over all scenes. Counts (either may be None = all the rest) or a fraction."""
-    pool = [_target(sd, i) for sd, ims in frames.items() for i in ims]
+    pool = [_target(sd, i, frames) for sd, ims in frames.items() for i in sorted(ims)]
     n = len(pool)
     if train_count is None and val_count is None:
         if train_fraction is None:
@@ -110,7 +117,7 @@ def write_split(split: Split, out_dir: Path) -> list[Path]:
     written = []
     for name, targets in (("train", split.train), ("val", split.val)):
         p = out_dir / f"{name}_targets.json"
-        bop.save_json(p, [t.to_dict() for t in targets])
+        bop.save_json(p, [d for t in targets for d in t.to_dicts()])
         txt = out_dir / f"{name}.txt"
         with atomic_write(txt) as f:
             f.write("".join(f"{t.split}/{t.scene_id:06d}/{t.im_id:06d}\n" for t in targets))

@@ -59,12 +59,19 @@ def run(args) -> int:
         if blur_out.exists():
             raise InputError("blur output exists already", file=blur_out)
     frames = sp.labelled_frames(args.dataset, args.split)
+    if args.blur_validation:   # before any target list is written: blur takes one rig
+        for sd, ims in frames.items():
+            if any(objs != (1,) for objs in ims.values()):
+                raise InputError("--blur-validation blurs one rig (obj_id 1) but the scene labels "
+                                 "several objects", file=sd)
     if args.protocol == "sequential":
         s = sp.sequential_split(frames, 0.7 if args.train_fraction is None else args.train_fraction)
     else:
         s = sp.random_split(frames, args.seed, args.train_count, args.val_count, args.train_fraction)
     written = sp.write_split(s, args.out or args.dataset)
-    print(f"{len(s.train)} train, {len(s.val)} validation targets from {len(frames)} scenes -> "
+    n_obj = {o for ims in frames.values() for objs in ims.values() for o in objs}
+    print(f"{len(s.train)} train, {len(s.val)} validation frames from {len(frames)} scenes"
+          + (f" ({len(n_obj)} objects: one target per object and frame)" if len(n_obj) > 1 else "") + " -> "
           + ", ".join(str(p) for p in written))
     if args.blur_validation:
         from ...tools import blur
