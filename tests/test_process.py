@@ -566,3 +566,22 @@ def test_scene_gt_info_equals_masks_rendered_directly(processed, synth_rig_small
     for i, T in scene.poses.items():
         full, off = ren.render(T)
         assert info[i] == [mask_info(np.asarray(full) > 0, (640, 480), tuple(off))]
+
+
+@pytest.mark.e2e
+def test_several_rigs_some_without_object_model_refused(synth_rig_small, tmp_path, capsys):
+    """With masks, every rig needs its object model: the visible masks come from the mutual
+    occlusion, and scene_gt_info needs an entry per object (a mix used to drop the frame's
+    scene_gt_info and keep the other masks unoccluded). Refused before the dataset exists."""
+    from dataclasses import replace
+
+    from mocap_gt.marker.rig import load_rig, save_rig
+    from mocap_gt.synth.multi import renumbered_rig
+
+    rig2 = tmp_path / "rig2.yaml"
+    save_rig(replace(renumbered_rig(load_rig(synth_rig_small / "rig.yaml"), 20), object=None), rig2)
+    out = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out, "--rig", str(rig2))) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "rig2.yaml" in err and "--no-masks" in err
+    assert not out.exists()

@@ -177,6 +177,12 @@ def _check_inputs(input_path, camera_file, rig_files, dataset, options):
             model = art.model()
             model_files = tuple(dict.fromkeys(model_files + art.files))
         models.append(model)
+    if any(m is None for m in models) and any(m is not None for m in models):
+        # the visible masks need every object's surface (mutual occlusion), and BOP's
+        # scene_gt_info needs an entry per object: a mix would silently lose both
+        k = next(k for k, m in enumerate(models) if m is None)
+        raise InputError("this rig has no 'object' section (no model for masks) while another rig "
+                         "has one: give every rig its object model, or pass --no-masks", file=rig_files[k])
 
     # every video's resolution (and GoPro settings) against the calibration, before any work
     sizes: dict[int, int] = {}
