@@ -78,6 +78,11 @@ def render_multi_robot_recording(out, *, rig: str | Path | Rig | None = None, ro
     if not 1 <= int(robots) <= 4:
         raise InputError(f"robots must be 1..4, got {robots}")
     base = load_rig(rig or default_rig_path()) if not isinstance(rig, Rig) else rig
+    ids = sorted(t.id for t in base.tags)
+    if int(robots) > 1 and int(id_offset) <= ids[-1] - ids[0]:
+        # cubes sharing a tag id cannot be told apart (process refuses such rigs)
+        raise InputError(f"tag id offset {id_offset} makes the cubes share tag ids (the rig's ids span "
+                         f"{ids[0]}-{ids[-1]}): use an offset of at least {ids[-1] - ids[0] + 1}", key="--id-offset")
     rigs = [renumbered_rig(base, k * int(id_offset)) for k in range(int(robots))]
     cam = _resolve_camera("pinhole-radtan", resolution, None)
     sen = sensor or SensorConfig()
