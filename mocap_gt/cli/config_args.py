@@ -33,11 +33,13 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
-def config_help(cls) -> str:
-    """Lines 'name=default  doc' of every field of ``cls``."""
+def config_help(cls, hide=()) -> str:
+    """Lines 'name=default  doc' of every field of ``cls`` but those in ``hide``."""
     docs = field_docs(cls)
     rows = []
     for f in dataclasses.fields(cls):
+        if f.name in hide:
+            continue
         d = f.default
         shown = f"{d:.6g}" if isinstance(d, float) else str(d).lower() if isinstance(d, bool) else str(d)
         rows.append(f"  {f.name}={shown}".ljust(34) + " " + docs.get(f.name, ""))
@@ -68,14 +70,18 @@ def _convert(cls, name: str, text: str):
         raise argparse.ArgumentTypeError(f"{name}: expected {kind}, got {text!r}") from None
 
 
-def parse_config(cls, items: list[str] | None):
+def parse_config(cls, items: list[str] | None, reserved: dict | None = None):
     """``cls`` with the fields given as 'NAME=VALUE' strings replaced; ArgumentTypeError for an
-    unknown name or a value of the wrong type; ValueError from the dataclass's own checks."""
-    names = {f.name for f in dataclasses.fields(cls)}
+    unknown name, a value of the wrong type or a ``reserved`` name ({name: the option that sets
+    it}); ValueError from the dataclass's own checks."""
+    reserved = reserved or {}
+    names = {f.name for f in dataclasses.fields(cls)} - set(reserved)
     changes = {}
     for item in items or ():
         name, sep, value = item.partition("=")
         name = name.strip().replace("-", "_")
+        if name in reserved:
+            raise argparse.ArgumentTypeError(f"{name} is set by {reserved[name]} (which would override it)")
         if not sep or name not in names:
             raise argparse.ArgumentTypeError(
                 f"{item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(names))}")

@@ -13,6 +13,34 @@ MAX_OUTPUT_SIDE = 8192   # --size: larger than any source video's side
 MAX_HAMMING = 3          # the AprilTag library decodes up to 3 corrected bits
 
 
+# Ranges of the stage settings a user may set (--detector/--tracker/--smoother NAME=VALUE):
+# {group: {field: (lower bound, strict, upper bound or None)}}. Outside them a setting crashes
+# the decoder (nthreads 0: SIGFPE in pupil-apriltags), divides by zero (max_decimate 0) or
+# silently gates every frame (gate_chi2 <= 0, q_acc 0).
+STAGE_LIMITS = {
+    "detector": {"full_decimate": (0, True, None), "upsample_below_px": (0, False, None),
+                 "decimate_px": (0, True, None), "max_decimate": (1, False, None),
+                 "roi_margin": (0, False, None), "roi_min_margin_px": (0, False, None),
+                 "keep_lost": (0, False, None), "quad_sigma": (0, False, None),
+                 "decode_sharpening": (0, False, None), "nthreads": (1, False, 64),
+                 "refine_below_px": (0, False, None), "refine_raw_below_px": (0, False, None),
+                 "full_every": (1, False, None), "roi_contrast_frac": (0, False, 1),
+                 "contrast_reset_every": (1, False, None), "full_default_every": (1, False, None),
+                 "first_min_diff": (0, False, 255)},
+    "tracker": {"corner_sigma_px": (0, True, None), "max_reproj_px": (0, True, None),
+                "decisive_chi2": (0, False, None), "max_speed": (0, True, None),
+                "max_rate": (0, True, None), "history_s": (0, False, None),
+                "reset_after": (1, False, None), "max_hyp_chi2": (0, False, None),
+                "max_rot_std": (0, True, None)},
+    "smoother": {"q_acc": (0, True, None), "q_alpha": (0, True, None), "q_tilt": (0, True, None),
+                 "gate_chi2": (0, True, None), "max_gap_s": (0, True, None),
+                 "rate_sigma": (0, True, None), "iterations": (1, False, None),
+                 "max_rot_std": (0, True, None), "decisive_chi2": (0, False, None)},
+}
+# set by their own options (which win over the config field): refused as NAME=VALUE
+RESERVED = {"detector": {"max_hamming": "--max-hamming"}, "tracker": {"method": "--fusion"}}
+
+
 @dataclass(frozen=True)
 class ProcessOptions:
     """Options of one ``process`` run (everything that changes the output is hashed).
@@ -66,6 +94,15 @@ class ProcessOptions:
             raise InputError(f"--mask-method must be raster or points, got {self.mask_method!r}")
         if not self.split or "/" in self.split or self.split.startswith("."):
             raise InputError(f"--split must be a plain folder name, got {self.split!r}")
+        for group, limits in STAGE_LIMITS.items():
+            cfg = getattr(self, group)
+            for name, (lo, strict, hi) in limits.items():
+                v = getattr(cfg, name)
+                if v is None:
+                    continue
+                if v < lo or (strict and v == lo) or (hi is not None and v > hi):
+                    want = f"{'>' if strict else '>='} {lo:g}" + (f" and <= {hi:g}" if hi is not None else "")
+                    raise InputError(f"--{group} {name} must be {want}, got {v:g}")
 
     def to_dict(self) -> dict:
         d = asdict(self)

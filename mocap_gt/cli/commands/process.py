@@ -96,11 +96,13 @@ def add_arguments(p: argparse.ArgumentParser):
 
 def _advanced_epilog() -> str:
     from ...marker.fusion import TrackerConfig
+    from ...marker.options import RESERVED
     from ...marker.smooth import SmootherConfig
     from ...tags.detect import DetectorConfig
 
-    return ("--detector settings:\n" + config_help(DetectorConfig) + "\n\n--tracker settings:\n"
-            + config_help(TrackerConfig) + "\n\n--smoother settings:\n" + config_help(SmootherConfig))
+    return ("--detector settings:\n" + config_help(DetectorConfig, RESERVED["detector"])
+            + "\n\n--tracker settings:\n" + config_help(TrackerConfig, RESERVED["tracker"])
+            + "\n\n--smoother settings:\n" + config_help(SmootherConfig))
 
 
 def run(args) -> int:
@@ -108,19 +110,19 @@ def run(args) -> int:
 
     from ...core.errors import ProcessingError
     from ...marker.batch import process_videos, summary_table
-    from ...marker.options import ProcessOptions
+    from ...marker.options import RESERVED, ProcessOptions
 
     from ...core.errors import InputError
     from ...marker.fusion import TrackerConfig
     from ...marker.smooth import SmootherConfig
     from ...tags.detect import DetectorConfig
 
-    try:
-        configs = {"detector": parse_config(DetectorConfig, args.detector),
-                   "tracker": parse_config(TrackerConfig, args.tracker),
-                   "smoother": parse_config(SmootherConfig, args.smoother)}
-    except (argparse.ArgumentTypeError, ValueError) as e:
-        raise InputError(f"--detector/--tracker/--smoother: {e}") from None
+    configs = {}
+    for group, cls in (("detector", DetectorConfig), ("tracker", TrackerConfig), ("smoother", SmootherConfig)):
+        try:
+            configs[group] = parse_config(cls, getattr(args, group), RESERVED.get(group))
+        except (argparse.ArgumentTypeError, ValueError) as e:
+            raise InputError(f"--{group}: {e}") from None
     opts = ProcessOptions(size=tuple(args.size), stride=args.stride, fusion=args.fusion,
                           smooth=args.smooth, split=args.split, image_format=args.image_format,
                           masks=not args.no_masks, max_hamming=args.max_hamming,
