@@ -81,9 +81,22 @@ def test_preview_bad_scene(tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "scene folder not found" in err
 
 
-def test_preview_two_object_scene_refused(tmp_path, capsys):
+def test_preview_draws_every_object(tmp_path, capsys):
+    """Two objects: each labelled one gets its axes (frame 0 labels only obj 2: no red border,
+    obj 2 drawn); the caption names an unlabelled one. Was: obj 1 only, frame 0 as unlabelled."""
     rig = write_rig(tmp_path / "rig.yaml")
     sd = make_two_object_scene(tmp_path / "ds", rig)
-    assert main(["preview", str(sd), "--out", str(tmp_path / "p.mp4")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and not (tmp_path / "p.mp4").exists()
+    scene = read_scene(sd)
+    out = tmp_path / "p.mp4"
+    assert main(["preview", str(sd), "--out", str(out)]) == 0
+    assert "4 frames, 4 labelled" in capsys.readouterr().out
+    with av.open(str(out)) as c:
+        frames = [f.to_ndarray(format="bgr24") for f in c.decode(video=0)]
+    for i in scene.im_ids:
+        rgb = cv2.imread(str(scene.rgb_path(i)))
+        diff = np.abs(frames[i].astype(int) - rgb).max(axis=2)
+        assert diff[:, -3:].mean() < 40, i          # no red "unlabelled" border
+        for o, T in scene.objects[i]:
+            uv = scene.K[i] @ T[:3, 3]
+            u, v = int(round(uv[0] / uv[2])), int(round(uv[1] / uv[2]))
+            assert diff[v - 3:v + 4, u - 3:u + 4].max() > 80, (i, o)

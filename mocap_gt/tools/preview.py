@@ -4,6 +4,8 @@ Per labelled frame: the object's 3D bounding box (from ``DATASET/models/models_i
 the rig's tag corners when the dataset has no models), its axes (x red, y green, z blue) at the
 object origin, and the mask outline when ``mask/`` has the frame. Unlabelled frames get a red
 border and the gate reason. Projection with the scene's cam_K (the frames are distortion-free).
+Several objects: each labelled object drawn with its own box (its models_info entry, else its
+rig's tags) and mask entry; the caption names the objects not labelled in the frame.
 """
 from __future__ import annotations
 
@@ -45,15 +47,18 @@ def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 _EDGES = [(a, a | (1 << b)) for a in range(8) for b in range(3) if not a & (1 << b)]
 
 
-def object_box(scene_dir: Path, source: dict) -> tuple[np.ndarray | None, str]:
+def object_box(scene_dir: Path, source: dict, obj_id: int = 1) -> tuple[np.ndarray | None, str]:
     """((2, 3) [m] min/max corner of the object's box in the object frame, where it came from)."""
     info_p = Path(scene_dir).resolve().parents[1] / "models" / "models_info.json"
     if info_p.exists():
-        e = load_json(info_p, keys_to_int=False).get("1")
+        e = load_json(info_p, keys_to_int=False).get(str(obj_id))
         if e:
             lo = np.array([e["min_x"], e["min_y"], e["min_z"]], float) / 1000.0
             return np.stack([lo, lo + np.array([e["size_x"], e["size_y"], e["size_z"]]) / 1000.0]), "models_info"
-    rig_file = source.get("rig_file")
+    rig_file = source.get("rig_file") if obj_id == 1 else None
+    for o in source.get("objects") or ():   # several objects: obj_id k+1 = rig k
+        if isinstance(o, dict) and o.get("obj_id") == obj_id:
+            rig_file = o.get("rig_file")
     if rig_file and Path(rig_file).exists():
         rig = load_rig(rig_file)
         pts = np.vstack([transform_points(rig.T_object_cube, t.corners_cube()) for t in rig.tags])
@@ -122,10 +127,11 @@ def render_preview(scene_dir: Path, out: Path, *, fps: float | None = None,
     if not scene_dir.is_dir():
         raise InputError("scene folder not found", file=scene_dir)
     scene = read_scene(scene_dir)
-    scene.require_one_object("preview")
     if not scene.im_ids:
         raise InputError("scene has no frames", file=scene_dir)
-    box, box_src = object_box(scene_dir, scene.source)
+    obj_ids = scene.obj_ids or [1]
+    boxes = {o: object_box(scene_dir, scene.source, o) for o in obj_ids}
+    box_src = boxes[obj_ids[0]][1]
     if fps is None:
         stride = int(scene.source.get("options", {}).get("stride", 1) or 1)
         fps = float(scene.source.get("fps", 30.0)) / stride
@@ -141,22 +147,30 @@ def render_preview(scene_dir: Path, out: Path, *, fps: float | None = None,
                 if w % 2 or h % 2:
                     raise InputError(f"frames are {w}x{h}; H.264 needs even sizes", file=scene_dir)
                 writer = VideoWriter(out, fps, (w, h))
-            T = scene.poses.get(im_id)
+            labels = scene.objects.get(im_id, ())
             q = scene.quality.get(im_id, {})
-            mask = None
-            mp = scene.mask_path(im_id)
-            if T is not None and mp.exists():
-                mask = cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE)
-                n_mask += 1
-            n_lab += T is not None
+            masks = []
+            for k in range(len(labels)):
+                mp = scene.mask_path(im_id, k=k)
+                masks.append(cv2.imread(str(mp), cv2.IMREAD_GRAYSCALE) if mp.exists() else None)
+            n_mask += bool(labels) and masks[0] is not None
+            n_lab += bool(labels)
             tags = q.get("tags", [])
             rms = q.get("reproj_rms_px")
             text = f"{scene_dir.name} im {im_id}"
-            if T is not None:
+            if labels and len(obj_ids) == 1:
                 text += f"  tags {len(tags)}" + (f"  rms {rms:.2f}px" if rms is not None else "")
                 if q.get("smoothed"):
                     text += "  smoothed"
-            writer.write(draw_frame(img, scene.K[im_id], T, box, mask, text, q.get("gate", "")))
+            elif labels:
+                missing = [str(o) for o in obj_ids if o not in dict(labels)]
+                text += f"  objects {' '.join(str(o) for o, _ in labels)}" + (
+                    f"  (unlabelled: {' '.join(missing)})" if missing else "")
+            if not labels:
+                img = draw_frame(img, scene.K[im_id], None, None, None, text, q.get("gate", ""))
+            for (o, T), mask in zip(labels, masks):
+                img = draw_frame(img, scene.K[im_id], T, boxes[o][0], mask, text)
+            writer.write(img)
     finally:
         if writer is not None:
             writer.close()
