@@ -99,9 +99,16 @@ def test_cli_malformed_scene_camera_is_one_line(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_cli_two_object_dataset_refused(tmp_path, capsys):
+def test_cli_two_object_dataset_per_object(tmp_path, capsys):
+    """Several objects: one per run (--obj-id), refused without it (was: obj 1 only, silently)."""
     rig = write_rig(tmp_path / "rig.yaml")
     make_two_object_scene(tmp_path / "ds", rig)
     assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / "cov")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "objects 1, 2" in err
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and "--obj-id" in err
+    for obj, n in ((1, 3), (2, 4)):
+        assert main(["coverage", str(tmp_path / "ds"), "--out", str(tmp_path / f"cov{obj}"), "--obj-id", str(obj)]) == 0
+        s = json.loads((tmp_path / f"cov{obj}" / "coverage.json").read_text())
+        assert s["n_labelled"] == n and s["n_frames"] == 4
+    cov = coverage.compute(tmp_path / "ds", obj_id=2)
+    assert np.allclose(sorted(cov.distances), [np.hypot(0.3, 1.5 + 0.1 * i) for i in range(4)])

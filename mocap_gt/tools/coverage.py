@@ -4,7 +4,8 @@ Per labelled frame the camera position in the object frame is p = -R^T t (from T
 its direction p/|p| is a point on the unit viewing sphere and |p| the distance. Sphere coverage is
 the share of 72 equal-area cells (12 azimuth x 6 bands of equal height z = sin(elevation)) holding
 at least one viewpoint. Tags per frame come from scene_quality.json's ``tags`` list (the
-pipeline's key); frames without it are counted as unknown.
+pipeline's key; with several objects the object's own record in ``objects``); frames without
+it are counted as unknown. A dataset of several objects is summarised per object (``obj_id``).
 """
 from __future__ import annotations
 
@@ -57,8 +58,9 @@ class Coverage:
                 "n_tags_unknown": self.n_tags_unknown}
 
 
-def compute(dataset: Path, split: str | None = None) -> Coverage:
-    """Coverage of the labelled frames of a dataset (or of one split folder)."""
+def compute(dataset: Path, split: str | None = None, obj_id: int | None = None) -> Coverage:
+    """Coverage of the labelled frames of a dataset (or of one split folder) for one object
+    (``obj_id``; None: the dataset's only object, InputError when it labels several)."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise InputError("dataset folder not found", file=dataset)
@@ -66,18 +68,24 @@ def compute(dataset: Path, split: str | None = None) -> Coverage:
     if not scenes:
         raise InputError("no scenes found" + (f" in split folder '{split}'" if split else ""), file=dataset)
     dirs, dist, tags, n, unknown = [], [], {}, 0, 0
-    for sd in scenes:
-        sc = bop.read_scene(sd)
-        sc.require_one_object("coverage")
+    read = [bop.read_scene(sd) for sd in scenes]
+    ids = sorted({o for sc in read for o in sc.obj_ids})
+    if obj_id is None and len(ids) > 1:
+        raise InputError(f"the dataset labels objects {', '.join(map(str, ids))}: choose one with --obj-id",
+                         file=dataset, key="--obj-id")
+    obj_id = obj_id if obj_id is not None else (ids[0] if ids else bop.OBJ_ID)
+    for sc in read:
         for im in sc.im_ids:
             n += 1
             q = sc.quality.get(im)
+            if isinstance(q, dict) and isinstance(q.get("objects"), list):   # several objects
+                q = next((e for e in q["objects"] if isinstance(e, dict) and e.get("obj_id") == obj_id), None)
             if isinstance(q, dict) and isinstance(q.get("tags"), list):
                 k = len(q["tags"])
                 tags[k] = tags.get(k, 0) + 1
             else:
                 unknown += 1
-            T = sc.poses.get(im)
+            T = dict(sc.objects.get(im, ())).get(obj_id)
             if T is None:
                 continue
             p = -T[:3, :3].T @ T[:3, 3]

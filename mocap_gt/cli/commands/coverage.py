@@ -3,6 +3,7 @@
 Writes OUT/coverage.png (camera directions on the viewing sphere in the object frame, the share
 of 72 equal-area sphere cells seen, histograms of camera distance [m] and of tags used per frame
 from scene_quality.json) and OUT/coverage.json (the numbers). DATASET may also be one scene folder.
+A dataset of several objects: one object per run, --obj-id N.
 """
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ def add_arguments(p):
     p.add_argument("dataset", type=Path, help="BOP dataset folder or scene folder")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--split", default=None, help="only scenes of this split folder (default: all)")
+    p.add_argument("--obj-id", type=int, default=None,
+                   help="the object to summarise (needed when the dataset labels several)")
 
 
 def run(args) -> int:
@@ -20,7 +23,7 @@ def run(args) -> int:
     from ...tools import coverage
     from ...core.errors import InputError
 
-    cov = coverage.compute(args.dataset, args.split)
+    cov = coverage.compute(args.dataset, args.split, args.obj_id)
     if not len(cov.distances):
         raise InputError("no labelled frames: nothing to plot", file=args.dataset)
     s = cov.summary()
