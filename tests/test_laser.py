@@ -214,11 +214,21 @@ def test_cli_binary_csv(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
-def test_cli_two_object_scene_refused(tmp_path, capsys):
+def test_cli_two_object_scene_needs_obj_id(tmp_path, capsys):
+    """A scene of two objects: --obj-id names the measured one (was: obj 1's labels, silently);
+    a rig other than the one recorded for that object is refused."""
     rig = write_rig(tmp_path / "rig.yaml")
     sd = make_two_object_scene(tmp_path / "ds", rig)
-    (tmp_path / "l.csv").write_text("frame,distance_m,target\n1,1.0,cube_center\n")
-    assert main(["verify-laser", str(sd), str(tmp_path / "l.csv"), "--rig", str(tmp_path / "rig.yaml"),
-                 "--out", str(tmp_path / "o")]) == 2
+    (tmp_path / "l.csv").write_text("frame,distance_m,target\n0,1.5,point:0,0,0\n1,1.6,point:0,0,0\n")
+    base = ["verify-laser", str(sd), str(tmp_path / "l.csv"), "--rig", str(tmp_path / "rig.yaml"), "--out"]
+    assert main(base + [str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "objects 1, 2" in err
+    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and "--obj-id" in err
+    assert main(base + [str(tmp_path / "o2"), "--obj-id", "2"]) == 0
+    rep = json.loads((tmp_path / "o2" / "report.json").read_text())
+    assert rep["overall"]["n"] == 2   # obj 2 labelled in frames 0 and 1 (obj 1 not in frame 0)
+    src = json.loads((sd / "scene_source.json").read_text())
+    src["objects"] = [{"obj_id": 2, "rig_file": "other.yaml", "rig_file_sha256": "0" * 64}]
+    (sd / "scene_source.json").write_text(json.dumps(src))
+    assert main(base + [str(tmp_path / "o3"), "--obj-id", "2"]) == 2
+    assert "another rig" in capsys.readouterr().err

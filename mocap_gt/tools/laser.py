@@ -50,16 +50,20 @@ class Labels:
     n_frames: int
 
 
-def load_labels(path: Path) -> Labels:
+def load_labels(path: Path, obj_id: int | None = None) -> Labels:
     """Labels from a dataset scene folder or a gt.json-like file ({"frames": [{"index", "time_s",
-    "T_cam_object": 16 floats row-major [m] or null}], "fps"})."""
+    "T_cam_object": 16 floats row-major [m] or null}], "fps"}). obj_id: the object of a scene
+    that labels several (None: its only one; InputError when it has several)."""
     path = Path(path)
     if path.is_dir():
         sc = bop.read_scene(path)
-        sc.require_one_object("verify-laser (one --rig)")
+        if obj_id is None and len(sc.obj_ids) > 1:
+            raise InputError(f"the scene labels objects {', '.join(map(str, sc.obj_ids))}: choose the "
+                             "one the --rig and the measurements belong to with --obj-id", file=path)
         if not sc.K:
             raise InputError("scene has no frames", file=path / "scene_camera.json")
-        poses = {i: sc.poses.get(i) for i in sc.im_ids}
+        obj = bop.OBJ_ID if obj_id is None else int(obj_id)
+        poses = {i: dict(sc.objects.get(i, ())).get(obj) for i in sc.im_ids}
         ts = sc.source.get("timestamps") or {}
         fps = sc.source.get("fps")
         times = {}

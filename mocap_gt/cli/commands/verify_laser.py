@@ -24,6 +24,22 @@ def _vec3(text: str):
     return tuple(v)
 
 
+def _check_rig_of_object(scene_dir: Path, rig_path: Path, obj_id: int):
+    """InputError when the scene records another rig file content for obj_id (a rig of the
+    other object would put the cube's tags elsewhere)."""
+    from ...core.errors import InputError
+    from ...io import bop
+    from ...io.video import sha256_file
+
+    src_p = scene_dir / "scene_source.json"
+    src = bop.load_json(src_p, keys_to_int=False) if src_p.exists() else {}
+    for o in src.get("objects") or ():
+        if isinstance(o, dict) and o.get("obj_id") == obj_id and o.get("rig_file_sha256") \
+                and o["rig_file_sha256"] != sha256_file(rig_path):
+            raise InputError(f"obj_id {obj_id} was labelled with another rig ({o.get('rig_file')})",
+                             file=rig_path, key="--rig")
+
+
 def add_arguments(p):
     p.add_argument("labels", type=Path, help="dataset scene folder or gt.json-like labels file")
     p.add_argument("csv", type=Path, help="laser measurements CSV")
@@ -31,6 +47,9 @@ def add_arguments(p):
     p.add_argument("--laser-offset", type=_vec3, default=(0.0, 0.0, 0.0), metavar="X,Y,Z",
                    help="the meter's origin in the camera frame [m] (default 0,0,0 = optical centre)")
     p.add_argument("--out", type=Path, required=True, help="output folder for report.json and laser_error.png")
+    p.add_argument("--obj-id", type=int, default=None,
+                   help="the object measured, in a scene of several objects (its --rig must be the "
+                        "one that labelled it)")
 
 
 def run(args) -> int:
@@ -39,7 +58,9 @@ def run(args) -> int:
     from ...marker.rig import load_rig
 
     rig = load_rig(args.rig)
-    labels = laser.load_labels(args.labels)
+    labels = laser.load_labels(args.labels, args.obj_id)
+    if args.obj_id is not None and args.labels.is_dir():
+        _check_rig_of_object(args.labels, args.rig, args.obj_id)
     ms = laser.read_csv(args.csv, rig, labels)
     rep = laser.verify(ms, labels, rig, args.laser_offset)
     laser.plot(rep, args.out / "laser_error.png")
