@@ -585,3 +585,21 @@ def test_several_rigs_some_without_object_model_refused(synth_rig_small, tmp_pat
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "rig2.yaml" in err and "--no-masks" in err
     assert not out.exists()
+
+
+@pytest.mark.e2e
+def test_stage_settings_reach_the_whole_track_passes(synth_rig_small, tmp_path):
+    """Uncertain single-face frames are labelled from the smoothed track even without --smooth
+    rts; --smoother settings must apply to that pass too (they were ignored there: the pass ran
+    with the default SmootherConfig)."""
+    rec = synth_rig_small
+    counts = {}
+    for name, extra in (("default", []), ("strict", ["--smoother", "max_rot_std=0.0001"])):
+        out = tmp_path / name
+        assert main(_args(rec, rec / "video.mp4", out, "--size", "320x180", *extra)) == 0
+        q = load_json(out / "train" / "000001" / "scene_quality.json")
+        counts[name] = (sum(v["labelled"] for v in q.values()),
+                        sum(v["labelled"] and v["smoothed"] for v in q.values()))
+    assert counts["default"][1] > 0                 # the recording has frames labelled from the track
+    assert counts["strict"][1] == 0                 # none passes a 0.006 deg smoothed-rotation limit
+    assert counts["strict"][0] == counts["default"][0] - counts["default"][1]

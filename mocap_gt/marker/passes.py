@@ -7,14 +7,14 @@ from dataclasses import replace
 import numpy as np
 
 from ..core import geometry as geo
-from .smooth import smooth_track, track_indices
+from .smooth import SmootherConfig, smooth_track, track_indices
 from .track import PoseEstimate, rot_std
 
 
 def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
                      max_dev: float = np.radians(20.0), margin: float = np.radians(3.0),
                      max_rot_std: float | None = np.radians(1.0),
-                     from_track: bool = True) -> list[PoseEstimate]:
+                     from_track: bool = True, smoother: SmootherConfig | None = None) -> list[PoseEstimate]:
     """Label ambiguous frames (typically the start of a track, before any decisive frame) with
     the hypothesis nearest to the motion extrapolated backwards from the following labelled
     frames. Walks the list from the end; an ambiguous frame is resolved only when the nearest
@@ -25,7 +25,8 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
     stays True as a record that motion resolved them).
 
     from_track: then label the frames still gated "uncertain" or "ambiguous" from the track
-    (:func:`label_from_track`): their own fit fixes the translation but not the rotation."""
+    (:func:`label_from_track`, with the ``smoother`` config): their own fit fixes the
+    translation but not the rotation."""
     out = list(estimates)
     nxt: list[tuple[float, np.ndarray]] = []   # the two following accepted (time, T_cam_cube)
     for i in range(len(out) - 1, -1, -1):
@@ -57,10 +58,11 @@ def resolve_backward(estimates: list[PoseEstimate], *, max_gap_s: float = 0.5,
         out[i] = replace(e, T_cam_cube=T, T_cam_object=T @ geo.invert(T_oc), gate="ok",
                          cov=e.hypotheses[k].cov)
         nxt = [(e.time_s, T)] + nxt[:1]
-    return label_from_track(out) if from_track else out
+    return label_from_track(out, smoother) if from_track else out
 
 
-def label_from_track(estimates: list[PoseEstimate], **smooth_kwargs) -> list[PoseEstimate]:
+def label_from_track(estimates: list[PoseEstimate], config: SmootherConfig | None = None,
+                     **smooth_kwargs) -> list[PoseEstimate]:
     """Label the frames gated "uncertain" or "ambiguous" (with hypotheses) from the track.
 
     Such a frame (typically one small face far away) has a good translation but a rotation the
@@ -72,16 +74,17 @@ def label_from_track(estimates: list[PoseEstimate], **smooth_kwargs) -> list[Pos
     labelled by their own fit are returned unchanged (no smoothing of them here), and a frame the
     smoother leaves unlabelled (no decisive frame in its track, outlier, smoothed rotation still
     too uncertain) keeps the smoother's gate. Only the tracks that contain such frames are
-    smoothed. estimates: one video's frames in time order. Returns a new list.
+    smoothed. estimates: one video's frames in time order; config: the smoother's settings
+    (``smooth_kwargs`` override fields). Returns a new list.
     """
     todo = {i for i, e in enumerate(estimates)
             if e.T_cam_cube is None and e.hypotheses and e.gate in ("uncertain", "ambiguous")}
     if not todo:
         return list(estimates)
-    tracks = [tr for tr in track_indices(estimates, smooth_kwargs.get("max_gap_s", 0.5))
-              if todo.intersection(tr)]
+    gap = smooth_kwargs.get("max_gap_s", (config or SmootherConfig()).max_gap_s)
+    tracks = [tr for tr in track_indices(estimates, gap) if todo.intersection(tr)]
     sel = [i for tr in tracks for i in tr]
-    sm = smooth_track([estimates[i] for i in sel], **smooth_kwargs)
+    sm = smooth_track([estimates[i] for i in sel], config, **smooth_kwargs)
     out = list(estimates)
     for i, e in zip(sel, sm):
         if i in todo:

@@ -329,7 +329,10 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
         cpu.update(wr.cpu_s)
         t_loop, p_loop = time.perf_counter(), time.process_time()
 
-        estimates = [resolve_backward(est) for est in estimates]
+        # the user's settings also for the whole-track passes (defaults: the passes' own)
+        estimates = [resolve_backward(est, max_gap_s=options.smoother.max_gap_s,
+                                      max_rot_std=options.tracker.max_rot_std, smoother=options.smoother)
+                     for est in estimates]
         if options.smooth == "rts":
             estimates = [smooth_track(est, options.smoother) for est in estimates]
         n_tags, rms = _write_labels(run, estimates, renderers, pool)
