@@ -5,7 +5,9 @@
 
 Geometry is exact: every pixel is traced through the true lens model (pinhole-radtan,
 pinhole-equi, ds, eucm) onto the targets' planes. Units: metres, degrees where stated,
-pixels in the OpenCV convention (integer pixel centres). Videos are H.264 (PyAV/libx264).
+pixels in the OpenCV convention (integer pixel centres). Videos are H.264 (PyAV/libx264); `synth rig`
+also writes HEVC 8/10-bit (libx265), full or limited range, and renders the named envelope presets
+(--preset; mocap_gt/synth/presets.py) with their clean twins (--twin).
 """
 from __future__ import annotations
 
@@ -88,11 +90,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "video.mp4, camchain.yaml (true camera), rig.yaml (the NOMINAL "
                                    "rig) and gt.json (per frame T_cam_object, T_cam_cube [m] at the "
                                    "frame's start, the same at mid read-out, exposure, visible "
-                                   "tags with their pixel size; camera speeds).",
-                       epilog="presets (--preset NAME; explicit flags override its settings; "
-                              "motion blur is integrated from the true motion, all presets but "
-                              "legacy sharpen (0.5) on 2 grey levels of noise, full-range YUV):\n"
-                              + preset_table())
+                                   "tags with their pixel size; camera speeds). A rig whose tags all "
+                                   "lie on one plane (a flat printed board) is drawn as a white "
+                                   "sheet and, with --motion orbit, filmed from in front.",
+                       epilog="presets (--preset NAME; explicit flags override its settings; all but "
+                              "legacy sharpen (0.5) on 2 grey levels of noise (indoor 3), write "
+                              "full-range YUV and integrate the blur exactly):\n" + preset_table())
     r.add_argument("--preset", default=None, metavar="NAME",
                    help="a named envelope recording (listed below; default: legacy)")
     _common(r, 300, preset=True)
@@ -166,7 +169,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _sensor(args):
     from ...core.errors import InputError
     from ...synth.envelope import ExposureSchedule
-    from ...synth.render import SensorConfig
+    from ...synth.frames import SensorConfig
 
     exposure = ExposureSchedule.parse(args.exposure)
     if exposure.mode != "fixed":
