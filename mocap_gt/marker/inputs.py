@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from ..core.errors import InputError
-from ..io.fileio import check_regular_file
+from ..io.fileio import check_regular_file, load_yaml
 from ..io.video import VIDEO_EXTS, is_video, sha256_file
 from ..tags.detect import DetectorConfig
 from .fusion import TrackerConfig
@@ -54,6 +54,12 @@ def rig_paths(rig) -> list[Path]:
             found = sorted(f for f in q.iterdir() if f.suffix in (".yaml", ".yml") and f.is_file())
             if not found:
                 raise InputError("no rig files (*.yaml) in folder", file=q)
+            for f in found:   # e.g. `synth robots` writes camchain.yaml beside rig_1.yaml, rig_2.yaml
+                data = load_yaml(f, "rig file")
+                if isinstance(data, dict) and "cam0" in data:
+                    raise InputError("a Kalibr camchain (cam0), not a rig: every *.yaml of a rig folder is "
+                                     "read as a rig; move it out or give the rigs as --rig FILE --rig FILE",
+                                     file=f)
             out += found
         else:
             out.append(q)
