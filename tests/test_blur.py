@@ -219,10 +219,35 @@ def test_cli_malformed_scene_gt_and_output_mode(tmp_path, capsys):
 
 
 @pytest.mark.e2e
-def test_cli_two_object_scene_refused(tmp_path, capsys):
-    """blur takes one rig: a second object's marker would stay visible, so such a scene is refused."""
+def test_two_object_scene_blurs_every_marker(tmp_path, capsys):
+    """A scene of two objects (rig k = obj_id k+1): both markers blurred; frame 0 (obj 1
+    unlabelled: its marker may be in view) follows the unlabelled policy; one --rig is refused
+    (was: obj 1's marker only, obj 2's left readable)."""
+    from dataclasses import replace as dc_replace
+
+    from mocap_gt.marker.rig import save_rig
+
     rig = write_rig(tmp_path / "rig.yaml")
+    rig2 = dc_replace(rig, tags=tuple(dc_replace(t, id=t.id + 20) for t in rig.tags))
+    save_rig(rig2, tmp_path / "rig2.yaml")
     sd = make_two_object_scene(tmp_path / "ds", rig)
-    assert main(["blur", str(sd), "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o")]) == 2
+    for k in range(2):   # a mask per entry, to check they are all copied
+        (sd / "mask").mkdir(exist_ok=True)
+        cv2.imwrite(str(sd / "mask" / f"000002_{k:06d}.png"), np.full((H, W), 255, np.uint8))
+    rp = [str(tmp_path / "rig.yaml"), str(tmp_path / "rig2.yaml")]
+    assert main(["blur", str(sd), "--rig", rp[0], "--out", str(tmp_path / "o1")]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "objects 1, 2" in err and not (tmp_path / "o" / "test").exists()
+    assert len(err.splitlines()) == 1 and "2 objects but 1 rig" in err
+    out = tmp_path / "o" / "test" / "000001"
+    assert main(["blur", str(sd), "--rig", rp[0], "--rig", rp[1], "--out", str(tmp_path / "o")]) == 0
+    sc = bop.read_scene(sd)
+    assert sorted(p.name for p in (out / "rgb").iterdir()) == ["000001.png", "000002.png", "000003.png"]
+    assert sorted(p.name for p in (out / "mask").iterdir()) == ["000002_000000.png", "000002_000001.png"]
+    for i in (1, 2, 3):
+        a, b = cv2.imread(str(sd / "rgb" / f"{i:06d}.png")), cv2.imread(str(out / "rgb" / f"{i:06d}.png"))
+        changed = np.abs(a.astype(int) - b).max(axis=2) > 0
+        for o, T in sc.objects[i]:
+            region = blur.marker_region(rig if o == 1 else rig2, T, K, (W, H), 8)
+            assert region.any() and changed[region].mean() > 0.5, (i, o)
+            assert not changed[~(blur.marker_region(rig, sc.poses[i], K, (W, H), 8) | blur.marker_region(
+                rig2, dict(sc.objects[i])[2], K, (W, H), 8))].any()

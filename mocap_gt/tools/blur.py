@@ -214,8 +214,9 @@ class TagCheck:
     """Runs pupil-apriltags on output frames and returns the rig tags that still decode."""
 
     def __init__(self, rig):
-        self.ids = rig.ids
-        self.det = pupil_detector(families=rig.tag_family)
+        rigs = list(rig) if isinstance(rig, (list, tuple)) else [rig]
+        self.ids = frozenset().union(*(r.ids for r in rigs))
+        self.det = pupil_detector(families=" ".join(dict.fromkeys(r.tag_family for r in rigs)))
 
     def __call__(self, img: np.ndarray) -> tuple:
         g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -233,6 +234,8 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     to process (default: all of scene_camera.json); the output scene holds only the written frames.
     verify: run the tag detector on every written labelled frame (also those left unchanged) and
     list frames where a rig tag still decodes (e.g. a wrong label put the region off the marker).
+    rig: a Rig, or a list for a scene of several objects (rig k = obj_id k+1); a frame is then
+    labelled only when every object of the scene is (else the ``unlabelled`` policy applies).
     """
     _check_method(method)
     if unlabelled not in UNLABELLED:
@@ -240,13 +243,21 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     if margin_px < 0:
         raise InputError(f"margin must be >= 0 px, got {margin_px}", key="--margin")
     scene = bop.read_scene(scene_dir)
-    scene.require_one_object("blur (one --rig)")
+    rigs = list(rig) if isinstance(rig, (list, tuple)) else [rig]
+    # the objects the scene was labelled for (process --rig a --rig b records them)
+    objs = scene.source.get("objects") if isinstance(scene.source.get("objects"), list) else []
+    n_obj = max([len(objs), 1] + scene.obj_ids)
+    if n_obj > len(rigs):
+        raise InputError(f"the scene was labelled for {n_obj} objects but {len(rigs)} rig(s) were given "
+                         "(--rig once per object, in obj_id order)", file=scene.scene_dir, key="--rig")
+    # several objects: a frame counts as labelled only when every object is (an unlabelled
+    # object's marker may be in view), its region the union of the objects' regions
     ids = scene.im_ids if im_ids is None else sorted(int(i) for i in im_ids)
     missing = [i for i in ids if i not in scene.K]
     if missing:
         raise InputError(f"frames {missing[:5]} are not in the scene", file=scene.scene_dir / "scene_camera.json")
     paths = {i: scene.rgb_path(i) for i in ids}        # raises on a missing image before anything is written
-    parts = marker_parts(rig)
+    parts = [marker_parts(r) for r in rigs]
     in_place = out_scene_dir is None
     if not in_place:
         out_scene_dir = Path(out_scene_dir)
@@ -263,7 +274,8 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     try:
         for i in tqdm(ids, desc=f"blur {scene.scene_dir.name}", disable=not progress, unit="frame"):
             src = paths[i]
-            T = scene.poses.get(i)
+            labels = dict(scene.objects.get(i, ()))
+            T = labels if len(labels) == n_obj else None   # {obj_id: T_cam_object} of every object
             if T is None:
                 unl.append(i)
                 if unlabelled != "full":   # drop / copy: the frame is not blurred
@@ -280,7 +292,9 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
             if T is None:
                 region = np.ones((H, W), bool)
             else:
-                region = marker_region(rig, T, scene.K[i], (W, H), margin_px, parts=parts)
+                region = np.zeros((H, W), bool)
+                for o, T_o in T.items():
+                    region |= marker_region(rigs[o - 1], T_o, scene.K[i], (W, H), margin_px, parts=parts[o - 1])
             if not region.any():
                 out_of_view.append(i)
                 if not in_place:
@@ -308,10 +322,11 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
                 shutil.copy2(sp, work / sp.name)
             for sub in ("mask", "mask_visib"):
                 for i in written:
-                    m = scene.scene_dir / sub / f"{i:06d}_000000.png"
-                    if m.exists():
-                        (work / sub).mkdir(exist_ok=True)
-                        shutil.copy2(m, work / sub / m.name)
+                    for k in range(max(1, len(scene.objects.get(i, ())))):
+                        m = scene.scene_dir / sub / f"{i:06d}_{k:06d}.png"
+                        if m.exists():
+                            (work / sub).mkdir(exist_ok=True)
+                            shutil.copy2(m, work / sub / m.name)
             os.replace(work, out_scene_dir)
     except BaseException:
         if not in_place:
@@ -384,7 +399,7 @@ def _is_frame_list(p: Path) -> bool:
 
 def write_dataset_report(path: Path, rig_path, method: str, margin_px: int, reports: list[dict]) -> dict:
     """Write (and return) the blur_report.json of a blurred dataset from its scenes' BlurSummary.to_dict()."""
-    rep = {"rig": str(rig_path), "method": method, "margin_px": margin_px,
+    rep = {"rig": rig_path if isinstance(rig_path, list) else str(rig_path), "method": method, "margin_px": margin_px,
            "n_blurred": sum(r["n_blurred"] for r in reports),
            "n_unlabelled": sum(r["n_unlabelled"] for r in reports), "scenes": reports}
     bop.save_json(path, rep, int_keys_sorted=False)

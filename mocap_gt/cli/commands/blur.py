@@ -9,7 +9,9 @@ is a dataset under --out mirroring <split>/<scene>, with models/ and root target
 The input is never modified unless --in-place. Blurred frames are written as PNG (lossless): outside
 the region the pixels equal the decoded input, also for JPG input; frames needing no change are
 copied byte for byte. Frames without a label are listed in the summary and, by --unlabelled,
-dropped (default), blurred entirely (full) or copied unchanged (copy).
+dropped (default), blurred entirely (full) or copied unchanged (copy). Several objects (--rig
+once per object): every object's marker is blurred; a frame where one of them is unlabelled
+counts as unlabelled (its marker may be in view).
 A summary is written to OUT/blur_report.json and printed.
 
 INPUT may also be a raw video with --labels (a gt.json-like file {"camera": camchain, "frames":
@@ -25,7 +27,9 @@ from pathlib import Path
 
 def add_arguments(p):
     p.add_argument("input", type=Path, help="dataset scene folder (has scene_gt.json) or dataset folder")
-    p.add_argument("--rig", type=Path, required=True, help="rig YAML (tags, cube edge, shaft)")
+    p.add_argument("--rig", type=Path, required=True, action="append",
+                   help="rig YAML (tags, cube edge, shaft); a dataset of several objects: once per "
+                        "object in obj_id order (as given to process)")
     p.add_argument("--out", type=Path, default=None, help="output dataset folder (required unless --in-place)")
     p.add_argument("--in-place", action="store_true", help="overwrite the input images (each atomically)")
     p.add_argument("--margin", type=int, default=8, help="grow the region by this many pixels [px] (default 8)")
@@ -50,9 +54,12 @@ def run(args) -> int:
 
     if args.in_place == (args.out is not None):
         raise InputError("give exactly one of --out DIR or --in-place", key="--out")
-    rig = load_rig(args.rig)
+    rigs = [load_rig(r) for r in args.rig]
+    rig = rigs[0] if len(rigs) == 1 else rigs
     src = args.input
     if src.is_file():
+        if len(rigs) > 1:
+            raise InputError("a video input takes one --rig (its labels are one object's)", key="--rig")
         return _run_video(args, rig)
     if args.labels is not None or args.camchain is not None:
         raise InputError("--labels/--camchain are for a video input", key="--labels")
@@ -83,7 +90,8 @@ def run(args) -> int:
     out_root = dataset if args.in_place else args.out
     if not args.in_place:
         blur.copy_dataset_files(dataset, args.out)
-    n_unl = blur.write_dataset_report(out_root / "blur_report.json", args.rig, args.method, args.margin,
+    n_unl = blur.write_dataset_report(out_root / "blur_report.json",
+                                      args.rig[0] if len(args.rig) == 1 else [str(r) for r in args.rig], args.method, args.margin,
                                       reports)["n_unlabelled"]
     print(f"unlabelled frames: {n_unl}" + (" (listed in blur_report.json)" if n_unl else ""))
     still = [(r["scene"], d["im_id"]) for r in reports for d in r["still_detected"]]
@@ -120,7 +128,7 @@ def _run_video(args, rig) -> int:
     s = blur.blur_video(args.input, labels.poses, camera, rig, out_video, margin_px=args.margin,
                         method=args.method, unlabelled=args.unlabelled or "full",
                         progress=sys.stderr.isatty())
-    bop.save_json(args.out / "blur_report.json", {"rig": str(args.rig), "labels": str(args.labels),
+    bop.save_json(args.out / "blur_report.json", {"rig": str(args.rig[0]), "labels": str(args.labels),
                   "camera": str(cam_path), **s.to_dict()}, int_keys_sorted=False)
     print(f"{args.input}: {len(s.blurred)} blurred, {len(s.out_of_view)} marker out of view, "
           f"{len(s.unlabelled)} unlabelled ({s.unlabelled_policy}) -> {out_video}")

@@ -63,7 +63,7 @@ def run(args) -> int:
         for sd, ims in frames.items():
             if any(objs != (1,) for objs in ims.values()):
                 raise InputError("--blur-validation blurs one rig (obj_id 1) but the scene labels "
-                                 "several objects", file=sd)
+                                 "several objects: split, then `mocap-gt blur` with --rig per object", file=sd)
     if args.protocol == "sequential":
         s = sp.sequential_split(frames, 0.7 if args.train_fraction is None else args.train_fraction)
     else:
