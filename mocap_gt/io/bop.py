@@ -232,21 +232,6 @@ class Scene:
                 return p
         raise InputError("image missing", file=self.scene_dir / "rgb" / f"{im_id:06d}.png")
 
-    def entry_index(self, im_id: int, obj_id: int = OBJ_ID) -> int | None:
-        """k of the object's (first) scene_gt entry in the frame (its mask files), None: unlabelled."""
-        for k, (o, _) in enumerate(self.objects.get(im_id, ())):
-            if o == obj_id:
-                return k
-        return None
-
-    def require_one_object(self, what: str) -> None:
-        """InputError when the scene labels an object other than obj_id 1: ``what`` (a tool
-        that reads ``poses``, i.e. obj_id 1 only) would silently ignore it."""
-        others = [o for o in self.obj_ids if o != OBJ_ID]
-        if others:
-            raise InputError(f"{what} handles one object (obj_id {OBJ_ID}) but this scene labels objects "
-                             f"{', '.join(map(str, self.obj_ids))}", file=self.scene_dir)
-
     def mask_path(self, im_id: int, visib: bool = False, k: int = 0) -> Path:
         """The mask of the k-th scene_gt entry of the frame (k = 0: obj_id 1 in one-object scenes)."""
         return self.scene_dir / ("mask_visib" if visib else "mask") / f"{im_id:06d}_{k:06d}.png"
