@@ -4,8 +4,9 @@ Reads predictions in the BOP results CSV format (header ``scene_id,im_id,obj_id,
 R 9 space-separated floats row-major, t 3 floats in mm, time in s or -1) and reports the share of
 targets whose ADD (or ADD-S with --symmetric) is below 0.1, 0.05, 0.04 and 0.03 of the object
 diameter (strict <, BOP toolkit), the mean ADD in mm and the share of targets with no prediction.
-The best-score prediction per (scene, image, object) is used. Model and diameter: the dataset's
-models/obj_000001.ply and models/models_info.json (mm).
+The best-score prediction per (scene, image, object) is used. Model and diameter per object: the
+dataset's models/obj_<obj_id:06d>.ply and models/models_info.json (mm); several objects are
+reported one by one.
 """
 from __future__ import annotations
 
