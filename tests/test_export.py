@@ -197,6 +197,7 @@ def test_bad_inputs(tmp_path, capsys):
     assert main(["export", str(tmp_path / "ds"), "--format", "linemod", "--out", str(tmp_path / "lm")]) == 2
     err = capsys.readouterr().err
     assert "no mask" in err and "frame 1" in err and err.count("\n") == 1
+    assert "mocap-gt process" in err   # was `mocap-gt model masks`, a command that does not exist
     assert not (tmp_path / "lm").exists() and not list(tmp_path.glob(".lm*"))
     # existing output is kept
     (tmp_path / "pv").mkdir()

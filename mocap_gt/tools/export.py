@@ -145,7 +145,8 @@ def one_object(frames: list[ExportFrame], fmt: str) -> int:
 def _load_mask(f: ExportFrame) -> np.ndarray:
     """(H, W) bool silhouette of a frame (any non-zero pixel = object)."""
     if f.mask is None:
-        raise InputError("no mask for a labelled frame (render masks first: `mocap-gt model masks`)",
+        raise InputError("no mask for a labelled frame (masks come from `mocap-gt process` with a rig that "
+                         "has an 'object' section, without --no-masks)",
                          file=f.rgb.parent.parent / "mask_visib", frame=f.im_id)
     m = cv2.imread(str(f.mask), cv2.IMREAD_GRAYSCALE)
     if m is None:
