@@ -223,6 +223,38 @@ class TagCheck:
         return tuple(sorted({d.tag_id for d in self.det.detect(g) if d.tag_id in self.ids}))
 
 
+def _scene_rigs(scene, rig) -> tuple[list, int]:
+    """(rigs, number of objects the scene was labelled for: process --rig a --rig b records
+    them). Several objects: a frame counts as labelled only when every object is (an unlabelled
+    object's marker may be in view), its region the union of the objects' regions."""
+    rigs = list(rig) if isinstance(rig, (list, tuple)) else [rig]
+    objs = scene.source.get("objects") if isinstance(scene.source.get("objects"), list) else []
+    n_obj = max([len(objs), 1] + scene.obj_ids)
+    if n_obj > len(rigs):
+        raise InputError(f"the scene was labelled for {n_obj} objects but {len(rigs)} rig(s) were given "
+                         "(--rig once per object, in obj_id order)", file=scene.scene_dir, key="--rig")
+    return rigs, n_obj
+
+
+def _copy_labels(scene, work: Path, written: list):
+    """The label files and masks of the written frames into the output scene folder ``work``."""
+    keep = set(written)
+    for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "scene_quality.json"):
+        p = scene.scene_dir / name
+        if p.exists():
+            bop.save_json(work / name, _filter(bop.load_json(p), keep))
+    sp = scene.scene_dir / "scene_source.json"
+    if sp.exists():
+        shutil.copy2(sp, work / sp.name)
+    for sub in ("mask", "mask_visib"):
+        for i in written:
+            for k in range(max(1, len(scene.objects.get(i, ())))):
+                m = scene.scene_dir / sub / f"{i:06d}_{k:06d}.png"
+                if m.exists():
+                    (work / sub).mkdir(exist_ok=True)
+                    shutil.copy2(m, work / sub / m.name)
+
+
 def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: int = 8,
                method: str = "gaussian", im_ids=None, unlabelled: str = "drop",
                progress: bool = False, verify: bool = False) -> BlurSummary:
@@ -243,15 +275,7 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
     if margin_px < 0:
         raise InputError(f"margin must be >= 0 px, got {margin_px}", key="--margin")
     scene = bop.read_scene(scene_dir)
-    rigs = list(rig) if isinstance(rig, (list, tuple)) else [rig]
-    # the objects the scene was labelled for (process --rig a --rig b records them)
-    objs = scene.source.get("objects") if isinstance(scene.source.get("objects"), list) else []
-    n_obj = max([len(objs), 1] + scene.obj_ids)
-    if n_obj > len(rigs):
-        raise InputError(f"the scene was labelled for {n_obj} objects but {len(rigs)} rig(s) were given "
-                         "(--rig once per object, in obj_id order)", file=scene.scene_dir, key="--rig")
-    # several objects: a frame counts as labelled only when every object is (an unlabelled
-    # object's marker may be in view), its region the union of the objects' regions
+    rigs, n_obj = _scene_rigs(scene, rig)
     ids = scene.im_ids if im_ids is None else sorted(int(i) for i in im_ids)
     missing = [i for i in ids if i not in scene.K]
     if missing:
@@ -312,21 +336,7 @@ def blur_scene(scene_dir: Path, rig, out_scene_dir: Path | None, *, margin_px: i
             if in_place and src != dst:
                 src.unlink()         # the lossless PNG replaces the JPG of the same frame
         if not in_place:
-            keep = set(written)
-            for name in ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "scene_quality.json"):
-                p = scene.scene_dir / name
-                if p.exists():
-                    bop.save_json(work / name, _filter(bop.load_json(p), keep))
-            sp = scene.scene_dir / "scene_source.json"
-            if sp.exists():
-                shutil.copy2(sp, work / sp.name)
-            for sub in ("mask", "mask_visib"):
-                for i in written:
-                    for k in range(max(1, len(scene.objects.get(i, ())))):
-                        m = scene.scene_dir / sub / f"{i:06d}_{k:06d}.png"
-                        if m.exists():
-                            (work / sub).mkdir(exist_ok=True)
-                            shutil.copy2(m, work / sub / m.name)
+            _copy_labels(scene, work, written)
             os.replace(work, out_scene_dir)
     except BaseException:
         if not in_place:
