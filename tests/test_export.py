@@ -308,3 +308,23 @@ def test_two_objects_coco_annotates_both(tmp_path):
     for a in doc["annotations"]:
         m = export.rle_decode(a["segmentation"])
         assert np.array_equal(m, truth[(a["category_id"], im_of[a["image_id"]])][1])
+
+
+@pytest.mark.e2e
+def test_two_objects_target_lists_select_objects(tmp_path, capsys):
+    """BOP target entries name an object: a frame listed for obj 2 only exports obj 2 (was: every
+    object of the frame); a target for an object the frame does not label is refused."""
+    ds = tmp_path / "ds"
+    make_two_object_dataset(ds)
+    tr, te = ds / "tr.json", ds / "te.json"
+    bop.save_json(tr, [{"scene_id": 1, "im_id": 1, "obj_id": 2, "split": "train"},
+                       {"scene_id": 1, "im_id": 2, "obj_id": 1}, {"scene_id": 1, "im_id": 2, "obj_id": 2}])
+    bop.save_json(te, [{"scene_id": 1, "im_id": 3, "obj_id": 1}])
+    fr = export.collect_frames(ds, train_targets=tr, test_targets=te)
+    assert [(f.im_id, f.obj_id, f.part) for f in fr] == [(1, 2, "train"), (2, 1, "train"), (2, 2, "train"),
+                                                        (3, 1, "test")]
+    bop.save_json(te, [{"scene_id": 1, "im_id": 0, "obj_id": 1}])   # frame 0 labels obj 2 only
+    assert main(["export", str(ds), "--format", "coco", "--out", str(tmp_path / "c"), "--train-targets",
+                 str(tr), "--test-targets", str(te)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "image 0 obj_id 1 is not a labelled frame" in err and len(err.splitlines()) == 1

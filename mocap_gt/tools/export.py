@@ -63,10 +63,17 @@ def _read_target_keys(path: Path) -> set:
     keys = set()
     for n, t in enumerate(lst):
         try:
-            keys.add((t.get("split"), int(t["scene_id"]), int(t["im_id"])))
+            obj = t.get("obj_id")
+            keys.add((t.get("split"), int(t["scene_id"]), int(t["im_id"]), None if obj is None else int(obj)))
         except (KeyError, TypeError, ValueError, AttributeError):
             raise InputError("entry needs scene_id and im_id", file=path, key=f"[{n}]") from None
     return keys
+
+
+def _member(keys: set, sp: str, sid: int, im: int, obj: int) -> bool:
+    """Whether a target list (split, scene_id, im_id, obj_id; split/obj_id None = any) holds
+    this object in this frame."""
+    return any((s, sid, im, o) in keys for s in (sp, None) for o in (obj, None))
 
 
 def collect_frames(dataset: Path, split: str | None = None, train_targets: Path | None = None,
@@ -91,10 +98,7 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
     if not scenes:
         raise InputError("no scenes found" + (f" in split folder '{split}'" if split else ""), file=dataset)
 
-    def member(keys, sp, sid, im):
-        return (sp, sid, im) in keys or (None, sid, im) in keys
-
-    out, seen = [], set()
+    out, seen = [], set()   # seen: (split, scene_id, im_id, obj_id) of every labelled object
     for sd in scenes:
         try:
             sid = int(sd.name)
@@ -102,14 +106,15 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
             raise InputError("scene folder name is not a number", file=sd) from None
         sc = bop.read_scene(sd)
         for im in sorted(sc.objects):
-            if member(te, sd.parent.name, sid, im):
-                part = "test"
-            elif tr is None or member(tr, sd.parent.name, sid, im):
-                part = "train"
-            else:
-                continue
             for k, (o, T) in enumerate(sc.objects[im]):
+                seen.add((sd.parent.name, sid, im, o))
                 if obj_id is not None and o != obj_id:
+                    continue
+                if _member(te, sd.parent.name, sid, im, o):
+                    part = "test"
+                elif tr is None or _member(tr, sd.parent.name, sid, im, o):
+                    part = "train"
+                else:
                     continue
                 m = None
                 for visib in (True, False):
@@ -118,14 +123,13 @@ def collect_frames(dataset: Path, split: str | None = None, train_targets: Path 
                         m = p
                         break
                 out.append(ExportFrame(sd.parent.name, sid, im, sc.rgb_path(im), m, sc.K[im], T, part, o))
-            seen.add((sd.parent.name, sid, im))
-    if split is None:  # every listed target must be a labelled frame of the dataset
-        seen_any_split = {k[1:] for k in seen}
+    if split is None:  # every listed target must be a labelled object of the dataset
         for path, keys in ((train_targets, tr or set()), (test_targets, te)):
-            for sp, sid, im in sorted(keys, key=lambda k: (str(k[0]), k[1], k[2])):
-                if (sp, sid, im) not in seen and not (sp is None and (sid, im) in seen_any_split):
-                    raise InputError(f"target scene {sid} image {im} is not a labelled frame of "
-                                     f"{dataset}", file=path)
+            for sp, sid, im, o in sorted(keys, key=lambda k: (str(k[0]), k[1], k[2], k[3] or 0)):
+                if not any(_member({(sp, sid, im, o)}, s[0], s[1], s[2], s[3]) for s in seen
+                           if s[1] == sid and s[2] == im):
+                    raise InputError(f"target scene {sid} image {im}" + (f" obj_id {o}" if o is not None else "")
+                                     + f" is not a labelled frame of {dataset}", file=path)
     if not out:
         raise InputError("no labelled frames to export" + (f" of obj_id {obj_id}" if obj_id is not None else ""),
                          file=dataset)
