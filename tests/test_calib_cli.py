@@ -178,7 +178,7 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     detections are those of a full decode at the same indices."""
     import av
 
-    from mocap_gt.calib.calibrate import scan_recording
+    from mocap_gt.calib.scan import scan_recording
     from mocap_gt.io.kalibr import read_target
     from mocap_gt.io.video import VideoReader
 
@@ -202,7 +202,7 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
         assert np.allclose(o.image_points, full[o.frame].image_points)
         assert abs(o.time_s - full[o.frame].time_s) < 1e-9
     # the demuxing fallback (containers that cannot seek) gives the same frames
-    from mocap_gt.calib.calibrate import _keyframes
+    from mocap_gt.calib.scan import _keyframes
     from mocap_gt.io.video import VideoReader as VR
 
     imgs = {f.index: f.image for f in VR(v).frames(gray=True)}

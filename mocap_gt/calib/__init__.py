@@ -5,7 +5,14 @@
 rejection (:func:`calibrate_recording`, :func:`calibrate_observations`,
 :func:`model_disagreement`); ``report``: Kalibr's results-cam.txt, report PNGs, report.json.
 """
-from .calibrate import CalibrationOptions, CalibrationResult, calibrate_observations, calibrate_recording, model_disagreement, scan_recording
+from .calibrate import (
+           CalibrationOptions,
+           CalibrationResult,
+           calibrate_observations,
+           calibrate_recording,
+           model_disagreement,
+           scan_recording,
+)
 from .target_detect import TargetDetector, TargetObservation, detect_target
 
 __all__ = ["CalibrationOptions", "CalibrationResult", "TargetDetector", "TargetObservation",

@@ -75,15 +75,21 @@ def target_texture(target):
     raise InputError(f"unsupported target {target!r}")
 
 
-def calibration_trajectory(camera: Camera, extent, duration: float, seed: int):
+def calibration_trajectory(camera: Camera, extent, duration: float, seed: int,
+                           style: str = "sweep"):
     """A hand-held-like sweep of the target: t [s] -> T_cam_target (4, 4) [m].
 
     Keyframes every ~0.7 s put the target centre near each of 9 image spots (corners, edge
     midpoints, centre; shuffled), at distances where the board spans 30-70 % of the image
     width, tilted up to 50 deg about a random in-plane axis and turned up to 25 deg in-plane;
     eased motion between keyframes plus a small hand shake.
+    style "handheld": a person holding the board (or the camera) still for 0.3-1.2 s at each
+    keyframe and moving on to the next in 0.35-0.8 s, so the recording mixes sharp views with
+    views smeared by several pixels at 1/120 s (the hand shake stays on during the holds).
     extent: (xmin, xmax, ymin, ymax) [m] of the board in the target frame.
     """
+    if style not in ("sweep", "handheld"):
+        raise InputError(f"unknown trajectory style '{style}' (expected sweep or handheld)")
     rng = np.random.default_rng(seed)
     w, h = camera.resolution
     fu = camera.fu_fv_pu_pv[0]
@@ -92,7 +98,8 @@ def calibration_trajectory(camera: Camera, extent, duration: float, seed: int):
     board = max(x1 - x0, y1 - y0)
     spots = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1), (0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)],
                      float)
-    n_key = max(3, int(round(duration / 0.7)) + 1)
+    period = 0.7 if style == "sweep" else 1.3
+    n_key = max(3, int(round(duration / period)) + 1)
     order = np.concatenate([rng.permutation(len(spots)) for _ in range(n_key // len(spots) + 1)])
     poses = []
     for k in range(n_key):
@@ -117,7 +124,10 @@ def calibration_trajectory(camera: Camera, extent, duration: float, seed: int):
         R = (Rotation.from_rotvec(axis * tilt).as_matrix() @ R0
              @ Rotation.from_rotvec([0.0, 0.0, spin]).as_matrix())
         poses.append(make_T(R, dist * ray - R @ centre))
-    path = KeyframePath(np.linspace(0.0, max(duration, 1e-3), n_key), poses)
+    if style == "sweep":
+        path = KeyframePath(np.linspace(0.0, max(duration, 1e-3), n_key), poses)
+    else:
+        path = _hold_and_move(poses, duration, rng)
     shake_r = SmoothNoise(rng, 3, 1.5, 5.0)
     shake_t = SmoothNoise(rng, 3, 1.5, 5.0)
 
@@ -127,6 +137,17 @@ def calibration_trajectory(camera: Camera, extent, duration: float, seed: int):
         return invert(J) @ path(t)
 
     return T_cam_target
+
+
+def _hold_and_move(poses: list, duration: float, rng) -> KeyframePath:
+    """Keyframe path that holds each pose for 0.3-1.2 s and moves to the next in 0.35-0.8 s
+    (durations scaled to fill ``duration`` [s])."""
+    hold = rng.uniform(0.3, 1.2, len(poses))
+    move = rng.uniform(0.35, 0.8, len(poses) - 1)
+    seg = np.concatenate([[hold[0]], np.ravel(np.column_stack([move, hold[1:]]))])
+    times = np.concatenate([[0.0], np.cumsum(seg)])
+    times *= max(duration, 1e-3) / times[-1]
+    return KeyframePath(times, [p for p in poses for _ in range(2)])  # hold = same pose twice
 
 
 def _check_frames_fps(frames, fps) -> None:
@@ -190,13 +211,15 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
                                  target: str | AprilGridTarget | CheckerboardTarget = "aprilgrid",
                                  camera: Camera | None = None, sensor: SensorConfig | None = None,
                                  samples: int | None = None, crf: int = 18, preset: str = "ultrafast",
+                                 style: str = "sweep",
                                  progress: bool | None = None) -> CalibrationRecording:
     """Render a calibration recording into folder ``out`` (see the module docstring).
 
     model/resolution: the GoPro-like default lens (:func:`gopro_camera`), or ``camera`` given
     explicitly; frames at ``fps`` [Hz]; ``target``: "aprilgrid" | "checkerboard" or a target;
     sensor: motion blur / lens blur / noise settings; samples: sub-pixel rays per edge pixel
-    (default 21, 13 above 1920 px width); crf, preset: H.264 quality (lower crf = better).
+    (default 21, 13 above 1920 px width); crf, preset: H.264 quality (lower crf = better);
+    style: the motion, "sweep" or "handheld" (:func:`calibration_trajectory`).
     The outputs are written under temporary names and renamed at the end, so an interrupted
     run leaves earlier results in ``out`` intact.
     """
@@ -208,7 +231,7 @@ def render_calibration_recording(out, *, model: str = "pinhole-radtan", resoluti
     tex = target_texture(tgt)
     patch = Patch(tex, name="target", shaded=True)
     duration = frames / fps
-    path = calibration_trajectory(cam, tex.extent, duration, seed)
+    path = calibration_trajectory(cam, tex.extent, duration, seed, style)
     synth = FrameSynth(cam, seed, sensor or SensorConfig(), samples=samples)
 
     def scene(t):

@@ -1,0 +1,256 @@
+"""Reading a calibration recording (video file, image folder, Kalibr cam0 folder) and detecting
+the target in the frames examined: key-frame seeking for long videos, a stride otherwise.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..core.errors import InputError
+from .target_detect import TargetDetector
+
+
+@dataclass(frozen=True)
+class RecordingScan:
+    """Detections of a whole recording. observations: one TargetObservation per examined
+    frame; damage: messages about unreadable parts (None when clean)."""
+
+    source: str
+    kind: str                 # "video" | "images"
+    resolution: tuple         # (w, h) [px]
+    n_frames_total: int       # frames in the recording (0 if unknown)
+    every: int                # stride used
+    observations: tuple
+    damage: str | None
+    seconds: float
+
+
+def _image_folder(path: Path) -> list[Path]:
+    """Images of a folder; a Kalibr bagcreater layout (DIR/cam0/<ns>.png) is accepted too."""
+    from ..io.video import IMAGE_EXTS, list_images
+
+    if not any(p.suffix.lower() in IMAGE_EXTS for p in path.iterdir()) and (path / "cam0").is_dir():
+        path = path / "cam0"
+    return list_images(path)
+
+
+def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
+    """Kalibr-style nanosecond file names give the time [s]; otherwise index / fps."""
+    stem = p.stem
+    return int(stem) * 1e-9 if stem.isdigit() and len(stem) >= 10 else index / fps
+
+
+def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
+    """Estimated key frames of the first video stream: key-frame packets among the first
+    ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
+    import av
+
+    try:
+        with av.open(str(path)) as c:
+            s = c.streams.video[0]
+            n = k = 0
+            for p in c.demux(s):
+                if not p.size:
+                    continue
+                n += 1
+                k += bool(p.is_keyframe)
+                if n >= probe_packets:
+                    break
+    except (av.error.FFmpegError, IndexError):
+        return 0
+    if n == 0:
+        return 0
+    return k if n < probe_packets or not n_frames else int(k * n_frames / n)
+
+
+def _keyframes_by_seek(path, n_target: int, fps: float):
+    """Yield (frame index, time [s], grey (H, W) uint8) of up to ``n_target`` key frames spread
+    evenly over the video, by seeking to each (backward to the key frame at or before the
+    target time) and decoding that one packet. Duplicates (two targets, one key frame) are
+    skipped. Frame indices are round(t * fps) from the stream start."""
+    import av
+
+    from ..io.video import luma
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "SLICE"  # frame threads would delay the single frame we decode
+        tb = float(s.time_base) if s.time_base else 1.0 / fps
+        start = s.start_time or 0
+        dur = float(s.duration * tb) if s.duration else (c.duration or 0) / 1e6
+        if dur <= 0:
+            return
+        seen = set()
+        for j in range(n_target):
+            t = j * dur / n_target + 0.5 / fps
+            c.seek(start + int(t / tb), stream=s, backward=True, any_frame=False)
+            got = None
+            for packet in c.demux(s):
+                for fr in packet.decode():
+                    got = fr
+                    break
+                if got is not None or not packet.size:
+                    break
+            if got is None or got.pts is None or got.pts in seen:
+                continue
+            seen.add(got.pts)
+            tt = float((got.pts - start) * tb)
+            yield int(round(tt * fps)), tt, luma(got).copy()
+
+
+def _keyframes(path, kstep: int, fps: float, damage: list):
+    """Yield (frame index, time [s], grey (H, W) uint8) of every ``kstep``-th key frame,
+    decoding only those packets (key frames decode on their own). Frame indices are
+    round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
+    import av
+
+    from ..io.video import luma
+
+    with av.open(str(path)) as c:
+        s = c.streams.video[0]
+        s.thread_type = "AUTO"
+        tb = float(s.time_base) if s.time_base else 1.0 / fps
+        t0 = None
+        k = -1
+        try:
+            for packet in c.demux(s):
+                if packet.size and not packet.is_keyframe:
+                    continue
+                if packet.size:
+                    k += 1
+                    if k % kstep:
+                        continue
+                for fr in packet.decode():
+                    if fr.pts is None:
+                        continue
+                    if t0 is None:
+                        t0 = (s.start_time or 0) * tb
+                    t = fr.pts * tb - t0
+                    yield int(round(t * fps)), t, luma(fr).copy()
+        except av.error.FFmpegError as e:
+            damage.append(f"decode error after key frame {k}: {e}")
+
+
+def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
+                   max_auto_frames: int = 150, workers: int = 2, progress: bool = True,
+                   min_tags: int | None = None, same_size: bool = True,
+                   min_keyframes: int = 60) -> RecordingScan:
+    """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
+    detect the target in each examined frame (``workers`` threads; OpenCV releases the GIL).
+
+    every: stride; None = 1 for image folders and, for videos, automatic: when the video has at
+    least ``min_keyframes`` key frames only key frames are decoded (every k-th, at most
+    ``max_auto_frames``), else every frame is decoded and every n-th examined (at most
+    ``max_auto_frames``). max_frames: stop after examining this many frames.
+    A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
+    """
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    import av
+    from tqdm import tqdm
+
+    from ..core.errors import VideoError
+    from ..io.video import VideoReader, is_video, read_image
+
+    src = Path(source)
+    if not src.exists():
+        raise InputError("recording not found", file=src)
+    t0 = time.perf_counter()
+    damage = []
+    if src.is_dir():
+        files = _image_folder(src)
+        kind, n_total = "images", len(files)
+        step = 1 if every is None else max(1, int(every))
+
+        def frames():
+            for i in range(0, len(files), step):
+                try:
+                    img = read_image(files[i])
+                except VideoError:
+                    damage.append(f"{files[i].name}: unreadable image skipped")
+                    continue
+                yield i, _image_time(files[i], i), img
+    elif is_video(src) or src.is_file():
+        reader = VideoReader(src)
+        kind, n_total = "video", reader.info.n_frames
+        fps = reader.info.fps or 30.0
+        n_key = _count_keyframes(src, n_total) if every is None else 0
+        if every is None and n_key >= min_keyframes:
+            # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
+            # would cost most of the decoding time and be near-duplicates anyway
+            kind = "video (key frames)"
+            kstep = max(1, math.ceil(n_key / max_auto_frames))
+            step = max(1, round((n_total or n_key) / n_key)) * kstep
+
+            def frames():
+                last_t = None
+                n_seek = min(n_key, max_auto_frames)
+                seen = set()
+                try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
+                    for i, t, img in _keyframes_by_seek(src, n_seek, fps):
+                        seen.add(i)
+                        last_t = t if last_t is None else max(last_t, t)
+                        yield i, t, img
+                except av.error.FFmpegError:
+                    pass
+                if len(seen) < 0.8 * n_seek:  # seeking did not work: demux through the file
+                    for i, t, img in _keyframes(src, kstep, fps, damage):
+                        if i not in seen:
+                            last_t = t if last_t is None else max(last_t, t)
+                            yield i, t, img
+                msg = reader.truncation(last_t, step + 1.5)
+                if msg:
+                    damage.append(msg)
+        else:
+            if every is None:
+                step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
+            else:
+                step = max(1, int(every))
+
+            def frames():
+                for fr in reader.frames(gray=True, stride=step):
+                    yield fr.index, fr.time_s, fr.image
+                if reader.damage:
+                    damage.append(reader.damage)
+    n_expect = (n_total + step - 1) // step if n_total else None
+    if max_frames is not None and n_expect is not None:
+        n_expect = min(n_expect, int(max_frames))
+
+    local = threading.local()
+
+    def detect(item):
+        i, t, img = item
+        if not hasattr(local, "det"):
+            local.det = TargetDetector(target, min_tags=min_tags)
+        return local.det.detect(img, frame=i, time_s=t)
+
+    obs, resolution = [], None
+    bar = tqdm(total=n_expect, unit="frame", desc="detecting target", disable=not progress,
+               leave=False)
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        pending = []
+        for k, item in enumerate(frames()):
+            if max_frames is not None and k >= max_frames:
+                break
+            shape = (item[2].shape[1], item[2].shape[0])
+            if resolution is None:
+                resolution = shape
+            elif shape != resolution and same_size:
+                raise InputError(f"frame size {shape[0]}x{shape[1]} differs from the first frame's "
+                                 f"{resolution[0]}x{resolution[1]}", file=src, frame=item[0])
+            pending.append(pool.submit(detect, item))
+            while len(pending) > 2 * workers:
+                obs.append(pending.pop(0).result())
+                bar.update(1)
+        for f in pending:
+            obs.append(f.result())
+            bar.update(1)
+    bar.close()
+    if resolution is None:
+        raise VideoError("no frame could be read" + (f" ({'; '.join(damage)})" if damage else ""),
+                         file=src)
+    return RecordingScan(str(src), kind, tuple(resolution), int(n_total), step, tuple(obs),
+                         "; ".join(damage) if damage else None, time.perf_counter() - t0)
