@@ -126,7 +126,8 @@ class _Problem:
         """Levenberg-Marquardt with the Schur complement on the intrinsics (the classic
         bundle-adjustment reduction; written here because scipy's sparse least_squares spends
         most of its time in LSMR on this block structure). Returns a SimpleNamespace like
-        scipy's OptimizeResult: x, fun, success, status, message, nit, cov_intr."""
+        scipy's OptimizeResult: x, fun, success, status, message, nit, cov_intr (ni, ni) = the
+        intrinsics block of (J^T J)^-1, E (K, ni, 6) = W_k V_k^-1, V_inv (K, 6, 6)."""
         ni = self.n_intr
         lo, hi = self.lo, self.hi
         x = np.array(x0, float)
@@ -170,16 +171,21 @@ class _Problem:
             if rel < 1e-9:
                 status, msg = 1, "converged (relative cost change < 1e-9)"
                 break
-        # covariance of the intrinsics: inverse of the Schur complement (undamped)
+        # covariance of the intrinsics: inverse of the Schur complement (undamped); with the
+        # per-view blocks E_k = W_k V_k^-1 and V_k^-1 the whole (J^T J)^-1 follows
+        # (uncertainty.py propagates it to projections)
         Ji, Jp = self.jacobian(x)
         U, V, W, gi, gp = self.normal_equations(Ji, Jp, r)
         try:
-            WVi = np.einsum("kij,kjl->kil", W, np.linalg.inv(V))
+            Vinv = np.linalg.inv(V)
+            WVi = np.einsum("kij,kjl->kil", W, Vinv)
             cov = np.linalg.inv(U - np.einsum("kij,klj->il", WVi, W))
         except np.linalg.LinAlgError:
             cov = np.full((ni, ni), np.nan)
+            WVi = np.full(W.shape, np.nan)
+            Vinv = np.full(V.shape, np.nan)
         return SimpleNamespace(x=x, fun=r, success=status > 0, status=status, message=msg,
-                               nit=it, cov_intr=cov)
+                               nit=it, cov_intr=cov, E=WVi, V_inv=Vinv)
 
 
 def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution, f0: float,

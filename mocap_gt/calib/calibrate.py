@@ -44,6 +44,7 @@ from ..core.geometry import T_from_rvec, transform_points
 from .bundle import _N_INTR, _fit_model_to_rays, _run_ba
 from .scan import scan_recording
 from .target_detect import is_aprilgrid, target_description
+from .uncertainty import Covariance, covariance_of
 from .views import select_views
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
@@ -90,6 +91,8 @@ class CalibrationResult:
     n_outliers: int                # corners removed
     stats: dict = field(default_factory=dict)  # reading/detection figures (filled by callers)
     outlier_rule: str = "applied"  # "applied" | "off (N views <= min_views_outlier)" | "off"
+    covariance: Covariance | None = None  # of the final refinement (uncertainty.py)
+    view_stats: dict = field(default_factory=dict)  # selection figures (views.py)
 
 
 # ---------------------------------------------------------------------------- initialisation
@@ -279,7 +282,8 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if not sol.success and sol.status <= 0:
         raise CalibrationError(f"refinement did not converge ({sol.message})")
 
-    sig = _sigmas(sol, prob)
+    cov = covariance_of(sol, poses)
+    sig = np.sqrt(np.maximum(np.diag(cov.intrinsics), 0))
     mean, std, rms = _stats(res, masks)
     vr = []
     for o, (rv, tv), r, m in zip(views, poses, res, masks):
@@ -287,7 +291,8 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
                              o.image_points, r, m.copy()))
     ni = len(cam.intrinsics)
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
-                             tuple(std), rms, len(usable), n_out, outlier_rule=rule)
+                             tuple(std), rms, len(usable), n_out, outlier_rule=rule,
+                             covariance=cov)
 
 
 def _subset(o, m):
@@ -302,16 +307,6 @@ def _all_residuals(cam: Camera, views, poses) -> list:
     return out
 
 
-def _sigmas(sol, prob) -> np.ndarray:
-    """1-sigma of the intrinsic parameters: marginal covariance (Schur complement inverse)
-    times the residual variance sum(r^2) / (m - n)."""
-    m = len(sol.fun)
-    n = len(sol.x)
-    s2 = float(np.sum(sol.fun ** 2) / max(m - n, 1))
-    return np.sqrt(np.maximum(np.diag(sol.cov_intr), 0) * s2)
-
-
-# ---------------------------------------------------------------------------- model comparison
 def model_disagreement(est: Camera, true: Camera, step_px: float = 8.0) -> float:
     """Largest pixel distance [px] between where ``true`` and ``est`` project the same ray, over
     a grid of pixels covering the whole image (``step_px`` apart, borders included): each

@@ -22,6 +22,7 @@ import numpy as np
 from ..core.camera import Camera
 from ..core.geometry import transform_points
 from .target_detect import is_aprilgrid
+from .uncertainty import trust_figures, trust_text_lines
 
 _KALIBR_TYPE = {
     "pinhole-radtan": "DistortedPinholeCameraGeometry",
@@ -39,8 +40,9 @@ def _arr(v) -> str:
     return np.array2string(np.asarray(v, float), max_line_width=10 ** 6)
 
 
-def results_text(result, target, rostopic: str = "/cam0/image_raw") -> str:
-    """The text of Kalibr's results-cam.txt for one camera."""
+def results_text(result, target, rostopic: str = "/cam0/image_raw", trust=None) -> str:
+    """The text of Kalibr's results-cam.txt for one camera; with ``trust``
+    (uncertainty.TrustReport) a section of our own follows Kalibr's last line."""
     cam: Camera = result.camera
     proj, sproj = cam.intrinsics, result.sigma_intrinsics
     # ds/eucm: no distortion, the shape parameters are part of the projection in Kalibr
@@ -70,13 +72,15 @@ def results_text(result, target, rostopic: str = "/cam0/image_raw") -> str:
         lines += ["  Type: checkerboard", "  Rows", f"    Count: {target.rows}",
                   f"    Distance: {target.row_spacing} [m]", "  Cols",
                   f"    Count: {target.cols}", f"    Distance: {target.col_spacing} [m]"]
+    if trust is not None:
+        lines += trust_text_lines(result, trust)
     return "\n".join(lines) + "\n"
 
 
-def write_results_txt(path, result, target, rostopic: str = "/cam0/image_raw") -> Path:
+def write_results_txt(path, result, target, rostopic: str = "/cam0/image_raw", trust=None) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(results_text(result, target, rostopic))
+    path.write_text(results_text(result, target, rostopic, trust))
     return path
 
 
@@ -137,8 +141,9 @@ def radial_misfit(result, min_px: float = 0.1, min_sigma: float = 5.0) -> float 
     return max(bad) if bad else None
 
 
-def summary_lines(result) -> list[str]:
-    """Short human summary printed at the end of ``mocap-gt calibrate``."""
+def summary_lines(result, trust=None) -> list[str]:
+    """Short human summary printed at the end of ``mocap-gt calibrate`` (with the verdict of
+    ``trust``, an uncertainty.TrustReport, when given)."""
     cam = result.camera
     st = result.stats or {}
     out = [f"model {cam.model}, {cam.resolution[0]}x{cam.resolution[1]}",
@@ -167,6 +172,17 @@ def summary_lines(result) -> list[str]:
         out.append(f"  hint: the errors vary with the distance from the principal point (ring mean "
                    f"up to {mis:.2f} px): {result.camera.model} does not fit this lens's distortion;"
                    f" try --model {' or '.join(others)}")
+    vs = result.view_stats or {}
+    if vs.get("n_blurred"):
+        out.append(f"  {vs['n_blurred']} blurred view(s) not used (blur > {vs['max_blur_px']:.1f} px)")
+    if trust is not None:
+        m = trust.umap
+        out.append("  projection uncertainty (1 sigma): median %.3f px, p95 %.3f px over the image"
+                   % (m.percentile(50), m.percentile(95)))
+        if trust.halves is not None:
+            out.append("  split halves agree within %.3f px (p95), largest %.3f px"
+                       % (np.nanpercentile(trust.halves.diff_px, 95), np.nanmax(trust.halves.diff_px)))
+        out += ["  " + trust.lines[0]] + ["  " + ln.strip() for ln in trust.lines[1:]]
     return out
 
 
@@ -192,8 +208,8 @@ def coverage_fraction(result, cells=(16, 9)) -> float:
     return float(np.mean(H > 0))
 
 
-def report_figures(result) -> dict:
-    """Numbers of report.json."""
+def report_figures(result, trust=None) -> dict:
+    """Numbers of report.json (with the uncertainty blocks of ``trust`` when given)."""
     cam = result.camera
     uv, err, view, inl, rays = _collect(result)
     en = np.linalg.norm(err[inl], axis=1)
@@ -219,10 +235,11 @@ def report_figures(result) -> dict:
         "coverage_fraction_16x9": coverage_fraction(result),
         "max_polar_angle_deg": float(polar.max()),
         "recording": result.stats or {},
-    }
+        "view_selection": result.view_stats or {},
+    } | (trust_figures(result, trust) if trust is not None else {})
 
 
-def write_report(out_dir, result, target=None) -> list[Path]:
+def write_report(out_dir, result, target=None, trust=None) -> list[Path]:
     """Write the PNG plots and report.json into ``out_dir``; returns the paths written."""
     import matplotlib
 
@@ -302,11 +319,41 @@ def write_report(out_dir, result, target=None) -> list[Path]:
     fig.colorbar(im, ax=ax, label="corners", shrink=0.8)
     save(fig, "coverage.png")
 
-    figs = report_figures(result)
+    if trust is not None:
+        save(_uncertainty_figure(plt, result, trust), "uncertainty.png")
+    figs = report_figures(result, trust)
     p = out / "report.json"
     p.write_text(json.dumps(figs, indent=2, default=_json_default))
     written.append(p)
     return written
+
+
+def _uncertainty_figure(plt, result, trust):
+    """Projection-uncertainty map (uncovered cells marked) and the halves' disagreement map."""
+    m, hc = trust.umap, trust.halves
+    w, h = result.camera.resolution
+    n = 2 if hc is not None else 1
+    fig, axs = plt.subplots(1, n, figsize=(8 * n, 8 * h / w + 1.5), squeeze=False)
+    ext = (m.u[0], m.u[-1], m.v[-1], m.v[0])
+    ax = axs[0, 0]
+    im = ax.imshow(m.sigma_px, extent=ext, cmap="viridis", interpolation="bilinear")
+    cs = ax.contour(m.u, m.v, m.sigma_px, levels=[0.05, 0.1, 0.2, 0.5], colors="w", linewidths=0.8)
+    ax.clabel(cs, fmt="%.2f", fontsize=7)
+    uu, vv = np.meshgrid(m.u, m.v)
+    ax.scatter(uu[~m.covered], vv[~m.covered], marker="x", s=8, c="r", lw=0.6,
+               label="never covered by the target")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.set(xlim=(-0.5, w - 0.5), ylim=(h - 0.5, -0.5), xlabel="u [px]", ylabel="v [px]",
+           title=f"1-sigma projection uncertainty [px] (p95 {m.percentile(95):.3f})")
+    fig.colorbar(im, ax=ax, shrink=0.7, label="px")
+    if hc is not None:
+        ax = axs[0, 1]
+        im = ax.imshow(hc.diff_px, extent=ext, cmap="magma", interpolation="bilinear")
+        ax.set(xlim=(-0.5, w - 0.5), ylim=(h - 0.5, -0.5), xlabel="u [px]",
+               title=f"split halves: disagreement [px] ({100 * hc.within_3sigma:.0f}% within 3 sigma)")
+        fig.colorbar(im, ax=ax, shrink=0.7, label="px")
+    fig.suptitle(trust.lines[0], fontsize=9)
+    return fig
 
 
 def _json_default(o):

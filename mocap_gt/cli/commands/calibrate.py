@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--min-views-outlier", type=int, default=20, metavar="N",
                    help="apply the outlier rule only with more than N views, as Kalibr's option "
                         "of the same name (default: 20; 0 = always)")
+    p.add_argument("--working-distance", type=float, default=None, metavar="M",
+                   help="distance [m] of the mrcal-style uncertainty map (default: the median "
+                        "distance of the target in the used views)")
     p.add_argument("--workers", type=int, default=2, help="detection threads (default: 2)")
     p.add_argument("--rostopic", default="/cam0/image_raw",
                    help="rostopic written into the camchain (default: /cam0/image_raw)")
@@ -59,6 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from ...calib.calibrate import CalibrationOptions, calibrate_recording
     from ...calib.report import results_path_for, summary_lines, write_report, write_results_txt
+    from ...calib.uncertainty import assess
     from ...core.errors import InputError, VideoError
     from ...io.kalibr import read_target, write_camchain
 
@@ -68,6 +72,8 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.min_views_outlier < 0:
         raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
+    if args.working_distance is not None and not args.working_distance > 0:
+        raise InputError(f"--working-distance must be > 0 [m], got {args.working_distance}")
     target = read_target(args.target)
     opts = CalibrationOptions(model=args.model, max_views=args.max_views,
                               min_views=args.min_views, outlier_sigma=args.outlier_sigma,
@@ -76,13 +82,14 @@ def run(args) -> int:
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
                               max_auto_frames=args.auto_frames)
+    trust = assess(res, distance=args.working_distance)
     out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
-    txt = write_results_txt(results_path_for(out), res, target, args.rostopic)
-    for line in summary_lines(res):
+    txt = write_results_txt(results_path_for(out), res, target, args.rostopic, trust)
+    for line in summary_lines(res, trust):
         print(line)
     print(f"wrote {out} and {txt}")
     if args.report:
-        files = write_report(args.report, res, target)
+        files = write_report(args.report, res, target, trust)
         print(f"wrote report: {len(files)} files in {args.report}")
     damage = res.stats.get("damage")
     if damage:
