@@ -129,7 +129,8 @@ def baseline(rec: Path, model: str, n_cand: int = 180, n_views: int = 60, drop: 
         c = Camera(model, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), tuple(D.ravel()[:4]), (w, h))
     else:
         c = Camera(model, (K[0, 0], K[1, 1], K[0, 2], K[1, 2]), tuple(D.ravel()[:4]), (w, h))
-    return c, {"views": len(ks), "rms_px": round(float(rms2), 4), "outliers": n_out}, hull > 0
+    return c, {"views": len(ks), "rms_px": round(float(rms2), 4), "outliers": n_out,
+               "frames": [int(k) for k in ks]}, hull > 0
 
 
 def _cv_calibrate(model, obj, img, size):

@@ -180,12 +180,19 @@ class _Problem:
             Vinv = np.linalg.inv(V)
             WVi = np.einsum("kij,kjl->kil", W, Vinv)
             cov = np.linalg.inv(U - np.einsum("kij,klj->il", WVi, W))
+            # per-view reduced gradients g_k = J_i,k^T r_k - E_k J_p,k^T r_k: the sandwich
+            # cov G cov (G = sum g_k g_k^T) is the intrinsics' covariance with views as
+            # clusters, honest when a view's corner errors are correlated (blur, codec)
+            gik = np.add.reduceat(Ji * r[:, None], 2 * self.offsets[:-1], axis=0)
+            g = gik - np.einsum("kij,kj->ki", WVi, gp)
+            K = len(g)
+            cov_rob = cov @ (g.T @ g) @ cov * (K / max(K - ni, 1))
         except np.linalg.LinAlgError:
-            cov = np.full((ni, ni), np.nan)
+            cov = cov_rob = np.full((ni, ni), np.nan)
             WVi = np.full(W.shape, np.nan)
             Vinv = np.full(V.shape, np.nan)
         return SimpleNamespace(x=x, fun=r, success=status > 0, status=status, message=msg,
-                               nit=it, cov_intr=cov, E=WVi, V_inv=Vinv)
+                               nit=it, cov_intr=cov, cov_intr_views=cov_rob, E=WVi, V_inv=Vinv)
 
 
 def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution, f0: float,
@@ -217,3 +224,24 @@ def _run_ba(model, resolution, cam, views_obs, poses, max_iter=100):
     P = sol.x[prob.n_intr:].reshape(-1, 6)
     poses = [(P[k, :3].copy(), P[k, 3:].copy()) for k in range(len(P))]
     return cam, poses, sol, prob
+
+
+def view_information(model: str, resolution, cam: Camera, views: list, poses: list,
+                     chunk: int = 40) -> np.ndarray:
+    """(K, ni, ni) what each view tells about the intrinsics: its Fisher information with its
+    own pose marginalised out, U_k - W_k V_k^-1 W_k^T (unit corner noise), at ``cam`` and the
+    views' poses [(rvec, tvec)]. The information of a set of views is the sum."""
+    out = []
+    for k0 in range(0, len(views), chunk):
+        vs, ps = views[k0:k0 + chunk], poses[k0:k0 + chunk]
+        prob = _Problem(model, resolution, vs)
+        x = np.concatenate([_pack(cam)] + [np.concatenate(p) for p in ps])
+        Ji, Jp = prob.jacobian(x)
+        starts = 2 * prob.offsets[:-1]
+        U = np.add.reduceat(Ji[:, :, None] * Ji[:, None, :], starts, axis=0)
+        _, V, W, _, _ = prob.normal_equations(Ji, Jp, np.zeros(len(Ji)))
+        try:
+            out.append(U - np.einsum("kij,kjl,kml->kim", W, np.linalg.pinv(V), W))
+        except np.linalg.LinAlgError:
+            out.append(np.zeros_like(U))
+    return np.concatenate(out) if out else np.zeros((0, _N_INTR[model], _N_INTR[model]))

@@ -41,11 +41,18 @@ import numpy as np
 from ..core.camera import Camera
 from ..core.errors import CalibrationError, InputError
 from ..core.geometry import T_from_rvec, transform_points
-from .bundle import _N_INTR, _fit_model_to_rays, _run_ba
+from .bundle import _N_INTR, _fit_model_to_rays, _run_ba, view_information
 from .scan import scan_recording
 from .target_detect import is_aprilgrid, target_description
 from .uncertainty import Covariance, covariance_of
-from .views import select_views
+from .views import (
+    board_outline,
+    greedy_select,
+    projection_weight,
+    select_views,
+    view_blur,
+    view_descriptor,
+)
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
 SUPPORTED_MODELS = tuple(_N_INTR)
@@ -61,6 +68,12 @@ class CalibrationOptions:
     outlier_rounds: int = 5
     min_views_outlier: int = 20    # Kalibr --min-views-outlier: the rule needs > this many views
     max_ray_angle_deg: float = 80.0  # PnP initialisation uses rays within this of the axis
+    selection: str = "information"  # "information" (gain on the intrinsics) | "spread"
+    criterion: str = "projection"   # information gain: "projection" (mean variance) | "d-optimal"
+    max_blur_px: float | None = 4.0  # views blurred more are not used (views.view_blur) [px]
+    blur_weight_px: float = 2.0     # information of a view scaled by 1 / (1 + (blur / this)^2)
+    exposure_s: float | None = None  # shutter time [s] when known: blur from the target's motion
+    fit_weight: bool = True         # information scaled by how well the initial camera fits the view
 
 
 @dataclass(frozen=True)
@@ -229,12 +242,44 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if len(usable) < options.min_views:
         raise CalibrationError(f"too few usable views: {len(usable)} found, at least "
                                f"{options.min_views} needed")
-    sel = select_views(usable, target, options.max_views, options.min_view_distance)
-    views = [usable[i] for i in sel]
+    cands, vstats = _sharp_views(observations, usable, options)
+    sel = select_views(cands, target, options.max_views, options.min_view_distance)
+    views = [cands[i] for i in sel]
     if len(views) < options.min_views:
-        raise CalibrationError(f"too few distinct views: {len(views)} of {len(usable)} usable views "
+        raise CalibrationError(f"too few distinct views: {len(views)} of {len(cands)} usable views "
                                f"differ, at least {options.min_views} needed")
+    cam, poses, views = _initial_camera(views, resolution, options)
+    if options.selection == "information" and len(cands) > len(views):
+        cam, poses, views = _informative_views(cam, cands, target, resolution, options, vstats)
+    vstats["selection"] = options.selection if options.selection == "spread" else \
+        f"information ({options.criterion})"
+    return _refine(cam, poses, views, resolution, options, len(usable), vstats)
 
+
+def _sharp_views(observations: list, usable: list, options: CalibrationOptions):
+    """(usable views not blurred beyond ``options.max_blur_px``, selection figures)."""
+    b = view_blur(observations, options.exposure_s)
+    pos = {id(o): k for k, o in enumerate(observations)}
+    blur = np.array([b["blur"][pos[id(o)]] for o in usable])
+    limit = options.max_blur_px
+    keep = ~(blur > limit) if limit else np.ones(len(usable), bool)
+    if keep.sum() < max(options.min_views, 0.25 * len(usable)):
+        keep = np.ones(len(usable), bool)   # too few sharp views: use them all, say so
+    fin = blur[np.isfinite(blur)]
+    vstats = {"max_blur_px": float(limit or np.inf), "n_blurred": int((~keep).sum()),
+              "blur_px_p50": float(np.median(fin)) if len(fin) else None,
+              "blur_px_p90": float(np.percentile(fin, 90)) if len(fin) else None,
+              "edge_width_ref_px": float(b["edge_ref_px"]) if np.isfinite(b["edge_ref_px"]) else None,
+              "exposure_s": options.exposure_s}
+    cands = [o for o, k in zip(usable, keep) if k]
+    vstats["_blur"] = {id(o): float(x) for o, x in zip(usable, blur)}
+    return cands, vstats
+
+
+def _initial_camera(views: list, resolution, options: CalibrationOptions):
+    """(camera of options.model, poses, posed views): equidistant initialisation, joint
+    refinement, conversion to the model, one joint refinement in it (no outlier rule)."""
+    model = options.model
     cam = _initial_equi(views, resolution, options)
     poses, views = _pose_views(cam, views, options.max_ray_angle_deg)
     if len(views) < options.min_views:
@@ -249,8 +294,38 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
         cam = _fit_model_to_rays(model, np.concatenate(rays),
                                  np.concatenate([o.image_points for o in views]),
                                  resolution, cam.intrinsics[0], cam.intrinsics[2:4])
+        if options.selection == "information":
+            cam, poses, _, _ = _run_ba(model, resolution, cam, views, poses, max_iter=1000)
+    return cam, poses, views
 
-    # joint refinement with outlier rejection (corners removed for good, as Kalibr)
+
+def _informative_views(cam: Camera, cands: list, target, resolution, options, vstats):
+    """(cam, poses, views): at most ``max_views`` of ``cands`` picked by information gain on
+    the intrinsics at ``cam`` (views.greedy_select), blurred views down-weighted by
+    1 / (1 + (blur / blur_weight_px)^2) (a view's corner variance grows with its blur)."""
+    poses, posed = _pose_views(cam, cands, options.max_ray_angle_deg)
+    info = view_information(options.model, resolution, cam, posed, poses)
+    outline = board_outline(target)
+    desc = np.array([view_descriptor(o, outline) if view_descriptor(o, outline) is not None
+                     else np.full(8, 1e3) for o in posed])
+    blur = np.nan_to_num(np.array([vstats["_blur"].get(id(o), np.nan) for o in posed]), nan=0.0)
+    weight = 1.0 / (1.0 + (blur / options.blur_weight_px) ** 2)
+    if options.fit_weight:
+        # a view the initial camera fits worse than the typical view has worse corners
+        # (blur, codec, a bad refinement): its information counts less, (median / rms)^2
+        rms = np.array([np.sqrt(np.mean(np.sum(r ** 2, 1)))
+                        for r in _all_residuals(cam, posed, poses)])
+        weight *= np.minimum(1.0, (np.median(rms) / np.maximum(rms, 1e-9)) ** 2)
+    M = projection_weight(cam) if options.criterion == "projection" else None
+    idx = greedy_select(info, options.max_views, weight=weight, descriptors=desc,
+                        min_distance=options.min_view_distance, criterion=options.criterion, M=M)
+    vstats["n_candidates"] = len(posed)
+    return cam, [poses[i] for i in idx], [posed[i] for i in idx]
+
+
+def _refine(cam, poses, views, resolution, options, n_usable, vstats) -> CalibrationResult:
+    """Final joint refinement with Kalibr's outlier rule (corners removed for good)."""
+    model = options.model
     masks = [np.ones(o.n_points, bool) for o in views]
     n_out = 0
     if options.outlier_rounds <= 0 or options.outlier_sigma <= 0:
@@ -285,14 +360,16 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     cov = covariance_of(sol, poses)
     sig = np.sqrt(np.maximum(np.diag(cov.intrinsics), 0))
     mean, std, rms = _stats(res, masks)
+    blur = vstats.pop("_blur", {})
+    vstats["view_blur_px"] = [round(blur.get(id(o), float("nan")), 3) for o in views]
     vr = []
     for o, (rv, tv), r, m in zip(views, poses, res, masks):
         vr.append(ViewResult(o.frame, o.time_s, T_from_rvec(rv, tv), o.point_ids, o.object_points,
                              o.image_points, r, m.copy()))
     ni = len(cam.intrinsics)
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
-                             tuple(std), rms, len(usable), n_out, outlier_rule=rule,
-                             covariance=cov)
+                             tuple(std), rms, n_usable, n_out, outlier_rule=rule,
+                             covariance=cov, view_stats=vstats)
 
 
 def _subset(o, m):

@@ -3,12 +3,15 @@ the target in the frames examined: key-frame seeking for long videos, a stride o
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..core.errors import InputError
 from .target_detect import TargetDetector
+from .target_detect import _as_gray_u8 as obs_gray
+from .views import edge_width
 
 
 @dataclass(frozen=True)
@@ -225,7 +228,11 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
         i, t, img = item
         if not hasattr(local, "det"):
             local.det = TargetDetector(target, min_tags=min_tags)
-        return local.det.detect(img, frame=i, time_s=t)
+        obs = local.det.detect(img, frame=i, time_s=t)
+        if not obs.usable:
+            return obs
+        w, c = edge_width(img if img.ndim == 2 else obs_gray(img), obs)
+        return dataclasses.replace(obs, edge_width_px=w, contrast=c)
 
     obs, resolution = [], None
     bar = tqdm(total=n_expect, unit="frame", desc="detecting target", disable=not progress,

@@ -83,6 +83,8 @@ class TargetObservation:
     usable: bool = False
     rejected_corners: int = 0
     tag_corners_px: dict = field(default_factory=dict, repr=False)  # tag id -> (4, 2), all four
+    edge_width_px: float = float("nan")  # 10-90 % width of the tag edges (views.edge_width)
+    contrast: float = float("nan")       # black-white step of the tag edges [grey levels]
 
     @property
     def n_points(self) -> int:

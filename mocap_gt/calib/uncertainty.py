@@ -50,11 +50,17 @@ class Covariance:
     V_inv: np.ndarray
     t: np.ndarray
     noise_var: float
+    cov_views: np.ndarray | None = None
 
     @property
     def intrinsics(self) -> np.ndarray:
-        """(ni, ni) covariance of the intrinsics [their units^2]."""
-        return self.cov_intr * self.noise_var
+        """(ni, ni) covariance of the intrinsics [their units^2]: the larger (in the trace
+        weighted by the white-noise one's inverse) of the white-noise covariance cov_intr *
+        noise_var and the views-as-clusters sandwich ``cov_views`` (bundle.py)."""
+        white = self.cov_intr * self.noise_var
+        if self.cov_views is None or not np.all(np.isfinite(self.cov_views)):
+            return white
+        return self.cov_views if _ratio(self.cov_views, white) > 1 else white
 
 
 def covariance_of(sol, poses) -> Covariance:
@@ -62,7 +68,16 @@ def covariance_of(sol, poses) -> Covariance:
     noise variance is the residual variance sum(r^2) / (m - n)."""
     m, n = len(sol.fun), len(sol.x)
     s2 = float(np.sum(sol.fun ** 2) / max(m - n, 1))
-    return Covariance(sol.cov_intr, sol.E, sol.V_inv, np.array([t for _, t in poses], float), s2)
+    return Covariance(sol.cov_intr, sol.E, sol.V_inv, np.array([t for _, t in poses], float), s2,
+                      getattr(sol, "cov_intr_views", None))
+
+
+def _ratio(A: np.ndarray, B: np.ndarray) -> float:
+    """trace(B^-1 A) / n: how much larger A is than B on average over parameter directions."""
+    try:
+        return float(np.trace(np.linalg.solve(B, A)) / len(A))
+    except np.linalg.LinAlgError:
+        return float("nan")
 
 
 @dataclass(frozen=True)
