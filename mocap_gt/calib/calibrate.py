@@ -406,7 +406,8 @@ def model_disagreement(est: Camera, true: Camera, step_px: float = 8.0) -> float
 def calibrate_recording(source, target, options: CalibrationOptions = CalibrationOptions(), *,
                         every: int | None = None, max_frames: int | None = None,
                         workers: int = 2, progress: bool = True,
-                        max_auto_frames: int = 150) -> CalibrationResult:
+                        max_auto_frames: int = 600,
+                        time_budget_s: float | None = 40.0) -> CalibrationResult:
     """Scan a recording (:func:`scan_recording`) and calibrate (:func:`calibrate_observations`).
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")
@@ -415,7 +416,8 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
     import time
 
     scan = scan_recording(source, target, every=every, max_frames=max_frames, workers=workers,
-                          progress=progress, max_auto_frames=max_auto_frames)
+                          progress=progress, max_auto_frames=max_auto_frames,
+                          time_budget_s=time_budget_s)
     n = len(scan.observations)
     n_with = sum(1 for o in scan.observations if o.n_points > 0)
     n_usable = sum(1 for o in scan.observations if o.usable)

@@ -67,11 +67,20 @@ def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
     return k if n < probe_packets or not n_frames else int(k * n_frames / n)
 
 
-def _keyframes_by_seek(path, n_target: int, fps: float):
+def coarse_to_fine(n: int) -> list[int]:
+    """0..n-1 in bit-reversed (van der Corput) order: every prefix is spread evenly over the
+    range, so a scan stopped by its time budget still covers the whole recording."""
+    bits = max(1, (n - 1).bit_length())
+    rev = [int(format(i, f"0{bits}b")[::-1], 2) for i in range(1 << bits)]
+    return [r for r in rev if r < n]
+
+
+def _keyframes_by_seek(path, n_target: int, fps: float, stop=None):
     """Yield (frame index, time [s], grey (H, W) uint8) of up to ``n_target`` key frames spread
     evenly over the video, by seeking to each (backward to the key frame at or before the
-    target time) and decoding that one packet. Duplicates (two targets, one key frame) are
-    skipped. Frame indices are round(t * fps) from the stream start."""
+    target time) and decoding that one packet, in :func:`coarse_to_fine` order until ``stop()``
+    says so. Duplicates (two targets, one key frame) are skipped. Frame indices are
+    round(t * fps) from the stream start."""
     import av
 
     from ..io.video import luma
@@ -85,7 +94,9 @@ def _keyframes_by_seek(path, n_target: int, fps: float):
         if dur <= 0:
             return
         seen = set()
-        for j in range(n_target):
+        for j in coarse_to_fine(n_target):
+            if stop is not None and stop():
+                return
             t = j * dur / n_target + 0.5 / fps
             c.seek(start + int(t / tb), stream=s, backward=True, any_frame=False)
             got = None
@@ -135,92 +146,164 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
             damage.append(f"decode error after key frame {k}: {e}")
 
 
+class _Budget:
+    """Time budget of a scan: ``over()`` once the detections are expected to overrun it;
+    ``keep(i)`` thins a sequential decode (frame i examined when on the stride, doubled each
+    time the frames still to come at the current stride would overrun)."""
+
+    def __init__(self, seconds: float | None, step: int, n_total: int):
+        import time
+
+        self.clock = time.perf_counter
+        self.t0 = self.clock()
+        self.seconds = seconds
+        self.step = step
+        self.n_total = n_total
+        self.done = 0
+
+    def over(self) -> bool:
+        return self.seconds is not None and self.clock() - self.t0 > self.seconds
+
+    def keep(self, i: int) -> bool:
+        if i % self.step:
+            return False
+        if self.seconds is not None and self.done >= 8 and self.n_total:
+            el = self.clock() - self.t0
+            left = (self.n_total - i) / self.step * el / self.done
+            while el + left > self.seconds and self.step < self.n_total:
+                self.step *= 2
+                left /= 2
+            if i % self.step:
+                return False
+        return True
+
+
+def _image_frames(src: Path, every, damage):
+    from ..core.errors import VideoError
+    from ..io.video import read_image
+
+    files = _image_folder(src)
+    step = 1 if every is None else max(1, int(every))
+
+    def frames():
+        for i in range(0, len(files), step):
+            try:
+                img = read_image(files[i])
+            except VideoError:
+                damage.append(f"{files[i].name}: unreadable image skipped")
+                continue
+            yield i, _image_time(files[i], i), img
+    return "images", len(files), step, frames
+
+
+def _video_frames(src: Path, every, max_auto_frames, min_keyframes, damage, budget_s):
+    """(kind, n_total, stride, frames generator, budget) of a video (see scan_recording)."""
+    import av
+
+    from ..io.video import VideoReader
+
+    reader = VideoReader(src)
+    n_total = reader.info.n_frames
+    fps = reader.info.fps or 30.0
+    n_key = _count_keyframes(src, n_total) if every is None else 0
+    if every is None and n_key >= min_keyframes:
+        # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
+        # would cost most of the decoding time and be near-duplicates anyway
+        kstep = max(1, math.ceil(n_key / max_auto_frames))
+        step = max(1, round((n_total or n_key) / n_key)) * kstep
+        budget = _Budget(budget_s, step, n_total)
+
+        def frames():
+            last_t = None
+            n_seek = min(n_key, max_auto_frames)
+            seen = set()
+            try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
+                for i, t, img in _keyframes_by_seek(src, n_seek, fps, budget.over):
+                    seen.add(i)
+                    last_t = t if last_t is None else max(last_t, t)
+                    yield i, t, img
+            except av.error.FFmpegError:
+                pass
+            if len(seen) < 0.8 * n_seek and not budget.over():  # seeking failed: demux all
+                for i, t, img in _keyframes(src, kstep, fps, damage):
+                    if i not in seen:
+                        last_t = t if last_t is None else max(last_t, t)
+                        yield i, t, img
+            msg = reader.truncation(last_t, step + 1.5)
+            if msg and not budget.over():
+                damage.append(msg)
+        return "video (key frames)", n_total, step, frames, budget
+    if every is None:
+        step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
+    else:
+        step = max(1, int(every))
+    budget = _Budget(budget_s if every is None else None, step, n_total)
+
+    def frames():
+        for fr in reader.frames(gray=True, stride=1 if every is None else step):
+            if every is not None or budget.keep(fr.index):
+                yield fr.index, fr.time_s, fr.image
+        if reader.damage:
+            damage.append(reader.damage)
+    return "video", n_total, step, frames, budget
+
+
 def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
-                   max_auto_frames: int = 150, workers: int = 2, progress: bool = True,
+                   max_auto_frames: int = 600, workers: int = 2, progress: bool = True,
                    min_tags: int | None = None, same_size: bool = True,
-                   min_keyframes: int = 60) -> RecordingScan:
+                   min_keyframes: int = 60, time_budget_s: float | None = 40.0) -> RecordingScan:
     """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
     detect the target in each examined frame (``workers`` threads; OpenCV releases the GIL).
 
     every: stride; None = 1 for image folders and, for videos, automatic: when the video has at
     least ``min_keyframes`` key frames only key frames are decoded (every k-th, at most
-    ``max_auto_frames``), else every frame is decoded and every n-th examined (at most
-    ``max_auto_frames``). max_frames: stop after examining this many frames.
+    ``max_auto_frames``, coarse to fine over the recording), else every frame is decoded and
+    every n-th examined (at most ``max_auto_frames``). With ``every`` None the scan examines as
+    many frames as ``time_budget_s`` [s] allows (None = no limit): the key-frame scan stops,
+    the stride of a sequential decode doubles when the rest would overrun.
+    max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """
-    import threading
     import time
-    from concurrent.futures import ThreadPoolExecutor
-
-    import av
-    from tqdm import tqdm
 
     from ..core.errors import VideoError
-    from ..io.video import VideoReader, is_video, read_image
+    from ..io.video import is_video
 
     src = Path(source)
     if not src.exists():
         raise InputError("recording not found", file=src)
     t0 = time.perf_counter()
     damage = []
+    budget = None
     if src.is_dir():
-        files = _image_folder(src)
-        kind, n_total = "images", len(files)
-        step = 1 if every is None else max(1, int(every))
-
-        def frames():
-            for i in range(0, len(files), step):
-                try:
-                    img = read_image(files[i])
-                except VideoError:
-                    damage.append(f"{files[i].name}: unreadable image skipped")
-                    continue
-                yield i, _image_time(files[i], i), img
+        kind, n_total, step, frames = _image_frames(src, every, damage)
     elif is_video(src) or src.is_file():
-        reader = VideoReader(src)
-        kind, n_total = "video", reader.info.n_frames
-        fps = reader.info.fps or 30.0
-        n_key = _count_keyframes(src, n_total) if every is None else 0
-        if every is None and n_key >= min_keyframes:
-            # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
-            # would cost most of the decoding time and be near-duplicates anyway
-            kind = "video (key frames)"
-            kstep = max(1, math.ceil(n_key / max_auto_frames))
-            step = max(1, round((n_total or n_key) / n_key)) * kstep
-
-            def frames():
-                last_t = None
-                n_seek = min(n_key, max_auto_frames)
-                seen = set()
-                try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
-                    for i, t, img in _keyframes_by_seek(src, n_seek, fps):
-                        seen.add(i)
-                        last_t = t if last_t is None else max(last_t, t)
-                        yield i, t, img
-                except av.error.FFmpegError:
-                    pass
-                if len(seen) < 0.8 * n_seek:  # seeking did not work: demux through the file
-                    for i, t, img in _keyframes(src, kstep, fps, damage):
-                        if i not in seen:
-                            last_t = t if last_t is None else max(last_t, t)
-                            yield i, t, img
-                msg = reader.truncation(last_t, step + 1.5)
-                if msg:
-                    damage.append(msg)
-        else:
-            if every is None:
-                step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
-            else:
-                step = max(1, int(every))
-
-            def frames():
-                for fr in reader.frames(gray=True, stride=step):
-                    yield fr.index, fr.time_s, fr.image
-                if reader.damage:
-                    damage.append(reader.damage)
+        kind, n_total, step, frames, budget = _video_frames(src, every, max_auto_frames,
+                                                            min_keyframes, damage, time_budget_s)
     n_expect = (n_total + step - 1) // step if n_total else None
     if max_frames is not None and n_expect is not None:
         n_expect = min(n_expect, int(max_frames))
+    obs, resolution = _detect_all(frames(), target, src, workers=workers, progress=progress,
+                                  min_tags=min_tags, same_size=same_size, max_frames=max_frames,
+                                  n_expect=n_expect, budget=budget)
+    if resolution is None:
+        raise VideoError("no frame could be read" + (f" ({'; '.join(damage)})" if damage else ""),
+                         file=src)
+    if budget is not None and budget.step > step:
+        step = budget.step
+    obs.sort(key=lambda o: o.frame)
+    return RecordingScan(str(src), kind, tuple(resolution), int(n_total), step, tuple(obs),
+                         "; ".join(damage) if damage else None, time.perf_counter() - t0)
+
+
+def _detect_all(frames, target, src, *, workers, progress, min_tags, same_size, max_frames,
+                n_expect, budget):
+    """([TargetObservation] of the frames, resolution or None); every usable one with its
+    edge width (views.edge_width)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
 
     local = threading.local()
 
@@ -237,9 +320,16 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     obs, resolution = [], None
     bar = tqdm(total=n_expect, unit="frame", desc="detecting target", disable=not progress,
                leave=False)
+
+    def collect(f):
+        obs.append(f.result())
+        bar.update(1)
+        if budget is not None:
+            budget.done += 1
+
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         pending = []
-        for k, item in enumerate(frames()):
+        for k, item in enumerate(frames):
             if max_frames is not None and k >= max_frames:
                 break
             shape = (item[2].shape[1], item[2].shape[0])
@@ -250,14 +340,8 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
                                  f"{resolution[0]}x{resolution[1]}", file=src, frame=item[0])
             pending.append(pool.submit(detect, item))
             while len(pending) > 2 * workers:
-                obs.append(pending.pop(0).result())
-                bar.update(1)
+                collect(pending.pop(0))
         for f in pending:
-            obs.append(f.result())
-            bar.update(1)
+            collect(f)
     bar.close()
-    if resolution is None:
-        raise VideoError("no frame could be read" + (f" ({'; '.join(damage)})" if damage else ""),
-                         file=src)
-    return RecordingScan(str(src), kind, tuple(resolution), int(n_total), step, tuple(obs),
-                         "; ".join(damage) if damage else None, time.perf_counter() - t0)
+    return obs, resolution

@@ -20,6 +20,18 @@ import argparse
 import sys
 
 
+def _seconds(text: str) -> float:
+    """'0.008' or '1/120' -> seconds (argparse type)."""
+    try:
+        num, _, den = text.partition("/")
+        v = float(num) / float(den) if den else float(num)
+    except (ValueError, ZeroDivisionError):
+        raise argparse.ArgumentTypeError(f"expected seconds such as 0.0083 or 1/120, got '{text}'")
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got '{text}'")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="video file, image folder or Kalibr image folder")
     p.add_argument("--target", required=True, help="Kalibr target YAML (aprilgrid or checkerboard)")
@@ -35,9 +47,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--every", type=int, default=None, metavar="N",
                    help="examine every N-th frame (default: 1 for image folders; for videos the "
                         "stride that examines at most --auto-frames frames)")
-    p.add_argument("--auto-frames", type=int, default=150, metavar="N",
-                   help="frames examined by the default video scan (default: 150); videos with "
-                        ">= 60 key frames are scanned by decoding key frames only")
+    p.add_argument("--auto-frames", type=int, default=600, metavar="N",
+                   help="at most N frames examined by the default video scan (default: 600); "
+                        "videos with >= 60 key frames are scanned by decoding key frames only")
+    p.add_argument("--time-budget", type=float, default=40.0, metavar="S",
+                   help="the default video scan examines as many frames as S seconds allow, "
+                        "spread over the recording (default: 40; 0 = no limit)")
+    p.add_argument("--exposure", type=_seconds, default=None, metavar="S",
+                   help="shutter time [s], e.g. 1/120, when known: each view's motion blur is "
+                        "then also measured from the target's motion between examined frames")
+    p.add_argument("--max-blur", type=float, default=4.0, metavar="PX",
+                   help="views blurred by more than PX pixels are not used (default: 4; 0 = keep "
+                        "all); less blurred views count less in the view selection")
+    p.add_argument("--view-selection", choices=["information", "spread"], default="information",
+                   help="information (default): views picked one at a time by how much they "
+                        "lower the projection uncertainty over the image; spread: the older "
+                        "farthest-point selection on where the board lies in the image")
     p.add_argument("--max-frames", type=int, default=None, metavar="N",
                    help="stop after examining N frames (default: all)")
     p.add_argument("--max-views", type=int, default=60,
@@ -72,16 +97,21 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.min_views_outlier < 0:
         raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
+    if args.time_budget < 0 or args.max_blur < 0:
+        raise InputError("--time-budget and --max-blur must be >= 0")
     if args.working_distance is not None and not args.working_distance > 0:
         raise InputError(f"--working-distance must be > 0 [m], got {args.working_distance}")
     target = read_target(args.target)
     opts = CalibrationOptions(model=args.model, max_views=args.max_views,
                               min_views=args.min_views, outlier_sigma=args.outlier_sigma,
-                              min_views_outlier=args.min_views_outlier)
+                              min_views_outlier=args.min_views_outlier,
+                              selection=args.view_selection, exposure_s=args.exposure,
+                              max_blur_px=args.max_blur or None)
     res = calibrate_recording(args.recording, target, opts, every=args.every,
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
-                              max_auto_frames=args.auto_frames)
+                              max_auto_frames=args.auto_frames,
+                              time_budget_s=args.time_budget or None)
     trust = assess(res, distance=args.working_distance)
     out = write_camchain(args.out, res.camera, rostopics=[args.rostopic])
     txt = write_results_txt(results_path_for(out), res, target, args.rostopic, trust)
