@@ -47,7 +47,7 @@ def _bounds(model: str):
 class _Problem:
     """Joint refinement of intrinsics + one pose per view. Residuals: predicted - measured [px]."""
 
-    def __init__(self, model, resolution, views):
+    def __init__(self, model, resolution, views, view_weights=None):
         """views: objects with object_points (N_k, 3) [m] and image_points (N_k, 2) [px]."""
         self.model = model
         self.resolution = tuple(resolution)
@@ -58,9 +58,13 @@ class _Problem:
         self.obj_all = np.concatenate([v.object_points for v in views])
         self.uv_all = np.concatenate([v.image_points for v in views])
         self.view_of = np.repeat(np.arange(len(views)), self.sizes)
+        # per-view weights (1 / relative corner variance): residual rows scaled by sqrt(w)
+        w = np.ones(len(views)) if view_weights is None else np.asarray(view_weights, float)
+        self.sw = np.repeat(np.sqrt(w)[self.view_of], 2)
 
     def residuals(self, x):
-        return self._proj(x[:self.n_intr], self._points(x[self.n_intr:].reshape(-1, 6)))
+        """(2N,) weighted residuals sqrt(w_k) (predicted - measured) [px]."""
+        return self.sw * self._proj(x[:self.n_intr], self._points(x[self.n_intr:].reshape(-1, 6)))
 
     def _points(self, poses) -> np.ndarray:
         """(N, 3) [m] target points in the camera frame of their view."""
@@ -102,7 +106,7 @@ class _Problem:
         skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
         Jp_pts = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], axis=2)
         Jp = np.einsum("nij,njk->nik", Juv, Jp_pts).reshape(m, 6)
-        return Ji, Jp
+        return Ji * self.sw[:, None], Jp * self.sw[:, None]
 
     @staticmethod
     def _update_poses(poses, dp):
@@ -216,8 +220,8 @@ def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution,
     return _unpack(model, sol.x, resolution)
 
 
-def _run_ba(model, resolution, cam, views_obs, poses, max_iter=100):
-    prob = _Problem(model, resolution, views_obs)
+def _run_ba(model, resolution, cam, views_obs, poses, max_iter=100, view_weights=None):
+    prob = _Problem(model, resolution, views_obs, view_weights)
     x0 = np.concatenate([_pack(cam)] + [np.concatenate(p) for p in poses])
     sol = prob.solve(x0, max_iter=max_iter)
     cam = _unpack(model, sol.x[:prob.n_intr], resolution)

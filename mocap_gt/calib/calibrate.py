@@ -73,7 +73,8 @@ class CalibrationOptions:
     max_blur_px: float | None = 4.0  # views blurred more are not used (views.view_blur) [px]
     blur_weight_px: float = 2.0     # information of a view scaled by 1 / (1 + (blur / this)^2)
     exposure_s: float | None = None  # shutter time [s] when known: blur from the target's motion
-    fit_weight: bool = True         # information scaled by how well the initial camera fits the view
+    fit_weight: bool = False        # information scaled by how well the initial camera fits the view
+    view_weights: bool = False      # refinement weights each view by 1 / its corner variance
 
 
 @dataclass(frozen=True)
@@ -336,11 +337,15 @@ def _refine(cam, poses, views, resolution, options, n_usable, vstats) -> Calibra
                 f"--min-views-outlier)")
     else:
         rounds, rule = options.outlier_rounds, "applied"
+    weights = None
+    if options.view_weights:
+        weights = _view_weights(_all_residuals(cam, views, poses), masks)
     for rnd in range(rounds + 1):
         sub = [_subset(o, m) for o, m in zip(views, masks)]
         # 1000: the rational model (pinhole-radtan8) has a flat valley (numerator and
         # denominator coefficients trade off); on the LifeCam set without img1 LM needs 319
-        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=1000)
+        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=1000,
+                                        view_weights=weights)
         res = _all_residuals(cam, views, poses)
         if rnd == rounds:
             break
@@ -370,6 +375,15 @@ def _refine(cam, poses, views, resolution, options, n_usable, vstats) -> Calibra
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
                              tuple(std), rms, n_usable, n_out, outlier_rule=rule,
                              covariance=cov, view_stats=vstats)
+
+
+def _view_weights(residuals: list, masks: list) -> np.ndarray:
+    """(K,) weight of each view in the refinement: (median view RMS / its RMS)^2, at most 1
+    and at least 0.05 -- a view with worse corners (blur, codec, a bad refinement) counts as
+    its larger corner variance says, instead of as much as the sharp ones."""
+    rms = np.array([np.sqrt(np.mean(np.sum(r[m] ** 2, 1))) if m.any() else np.inf
+                    for r, m in zip(residuals, masks)])
+    return np.clip((np.median(rms) / np.maximum(rms, 1e-9)) ** 2, 0.05, 1.0)
 
 
 def _subset(o, m):
