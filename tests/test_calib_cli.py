@@ -58,10 +58,26 @@ def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
                           "DistortedPinholeCameraGeometry'>\n")
     assert "  Type: aprilgrid\n  Tags: \n    Rows: 6\n    Cols: 6\n    Size: 0.083 [m]\n" in txt
     for name in ("reprojection_errors.png", "error_over_image.png", "polar_error.png",
-                 "azimuthal_error.png", "coverage.png"):
+                 "azimuthal_error.png", "coverage.png", "uncertainty.png"):
         img = cv2.imread(str(tmp_path / "rep" / name))
         assert img is not None and img.shape[0] > 200, name
     assert rep["views_used"] >= 5 and rep["recording"]["n_frames_examined"] == 36
+    # issue 17: the uncertainty section follows Kalibr's last line (the target's spacing)
+    kalibr_end = txt.index("    Spacing ")
+    ours = txt.index("Projection uncertainty (mocap_gt extension")
+    assert ours > kalibr_end and "verdict:" in txt[ours:]
+    pu = rep["projection_uncertainty"]
+    sig = np.array(pu["sigma_px"], dtype=float)
+    assert sig.shape == (len(pu["v"]), len(pu["u"])) and np.nanmax(sig) > 0
+    assert pu["p95_px"] == pytest.approx(np.nanpercentile(sig, 95), rel=1e-3)
+    assert pu["verdict"] in so and isinstance(pu["good_enough"], bool)
+    # the true model lies within 3 predicted sigma over most of the image
+    uu, vv = np.meshgrid(pu["u"], pu["v"])
+    uv = np.stack([uu.ravel(), vv.ravel()], 1)
+    rays, ok = true.unproject(uv)
+    q, _ = cam.project(np.where(ok[:, None], rays, [0.0, 0.0, 1.0]))
+    d = np.linalg.norm(q - uv, axis=1)
+    assert np.mean(d[ok] <= 3 * sig.ravel()[ok]) >= 0.9
 
 
 def test_calibrate_kalibr_image_folder(rec, tmp_path, capsys):

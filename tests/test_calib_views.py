@@ -94,10 +94,10 @@ def test_coarse_to_fine_covers_the_range_evenly_at_every_prefix():
         assert gaps.max() <= 2 * 100 / k + 1
 
 
-@pytest.mark.parametrize("per_frame,expect_step", [(0.001, 1), (0.5, 16)])
+@pytest.mark.parametrize("per_frame,expect_step", [(0.001, 1), (0.05, 4)])
 def test_budget_doubles_the_stride_when_the_rest_would_overrun(per_frame, expect_step):
     clock = [0.0]
-    b = _Budget(10.0, 1, 1000)
+    b = _Budget(10.0, 1, 1000, min_frames=50)
     b.clock = lambda: clock[0]
     b.t0 = 0.0
     kept = 0
@@ -106,5 +106,12 @@ def test_budget_doubles_the_stride_when_the_rest_would_overrun(per_frame, expect
             kept += 1
             b.done += 1
             clock[0] += per_frame
-    assert b.step >= expect_step
+    assert b.step >= expect_step and kept >= 50     # never thinned below min_frames
     assert clock[0] <= 10.0 + 8 * per_frame
+    slow = _Budget(1.0, 1, 1000, min_frames=50)      # far over budget: stops at the floor
+    slow.done = 8
+    slow.clock = lambda: 1e3
+    slow.t0 = 0.0
+    slow.keep(0)
+    assert 1000 / slow.step >= 50 and 1000 / (2 * slow.step) < 50
+    assert not slow.over() or slow.done >= 50

@@ -1,9 +1,11 @@
 """Camera calibration from a recording of a Kalibr target (aprilgrid or checkerboard).
 
 ``target_detect``: corner detection (:class:`TargetDetector`, :func:`detect_target`);
-``calibrate``: reading recordings, view selection, initialisation, joint refinement, outlier
-rejection (:func:`calibrate_recording`, :func:`calibrate_observations`,
-:func:`model_disagreement`); ``report``: Kalibr's results-cam.txt, report PNGs, report.json.
+``scan``: reading recordings within a time budget; ``views``: blur, spread and
+information-gain view selection; ``bundle``: the joint refinement; ``calibrate``: the pipeline
+(:func:`calibrate_recording`, :func:`calibrate_observations`, :func:`model_disagreement`);
+``uncertainty``: projection-uncertainty maps, split halves, verdict; ``report``: Kalibr's
+results-cam.txt (+ our section after it), report PNGs, report.json.
 """
 from .calibrate import (
            CalibrationOptions,

@@ -3,29 +3,36 @@ refinement over camera.py's models, outlier-corner rejection, uncertainties.
 
 Pipeline (:func:`calibrate_observations`):
 
-1. keep usable views (enough tags, kalibr.md §3) and select at most ``max_views`` well-spread
-   ones: each view is described by where the homography of its visible corners puts the four
-   outer corners of the whole board (8 numbers, image-normalised: position, scale, tilt and
-   roll); greedy farthest-point selection on that descriptor, views closer than
-   ``min_view_distance`` to a selected one are near-duplicates and never used. This is a cheap
-   stand-in for Kalibr's information-gain test (which re-optimises per candidate view).
+1. keep usable views (enough tags, kalibr.md §3); drop those blurred beyond ``max_blur_px``
+   (views.view_blur: the tag edges' width beyond the sharpest views', and the target's motion
+   between examined frames times the exposure when it is known); select at most ``max_views``
+   well-spread ones (views.select_views: greedy farthest point on where the homography puts
+   the board's outer corners; near-duplicates never used).
 2. initial focal length: principal point at the image centre ((w-1)/2, (h-1)/2); candidates from
    a sweep over an equidistant (f-theta) lens, scored by how well each view's back-projected
    corners fit a plane homography (works for wide GoPro lenses where Zhang's homography
    initialisation is biased by distortion), plus Zhang's (cv2.initCameraMatrix2D) for narrow
    lenses; each candidate is refined on a subset of views and the best kept.
 3. per-view pose by PnP on normalised coordinates (rays within 80 degrees of the axis, like
-   Kalibr), joint Levenberg-Marquardt refinement (scipy least_squares, sparse Jacobian) of
-   intrinsics + all poses in the pinhole-equi model, conversion to the requested model by fitting
-   it to the same rays, then the final joint refinement in the requested model.
-4. outlier rejection as Kalibr: remove corners with |e_x| > 4 sigma_x or |e_y| > 4 sigma_y and
-   refine again until none is removed. As in Kalibr (``--min-views-outlier``, default 20), the
-   rule runs only when more than ``min_views_outlier`` views are used: with fewer the error
-   statistics are too poor, and on the real LifeCam set (14 views, two with a smooth 1-2 px
-   misfit, probably motion during the exposure) the rule trimmed whole regions of those views
-   and moved the principal point by 10-15 px.
-5. 1-sigma parameter uncertainties from the Gauss-Newton covariance (J^T J)^-1 scaled by the
-   residual variance (Kalibr fixes the corner noise at 1 px instead).
+   Kalibr), joint Levenberg-Marquardt refinement (bundle.py, Schur complement) of intrinsics +
+   all poses in the pinhole-equi model, conversion to the requested model by fitting it to the
+   same rays, a joint refinement in the requested model.
+4. ``selection="information"`` (default): every sharp candidate view is posed with that camera
+   and its information on the intrinsics (its own pose marginalised) computed; views are then
+   picked one at a time by how much they lower the mean projection variance over the image
+   (or raise log det, "d-optimal"), blurred ones down-weighted, near-duplicates skipped
+   (views.greedy_select) -- Kalibr's information-gain idea without re-optimising per candidate.
+5. final joint refinement with outlier rejection as Kalibr: remove corners with
+   |e_x| > 4 sigma_x or |e_y| > 4 sigma_y and refine again until none is removed. As in Kalibr
+   (``--min-views-outlier``, default 20), the rule runs only when more than
+   ``min_views_outlier`` views are used: with fewer the error statistics are too poor, and on
+   the real LifeCam set (14 views, two with a smooth 1-2 px misfit, probably motion during the
+   exposure) the rule trimmed whole regions of those views and moved the principal point by
+   10-15 px.
+6. covariance (uncertainty.Covariance): the Gauss-Newton (J^T J)^-1 scaled by the residual
+   variance, or, when larger, the views-as-clusters sandwich (a view's corner errors are
+   correlated: blur, codec); the 1-sigma of the parameters are its diagonal (Kalibr fixes the
+   corner noise at 1 px instead). uncertainty.py turns it into projection-uncertainty maps.
 
 Every corner counts equally; partial views are used like full ones.
 """

@@ -151,7 +151,7 @@ class _Budget:
     ``keep(i)`` thins a sequential decode (frame i examined when on the stride, doubled each
     time the frames still to come at the current stride would overrun)."""
 
-    def __init__(self, seconds: float | None, step: int, n_total: int):
+    def __init__(self, seconds: float | None, step: int, n_total: int, min_frames: int = 150):
         import time
 
         self.clock = time.perf_counter
@@ -159,10 +159,12 @@ class _Budget:
         self.seconds = seconds
         self.step = step
         self.n_total = n_total
+        self.min_frames = min_frames   # the budget never thins the scan below this many
         self.done = 0
 
     def over(self) -> bool:
-        return self.seconds is not None and self.clock() - self.t0 > self.seconds
+        return (self.seconds is not None and self.done >= self.min_frames
+                and self.clock() - self.t0 > self.seconds)
 
     def keep(self, i: int) -> bool:
         if i % self.step:
@@ -170,7 +172,8 @@ class _Budget:
         if self.seconds is not None and self.done >= 8 and self.n_total:
             el = self.clock() - self.t0
             left = (self.n_total - i) / self.step * el / self.done
-            while el + left > self.seconds and self.step < self.n_total:
+            while (el + left > self.seconds and self.step < self.n_total
+                   and self.n_total / (2 * self.step) >= self.min_frames):
                 self.step *= 2
                 left /= 2
             if i % self.step:
@@ -260,7 +263,8 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     ``max_auto_frames``, coarse to fine over the recording), else every frame is decoded and
     every n-th examined (at most ``max_auto_frames``). With ``every`` None the scan examines as
     many frames as ``time_budget_s`` [s] allows (None = no limit): the key-frame scan stops,
-    the stride of a sequential decode doubles when the rest would overrun.
+    the stride of a sequential decode doubles when the rest would overrun -- but never below
+    150 frames (the scan of earlier versions), so a loaded machine does not cost accuracy.
     max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """
