@@ -16,7 +16,7 @@ from mocap_gt.marker.rig import Rig, cube_tags
 from mocap_gt.synth.render import Patch, Renderer, UniformTexture, tag_texture
 from mocap_gt.synth.rig import _cube_faces
 from mocap_gt.tags.family import tag36h11_bits
-from mocap_gt.synth.trajectory import look_at
+from mocap_gt.core.geometry import look_at
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 # GoPro-like distortion on a small image (the tag edges bow by ~1 px over 200 px near the corners)
@@ -183,6 +183,7 @@ def test_detector_default_is_ecc_and_big_tags_keep_pupil_corners():
 
 
 # ------------------------------------------------------------------------------ end to end
+@pytest.mark.e2e
 def test_end_to_end_on_a_cli_recording(synth_rig_small):
     """Recording made by `mocap-gt synth rig` (640x360, noise, blur, H.264): the refined corners
     are closer to the truth than the detector's."""

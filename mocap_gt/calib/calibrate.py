@@ -38,7 +38,9 @@ Every corner counts equally; partial views are used like full ones.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 from types import SimpleNamespace
 
@@ -433,9 +435,6 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")
     or too few usable views exist. The scan figures are in ``result.stats``."""
-    import dataclasses
-    import time
-
     scan = scan_recording(source, target, every=every, max_frames=max_frames, workers=workers,
                           progress=progress, max_auto_frames=max_auto_frames,
                           time_budget_s=time_budget_s)

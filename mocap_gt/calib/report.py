@@ -17,6 +17,8 @@ import json
 import math
 from pathlib import Path
 
+import matplotlib
+import matplotlib.pyplot as plt
 import numpy as np
 
 from ..core.camera import Camera
@@ -241,10 +243,7 @@ def report_figures(result, trust=None) -> dict:
 
 def write_report(out_dir, result, target=None, trust=None) -> list[Path]:
     """Write the PNG plots and report.json into ``out_dir``; returns the paths written."""
-    import matplotlib
-
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -5,10 +5,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core.errors import InputError
+import av
+from tqdm import tqdm
+
+from ..core.errors import InputError, VideoError
+from ..io.video import IMAGE_EXTS, VideoReader, is_video, list_images, luma, read_image
 from .target_detect import TargetDetector
 from .target_detect import _as_gray_u8 as obs_gray
 from .views import edge_width
@@ -31,8 +38,6 @@ class RecordingScan:
 
 def _image_folder(path: Path) -> list[Path]:
     """Images of a folder; a Kalibr bagcreater layout (DIR/cam0/<ns>.png) is accepted too."""
-    from ..io.video import IMAGE_EXTS, list_images
-
     if not any(p.suffix.lower() in IMAGE_EXTS for p in path.iterdir()) and (path / "cam0").is_dir():
         path = path / "cam0"
     return list_images(path)
@@ -47,8 +52,6 @@ def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
 def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
     """Estimated key frames of the first video stream: key-frame packets among the first
     ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
-    import av
-
     try:
         with av.open(str(path)) as c:
             s = c.streams.video[0]
@@ -81,10 +84,6 @@ def _keyframes_by_seek(path, n_target: int, fps: float, stop=None):
     target time) and decoding that one packet, in :func:`coarse_to_fine` order until ``stop()``
     says so. Duplicates (two targets, one key frame) are skipped. Frame indices are
     round(t * fps) from the stream start."""
-    import av
-
-    from ..io.video import luma
-
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type = "SLICE"  # frame threads would delay the single frame we decode
@@ -117,10 +116,6 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
     """Yield (frame index, time [s], grey (H, W) uint8) of every ``kstep``-th key frame,
     decoding only those packets (key frames decode on their own). Frame indices are
     round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
-    import av
-
-    from ..io.video import luma
-
     with av.open(str(path)) as c:
         s = c.streams.video[0]
         s.thread_type = "AUTO"
@@ -152,8 +147,6 @@ class _Budget:
     time the frames still to come at the current stride would overrun)."""
 
     def __init__(self, seconds: float | None, step: int, n_total: int, min_frames: int = 150):
-        import time
-
         self.clock = time.perf_counter
         self.t0 = self.clock()
         self.seconds = seconds
@@ -182,9 +175,6 @@ class _Budget:
 
 
 def _image_frames(src: Path, every, damage):
-    from ..core.errors import VideoError
-    from ..io.video import read_image
-
     files = _image_folder(src)
     step = 1 if every is None else max(1, int(every))
 
@@ -201,10 +191,6 @@ def _image_frames(src: Path, every, damage):
 
 def _video_frames(src: Path, every, max_auto_frames, min_keyframes, damage, budget_s):
     """(kind, n_total, stride, frames generator, budget) of a video (see scan_recording)."""
-    import av
-
-    from ..io.video import VideoReader
-
     reader = VideoReader(src)
     n_total = reader.info.n_frames
     fps = reader.info.fps or 30.0
@@ -268,11 +254,6 @@ def scan_recording(source, target, *, every: int | None = None, max_frames: int 
     max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """
-    import time
-
-    from ..core.errors import VideoError
-    from ..io.video import is_video
-
     src = Path(source)
     if not src.exists():
         raise InputError("recording not found", file=src)
@@ -304,11 +285,6 @@ def _detect_all(frames, target, src, *, workers, progress, min_tags, same_size, 
                 n_expect, budget):
     """([TargetObservation] of the frames, resolution or None); every usable one with its
     edge width (views.edge_width)."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    from tqdm import tqdm
-
     local = threading.local()
 
     def detect(item):

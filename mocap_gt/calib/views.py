@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from .target_detect import is_aprilgrid
+from .uncertainty import image_grid, projection_jacobian
 
 
 def _homography(obs) -> np.ndarray | None:
@@ -168,8 +169,6 @@ def projection_weight(cam, nx: int = 24) -> np.ndarray:
     """(ni, ni) mean over a grid of image pixels of A^T A, A = d uv / d intrinsics (2, ni) of the
     pixel's ray: trace(M C) is the mean projection variance [px^2] over the image of an
     intrinsics covariance C."""
-    from .uncertainty import image_grid, projection_jacobian
-
     u, v = image_grid(cam.resolution, nx)
     uu, vv = np.meshgrid(u, v)
     rays, ok = cam.unproject(np.stack([uu.ravel(), vv.ravel()], 1))

@@ -16,7 +16,7 @@ fix it by themselves (no tag is held); otherwise one reference tag is held at it
 during the adjustment. Afterwards ``gauge`` moves the whole layout (see :func:`calibrate_rig`)
 so the rig's T_object_cube still applies.
 
-Why in-plane by default (measured, scripts/rigcal_check.py, 4K synth recordings with in-plane
+Why in-plane by default (measured, benchmarks/rigcal_check.py, 4K synth recordings with in-plane
 gluing errors of 3 mm / 2 deg): with free tags the adjustment fits the corners better than the
 true layout does (0.138 vs 0.144 px) by tilting the tags and sinking them into their faces
 (0.1 deg tilts, 0.26 mm), so pairwise tag errors stay 0.1-0.2 deg; in-plane tags leave
@@ -31,10 +31,13 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
+from tqdm import tqdm
 
 from ..core import geometry as geo
 from ..core.errors import CalibrationError
-from .fusion import joint_pnp
+from ..core.pnp import joint_pnp
+from ..io.video import VideoReader
+from ..tags.detect import TagDetector
 
 
 @dataclass(frozen=True)
@@ -313,9 +316,6 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
     """Tag detections of every ``stride``-th frame of each video: list (per frame) of lists of
     ``detect.TagDetection``. The camera is scaled to each video's resolution (same aspect
     ratio) as ``Camera.scaled`` allows."""
-    from ..tags.detect import TagDetector
-    from ..io.video import VideoReader
-
     out = []
     for path in videos:
         with VideoReader(path) as vr:
@@ -323,7 +323,6 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
             det = TagDetector(cam, rig, max_hamming=max_hamming)
             it = vr.frames(gray=True, stride=stride)
             if progress:
-                from tqdm import tqdm
                 it = tqdm(it, desc=str(path), unit="frame",
                           total=(vr.info.n_frames // max(stride, 1)) or None)
             for fr in it:

@@ -3,8 +3,8 @@
 (issue 3 acceptance: <= 90 s on the 2-core machine), plus the accuracy against the truth.
 
 Usage:
-  python scripts/bench_calibrate.py --video V.mp4 --target T.yaml [--truth camchain.yaml]
-  python scripts/bench_calibrate.py --work DIR [--source SYNTH_DIR] [--model pinhole-radtan]
+  python benchmarks/bench_calibrate.py --video V.mp4 --target T.yaml [--truth camchain.yaml]
+  python benchmarks/bench_calibrate.py --work DIR [--source SYNTH_DIR] [--model pinhole-radtan]
 
 Without --video the recording is made from a synthetic calibration recording (``mocap-gt synth
 calibration``; rendered into DIR/source unless --source names an existing one): exact 4K
@@ -108,6 +108,7 @@ def main(argv=None) -> int:
             ap.error("--target is needed with --video")
 
     out = work / "bench_camchain.yaml"
+    # a process of its own, as a user runs it (start-up and imports included in the wall time)
     cmd = [sys.executable, "-m", "mocap_gt.cli", "calibrate", str(video), "--target", str(target),
            "--model", a.model, "--out", str(out), "--no-progress", *a.extra]
     t0 = time.perf_counter()
