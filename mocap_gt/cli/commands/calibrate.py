@@ -10,6 +10,14 @@ Exit codes: 0 ok; 2 bad input (missing file, bad target YAML, unreadable video) 
 the video is damaged part-way: the frames before the damage are used, the results written and
 the damage reported; 3 calibration impossible (no target, too few views).
 
+Views: blurred ones (tag-edge width; target motion x --exposure) are dropped, the rest picked
+by how much each lowers the projection uncertainty over the image. After Kalibr's lines,
+results-cam.txt says how far the calibration can be trusted: the 1-sigma projection uncertainty
+over the image (and mrcal's variant at a working distance), the image regions the target never
+covered, two calibrations from disjoint halves of the views and how far they disagree, and a
+verdict (not good enough for millimetre labels when the 95th percentile exceeds 0.1 px, with the
+regions and tilts to record); --report adds uncertainty.png and the maps in report.json.
+
 A GoPro video's settings (lens mode, field of view, sensor read-out time, resolution) are written
 to <out>-gopro.yaml beside the camchain and listed in results-cam.txt; `mocap-gt process`
 refuses videos recorded in another lens mode or sensor crop. Stabilised (HyperSmooth) and
