@@ -332,7 +332,8 @@ def _uncertainty_figure(plt, result, trust):
     m, hc = trust.umap, trust.halves
     w, h = result.camera.resolution
     n = 2 if hc is not None else 1
-    fig, axs = plt.subplots(1, n, figsize=(8 * n, 8 * h / w + 1.5), squeeze=False)
+    fig, axs = plt.subplots(1, n, figsize=(8 * n, 4.6 * h / w + 1.2), squeeze=False,
+                            constrained_layout=True)
     ext = (m.u[0], m.u[-1], m.v[-1], m.v[0])
     ax = axs[0, 0]
     im = ax.imshow(m.sigma_px, extent=ext, cmap="viridis", interpolation="bilinear")
