@@ -216,6 +216,16 @@ def test_missing_recording(rec, tmp_path, capsys):
     assert code == 2 and "not found" in se
 
 
+@pytest.mark.parametrize("opt,val,msg", [("--working-distance", "0", "--working-distance"),
+                                         ("--time-budget", "-1", "--time-budget"),
+                                         ("--max-blur", "-2", "--max-blur")])
+def test_bad_trust_options_are_one_line_errors(rec, tmp_path, capsys, opt, val, msg):
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target),
+                         "--out", str(tmp_path / "c.yaml"), opt, val, "--no-progress"], capsys)
+    assert code == 2 and msg in se and "Traceback" not in se
+    assert not (tmp_path / "c.yaml").exists()
+
+
 @pytest.mark.e2e  # a rendered recording through a whole stage
 def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     """Videos with enough key frames are scanned by decoding key frames only; the frames and
