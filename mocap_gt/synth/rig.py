@@ -43,9 +43,18 @@ from ..marker.rig import Rig, RigTag, load_rig, save_rig
 from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
-from .render import FrameSynth, Mesh, Patch, SensorConfig, UniformTexture, tag_texture
-from .trajectory import (HandheldSettings, SmoothNoise, WalkSettings, handheld_camera, jitter,
-                         tripod_camera, walking_robot)
+from .frames import FrameSynth, SensorConfig
+from .render import Mesh, Patch
+from .textures import UniformTexture, tag_texture
+from .trajectory import (
+    HandheldSettings,
+    SmoothNoise,
+    WalkSettings,
+    handheld_camera,
+    jitter,
+    tripod_camera,
+    walking_robot,
+)
 from .truth import frame_record, write_gt
 
 PIXEL_SIZE_DEFINITION = ("sqrt of the area [px^2] of the quadrilateral of the tag's 4 projected "
@@ -239,6 +248,27 @@ def _scene_items(nominal: Rig, true_tags, draw_object: bool):
     return items, tag_items, meshes, ground_z
 
 
+def _checked_inputs(rig, distance, placement_error):
+    """(nominal Rig, (min, max) distance [m], (mm, deg) glue error) after checking them
+    (InputError naming the value); rig None: the default rig."""
+    d0, d1 = (float(v) for v in distance)
+    if not 0.2 <= d0 <= d1:
+        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
+    mm, deg = (float(v) for v in placement_error)
+    if mm < 0 or deg < 0 or deg > 10:
+        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
+    if rig is None:
+        rig = default_rig_path()
+        if not rig.exists():
+            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
+                             "source tree?): pass a rig file", file=rig)
+    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
+    if nominal.tag_family != "tag36h11":
+        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
+                         file=nominal.path, key="tag_family")
+    return nominal, (d0, d1), (mm, deg)
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -261,21 +291,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     shutter (default: the sensor's exposure_s every frame); extra: more top-level gt.json keys.
     """
     _check_frames_fps(frames, fps)
-    d0, d1 = (float(v) for v in distance)
-    if not 0.2 <= d0 <= d1:
-        raise InputError(f"distance must be min,max with 0.2 <= min <= max [m], got {distance!r}")
-    mm, deg = (float(v) for v in placement_error)
-    if mm < 0 or deg < 0 or deg > 10:
-        raise InputError(f"placement error must be mm >= 0 and 0 <= deg <= 10, got {placement_error!r}")
-    if rig is None:
-        rig = default_rig_path()
-        if not rig.exists():
-            raise InputError("default rig rigs/toybot_cube.yaml not found (installed without the "
-                             "source tree?): pass a rig file", file=rig)
-    nominal = rig if isinstance(rig, Rig) else load_rig(rig)
-    if nominal.tag_family != "tag36h11":
-        raise InputError(f"only tag36h11 rigs can be rendered (rig family {nominal.tag_family})",
-                         file=nominal.path, key="tag_family")
+    nominal, (d0, d1), (mm, deg) = _checked_inputs(rig, distance, placement_error)
     cam = _resolve_camera(model, resolution, camera)
     sen = sensor or SensorConfig()
     codec = codec or CodecConfig(crf=crf, preset=preset, legacy=True)
