@@ -48,7 +48,7 @@ GOAL = {"covered": 0.15, "whole": 0.3, "covered_4k": 0.1, "honest": 0.95}
 # ---------------------------------------------------------------------------- recordings
 def render(name: str, out: Path, seconds: float, seed: int) -> Path:
     from mocap_gt.synth.calibration import render_calibration_recording
-    from mocap_gt.synth.render import SensorConfig
+    from mocap_gt.synth.frames import SensorConfig
 
     if (out / "video.mp4").exists():
         return out

@@ -93,3 +93,24 @@ def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     assert not (tmp_path / "video.mp4").exists()
     with pytest.raises(InputError):
         render_calibration_recording(tmp_path, frames=1, target="circles")
+
+
+def test_handheld_style_holds_still_and_moves_between_holds():
+    """The hand-held trajectory mixes still holds (sharp frames) with fast moves (blurred at
+    1/120 s); the sweep never holds for long. Board-centre image motion per 1/30 s frame."""
+    import numpy as np
+
+    from mocap_gt.synth.calibration import calibration_trajectory, default_target, target_texture
+    from mocap_gt.synth.frames import gopro_camera
+
+    cam = gopro_camera("pinhole-radtan", (1920, 1080))
+    ext = target_texture(default_target()).extent
+    centre = np.array([(ext[0] + ext[1]) / 2, (ext[2] + ext[3]) / 2, 0.0, 1.0])
+    speed = {}
+    for style in ("handheld", "sweep"):
+        path = calibration_trajectory(cam, ext, 20.0, seed=4, style=style)
+        uv = np.array([cam.project((path(t) @ centre)[None, :3])[0][0] for t in np.arange(0, 20, 1 / 30)])
+        speed[style] = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    assert np.mean(speed["handheld"] < 5.0) > 0.3          # holds: only the hand shakes
+    assert np.percentile(speed["handheld"], 98) > 15.0     # moves: > 4 px blur at 1/120 s
+    assert np.mean(speed["sweep"] < 5.0) < np.mean(speed["handheld"] < 5.0)
