@@ -60,10 +60,26 @@ def test_calibrate_video_end_to_end(rec, tmp_path, capsys):
                           "DistortedPinholeCameraGeometry'>\n")
     assert "  Type: aprilgrid\n  Tags: \n    Rows: 6\n    Cols: 6\n    Size: 0.083 [m]\n" in txt
     for name in ("reprojection_errors.png", "error_over_image.png", "polar_error.png",
-                 "azimuthal_error.png", "coverage.png"):
+                 "azimuthal_error.png", "coverage.png", "uncertainty.png"):
         img = cv2.imread(str(tmp_path / "rep" / name))
         assert img is not None and img.shape[0] > 200, name
     assert rep["views_used"] >= 5 and rep["recording"]["n_frames_examined"] == 36
+    # issue 17: the uncertainty section follows Kalibr's last line (the target's spacing)
+    kalibr_end = txt.index("    Spacing ")
+    ours = txt.index("Projection uncertainty (mocap_gt extension")
+    assert ours > kalibr_end and "verdict:" in txt[ours:]
+    pu = rep["projection_uncertainty"]
+    sig = np.array(pu["sigma_px"], dtype=float)
+    assert sig.shape == (len(pu["v"]), len(pu["u"])) and np.nanmax(sig) > 0
+    assert pu["p95_px"] == pytest.approx(np.nanpercentile(sig, 95), rel=1e-3)
+    assert pu["verdict"] in so and isinstance(pu["good_enough"], bool)
+    # the true model lies within 3 predicted sigma over most of the image
+    uu, vv = np.meshgrid(pu["u"], pu["v"])
+    uv = np.stack([uu.ravel(), vv.ravel()], 1)
+    rays, ok = true.unproject(uv)
+    q, _ = cam.project(np.where(ok[:, None], rays, [0.0, 0.0, 1.0]))
+    d = np.linalg.norm(q - uv, axis=1)
+    assert np.mean(d[ok] <= 3 * sig.ravel()[ok]) >= 0.9
 
 
 @pytest.mark.e2e
@@ -200,13 +216,23 @@ def test_missing_recording(rec, tmp_path, capsys):
     assert code == 2 and "not found" in se
 
 
+@pytest.mark.parametrize("opt,val,msg", [("--working-distance", "0", "--working-distance"),
+                                         ("--time-budget", "-1", "--time-budget"),
+                                         ("--max-blur", "-2", "--max-blur")])
+def test_bad_trust_options_are_one_line_errors(rec, tmp_path, capsys, opt, val, msg):
+    code, so, se = _run(["calibrate", str(rec.video), "--target", str(rec.target),
+                         "--out", str(tmp_path / "c.yaml"), opt, val, "--no-progress"], capsys)
+    assert code == 2 and msg in se and "Traceback" not in se
+    assert not (tmp_path / "c.yaml").exists()
+
+
 @pytest.mark.e2e  # a rendered recording through a whole stage
 def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
     """Videos with enough key frames are scanned by decoding key frames only; the frames and
     detections are those of a full decode at the same indices."""
     import av
 
-    from mocap_gt.calib.calibrate import scan_recording
+    from mocap_gt.calib.scan import scan_recording
     from mocap_gt.io.kalibr import read_target
     from mocap_gt.io.video import VideoReader
 
@@ -230,7 +256,7 @@ def test_keyframe_fast_path_matches_full_decode(rec, tmp_path):
         assert np.allclose(o.image_points, full[o.frame].image_points)
         assert abs(o.time_s - full[o.frame].time_s) < 1e-9
     # the demuxing fallback (containers that cannot seek) gives the same frames
-    from mocap_gt.calib.calibrate import _keyframes
+    from mocap_gt.calib.scan import _keyframes
     from mocap_gt.io.video import VideoReader as VR
 
     imgs = {f.index: f.image for f in VR(v).frames(gray=True)}

@@ -3,29 +3,36 @@ refinement over camera.py's models, outlier-corner rejection, uncertainties.
 
 Pipeline (:func:`calibrate_observations`):
 
-1. keep usable views (enough tags, kalibr.md §3) and select at most ``max_views`` well-spread
-   ones: each view is described by where the homography of its visible corners puts the four
-   outer corners of the whole board (8 numbers, image-normalised: position, scale, tilt and
-   roll); greedy farthest-point selection on that descriptor, views closer than
-   ``min_view_distance`` to a selected one are near-duplicates and never used. This is a cheap
-   stand-in for Kalibr's information-gain test (which re-optimises per candidate view).
+1. keep usable views (enough tags, kalibr.md §3); drop those blurred beyond ``max_blur_px``
+   (views.view_blur: the tag edges' width beyond the sharpest views', and the target's motion
+   between examined frames times the exposure when it is known); select at most ``max_views``
+   well-spread ones (views.select_views: greedy farthest point on where the homography puts
+   the board's outer corners; near-duplicates never used).
 2. initial focal length: principal point at the image centre ((w-1)/2, (h-1)/2); candidates from
    a sweep over an equidistant (f-theta) lens, scored by how well each view's back-projected
    corners fit a plane homography (works for wide GoPro lenses where Zhang's homography
    initialisation is biased by distortion), plus Zhang's (cv2.initCameraMatrix2D) for narrow
    lenses; each candidate is refined on a subset of views and the best kept.
 3. per-view pose by PnP on normalised coordinates (rays within 80 degrees of the axis, like
-   Kalibr), joint Levenberg-Marquardt refinement (scipy least_squares, sparse Jacobian) of
-   intrinsics + all poses in the pinhole-equi model, conversion to the requested model by fitting
-   it to the same rays, then the final joint refinement in the requested model.
-4. outlier rejection as Kalibr: remove corners with |e_x| > 4 sigma_x or |e_y| > 4 sigma_y and
-   refine again until none is removed. As in Kalibr (``--min-views-outlier``, default 20), the
-   rule runs only when more than ``min_views_outlier`` views are used: with fewer the error
-   statistics are too poor, and on the real LifeCam set (14 views, two with a smooth 1-2 px
-   misfit, probably motion during the exposure) the rule trimmed whole regions of those views
-   and moved the principal point by 10-15 px.
-5. 1-sigma parameter uncertainties from the Gauss-Newton covariance (J^T J)^-1 scaled by the
-   residual variance (Kalibr fixes the corner noise at 1 px instead).
+   Kalibr), joint Levenberg-Marquardt refinement (bundle.py, Schur complement) of intrinsics +
+   all poses in the pinhole-equi model, conversion to the requested model by fitting it to the
+   same rays, a joint refinement in the requested model.
+4. ``selection="information"`` (default): every sharp candidate view is posed with that camera
+   and its information on the intrinsics (its own pose marginalised) computed; views are then
+   picked one at a time by how much they lower the mean projection variance over the image
+   (or raise log det, "d-optimal"), blurred ones down-weighted, near-duplicates skipped
+   (views.greedy_select) -- Kalibr's information-gain idea without re-optimising per candidate.
+5. final joint refinement with outlier rejection as Kalibr: remove corners with
+   |e_x| > 4 sigma_x or |e_y| > 4 sigma_y and refine again until none is removed. As in Kalibr
+   (``--min-views-outlier``, default 20), the rule runs only when more than
+   ``min_views_outlier`` views are used: with fewer the error statistics are too poor, and on
+   the real LifeCam set (14 views, two with a smooth 1-2 px misfit, probably motion during the
+   exposure) the rule trimmed whole regions of those views and moved the principal point by
+   10-15 px.
+6. covariance (uncertainty.Covariance): the Gauss-Newton (J^T J)^-1 scaled by the residual
+   variance, or, when larger, the views-as-clusters sandwich (a view's corner errors are
+   correlated: blur, codec); the 1-sigma of the parameters are its diagonal (Kalibr fixes the
+   corner noise at 1 px instead). uncertainty.py turns it into projection-uncertainty maps.
 
 Every corner counts equally; partial views are used like full ones.
 """
@@ -33,29 +40,31 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from pathlib import Path
 from types import SimpleNamespace
 
-import av
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
-from tqdm import tqdm
 
 from ..core.camera import Camera
-from ..core.errors import CalibrationError, InputError, VideoError
+from ..core.errors import CalibrationError, InputError
 from ..core.geometry import T_from_rvec, transform_points
-from ..io.video import IMAGE_EXTS, VideoReader, is_video, list_images, luma, read_image
-from .target_detect import TargetDetector, is_aprilgrid, target_description
+from .bundle import _N_INTR, _fit_model_to_rays, _run_ba, view_information
+from .scan import scan_recording
+from .target_detect import is_aprilgrid, target_description
+from .uncertainty import Covariance, covariance_of
+from .views import (
+    board_outline,
+    greedy_select,
+    projection_weight,
+    select_views,
+    view_blur,
+    view_descriptor,
+)
 
 # pinhole-radtan8 (OpenCV's rational model) is an extension Kalibr does not read (camera.py)
-SUPPORTED_MODELS = ("pinhole-radtan", "pinhole-equi", "ds", "eucm", "pinhole-radtan8")
-_N_INTR = {"pinhole-radtan": 8, "pinhole-equi": 8, "ds": 6, "eucm": 6, "pinhole-radtan8": 12}
+SUPPORTED_MODELS = tuple(_N_INTR)
 
 
 @dataclass(frozen=True)
@@ -68,6 +77,13 @@ class CalibrationOptions:
     outlier_rounds: int = 5
     min_views_outlier: int = 20    # Kalibr --min-views-outlier: the rule needs > this many views
     max_ray_angle_deg: float = 80.0  # PnP initialisation uses rays within this of the axis
+    selection: str = "information"  # "information" (gain on the intrinsics) | "spread"
+    criterion: str = "projection"   # information gain: "projection" (mean variance) | "d-optimal"
+    max_blur_px: float | None = 4.0  # views blurred more are not used (views.view_blur) [px]
+    blur_weight_px: float = 2.0     # information of a view scaled by 1 / (1 + (blur / this)^2)
+    exposure_s: float | None = None  # shutter time [s] when known: blur from the target's motion
+    fit_weight: bool = False        # information scaled by how well the initial camera fits the view
+    view_weights: bool = False      # refinement weights each view by 1 / its corner variance
 
 
 @dataclass(frozen=True)
@@ -98,92 +114,8 @@ class CalibrationResult:
     n_outliers: int                # corners removed
     stats: dict = field(default_factory=dict)  # reading/detection figures (filled by callers)
     outlier_rule: str = "applied"  # "applied" | "off (N views <= min_views_outlier)" | "off"
-
-
-# ---------------------------------------------------------------------------- model packing
-def _pack(cam: Camera) -> np.ndarray:
-    return np.array(tuple(cam.intrinsics) + tuple(cam.distortion), float)
-
-
-def _unpack(model: str, x, resolution) -> Camera:
-    x = [float(v) for v in x]
-    if model in ("pinhole-radtan", "pinhole-equi", "pinhole-radtan8"):
-        return Camera(model, tuple(x[:4]), tuple(x[4:_N_INTR[model]]), tuple(resolution))
-    return Camera(model, tuple(x[:6]), (), tuple(resolution))
-
-
-def _bounds(model: str):
-    n = _N_INTR[model]
-    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
-    f0 = 0 if model.startswith("pinhole") else 2
-    lo[f0:f0 + 2] = 1e-3
-    if model == "ds":
-        lo[0], hi[0] = -0.99, 5.0      # xi
-        lo[1], hi[1] = 0.0, 0.999      # alpha
-    if model == "eucm":
-        lo[0], hi[0] = 0.0, 0.999      # alpha
-        lo[1], hi[1] = 1e-3, 50.0      # beta
-    return lo, hi
-
-
-# ---------------------------------------------------------------------------- view selection
-def _homography(obs) -> np.ndarray | None:
-    if obs.n_points < 4:
-        return None
-    H, _ = cv2.findHomography(obs.object_points[:, :2], obs.image_points, 0)
-    return H
-
-
-def view_descriptor(obs, board_outline: np.ndarray) -> np.ndarray | None:
-    """(8,) image-normalised pixel positions of the board's 4 outer corners under the view's
-    homography; None when no homography can be fitted."""
-    H = _homography(obs)
-    if H is None or not np.all(np.isfinite(H)):
-        return None
-    w, h = obs.image_size
-    p = cv2.perspectiveTransform(board_outline.reshape(-1, 1, 2).astype(np.float64), H).reshape(4, 2)
-    if not np.all(np.isfinite(p)):
-        return None
-    return (p / np.array([w, h], float)).ravel()
-
-
-def board_outline(target) -> np.ndarray:
-    """(4, 2) [m] outer corners of the target's points in the target plane."""
-    if is_aprilgrid(target):
-        pts = np.concatenate([np.asarray(v) for v in target.object_points().values()])
-    else:
-        pts = np.asarray(target.object_points()).reshape(-1, 3)
-    x0, y0 = pts[:, :2].min(0)
-    x1, y1 = pts[:, :2].max(0)
-    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-
-
-def select_views(observations: list, target, max_views: int, min_distance: float) -> list[int]:
-    """Indices of at most ``max_views`` well-spread observations (greedy farthest point on
-    :func:`view_descriptor`, weighted by the square root of the corner count)."""
-    outline = board_outline(target)
-    desc, idx = [], []
-    for i, o in enumerate(observations):
-        d = view_descriptor(o, outline)
-        if d is not None:
-            desc.append(d)
-            idx.append(i)
-    if not idx:
-        return []
-    D = np.array(desc)
-    npts = np.array([observations[i].n_points for i in idx], float)
-    weight = np.sqrt(npts / npts.max())
-    chosen = [int(np.argmax(npts))]
-    mind = np.linalg.norm(D - D[chosen[0]], axis=1)
-    while len(chosen) < max_views:
-        score = mind * weight
-        score[chosen] = -1
-        k = int(np.argmax(score))
-        if mind[k] < min_distance:
-            break  # the rest are near-duplicates of chosen views
-        chosen.append(k)
-        mind = np.minimum(mind, np.linalg.norm(D - D[k], axis=1))
-    return sorted(idx[k] for k in chosen)
+    covariance: Covariance | None = None  # of the final refinement (uncertainty.py)
+    view_stats: dict = field(default_factory=dict)  # selection figures (views.py)
 
 
 # ---------------------------------------------------------------------------- initialisation
@@ -274,176 +206,6 @@ def _target_in_cam(o, rv, tv) -> np.ndarray:
     return transform_points(T_from_rvec(rv, tv), o.object_points)
 
 
-# ---------------------------------------------------------------------------- bundle adjustment
-class _Problem:
-    """Joint refinement of intrinsics + one pose per view. Residuals: predicted - measured [px]."""
-
-    def __init__(self, model, resolution, views):
-        """views: objects with object_points (N_k, 3) [m] and image_points (N_k, 2) [px]."""
-        self.model = model
-        self.resolution = tuple(resolution)
-        self.n_intr = _N_INTR[model]
-        self.lo, self.hi = _bounds(model)
-        self.sizes = [len(v.object_points) for v in views]
-        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
-        self.obj_all = np.concatenate([v.object_points for v in views])
-        self.uv_all = np.concatenate([v.image_points for v in views])
-        self.view_of = np.repeat(np.arange(len(views)), self.sizes)
-
-    def residuals(self, x):
-        return self._proj(x[:self.n_intr], self._points(x[self.n_intr:].reshape(-1, 6)))
-
-    def _points(self, poses) -> np.ndarray:
-        """(N, 3) [m] target points in the camera frame of their view."""
-        R = Rotation.from_rotvec(poses[:, :3]).as_matrix()[self.view_of]
-        return np.einsum("nij,nj->ni", R, self.obj_all) + poses[self.view_of, 3:]
-
-    def _proj(self, intr, p) -> np.ndarray:
-        """(2N,) predicted - measured [px] (NaN -> large) for camera points p (N, 3)."""
-        uv, _ = _unpack(self.model, intr, self.resolution).project(p)
-        return np.nan_to_num((uv - self.uv_all).ravel(), nan=1e4, posinf=1e4, neginf=-1e4)
-
-    def jacobian(self, x):
-        """(J_intr (m, n_intr), J_pose (m, 6)) by central differences. The pose block is with
-        respect to a left perturbation (d_omega, d_t): p = exp(d_omega) R X + t + d_t, so
-        dp/d(d_omega) = -[p - t]_x, dp/d(d_t) = I, chained with d uv / d p (3 differences)."""
-        ni = self.n_intr
-        intr, poses = x[:ni], x[ni:].reshape(-1, 6)
-        lo, hi = self.lo, self.hi
-        p = self._points(poses)
-        m = 2 * len(self.uv_all)
-        Ji = np.empty((m, ni))
-        for j in range(ni):
-            h = 1e-6 * max(1.0, abs(intr[j]))
-            a, b = intr.copy(), intr.copy()
-            a[j] = min(a[j] + h, hi[j])
-            b[j] = max(b[j] - h, lo[j])
-            Ji[:, j] = (self._proj(a, p) - self._proj(b, p)) / (a[j] - b[j])
-        Juv = np.empty((len(p), 2, 3))
-        for c in range(3):
-            h = 1e-7 * np.maximum(1.0, np.abs(p[:, 2]))
-            pa, pb = p.copy(), p.copy()
-            pa[:, c] += h
-            pb[:, c] -= h
-            Juv[:, :, c] = ((self._proj(intr, pa) - self._proj(intr, pb)).reshape(-1, 2)
-                            / (2 * h[:, None]))
-        q = p - poses[self.view_of, 3:]          # R X
-        skew = np.zeros((len(p), 3, 3))
-        skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -q[:, 2], q[:, 1], -q[:, 0]
-        skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = q[:, 2], -q[:, 1], q[:, 0]
-        Jp_pts = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], axis=2)
-        Jp = np.einsum("nij,njk->nik", Juv, Jp_pts).reshape(m, 6)
-        return Ji, Jp
-
-    @staticmethod
-    def _update_poses(poses, dp):
-        """Left-multiplicative update R <- exp(d_omega) R, t <- t + d_t (see jacobian)."""
-        out = poses.copy()
-        out[:, :3] = (Rotation.from_rotvec(dp[:, :3]) * Rotation.from_rotvec(poses[:, :3])).as_rotvec()
-        out[:, 3:] += dp[:, 3:]
-        return out
-
-    def normal_equations(self, Ji, Jp, r):
-        """Blocks of J^T J and J^T r: U (ni, ni), V (K, 6, 6), W (K, ni, 6), gi (ni,), gp (K, 6)."""
-        starts = 2 * self.offsets[:-1]
-        U = Ji.T @ Ji
-        gi = Ji.T @ r
-        V = np.add.reduceat(Jp[:, :, None] * Jp[:, None, :], starts, axis=0)
-        W = np.add.reduceat(Ji[:, :, None] * Jp[:, None, :], starts, axis=0)
-        gp = np.add.reduceat(Jp * r[:, None], starts, axis=0)
-        return U, V, W, gi, gp
-
-    def solve(self, x0, max_iter=100):
-        """Levenberg-Marquardt with the Schur complement on the intrinsics (the classic
-        bundle-adjustment reduction; written here because scipy's sparse least_squares spends
-        most of its time in LSMR on this block structure). Returns a SimpleNamespace like
-        scipy's OptimizeResult: x, fun, success, status, message, nit, cov_intr."""
-        ni = self.n_intr
-        lo, hi = self.lo, self.hi
-        x = np.array(x0, float)
-        x[:ni] = np.clip(x[:ni], lo, hi)
-        r = self.residuals(x)
-        cost = float(r @ r)
-        lam = 1e-4
-        status, msg, it = 0, "maximum number of iterations reached", 0
-        for it in range(1, max_iter + 1):
-            Ji, Jp = self.jacobian(x)
-            U, V, W, gi, gp = self.normal_equations(Ji, Jp, r)
-            improved = False
-            for _ in range(12):
-                Ud = U + lam * np.diag(np.diag(U) + 1e-12)
-                Vd = V + lam * (np.einsum("kii->ki", V)[:, :, None] * np.eye(6) + 1e-12 * np.eye(6))
-                try:
-                    Vinv = np.linalg.inv(Vd)
-                    WVi = np.einsum("kij,kjl->kil", W, Vinv)
-                    S = Ud - np.einsum("kij,klj->il", WVi, W)
-                    b = -gi + np.einsum("kij,kj->i", WVi, gp)
-                    di = np.linalg.solve(S, b)
-                except np.linalg.LinAlgError:
-                    lam *= 10
-                    continue
-                dp = -np.einsum("kij,kj->ki", Vinv, gp + np.einsum("kji,j->ki", W, di))
-                xn = x.copy()
-                xn[:ni] = np.clip(x[:ni] + di, lo, hi)
-                xn[ni:] = self._update_poses(x[ni:].reshape(-1, 6), dp).ravel()
-                rn = self.residuals(xn)
-                cn = float(rn @ rn)
-                if cn < cost:
-                    improved = True
-                    rel = (cost - cn) / max(cost, 1e-30)
-                    x, r, cost = xn, rn, cn
-                    lam = max(lam / 5, 1e-9)
-                    break
-                lam *= 8
-            if not improved:
-                status, msg = 2, "no further decrease of the cost"
-                break
-            if rel < 1e-9:
-                status, msg = 1, "converged (relative cost change < 1e-9)"
-                break
-        # covariance of the intrinsics: inverse of the Schur complement (undamped)
-        Ji, Jp = self.jacobian(x)
-        U, V, W, gi, gp = self.normal_equations(Ji, Jp, r)
-        try:
-            WVi = np.einsum("kij,kjl->kil", W, np.linalg.inv(V))
-            cov = np.linalg.inv(U - np.einsum("kij,klj->il", WVi, W))
-        except np.linalg.LinAlgError:
-            cov = np.full((ni, ni), np.nan)
-        return SimpleNamespace(x=x, fun=r, success=status > 0, status=status, message=msg,
-                               nit=it, cov_intr=cov)
-
-
-def _fit_model_to_rays(model: str, rays: np.ndarray, uv: np.ndarray, resolution, f0: float,
-                       c0) -> Camera:
-    """Camera of ``model`` best projecting the unit rays (N, 3) to the pixels uv (N, 2)."""
-    if model.startswith("pinhole"):
-        x0 = np.zeros(_N_INTR[model])
-        x0[:4] = f0, f0, c0[0], c0[1]
-    elif model == "ds":
-        x0 = np.array([0.0, 0.5, f0 / 2, f0 / 2, c0[0], c0[1]])
-    else:
-        x0 = np.array([0.5, 1.0, f0 / 2, f0 / 2, c0[0], c0[1]])
-    lo, hi = _bounds(model)
-    x0 = np.clip(x0, lo + 1e-6 * np.isfinite(lo), hi - 1e-6 * np.isfinite(hi))
-
-    def res(x):
-        p, _ = _unpack(model, x, resolution).project(rays)
-        return np.nan_to_num((p - uv).ravel(), nan=1e4, posinf=1e4, neginf=-1e4)
-
-    sol = least_squares(res, x0, bounds=(lo, hi), method="trf", x_scale="jac", max_nfev=500)
-    return _unpack(model, sol.x, resolution)
-
-
-def _run_ba(model, resolution, cam, views_obs, poses, max_iter=100):
-    prob = _Problem(model, resolution, views_obs)
-    x0 = np.concatenate([_pack(cam)] + [np.concatenate(p) for p in poses])
-    sol = prob.solve(x0, max_iter=max_iter)
-    cam = _unpack(model, sol.x[:prob.n_intr], resolution)
-    P = sol.x[prob.n_intr:].reshape(-1, 6)
-    poses = [(P[k, :3].copy(), P[k, 3:].copy()) for k in range(len(P))]
-    return cam, poses, sol, prob
-
-
 def _initial_equi(observations: list, resolution, opts: CalibrationOptions):
     """Best pinhole-equi camera from the focal candidates, refined on (a subset of) the views."""
     w, h = resolution
@@ -490,12 +252,44 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if len(usable) < options.min_views:
         raise CalibrationError(f"too few usable views: {len(usable)} found, at least "
                                f"{options.min_views} needed")
-    sel = select_views(usable, target, options.max_views, options.min_view_distance)
-    views = [usable[i] for i in sel]
+    cands, vstats = _sharp_views(observations, usable, options)
+    sel = select_views(cands, target, options.max_views, options.min_view_distance)
+    views = [cands[i] for i in sel]
     if len(views) < options.min_views:
-        raise CalibrationError(f"too few distinct views: {len(views)} of {len(usable)} usable views "
+        raise CalibrationError(f"too few distinct views: {len(views)} of {len(cands)} usable views "
                                f"differ, at least {options.min_views} needed")
+    cam, poses, views = _initial_camera(views, resolution, options)
+    if options.selection == "information" and len(cands) > len(views):
+        cam, poses, views = _informative_views(cam, cands, target, resolution, options, vstats)
+    vstats["selection"] = options.selection if options.selection == "spread" else \
+        f"information ({options.criterion})"
+    return _refine(cam, poses, views, resolution, options, len(usable), vstats)
 
+
+def _sharp_views(observations: list, usable: list, options: CalibrationOptions):
+    """(usable views not blurred beyond ``options.max_blur_px``, selection figures)."""
+    b = view_blur(observations, options.exposure_s)
+    pos = {id(o): k for k, o in enumerate(observations)}
+    blur = np.array([b["blur"][pos[id(o)]] for o in usable])
+    limit = options.max_blur_px
+    keep = ~(blur > limit) if limit else np.ones(len(usable), bool)
+    if keep.sum() < max(options.min_views, 0.25 * len(usable)):
+        keep = np.ones(len(usable), bool)   # too few sharp views: use them all, say so
+    fin = blur[np.isfinite(blur)]
+    vstats = {"max_blur_px": float(limit or np.inf), "n_blurred": int((~keep).sum()),
+              "blur_px_p50": float(np.median(fin)) if len(fin) else None,
+              "blur_px_p90": float(np.percentile(fin, 90)) if len(fin) else None,
+              "edge_width_ref_px": float(b["edge_ref_px"]) if np.isfinite(b["edge_ref_px"]) else None,
+              "exposure_s": options.exposure_s}
+    cands = [o for o, k in zip(usable, keep) if k]
+    vstats["_blur"] = {id(o): float(x) for o, x in zip(usable, blur)}
+    return cands, vstats
+
+
+def _initial_camera(views: list, resolution, options: CalibrationOptions):
+    """(camera of options.model, poses, posed views): equidistant initialisation, joint
+    refinement, conversion to the model, one joint refinement in it (no outlier rule)."""
+    model = options.model
     cam = _initial_equi(views, resolution, options)
     poses, views = _pose_views(cam, views, options.max_ray_angle_deg)
     if len(views) < options.min_views:
@@ -510,8 +304,38 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
         cam = _fit_model_to_rays(model, np.concatenate(rays),
                                  np.concatenate([o.image_points for o in views]),
                                  resolution, cam.intrinsics[0], cam.intrinsics[2:4])
+        if options.selection == "information":
+            cam, poses, _, _ = _run_ba(model, resolution, cam, views, poses, max_iter=1000)
+    return cam, poses, views
 
-    # joint refinement with outlier rejection (corners removed for good, as Kalibr)
+
+def _informative_views(cam: Camera, cands: list, target, resolution, options, vstats):
+    """(cam, poses, views): at most ``max_views`` of ``cands`` picked by information gain on
+    the intrinsics at ``cam`` (views.greedy_select), blurred views down-weighted by
+    1 / (1 + (blur / blur_weight_px)^2) (a view's corner variance grows with its blur)."""
+    poses, posed = _pose_views(cam, cands, options.max_ray_angle_deg)
+    info = view_information(options.model, resolution, cam, posed, poses)
+    outline = board_outline(target)
+    desc = np.array([view_descriptor(o, outline) if view_descriptor(o, outline) is not None
+                     else np.full(8, 1e3) for o in posed])
+    blur = np.nan_to_num(np.array([vstats["_blur"].get(id(o), np.nan) for o in posed]), nan=0.0)
+    weight = 1.0 / (1.0 + (blur / options.blur_weight_px) ** 2)
+    if options.fit_weight:
+        # a view the initial camera fits worse than the typical view has worse corners
+        # (blur, codec, a bad refinement): its information counts less, (median / rms)^2
+        rms = np.array([np.sqrt(np.mean(np.sum(r ** 2, 1)))
+                        for r in _all_residuals(cam, posed, poses)])
+        weight *= np.minimum(1.0, (np.median(rms) / np.maximum(rms, 1e-9)) ** 2)
+    M = projection_weight(cam) if options.criterion == "projection" else None
+    idx = greedy_select(info, options.max_views, weight=weight, descriptors=desc,
+                        min_distance=options.min_view_distance, criterion=options.criterion, M=M)
+    vstats["n_candidates"] = len(posed)
+    return cam, [poses[i] for i in idx], [posed[i] for i in idx]
+
+
+def _refine(cam, poses, views, resolution, options, n_usable, vstats) -> CalibrationResult:
+    """Final joint refinement with Kalibr's outlier rule (corners removed for good)."""
+    model = options.model
     masks = [np.ones(o.n_points, bool) for o in views]
     n_out = 0
     if options.outlier_rounds <= 0 or options.outlier_sigma <= 0:
@@ -522,11 +346,15 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
                 f"--min-views-outlier)")
     else:
         rounds, rule = options.outlier_rounds, "applied"
+    weights = None
+    if options.view_weights:
+        weights = _view_weights(_all_residuals(cam, views, poses), masks)
     for rnd in range(rounds + 1):
         sub = [_subset(o, m) for o, m in zip(views, masks)]
         # 1000: the rational model (pinhole-radtan8) has a flat valley (numerator and
         # denominator coefficients trade off); on the LifeCam set without img1 LM needs 319
-        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=1000)
+        cam, poses, sol, prob = _run_ba(model, resolution, cam, sub, poses, max_iter=1000,
+                                        view_weights=weights)
         res = _all_residuals(cam, views, poses)
         if rnd == rounds:
             break
@@ -543,15 +371,28 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if not sol.success and sol.status <= 0:
         raise CalibrationError(f"refinement did not converge ({sol.message})")
 
-    sig = _sigmas(sol, prob)
+    cov = covariance_of(sol, poses)
+    sig = np.sqrt(np.maximum(np.diag(cov.intrinsics), 0))
     mean, std, rms = _stats(res, masks)
+    blur = vstats.pop("_blur", {})
+    vstats["view_blur_px"] = [round(blur.get(id(o), float("nan")), 3) for o in views]
     vr = []
     for o, (rv, tv), r, m in zip(views, poses, res, masks):
         vr.append(ViewResult(o.frame, o.time_s, T_from_rvec(rv, tv), o.point_ids, o.object_points,
                              o.image_points, r, m.copy()))
     ni = len(cam.intrinsics)
     return CalibrationResult(cam, tuple(sig[:ni]), tuple(sig[ni:]), tuple(vr), tuple(mean),
-                             tuple(std), rms, len(usable), n_out, outlier_rule=rule)
+                             tuple(std), rms, n_usable, n_out, outlier_rule=rule,
+                             covariance=cov, view_stats=vstats)
+
+
+def _view_weights(residuals: list, masks: list) -> np.ndarray:
+    """(K,) weight of each view in the refinement: (median view RMS / its RMS)^2, at most 1
+    and at least 0.05 -- a view with worse corners (blur, codec, a bad refinement) counts as
+    its larger corner variance says, instead of as much as the sharp ones."""
+    rms = np.array([np.sqrt(np.mean(np.sum(r[m] ** 2, 1))) if m.any() else np.inf
+                    for r, m in zip(residuals, masks)])
+    return np.clip((np.median(rms) / np.maximum(rms, 1e-9)) ** 2, 0.05, 1.0)
 
 
 def _subset(o, m):
@@ -566,16 +407,6 @@ def _all_residuals(cam: Camera, views, poses) -> list:
     return out
 
 
-def _sigmas(sol, prob) -> np.ndarray:
-    """1-sigma of the intrinsic parameters: marginal covariance (Schur complement inverse)
-    times the residual variance sum(r^2) / (m - n)."""
-    m = len(sol.fun)
-    n = len(sol.x)
-    s2 = float(np.sum(sol.fun ** 2) / max(m - n, 1))
-    return np.sqrt(np.maximum(np.diag(sol.cov_intr), 0) * s2)
-
-
-# ---------------------------------------------------------------------------- model comparison
 def model_disagreement(est: Camera, true: Camera, step_px: float = 8.0) -> float:
     """Largest pixel distance [px] between where ``true`` and ``est`` project the same ray, over
     a grid of pixels covering the whole image (``step_px`` apart, borders included): each
@@ -595,240 +426,18 @@ def model_disagreement(est: Camera, true: Camera, step_px: float = 8.0) -> float
     return float(np.max(d[ok])) if ok.any() else float("inf")
 
 
-# ---------------------------------------------------------------------------- recordings
-@dataclass(frozen=True)
-class RecordingScan:
-    """Detections of a whole recording. observations: one TargetObservation per examined
-    frame; damage: messages about unreadable parts (None when clean)."""
-
-    source: str
-    kind: str                 # "video" | "images"
-    resolution: tuple         # (w, h) [px]
-    n_frames_total: int       # frames in the recording (0 if unknown)
-    every: int                # stride used
-    observations: tuple
-    damage: str | None
-    seconds: float
-
-
-def _image_folder(path: Path) -> list[Path]:
-    """Images of a folder; a Kalibr bagcreater layout (DIR/cam0/<ns>.png) is accepted too."""
-    if not any(p.suffix.lower() in IMAGE_EXTS for p in path.iterdir()) and (path / "cam0").is_dir():
-        path = path / "cam0"
-    return list_images(path)
-
-
-def _image_time(p: Path, index: int, fps: float = 30.0) -> float:
-    """Kalibr-style nanosecond file names give the time [s]; otherwise index / fps."""
-    stem = p.stem
-    return int(stem) * 1e-9 if stem.isdigit() and len(stem) >= 10 else index / fps
-
-
-def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
-    """Estimated key frames of the first video stream: key-frame packets among the first
-    ``probe_packets`` packets (demuxing only, no decoding), scaled to ``n_frames``."""
-    try:
-        with av.open(str(path)) as c:
-            s = c.streams.video[0]
-            n = k = 0
-            for p in c.demux(s):
-                if not p.size:
-                    continue
-                n += 1
-                k += bool(p.is_keyframe)
-                if n >= probe_packets:
-                    break
-    except (av.error.FFmpegError, IndexError):
-        return 0
-    if n == 0:
-        return 0
-    return k if n < probe_packets or not n_frames else int(k * n_frames / n)
-
-
-def _keyframes_by_seek(path, n_target: int, fps: float):
-    """Yield (frame index, time [s], grey (H, W) uint8) of up to ``n_target`` key frames spread
-    evenly over the video, by seeking to each (backward to the key frame at or before the
-    target time) and decoding that one packet. Duplicates (two targets, one key frame) are
-    skipped. Frame indices are round(t * fps) from the stream start."""
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        s.thread_type = "SLICE"  # frame threads would delay the single frame we decode
-        tb = float(s.time_base) if s.time_base else 1.0 / fps
-        start = s.start_time or 0
-        dur = float(s.duration * tb) if s.duration else (c.duration or 0) / 1e6
-        if dur <= 0:
-            return
-        seen = set()
-        for j in range(n_target):
-            t = j * dur / n_target + 0.5 / fps
-            c.seek(start + int(t / tb), stream=s, backward=True, any_frame=False)
-            got = None
-            for packet in c.demux(s):
-                for fr in packet.decode():
-                    got = fr
-                    break
-                if got is not None or not packet.size:
-                    break
-            if got is None or got.pts is None or got.pts in seen:
-                continue
-            seen.add(got.pts)
-            tt = float((got.pts - start) * tb)
-            yield int(round(tt * fps)), tt, luma(got).copy()
-
-
-def _keyframes(path, kstep: int, fps: float, damage: list):
-    """Yield (frame index, time [s], grey (H, W) uint8) of every ``kstep``-th key frame,
-    decoding only those packets (key frames decode on their own). Frame indices are
-    round(t * fps) from the stream start. A decode error ends the sequence (-> ``damage``)."""
-    with av.open(str(path)) as c:
-        s = c.streams.video[0]
-        s.thread_type = "AUTO"
-        tb = float(s.time_base) if s.time_base else 1.0 / fps
-        t0 = None
-        k = -1
-        try:
-            for packet in c.demux(s):
-                if packet.size and not packet.is_keyframe:
-                    continue
-                if packet.size:
-                    k += 1
-                    if k % kstep:
-                        continue
-                for fr in packet.decode():
-                    if fr.pts is None:
-                        continue
-                    if t0 is None:
-                        t0 = (s.start_time or 0) * tb
-                    t = fr.pts * tb - t0
-                    yield int(round(t * fps)), t, luma(fr).copy()
-        except av.error.FFmpegError as e:
-            damage.append(f"decode error after key frame {k}: {e}")
-
-
-def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
-                   max_auto_frames: int = 150, workers: int = 2, progress: bool = True,
-                   min_tags: int | None = None, same_size: bool = True,
-                   min_keyframes: int = 60) -> RecordingScan:
-    """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
-    detect the target in each examined frame (``workers`` threads; OpenCV releases the GIL).
-
-    every: stride; None = 1 for image folders and, for videos, automatic: when the video has at
-    least ``min_keyframes`` key frames only key frames are decoded (every k-th, at most
-    ``max_auto_frames``), else every frame is decoded and every n-th examined (at most
-    ``max_auto_frames``). max_frames: stop after examining this many frames.
-    A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
-    """
-    src = Path(source)
-    if not src.exists():
-        raise InputError("recording not found", file=src)
-    t0 = time.perf_counter()
-    damage = []
-    if src.is_dir():
-        files = _image_folder(src)
-        kind, n_total = "images", len(files)
-        step = 1 if every is None else max(1, int(every))
-
-        def frames():
-            for i in range(0, len(files), step):
-                try:
-                    img = read_image(files[i])
-                except VideoError:
-                    damage.append(f"{files[i].name}: unreadable image skipped")
-                    continue
-                yield i, _image_time(files[i], i), img
-    elif is_video(src) or src.is_file():
-        reader = VideoReader(src)
-        kind, n_total = "video", reader.info.n_frames
-        fps = reader.info.fps or 30.0
-        n_key = _count_keyframes(src, n_total) if every is None else 0
-        if every is None and n_key >= min_keyframes:
-            # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
-            # would cost most of the decoding time and be near-duplicates anyway
-            kind = "video (key frames)"
-            kstep = max(1, math.ceil(n_key / max_auto_frames))
-            step = max(1, round((n_total or n_key) / n_key)) * kstep
-
-            def frames():
-                last_t = None
-                n_seek = min(n_key, max_auto_frames)
-                seen = set()
-                try:  # seeking reads only the key frames (not the ~1 GB of a GoPro file)
-                    for i, t, img in _keyframes_by_seek(src, n_seek, fps):
-                        seen.add(i)
-                        last_t = t if last_t is None else max(last_t, t)
-                        yield i, t, img
-                except av.error.FFmpegError:
-                    pass
-                if len(seen) < 0.8 * n_seek:  # seeking did not work: demux through the file
-                    for i, t, img in _keyframes(src, kstep, fps, damage):
-                        if i not in seen:
-                            last_t = t if last_t is None else max(last_t, t)
-                            yield i, t, img
-                msg = reader.truncation(last_t, step + 1.5)
-                if msg:
-                    damage.append(msg)
-        else:
-            if every is None:
-                step = max(1, math.ceil(n_total / max_auto_frames)) if n_total else 1
-            else:
-                step = max(1, int(every))
-
-            def frames():
-                for fr in reader.frames(gray=True, stride=step):
-                    yield fr.index, fr.time_s, fr.image
-                if reader.damage:
-                    damage.append(reader.damage)
-    n_expect = (n_total + step - 1) // step if n_total else None
-    if max_frames is not None and n_expect is not None:
-        n_expect = min(n_expect, int(max_frames))
-
-    local = threading.local()
-
-    def detect(item):
-        i, t, img = item
-        if not hasattr(local, "det"):
-            local.det = TargetDetector(target, min_tags=min_tags)
-        return local.det.detect(img, frame=i, time_s=t)
-
-    obs, resolution = [], None
-    bar = tqdm(total=n_expect, unit="frame", desc="detecting target", disable=not progress,
-               leave=False)
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        pending = []
-        for k, item in enumerate(frames()):
-            if max_frames is not None and k >= max_frames:
-                break
-            shape = (item[2].shape[1], item[2].shape[0])
-            if resolution is None:
-                resolution = shape
-            elif shape != resolution and same_size:
-                raise InputError(f"frame size {shape[0]}x{shape[1]} differs from the first frame's "
-                                 f"{resolution[0]}x{resolution[1]}", file=src, frame=item[0])
-            pending.append(pool.submit(detect, item))
-            while len(pending) > 2 * workers:
-                obs.append(pending.pop(0).result())
-                bar.update(1)
-        for f in pending:
-            obs.append(f.result())
-            bar.update(1)
-    bar.close()
-    if resolution is None:
-        raise VideoError("no frame could be read" + (f" ({'; '.join(damage)})" if damage else ""),
-                         file=src)
-    return RecordingScan(str(src), kind, tuple(resolution), int(n_total), step, tuple(obs),
-                         "; ".join(damage) if damage else None, time.perf_counter() - t0)
-
-
 def calibrate_recording(source, target, options: CalibrationOptions = CalibrationOptions(), *,
                         every: int | None = None, max_frames: int | None = None,
                         workers: int = 2, progress: bool = True,
-                        max_auto_frames: int = 150) -> CalibrationResult:
+                        max_auto_frames: int = 600,
+                        time_budget_s: float | None = 40.0) -> CalibrationResult:
     """Scan a recording (:func:`scan_recording`) and calibrate (:func:`calibrate_observations`).
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")
     or too few usable views exist. The scan figures are in ``result.stats``."""
     scan = scan_recording(source, target, every=every, max_frames=max_frames, workers=workers,
-                          progress=progress, max_auto_frames=max_auto_frames)
+                          progress=progress, max_auto_frames=max_auto_frames,
+                          time_budget_s=time_budget_s)
     n = len(scan.observations)
     n_with = sum(1 for o in scan.observations if o.n_points > 0)
     n_usable = sum(1 for o in scan.observations if o.usable)
