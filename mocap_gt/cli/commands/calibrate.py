@@ -42,7 +42,7 @@ def _seconds(text: str) -> float:
         num, _, den = text.partition("/")
         v = float(num) / float(den) if den else float(num)
     except (ValueError, ZeroDivisionError):
-        raise argparse.ArgumentTypeError(f"expected seconds such as 0.0083 or 1/120, got '{text}'")
+        raise argparse.ArgumentTypeError(f"expected seconds such as 0.0083 or 1/120, got '{text}'") from None
     if not v > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got '{text}'")
     return v
