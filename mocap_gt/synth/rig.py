@@ -40,6 +40,7 @@ from ..core.errors import InputError
 from ..core.geometry import invert, look_at, make_T, transform_points
 from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
+from ..marker.rigcal import is_planar
 from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording, speed_report
@@ -184,6 +185,70 @@ def rig_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: in
     return T_world_cam
 
 
+def board_trajectory(rig: Rig, camera: Camera, duration: float, distance, seed: int):
+    """A hand-held camera in front of a flat board rig (tags on one plane): t [s] ->
+    T_world_cam (4, 4). World = object frame. The camera's distance to the board centre sweeps
+    between distance[0] and distance[1], it looks at the board from up to ~35 deg off its
+    normal, and its aim wanders over and beyond the board (parts of the board leave the image
+    and come back: tags enter and leave the view), with a small hand shake."""
+    rng = np.random.default_rng(seed)
+    d0, d1 = (float(v) for v in distance)
+    T_ob = rig.T_object_cube @ _plane_frame(rig)
+    half = 0.5 * np.ptp(np.array([t.T_cube_tag[:3, 3] for t in rig.tags]) @ _plane_frame(rig)[:3, :3], axis=0)
+    n_d, n_view, n_aim = SmoothNoise(rng, 1, 0.05, 0.3), SmoothNoise(rng, 2, 0.05, 0.25), SmoothNoise(rng, 3, 0.1, 0.5)
+    shake_r, shake_t = SmoothNoise(rng, 3, 1.5, 5.0), SmoothNoise(rng, 3, 1.5, 5.0)
+
+    def T_world_cam(t: float) -> np.ndarray:
+        d = d0 + (d1 - d0) * (0.5 + 0.5 * np.tanh(n_d(t)[0]))
+        a = np.radians(30.0) * np.tanh(n_view(t))          # viewing angles about the board's y, x
+        eye = d * np.array([np.sin(a[0]) * np.cos(a[1]), np.sin(a[1]), np.cos(a[0]) * np.cos(a[1])])
+        g = n_aim(t)
+        aim = np.array([(half[0] + 0.15) * np.tanh(g[0]), (half[1] + 0.15) * np.tanh(g[1]), 0.0])
+        up = np.array([np.sin(np.radians(15.0) * g[2]), np.cos(np.radians(15.0) * g[2]), 0.0])
+        Tw = T_ob @ look_at(eye, aim, up)
+        return jitter(Tw, np.radians(0.15) * shake_r(t), 0.002 * shake_t(t))
+
+    return T_world_cam
+
+
+def with_jerks(path, jerks, seed: int, fps: float):
+    """The trajectory ``path`` (t -> T_world_cam) with hand jerks: each (time_s, speed
+    [m/frame], frames) moves the camera by ``speed`` per frame for ``frames`` frames in a random
+    direction across its line of sight, turning it by up to 1 deg per frame, and the hand
+    stays there (a jerk, not a spike)."""
+    rng = np.random.default_rng(seed + 104729)
+    moves = []
+    for t0, speed, n in jerks:
+        phi = rng.uniform(0, 2 * np.pi)
+        d = np.array([np.cos(phi), np.sin(phi), 0.3 * rng.uniform(-1, 1)])
+        rot = np.radians(rng.uniform(-1.0, 1.0, 3)) * n
+        moves.append((float(t0), n / fps, speed * n * d / np.linalg.norm(d), rot))
+
+    def T_world_cam(t: float) -> np.ndarray:
+        T = path(t)
+        for t0, dur, dp, rot in moves:
+            u = float(np.clip((t - t0) / dur, 0.0, 1.0))
+            if u > 0:
+                T = jitter(T, u * rot, u * dp)
+        return T
+
+    return T_world_cam
+
+
+def _plane_frame(rig: Rig) -> np.ndarray:
+    """T_cube_plane (4, 4) of a flat board rig: the first tag's axes at the tags' centroid."""
+    return make_T(rig.tags[0].T_cube_tag[:3, :3], np.mean([t.T_cube_tag[:3, 3] for t in rig.tags], axis=0))
+
+
+def _board_items(rig: Rig, margin: float = 0.03) -> list:
+    """The white sheet under a flat board's tags: [(Patch, T_cube_patch)]."""
+    T_cp = _plane_frame(rig)
+    inv = invert(T_cp)
+    pts = np.vstack([transform_points(inv, t.corners_cube()) for t in rig.tags])
+    lo, hi = pts[:, :2].min(0) - margin, pts[:, :2].max(0) + margin
+    return [(Patch(UniformTexture((lo[0], hi[0], lo[1], hi[1]), 0.85), name="board"), T_cp)]
+
+
 MOTIONS = ("orbit", "tripod", "handheld")
 
 
@@ -226,15 +291,19 @@ def _quad_area(uv: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
-def _scene_items(nominal: Rig, true_tags, draw_object: bool):
-    """(cube faces [(Patch, T_cube_face)], tags [(Patch, T_cube_tag)], meshes [Mesh] in the
-    object frame, height [m] of the object origin above the ground (its mesh's lowest point))."""
-    edge = _cube_edge(nominal)
-    items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
-             for n, T in _cube_faces(edge)]
+def _scene_items(nominal: Rig, true_tags, draw_object: bool, planar: bool = False):
+    """(cube faces [(Patch, T_cube_face)] -- a flat board's sheet when ``planar`` --, tags
+    [(Patch, T_cube_tag)], meshes [Mesh] in the object frame, height [m] of the object origin
+    above the ground (its mesh's lowest point))."""
+    if planar:
+        items, edge = _board_items(nominal), 0.0
+    else:
+        edge = _cube_edge(nominal)
+        items = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
+                 for n, T in _cube_faces(edge)]
     # tags are decals on the faces: they win over the cube body (placement tilt lifts them a
     # little in and out of the face plane), and are depth-tested against the meshes
-    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge),
+    tag_items = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge or 0.01),
                   t.T_cube_tag) for t in true_tags]
     meshes = []
     ground_z = 0.0
@@ -269,6 +338,19 @@ def _checked_inputs(rig, distance, placement_error):
     return nominal, (d0, d1), (mm, deg)
 
 
+def _paths(nominal, cam, planar, motion, duration, distance, seed, speed, ground_z, fps, jerks):
+    """(t -> T_world_cam, t -> T_world_object) of a recording: a flat board is filmed from in
+    front (``board_trajectory``), anything else moves as ``rig_motion``; jerks: hand jerks
+    added to the camera path (``with_jerks``)."""
+    if planar and motion == "orbit":   # a board is filmed from in front, not walked around
+        cam_path, obj_path = board_trajectory(nominal, cam, duration, distance, seed), (lambda t: np.eye(4))
+    else:
+        cam_path, obj_path = rig_motion(motion, nominal, cam, duration, distance, seed, speed, ground_z, fps)
+    if jerks:
+        cam_path = with_jerks(cam_path, jerks, seed, fps)
+    return cam_path, obj_path
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -278,7 +360,7 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
                          draw_object: bool = True, progress: bool | None = None,
                          motion: str = "orbit", speed: float = 1.0,
                          exposure: ExposureSchedule | None = None, codec: CodecConfig | None = None,
-                         extra: dict | None = None) -> RigRecording:
+                         extra: dict | None = None, jerks=()) -> RigRecording:
     """Render a rig recording into folder ``out`` (see the module docstring).
 
     rig: rig file or Rig (default :func:`default_rig_path`); model/resolution: the GoPro-like
@@ -289,6 +371,10 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
     sub-pixel rays per edge pixel (default 21, 13 above 1920 px width); crf, preset: H.264
     (ignored when ``codec`` is given). motion, speed: :func:`rig_motion`; exposure: per-frame
     shutter (default: the sensor's exposure_s every frame); extra: more top-level gt.json keys.
+    A rig whose tags all lie on one plane (a flat board, ``rigcal.is_planar``) is drawn as a
+    white sheet under its tags and, with motion "orbit", filmed from in front
+    (:func:`board_trajectory`); jerks: hand jerks [(time_s, speed m/frame, frames)] added to the
+    camera path (:func:`with_jerks`).
     """
     _check_frames_fps(frames, fps)
     nominal, (d0, d1), (mm, deg) = _checked_inputs(rig, distance, placement_error)
@@ -302,10 +388,11 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
 
     errors = placement_errors(nominal, mm, deg, seed if placement_seed is None else placement_seed)
     true_tags = [RigTag(t.id, t.size, t.T_cube_tag @ invert(errors[t.id])) for t in nominal.tags]
-    items, tag_items, meshes, ground_z = _scene_items(nominal, true_tags, draw_object)
+    planar = len(nominal.tags) >= 2 and is_planar(nominal.tags)
+    items, tag_items, meshes, ground_z = _scene_items(nominal, true_tags, draw_object, planar)
 
-    duration = frames / fps
-    cam_path, obj_path = rig_motion(motion, nominal, cam, duration, (d0, d1), seed, speed, ground_z, fps)
+    cam_path, obj_path = _paths(nominal, cam, planar, motion, frames / fps, (d0, d1), seed, speed,
+                                ground_z, fps, jerks)
     T_oc = nominal.T_object_cube
     synth = FrameSynth(cam, seed, sen, samples=samples)
 

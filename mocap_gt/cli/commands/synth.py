@@ -90,7 +90,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                    "video.mp4, camchain.yaml (true camera), rig.yaml (the NOMINAL "
                                    "rig) and gt.json (per frame T_cam_object, T_cam_cube [m] at the "
                                    "frame's start, the same at mid read-out, exposure, visible "
-                                   "tags with their pixel size; camera speeds).",
+                                   "tags with their pixel size; camera speeds). A rig whose tags all "
+                                   "lie on one plane (a flat printed board) is drawn as a white "
+                                   "sheet and, with --motion orbit, filmed from in front.",
                        epilog="presets (--preset NAME; explicit flags override its settings; all but "
                               "legacy sharpen (0.5) on 2 grey levels of noise (indoor 3), write "
                               "full-range YUV and integrate the blur exactly):\n" + preset_table())
