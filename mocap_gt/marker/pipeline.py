@@ -355,7 +355,10 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
 
         # rolling shutter: the track refitted with each corner at its row's time (no-op at 0)
         estimates = [tr.refine_rolling_shutter(est) for tr, est in zip(run.trackers, estimates)]
-        estimates = [resolve_backward(est) for est in estimates]
+        # the user's settings also for the whole-track passes (defaults: the passes' own)
+        estimates = [resolve_backward(est, max_gap_s=options.smoother.max_gap_s,
+                                      max_rot_std=options.tracker.max_rot_std, smoother=options.smoother)
+                     for est in estimates]
         if options.smooth == "rts":
             estimates = [smooth_track(est, options.smoother) for est in estimates]
         n_tags, rms = _write_labels(run, estimates, renderers, pool)
