@@ -26,6 +26,7 @@ from ..io.bop import install_scene, load_json, save_json
 from ..io.kalibr import load_camera
 from ..io.video import VideoReader, sha256_file
 from ..robot.model import load_rig_model, write_bop_models
+from ..io.gopro import inspect_footage
 from .inputs import camera_for_video, input_hash, list_videos
 from .masks import check_joint_states
 from .options import ProcessOptions, VideoResult
@@ -176,7 +177,9 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
     """Label every video of ``input_path`` into ``dataset`` (one scene per video).
 
     Checks all inputs before any work starts: InputError for a missing input/camera/rig, a bad
-    rig, or a video whose aspect ratio differs from the calibration. Videos that cannot be
+    rig, a video whose aspect ratio differs from the calibration, or GoPro footage the
+    calibration does not apply to (``io.gopro.check_footage``: stabilised, SuperView/HyperView,
+    another lens mode or sensor crop than the calibration recording's). Videos that cannot be
     decoded (or only partly) are reported in their VideoResult; the caller decides the exit code
     (``any(r.failed for r in results)``). Scenes finished by an earlier run with the same inputs
     are skipped (``skipped=True``).
@@ -199,12 +202,13 @@ def process_videos(input_path: Path, camera_file: Path, rig_file: Path, dataset:
                              file=options.joint_states)
         _, js = check_joint_states(rig, Path(options.joint_states))
 
-    # every video's resolution against the calibration, before any work
+    # every video's resolution (and GoPro settings) against the calibration, before any work
     sizes: dict[int, int] = {}
     open_errors: dict[int, str] = {}
     for i, v in enumerate(videos):
         try:
             with VideoReader(v) as r:
+                inspect_footage(v, camera_file, allow_stabilised=options.allow_stabilised)
                 camera_for_video(camera, (r.info.width, r.info.height), v)
                 sizes[i] = -(-r.info.n_frames // options.stride) if r.info.n_frames else 0
                 if js is not None and js.key == "frame":
