@@ -14,6 +14,10 @@ once into --cache and reused; or a user's with --video/--camera/--rig [--gt]):
 - a naive baseline written here: pupil-apriltags (default settings) on every full frame, one
   IPPE pose per tag, the original unweighted averaging (mean position, eigenvector quaternion
   mean); its frames/s and accuracy;
+- the strong baseline (``mocap_gt.tools.baseline``, issue 14): OpenCV undistortion of the full
+  frame to a pinhole with the same K, pupil-apriltags at quad_decimate 1 on it, one joint
+  SQPnP + LM over all corners per frame; its frames/s and accuracy (--no-strong skips it: ~3 s
+  per 4K frame);
 - aprilcube (PyPI, its own venv) through scripts/aprilcube_baseline.py --independent on
   --aprilcube-frames frames spread over the recording (every k-th frame, re-encoded losslessly
   so that it decodes to the same pixels): frames/s, CPU s/frame, accuracy;
@@ -52,6 +56,7 @@ from mocap_gt.marker.options import ProcessOptions
 from mocap_gt.marker.pipeline import process_video
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.io.video import VideoReader
+from mocap_gt.tools.baseline import strong_baseline_poses
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -177,6 +182,18 @@ def naive_baseline(video: Path, camera, rig) -> dict:
             if Ts:
                 poses[fr.index] = geo.average_poses(np.array(Ts)) if len(Ts) > 1 else Ts[0]
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"frames": n, "labelled": len(poses), "seconds": dt, "fps": n / dt,
+            "cpu_ms_per_frame": cpu / n * 1000, "poses": poses}
+
+
+def strong_baseline(video: Path, camera, rig) -> dict:
+    """The strong baseline (tools/baseline.py) on every frame: frames/s and poses."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    with VideoReader(video) as r:
+        n = r.info.n_frames
+    poses = strong_baseline_poses(video, camera, rig)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = n or max(poses, default=0) + 1
     return {"frames": n, "labelled": len(poses), "seconds": dt, "fps": n / dt,
             "cpu_ms_per_frame": cpu / n * 1000, "poses": poses}
 
@@ -370,6 +387,10 @@ def markdown(out: dict) -> str:
     if b:
         L.append(f"| naive baseline (pupil full frame, IPPE per tag, average) | {b['fps']:.1f} | {b['ratio']:.2f} | "
                  f"{b['cpu_ms_per_frame']:.1f} | {b['cpu_ratio']:.2f} | {b['labelled']}/{b['frames']} |")
+    sb = out.get("strong")
+    if sb:
+        L.append(f"| strong baseline (OpenCV undistortion, pupil decimate 1, joint SQPnP + LM) | {sb['fps']:.2f} | "
+                 f"{sb['ratio']:.2f} | {sb['cpu_ms_per_frame']:.0f} | {sb['cpu_ratio']:.2f} | {sb['labelled']}/{sb['frames']} |")
     c = out["aprilcube"]
     if "fps" in c:
         cpu = c.get("cpu_s_per_frame")
@@ -430,6 +451,7 @@ def main(argv=None) -> int:
     ap.add_argument("--smooth", choices=("none", "rts"), default=ProcessOptions().smooth,
                     help=f"process --smooth (default: process's default, {ProcessOptions().smooth})")
     ap.add_argument("--no-baseline", action="store_true", help="skip the naive baseline")
+    ap.add_argument("--no-strong", action="store_true", help="skip the strong baseline (~3 s per 4K frame)")
     ap.add_argument("--no-masks", action="store_true", help="process without masks (as --no-masks)")
     ap.add_argument("--aprilcube-venv", type=Path,
                     help="aprilcube's venv (default: that of scripts/aprilcube_baseline.py, made on first use)")
@@ -497,6 +519,11 @@ def main(argv=None) -> int:
         print("naive baseline ...", file=sys.stderr)
         base = naive_baseline(video, camera.scaled((info.width, info.height)), rig)
         print(f"  {base['fps']:.1f} frames/s", file=sys.stderr)
+    strong = None
+    if not a.no_strong:
+        print("strong baseline ...", file=sys.stderr)
+        strong = strong_baseline(video, camera.scaled((info.width, info.height)), rig)
+        print(f"  {strong['fps']:.2f} frames/s", file=sys.stderr)
     print("aprilcube ...", file=sys.stderr)
     cube = {"skipped": "--no-aprilcube"} if a.no_aprilcube else aprilcube_run(
         video, camera_file, rig_file, gt, work, a.aprilcube_venv, a.aprilcube_frames)
@@ -518,12 +545,17 @@ def main(argv=None) -> int:
         "baseline": None if base is None else {**{k: v for k, v in base.items() if k != "poses"},
                                                "ratio": base["fps"] / dec_fps,
                                                "cpu_ratio": dcpu / base["cpu_ms_per_frame"]},
+        "strong": None if strong is None else {**{k: v for k, v in strong.items() if k != "poses"},
+                                               "ratio": strong["fps"] / dec_fps,
+                                               "cpu_ratio": dcpu / strong["cpu_ms_per_frame"]},
         "aprilcube": {k: v for k, v in cube.items() if k != "poses"},
     }
     if gt is not None:
         acc = {"process": accuracy(proc["poses"], gt)}
         if base is not None:
             acc["naive"] = accuracy(base["poses"], gt)
+        if strong is not None:
+            acc["strong"] = accuracy(strong["poses"], gt)
         if "poses" in cube:
             acc["aprilcube"] = accuracy(cube["poses"], gt, cube["source_frames"])
             acc["process (aprilcube's frames)"] = accuracy(proc["poses"], gt, cube["source_frames"])

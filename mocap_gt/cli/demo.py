@@ -20,6 +20,8 @@ from ..core.errors import ProcessingError
 from ..core.geometry import pose_error
 from ..io.bop import list_scenes, load_json, read_scene
 from ..io.kalibr import read_camchain
+from ..marker.rig import load_rig
+from ..tools.baseline import strong_baseline_poses
 from . import main
 
 
@@ -78,6 +80,29 @@ def _label_errors(dataset: Path, recordings: dict[int, Path]) -> dict:
                 rows.append((d, dt * 1000, np.degrees(dr), True))
             else:
                 rows.append((d, np.nan, np.nan, False))
+    return _band_rows(rows)
+
+
+def _baseline_errors(recordings: dict[int, Path], camera_yaml: Path, rig_yaml: Path) -> dict:
+    """The strong baseline's (tools/baseline.py) errors on the same recordings, banded like
+    :func:`_label_errors`."""
+    camera, rig = read_camchain(camera_yaml), load_rig(rig_yaml)
+    rows = []
+    for rec in recordings.values():
+        gt = load_json(rec / "gt.json", keys_to_int=False)
+        poses = strong_baseline_poses(rec / "video.mp4", camera, rig)
+        for f in gt["frames"]:
+            T_true = _T(f["T_cam_object"])
+            d = float(np.linalg.norm(T_true[:3, 3]))
+            if f["index"] in poses:
+                dt, dr = pose_error(poses[f["index"]], T_true)
+                rows.append((d, dt * 1000, np.degrees(dr), True))
+            else:
+                rows.append((d, np.nan, np.nan, False))
+    return _band_rows(rows)
+
+
+def _band_rows(rows) -> dict:
     out = {}
     for lo, hi in ((0, 2), (2, 4), (4, 7)):
         sel = [r for r in rows if lo <= r[0] < hi]
@@ -163,8 +188,12 @@ def run_demo(args) -> int:
     dataset = out / "dataset"
     run.cli("process", "process", videos, "--camera", cam, "--rig", out / "rig_calibrated.yaml",
             "--out", dataset, "--smooth", "rts", "--no-progress")
-    for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset)):
-        for band, e in _label_errors(ds, recs).items():
+    # the strong baseline a careful user writes (full-frame undistortion, pupil at decimate 1,
+    # joint SQPnP + LM), with the same calibrated camera and rig, on the same frames
+    errors = [(name, _label_errors(ds, recs)) for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset))]
+    errors.append(("strong baseline, calibrated rig", _baseline_errors(recs, cam, out / "rig_calibrated.yaml")))
+    for name, errs in errors:
+        for band, e in errs.items():
             if e["median_t_mm"] is not None:
                 run.figure(f"label error, {name}, {band} (median t / median r / max r)",
                            f"{e['median_t_mm']:.2f} mm / {e['median_r_deg']:.3f}° / {e['max_r_deg']:.2f}° "

@@ -67,6 +67,11 @@ def _ecc_config(rig, tag):
     return EccConfig(quiet_bits=quiet)
 
 
+_FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
+_FRAC_FITS = 20                       # tags fitted before the ratio is fixed at their median
+_FRAC_MIN_PX = 4.0                    # [px/frame] slower tags do not tell the exposure
+
+
 @dataclass(frozen=True)
 class DetectStats:
     """How the last ``detect`` call searched (for logs and the speed measurement)."""
@@ -177,6 +182,8 @@ class DetectorConfig:
     contrast_reset_every: int = 10       # every n-th region search at pupil's default threshold
     full_default_every: int = 3          # once the region is given up: every n-th full search at the default
     first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
+    motion_blur: bool = False            # ECC template smeared by the tag's image motion during the exposure (accuracy-blur.md)
+    exposure_frac: float | None = None   # exposure time x frame rate when known (metadata); None = fitted to the blur of tracked tags
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -199,7 +206,7 @@ class TagDetector:
         (max_hamming, roi, full_decimate, upsample_below_px, decimate_px, max_decimate, roi_margin,
          roi_min_margin_px, keep_lost, quad_sigma, refine_edges, subpix, decode_sharpening, nthreads,
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
-         contrast_reset_every, full_default_every, first_min_diff) = astuple(c)
+         contrast_reset_every, full_default_every, first_min_diff, motion_blur, exposure_frac) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -220,6 +227,10 @@ class TagDetector:
         self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
+        self.motion_blur = bool(motion_blur)
+        # exposure / frame interval: given, or the median of per-tag fits (see _tag_motion)
+        self._fracs: list[float] = []
+        self.exposure_frac = None if exposure_frac is None else float(np.clip(exposure_frac, 0.0, 1.0))
         self._det = pupil_detector(families=family, nthreads=int(nthreads),
                                    quad_decimate=self.full_decimate, quad_sigma=float(quad_sigma),
                                    refine_edges=int(bool(refine_edges)))
@@ -418,12 +429,33 @@ class TagDetector:
     def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
         """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
         edge: longest side of c [px]."""
+        motion, fracs = self._tag_motion(tag_id, c)
         r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                            undistort=edge >= self.refine_raw_below_px,
-                           config=self._ecc_config[tag_id])
+                           config=self._ecc_config[tag_id], motion_px=motion, exposure_fractions=fracs)
         if r is None:
             return c, None
+        if fracs is not None and len(self._fracs) < _FRAC_FITS:
+            self._fracs.append(r.exposure_frac)
         return r.corners_px, r.corners_norm
+
+    def _tag_motion(self, tag_id: int, c: np.ndarray):
+        """(motion (2,) [px], exposure fractions or None) for refine_tag_ecc: the tag centre's
+        image motion since it was last seen, per frame, times the exposure / frame interval --
+        given (``exposure_frac``), else the median of the first _FRAC_FITS fits on tags moving
+        >= _FRAC_MIN_PX px/frame (while fewer: such a tag fits it, motion = one frame's).
+        (None, None) for a tag not seen in the previous search or with motion_blur off."""
+        if not self.motion_blur or not self._last or tag_id not in self._last:
+            return None, None
+        v = (c.mean(0) - self._last[tag_id].mean(0)) / (self._missed + 1)
+        frac = self.exposure_frac
+        if frac is None and len(self._fracs) >= _FRAC_FITS:
+            frac = float(np.median(self._fracs))
+        if frac is not None:
+            return v * frac, None
+        if np.hypot(*v) < _FRAC_MIN_PX:
+            return None, None   # too little motion to tell the exposure: a still template
+        return v, _FRACS
 
     @staticmethod
     def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -75,10 +75,11 @@ class EccConfig:
     min_rho: reject the result when the final correlation coefficient is lower (occlusion,
         wrong template).
     max_move_px: reject when a corner moved more than this [image px] from the detection.
-    adapt: "none" | "pre" | "post": estimate the image's blur and the margin's brightness
-        (linear least squares over blur candidates) at the initial corners ("pre") or after a
-        first alignment of ``first_iter`` iterations ("post"), and align with a template that
-        has them (a mismatch of either biases the tag's size).
+    adapt: "none" | "pre" | "post" | "twice": estimate the image's blur and the margin's
+        brightness (linear least squares over blur candidates) at the initial corners ("pre"),
+        after a first alignment of ``first_iter`` iterations ("post"), or both ("twice": fit,
+        align, fit again at the aligned corners, align), and align with a template that has them
+        (a mismatch of either biases the tag's size).
     max_blur_px: reject when the fitted blur sigma is larger [image px]: that is motion blur,
         which the isotropic blur model does not fit (measured on clean4k: tags fitted at
         sigma > 2 px came out 1.1 px median off, pupil's corners 0.5 px; below 2 px ECC was
@@ -88,6 +89,13 @@ class EccConfig:
         is anisotropic in the tag's frame where the template's is not: the fit stretches the
         tag; measured 0.3-0.8 px errors at 2-2.5 px/bit where pupil had 0.1-0.4 px). 2.5 vs 3
         measured on three 4K recordings: 3-4 m median rotation 0.06-0.17 vs 0.06-0.24 deg.
+    surround_bits: > 0: the template holds the whole quiet zone (``quiet_bits``) and this much
+        of what lies beyond it [bits], whose brightness is fitted per side (four unknown levels,
+        linear least squares with the margin's; adapt "pre"/"post" only) instead of stopping
+        ``guard_px`` inside the quiet zone. On a cube the quiet zone ends at the cube's edge: the
+        neighbouring face or the background, blurred into a 1-3 px quiet zone, moves the
+        black border's apparent edge (measured, studies/edge_bias.py: a 40 px tag, 0.615-bit
+        quiet zone, a surround 25 % brighter: +0.08 px outward sharp, +0.28 px at 4 px blur).
     """
 
     quiet_bits: float = 1.0
@@ -105,6 +113,7 @@ class EccConfig:
     max_blur_px: float = 2.0
     min_px_per_bit: float = 2.5
     first_iter: int = 10
+    surround_bits: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -113,7 +122,8 @@ class EccResult:
     undistorted normalised coordinates (only with a camera, else None); rho: ECC correlation
     coefficient in [-1, 1]; moved_px: largest corner displacement from the input corners [px];
     blur_px: blur sigma of the final template [image px]; margin_level: its margin brightness
-    (black 0, white 1)."""
+    (black 0, white 1); exposure_frac: the share of the given frame-interval motion that the
+    template was smeared by (fitted, or 1 when the motion was the exposure's; 0 = no motion)."""
 
     corners_px: np.ndarray
     corners_norm: np.ndarray | None
@@ -121,6 +131,7 @@ class EccResult:
     moved_px: float
     blur_px: float
     margin_level: float
+    exposure_frac: float = 0.0
 
 
 @lru_cache(maxsize=256)
@@ -147,14 +158,42 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
 
 
+def motion_kernel(motion: tuple[float, float]) -> np.ndarray | None:
+    """Normalised kernel (k, k) float32, k odd, of a straight uniform motion ``motion`` (dx, dy)
+    [px] centred on the middle of the exposure (a segment from -motion/2 to +motion/2 splatted
+    bilinearly at 8 samples per px); None below 0.5 px."""
+    m = np.asarray(motion, float)
+    L = float(np.hypot(*m))
+    if L < 0.5:
+        return None
+    r = int(np.ceil(np.abs(m).max() / 2.0)) + 1
+    k = 2 * r + 1
+    ker = np.zeros((k, k), np.float64)
+    s = (np.arange(int(np.ceil(8 * L)) + 1) / np.ceil(8 * L) - 0.5)[:, None] * m[None] + r
+    x0, y0 = np.floor(s[:, 0]).astype(int), np.floor(s[:, 1]).astype(int)
+    fx, fy = s[:, 0] - x0, s[:, 1] - y0
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(ker, (y0 + dy, x0 + dx), w)
+    return (ker / ker.sum()).astype(np.float32)
+
+
+def _smear(img: np.ndarray, motion_key: tuple[float, float] | None) -> np.ndarray:
+    """img filtered by the motion kernel of motion_key [template px] (unchanged for None)."""
+    ker = None if motion_key is None else motion_kernel(motion_key)
+    if ker is None:
+        return img
+    return cv2.filter2D(img, -1, ker, borderType=cv2.BORDER_REPLICATE)
+
+
 def tag_template(bits: np.ndarray, px_per_bit: int, margin_bits: float, blur_px: float = 0.0,
-                 margin_level: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+                 margin_level: float = 1.0, motion_px=None) -> tuple[np.ndarray, np.ndarray]:
     """The tag's image as a template.
 
     bits: (n, n) bool, True = white, row 0 at the top of the upright tag (``synth.tags``);
     px_per_bit: template pixels per bit; margin_bits: width of the margin around the black
     border [bits]; blur_px: Gaussian sigma [template px]; margin_level: brightness of the
-    margin (black = 0, the tag's white = 1). Returns (template float32 (S, S),
+    margin (black = 0, the tag's white = 1); motion_px: (dx, dy) [template px] straight motion
+    during the exposure (None: none), applied before the Gaussian. Returns (template float32 (S, S),
     S = n ppb + 2 round(margin_bits ppb), corners (4, 2) [template px, OpenCV centres] of the
     black square's outer edge in pupil order (BL, BR, TR, TL of the upright tag)).
     """
@@ -162,7 +201,8 @@ def tag_template(bits: np.ndarray, px_per_bit: int, margin_bits: float, blur_px:
     n = bits.shape[0]
     ppb = int(px_per_bit)
     tag, margin = _template_parts(bits.tobytes(), n, ppb, int(round(margin_bits * ppb)))
-    tpl = _blur(tag + np.float32(margin_level) * margin, float(blur_px))
+    mk = None if motion_px is None else tuple(float(v) for v in motion_px)
+    tpl = _blur(_smear(tag + np.float32(margin_level) * margin, mk), float(blur_px))
     return tpl, _template_geometry(n, ppb, margin_bits)[1]
 
 
@@ -175,12 +215,14 @@ def _template_geometry(n: int, ppb: int, margin_bits: float):
 
 
 @lru_cache(maxsize=256)
-def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int):
-    """The template parts blurred by every candidate sigma of _SIGMAS_TPL, stacked, with the
+def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int, motion_key=None):
+    """The template parts (smeared by the motion ``motion_key`` (dx, dy) [template px, rounded
+    by the caller], None = none) blurred by every candidate sigma of _SIGMAS_TPL, stacked, with the
     parts of the normal equations that do not depend on the image (cached: a video shows the
     same tags at similar sizes frame after frame). Returns (T (K, S^2), M (K, S^2),
     AtA (K, 3, 3)) for the model y ~ a + b T_k + c M_k."""
     tag, margin = _template_parts(bits_key, n, ppb, margin_px)
+    tag, margin = _smear(tag, motion_key), _smear(margin, motion_key)
     T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
     M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
     N = float(T.shape[1])
@@ -193,18 +235,77 @@ def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int):
     return T, M, AtA
 
 
+def _coverage(n: int, ppb: int, m: int, w: float) -> np.ndarray:
+    """(n ppb + 2 m,) share of each template pixel (pixel j covers [(j - m) / ppb,
+    (j + 1 - m) / ppb) bits from the black square's edge) inside [-w, n + w] bits."""
+    j = np.arange(n * ppb + 2 * m, dtype=np.float64)
+    lo, hi = (j - m) / ppb, (j + 1 - m) / ppb
+    return np.clip(np.minimum(hi, n + w) - np.maximum(lo, -w), 0.0, None) * ppb
+
+
+@lru_cache(maxsize=256)
+def _surround_parts(bits_key: bytes, n: int, ppb: int, total_px: int, quiet_q: int, motion_key=None,
+                    sigma_key: int = 0):
+    """The parts of a surround template (see EccConfig.surround_bits), smeared by motion_key and
+    blurred by sigma_key / 100 [template px]: (P (6, S^2) float64: the tag's bitmap, the quiet
+    zone ring (exact area coverage of its outer edge at quiet_q / 64 bits), the surround beyond
+    it split into left, right, top, bottom by the diagonals). Cached."""
+    tag, _ = _template_parts(bits_key, n, ppb, total_px)
+    q = quiet_q / 64.0
+    inner, outer = _coverage(n, ppb, total_px, 0.0), _coverage(n, ppb, total_px, q)
+    ring = np.outer(outer, outer) - np.outer(inner, inner)
+    beyond = 1.0 - np.outer(outer, outer)
+    S = tag.shape[0]
+    c = (np.arange(S) + 0.5 - total_px) / ppb - n / 2.0      # pixel centres [bits from the centre]
+    dx, dy = np.meshgrid(c, c)
+    side = np.where(np.abs(dx) >= np.abs(dy), np.where(dx < 0, 0, 1), np.where(dy < 0, 2, 3))
+    parts = [tag.astype(np.float64), ring] + [beyond * (side == k) for k in range(4)]
+    out = np.stack([_blur(_smear(p.astype(np.float32), motion_key), sigma_key / 100.0).ravel()
+                    for p in parts]).astype(np.float64)
+    out.setflags(write=False)
+    return out
+
+
+def _fit_surround(warped: np.ndarray, key: tuple, motion_key):
+    """Blur sigma [template px] and part levels of a surround template fitted to the image warped
+    into the template frame: warped ~ a + P_k^T x over the candidate sigmas (least squares), the
+    best refined by a parabola and refitted there. key: (bits_key, n, ppb, total_px, quiet_q).
+    Returns (sigma, levels (6,) relative to the tag's white - black, residual)."""
+    y = warped.ravel().astype(np.float64)
+
+    def fit(sig):
+        P = _surround_parts(*key, motion_key, int(round(sig * 100)))
+        A = np.column_stack([np.ones(len(y)), P.T])
+        x, *_ = np.linalg.lstsq(A, y, rcond=None)
+        r = y - A @ x
+        return float(r @ r), x
+
+    res = [fit(float(sg))[0] for sg in _SIGMAS_TPL]
+    k = int(np.argmin(res))
+    sigma = float(_SIGMAS_TPL[k])
+    if 0 < k < len(_SIGMAS_TPL) - 1:
+        den = res[k - 1] - 2 * res[k] + res[k + 1]
+        if den > 0:
+            sigma += 0.5 * (res[k - 1] - res[k + 1]) / den * float(_SIGMAS_TPL[1] - _SIGMAS_TPL[0])
+    r, x = fit(sigma)
+    if abs(x[1]) < 1e-9:
+        return sigma, None, r
+    return sigma, x[1:] / x[1], r
+
+
 def _fit_appearance(warped: np.ndarray, cands):
     """Blur sigma [template px] and margin level that best explain the image warped into the
     template frame: warped ~ a + b blur(tag) + c blur(margin), linear least squares (3 x 3
     normal equations) for every candidate sigma of _SIGMAS_TPL, the sigma of least residual
-    refined by a parabola (uniform spacing). cands: _candidates(...). Returns (sigma, level)."""
+    refined by a parabola (uniform spacing). cands: _candidates(...). Returns (sigma, level,
+    residual sum of squares of the best candidate)."""
     T, M, AtA = cands
     y = warped.ravel().astype(np.float64)
     Aty = np.stack([np.full(len(T), y.sum()), T @ y, M @ y], 1)        # (K, 3)
     try:
         coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
     except np.linalg.LinAlgError:
-        return float(_SIGMAS_TPL[0]), 1.0
+        return float(_SIGMAS_TPL[0]), 1.0, float("inf")
     res = float(y @ y) - np.sum(coef * Aty, 1)
     k = int(np.argmin(res))
     sigma = float(_SIGMAS_TPL[k])
@@ -214,13 +315,17 @@ def _fit_appearance(warped: np.ndarray, cands):
         if den > 0:
             sigma += 0.5 * (r0 - r2) / den * float(_SIGMAS_TPL[1] - _SIGMAS_TPL[0])
     level = coef[k, 2] / coef[k, 1] if abs(coef[k, 1]) > 1e-9 else 1.0
-    return sigma, float(np.clip(level, 0.0, 1.5))
+    return sigma, float(np.clip(level, 0.0, 1.5)), float(res[k])
 
 
-def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
+def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, motion=None,
+         fractions=None):
     """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
-    [img px].
-    Returns (refined quad (4, 2), rho, blur sigma [img px], margin level) or None."""
+    [img px]. motion: (2,) [img px] straight image motion of the tag during the exposure
+    (None: a still tag) -- or, with ``fractions`` (candidate exposure / frame interval
+    ratios), its motion over one frame interval, the ratio being fitted with the blur.
+    Returns (refined quad (4, 2), rho, blur sigma [img px], margin level, exposure fraction
+    used (1.0 without fractions, 0.0 without motion)) or None."""
     edge = float(np.mean(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
     n = bits.shape[0]
     ppb = cfg.px_per_bit or int(np.clip(np.ceil(edge / n), 3, cfg.max_px_per_bit))
@@ -237,18 +342,30 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
         return None                              # too foreshortened / too small: keep the detection
     margin_bits = min(cfg.margin_bits, (cfg.quiet_bits * px_bit - cfg.guard_px) / px_bit)
     margin_bits = max(margin_bits, 1.0 / ppb)   # at least one template pixel of white
-    sigma, level = cfg.template_blur_px, 1.0
+    surround = cfg.surround_bits > 0 and cfg.adapt != "none"
+    if surround:   # the whole quiet zone and a band beyond it, in whole template px
+        margin_bits = int(np.ceil((cfg.quiet_bits + cfg.surround_bits) * ppb)) / ppb
+    sigma, level, frac = cfg.template_blur_px, 1.0, 0.0
     if cfg.adapt == "pre":                      # the template is made after the fit below
         S, c_tpl = _template_geometry(n, ppb, margin_bits)
     else:
         tpl, c_tpl = tag_template(bits, ppb, margin_bits, sigma * scale)
         S = tpl.shape[0]
     H0 = cv2.getPerspectiveTransform(c_tpl.astype(np.float32), quad.astype(np.float32))
+    # the image motion in template px: the inverse of H0's Jacobian at the template centre
+    m_tpl = None
+    if motion is not None and np.all(np.isfinite(motion)) and np.hypot(*motion) > 0:
+        ctr = np.array([S / 2.0 - 0.5, S / 2.0 - 0.5, 1.0])
+        q = H0 @ ctr
+        Jh = (H0[:2, :2] * q[2] - np.outer(q[:2], H0[2, :2])) / q[2] ** 2   # d(img)/d(tpl)
+        m_tpl = np.linalg.solve(Jh, np.asarray(motion, float))
     # crop the image region that the template covers (+ a border for the warp's motion)
     box = np.array([[-0.5, -0.5], [S - 0.5, -0.5], [S - 0.5, S - 0.5], [-0.5, S - 0.5]],
                    np.float32)
     foot = cv2.perspectiveTransform(box[None], H0)[0]
     pad = 4 + cfg.gauss_filt_size          # [px] room for the warp to move
+    if motion is not None and np.all(np.isfinite(motion)):
+        pad += int(np.ceil(0.5 * np.hypot(*motion)))   # and for the smear
     x0 = int(np.floor(foot[:, 0].min() - pad))
     y0 = int(np.floor(foot[:, 1].min() - pad))
     x1 = int(np.ceil(foot[:, 0].max() + pad)) + 1
@@ -263,18 +380,35 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
     # a template with the blur and margin brightness of this image (a mismatch of either
     # biases the fitted tag size, measured ~0.05 px per corner): fitted at the initial corners
     # ("pre") or after a first alignment ("post", slower)
-    steps = {"none": ("ecc",), "pre": ("fit", "ecc"), "post": ("ecc1", "fit", "ecc")}[cfg.adapt]
+    steps = {"none": ("ecc",), "pre": ("fit", "ecc"), "post": ("ecc1", "fit", "ecc"),
+             "twice": ("fit", "ecc1", "fit", "ecc")}[cfg.adapt]
     for step in steps:
         if step == "fit":
             warped = cv2.warpPerspective(crop, warp, (S, S),
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
             key = (np.ascontiguousarray(bits, bool).tobytes(), n, ppb,
                    int(round(margin_bits * ppb)))
-            sig_tpl, level = _fit_appearance(warped, _candidates(*key))
+            skey = key[:3] + (int(round(margin_bits * ppb)), int(round(cfg.quiet_bits * 64)))
+            best = None
+            for f in (fractions if (fractions and m_tpl is not None) else (1.0,)):
+                mk = _motion_key(m_tpl, f)
+                if surround:
+                    sig_tpl, lev, res = _fit_surround(warped, skey, mk)
+                else:
+                    sig_tpl, lev, res = _fit_appearance(warped, _candidates(*key, mk))
+                if best is None or res < best[2]:
+                    best = (sig_tpl, lev, res, f, mk)
+            sig_tpl, level, _, frac, mk = best
+            frac = frac if m_tpl is not None else 0.0
             sigma = sig_tpl / scale
-            if sigma > cfg.max_blur_px:
-                return None                      # motion blur: keep the detection
-            tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level)
+            if sigma > cfg.max_blur_px or level is None:
+                return None                      # blur the model does not explain: keep the detection
+            if surround:
+                P = _surround_parts(*skey, mk, int(round(sig_tpl * 100)))
+                tpl = (np.asarray(level) @ P).reshape(S, S).astype(np.float32)
+                level = float(level[1])
+            else:
+                tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level, motion_px=mk)
             continue
         iters = cfg.first_iter if step == "ecc1" else cfg.max_iter
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(cfg.eps))
@@ -288,7 +422,15 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig):
     Ti = np.array([[1.0, 0, x0], [0, 1.0, y0], [0, 0, 1.0]])
     out = cv2.perspectiveTransform(c_tpl[None].astype(np.float64),
                                    Ti @ warp.astype(np.float64))[0]
-    return out, float(rho), float(sigma), float(level)
+    return out, float(rho), float(sigma), float(level), float(frac)
+
+
+def _motion_key(m_tpl, frac: float):
+    """The template-px motion m_tpl x frac rounded to 1/4 px (a cache key), None below 0.5 px."""
+    if m_tpl is None:
+        return None
+    m = np.round(np.asarray(m_tpl, float) * float(frac) * 4.0) / 4.0
+    return None if np.hypot(*m) < 0.5 else (float(m[0]), float(m[1]))
 
 
 def _local_lens(camera, c: np.ndarray):
@@ -321,7 +463,8 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
                    camera=None, undistort: bool = True,
-                   config: EccConfig = EccConfig()) -> EccResult | None:
+                   config: EccConfig = EccConfig(), motion_px=None,
+                   exposure_fractions=None) -> EccResult | None:
     """Refine one tag's corners by aligning its bitmap to the image.
 
     gray: (H, W) uint8 (or float) image; corners_px: (4, 2) [px, OpenCV centres, pupil order]
@@ -332,8 +475,12 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     local undistorted view (True) or in the raw image (False: about half the cost; for small
     tags, whose edges the lens hardly bends, as accurate: measured 0.049 vs 0.047 px median on
     30-60 px tags, 0.084 vs 0.063 on 60-110 px), corners_norm then from the detected corners'
-    normalised coordinates moved by the local lens Jacobian. Returns None for the refusals
-    listed in the module docstring; the caller then keeps the detected corners.
+    normalised coordinates moved by the local lens Jacobian. motion_px: (2,) [px] the tag's
+    straight image motion during the exposure (the template is smeared by it: a tag moving
+    during the exposure); with ``exposure_fractions`` (candidate ratios exposure / frame
+    interval, e.g. (0, 0.125, ..., 1)) motion_px is its motion over one frame interval and the
+    ratio is fitted with the blur (least residual). Returns None for the refusals listed in the
+    module docstring; the caller then keeps the detected corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
     xy = J = None
@@ -342,10 +489,10 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         if J is None:
             return None
     if camera is None or not undistort:
-        r = _ecc(gray, c, bits, config)
+        r = _ecc(gray, c, bits, config, motion_px, exposure_fractions)
         if r is None:
             return None
-        out, rho, sigma, level = r
+        out, rho, sigma, level, frac = r
         # corners move by < max_move_px: the lens's Jacobian over the tag maps the move to the
         # normalised plane (measured on clean4k: <= 0.005 px, median 0.0004 px, from an exact
         # normalize of the refined corners, which would cost another 0.3 ms)
@@ -359,8 +506,9 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         Ji = np.linalg.inv(J)
         n = bits.shape[0]
         edge_px = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
-        margin = ((min(config.margin_bits, config.quiet_bits) + 0.5) * float(edge_px.mean()) / n
-                  + 6 + config.gauss_filt_size)
+        held = (config.quiet_bits + config.surround_bits if config.surround_bits > 0
+                else min(config.margin_bits, config.quiet_bits))
+        margin = ((held + 0.5) * float(edge_px.mean()) / n + 6 + config.gauss_filt_size)
         # the lens map is smooth: exact projections on a coarse grid (every _MAP_STEP px of the
         # view), bilinearly interpolated by cv2.resize (error ~ step^2/8 * u'' < 2e-3 px for
         # GoPro-like distortion; 16x fewer projections). Coarse sample i sits at view pixel
@@ -385,10 +533,12 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         maps = cv2.resize(coarse, (int(nc[0]) * k, int(nc[1]) * k), interpolation=cv2.INTER_LINEAR)
         view = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
-        r = _ecc(view, quad, bits, config)
+        # the view has the raw image's local pixel density and orientation (J): the motion
+        # in view px is the raw one to first order
+        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions)
         if r is None:
             return None
-        q, rho, sigma, level = r
+        q, rho, sigma, level, frac = r
         norm = (q - p0) @ Ji.T + xy_c
         # back to raw pixels through the view's own map (bilinear; < 2e-3 px from an exact
         # projection, see above, and a projection call less)
@@ -396,4 +546,4 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     moved = float(np.linalg.norm(out - c, axis=1).max())
     if moved > config.max_move_px:
         return None
-    return EccResult(out, norm, rho, moved, sigma, level)
+    return EccResult(out, norm, rho, moved, sigma, level, frac)
