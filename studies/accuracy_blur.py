@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -126,6 +127,7 @@ def main(argv=None) -> int:
     obj = {t.id: t.corners_cube() for t in rig.tags}
     rows = []      # (variant, frame, id, size px, blur px, err px (4, 2), true norm (4, 2))
     frames_poses = {v: {} for v in variants}
+    cpu = {}       # detector CPU seconds per prod variant
     n = 0
     with VideoReader(a.rec / "video.mp4") as r:
         for fr in r.frames(gray=True, stride=a.stride):
@@ -146,7 +148,9 @@ def main(argv=None) -> int:
                     else:
                         per[v] = {}
                 elif v.startswith("prod"):
+                    t0 = time.process_time()
                     per[v] = {d.tag_id: d.corners_norm for d in prods[v].detect(g)}
+                    cpu[v] = cpu.get(v, 0.0) + time.process_time() - t0
                 elif v == "und":
                     dd = {}
                     for d in base.det.detect(np.ascontiguousarray(base.undistort(g))):
@@ -177,7 +181,8 @@ def main(argv=None) -> int:
                     x = np.vstack([dd[t] for t in ids])
                     T, _ = pnp.joint_pnp(o, x)
                     frames_poses[v][i] = (tuple(ids), T @ geo.invert(rig.T_object_cube))
-    print(f"{a.rec}: {n} frames, exposure {a.exposure:.4g} s")
+    print(f"{a.rec}: {n} frames, exposure {a.exposure:.4g} s; detector CPU ms/frame: "
+          + ", ".join(f"{v} {1000 * t / max(n, 1):.0f}" for v, t in cpu.items()))
     print("\ncorners: median |err| px / mean outward px (count), by tag size [px] x blur [px]")
     for lo, hi in SIZE_BANDS:
         for blo, bhi in BLUR_BANDS:

@@ -235,3 +235,124 @@ def test_real_rectified_images_converge_near_pupils_corners():
         moved.append(r.moved_px)
     assert len(moved) >= total - 1, (len(moved), total)
     assert np.median(moved) < 0.6, moved
+
+
+# ------------------------------------------------------------ motion blur and the quiet zone's surround
+def _moving_tag(tag_id, quad, motion=(0.0, 0.0), quiet=2.0, surround=0.9, size=(160, 150), seed=0,
+                ss=8, steps=17):
+    """A tag (white 0.9, black 0.06) with a quiet zone of ``quiet`` bits, beyond it grey
+    ``surround``, corners at quad (4, 2) [px, pupil order] in the middle of the exposure, moving by
+    ``motion`` (2,) [px] during it (the mean of ``steps`` area-sampled renders along the motion),
+    lens blur 0.6 px, 1 grey level of noise."""
+    bits = tag36h11_bits(tag_id)
+    n, ppb = 8, 16
+    m = int(np.ceil(quiet * ppb)) + 2 * ppb
+    tag = np.pad(np.where(bits, 0.9, 0.06).repeat(ppb, 0).repeat(ppb, 1), m, constant_values=surround)
+    q = int(round(quiet * ppb))
+    ring = np.zeros_like(tag, bool)
+    ring[m - q:m + n * ppb + q, m - q:m + n * ppb + q] = True
+    ring[m:m + n * ppb, m:m + n * ppb] = False
+    tag[ring] = 0.9
+    lo, hi = m - 0.5, m + n * ppb - 0.5
+    c = np.array([[lo, hi], [hi, hi], [hi, lo], [lo, lo]], np.float32)
+    w, h = size
+    acc = np.zeros((h, w))
+    for s in np.linspace(-0.5, 0.5, steps):
+        qd = (np.asarray(quad, float) + s * np.asarray(motion) + 0.5) * ss - 0.5
+        H = cv2.getPerspectiveTransform(c, qd.astype(np.float32))
+        big = cv2.warpPerspective(tag.astype(np.float32), H, (w * ss, h * ss), flags=cv2.INTER_LINEAR,
+                                  borderValue=surround)
+        acc += cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(acc / steps * 255.0, (0, 0), 0.6)
+    img += np.random.default_rng(seed).normal(0.0, 1.0, img.shape)
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
+def _outward(est, true) -> float:
+    d = true - true.mean(0)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return float(np.mean(np.sum((np.asarray(est) - true) * d, 1)))
+
+
+def test_motion_kernel_is_a_centred_segment():
+    from mocap_gt.tags.refine import motion_kernel
+
+    assert motion_kernel((0.2, 0.1)) is None
+    k = motion_kernel((6.0, -3.0))
+    assert k.shape[0] % 2 == 1 and abs(k.sum() - 1) < 1e-6
+    r = k.shape[0] // 2
+    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    assert abs((k * x).sum()) < 1e-6 and abs((k * y).sum()) < 1e-6           # centred
+    # second moment along the motion: a uniform segment of length L has L^2 / 12, plus at most
+    # the 1/6 px^2 per axis of the bilinear splat; across the motion only the splat's
+    u = (x * 6.0 - y * 3.0) / np.hypot(6.0, 3.0)
+    v = (x * 3.0 + y * 6.0) / np.hypot(6.0, 3.0)
+    assert 0.0 <= (k * u * u).sum() - 45.0 / 12.0 < 0.35
+    assert (k * v * v).sum() < 0.35
+
+
+def test_motion_template_aligns_a_moving_tag():
+    """6 px of motion during the exposure: the smeared template (motion given, or its share of a
+    frame's motion fitted) is markedly closer than the still template."""
+    rng = np.random.default_rng(5)
+    bits = tag36h11_bits(11)
+    still, given, fitted = [], [], []
+    for trial in range(3):
+        quad = _quad([80.2, 75.4], 24.0, rng.uniform(0, 2 * np.pi))
+        motion = 6.0 * np.array([np.cos(trial), np.sin(trial)])
+        img = _moving_tag(11, quad, motion, seed=trial)
+        start = quad + rng.normal(0.0, 0.3, (4, 2))
+        for out, kw in ((still, {}), (given, {"motion_px": motion}),
+                        (fitted, {"motion_px": 2 * motion, "exposure_fractions": tuple(np.arange(9) / 8)})):
+            r = refine_tag_ecc(img, start, bits, config=EccConfig(max_blur_px=4.0), **kw)
+            assert r is not None
+            out.append(_err(r.corners_px, quad))
+            if "exposure_fractions" in kw:
+                assert abs(r.exposure_frac - 0.5) <= 0.125
+    assert np.mean(given) < 0.6 * np.mean(still), (given, still)
+    assert np.mean(fitted) < 0.6 * np.mean(still), (fitted, still)
+
+
+def test_surround_template_removes_the_size_bias_of_a_bright_surround():
+    """A 0.615-bit quiet zone with a surround brighter than the paper (a lit neighbouring face):
+    the plain template sees the tag too big; the surround template (levels fitted per side)
+    removes most of that bias."""
+    rng = np.random.default_rng(2)
+    bits = tag36h11_bits(11)
+    plain, sur = [], []
+    for trial in range(3):
+        quad = _quad([80.7, 75.2], 20.0, rng.uniform(0, 2 * np.pi))
+        img = _moving_tag(11, quad, quiet=0.615, surround=1.0, seed=trial)
+        start = quad + rng.normal(0.0, 0.2, (4, 2))
+        r0 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615))
+        r1 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615, surround_bits=0.5,
+                                                                adapt="twice"))
+        assert r0 is not None and r1 is not None
+        plain.append(_outward(r0.corners_px, quad))
+        sur.append(_outward(r1.corners_px, quad))
+    assert np.mean(plain) > 0.04, plain
+    assert abs(np.mean(sur)) < 0.4 * np.mean(plain), (sur, plain)
+
+
+@pytest.mark.parametrize("surround,blur", [(0.3, 4.0), (0.6, 4.0)])
+def test_inner_template_removes_the_size_bias_of_the_surround(surround, blur):
+    """A 0.615-bit quiet zone next to a surround darker than the paper (the background, a
+    shaded neighbouring face), moving 4 px: the full template sees the tag too small; aligned on
+    the inner edges only (inner_bits), the bias is mostly gone."""
+    rng = np.random.default_rng(4)
+    bits = tag36h11_bits(11)
+    plain, inner = [], []
+    for trial in range(3):
+        quad = _quad([80.7, 75.2], 20.0, rng.uniform(0, 2 * np.pi))
+        motion = blur * np.array([np.cos(2 * trial), np.sin(2 * trial)])
+        img = _moving_tag(11, quad, motion, quiet=0.615, surround=surround, seed=trial)
+        start = quad + rng.normal(0.0, 0.2, (4, 2))
+        kw = {"motion_px": motion} if blur else {}
+        r0 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615, max_blur_px=4.0), **kw)
+        r1 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615, max_blur_px=4.0,
+                                                                inner_bits=0.5), **kw)
+        assert r0 is not None and r1 is not None
+        plain.append(_outward(r0.corners_px, quad))
+        inner.append(_outward(r1.corners_px, quad))
+    assert abs(np.mean(plain)) > 0.03, plain
+    assert abs(np.mean(inner)) < 0.3 * abs(np.mean(plain)), (inner, plain)

@@ -96,6 +96,11 @@ class EccConfig:
         neighbouring face or the background, blurred into a 1-3 px quiet zone, moves the
         black border's apparent edge (measured, studies/edge_bias.py: a 40 px tag, 0.615-bit
         quiet zone, a surround 25 % brighter: +0.08 px outward sharp, +0.28 px at 4 px blur).
+    inner_bits: > 0: the alignment (not the appearance fit) uses only the template inside
+        [inner_bits, n - inner_bits] bits of the black square: the black border's outer edge,
+        the quiet zone and what lies beyond it, which a blur mixes when the quiet zone is
+        narrow, are left out, and the corners are the homography of the inner edges (the
+        border's inner edge and the data bits) extrapolated.
     """
 
     quiet_bits: float = 1.0
@@ -114,6 +119,7 @@ class EccConfig:
     min_px_per_bit: float = 2.5
     first_iter: int = 10
     surround_bits: float = 0.0
+    inner_bits: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -412,9 +418,15 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
             continue
         iters = cfg.first_iter if step == "ecc1" else cfg.max_iter
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(cfg.eps))
+        # inner_bits: align on the inner part of the template only (a sub-image starting at
+        # template pixel k: the warp of the sub-image is warp @ shift(k))
+        k = int(round(cfg.inner_bits * ppb)) + int(round(margin_bits * ppb)) if cfg.inner_bits > 0 else 0
+        sh = np.array([[1.0, 0, k], [0, 1.0, k], [0, 0, 1.0]], np.float32)
         try:
-            rho, warp = cv2.findTransformECC(tpl, crop, warp, cv2.MOTION_HOMOGRAPHY, crit, None,
-                                             int(cfg.gauss_filt_size))
+            rho, wk = cv2.findTransformECC(np.ascontiguousarray(tpl[k:S - k, k:S - k]), crop,
+                                           (warp @ sh).astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit,
+                                           None, int(cfg.gauss_filt_size))
+            warp = (wk @ np.linalg.inv(sh)).astype(np.float32)
         except cv2.error:
             return None                          # did not converge (e.g. flat or occluded crop)
         if not np.all(np.isfinite(warp)) or rho < cfg.min_rho:
