@@ -99,26 +99,32 @@ class GroundTruth:
         return out
 
 
+def _flat(T) -> list[float]:
+    return [float(v) for v in np.asarray(T).ravel()]
+
+
 def frame_record(index: int, time_s: float, T_cam_object, T_cam_cube,
                  visible_tags: Mapping, **extra) -> dict:
     """One ``frames[]`` entry of gt.json: poses (4, 4) [m] flattened row-major, visible tags
-    {id: pixel size [px]}; ``extra`` keys are added after them."""
-    return {"index": int(index), "time_s": time_s,
-            "T_cam_object": [float(v) for v in np.asarray(T_cam_object).ravel()],
-            "T_cam_cube": [float(v) for v in np.asarray(T_cam_cube).ravel()],
-            "visible_tags": {str(k): v for k, v in visible_tags.items()}, **extra}
+    {id: pixel size [px]}; ``extra`` keys are added after them (numpy arrays, e.g. more poses,
+    flattened row-major)."""
+    return {"index": int(index), "time_s": time_s, "T_cam_object": _flat(T_cam_object),
+            "T_cam_cube": _flat(T_cam_cube), "visible_tags": {str(k): v for k, v in visible_tags.items()},
+            **{k: _flat(v) if isinstance(v, np.ndarray) else v for k, v in extra.items()}}
 
 
 def write_gt(path, frames: list[dict], *, fps: float, resolution, camera: str = "camchain.yaml",
-             rig: str = "rig.yaml", placement_errors: Mapping | None = None, **extra) -> Path:
-    """Write gt.json atomically. frames: :func:`frame_record` entries; placement_errors:
-    {tag id: T_true_nominal (4, 4)}; ``extra``: more top-level keys (written after
-    ``resolution``, before ``tag_placement_errors`` and ``frames``)."""
-    data = {"camera": camera, "rig": rig, "fps": float(fps), "resolution": [int(v) for v in resolution],
-            **extra,
-            "tag_placement_errors": {str(k): {"T_true_nominal": [float(v) for v in np.asarray(T).ravel()]}
-                                     for k, T in (placement_errors or {}).items()},
-            "frames": frames}
+             rig: str = "rig.yaml", pixel_size: str | None = None, placement_errors: Mapping | None = None,
+             **extra) -> Path:
+    """Write gt.json atomically. frames: :func:`frame_record` entries; pixel_size: the definition
+    of the visible tags' pixel size; placement_errors: {tag id: T_true_nominal (4, 4)};
+    ``extra``: more top-level keys (written after ``tag_placement_errors``, before ``frames``)."""
+    data = {"camera": camera, "rig": rig, "fps": float(fps), "resolution": [int(v) for v in resolution]}
+    if pixel_size is not None:
+        data["pixel_size"] = pixel_size
+    data["tag_placement_errors"] = {str(k): {"T_true_nominal": _flat(T)} for k, T in (placement_errors or {}).items()}
+    data.update(extra)
+    data["frames"] = frames
     save_json(Path(path), data)
     return Path(path)
 
