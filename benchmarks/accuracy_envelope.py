@@ -18,8 +18,8 @@ frames, once, into --cache; reused while the render arguments are the same):
 Exit code 0 always (it measures; the verdict per target is printed). The frame counts are in
 the output.
 
-  python benchmarks/accuracy_envelope.py --cache /work/tmp/accuracy --json accuracy.json
-  python benchmarks/accuracy_envelope.py --cache C --recordings blur120,sharp --frames 60
+  python benchmarks/accuracy_envelope.py --cache ../accuracy_cache --json accuracy.json
+  python benchmarks/accuracy_envelope.py --cache C --recordings tripod,tripod-clean --frames 90
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ import json
 import os
 import shutil
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,20 +43,23 @@ from mocap_gt.marker.pipeline import process_video
 from mocap_gt.marker.rig import load_rig
 from mocap_gt.synth.truth import BANDS, band_stats, frame_errors, read_gt
 from mocap_gt.tools import baseline as baseline_mod
+from mocap_gt.tags.detect import DetectorConfig
 from mocap_gt.tools.baseline import strong_baseline_poses
 
 # name -> (what it is, `mocap-gt synth rig` arguments besides --out/--frames/--resolution).
-# Every hard recording has a clean twin (same seed = same trajectory, sharp, no blur).
+# The presets are synth-envelope's (``mocap-gt synth rig --help``); "<name>-clean" is the clean
+# twin rendered with it (--twin: same seed and trajectory, sharp, global shutter, no sharpening).
 ENVELOPE = {
-    "blur120": ("hand-held synth trajectory, 1/120 s exposure (motion blur)",
-                ["--seed", "0", "--exposure", str(1 / 120)]),
-    "sharp": ("clean twin of blur120: same seed and trajectory, sharp (exposure 0)",
-              ["--seed", "0", "--exposure", "0"]),
-    "blur60": ("hand-held synth trajectory, 1/60 s exposure (indoor shutter)",
-               ["--seed", "1", "--exposure", str(1 / 60)]),
-    "sharp60": ("clean twin of blur60: same seed and trajectory, sharp",
-                ["--seed", "1", "--exposure", "0"]),
+    "tripod": ("robot walking a loop before a still camera, 1/120 s", ["--preset", "tripod", "--twin"]),
+    "handheld": ("a person following the walking robot, jerks and turns, 1/120 s",
+                 ["--preset", "handheld", "--twin"]),
+    "handheld-brisk": ("the handheld path 1.8x faster, 1/120 s", ["--preset", "handheld-brisk", "--twin"]),
+    "indoor": ("handheld, auto exposure 1/60 s and longer, more noise", ["--preset", "indoor", "--twin"]),
+    # the legacy orbit (camera circling the standing object) at a fixed exposure
+    "orbit120": ("camera circling the standing object, 1/120 s", ["--seed", "0", "--exposure", str(1 / 120)]),
+    "orbit0": ("clean twin of orbit120 (same seed, exposure 0)", ["--seed", "0", "--exposure", "0"]),
 }
+CLEAN = "-clean"
 TARGET_RATIO = 1.5
 TARGET_RANGE_PCT = 0.02
 TARGET_SHARE = 0.99
@@ -63,21 +67,23 @@ TARGET_SPEED = 0.6
 
 
 def ensure_recording(cache: Path, name: str, frames: int, resolution: str) -> Path:
-    """The recording folder, rendered when absent or rendered with other arguments."""
-    args = ENVELOPE[name][1] + ["--frames", str(frames), "--resolution", resolution]
-    out = cache / f"{name}_{resolution}_{frames}"
+    """The recording folder, rendered when absent or rendered with other arguments ("X-clean":
+    the twin folder of X, rendered with it)."""
+    base = name[:-len(CLEAN)] if name.endswith(CLEAN) else name
+    args = ENVELOPE[base][1] + ["--frames", str(frames), "--resolution", resolution]
+    out = cache / f"{base}_{resolution}_{frames}"
     stamp = out / "render_args.json"
-    if stamp.exists() and json.loads(stamp.read_text()) == args and (out / "gt.json").exists():
-        return out
-    shutil.rmtree(out, ignore_errors=True)
-    print(f"rendering {name}: mocap-gt synth rig {' '.join(args)} (slow at 4K)", flush=True)
-    t0 = time.perf_counter()
-    rc = cli_main(["synth", "rig", "--out", str(out), *args])
-    if rc != 0:
-        raise SystemExit(f"mocap-gt synth rig failed for {name} (exit {rc})")
-    stamp.write_text(json.dumps(args))
-    print(f"  rendered in {time.perf_counter() - t0:.0f} s", flush=True)
-    return out
+    if not (stamp.exists() and json.loads(stamp.read_text()) == args and (out / "gt.json").exists()):
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(Path(f"{out}_clean"), ignore_errors=True)
+        print(f"rendering {base}: mocap-gt synth rig {' '.join(args)} (slow at 4K)", flush=True)
+        t0 = time.perf_counter()
+        rc = cli_main(["synth", "rig", "--out", str(out), *args])
+        if rc != 0:
+            raise SystemExit(f"mocap-gt synth rig failed for {base} (exit {rc})")
+        stamp.write_text(json.dumps(args))
+        print(f"  rendered in {time.perf_counter() - t0:.0f} s", flush=True)
+    return Path(f"{out}_clean") if name.endswith(CLEAN) else out
 
 
 def decode_only_fps(video: Path) -> float:
@@ -88,13 +94,31 @@ def decode_only_fps(video: Path) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def run_process(rec: Path, work: Path) -> tuple[dict, float]:
-    """({frame: T_cam_object}, frames/s) of process_video with the default options."""
+def detector_variant(spec: str, gt) -> DetectorConfig:
+    """DetectorConfig from "k=v,k=v" (True/False/None/numbers); exposure_frac=gt: the
+    recording's median exposure x frame rate (what the file's metadata gives)."""
+    kw = {}
+    for item in filter(None, spec.split(",")):
+        k, v = item.split("=")
+        if k == "exposure_frac" and v == "gt":
+            exp = [f.data.get("exposure_s") for f in gt.frames.values() if f.data.get("exposure_s") is not None]
+            kw[k] = float(np.median(exp) * gt.fps) if exp else None
+        else:
+            kw[k] = {"True": True, "False": False, "None": None}.get(v, None if v == "None" else v)
+            if isinstance(kw[k], str):
+                kw[k] = float(v)
+    return replace(DetectorConfig(), **kw)
+
+
+def run_process(rec: Path, work: Path, detector: DetectorConfig | None = None) -> tuple[dict, float]:
+    """({frame: T_cam_object}, frames/s) of process_video with the default options (and
+    ``detector`` settings when given)."""
     camera, rig = load_camera(rec / "camchain.yaml"), load_rig(rec / "rig.yaml")
     scene = work / "scene"
     shutil.rmtree(scene, ignore_errors=True)
     t0 = time.perf_counter()
-    res = process_video(rec / "video.mp4", scene, camera, rig, ProcessOptions(),
+    opts = ProcessOptions() if detector is None else ProcessOptions(detector=detector)
+    res = process_video(rec / "video.mp4", scene, camera, rig, opts,
                         camera_file=rec / "camchain.yaml", rig_file=rec / "rig.yaml", video_sha256="-")
     fps = res.frames / (time.perf_counter() - t0)
     poses = dict(read_scene(scene).poses)
@@ -136,7 +160,8 @@ def fmt(v, spec):
     return "-" if v is None else format(v, spec)
 
 
-def print_table(name: str, desc: str, proc: dict, base: dict, speed: dict):
+def print_table(name: str, desc: str, proc: dict, base: dict, speed: dict, variant: dict | None = None,
+                spec: str = ""):
     print(f"\n### {name}: {desc}")
     print(f"process {speed['process_fps']:.2f} frames/s, decode-only {speed['decode_fps']:.2f} "
           f"(ratio {speed['ratio']:.2f}, target >= {TARGET_SPEED})")
@@ -150,6 +175,12 @@ def print_table(name: str, desc: str, proc: dict, base: dict, speed: dict):
               f"{fmt(b['t_mm'], '.2f')} / {fmt(b['r_deg'], '.3f')} | {fmt(ratio, '.2f')} | "
               f"{fmt(p['share_tag30'], '.1%')} / {fmt(b['share_tag30'], '.1%')} | {p['flips']} / {b['flips']} | "
               f"{fmt(p['range_pct'], '+.3f')} / {fmt(b['range_pct'], '+.3f')} |")
+    if variant:
+        print(f"\nprocess --detector {spec}: "
+              + "; ".join(f"{band} {fmt(v['t_mm'], '.2f')} mm / {fmt(v['r_deg'], '.3f')} deg, ratio "
+                          f"{fmt(base[band]['t_mm'] / v['t_mm'] if v['t_mm'] and base[band]['t_mm'] else None, '.2f')}, "
+                          f"range {fmt(v['range_pct'], '+.3f')} %, labelled {fmt(v['share_tag30'], '.1%')}, "
+                          f">5 deg {v['flips']}" for band, v in variant.items()))
 
 
 def verdicts(results: dict) -> list[str]:
@@ -177,13 +208,17 @@ def verdicts(results: dict) -> list[str]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cache", type=Path, required=True, help="folder of the rendered recordings (reused)")
-    ap.add_argument("--recordings", default=",".join(ENVELOPE), help=f"comma-separated subset of {list(ENVELOPE)}")
+    ap.add_argument("--recordings", default=",".join(n + s for n in ENVELOPE if not n.startswith("orbit") for s in ("", CLEAN)),
+                    help=f"comma-separated names: {list(ENVELOPE)}, each also with {CLEAN} (its clean twin, "
+                         "where the preset renders one); default: every preset and its twin")
     ap.add_argument("--frames", type=int, default=150, help="frames per recording (default: 150)")
     ap.add_argument("--resolution", default="3840x2160", help="WxH (default: 3840x2160)")
+    ap.add_argument("--variant", default="", help="also process with these DetectorConfig settings, "
+                    "k=v,k=v (exposure_frac=gt: the recording's exposure x fps, as metadata gives it)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     a = ap.parse_args(argv)
     names = [n.strip() for n in a.recordings.split(",") if n.strip()]
-    bad = [n for n in names if n not in ENVELOPE]
+    bad = [n for n in names if n not in ENVELOPE and not (n.endswith(CLEAN) and n[:-len(CLEAN)] in ENVELOPE)]
     if bad:
         ap.error(f"unknown recording(s) {bad}; known: {list(ENVELOPE)}")
     a.cache.mkdir(parents=True, exist_ok=True)
@@ -197,11 +232,18 @@ def main(argv=None) -> int:
         poses, pfps = run_process(rec, a.cache / "work")
         d1 = decode_only_fps(rec / "video.mp4")
         base = baseline_cached(rec)
+        variant = None
+        if a.variant:
+            vposes, _ = run_process(rec, a.cache / "work", detector_variant(a.variant, gt))
+            variant = band_rows(vposes, gt)
         speed = {"process_fps": pfps, "decode_fps": float(np.mean([d0, d1])), "ratio": pfps / float(np.mean([d0, d1]))}
-        results[name] = {"description": ENVELOPE[name][0], "render_args": ENVELOPE[name][1],
+        stem = name[:-len(CLEAN)] if name.endswith(CLEAN) else name
+        desc = ENVELOPE[stem][0] + (" -- clean twin (sharp, global shutter)" if name != stem else "")
+        results[name] = {"description": desc, "render_args": ENVELOPE[stem][1],
                          "frames": len(gt.frames), "process": band_rows(poses, gt),
-                         "baseline": band_rows(base, gt), "speed": speed}
-        print_table(name, ENVELOPE[name][0], results[name]["process"], results[name]["baseline"], speed)
+                         "baseline": band_rows(base, gt), "speed": speed,
+                         "variant": None if variant is None else {"detector": a.variant, "bands": variant}}
+        print_table(name, desc, results[name]["process"], results[name]["baseline"], speed, variant, a.variant)
     print("\n## verdicts (issue 14 targets)")
     for line in verdicts(results):
         print("- " + line)

@@ -314,27 +314,6 @@ def test_motion_template_aligns_a_moving_tag():
     assert np.mean(fitted) < 0.6 * np.mean(still), (fitted, still)
 
 
-def test_surround_template_removes_the_size_bias_of_a_bright_surround():
-    """A 0.615-bit quiet zone with a surround brighter than the paper (a lit neighbouring face):
-    the plain template sees the tag too big; the surround template (levels fitted per side)
-    removes most of that bias."""
-    rng = np.random.default_rng(2)
-    bits = tag36h11_bits(11)
-    plain, sur = [], []
-    for trial in range(3):
-        quad = _quad([80.7, 75.2], 20.0, rng.uniform(0, 2 * np.pi))
-        img = _moving_tag(11, quad, quiet=0.615, surround=1.0, seed=trial)
-        start = quad + rng.normal(0.0, 0.2, (4, 2))
-        r0 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615))
-        r1 = refine_tag_ecc(img, start, bits, config=EccConfig(quiet_bits=0.615, surround_bits=0.5,
-                                                                adapt="twice"))
-        assert r0 is not None and r1 is not None
-        plain.append(_outward(r0.corners_px, quad))
-        sur.append(_outward(r1.corners_px, quad))
-    assert np.mean(plain) > 0.04, plain
-    assert abs(np.mean(sur)) < 0.4 * np.mean(plain), (sur, plain)
-
-
 @pytest.mark.parametrize("surround,blur", [(0.3, 4.0), (0.6, 4.0)])
 def test_inner_template_removes_the_size_bias_of_the_surround(surround, blur):
     """A 0.615-bit quiet zone next to a surround darker than the paper (the background, a

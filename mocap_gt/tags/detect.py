@@ -57,19 +57,22 @@ def _longest_edge(c: np.ndarray) -> float:
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
-def _ecc_config(rig, tag):
+def _ecc_config(rig, tag, inner_edges: bool = False):
     """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
-    when the rig gives the cube's edge, else the official tag image's 1 bit."""
+    when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
+    quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
+    inner edges (``inner_bits`` 0.5): what lies beyond the cube's edge, blurred into the narrow
+    quiet zone, biases the outer edge and with it the range (docs/decisions/accuracy-blur.md)."""
     quiet = 1.0
     cube_edge = getattr(rig, "cube_edge", None)
     if cube_edge:
         quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
-    return EccConfig(quiet_bits=quiet)
+    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0)
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
-_FRAC_FITS = 20                       # tags fitted before the ratio is fixed at their median
-_FRAC_MIN_PX = 4.0                    # [px/frame] slower tags do not tell the exposure
+_FRAC_FITS = 30                       # tags fitted before the ratio is fixed at their median
+_FRAC_MIN_PX = 8.0                    # [px/frame] slower tags do not tell the exposure
 
 
 @dataclass(frozen=True)
@@ -184,6 +187,7 @@ class DetectorConfig:
     first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
     motion_blur: bool = False            # ECC template smeared by the tag's image motion during the exposure (accuracy-blur.md)
     exposure_frac: float | None = None   # exposure time x frame rate when known (metadata); None = fitted to the blur of tracked tags
+    inner_edges: bool = False            # ECC of tags with a quiet zone < 1 bit on their inner edges only (accuracy-blur.md)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -206,7 +210,8 @@ class TagDetector:
         (max_hamming, roi, full_decimate, upsample_below_px, decimate_px, max_decimate, roi_margin,
          roi_min_margin_px, keep_lost, quad_sigma, refine_edges, subpix, decode_sharpening, nthreads,
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
-         contrast_reset_every, full_default_every, first_min_diff, motion_blur, exposure_frac) = astuple(c)
+         contrast_reset_every, full_default_every, first_min_diff, motion_blur, exposure_frac,
+         inner_edges) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -224,7 +229,7 @@ class TagDetector:
         self.full_every = max(1, int(full_every))
         # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
         self.refine = refine if family == "tag36h11" else "none"
-        self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
+        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges)) for t in rig.tags}
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
         self.motion_blur = bool(motion_blur)

@@ -89,18 +89,16 @@ class EccConfig:
         is anisotropic in the tag's frame where the template's is not: the fit stretches the
         tag; measured 0.3-0.8 px errors at 2-2.5 px/bit where pupil had 0.1-0.4 px). 2.5 vs 3
         measured on three 4K recordings: 3-4 m median rotation 0.06-0.17 vs 0.06-0.24 deg.
-    surround_bits: > 0: the template holds the whole quiet zone (``quiet_bits``) and this much
-        of what lies beyond it [bits], whose brightness is fitted per side (four unknown levels,
-        linear least squares with the margin's; adapt "pre"/"post" only) instead of stopping
-        ``guard_px`` inside the quiet zone. On a cube the quiet zone ends at the cube's edge: the
-        neighbouring face or the background, blurred into a 1-3 px quiet zone, moves the
-        black border's apparent edge (measured, studies/edge_bias.py: a 40 px tag, 0.615-bit
-        quiet zone, a surround 25 % brighter: +0.08 px outward sharp, +0.28 px at 4 px blur).
     inner_bits: > 0: the alignment (not the appearance fit) uses only the template inside
         [inner_bits, n - inner_bits] bits of the black square: the black border's outer edge,
         the quiet zone and what lies beyond it, which a blur mixes when the quiet zone is
         narrow, are left out, and the corners are the homography of the inner edges (the
-        border's inner edge and the data bits) extrapolated.
+        border's inner edge and the data bits) extrapolated. Measured (studies/edge_bias.py,
+        docs/decisions/accuracy-blur.md): a 0.615-bit quiet zone next to a surround brighter or
+        darker than the paper moves the full template's corners by up to +-0.25 px at 4 px of
+        blur; on the inner edges the bias is within +-0.02 px. On sharp small tags the inner
+        edges alone are the noisier fit (640x360 tags of 20-60 px: median corner error 0.123 px
+        full, 0.18 px inner).
     """
 
     quiet_bits: float = 1.0
@@ -118,7 +116,6 @@ class EccConfig:
     max_blur_px: float = 2.0
     min_px_per_bit: float = 2.5
     first_iter: int = 10
-    surround_bits: float = 0.0
     inner_bits: float = 0.0
 
 
@@ -241,64 +238,6 @@ def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int, motion_key=No
     return T, M, AtA
 
 
-def _coverage(n: int, ppb: int, m: int, w: float) -> np.ndarray:
-    """(n ppb + 2 m,) share of each template pixel (pixel j covers [(j - m) / ppb,
-    (j + 1 - m) / ppb) bits from the black square's edge) inside [-w, n + w] bits."""
-    j = np.arange(n * ppb + 2 * m, dtype=np.float64)
-    lo, hi = (j - m) / ppb, (j + 1 - m) / ppb
-    return np.clip(np.minimum(hi, n + w) - np.maximum(lo, -w), 0.0, None) * ppb
-
-
-@lru_cache(maxsize=256)
-def _surround_parts(bits_key: bytes, n: int, ppb: int, total_px: int, quiet_q: int, motion_key=None,
-                    sigma_key: int = 0):
-    """The parts of a surround template (see EccConfig.surround_bits), smeared by motion_key and
-    blurred by sigma_key / 100 [template px]: (P (6, S^2) float64: the tag's bitmap, the quiet
-    zone ring (exact area coverage of its outer edge at quiet_q / 64 bits), the surround beyond
-    it split into left, right, top, bottom by the diagonals). Cached."""
-    tag, _ = _template_parts(bits_key, n, ppb, total_px)
-    q = quiet_q / 64.0
-    inner, outer = _coverage(n, ppb, total_px, 0.0), _coverage(n, ppb, total_px, q)
-    ring = np.outer(outer, outer) - np.outer(inner, inner)
-    beyond = 1.0 - np.outer(outer, outer)
-    S = tag.shape[0]
-    c = (np.arange(S) + 0.5 - total_px) / ppb - n / 2.0      # pixel centres [bits from the centre]
-    dx, dy = np.meshgrid(c, c)
-    side = np.where(np.abs(dx) >= np.abs(dy), np.where(dx < 0, 0, 1), np.where(dy < 0, 2, 3))
-    parts = [tag.astype(np.float64), ring] + [beyond * (side == k) for k in range(4)]
-    out = np.stack([_blur(_smear(p.astype(np.float32), motion_key), sigma_key / 100.0).ravel()
-                    for p in parts]).astype(np.float64)
-    out.setflags(write=False)
-    return out
-
-
-def _fit_surround(warped: np.ndarray, key: tuple, motion_key):
-    """Blur sigma [template px] and part levels of a surround template fitted to the image warped
-    into the template frame: warped ~ a + P_k^T x over the candidate sigmas (least squares), the
-    best refined by a parabola and refitted there. key: (bits_key, n, ppb, total_px, quiet_q).
-    Returns (sigma, levels (6,) relative to the tag's white - black, residual)."""
-    y = warped.ravel().astype(np.float64)
-
-    def fit(sig):
-        P = _surround_parts(*key, motion_key, int(round(sig * 100)))
-        A = np.column_stack([np.ones(len(y)), P.T])
-        x, *_ = np.linalg.lstsq(A, y, rcond=None)
-        r = y - A @ x
-        return float(r @ r), x
-
-    res = [fit(float(sg))[0] for sg in _SIGMAS_TPL]
-    k = int(np.argmin(res))
-    sigma = float(_SIGMAS_TPL[k])
-    if 0 < k < len(_SIGMAS_TPL) - 1:
-        den = res[k - 1] - 2 * res[k] + res[k + 1]
-        if den > 0:
-            sigma += 0.5 * (res[k - 1] - res[k + 1]) / den * float(_SIGMAS_TPL[1] - _SIGMAS_TPL[0])
-    r, x = fit(sigma)
-    if abs(x[1]) < 1e-9:
-        return sigma, None, r
-    return sigma, x[1:] / x[1], r
-
-
 def _fit_appearance(warped: np.ndarray, cands):
     """Blur sigma [template px] and margin level that best explain the image warped into the
     template frame: warped ~ a + b blur(tag) + c blur(margin), linear least squares (3 x 3
@@ -348,9 +287,6 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
         return None                              # too foreshortened / too small: keep the detection
     margin_bits = min(cfg.margin_bits, (cfg.quiet_bits * px_bit - cfg.guard_px) / px_bit)
     margin_bits = max(margin_bits, 1.0 / ppb)   # at least one template pixel of white
-    surround = cfg.surround_bits > 0 and cfg.adapt != "none"
-    if surround:   # the whole quiet zone and a band beyond it, in whole template px
-        margin_bits = int(np.ceil((cfg.quiet_bits + cfg.surround_bits) * ppb)) / ppb
     sigma, level, frac = cfg.template_blur_px, 1.0, 0.0
     if cfg.adapt == "pre":                      # the template is made after the fit below
         S, c_tpl = _template_geometry(n, ppb, margin_bits)
@@ -394,27 +330,18 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
             key = (np.ascontiguousarray(bits, bool).tobytes(), n, ppb,
                    int(round(margin_bits * ppb)))
-            skey = key[:3] + (int(round(margin_bits * ppb)), int(round(cfg.quiet_bits * 64)))
             best = None
             for f in (fractions if (fractions and m_tpl is not None) else (1.0,)):
                 mk = _motion_key(m_tpl, f)
-                if surround:
-                    sig_tpl, lev, res = _fit_surround(warped, skey, mk)
-                else:
-                    sig_tpl, lev, res = _fit_appearance(warped, _candidates(*key, mk))
+                sig_tpl, lev, res = _fit_appearance(warped, _candidates(*key, mk))
                 if best is None or res < best[2]:
                     best = (sig_tpl, lev, res, f, mk)
             sig_tpl, level, _, frac, mk = best
             frac = frac if m_tpl is not None else 0.0
             sigma = sig_tpl / scale
-            if sigma > cfg.max_blur_px or level is None:
+            if sigma > cfg.max_blur_px:
                 return None                      # blur the model does not explain: keep the detection
-            if surround:
-                P = _surround_parts(*skey, mk, int(round(sig_tpl * 100)))
-                tpl = (np.asarray(level) @ P).reshape(S, S).astype(np.float32)
-                level = float(level[1])
-            else:
-                tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level, motion_px=mk)
+            tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level, motion_px=mk)
             continue
         iters = cfg.first_iter if step == "ecc1" else cfg.max_iter
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iters), float(cfg.eps))
@@ -518,9 +445,8 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         Ji = np.linalg.inv(J)
         n = bits.shape[0]
         edge_px = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
-        held = (config.quiet_bits + config.surround_bits if config.surround_bits > 0
-                else min(config.margin_bits, config.quiet_bits))
-        margin = ((held + 0.5) * float(edge_px.mean()) / n + 6 + config.gauss_filt_size)
+        margin = ((min(config.margin_bits, config.quiet_bits) + 0.5) * float(edge_px.mean()) / n
+                  + 6 + config.gauss_filt_size)
         # the lens map is smooth: exact projections on a coarse grid (every _MAP_STEP px of the
         # view), bilinearly interpolated by cv2.resize (error ~ step^2/8 * u'' < 2e-3 px for
         # GoPro-like distortion; 16x fewer projections). Coarse sample i sits at view pixel
