@@ -32,7 +32,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from mocap_gt.core import geometry as geo
