@@ -20,6 +20,13 @@ brighter than the image's, biases the fitted tag's size (measured: ~0.05 px per 
 zone as the rig says is printed (``quiet_bits``), minus a guard band that the blur of whatever
 lies beyond must not reach.
 
+A tag that moves during the exposure is smeared along its image motion; ``motion_px`` smears
+the template by the same straight motion (given, or a frame's motion with the exposure's share of
+it fitted among candidates). A quiet zone narrower than the blur mixes what lies beyond it (the
+cube's edge: the next face, the background) into the black border's outer edge; ``inner_bits``
+aligns on the inner edges only. Both are measured in docs/decisions/accuracy-blur.md (opt-in in
+the detector: wins under blur with a known exposure, losses on sharp tags).
+
 Lens distortion: a homography maps a plane exactly only into an undistorted (pinhole) image.
 With ``camera`` given, a small patch around the tag is first resampled into a local
 undistorted view (an affine image of the normalised plane with the raw image's local pixel
