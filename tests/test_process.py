@@ -566,3 +566,40 @@ def test_scene_gt_info_equals_masks_rendered_directly(processed, synth_rig_small
     for i, T in scene.poses.items():
         full, off = ren.render(T)
         assert info[i] == [mask_info(np.asarray(full) > 0, (640, 480), tuple(off))]
+
+
+@pytest.mark.e2e
+def test_several_rigs_some_without_object_model_refused(synth_rig_small, tmp_path, capsys):
+    """With masks, every rig needs its object model: the visible masks come from the mutual
+    occlusion, and scene_gt_info needs an entry per object (a mix used to drop the frame's
+    scene_gt_info and keep the other masks unoccluded). Refused before the dataset exists."""
+    from dataclasses import replace
+
+    from mocap_gt.marker.rig import load_rig, save_rig
+    from mocap_gt.synth.multi import renumbered_rig
+
+    rig2 = tmp_path / "rig2.yaml"
+    save_rig(replace(renumbered_rig(load_rig(synth_rig_small / "rig.yaml"), 20), object=None), rig2)
+    out = tmp_path / "ds"
+    assert main(_args(synth_rig_small, synth_rig_small / "video.mp4", out, "--rig", str(rig2))) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "rig2.yaml" in err and "--no-masks" in err
+    assert not out.exists()
+
+
+@pytest.mark.e2e
+def test_stage_settings_reach_the_whole_track_passes(synth_rig_small, tmp_path):
+    """Uncertain single-face frames are labelled from the smoothed track even without --smooth
+    rts; --smoother settings must apply to that pass too (they were ignored there: the pass ran
+    with the default SmootherConfig)."""
+    rec = synth_rig_small
+    counts = {}
+    for name, extra in (("default", []), ("strict", ["--smoother", "max_rot_std=0.0001"])):
+        out = tmp_path / name
+        assert main(_args(rec, rec / "video.mp4", out, "--size", "320x180", *extra)) == 0
+        q = load_json(out / "train" / "000001" / "scene_quality.json")
+        counts[name] = (sum(v["labelled"] for v in q.values()),
+                        sum(v["labelled"] and v["smoothed"] for v in q.values()))
+    assert counts["default"][1] > 0                 # the recording has frames labelled from the track
+    assert counts["strict"][1] == 0                 # none passes a 0.006 deg smoothed-rotation limit
+    assert counts["strict"][0] == counts["default"][0] - counts["default"][1]
