@@ -149,7 +149,10 @@ def test_calibrate_full_disk_names_the_output(synth_rig_small, tmp_path, monkeyp
     from mocap_gt.io.kalibr import read_camchain
 
     cam = read_camchain(synth_rig_small / "camchain.yaml")
+    import mocap_gt.calib.uncertainty as unc
+
     monkeypatch.setattr(cc, "calibrate_recording", lambda *a, **k: SimpleNamespace(camera=cam, stats={}))
+    monkeypatch.setattr(unc, "assess", lambda *a, **k: None)   # no views to assess in the fake result
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")

@@ -266,8 +266,12 @@ def _calibration_figures(run: DemoRun, true_yaml: Path, est_yaml: Path):
 
 def _laser_text(rep: dict) -> str:
     o = rep.get("overall", rep)
-    return (f"n={o.get('n')}, bias {o.get('bias_mm', float('nan')):.2f} mm, "
-            f"RMSE {o.get('rmse_mm', float('nan')):.2f} mm, max {o.get('max_abs_mm', float('nan')):.2f} mm")
+
+    def mm(key):   # None: no laser reading fell on a labelled frame
+        v = o.get(key)
+        return "-" if v is None else f"{v:.2f} mm"
+
+    return f"n={o.get('n')}, bias {mm('bias_mm')}, RMSE {mm('rmse_mm')}, max {mm('max_abs_mm')}"
 
 
 def _eval_text(ev: dict) -> str:
