@@ -22,7 +22,9 @@ from ..core.errors import InputError, ProcessingError
 from ..core.geometry import pose_error
 from ..io.bop import list_scenes, load_json, read_scene
 from ..io.kalibr import read_camchain
+from ..marker.rig import load_rig
 from ..synth.truth import BANDS, band_stats, frame_errors, read_gt
+from ..tools.baseline import strong_baseline_poses
 from . import main
 
 
@@ -68,6 +70,20 @@ def _label_errors(dataset: Path, recordings: dict[int, Path]) -> dict:
         truth = read_gt(recordings[sid])
         sc = read_scene(scene_dir)
         errors += frame_errors(sc.poses, [truth.frames[i] for i in sc.im_ids if i in truth.frames])
+    return _band_rows(errors)
+
+
+def _baseline_errors(recordings: dict[int, Path], camera_yaml: Path, rig_yaml: Path) -> dict:
+    """The strong baseline's (tools/baseline.py) errors on the same recordings, banded like
+    :func:`_label_errors`."""
+    camera, rig = read_camchain(camera_yaml), load_rig(rig_yaml)
+    errors = []
+    for rec in recordings.values():
+        errors += frame_errors(strong_baseline_poses(rec / "video.mp4", camera, rig), read_gt(rec))
+    return _band_rows(errors)
+
+
+def _band_rows(errors) -> dict:
     return {b.name: {"frames": b.frames, "labelled": b.labelled, "median_t_mm": b.t_median_mm,
                      "median_r_deg": b.r_median_deg, "max_r_deg": b.r_max_deg}
             for b in band_stats(errors, BANDS, include_all=False) if b.frames}
@@ -154,8 +170,12 @@ def run_demo(args) -> int:
     dataset = out / "dataset"
     run.cli("process", "process", videos, "--camera", cam, "--rig", out / "rig_calibrated.yaml",
             "--out", dataset, "--smooth", "rts", "--no-progress")
-    for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset)):
-        for band, e in _label_errors(ds, recs).items():
+    # the strong baseline a careful user writes (full-frame undistortion, pupil at decimate 1,
+    # joint SQPnP + LM), with the same calibrated camera and rig, on the same frames
+    errors = [(name, _label_errors(ds, recs)) for name, ds in (("nominal rig", nominal), ("calibrated rig", dataset))]
+    errors.append(("strong baseline, calibrated rig", _baseline_errors(recs, cam, out / "rig_calibrated.yaml")))
+    for name, errs in errors:
+        for band, e in errs.items():
             if e["median_t_mm"] is not None:
                 run.figure(f"label error, {name}, {band} (median t / median r / max r)",
                            f"{e['median_t_mm']:.2f} mm / {e['median_r_deg']:.3f}° / {e['max_r_deg']:.2f}° "
@@ -246,8 +266,12 @@ def _calibration_figures(run: DemoRun, true_yaml: Path, est_yaml: Path):
 
 def _laser_text(rep: dict) -> str:
     o = rep.get("overall", rep)
-    return (f"n={o.get('n')}, bias {o.get('bias_mm', float('nan')):.2f} mm, "
-            f"RMSE {o.get('rmse_mm', float('nan')):.2f} mm, max {o.get('max_abs_mm', float('nan')):.2f} mm")
+
+    def mm(key):   # None: no laser reading fell on a labelled frame
+        v = o.get(key)
+        return "-" if v is None else f"{v:.2f} mm"
+
+    return f"n={o.get('n')}, bias {mm('bias_mm')}, RMSE {mm('rmse_mm')}, max {mm('max_abs_mm')}"
 
 
 def _eval_text(ev: dict) -> str:

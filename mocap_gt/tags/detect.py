@@ -63,14 +63,22 @@ def _longest_edge(c: np.ndarray) -> float:
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
-def _ecc_config(rig, tag):
+def _ecc_config(rig, tag, inner_edges: bool = False):
     """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
-    when the rig gives the cube's edge, else the official tag image's 1 bit."""
+    when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
+    quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
+    inner edges (``inner_bits`` 0.5): what lies beyond the cube's edge, blurred into the narrow
+    quiet zone, biases the outer edge and with it the range (docs/decisions/accuracy-blur.md)."""
     quiet = 1.0
     cube_edge = getattr(rig, "cube_edge", None)
     if cube_edge:
         quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
-    return EccConfig(quiet_bits=quiet)
+    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0)
+
+
+_FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
+_FRAC_FITS = 30                       # tags fitted before the ratio is fixed at their median
+_FRAC_MIN_PX = 8.0                    # [px/frame] slower tags do not tell the exposure
 
 
 @dataclass(frozen=True)
@@ -189,6 +197,9 @@ class DetectorConfig:
     discover_every: int = 30             # frames between discovery searches of the whole frame (0 = never)
     discover_decimate: float = 4.0       # quad decimation of a discovery search
     discover_max_region: float = 0.5     # no discovery when the region covers this share of the frame
+    motion_blur: bool = False            # ECC template smeared by the tag's image motion during the exposure (accuracy-blur.md)
+    exposure_frac: float | None = None   # exposure time x frame rate when known (metadata); None = fitted to the blur of tracked tags
+    inner_edges: bool = False            # ECC of tags with a quiet zone < 1 bit on their inner edges only (accuracy-blur.md)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -212,7 +223,8 @@ class TagDetector:
          roi_min_margin_px, keep_lost, quad_sigma, refine_edges, subpix, decode_sharpening, nthreads,
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
-         discover_every, discover_decimate, discover_max_region) = astuple(c)
+         discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
+         inner_edges) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -230,9 +242,13 @@ class TagDetector:
         self.full_every = max(1, int(full_every))
         # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
         self.refine = refine if family == "tag36h11" else "none"
-        self._ecc_config = {int(t.id): _ecc_config(rig, t) for t in rig.tags}
+        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges)) for t in rig.tags}
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
+        self.motion_blur = bool(motion_blur)
+        # exposure / frame interval: given, or the median of per-tag fits (see _tag_motion)
+        self._fracs: list[float] = []
+        self.exposure_frac = None if exposure_frac is None else float(np.clip(exposure_frac, 0.0, 1.0))
         self._det = pupil_detector(families=family, nthreads=int(nthreads),
                                    quad_decimate=self.full_decimate, quad_sigma=float(quad_sigma),
                                    refine_edges=int(bool(refine_edges)))
@@ -501,12 +517,33 @@ class TagDetector:
     def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
         """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
         edge: longest side of c [px]."""
+        motion, fracs = self._tag_motion(tag_id, c)
         r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                            undistort=edge >= self.refine_raw_below_px,
-                           config=self._ecc_config[tag_id])
+                           config=self._ecc_config[tag_id], motion_px=motion, exposure_fractions=fracs)
         if r is None:
             return c, None
+        if fracs is not None and len(self._fracs) < _FRAC_FITS:
+            self._fracs.append(r.exposure_frac)
         return r.corners_px, r.corners_norm
+
+    def _tag_motion(self, tag_id: int, c: np.ndarray):
+        """(motion (2,) [px], exposure fractions or None) for refine_tag_ecc: the tag centre's
+        image motion since it was last seen, per frame, times the exposure / frame interval --
+        given (``exposure_frac``), else the median of the first _FRAC_FITS fits on tags moving
+        >= _FRAC_MIN_PX px/frame (while fewer: such a tag fits it, motion = one frame's).
+        (None, None) for a tag not seen in the previous search or with motion_blur off."""
+        if not self.motion_blur or not self._last or tag_id not in self._last:
+            return None, None
+        v = (c.mean(0) - self._last[tag_id].mean(0)) / (self._missed + 1)
+        frac = self.exposure_frac
+        if frac is None and len(self._fracs) >= _FRAC_FITS:
+            frac = float(np.median(self._fracs))
+        if frac is not None:
+            return v * frac, None
+        if np.hypot(*v) < _FRAC_MIN_PX:
+            return None, None   # too little motion to tell the exposure: a still template
+        return v, _FRACS
 
     @staticmethod
     def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
