@@ -29,13 +29,10 @@ from ..core.geometry import invert, make_T, transform_points
 from ..io.bop import save_json
 from ..io.kalibr import write_camchain
 from ..marker.rig import Rig, RigTag, load_rig, save_rig
-from ..robot.model import load_rig_model
 from .calibration import _check_frames_fps, _output_paths, _resolve_camera, _tmp
 from .envelope import CodecConfig, ExposureSchedule, encode_recording
 from .frames import FrameSynth, SensorConfig
-from .render import Mesh, Patch
-from .rig import VISIBLE_FRACTION, _cube_edge, _cube_faces, _quad_area, _shaft_mesh, default_rig_path
-from .textures import UniformTexture, tag_texture
+from .rig import VISIBLE_FRACTION, _quad_area, _scene_items, default_rig_path
 from .trajectory import WalkSettings, tripod_camera, walking_robot
 
 
@@ -47,22 +44,6 @@ def renumbered_rig(rig: Rig, offset: int) -> Rig:
     return replace(rig, tags=tags)
 
 
-def _robot_items(rig: Rig, draw_object: bool):
-    """(tag patches, cube-face patches, meshes, ground_z) of one robot, patches in the cube frame."""
-    edge = _cube_edge(rig)
-    faces = [(Patch(UniformTexture((-edge / 2, edge / 2, -edge / 2, edge / 2), 0.82), name=n), T)
-             for n, T in _cube_faces(edge)]
-    tags = [(Patch(tag_texture(t.id, t.size), name=f"tag{t.id}", depth_bias=0.25 * edge), t.T_cube_tag)
-            for t in rig.tags]
-    meshes, ground_z = [], 0.0
-    if draw_object and rig.object is not None:
-        om = load_rig_model(rig)
-        meshes.append(Mesh.from_arrays(om.vertices, om.faces, albedo=0.55, max_edge=0.15))
-        ground_z = max(0.0, -float(np.min(om.vertices[:, 2])))
-    shaft = _shaft_mesh(rig)
-    if shaft is not None:
-        meshes.append(shaft)
-    return tags, faces, meshes, ground_z
 
 
 def render_multi_robot_recording(out, *, rig: str | Path | Rig | None = None, robots: int = 2,
@@ -91,7 +72,8 @@ def render_multi_robot_recording(out, *, rig: str | Path | Rig | None = None, ro
     codec = codec or CodecConfig()
     exposures = ExposureSchedule("fixed", sen.exposure_s).per_frame(frames, fps, seed)
     d0, d1 = (float(v) for v in distance)
-    items = [_robot_items(r, True) for r in rigs]
+    # per robot (faces, tags, meshes, ground height), as a single-robot recording has them
+    items = [_scene_items(r, r.tags, True) for r in rigs]
     ground_z = max(it[3] for it in items)
     settings = WalkSettings(distance=(d0, d1), width=0.5)
     walk = walking_robot(settings, 1.0, ground_z, seed)
@@ -111,7 +93,7 @@ def render_multi_robot_recording(out, *, rig: str | Path | Rig | None = None, ro
     def scene(t):
         patches, meshes = [], []
         for k in shown:
-            tags, faces, mesh_list, _ = items[k]
+            faces, tags, mesh_list, _ = items[k]
             T_co = invert(T_wc) @ paths[k](t)
             T_cc = T_co @ rigs[k].T_object_cube
             patches += [(p, T_cc @ T) for p, T in tags] + [(p, T_cc @ T) for p, T in faces]
