@@ -18,6 +18,7 @@ from ..core.camera import Camera
 from ..core.errors import InputError
 from ..core.geometry import transform_points
 from .render import Renderer
+from .shutter import timed_frame
 
 # ----------------------------------------------------------------------------- background
 
@@ -277,8 +278,6 @@ class FrameSynth:
         if exposure_s is not None and exposure_s != sen.exposure_s:
             sen = replace(sen, exposure_s=float(exposure_s))
         if sen.timed:
-            from .shutter import timed_frame  # lazy: synth.shutter builds on this module
-
             img, stats = timed_frame(self, sen, scene, t)
             return self._finish(img, sen, as_float), stats
         img, stats = self._warped_frame(sen, scene, t)

@@ -23,11 +23,15 @@ Exactness against a dense reference and cost: docs/decisions/synth-envelope.md.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import cv2
 import numpy as np
 
-from .frames import FrameSynth, SensorConfig
 from .render import fibonacci_offsets
+
+if TYPE_CHECKING:   # annotations only: frames.FrameSynth calls timed_frame (no import cycle)
+    from .frames import FrameSynth, SensorConfig
 
 
 def _motion_speed(fs: FrameSynth, scene, t0: float, t1: float, n: int = 9):
