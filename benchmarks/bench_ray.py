@@ -16,7 +16,7 @@ processes) and with the ``ray`` executor on a local Ray of 2 CPUs, alternately -
   workers), and the same for a trivial task in a warm ProcessPoolExecutor;
 - the datasets of the two executors compared file for file (manifest timings aside).
 
-  python benchmarks/bench_ray.py --cache /tmp/bench_ray --json bench_ray.json
+  python benchmarks/bench_ray.py --cache ../bench_cache/bench_ray --json bench_ray.json
 """
 from __future__ import annotations
 

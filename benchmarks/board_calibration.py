@@ -14,7 +14,7 @@ the rows, -0.7 % between them; the tags themselves at their size). Then, side by
   the calibrated rigs, and of the exact board with the nominal rig: median / 95 % translation
   [mm] and rotation [deg] errors against gt.json.
 
-  python benchmarks/board_calibration.py --cache /tmp/board_cache
+  python benchmarks/board_calibration.py --cache ../bench_cache/board
 """
 from __future__ import annotations
 

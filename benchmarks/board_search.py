@@ -22,7 +22,7 @@ one run:
 For each: the share of the (frame, tag) pairs found by the full search that the tracker used
 (``tags_used``), the detection thread's CPU ms/frame, and for process the frames/s.
 
-  python benchmarks/board_search.py --cache /tmp/board_cache
+  python benchmarks/board_search.py --cache ../bench_cache/board
 """
 from __future__ import annotations
 

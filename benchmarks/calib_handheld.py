@@ -21,7 +21,7 @@ the convex hulls of the corners found in the 180 candidate frames) and over the 
 for the project also the honesty check: the fraction of image points whose true disagreement
 is within 3x the predicted 1-sigma projection uncertainty (report.json, worst direction).
 
-    python benchmarks/calib_handheld.py --work /tmp/calib_handheld [--only radtan1080,equi1080,radtan4k]
+    python benchmarks/calib_handheld.py --work ../bench_cache/calib_handheld [--only radtan1080,equi1080,radtan4k]
 
 Prints a table and one JSON line; exits 1 when an acceptance figure is not met.
 """

@@ -96,7 +96,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--readout-ms", type=float, default=20.0)
     ap.add_argument("--smooth", default="none", choices=("none", "rts"))
-    ap.add_argument("--cache", type=Path, default=Path("/work/tmp/rs-process/bench"))
+    ap.add_argument("--cache", type=Path, default=Path("../bench_cache/rolling_shutter"))
     a = ap.parse_args()
     a.cache.mkdir(parents=True, exist_ok=True)
     worst = 0.0

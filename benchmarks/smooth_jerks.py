@@ -18,7 +18,7 @@ frame motion of the object in the camera [mm/frame], and median errors.
 The injected frames are caught when they end unlabelled (the smoother's "outlier", or the
 tracker's own "jump" gate for a wrong decode that jumps too far).
 
-  python benchmarks/smooth_jerks.py --cache /tmp/board_cache [--cube4k REC]
+  python benchmarks/smooth_jerks.py --cache ../bench_cache/board [--cube4k REC]
 """
 from __future__ import annotations
 

@@ -9,7 +9,7 @@
   because the package's __init__ pulls in gpxpy/geopandas for its GPS plots) on the telemetry
   track demuxed by PyAV. ``pygpmf-oz`` (PyPI 0.3.2) is a fork with the same parser.
 
-  python studies/gpmf_parsers.py --gpmf-target /tmp/gpmf_pkg
+  python studies/gpmf_parsers.py --gpmf-target ../bench_cache/gpmf_pkg
 """
 from __future__ import annotations
 
