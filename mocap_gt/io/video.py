@@ -214,11 +214,11 @@ def read_image(path: Path, gray: bool = True) -> np.ndarray:
     return img
 
 
-class VideoWriter:
-    """Write BGR uint8 frames to H.264 (libx264, yuv420p) or another PyAV codec."""
+class EncodedVideo:
+    """Base of the video writers: the output container opened with one clear error, frames
+    encoded into the stream ``self._s`` and muxed, flushed on ``close`` (a context manager)."""
 
-    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: str = "libx264",
-                 crf: int = 18, preset: str = "veryfast"):
+    def _open(self, path: str | Path):
         self.path = Path(path)
         if self.path.is_dir():
             raise VideoError("is a folder; give the video file to write", file=self.path)
@@ -228,20 +228,13 @@ class VideoWriter:
         except (ValueError, av.error.FFmpegError) as e:  # e.g. "Could not determine output format"
             raise VideoError(f"cannot create video ({e}); name it .mp4, .mkv or .mov",
                              file=self.path) from None
-        self._s = self._c.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
-        self._s.width, self._s.height = size
-        self._s.pix_fmt = "yuv420p"
-        if codec in ("libx264", "libx265"):
-            self._s.options = {"crf": str(crf), "preset": preset}
 
-    def write(self, bgr: np.ndarray):
-        fr = av.VideoFrame.from_ndarray(np.ascontiguousarray(bgr), format="bgr24")
-        for p in self._s.encode(fr):
+    def _encode(self, frame):
+        for p in self._s.encode(frame):
             self._c.mux(p)
 
     def close(self):
-        for p in self._s.encode():
-            self._c.mux(p)
+        self._encode(None)   # flush the encoder
         self._c.close()
 
     def __enter__(self):
@@ -249,3 +242,19 @@ class VideoWriter:
 
     def __exit__(self, *a):
         self.close()
+
+
+class VideoWriter(EncodedVideo):
+    """Write BGR uint8 frames to H.264 (libx264, yuv420p) or another PyAV codec."""
+
+    def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: str = "libx264",
+                 crf: int = 18, preset: str = "veryfast"):
+        self._open(path)
+        self._s = self._c.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
+        self._s.width, self._s.height = size
+        self._s.pix_fmt = "yuv420p"
+        if codec in ("libx264", "libx265"):
+            self._s.options = {"crf": str(crf), "preset": preset}
+
+    def write(self, bgr: np.ndarray):
+        self._encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(bgr), format="bgr24"))

@@ -20,7 +20,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from ..core.errors import InputError, VideoError
+from ..core.errors import InputError
+from ..io.video import EncodedVideo
 from .trajectory import SmoothNoise
 
 EXPOSURE_MODES = ("fixed", "auto-outdoor", "auto-indoor")
@@ -127,7 +128,7 @@ def luma_codes(grey: np.ndarray, bit_depth: int, full_range: bool) -> np.ndarray
     return np.rint(y).astype(np.uint8 if bit_depth == 8 else np.uint16)
 
 
-class GreyVideoWriter:
+class GreyVideoWriter(EncodedVideo):
     """Writes grey frames (H, W) with the coding of a :class:`CodecConfig` (PyAV).
 
     The luma plane is written directly (chroma neutral) and the stream's colour-range flag
@@ -137,15 +138,11 @@ class GreyVideoWriter:
     """
 
     def __init__(self, path: str | Path, fps: float, size: tuple[int, int], codec: CodecConfig):
-        self.path, self.cfg = Path(path), codec
+        self.cfg = codec
         self.width, self.height = (int(v) for v in size)
         if self.width % 2 or self.height % 2:
             raise InputError(f"4:2:0 video needs an even size, got {self.width}x{self.height}")
-        try:
-            self._c = av.open(str(self.path), "w")
-        except (ValueError, av.error.FFmpegError) as e:
-            raise VideoError(f"cannot create video ({e}); name it .mp4, .mkv or .mov",
-                             file=self.path) from None
+        self._open(path)
         s = self._c.add_stream(CODECS[codec.codec], rate=Fraction(fps).limit_denominator(1001))
         s.width, s.height = self.width, self.height
         s.pix_fmt = "yuv420p10le" if codec.bit_depth == 10 else "yuv420p"
@@ -183,19 +180,7 @@ class GreyVideoWriter:
             for plane, data in zip(fr.planes, (y, self._chroma, self._chroma)):
                 _fill_plane(plane, data)
             fr.color_range = 2 if cfg.full_range else 1
-        for p in self._s.encode(fr):
-            self._c.mux(p)
-
-    def close(self):
-        for p in self._s.encode():
-            self._c.mux(p)
-        self._c.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        self.close()
+        self._encode(fr)
 
 
 def _fill_plane(plane, data: np.ndarray) -> None:
