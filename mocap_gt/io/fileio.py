@@ -34,6 +34,16 @@ YAML_MAX_BYTES = 256 << 10       # configuration YAML (camchain, rig, target, ro
 YAML_MAX_ALIAS_NODES = 100_000  # nodes that expanding the aliases of a document adds
 
 
+def save_figure(fig, path: str | Path, close) -> None:
+    """Write a matplotlib figure as PNG atomically, then ``close(fig)`` (``plt.close``) also on
+    an error."""
+    try:
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png")
+    finally:
+        close(fig)
+
+
 def brief(value, n: int = 60) -> str:
     """repr of a value for an error message, at most ``n`` characters (large nested values are
     never expanded in full)."""

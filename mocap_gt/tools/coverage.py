@@ -18,7 +18,7 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..io import bop
-from ..io.fileio import atomic_write
+from ..io.fileio import save_figure
 
 N_AZ, N_Z = 12, 6
 
@@ -136,8 +136,4 @@ def plot(cov: Coverage, path: Path, title: str = ""):
     ax4.set_ylabel("frames")
     fig.suptitle(title or f"{len(cov.distances)} labelled of {cov.n_frames} frames")
     fig.tight_layout()
-    try:
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path, plt.close)

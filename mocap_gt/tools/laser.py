@@ -23,7 +23,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..core.errors import InputError
-from ..io.fileio import atomic_write, check_csv_header, open_text_input
+from ..io.fileio import save_figure, check_csv_header, open_text_input
 from ..core.geometry import transform_points
 from ..io import bop
 
@@ -248,8 +248,4 @@ def plot(report: dict, path: Path):
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    try:
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, format="png")
-    finally:
-        plt.close(fig)
+    save_figure(fig, path, plt.close)
