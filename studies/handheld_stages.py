@@ -115,7 +115,9 @@ def run_chains(rec: Path, chains: list[str], frames: int) -> dict:
                 run["ests"].append(run["tracker"].update(fr.index, fr.time_s, dets))
             print(f"frame {fr.index}", flush=True)
     for run in runs.values():
-        run["fracs"] = list(getattr(run["det"], "_fracs", []))   # fitted exposure / frame interval
+        run["fracs"] = list(getattr(run["det"], "_fracs", []))   # per-tag fitted exposure / frame interval
+        fit = getattr(run["det"], "fitted_exposure_frac", None)
+        run["frac_fit"] = fit() if fit else None                 # pooled over the tags
     return {c: {k: v for k, v in run.items() if k not in ("det", "tracker")} for c, run in runs.items()}
 
 
@@ -169,8 +171,14 @@ def main(argv=None) -> int:
     gt = read_gt(a.rec)
     f_px = float(camera.fu_fv_pu_pv[0])
     truth = true_corners(gt, rig)
-    bl = json.loads((a.rec / "strong_baseline.json").read_text())["poses"]
-    baseline = {int(k): np.asarray(v, float).reshape(4, 4) for k, v in bl.items()}
+    poses = {c: stage_poses(runs[c], rig) for c in chains}
+    if (a.rec / "strong_baseline.json").exists():
+        bl = json.loads((a.rec / "strong_baseline.json").read_text())["poses"]
+        baseline = {int(k): np.asarray(v, float).reshape(4, 4) for k, v in bl.items()}
+    elif "und" in poses:   # the baseline is the und chain's raw joint PnP (same corners, same solver)
+        baseline = poses["und"]["raw"]
+    else:
+        raise SystemExit(f"no {a.rec / 'strong_baseline.json'}: add the und chain")
     n = len(runs[chains[0]]["ests"])
     print(f"{a.rec}: {n} frames; detector CPU ms/frame: "
           + ", ".join(f"{c} {1000 * runs[c]['cpu_s'] / n:.0f}" for c in chains))
@@ -196,7 +204,6 @@ def main(argv=None) -> int:
             line.append(f"{c} {np.median(e):.3f}/{np.mean(o):+.3f} ({len(o)})" if o else f"{c} -")
         print(f"  {lo}-{hi:g} px: " + " | ".join(line))
 
-    poses = {c: stage_poses(runs[c], rig) for c in chains}
     sets = [set(baseline)] + [set(p) for c in chains for p in poses[c].values()]
     common = sorted(set.intersection(*sets))
     print(f"\nposes on the {len(common)} frames where every chain, stage and the baseline have one: "
@@ -223,8 +230,8 @@ def main(argv=None) -> int:
             print(f"    {c}: " + " | ".join(f"{s} {v[0]:.2f} / {v[1]:.3f} ({v[2]:+.3f})" for s, v in row.items()))
     for c in chains:
         if runs[c].get("fracs"):
-            print(f"  {c}: exposure fraction fitted {np.median(runs[c]['fracs']):.3f} "
-                  f"(median of {len(runs[c]['fracs'])} tag fits)")
+            print(f"  {c}: exposure fraction fitted {runs[c].get('frac_fit') or float('nan'):.3f} "
+                  f"(pooled over {len(runs[c]['fracs'])} tag fits; their median {np.median(runs[c]['fracs']):.3f})")
     print("\nper-chain labelled frames and stage medians on each chain's own frames (all bands)")
     for c in chains:
         print(f"  {c}: " + " | ".join(f"{s} {len(P)} fr" for s, P in poses[c].items()))

@@ -62,7 +62,7 @@ def test_unknown_ids_and_hamming_are_rejected():
 
 
 def test_roi_tracking_and_fallback_to_full_frame():
-    det = TagDetector(CAM, _rig(), decimate_px=30.0, upsample_below_px=60.0)
+    det = TagDetector(CAM, _rig(), decimate_px=30.0, max_decimate=4.0, upsample_below_px=60.0)
     a = render((960, 540), [(0, square(300, 250, 46)), (5, square(420, 250, 46))])
     first = det.detect(a)
     assert det.stats.mode == "full" and {d.tag_id for d in first} == {0, 5}

@@ -89,6 +89,7 @@ class TrackerConfig:
     max_hyp_chi2: float = 100.0                     # hypotheses kept within this chi^2 of the best minimum
     max_rot_std: float | None = float(np.radians(1.0))  # largest rotation std of a labelled frame [rad] (None: no limit)
     multi_face_shortcut: bool = True                # >= 2 faces and SQPnP = predicted minimum: skip the planar flips
+    min_view_cos: float | None = 0.3                # tags seen more obliquely (cos of normal to line of sight) leave the final fit (None: keep all)
 
     def __post_init__(self):
         if self.method not in ("joint", "average"):
@@ -117,7 +118,7 @@ class PoseTracker:
         c = replace(config or TrackerConfig(), **overrides)
         self.config = c
         (method, corner_sigma_px, max_reproj_px, decisive_chi2, max_speed, max_rate, history_s,
-         reset_after, max_hyp_chi2, max_rot_std, multi_face_shortcut) = astuple(c)
+         reset_after, max_hyp_chi2, max_rot_std, multi_face_shortcut, min_view_cos) = astuple(c)
         self.camera = camera
         self.rig = rig
         if not readout_s >= 0:
@@ -140,6 +141,7 @@ class PoseTracker:
         self.max_hyp_chi2 = max_hyp_chi2
         self.max_rot_std = max_rot_std
         self.multi_face_shortcut = bool(multi_face_shortcut)
+        self.min_view_cos = None if min_view_cos is None else float(min_view_cos)
         self.T_object_cube = np.asarray(rig.T_object_cube, float)
         self.T_cube_object = geo.invert(self.T_object_cube)
         self._tags = {t.id: t for t in rig.tags}
@@ -316,6 +318,33 @@ class PoseTracker:
         return _Obs(tuple(p[0] for p in pt), np.vstack([p[1] for p in pt]),
                     np.vstack([p[2] for p in pt]), pt)
 
+    def _frontal_refit(self, T: np.ndarray, obs: _Obs) -> tuple[np.ndarray, _Obs]:
+        """(T_cam_cube, corners) refitted (LM from T) without the tags seen at a grazing angle
+        (cos of the angle between the tag's normal and the line of sight below
+        ``min_view_cos`` at T) when a better-seen tag remains and fixes the rotation within
+        ``max_rot_std`` on its own; else (T, obs) unchanged. The
+        minimum was chosen with every tag (ambiguity, gates); the corners of grazing tags are
+        biased (measured, docs/decisions/accuracy-handheld.md: 0.2-0.4 px against 0.02-0.06 px
+        on the frontal tags of the same frames) and pulled 2-4 m poses by 1 mm."""
+        if self.min_view_cos is None or len(obs.per_tag) < 2:
+            return T, obs
+        keep = []
+        for i, (tid, *_rest) in enumerate(obs.per_tag):
+            T_cam_tag = T @ self._tags[tid].T_cube_tag
+            ray = T_cam_tag[:3, 3] / max(float(np.linalg.norm(T_cam_tag[:3, 3])), 1e-12)
+            if abs(float(T_cam_tag[:3, 2] @ ray)) >= self.min_view_cos:
+                keep.append(i)
+        if not keep or len(keep) == len(obs.per_tag):
+            return T, obs
+        sub = self._subset(obs, keep)
+        T_sub = pnp.refine_lm(T, sub.obj, sub.norm)
+        if self.max_rot_std is not None:
+            rss = self._rss(T_sub, sub.obj, sub.norm, sub.per_tag)
+            cov = self._cov(T_sub, sub.obj, sub.norm, sub.per_tag, self._sigma2(rss, len(sub.obj)))
+            if rot_std(cov) > self.max_rot_std:
+                return T, obs   # far away a grazing tag's corners still fix the rotation
+        return T_sub, sub
+
     def _rms_px(self, T, obs: _Obs) -> float:
         return float(np.sqrt(self._rss(T, obs.obj, obs.norm, obs.per_tag) / len(obs.obj))) * self.f_px
 
@@ -467,6 +496,8 @@ class PoseTracker:
         hyps = self._hypotheses(cands, used)
         hyps = tuple(sorted(hyps, key=lambda h: not np.allclose(h.T_cam_cube, T)))
         hyps = hyps if len(hyps) > 1 else ()
+        if self.method == "joint":
+            T, used = self._frontal_refit(T, used)
         # residuals and covariance once; the gates below only unlabel this estimate
         est = self._estimate(frame, time_s, T, used, used.ids, hypotheses=hyps)
         if self.max_rot_std is not None and rot_std(est.cov) > self.max_rot_std:

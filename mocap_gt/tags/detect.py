@@ -63,7 +63,7 @@ def _longest_edge(c: np.ndarray) -> float:
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
-def _ecc_config(rig, tag, inner_edges: bool = False):
+def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6):
     """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
     when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
     quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
@@ -73,12 +73,14 @@ def _ecc_config(rig, tag, inner_edges: bool = False):
     cube_edge = getattr(rig, "cube_edge", None)
     if cube_edge:
         quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
-    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0)
+    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0,
+                     max_px_per_bit=int(max_px_per_bit))
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
-_FRAC_FITS = 30                       # tags fitted before the ratio is fixed at their median
+_FRAC_FITS = 15                       # tags fitted before the ratio is fixed at their median
 _FRAC_MIN_PX = 8.0                    # [px/frame] slower tags do not tell the exposure
+_FRAC_USE = 3                         # fits after which their running median smears every tag's template
 
 
 @dataclass(frozen=True)
@@ -174,7 +176,7 @@ class DetectorConfig:
     full_decimate: float = 2.0           # pupil quad_decimate of full-frame searches
     upsample_below_px: float = 60.0      # largest tag of the last frame below this [px]: region upsampled 2x
     decimate_px: float = 80.0            # else the region is decimated by floor(largest tag edge / this) [px]
-    max_decimate: float = 4.0            # cap of the region decimation
+    max_decimate: float = 1.0            # cap of the region decimation (1: none; accuracy-handheld.md)
     roi_margin: float = 0.2              # region margin as a fraction of the predicted cube extent [px/px]
     roi_min_margin_px: int = 32          # minimum region margin [px]
     keep_lost: int = 10                  # frames the last region is still searched (growing) after a miss
@@ -184,8 +186,8 @@ class DetectorConfig:
     decode_sharpening: float = 0.25      # pupil's decode sharpening (written to the C struct: its int() cast)
     nthreads: int = 1                    # pupil's worker threads
     refine: str = "ecc"                  # "ecc": align the tag bitmap (refine.refine_tag_ecc) | "none"
-    refine_below_px: float = 110.0       # tags shorter than this [px] are ECC-aligned
-    refine_raw_below_px: float = 110.0   # ECC on the raw image below this [px], in a local undistorted view above
+    refine_below_px: float = 1e4         # tags shorter than this [px] are ECC-aligned (1e4: every tag)
+    refine_raw_below_px: float = 0.0     # ECC on the raw image below this [px], in a local undistorted view above
     curvature: bool = True               # correct non-ECC corners for the lens's edge curvature (curvature.py)
     full_every: int = 3                  # while a lost region is kept: full-frame search every n-th missed frame
     roi_contrast_frac: float = 0.3       # region tiles below this x the dimmest tag's contrast are skipped (0 = off)
@@ -197,9 +199,11 @@ class DetectorConfig:
     discover_every: int = 30             # frames between discovery searches of the whole frame (0 = never)
     discover_decimate: float = 4.0       # quad decimation of a discovery search
     discover_max_region: float = 0.5     # no discovery when the region covers this share of the frame
-    motion_blur: bool = False            # ECC template smeared by the tag's image motion during the exposure (accuracy-blur.md)
+    motion_blur: bool = True             # ECC template smeared by the tag's image motion during the exposure (accuracy-handheld.md)
     exposure_frac: float | None = None   # exposure time x frame rate when known (metadata); None = fitted to the blur of tracked tags
     inner_edges: bool = False            # ECC of tags with a quiet zone < 1 bit on their inner edges only (accuracy-blur.md)
+    motion_accel: bool = True            # tag motion extrapolated to the frame (backward difference + half its change)
+    ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -224,7 +228,7 @@ class TagDetector:
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
-         inner_edges) = astuple(c)
+         inner_edges, motion_accel, ecc_max_px_per_bit) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -242,10 +246,13 @@ class TagDetector:
         self.full_every = max(1, int(full_every))
         # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
         self.refine = refine if family == "tag36h11" else "none"
-        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges)) for t in rig.tags}
+        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges), int(ecc_max_px_per_bit))
+                            for t in rig.tags}
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
         self.motion_blur = bool(motion_blur)
+        self.motion_accel = bool(motion_accel)
+        self._prev_v: dict[int, np.ndarray] = {}   # id -> per-frame motion of its centre before the last frame
         # exposure / frame interval: given, or the median of per-tag fits (see _tag_motion)
         self._fracs: list[float] = []
         self.exposure_frac = None if exposure_frac is None else float(np.clip(exposure_frac, 0.0, 1.0))
@@ -279,6 +286,7 @@ class TagDetector:
     def reset(self):
         """Forget the tracked region (next call searches the full frame)."""
         self._last = None
+        self._prev_v = {}
         self._velocity = np.zeros(2)
         self._missed = 0
 
@@ -511,6 +519,7 @@ class TagDetector:
         # centroid jumps, so the last velocity is kept (set to zero, the region stayed put while
         # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
         # after a face change)
+        self._prev_v = {i: (new[i].mean(0) - self._last[i].mean(0)) / (self._missed + 1) for i in common}
         self._last = new
         self._missed = 0
 
@@ -518,14 +527,33 @@ class TagDetector:
         """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
         edge: longest side of c [px]."""
         motion, fracs = self._tag_motion(tag_id, c)
-        r = refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
-                           undistort=edge >= self.refine_raw_below_px,
-                           config=self._ecc_config[tag_id], motion_px=motion, exposure_fractions=fracs)
+
+        def ecc(m, f):
+            return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
+                                  undistort=edge >= self.refine_raw_below_px,
+                                  config=self._ecc_config[tag_id], motion_px=m, exposure_fractions=f)
+
+        r = ecc(motion, fracs)
+        if fracs is not None and len(self._fracs) < _FRAC_FITS:
+            if r is not None:
+                self._fracs.append(r.exposure_frac)
+            est = self.fitted_exposure_frac()
+            if est is not None and (r is None or abs(est - r.exposure_frac) > 1e-3):
+                # one tag's fit is noisy (measured on the handheld preset: 0 to 0.5 around the
+                # true 0.25) or refused (fast tags): the corners from the fits so far
+                r = ecc(motion * est, None) or r
         if r is None:
             return c, None
-        if fracs is not None and len(self._fracs) < _FRAC_FITS:
-            self._fracs.append(r.exposure_frac)
         return r.corners_px, r.corners_norm
+
+    def fitted_exposure_frac(self) -> float | None:
+        """The exposure / frame interval fitted so far: the median of the tag fits (None: fewer
+        than _FRAC_USE). One tag's fit is noisy; their residuals pooled (summed relative to
+        each tag's minimum) came out biased low (0.15 against the true 0.25 on the handheld
+        preset, the median 0.25: tags whose motion estimate is off prefer less smear)."""
+        if len(self._fracs) < _FRAC_USE:
+            return None
+        return float(np.median(self._fracs))
 
     def _tag_motion(self, tag_id: int, c: np.ndarray):
         """(motion (2,) [px], exposure fractions or None) for refine_tag_ecc: the tag centre's
@@ -536,13 +564,18 @@ class TagDetector:
         if not self.motion_blur or not self._last or tag_id not in self._last:
             return None, None
         v = (c.mean(0) - self._last[tag_id].mean(0)) / (self._missed + 1)
+        v_prev = self._prev_v.get(tag_id) if not self._missed else None
+        if self.motion_accel and v_prev is not None:
+            v = v + 0.5 * (v - v_prev)   # the backward difference is the motion half a frame ago
         frac = self.exposure_frac
         if frac is None and len(self._fracs) >= _FRAC_FITS:
-            frac = float(np.median(self._fracs))
+            frac = self.fitted_exposure_frac()
         if frac is not None:
             return v * frac, None
         if np.hypot(*v) < _FRAC_MIN_PX:
-            return None, None   # too little motion to tell the exposure: a still template
+            # too little motion to tell the exposure: smeared by the fits so far, else still
+            est = self.fitted_exposure_frac()
+            return (None, None) if est is None else (v * est, None)
         return v, _FRACS
 
     @staticmethod

@@ -253,12 +253,14 @@ def _fit_appearance(warped: np.ndarray, cands):
     residual sum of squares of the best candidate)."""
     T, M, AtA = cands
     y = warped.ravel().astype(np.float64)
-    Aty = np.stack([np.full(len(T), y.sum()), T @ y, M @ y], 1)        # (K, 3)
+    # element-wise products, not BLAS gemv: OpenBLAS's threads on these small products spin
+    # against the decoder's (measured: 18 ms per call under load, 1.5 ms in one thread)
+    Aty = np.stack([np.full(len(T), y.sum()), (T * y).sum(1), (M * y).sum(1)], 1)   # (K, 3)
     try:
         coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
     except np.linalg.LinAlgError:
         return float(_SIGMAS_TPL[0]), 1.0, float("inf")
-    res = float(y @ y) - np.sum(coef * Aty, 1)
+    res = float((y * y).sum()) - np.sum(coef * Aty, 1)
     k = int(np.argmin(res))
     sigma = float(_SIGMAS_TPL[k])
     if 0 < k < len(_SIGMAS_TPL) - 1:
