@@ -325,3 +325,34 @@ def test_first_frame_probe_threshold_falls_back_to_the_default():
     det._contrast = None
     assert [d.tag_id for d in det.detect(img.astype(np.uint8))] == [2]
     assert calls == [(det.first_min_diff, 1)]
+
+
+def test_tag_motion_extrapolated_and_exposure_from_the_tag_fits():
+    """The template's motion: the tag centre's displacement since the last frame plus half its
+    change (the backward difference is the motion half a frame earlier) times the exposure
+    share -- given, or the median of the tags' fits once there are enough (fewer: tags fast
+    enough to tell it are fitted, slower ones get a still template)."""
+    c0 = square(300, 250, 60)
+    det = TagDetector(CAM, _rig(), exposure_frac=0.5)
+    det._last, det._prev_v = {0: c0}, {0: np.array([10.0, 0.0])}
+    m, fr = det._tag_motion(0, c0 + [20.0, 0.0])
+    np.testing.assert_allclose(m, [12.5, 0.0])          # (20 + (20 - 10) / 2) x 0.5
+    assert fr is None
+    det = TagDetector(CAM, _rig(), exposure_frac=0.5, motion_accel=False)
+    det._last, det._prev_v = {0: c0}, {0: np.array([10.0, 0.0])}
+    np.testing.assert_allclose(det._tag_motion(0, c0 + [20.0, 0.0])[0], [10.0, 0.0])
+    det = TagDetector(CAM, _rig())                       # exposure unknown: fitted
+    det._last = {0: c0}
+    m, fr = det._tag_motion(0, c0 + [20.0, 0.0])
+    assert fr is not None and np.allclose(m, [20.0, 0.0])   # fast: fitted over the candidates
+    assert det._tag_motion(0, c0 + [3.0, 0.0]) == (None, None)   # slow, nothing fitted yet
+    det._fracs = [0.0, 0.25, 0.5, 0.25]
+    assert det.fitted_exposure_frac() == 0.25
+    m, fr = det._tag_motion(0, c0 + [4.0, 0.0])
+    assert fr is None and np.allclose(m, [1.0, 0.0])       # slow: the fits' median
+    assert TagDetector(CAM, _rig(), motion_blur=False)._tag_motion(0, c0) == (None, None)
+
+
+def test_ecc_template_resolution_reaches_the_refinement():
+    det = TagDetector(CAM, _rig(), ecc_max_px_per_bit=12)
+    assert {c.max_px_per_bit for c in det._ecc_config.values()} == {12}

@@ -270,3 +270,50 @@ def test_multi_face_shortcut_gives_the_full_search_poses():
                 dt, dr = geo.pose_error(a.T_cam_cube, b.T_cam_cube)
                 assert dt < 1e-4 and np.degrees(dr) < 1e-3, (dist, k, dt, np.degrees(dr))
         assert shortcuts > 20, dist
+
+
+def _view_cos(T_cam_cube, tag):
+    T = T_cam_cube @ tag.T_cube_tag
+    return abs(float(T[:3, 2] @ T[:3, 3] / np.linalg.norm(T[:3, 3])))
+
+
+def _biased(dets, rig, T_cam_cube, ids, shift_px):
+    """dets with the corners of tags ``ids`` moved outward from their centre by shift_px (the
+    size bias of a grazing tag's corners), renormalised."""
+    out = []
+    for d in dets:
+        if d.tag_id in ids:
+            uv, _ = CAM.project(geo.transform_points(T_cam_cube, rig.tag(d.tag_id).corners_cube()))
+            out_dir = (uv - uv.mean(0)) / np.linalg.norm(uv - uv.mean(0), axis=1, keepdims=True)
+            xy, _ = CAM.normalize(uv + shift_px * out_dir)
+            d = TagDetection(d.tag_id, uv + shift_px * out_dir, xy, 0, 50.0)
+        out.append(d)
+    return out
+
+
+def test_grazing_tags_leave_the_final_fit():
+    """A frontal face and one seen at ~80 deg whose corners are biased (as measured on blurred
+    renders): the pose from the frontal tag alone is closer; the grazing tag still took part in
+    choosing the minimum, and is left in when the frontal tag alone cannot fix the rotation."""
+    rig = make_rig()
+    T = geo.make_T(Rotation.from_euler("x", 180 + 10, degrees=True).as_matrix(), [0.05, 0.02, 2.5])
+    rng = np.random.default_rng(3)
+    dets = detections(rig, T, 0.05, rng, min_cos=0.05)
+    cos = {d.tag_id: _view_cos(T, rig.tag(d.tag_id)) for d in dets}
+    grazing = [i for i, c in cos.items() if c < 0.3]
+    frontal = [i for i, c in cos.items() if c >= 0.3]
+    assert grazing and frontal, cos
+    dets = _biased(dets, rig, T, grazing, 0.5)
+    err = {}
+    for name, cfg in (("all", None), ("frontal", 0.3)):
+        est = PoseTracker(CAM, rig, min_view_cos=cfg).update(0, 0.0, dets)
+        assert est.gate == "ok"
+        err[name] = geo.pose_error(est.T_cam_cube, T)[0]
+        if cfg:
+            assert sorted(est.tags_used) == sorted(frontal)
+    assert err["frontal"] < 0.5 * err["all"], err
+    # far away one frontal tag alone leaves the rotation uncertain: every tag is kept
+    T_far = geo.make_T(T[:3, :3], [0.05, 0.02, 9.0])
+    dets = detections(rig, T_far, 0.3, rng, min_cos=0.05)
+    est = PoseTracker(CAM, rig, max_rot_std=np.radians(0.05)).update(0, 0.0, dets)
+    assert sorted(est.tags_used) == sorted(d.tag_id for d in dets)

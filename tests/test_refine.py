@@ -336,3 +336,30 @@ def test_inner_template_removes_the_size_bias_of_the_surround(surround, blur):
         inner.append(_outward(r1.corners_px, quad))
     assert abs(np.mean(plain)) > 0.03, plain
     assert abs(np.mean(inner)) < 0.3 * abs(np.mean(plain)), (inner, plain)
+
+
+def test_detector_fits_the_exposure_and_aligns_moving_tags():
+    """A tag moving 16 px per frame, exposed for half the frame interval (8 px of smear): the
+    default detector fits the exposure share from the tracked tag and aligns a template smeared
+    by the motion; its corners are markedly closer than with a still template (which ECC
+    refuses on such blur: pupil's corners)."""
+    w, h, v = 280, 200, np.array([16.0, 3.0])
+    cam = pinhole_camera(300.0, 300.0, (w - 1) / 2, (h - 1) / 2, (w, h))
+    rig = _rig()
+    frames = []
+    for k in range(7):
+        quad = _quad(np.array([70.0, 80.0]) + k * v, 42.0, 0.3, squash=0.9)
+        frames.append((quad, _moving_tag(3, quad, 0.5 * v, size=(w, h), seed=k)))
+    errs = {}
+    for name, kw in (("motion", {}), ("still", {"motion_blur": False})):
+        det = TagDetector(cam, rig, **kw)
+        e = []
+        for k, (quad, img) in enumerate(frames):
+            d = det.detect(img)
+            assert [x.tag_id for x in d] == [3], (name, k)
+            if k >= 4:
+                e.append(_err(d[0].corners_px, quad))
+        errs[name] = float(np.mean(e))
+        if name == "motion":
+            assert abs(det.fitted_exposure_frac() - 0.5) <= 0.125, det._fracs
+    assert errs["motion"] < 0.6 * errs["still"], errs

@@ -233,11 +233,14 @@ def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int, motion_key=No
     AtA (K, 3, 3)) for the model y ~ a + b T_k + c M_k."""
     tag, margin = _template_parts(bits_key, n, ppb, margin_px)
     tag, margin = _smear(tag, motion_key), _smear(margin, motion_key)
-    T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
-    M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
+    # float32 images, float64 sums (half the memory traffic of float64 stacks; measured 7.8 ->
+    # ms per call at 16 px/bit, a cache miss of every frame's motion)
+    T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL])
+    M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL])
     N = float(T.shape[1])
-    st, sm = T.sum(1), M.sum(1)
-    tt, tm, mm = (T * T).sum(1), (T * M).sum(1), (M * M).sum(1)
+    f8 = np.float64
+    st, sm = T.sum(1, dtype=f8), M.sum(1, dtype=f8)
+    tt, tm, mm = (T * T).sum(1, dtype=f8), (T * M).sum(1, dtype=f8), (M * M).sum(1, dtype=f8)
     AtA = np.stack([np.stack([np.full_like(st, N), st, sm], 1), np.stack([st, tt, tm], 1),
                     np.stack([sm, tm, mm], 1)], 1)
     for a in (T, M, AtA):
@@ -252,15 +255,16 @@ def _fit_appearance(warped: np.ndarray, cands):
     refined by a parabola (uniform spacing). cands: _candidates(...). Returns (sigma, level,
     residual sum of squares of the best candidate)."""
     T, M, AtA = cands
-    y = warped.ravel().astype(np.float64)
-    # element-wise products, not BLAS gemv: OpenBLAS's threads on these small products spin
-    # against the decoder's (measured: 18 ms per call under load, 1.5 ms in one thread)
-    Aty = np.stack([np.full(len(T), y.sum()), (T * y).sum(1), (M * y).sum(1)], 1)   # (K, 3)
+    y = warped.ravel().astype(np.float32)
+    f8 = np.float64
+    # element-wise products summed in float64, not BLAS gemv: OpenBLAS's threads on these small
+    # products spin against the decoder's (measured: 18 ms per call under load, 1.5 ms in one thread)
+    Aty = np.stack([np.full(len(T), y.sum(dtype=f8)), (T * y).sum(1, dtype=f8), (M * y).sum(1, dtype=f8)], 1)
     try:
         coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
     except np.linalg.LinAlgError:
         return float(_SIGMAS_TPL[0]), 1.0, float("inf")
-    res = float((y * y).sum()) - np.sum(coef * Aty, 1)
+    res = float((y * y).sum(dtype=f8)) - np.sum(coef * Aty, 1)
     k = int(np.argmin(res))
     sigma = float(_SIGMAS_TPL[k])
     if 0 < k < len(_SIGMAS_TPL) - 1:
