@@ -78,7 +78,8 @@ def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6):
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
-_FRAC_FITS = 15                       # tags fitted before the ratio is fixed at their median
+_FRAC_FITS = 10                       # tags fitted before the ratio is fixed at their median
+_FRAC_FIT_PPB = 8                     # [template px / bit] finest template of the exposure fits
 _FRAC_MIN_PX = 8.0                    # [px/frame] slower tags do not tell the exposure
 _FRAC_USE = 3                         # fits after which their running median smears every tag's template
 
@@ -204,6 +205,7 @@ class DetectorConfig:
     inner_edges: bool = False            # ECC of tags with a quiet zone < 1 bit on their inner edges only (accuracy-blur.md)
     motion_accel: bool = True            # tag motion extrapolated to the frame (backward difference + half its change)
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
+    appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -228,7 +230,7 @@ class TagDetector:
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
-         inner_edges, motion_accel, ecc_max_px_per_bit) = astuple(c)
+         inner_edges, motion_accel, ecc_max_px_per_bit, appearance_every) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -252,6 +254,8 @@ class TagDetector:
         self.refine_raw_below_px = float(refine_raw_below_px)
         self.motion_blur = bool(motion_blur)
         self.motion_accel = bool(motion_accel)
+        self.appearance_every = max(1, int(appearance_every))
+        self._appearance: dict[int, tuple[float, float, int]] = {}   # id -> (blur_px, level, frames since the fit)
         self._prev_v: dict[int, np.ndarray] = {}   # id -> per-frame motion of its centre before the last frame
         # exposure / frame interval: given, or the median of per-tag fits (see _tag_motion)
         self._fracs: list[float] = []
@@ -528,22 +532,32 @@ class TagDetector:
         edge: longest side of c [px]."""
         motion, fracs = self._tag_motion(tag_id, c)
 
+        prev = self._appearance.get(tag_id)
+        reuse = prev[:2] if prev is not None and prev[2] < self.appearance_every - 1 else None
+
         def ecc(m, f):
+            cfg = self._ecc_config[tag_id]
+            if f is not None:   # the exposure fit on a coarser template (9 candidates: 2.5x cheaper)
+                cfg = replace(cfg, max_px_per_bit=min(cfg.max_px_per_bit, _FRAC_FIT_PPB))
             return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                                   undistort=edge >= self.refine_raw_below_px,
-                                  config=self._ecc_config[tag_id], motion_px=m, exposure_fractions=f)
+                                  config=cfg, motion_px=m, exposure_fractions=f,
+                                  appearance=None if f is not None else reuse)
 
         r = ecc(motion, fracs)
         if fracs is not None and len(self._fracs) < _FRAC_FITS:
             if r is not None:
                 self._fracs.append(r.exposure_frac)
             est = self.fitted_exposure_frac()
-            if est is not None and (r is None or abs(est - r.exposure_frac) > 1e-3):
+            if est is not None:
                 # one tag's fit is noisy (measured on the handheld preset: 0 to 0.5 around the
                 # true 0.25) or refused (fast tags): the corners from the fits so far
                 r = ecc(motion * est, None) or r
         if r is None:
+            self._appearance.pop(tag_id, None)
             return c, None
+        self._appearance[tag_id] = ((r.blur_px, r.margin_level, 0) if reuse is None or fracs is not None
+                                    else (prev[0], prev[1], prev[2] + 1))
         return r.corners_px, r.corners_norm
 
     def fitted_exposure_frac(self) -> float | None:

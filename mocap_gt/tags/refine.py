@@ -277,11 +277,13 @@ def _fit_appearance(warped: np.ndarray, cands):
 
 
 def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, motion=None,
-         fractions=None):
+         fractions=None, appearance=None):
     """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
     [img px]. motion: (2,) [img px] straight image motion of the tag during the exposure
     (None: a still tag) -- or, with ``fractions`` (candidate exposure / frame interval
     ratios), its motion over one frame interval, the ratio being fitted with the blur.
+    appearance: (blur sigma [img px], margin level) of an earlier fit of this tag: used
+    instead of fitting them (not with ``fractions``).
     Returns (refined quad (4, 2), rho, blur sigma [img px], margin level, exposure fraction
     used (1.0 without fractions, 0.0 without motion)) or None."""
     edge = float(np.mean(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
@@ -338,6 +340,12 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
     steps = {"none": ("ecc",), "pre": ("fit", "ecc"), "post": ("ecc1", "fit", "ecc"),
              "twice": ("fit", "ecc1", "fit", "ecc")}[cfg.adapt]
     for step in steps:
+        if step == "fit" and appearance is not None and not fractions:
+            sigma, level = float(appearance[0]), float(appearance[1])
+            mk = _motion_key(m_tpl, 1.0)
+            frac = 1.0 if m_tpl is not None else 0.0
+            tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level, motion_px=mk)
+            continue
         if step == "fit":
             warped = cv2.warpPerspective(crop, warp, (S, S),
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
@@ -416,7 +424,7 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
                    camera=None, undistort: bool = True,
                    config: EccConfig = EccConfig(), motion_px=None,
-                   exposure_fractions=None) -> EccResult | None:
+                   exposure_fractions=None, appearance=None) -> EccResult | None:
     """Refine one tag's corners by aligning its bitmap to the image.
 
     gray: (H, W) uint8 (or float) image; corners_px: (4, 2) [px, OpenCV centres, pupil order]
@@ -431,8 +439,10 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     straight image motion during the exposure (the template is smeared by it: a tag moving
     during the exposure); with ``exposure_fractions`` (candidate ratios exposure / frame
     interval, e.g. (0, 0.125, ..., 1)) motion_px is its motion over one frame interval and the
-    ratio is fitted with the blur (least residual). Returns None for the refusals listed in the
-    module docstring; the caller then keeps the detected corners.
+    ratio is fitted with the blur (least residual). appearance: (blur_px, margin_level) of an
+    earlier result for this tag, reused instead of the appearance fit (a tracked tag's lens
+    blur and quiet-zone brightness change slowly; the fit is half of ECC's cost). Returns None
+    for the refusals listed in the module docstring; the caller then keeps the detected corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
     xy = J = None
@@ -441,7 +451,7 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         if J is None:
             return None
     if camera is None or not undistort:
-        r = _ecc(gray, c, bits, config, motion_px, exposure_fractions)
+        r = _ecc(gray, c, bits, config, motion_px, exposure_fractions, appearance)
         if r is None:
             return None
         out, rho, sigma, level, frac = r
@@ -486,7 +496,7 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
         # the view has the raw image's local pixel density and orientation (J): the motion
         # in view px is the raw one to first order
-        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions)
+        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions, appearance)
         if r is None:
             return None
         q, rho, sigma, level, frac = r
