@@ -230,8 +230,9 @@ def main(argv=None) -> int:
             print(f"    {c}: " + " | ".join(f"{s} {v[0]:.2f} / {v[1]:.3f} ({v[2]:+.3f})" for s, v in row.items()))
     for c in chains:
         if runs[c].get("fracs"):
-            print(f"  {c}: exposure fraction fitted {runs[c].get('frac_fit') or float('nan'):.3f} "
-                  f"(pooled over {len(runs[c]['fracs'])} tag fits; their median {np.median(runs[c]['fracs']):.3f})")
+            fit = runs[c].get("frac_fit")
+            print(f"  {c}: exposure fraction fitted {float('nan') if fit is None else fit:.3f} "
+                  f"(the median of {len(runs[c]['fracs'])} tag fits)")
     print("\nper-chain labelled frames and stage medians on each chain's own frames (all bands)")
     for c in chains:
         print(f"  {c}: " + " | ".join(f"{s} {len(P)} fr" for s, P in poses[c].items()))

@@ -296,7 +296,7 @@ def test_grazing_tags_leave_the_final_fit():
     renders): the pose from the frontal tag alone is closer; the grazing tag still took part in
     choosing the minimum, and is left in when the frontal tag alone cannot fix the rotation."""
     rig = make_rig()
-    T = geo.make_T(Rotation.from_euler("x", 180 + 10, degrees=True).as_matrix(), [0.05, 0.02, 2.5])
+    T = geo.make_T(Rotation.from_euler("x", 180 + 10, degrees=True).as_matrix(), [0.05, 0.02, 1.5])
     rng = np.random.default_rng(3)
     dets = detections(rig, T, 0.05, rng, min_cos=0.05)
     cos = {d.tag_id: _view_cos(T, rig.tag(d.tag_id)) for d in dets}
