@@ -1,25 +1,34 @@
 #!/usr/bin/env python
 """Flat-board rig calibration: planar gauge, print scale, labels (issue 16).
 
-Renders (once, into --cache) two hand-held 640x480 recordings of a 4x3 board of 0.0955 m tags
-along the same camera path (``benchmarks/board_search.py``'s, with its hand jerks): one printed
-exactly (0.12 m pitch), one with a printer's per-axis scale error (--scale, default +1.3 % along
-the rows, -0.7 % between them; the tags themselves at their size). Then, side by side:
+Renders (once per seed, into --cache) two hand-held 640x480 recordings of a 4x3 board of
+0.0955 m tags along the same camera path (``benchmarks/board_search.py``'s, with its hand
+jerks): one printed exactly (0.12 m pitch), one with a printer's per-axis scale error (--scale,
+default +1.3 % along the rows, -0.7 % between them; the tags themselves at their size). Then,
+per seed, side by side:
 
-- ``rig calibrate``'s calibration (``rigcal.calibrate_rig`` on ``detect_in_videos``) of the
-  nominal rig from the mis-printed recording, default (planar gauge) and ``--tag-motion free``
-  (the old fallback): convergence, evaluations, largest distance of a tag from the best-fit
-  plane of all tag corners [mm], largest tilt against its normal [deg], the board scale found;
-- labels (detect -> track, as ``process``) of the mis-printed board with the nominal and with
-  the calibrated rigs, and of the exact board with the nominal rig: median / 95 % translation
-  [mm] and rotation [deg] errors against gt.json.
+- calibrations of the nominal rig from the mis-printed recording (``rigcal.detect_in_videos``
+  + ``rigcal.calibrate_rig``, as ``rig calibrate``): the default (motion-smeared ECC template,
+  Huber scale from the residuals), the previous default (still template, Huber 1 px), each of
+  the two changes alone, and ``--tag-motion free``: convergence, evaluations, largest distance
+  of a tag from the best-fit plane of all tag corners [mm], largest tilt against its normal
+  [deg], the board scale found and its error, the calibrated layout against the true one (tag
+  centres [mm], turns [deg]) and the gauge offset (the rigid motion that best aligns the
+  calibrated tag corners with the true ones: what a frame mismatch would add to every label);
+- labels (detect -> track, as ``process``, default detector) against gt.json, median / 95 %
+  translation [mm] and rotation [deg]: the exact board with the nominal rig (the acceptance's
+  reference), the mis-printed board with its true layout (the same images: the best any
+  calibration can do), with the nominal rig and with each calibration; and held out: the
+  mis-printed recording of every other seed labelled with this seed's calibrations (calibrate
+  once, use on new footage, as a user would).
 
-  python benchmarks/board_calibration.py --cache ../bench_cache/board
+  python benchmarks/board_calibration.py --cache ../bench_cache/board --seeds 2,3
 """
 from __future__ import annotations
 
 import argparse
 import json
+import time
 import warnings
 from pathlib import Path
 
@@ -36,6 +45,13 @@ from mocap_gt.marker.rigcal import calibrate_rig, detect_in_videos
 from mocap_gt.tags.detect import TagDetector
 
 from board_search import JERKS
+
+# name: (motion-smeared template, Huber scale [px] or None = from the residuals, tag motion)
+CALIBRATIONS = {"default": (True, None, "in-plane"),
+                "before (still template, Huber 1 px)": (False, 1.0, "in-plane"),
+                "still template, Huber from residuals": (False, None, "in-plane"),
+                "motion template, Huber 1 px": (True, 1.0, "in-plane"),
+                "--tag-motion free": (True, None, "free")}
 
 
 def render(cache: Path, name: str, rig: Rig, seed: int, frames: int) -> Path:
@@ -62,6 +78,23 @@ def flatness(rig: Rig) -> tuple[float, float]:
     return float(d * 1e3), float(ang)
 
 
+def against_truth(rig: Rig, true: Rig) -> dict:
+    """The calibrated layout against the true one: tag centre distances [mm] and turns [deg]
+    (median, largest), and the gauge offset: translation [mm] / rotation [deg] of the rigid
+    motion that best aligns the calibrated tag corners with the true ones."""
+    d = [geo.pose_error(t.T_cube_tag, true.tag(t.id).T_cube_tag) for t in rig.tags]
+    dt, dr = np.array(d).T
+    src = np.vstack([t.corners_cube() for t in rig.tags])
+    dst = np.vstack([true.tag(t.id).corners_cube() for t in rig.tags])
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    R = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
+    return {"centre_mm": [float(np.median(dt) * 1e3), float(dt.max() * 1e3)],
+            "turn_deg": [float(np.degrees(np.median(dr))), float(np.degrees(dr.max()))],
+            "gauge_mm": float(np.linalg.norm(cd - R @ cs) * 1e3),
+            "gauge_deg": float(np.degrees(geo.rotation_angle(R)))}
+
+
 def labels(rec: Path, rig: Rig) -> dict:
     cam = read_camchain(rec / "camchain.yaml")
     gt = json.loads((rec / "gt.json").read_text())
@@ -80,47 +113,87 @@ def labels(rec: Path, rig: Rig) -> dict:
             "r_p95_deg": float(np.degrees(np.percentile(e[:, 1], 95)))}
 
 
+def calibrate(cam, nominal: Rig, true: Rig, dets: dict, name: str, true_scale) -> tuple[dict, Rig]:
+    motion_tpl, huber, tag_motion = CALIBRATIONS[name]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        res = calibrate_rig(cam, nominal, dets[motion_tpl], huber_px=huber, tag_motion=tag_motion)
+    d_mm, ang = flatness(res.rig)
+    sc = res.board_scale
+    row = {"gauge": res.gauge, "tag_motion": res.tag_motion, "converged": res.converged,
+           "nfev": res.nfev, "huber_px": res.huber_px, "plane_mm": d_mm, "tilt_deg": ang,
+           "board_scale": sc, "rms_px": [res.rms_before_px, res.rms_after_px],
+           "layout": against_truth(res.rig, true), "warnings": [str(x.message) for x in w]}
+    lay = row["layout"]
+    scale = (f"scale x {100 * (sc[0] - 1):+.3f} % (error {100 * (sc[0] - true_scale[0]):+.4f} %), "
+             f"y {100 * (sc[1] - 1):+.3f} % (error {100 * (sc[1] - true_scale[1]):+.4f} %)"
+             if sc else "no scale")
+    print(f"  calibrate [{name}]: gauge {res.gauge}, converged {res.converged} ({res.nfev} "
+          f"evaluations), Huber {res.huber_px:.3f} px, RMS {res.rms_before_px:.3f} -> "
+          f"{res.rms_after_px:.3f} px, plane {d_mm:.3f} mm, tilt {ang:.3f} deg, {scale}; layout "
+          f"vs truth: centres {lay['centre_mm'][0]:.3f} / {lay['centre_mm'][1]:.3f} mm, turns "
+          f"{lay['turn_deg'][0]:.4f} / {lay['turn_deg'][1]:.4f} deg (median / largest), gauge "
+          f"offset {lay['gauge_mm']:.4f} mm / {lay['gauge_deg']:.5f} deg; warnings: {row['warnings']}")
+    return row, res.rig
+
+
+def print_labels(name: str, r: dict, ref: dict | None) -> None:
+    ratio = (f"  ({r['t_med_mm'] / ref['t_med_mm']:.2f} x / {r['r_med_deg'] / ref['r_med_deg']:.2f} x "
+             "the exact board)" if ref else "")
+    print(f"  {name:>58}: labelled {r['labelled']}, t {r['t_med_mm']:.3f} / {r['t_p95_mm']:.3f} mm, "
+          f"r {r['r_med_deg']:.4f} / {r['r_p95_deg']:.3f} deg (median / 95 %){ratio}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", type=Path, required=True)
-    ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--seeds", default="2", help="comma-separated render seeds (two or more: "
+                    "also held-out labels)")
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--scale", default="1.013,0.993", help="true pitch / nominal along x, y")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     sx, sy = (float(v) for v in args.scale.split(","))
+    seeds = [int(s) for s in args.seeds.split(",")]
     nominal = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
     true = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, (0.12 * sx, 0.12 * sy)), np.eye(4))
-    exact_rec = render(args.cache, f"board_exact_s{args.seed}_{args.frames}", nominal, args.seed, args.frames)
-    bad_rec = render(args.cache, f"board_scaled_s{args.seed}_{args.frames}", true, args.seed, args.frames)
-    cam = read_camchain(bad_rec / "camchain.yaml")
-    frames = detect_in_videos([bad_rec / "video.mp4"], cam, nominal)
+    recs = {s: (render(args.cache, f"board_exact_s{s}_{args.frames}", nominal, s, args.frames),
+                render(args.cache, f"board_scaled_s{s}_{args.frames}", true, s, args.frames))
+            for s in seeds}
     out = {"true_scale": [sx, sy]}
-    rigs = {}
-    for motion in ("in-plane", "free"):
-        with warnings.catch_warnings(record=True) as w:
-            warnings.simplefilter("always")
-            res = calibrate_rig(cam, nominal, frames, tag_motion=motion)
-        d_mm, ang = flatness(res.rig)
-        sc = res.board_scale
-        row = {"gauge": res.gauge, "tag_motion": res.tag_motion, "converged": res.converged,
-               "nfev": res.nfev, "plane_mm": d_mm, "tilt_deg": ang, "board_scale": sc,
-               "rms_px": [res.rms_before_px, res.rms_after_px], "warnings": [str(x.message) for x in w]}
-        out[f"calibrate/{motion}"] = row
-        rigs[motion] = res.rig
-        scale = (f"scale x {100 * (sc[0] - 1):+.3f} % (error {100 * (sc[0] - sx):+.3f} %), "
-                 f"y {100 * (sc[1] - 1):+.3f} % (error {100 * (sc[1] - sy):+.3f} %)" if sc else "no scale")
-        print(f"calibrate --tag-motion {motion}: gauge {res.gauge}, converged {res.converged} "
-              f"({res.nfev} evaluations), RMS {res.rms_before_px:.3f} -> {res.rms_after_px:.3f} px, "
-              f"plane {d_mm:.3f} mm, tilt {ang:.3f} deg, {scale}; warnings: {row['warnings']}")
-    for name, rec, rig in (("exact board, nominal rig", exact_rec, nominal),
-                           ("mis-printed, nominal rig", bad_rec, nominal),
-                           ("mis-printed, calibrated (planar)", bad_rec, rigs["in-plane"]),
-                           ("mis-printed, calibrated (free)", bad_rec, rigs["free"])):
-        r = labels(rec, rig)
-        out[f"labels/{name}"] = r
-        print(f"{name:>34}: labelled {r['labelled']}, t {r['t_med_mm']:.3f} / {r['t_p95_mm']:.3f} mm, "
-              f"r {r['r_med_deg']:.3f} / {r['r_p95_deg']:.3f} deg (median / 95 %)")
+    rigs, refs = {}, {}
+    for s in seeds:
+        exact_rec, bad_rec = recs[s]
+        print(f"seed {s}:")
+        cam = read_camchain(bad_rec / "camchain.yaml")
+        dets, secs = {}, {}
+        for motion_tpl in (False, True):
+            t0 = time.process_time()
+            dets[motion_tpl] = detect_in_videos([bad_rec / "video.mp4"], cam, nominal,
+                                                motion_blur=motion_tpl)
+            secs[motion_tpl] = time.process_time() - t0
+        out[f"s{s}/detect_cpu_ratio_motion_over_still"] = secs[True] / secs[False]
+        print(f"  detection CPU time, motion template / still template: {secs[True] / secs[False]:.2f}")
+        for name in CALIBRATIONS:
+            out[f"s{s}/calibrate/{name}"], rigs[s, name] = calibrate(cam, nominal, true, dets, name, (sx, sy))
+        refs[s] = labels(exact_rec, nominal)
+        rows = [("exact board, nominal rig (reference)", exact_rec, nominal),
+                ("mis-printed, its true layout (same images)", bad_rec, true),
+                ("mis-printed, nominal rig", bad_rec, nominal)]
+        rows += [(f"mis-printed, calibrated [{n}]", bad_rec, rigs[s, n]) for n in CALIBRATIONS]
+        for name, rec, rig in rows:
+            r = refs[s] if rig is nominal and rec == exact_rec else labels(rec, rig)
+            out[f"s{s}/labels/{name}"] = r
+            print_labels(name, r, refs[s])
+    for s in seeds:
+        for e in seeds:
+            if e == s:
+                continue
+            print(f"held out: calibrated on seed {s}, labels of seed {e}'s mis-printed recording:")
+            for name in ("default", "before (still template, Huber 1 px)"):
+                r = labels(recs[e][1], rigs[s, name])
+                out[f"heldout/s{s}->s{e}/{name}"] = r
+                print_labels(f"calibrated [{name}]", r, refs[e])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0

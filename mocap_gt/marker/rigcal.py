@@ -69,6 +69,7 @@ class RigCalibration:
     board_scale: tuple[float, float] | None = None   # planar: per-axis layout scale (x, y of the board)
     nfev: int = 0                        # residual evaluations of the adjustment
     converged: bool = True
+    huber_px: float = 1.0                # robust (Huber) loss scale used [px]
 
 
 def _frame_obs(rig, detections) -> list:
@@ -257,8 +258,21 @@ def _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight) -> _Bundle:
                    np.array([T[:3, :3] for T in poses]), np.array([T[:3, 3] for T in poses]))
 
 
-def _solve(b: _Bundle, huber_px: float, max_nfev: int):
-    """least_squares on the bundle: plain, then Huber. Returns (x, nfev of both, converged)."""
+# robust loss scale when none is given: this many robust standard deviations (1.4826 x the
+# median absolute residual) of the plain fit's residuals (docs/decisions/planar_gauge.md)
+ROBUST_K = 3.0
+_MIN_ROBUST_PX = 0.01
+
+
+def robust_scale(residuals: np.ndarray) -> float:
+    """Huber scale [px] for residuals (N,) [px]: ROBUST_K robust standard deviations
+    (1.4826 x median |r|), at least 0.01 px."""
+    return max(ROBUST_K * 1.4826 * float(np.median(np.abs(residuals))), _MIN_ROBUST_PX)
+
+
+def _solve(b: _Bundle, huber_px: float | None, max_nfev: int):
+    """least_squares on the bundle: plain, then Huber (scale ``huber_px``, None: from the plain
+    fit's residuals, :func:`robust_scale`). Returns (x, nfev of both, converged, Huber scale)."""
     # plain least squares converges in a few steps from the nominal rig; the robust (Huber)
     # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
     # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
@@ -272,8 +286,13 @@ def _solve(b: _Bundle, huber_px: float, max_nfev: int):
                 tr_options={"atol": 1e-12, "btol": 1e-12})
     sol = least_squares(b.residuals, x0, **opts)
     nfev = sol.nfev
-    sol = least_squares(b.residuals, sol.x, loss="huber", f_scale=huber_px, **opts)
-    return sol.x, nfev + sol.nfev, sol.status != 0
+    # a fixed scale does not fit every recording: with corners good to 0.03 px (a sharp
+    # render) a 1 px Huber scale treats 1-8 px outliers (blurred corners of a jerk) almost as
+    # inliers, and they bias a flat board's layout scale by 0.01-0.02 %; the scale is taken
+    # from the plain fit's residuals instead (0.1 px there, about 1 px on real footage)
+    f_scale = robust_scale(sol.fun) if huber_px is None else float(huber_px)
+    sol = least_squares(b.residuals, sol.x, loss="huber", f_scale=f_scale, **opts)
+    return sol.x, nfev + sol.nfev, sol.status != 0, f_scale
 
 
 def _apply_gauge(cal: dict, tags: dict, reference: int, gauge: str, hold_reference: bool,
@@ -319,7 +338,7 @@ def board_scale(nominal: dict, calibrated: dict) -> tuple[float, float]:
 
 
 def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
-                  min_tags: int = 2, max_frames: int = 400, huber_px: float = 1.0,
+                  min_tags: int = 2, max_frames: int = 400, huber_px: float | None = None,
                   max_reproj_px: float = 20.0, gauge: str = "planes",
                   tag_motion: str = "in-plane", view_weight: float = 2.0,
                   max_nfev: int = 500) -> RigCalibration:
@@ -329,8 +348,9 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     frames: per frame a list of ``detect.TagDetection``. reference: tag id held at its nominal
     pose (default: the tag seen together with others most often, lowest id on ties).
     min_tags: frames with fewer tags are ignored; max_frames: evenly subsampled above this.
-    huber_px: robust loss scale [px]; max_reproj_px: frames whose nominal-rig fit is worse are
-    dropped (false detections); max_nfev: evaluation budget of each least-squares pass.
+    huber_px: robust loss scale [px] (default None: three robust standard deviations of the
+    plain fit's residuals, :func:`robust_scale`); max_reproj_px: frames whose nominal-rig fit is
+    worse are dropped (false detections); max_nfev: evaluation budget of each least-squares pass.
     gauge (default "planes"): how the calibrated cube frame is tied to the nominal one.
     "planes": the calibrated layout lies on the nominal face planes (with in-plane tags on three
     non-parallel faces this holds by construction; with free tags the layout is aligned to the
@@ -372,7 +392,7 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     if not poses or not free:
         raise CalibrationError("not enough frames with several connected tags to calibrate")
     b = _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight)
-    x, nfev, converged = _solve(b, huber_px, max_nfev)
+    x, nfev, converged, f_scale = _solve(b, huber_px, max_nfev)
     if not converged:
         warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without "
                       "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
@@ -402,7 +422,8 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                           float(np.sqrt(np.mean(b.residuals(np.zeros_like(x), weighted=False) ** 2))),
                           float(np.sqrt(np.mean(b.residuals(x, weighted=False) ** 2))),
                           b.n_f, len(obs), "plane" if planar and gauge == "planes" else gauge, tag_motion,
-                          board_scale=scale, nfev=nfev, converged=converged)
+                          board_scale=scale, nfev=nfev, converged=converged,
+                          huber_px=f_scale)
 
 
 def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -430,12 +451,12 @@ def _align_planes(src: np.ndarray, dst: np.ndarray, normals: np.ndarray) -> np.n
 
 def _detect_task(item, report) -> tuple[list, str | None]:
     """Executor task: the detections of one video (``item``: path, camera, rig, stride,
-    max_hamming) per frame, and its damage (None: decoded to the end)."""
-    path, camera, rig, stride, max_hamming = item
+    max_hamming, motion_blur) per frame, and its damage (None: decoded to the end)."""
+    path, camera, rig, stride, max_hamming, motion_blur = item
     out = []
     with VideoReader(path) as vr:
         cam = camera.scaled((vr.info.width, vr.info.height))   # itself at its resolution
-        det = TagDetector(cam, rig, max_hamming=max_hamming)
+        det = TagDetector(cam, rig, max_hamming=max_hamming, motion_blur=motion_blur)
         report("start", (vr.info.n_frames // max(stride, 1)) or 0)
         for fr in vr.frames(gray=True, stride=stride):
             out.append(det.detect(fr.image))
@@ -444,12 +465,19 @@ def _detect_task(item, report) -> tuple[list, str | None]:
 
 
 def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int = 0,
-                     progress: bool = False, executor=None) -> list:
+                     motion_blur: bool = True, progress: bool = False, executor=None) -> list:
     """Tag detections of every ``stride``-th frame of each video: list (per frame, videos in
     order) of lists of ``detect.TagDetection``. The camera is scaled to each video's resolution
-    (same aspect ratio) as ``Camera.scaled`` allows. executor: a ``marker.executor.Executor``
-    running one task per video (default: one after the other in this process)."""
-    items = {k: (str(v), camera, rig, stride, max_hamming) for k, v in enumerate(videos)}
+    (same aspect ratio) as ``Camera.scaled`` allows. motion_blur: the ECC template is smeared
+    by each tag's image motion (``DetectorConfig.motion_blur``, exposure fitted to the blur).
+    executor: a ``marker.executor.Executor`` running one task per video (default: one after
+    the other in this process)."""
+    # the motion template is on by default here, unlike in `process`: a calibration takes a
+    # flat board's layout scale from the tags' own sizes, and a still template on a blurred tag
+    # stretches it along the motion (0.02 % on a hand-held board recording moving 14 px/frame,
+    # twice the layout scale error of the motion template: docs/decisions/planar_gauge.md)
+    items = {k: (str(v), camera, rig, stride, max_hamming, bool(motion_blur))
+             for k, v in enumerate(videos)}
     bar = tqdm(desc="detecting tags", unit="frame", disable=not progress, dynamic_ncols=True)
     done = {}
 

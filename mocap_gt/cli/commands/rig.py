@@ -58,8 +58,14 @@ def add_arguments(p: argparse.ArgumentParser):
                         "(default: 400)")
     c.add_argument("--max-hamming", type=int, default=0, metavar="BITS",
                    help="accept detections with up to this many corrected bits (default: 0)")
-    c.add_argument("--huber-px", type=float, default=1.0, metavar="PX",
-                   help="robust (Huber) loss scale [px] (default: 1.0)")
+    c.add_argument("--huber-px", type=float, default=None, metavar="PX",
+                   help="robust (Huber) loss scale [px] (default: three robust standard "
+                        "deviations of the residuals of a plain least-squares fit)")
+    c.add_argument("--no-motion-blur", action="store_true",
+                   help="align the tags with a still template (default: the template is smeared "
+                        "by each tag's image motion, with the exposure fitted to the blur; a "
+                        "blurred tag otherwise looks stretched along its motion, which a flat "
+                        "board's layout scale takes up)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(c)
     c.set_defaults(_run=run)
@@ -92,12 +98,15 @@ def run(args) -> int:
             raise InputError("video not found", file=v)
     if not args.view_weight >= 0:
         raise InputError(f"--view-weight must be >= 0, got {args.view_weight}")
+    if args.huber_px is not None and not args.huber_px > 0:
+        raise InputError(f"--huber-px must be > 0, got {args.huber_px}")
     if args.reference is not None and args.reference not in rig.ids:
         raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
     progress = not args.no_progress and sys.stderr.isatty()
     with make_executor(executor_config(args), inputs=(cam_path, rig_path, *videos)) as ex:
         frames = detect_in_videos(videos, camera, rig, stride=args.stride,
-                                  max_hamming=args.max_hamming, progress=progress, executor=ex)
+                                  max_hamming=args.max_hamming, motion_blur=not args.no_motion_blur,
+                                  progress=progress, executor=ex)
     # the detections carry normalised corners, so the (unscaled) camera only sets the px scale;
     # use the video's scaled focal length for it
     from ...io.video import VideoReader
@@ -114,7 +123,8 @@ def run(args) -> int:
     unseen = sorted(rig.ids - seen)
     if unseen:
         print(f"never seen together with other tags (kept nominal): {unseen}")
-    print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated")
+    print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated "
+          f"(Huber scale {res.huber_px:.3f} px)")
     if res.board_scale is not None:
         sx, sy = res.board_scale
         print(f"flat board: layout scale along the board's x {100 * (sx - 1):+.3f} %, y {100 * (sy - 1):+.3f} % "
