@@ -398,3 +398,75 @@ def test_flat_board_gets_the_planar_gauge_and_its_print_scale():
         warnings.simplefilter("ignore")
         free = calibrate_rig(BOARD_CAM, nominal, frames, tag_motion="free")
     assert free.tag_motion == "free" and free.gauge == "reference" and free.board_scale is None
+
+
+def _stretched(frames, rng, share=0.05, px=(2.0, 4.0)):
+    """Corners of a hand jerk's blurred tags: a ``share`` of the detections stretched along the
+    image's y axis (the motion) by ``px`` [px]."""
+    from mocap_gt.tags.detect import TagDetection
+
+    out = []
+    for f in frames:
+        g = []
+        for d in f:
+            if rng.uniform() < share:
+                c = d.corners_px.copy()
+                m = c[:, 1].mean()
+                c[:, 1] = m + (c[:, 1] - m) * (1 + rng.uniform(*px) / np.ptp(c[:, 1]))
+                d = TagDetection(d.tag_id, c, BOARD_CAM.normalize(c)[0], 0, 60.0)
+            g.append(d)
+        out.append(g)
+    return out
+
+
+def test_flat_board_scale_survives_blurred_outliers_with_the_huber_scale_from_the_residuals():
+    """Sharp corners (0.03 px) with 5 % of the tags stretched 2-4 px along the motion (a hand
+    jerk's blur): a fixed 1 px Huber scale takes them almost as inliers and the layout scale
+    is off by ~0.1 %; the scale from the plain fit's residuals (~0.1 px) keeps it within 0.03 %."""
+    import warnings
+
+    from mocap_gt.marker.rig import Rig, board_tags
+    from mocap_gt.marker.rigcal import robust_scale
+
+    nominal = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, 0.12), np.eye(4))
+    true = Rig(None, "tag36h11", board_tags(3, 4, 0.0955, (0.12 * 1.013, 0.12 * 0.993)), np.eye(4))
+    rng = np.random.default_rng(0)
+    frames, _ = _board_views(true, 80, rng, sigma_px=0.03)
+    frames = _stretched(frames, rng)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        auto = calibrate_rig(BOARD_CAM, nominal, frames)
+        fixed = calibrate_rig(BOARD_CAM, nominal, frames, huber_px=1.0)
+    assert fixed.huber_px == 1.0 and 0.03 < auto.huber_px < 0.3, auto.huber_px
+    err_auto = np.abs(np.array(auto.board_scale) - [1.013, 0.993]).max()
+    err_fixed = np.abs(np.array(fixed.board_scale) - [1.013, 0.993]).max()
+    assert err_auto < 0.0003 and err_fixed > 0.0005, (err_auto, err_fixed)
+    # three robust standard deviations, floored
+    r = np.random.default_rng(1).normal(0.0, 0.5, 20000)
+    assert abs(robust_scale(r) - 1.5) < 0.05 and robust_scale(np.zeros(10)) == 0.01
+
+
+@pytest.mark.e2e
+def test_rig_calibrate_detects_with_the_motion_template_unless_told(tmp_path, monkeypatch, capsys):
+    from mocap_gt.io.kalibr import write_camchain
+    import mocap_gt.marker.rigcal as rigcal
+
+    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
+    nominal = make_rig()
+    _render_video(tmp_path / "cube.mp4", nominal, cam, n=4)
+    write_camchain(tmp_path / "camchain.yaml", cam)
+    save_rig(nominal, tmp_path / "rig.yaml")
+    seen = []
+    real = rigcal.TagDetector
+
+    def spy(*a, **kw):
+        seen.append(kw.get("motion_blur"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(rigcal, "TagDetector", spy)
+    rigcal.detect_in_videos([tmp_path / "cube.mp4"], cam, nominal)
+    args = ["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
+            "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"), "--no-progress"]
+    main(args + ["--no-motion-blur"])
+    assert seen == [True, False]
+    assert main(args + ["--huber-px", "0"]) == 2 and "--huber-px" in capsys.readouterr().err

@@ -473,9 +473,10 @@ def detect_in_videos(videos, camera, rig, *, stride: int = 1, max_hamming: int =
     executor: a ``marker.executor.Executor`` running one task per video (default: one after
     the other in this process)."""
     # the motion template is on by default here, unlike in `process`: a calibration takes a
-    # flat board's layout scale from the tags' own sizes, and a still template on a blurred tag
-    # stretches it along the motion (0.02 % on a hand-held board recording moving 14 px/frame,
-    # twice the layout scale error of the motion template: docs/decisions/planar_gauge.md)
+    # flat board's layout scale from the tags' own sizes, and a still template sees a blurred
+    # tag stretched along its motion (by 0.018 % on a hand-held board recording moving
+    # 14 px/frame vertically, 0.009 % with the motion template; the calibrated layout scale
+    # error across the motion -0.027 % against -0.014 %: docs/decisions/planar_gauge.md)
     items = {k: (str(v), camera, rig, stride, max_hamming, bool(motion_blur))
              for k, v in enumerate(videos)}
     bar = tqdm(desc="detecting tags", unit="frame", disable=not progress, dynamic_ncols=True)
