@@ -2,8 +2,9 @@
 
 rig calibrate: bundle self-calibration of the tag poses on the cube. From the frames of the
 videos where two or more tags are seen together, every tag's pose on the cube is estimated by a
-bundle adjustment over the tag corners (Huber loss; residuals weighted by the cosine of the
-viewing angle squared). By default each tag may only turn about its face normal and shift
+bundle adjustment over the tag corners (Huber loss, its scale from the residuals of a plain fit;
+residuals weighted by the cosine of the viewing angle squared; tags aligned with an ECC template
+smeared by their image motion, as a blurred tag otherwise looks stretched). By default each tag may only turn about its face normal and shift
 within its face (a printed tag glued on a flat face; --tag-motion free allows any correction),
 and with tags on three non-parallel faces the nominal face planes fix the cube frame, so the
 rig's mount T_object_cube still applies (--gauge). A rig whose tags all lie on one plane (a flat
