@@ -2,8 +2,9 @@
 
 rig calibrate: bundle self-calibration of the tag poses on the cube. From the frames of the
 videos where two or more tags are seen together, every tag's pose on the cube is estimated by a
-bundle adjustment over the tag corners (Huber loss; residuals weighted by the cosine of the
-viewing angle squared). By default each tag may only turn about its face normal and shift
+bundle adjustment over the tag corners (Huber loss, its scale from the residuals of a plain fit;
+residuals weighted by the cosine of the viewing angle squared; tags aligned with an ECC template
+smeared by their image motion, as a blurred tag otherwise looks stretched). By default each tag may only turn about its face normal and shift
 within its face (a printed tag glued on a flat face; --tag-motion free allows any correction),
 and with tags on three non-parallel faces the nominal face planes fix the cube frame, so the
 rig's mount T_object_cube still applies (--gauge). A rig whose tags all lie on one plane (a flat
@@ -58,8 +59,14 @@ def add_arguments(p: argparse.ArgumentParser):
                         "(default: 400)")
     c.add_argument("--max-hamming", type=int, default=0, metavar="BITS",
                    help="accept detections with up to this many corrected bits (default: 0)")
-    c.add_argument("--huber-px", type=float, default=1.0, metavar="PX",
-                   help="robust (Huber) loss scale [px] (default: 1.0)")
+    c.add_argument("--huber-px", type=float, default=None, metavar="PX",
+                   help="robust (Huber) loss scale [px] (default: three robust standard "
+                        "deviations of the residuals of a plain least-squares fit)")
+    c.add_argument("--no-motion-blur", action="store_true",
+                   help="align the tags with a still template (default: the template is smeared "
+                        "by each tag's image motion, with the exposure fitted to the blur; a "
+                        "blurred tag otherwise looks stretched along its motion, which a flat "
+                        "board's layout scale takes up)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(c)
     c.set_defaults(_run=run)
@@ -92,12 +99,15 @@ def run(args) -> int:
             raise InputError("video not found", file=v)
     if not args.view_weight >= 0:
         raise InputError(f"--view-weight must be >= 0, got {args.view_weight}")
+    if args.huber_px is not None and not args.huber_px > 0:
+        raise InputError(f"--huber-px must be > 0, got {args.huber_px}")
     if args.reference is not None and args.reference not in rig.ids:
         raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
     progress = not args.no_progress and sys.stderr.isatty()
     with make_executor(executor_config(args), inputs=(cam_path, rig_path, *videos)) as ex:
         frames = detect_in_videos(videos, camera, rig, stride=args.stride,
-                                  max_hamming=args.max_hamming, progress=progress, executor=ex)
+                                  max_hamming=args.max_hamming, motion_blur=not args.no_motion_blur,
+                                  progress=progress, executor=ex)
     # the detections carry normalised corners, so the (unscaled) camera only sets the px scale;
     # use the video's scaled focal length for it
     from ...io.video import VideoReader
@@ -114,7 +124,8 @@ def run(args) -> int:
     unseen = sorted(rig.ids - seen)
     if unseen:
         print(f"never seen together with other tags (kept nominal): {unseen}")
-    print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated")
+    print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated "
+          f"(Huber scale {res.huber_px:.3f} px)")
     if res.board_scale is not None:
         sx, sy = res.board_scale
         print(f"flat board: layout scale along the board's x {100 * (sx - 1):+.3f} %, y {100 * (sy - 1):+.3f} % "
