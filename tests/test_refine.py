@@ -372,3 +372,18 @@ def test_detector_fits_the_exposure_and_aligns_moving_tags():
         if name == "motion":
             assert abs(det.fitted_exposure_frac() - 0.5) <= 0.125, det._fracs
     assert errs["motion"] < 0.7 * errs["still"], errs   # measured 0.083 vs 0.137 px
+
+
+def test_appearance_of_an_earlier_fit_is_reused():
+    """Given (blur, margin level) of an earlier result, the fit is skipped: the result carries
+    them and the corners are as close as with the fit."""
+    rng = np.random.default_rng(4)
+    quad = _quad([100.3, 90.6], 40.0, 0.7)
+    img = _planar_tag(11, quad, seed=1)
+    start = quad + rng.normal(0.0, 0.35, (4, 2))
+    a = refine_tag_ecc(img, start, tag36h11_bits(11))
+    b = refine_tag_ecc(img, start, tag36h11_bits(11), appearance=(1.2, 0.9))
+    assert a is not None and b is not None
+    assert (b.blur_px, b.margin_level) == (1.2, 0.9) and a.blur_px != 1.2
+    c = refine_tag_ecc(img, start, tag36h11_bits(11), appearance=(a.blur_px, a.margin_level))
+    assert _err(c.corners_px, quad) < 0.05 and abs(_err(c.corners_px, quad) - _err(a.corners_px, quad)) < 0.01
