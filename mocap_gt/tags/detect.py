@@ -16,8 +16,9 @@ round, the far side of a board entering the image -- are searched before they ar
 A budgeted discovery search (the whole frame decimated by ``discover_decimate``, every
 ``discover_every``-th frame searched only in a region, skipped when the region covers most of
 the frame) finds tags outside the prediction (docs/decisions/search_region.md). The scale follows the largest tag
-of the last frame: big tags are searched decimated (``decimate_px`` px of tag edge per
-decimation step: a neighbouring face seen at a grazing angle must still be found), small ones
+of the last frame: big tags may be searched decimated (``decimate_px`` px of tag edge per
+decimation step, capped by ``max_decimate``: 1 by default, no decimation -- decimated regions gave
+worse corners under motion blur, docs/decisions/accuracy-handheld.md), small ones
 (< ``upsample_below_px``) on a 2x upsampled crop: far away the white quiet zone of a 13 cm tag
 on a 15 cm cube is 1-2 px wide and the quad segmentation merges neighbouring tags; upsampled
 they were found (measured on 4K synth frames: 35-45 px tags next to another face missed at full
