@@ -430,7 +430,7 @@ def calibrate_recording(source, target, options: CalibrationOptions = Calibratio
                         every: int | None = None, max_frames: int | None = None,
                         workers: int = 2, progress: bool = True,
                         max_auto_frames: int = 600,
-                        time_budget_s: float | None = 40.0) -> CalibrationResult:
+                        time_budget_s: float | None = None) -> CalibrationResult:
     """Scan a recording (:func:`scan_recording`) and calibrate (:func:`calibrate_observations`).
 
     Raises CalibrationError when no frame shows the target ("0 of N frames had the target ...")

@@ -70,6 +70,23 @@ def _count_keyframes(path, n_frames: int, probe_packets: int = 600) -> int:
     return k if n < probe_packets or not n_frames else int(k * n_frames / n)
 
 
+#: Pixels the default video scan examines: 600 frames of 1920x1080 (a 4K recording gets 150
+#: frames, the floor). A number of frames fixed by the recording, not by the clock, so the same
+#: recording always gives the same calibration (docs/decisions/calib_trust.md).
+AUTO_PIXELS = 600 * 1920 * 1080
+MIN_AUTO_FRAMES = 150   # the default scan examines at least this many frames (when there are)
+
+
+def auto_frame_count(resolution, max_auto_frames: int = 600, pixels: float = AUTO_PIXELS,
+                     min_frames: int = MIN_AUTO_FRAMES) -> int:
+    """Frames the default video scan examines at ``resolution`` (w, h) [px]: ``pixels`` /
+    (w h), at least ``min_frames`` and at most ``max_auto_frames`` (detection time grows with
+    the pixel count, so a 4K recording examines a quarter of a 1080p one's frames)."""
+    w, h = resolution
+    n = int(pixels // max(int(w) * int(h), 1))
+    return max(1, min(int(max_auto_frames), max(int(min_frames), n)))
+
+
 def coarse_to_fine(n: int) -> list[int]:
     """0..n-1 in bit-reversed (van der Corput) order: every prefix is spread evenly over the
     range, so a scan stopped by its time budget still covers the whole recording."""
@@ -142,7 +159,8 @@ def _keyframes(path, kstep: int, fps: float, damage: list):
 
 
 class _Budget:
-    """Time budget of a scan: ``over()`` once the detections are expected to overrun it;
+    """Optional time budget of a scan (off by default: the result would depend on how busy the
+    machine is): ``over()`` once the detections are expected to overrun it;
     ``keep(i)`` thins a sequential decode (frame i examined when on the stride, doubled each
     time the frames still to come at the current stride would overrun)."""
 
@@ -194,6 +212,7 @@ def _video_frames(src: Path, every, max_auto_frames, min_keyframes, damage, budg
     reader = VideoReader(src)
     n_total = reader.info.n_frames
     fps = reader.info.fps or 30.0
+    max_auto_frames = auto_frame_count((reader.info.width, reader.info.height), max_auto_frames)
     n_key = _count_keyframes(src, n_total) if every is None else 0
     if every is None and n_key >= min_keyframes:
         # fast path: decode key frames only (a GoPro writes one every 0.5 s); the others
@@ -240,17 +259,18 @@ def _video_frames(src: Path, every, max_auto_frames, min_keyframes, damage, budg
 def scan_recording(source, target, *, every: int | None = None, max_frames: int | None = None,
                    max_auto_frames: int = 600, workers: int = 2, progress: bool = True,
                    min_tags: int | None = None, same_size: bool = True,
-                   min_keyframes: int = 60, time_budget_s: float | None = 40.0) -> RecordingScan:
+                   min_keyframes: int = 60, time_budget_s: float | None = None) -> RecordingScan:
     """Decode ``source`` (video file, image folder or Kalibr ``cam0`` folder) with a stride and
     detect the target in each examined frame (``workers`` threads; OpenCV releases the GIL).
 
-    every: stride; None = 1 for image folders and, for videos, automatic: when the video has at
-    least ``min_keyframes`` key frames only key frames are decoded (every k-th, at most
-    ``max_auto_frames``, coarse to fine over the recording), else every frame is decoded and
-    every n-th examined (at most ``max_auto_frames``). With ``every`` None the scan examines as
-    many frames as ``time_budget_s`` [s] allows (None = no limit): the key-frame scan stops,
-    the stride of a sequential decode doubles when the rest would overrun -- but never below
-    150 frames (the scan of earlier versions), so a loaded machine does not cost accuracy.
+    every: stride; None = 1 for image folders and, for videos, automatic: at most
+    :func:`auto_frame_count` frames (``max_auto_frames`` at 1080p and below, fewer for larger
+    frames), spread evenly over the recording. When the video has at least ``min_keyframes``
+    key frames only key frames are decoded (coarse to fine over the recording), else every
+    frame is decoded and every n-th examined. The frames examined depend on the recording
+    only, never on the clock, unless ``time_budget_s`` [s] is given (an opt-in for users who
+    prefer a bounded time to a reproducible result): then the key-frame scan stops and the
+    stride of a sequential decode doubles when the rest would overrun, never below 150 frames.
     max_frames: stop after examining this many frames.
     A damaged/truncated video keeps the frames before the damage (reported in ``damage``).
     """

@@ -64,11 +64,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="examine every N-th frame (default: 1 for image folders; for videos the "
                         "stride that examines at most --auto-frames frames)")
     p.add_argument("--auto-frames", type=int, default=600, metavar="N",
-                   help="at most N frames examined by the default video scan (default: 600); "
-                        "videos with >= 60 key frames are scanned by decoding key frames only")
-    p.add_argument("--time-budget", type=float, default=40.0, metavar="S",
-                   help="the default video scan examines as many frames as S seconds allow, "
-                        "spread over the recording (default: 40; 0 = no limit)")
+                   help="at most N frames examined by the default video scan, spread evenly "
+                        "(default: 600; frames larger than 1920x1080 get proportionally fewer, at "
+                        "least 150: a 4K video 150); videos with >= 60 key frames are scanned by "
+                        "decoding key frames only. The frames examined depend only on the "
+                        "recording, so the same recording always gives the same calibration")
+    p.add_argument("--time-budget", type=float, default=0.0, metavar="S",
+                   help="opt-in: stop the default video scan early when S seconds would be "
+                        "exceeded (never below 150 frames); the result then depends on how busy "
+                        "the machine is (default: 0 = off)")
     p.add_argument("--exposure", type=_seconds, default=None, metavar="S",
                    help="shutter time [s], e.g. 1/120, when known: each view's motion blur is "
                         "then also measured from the target's motion between examined frames "
