@@ -94,6 +94,8 @@ def test_view_selection_drops_near_duplicates():
     sel = select_views(dup, GRID, max_views=60, min_distance=0.01)
     assert len(sel) == 6
     assert sorted(dup[i].frame % 6 for i in sel) == list(range(6))
+    # without a near-duplicate distance every view is kept once, never twice
+    assert select_views(obs, GRID, max_views=60, min_distance=0.0) == list(range(6))
 
 
 @pytest.mark.e2e  # a whole calibration run (not through the CLI)

@@ -4,6 +4,7 @@ refinement over camera.py's models, outlier-corner rejection, uncertainties.
 Pipeline (:func:`calibrate_observations`):
 
 1. keep usable views (enough tags, kalibr.md §3); drop those blurred beyond ``max_blur_px``
+   (default :func:`blur_limit_px`: 2 px at 1080p, 4 px at 4K)
    (views.view_blur: the tag edges' width beyond the sharpest views', and the target's motion
    between examined frames times the exposure when it is known); select at most ``max_views``
    well-spread ones (views.select_views: greedy farthest point on where the homography puts
@@ -79,7 +80,8 @@ class CalibrationOptions:
     max_ray_angle_deg: float = 80.0  # PnP initialisation uses rays within this of the axis
     selection: str = "information"  # "information" (gain on the intrinsics) | "spread"
     criterion: str = "projection"   # information gain: "projection" (mean variance) | "d-optimal"
-    max_blur_px: float | None = 4.0  # views blurred more are not used (views.view_blur) [px]
+    max_blur_px: float | None = None  # views blurred more are not used (views.view_blur) [px];
+    # None = :func:`blur_limit_px` (2 px up to 1920 px wide, proportionally more above), 0 = all
     blur_weight_px: float = 2.0     # information of a view scaled by 1 / (1 + (blur / this)^2)
     exposure_s: float | None = None  # shutter time [s] when known: blur from the target's motion
     fit_weight: bool = False        # information scaled by how well the initial camera fits the view
@@ -252,7 +254,7 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     if len(usable) < options.min_views:
         raise CalibrationError(f"too few usable views: {len(usable)} found, at least "
                                f"{options.min_views} needed")
-    cands, vstats = _sharp_views(observations, usable, options)
+    cands, vstats = _sharp_views(observations, usable, options, resolution)
     sel = select_views(cands, target, options.max_views, options.min_view_distance)
     views = [cands[i] for i in sel]
     if len(views) < options.min_views:
@@ -266,12 +268,20 @@ def calibrate_observations(observations: list, target, resolution, options: Cali
     return _refine(cam, poses, views, resolution, options, len(usable), vstats)
 
 
-def _sharp_views(observations: list, usable: list, options: CalibrationOptions):
+def blur_limit_px(resolution, px_at_1080p: float = 2.0) -> float:
+    """Default blur limit [px] for images of ``resolution`` (w, h): ``px_at_1080p`` up to
+    1920 px wide, scaled with the width above (the same motion smears a 4K frame over twice the
+    pixels). Views blurred by 2-4 px at 1080p biased the focal length of hand-held recordings
+    (docs/decisions/calib_trust.md)."""
+    return px_at_1080p * max(1.0, float(resolution[0]) / 1920.0)
+
+
+def _sharp_views(observations: list, usable: list, options: CalibrationOptions, resolution):
     """(usable views not blurred beyond ``options.max_blur_px``, selection figures)."""
     b = view_blur(observations, options.exposure_s)
     pos = {id(o): k for k, o in enumerate(observations)}
     blur = np.array([b["blur"][pos[id(o)]] for o in usable])
-    limit = options.max_blur_px
+    limit = blur_limit_px(resolution) if options.max_blur_px is None else options.max_blur_px
     keep = ~(blur > limit) if limit else np.ones(len(usable), bool)
     if keep.sum() < max(options.min_views, 0.25 * len(usable)):
         keep = np.ones(len(usable), bool)   # too few sharp views: use them all, say so

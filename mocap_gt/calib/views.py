@@ -62,8 +62,8 @@ def select_views(observations: list, target, max_views: int, min_distance: float
         score = mind * weight
         score[chosen] = -1
         k = int(np.argmax(score))
-        if mind[k] < min_distance:
-            break  # the rest are near-duplicates of chosen views
+        if score[k] < 0 or mind[k] < min_distance:
+            break  # all chosen, or the rest are near-duplicates of chosen views
         chosen.append(k)
         mind = np.minimum(mind, np.linalg.norm(D - D[k], axis=1))
     return sorted(idx[k] for k in chosen)

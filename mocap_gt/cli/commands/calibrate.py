@@ -77,8 +77,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="shutter time [s], e.g. 1/120, when known: each view's motion blur is "
                         "then also measured from the target's motion between examined frames "
                         "(default: a GoPro video's per-frame shutter time from its metadata)")
-    p.add_argument("--max-blur", type=float, default=4.0, metavar="PX",
-                   help="views blurred by more than PX pixels are not used (default: 4; 0 = keep "
+    p.add_argument("--max-blur", type=float, default=None, metavar="PX",
+                   help="views blurred by more than PX pixels are not used (default: 2 up to "
+                        "1920 px wide, proportionally more for wider frames, 4 at 4K; 0 = keep "
                         "all); less blurred views count less in the view selection")
     p.add_argument("--view-selection", choices=["information", "spread"], default="information",
                    help="information (default): views picked one at a time by how much they "
@@ -134,7 +135,7 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.min_views_outlier < 0:
         raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
-    if args.time_budget < 0 or args.max_blur < 0:
+    if args.time_budget < 0 or (args.max_blur is not None and args.max_blur < 0):
         raise InputError("--time-budget and --max-blur must be >= 0")
     if args.working_distance is not None and not args.working_distance > 0:
         raise InputError(f"--working-distance must be > 0 [m], got {args.working_distance}")
@@ -145,7 +146,7 @@ def run(args) -> int:
                               min_views_outlier=args.min_views_outlier,
                               selection=args.view_selection,
                               exposure_s=args.exposure or _gopro_exposure(gopro),
-                              max_blur_px=args.max_blur or None)
+                              max_blur_px=args.max_blur)
     res = calibrate_recording(args.recording, target, opts, every=args.every,
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
