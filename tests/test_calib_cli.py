@@ -294,7 +294,9 @@ def test_min_views_outlier_option(rec, tmp_path, capsys):
     """--min-views-outlier: Kalibr's outlier rule runs only with more views than N (default 20:
     applied to this recording's views); with a larger N it is skipped and the summary says so;
     a negative value is a one-line input error."""
-    base = ["calibrate", str(rec.video), "--target", str(rec.target), "--no-progress"]
+    # --max-blur 4: the swept (never still) recording keeps more than 20 views, so the rule runs
+    base = ["calibrate", str(rec.video), "--target", str(rec.target), "--no-progress",
+            "--max-blur", "4"]
     code, so, se = _run(base + ["--out", str(tmp_path / "a.yaml"), "--report", str(tmp_path / "rep")],
                         capsys)
     assert code == 0, se
