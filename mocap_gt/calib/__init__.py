@@ -1,7 +1,7 @@
 """Camera calibration from a recording of a Kalibr target (aprilgrid or checkerboard).
 
 ``target_detect``: corner detection (:class:`TargetDetector`, :func:`detect_target`);
-``scan``: reading recordings within a time budget; ``views``: blur, spread and
+``scan``: reading recordings (a fixed number of frames spread evenly); ``views``: blur, spread and
 information-gain view selection; ``bundle``: the joint refinement; ``calibrate``: the pipeline
 (:func:`calibrate_recording`, :func:`calibrate_observations`, :func:`model_disagreement`);
 ``uncertainty``: projection-uncertainty maps, split halves, verdict; ``report``: Kalibr's
