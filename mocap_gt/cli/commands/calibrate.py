@@ -64,17 +64,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="examine every N-th frame (default: 1 for image folders; for videos the "
                         "stride that examines at most --auto-frames frames)")
     p.add_argument("--auto-frames", type=int, default=600, metavar="N",
-                   help="at most N frames examined by the default video scan (default: 600); "
-                        "videos with >= 60 key frames are scanned by decoding key frames only")
-    p.add_argument("--time-budget", type=float, default=40.0, metavar="S",
-                   help="the default video scan examines as many frames as S seconds allow, "
-                        "spread over the recording (default: 40; 0 = no limit)")
+                   help="at most N frames examined by the default video scan, spread evenly "
+                        "(default: 600; frames larger than 1920x1080 get proportionally fewer, at "
+                        "least 150: a 4K video 150); videos with >= 60 key frames are scanned by "
+                        "decoding key frames only. The frames examined depend only on the "
+                        "recording, so the same recording always gives the same calibration")
+    p.add_argument("--time-budget", type=float, default=0.0, metavar="S",
+                   help="opt-in: stop the default video scan early when S seconds would be "
+                        "exceeded (never below 150 frames); the result then depends on how busy "
+                        "the machine is (default: 0 = off)")
     p.add_argument("--exposure", type=_seconds, default=None, metavar="S",
                    help="shutter time [s], e.g. 1/120, when known: each view's motion blur is "
                         "then also measured from the target's motion between examined frames "
                         "(default: a GoPro video's per-frame shutter time from its metadata)")
-    p.add_argument("--max-blur", type=float, default=4.0, metavar="PX",
-                   help="views blurred by more than PX pixels are not used (default: 4; 0 = keep "
+    p.add_argument("--max-blur", type=float, default=None, metavar="PX",
+                   help="views blurred by more than PX pixels are not used (default: 2 up to "
+                        "1920 px wide, proportionally more for wider frames, 4 at 4K; 0 = keep "
                         "all); less blurred views count less in the view selection")
     p.add_argument("--view-selection", choices=["information", "spread"], default="information",
                    help="information (default): views picked one at a time by how much they "
@@ -130,7 +135,7 @@ def run(args) -> int:
             raise InputError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
     if args.min_views_outlier < 0:
         raise InputError(f"--min-views-outlier must be >= 0, got {args.min_views_outlier}")
-    if args.time_budget < 0 or args.max_blur < 0:
+    if args.time_budget < 0 or (args.max_blur is not None and args.max_blur < 0):
         raise InputError("--time-budget and --max-blur must be >= 0")
     if args.working_distance is not None and not args.working_distance > 0:
         raise InputError(f"--working-distance must be > 0 [m], got {args.working_distance}")
@@ -141,7 +146,7 @@ def run(args) -> int:
                               min_views_outlier=args.min_views_outlier,
                               selection=args.view_selection,
                               exposure_s=args.exposure or _gopro_exposure(gopro),
-                              max_blur_px=args.max_blur or None)
+                              max_blur_px=args.max_blur)
     res = calibrate_recording(args.recording, target, opts, every=args.every,
                               max_frames=args.max_frames, workers=args.workers,
                               progress=not args.no_progress and sys.stderr.isatty(),
