@@ -276,6 +276,28 @@ def _fit_appearance(warped: np.ndarray, cands):
     return sigma, float(np.clip(level, 0.0, 1.5)), float(res[k])
 
 
+def _min_px_per_bit(quad: np.ndarray, n: int) -> float:
+    """Image px per bit in the tag's most foreshortened direction: the smaller singular value of
+    the least-squares affine map bits -> image px of the four corners quad (4, 2) [px] of an
+    n x n bit square (closed form for a square: the columns are the mean edge vectors; 2 x 2
+    singular values from trace/det)."""
+    bl, br, tr, tl = quad
+    ax, ay = (br - bl + tr - tl) / (2.0 * n), (bl - tl + br - tr) / (2.0 * n)
+    fro2 = float(ax @ ax + ay @ ay)
+    det = abs(float(ax[0] * ay[1] - ax[1] * ay[0]))
+    return float(np.sqrt(max(0.5 * (fro2 - np.sqrt(max(fro2 ** 2 - 4.0 * det ** 2, 0.0))), 0.0)))
+
+
+def _motion_in_template(H0: np.ndarray, S: int, motion) -> np.ndarray | None:
+    """The image motion (2,) [img px] in template px (None: no motion): the inverse of the
+    Jacobian of H0 (template -> image, 3 x 3) at the centre of the S x S template."""
+    if motion is None or not np.all(np.isfinite(motion)) or np.hypot(*motion) <= 0:
+        return None
+    q = H0 @ np.array([S / 2.0 - 0.5, S / 2.0 - 0.5, 1.0])
+    Jh = (H0[:2, :2] * q[2] - np.outer(q[:2], H0[2, :2])) / q[2] ** 2   # d(img)/d(tpl)
+    return np.linalg.solve(Jh, np.asarray(motion, float))
+
+
 def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, motion=None,
          fractions=None, appearance=None):
     """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
@@ -290,14 +312,7 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
     n = bits.shape[0]
     ppb = cfg.px_per_bit or int(np.clip(np.ceil(edge / n), 3, cfg.max_px_per_bit))
     scale = ppb * n / max(edge, 1e-6)           # template px per image px
-    # image px per bit in the tag's most foreshortened direction: the smaller singular value
-    # of the least-squares affine map bits -> image px of the four corners (closed form for a
-    # square: the columns are the mean edge vectors; 2 x 2 singular values from trace/det)
-    bl, br, tr, tl = quad
-    ax, ay = (br - bl + tr - tl) / (2.0 * n), (bl - tl + br - tr) / (2.0 * n)
-    fro2 = float(ax @ ax + ay @ ay)
-    det = abs(float(ax[0] * ay[1] - ax[1] * ay[0]))
-    px_bit = float(np.sqrt(max(0.5 * (fro2 - np.sqrt(max(fro2 ** 2 - 4.0 * det ** 2, 0.0))), 0.0)))
+    px_bit = _min_px_per_bit(quad, n)
     if px_bit < cfg.min_px_per_bit:
         return None                              # too foreshortened / too small: keep the detection
     margin_bits = min(cfg.margin_bits, (cfg.quiet_bits * px_bit - cfg.guard_px) / px_bit)
@@ -310,12 +325,7 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
         S = tpl.shape[0]
     H0 = cv2.getPerspectiveTransform(c_tpl.astype(np.float32), quad.astype(np.float32))
     # the image motion in template px: the inverse of H0's Jacobian at the template centre
-    m_tpl = None
-    if motion is not None and np.all(np.isfinite(motion)) and np.hypot(*motion) > 0:
-        ctr = np.array([S / 2.0 - 0.5, S / 2.0 - 0.5, 1.0])
-        q = H0 @ ctr
-        Jh = (H0[:2, :2] * q[2] - np.outer(q[:2], H0[2, :2])) / q[2] ** 2   # d(img)/d(tpl)
-        m_tpl = np.linalg.solve(Jh, np.asarray(motion, float))
+    m_tpl = _motion_in_template(H0, S, motion)
     # crop the image region that the template covers (+ a border for the warp's motion)
     box = np.array([[-0.5, -0.5], [S - 0.5, -0.5], [S - 0.5, S - 0.5], [-0.5, S - 0.5]],
                    np.float32)
