@@ -115,6 +115,26 @@ def test_tracker_models_the_rolling_shutter_exactly():
     assert min(e.reproj_rms_px for e, _ in gs) > 0.05
 
 
+def test_labels_move_to_the_cubes_rows_time_exactly():
+    from mocap_gt.marker.fusion import to_label_time
+
+    rs = _track(READOUT)
+    labelled = to_label_time([e for e, _ in rs])
+    rows = np.array([e.label_dt_s for e in labelled])
+    # the cube's corners sit above the middle row by a different amount in every frame
+    assert np.all(rows < 0) and np.ptp(rows) > 1e-2
+    for (e_mid, _), e in zip(rs, labelled):
+        T_true = _pose(_T0(), e.time_s + READOUT / 2 + e.label_dt_s)
+        assert max(geo.pose_error(e.T_cam_cube, T_true)) < 1e-6
+        np.testing.assert_allclose(e.T_cam_object, e.T_cam_cube @ geo.invert(e.T_object_cube), atol=1e-12)
+        assert e.time_s == e_mid.time_s and e.label_dt_s == e_mid.label_dt_s
+    # the label time is the corners' mean row time: a frame's own detections give it back
+    rig, T0 = make_rig(), _T0()
+    dets = _rs_detections(rig, T0, 5 / 30.0)
+    v = np.concatenate([d.corners_px[:, 1] for d in dets if d.tag_id in labelled[5].tags_used])
+    assert labelled[5].label_dt_s == pytest.approx(v.mean() / (H - 1) * READOUT - READOUT / 2, abs=1e-12)
+
+
 def test_readout_zero_is_the_global_shutter_path():
     rig = make_rig()
     T0 = _T0()
@@ -148,7 +168,7 @@ def test_process_records_the_readout_and_the_label_time(tmp_path):
 
     from mocap_gt.cli import main
     from mocap_gt.io.bop import read_scene
-    from mocap_gt.synth.truth import frame_errors, read_gt
+    from mocap_gt.synth.truth import frame_errors, read_gt, truth_at
 
     rec = tmp_path / "rec"
     assert main(["synth", "rig", "--out", str(rec), "--preset", "tripod-rs", "--resolution", "640x360",
@@ -164,12 +184,20 @@ def test_process_records_the_readout_and_the_label_time(tmp_path):
         assert src["rolling_shutter"]["readout_s"] == float(ro) / 1000
         assert src["rolling_shutter"]["source"] == "--readout-ms"
         q = json.loads((sd / "scene_quality.json").read_text())
-        for v in q.values():
-            assert v["label_time_s"] == pytest.approx(v["time_s"] + float(ro) / 2000)
+        for v in q.values():   # the cube's rows' time: inside the read-out, at 0 the frame's time
+            assert v["time_s"] <= v["label_time_s"] <= v["time_s"] + float(ro) / 1000
+            assert ro == "20" or v["label_time_s"] == v["time_s"]
+        assert ro == "0" or len({round(v["label_time_s"] - v["time_s"], 6) for v in q.values()}) > 3
         gt = read_gt(rec)
-        mid = {i: replace(g, T_cam_object=np.asarray(g.data["T_cam_object_mid"]).reshape(4, 4))
-               for i, g in gt.frames.items()}
-        e = [x.t_m for x in frame_errors(read_scene(sd).poses, mid) if x.labelled]
+        frame_of = {f["index"]: f for f in json.loads((rec / "gt.json").read_text())["frames"]}
+        assert len(frame_of[3]["readout_times_s"]) == 21
+        np.testing.assert_allclose(frame_of[3]["T_cam_object_readout"][10], frame_of[3]["T_cam_object_mid"])
+        if ro == "0":   # ignored: against the mid read-out (the fairest single time)
+            truth = {i: replace(g, T_cam_object=np.asarray(g.data["T_cam_object_mid"]).reshape(4, 4))
+                     for i, g in gt.frames.items()}
+        else:           # modelled: against the truth at each label's own time
+            truth = truth_at(gt, {int(k): v["label_time_s"] for k, v in q.items()})
+        e = [x.t_m for x in frame_errors(read_scene(sd).poses, truth) if x.labelled]
         assert len(e) >= 16
         errs[ro] = float(np.median(e))
     assert errs["20"] < errs["0"], errs     # modelling the read-out brings the labels closer

@@ -114,3 +114,28 @@ def test_flips_count_rotations_above_5_deg(tmp_path):
     gt = read_gt(tmp_path)
     stats = band_stats(frame_errors({0: _pose(1.5, 4.9), 1: _pose(1.6, 5.1), 2: _pose(1.7, 170)}, gt), BANDS)
     assert stats[0].flips == 2 and stats[0].r_max_deg == pytest.approx(170.0)
+
+
+def test_pose_at_interpolates_the_readout_truth_and_refuses_other_times(tmp_path):
+    from mocap_gt.core.geometry import se3_exp
+    from mocap_gt.synth.truth import pose_at, truth_at
+
+    xi = np.array([0.4, -1.2, 0.3, 0.5, -0.2, 0.9])      # a constant twist: the geodesic is exact
+    T0 = _pose(2.0, 20.0)
+    at = lambda t: se3_exp(t * xi) @ T0                  # noqa: E731
+    ts = np.linspace(0.0, 0.02, 21)
+    rec = frame_record(0, 0.0, at(0.0), at(0.0), {}, readout_times_s=[float(v) for v in ts],
+                       T_cam_object_readout=[[float(v) for v in at(t).ravel()] for t in ts])
+    gs = frame_record(1, 1 / 30, at(1 / 30), at(1 / 30), {})
+    write_gt(tmp_path / "gt.json", [rec, gs], fps=30, resolution=(640, 360))
+    gt = read_gt(tmp_path / "gt.json")
+    for t in (0.0, 0.00731, 0.0105, 0.02):
+        np.testing.assert_allclose(pose_at(gt.frames[0], t), at(t), atol=1e-12)
+    np.testing.assert_allclose(pose_at(gt.frames[1], 1 / 30), at(1 / 30))
+    with pytest.raises(InputError, match="frame 0.*outside its read-out"):
+        pose_at(gt.frames[0], 0.021)
+    with pytest.raises(InputError, match="frame 1: no truth"):
+        pose_at(gt.frames[1], 1 / 30 + 0.005)
+    frames = truth_at(gt, {0: 0.012, 7: 0.0})
+    assert list(frames) == [0]
+    np.testing.assert_allclose(frames[0].T_cam_object, at(0.012), atol=1e-12)

@@ -55,7 +55,7 @@ class ProcessOptions:
     allow_stabilised: label GoPro footage whose image the camera stabilised (refused otherwise).
     readout_ms: rolling-shutter read-out of the rows top to bottom [ms] (0 = global shutter;
     None = the GoPro metadata's, else the calibration sidecar's, else 0); with a read-out each
-    corner is fitted at its row's time and the labels are at mid read-out (docs/conventions.md).
+    corner is fitted at its row's time and each label is at its cube's rows' time (docs/conventions.md).
     detector / tracker / smoother: the stages' configs (``max_hamming`` and ``fusion`` above win
     over ``detector.max_hamming`` and ``tracker.method``).
     """

@@ -56,7 +56,7 @@ from ..io.gopro import GoProMetadata, inspect_footage, read_calibration_sidecar
 from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
-from .fusion import PoseTracker
+from .fusion import PoseTracker, to_label_time
 from .inputs import camera_for_video
 from ..robot.mask import visible_masks
 from .masks import _as_bool, _JointStateMasks, _mask_tools
@@ -75,7 +75,8 @@ def _quality(est, smoothed: bool, readout_s: float = 0.0) -> dict:
             "gate": str(est.gate),
             "labelled": est.T_cam_object is not None,
             "time_s": float(est.time_s),
-            "label_time_s": float(est.time_s) + readout_s / 2.0}   # the pose's time: mid read-out
+            # the pose's time: the cube's rows' mean time (mid read-out + label_dt_s; time_s at 0 read-out)
+            "label_time_s": float(est.time_s) + readout_s / 2.0 + float(getattr(est, "label_dt_s", 0.0))}
 
 
 @dataclass
@@ -276,8 +277,9 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
         "options": options.to_dict(), "mocap_gt_version": __version__,
         "gopro": run.gopro.to_json([e.frame for e in estimates]) if run.gopro is not None else None,
         "rolling_shutter": {"readout_s": run.readout_s, "source": run.readout_source,
-                            "label_time": "mid read-out: time_s + readout_s / 2 (scene_quality.json "
-                                          "label_time_s; docs/conventions.md, Time of a frame)"},
+                            "label_time": "the time the cube's rows were read: the mean row time of "
+                                          "the corners fitted (scene_quality.json label_time_s per "
+                                          "frame; docs/conventions.md, Time of a frame)"},
     }
     if rig_files and len(rig_files) > 1:   # several objects: obj_id k+1 = rig k
         source["objects"] = [{"obj_id": k + 1, "rig_file": str(f), "rig_file_sha256": sha256_file(f)}
@@ -361,6 +363,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                      for est in estimates]
         if options.smooth == "rts":
             estimates = [smooth_track(est, options.smoother) for est in estimates]
+        # rolling shutter: each label at its cube's rows' time (no-op at 0 read-out)
+        estimates = [to_label_time(est) for est in estimates]
         n_tags, rms = _write_labels(run, estimates, renderers, pool)
     per_object = [sum(e.T_cam_object is not None for e in est) for est in estimates]
     if len(estimates) > 1:

@@ -44,6 +44,10 @@ class PoseEstimate:
     smoothed: bool = False
     max_tag_px: float = 0.0                    # longest edge of the largest tag used [px]
     T_object_cube: np.ndarray | None = field(default=None, repr=False)  # (4, 4) the rig's
+    # rolling shutter: the label's time minus the pose's (mid read-out) [s]: the mean time of the
+    # corners fitted (the cube's rows); the camera-frame twist (6,) [rad/s, m/s] fitted with them
+    label_dt_s: float = 0.0
+    twist: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)

@@ -64,7 +64,10 @@ VISIBLE_FRACTION = 0.9
 TIME_REFERENCE = ("time_s is the frame's start: the middle of row 0's exposure (of every row "
                   "with a global shutter); row r is exposed around time_s + r / (H - 1) * "
                   "readout_s; T_cam_object / T_cam_cube are at time_s, *_mid at time_mid_s = "
-                  "time_s + readout_s / 2 (the middle row)")
+                  "time_s + readout_s / 2 (the middle row); with a read-out T_cam_object_readout "
+                  "holds T_cam_object at readout_times_s, evenly spaced from time_s to "
+                  "time_s + readout_s (truth at any row's time: synth.truth.pose_at)")
+READOUT_TRUTH_SAMPLES = 21   # truth poses per frame over the read-out (1 ms apart at 20 ms)
 
 
 @dataclass(frozen=True)
@@ -423,9 +426,14 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
             if ok.all() and cam.in_image(uv).all():
                 visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
         T_co_mid = T_cam_object(t + readout / 2)
+        rows = {}
+        if readout > 0:   # the truth at any row's time (a label's time), interpolated 1 ms apart
+            ts_r = t + np.linspace(0.0, readout, READOUT_TRUTH_SAMPLES)
+            rows = {"readout_times_s": [float(v) for v in ts_r],
+                    "T_cam_object_readout": [[float(v) for v in T_cam_object(tr).ravel()] for tr in ts_r]}
         return frame_record(i, t, T_co, T_cc, visible,
                             exposure_s=float(exposures[i]), readout_s=readout, time_mid_s=t + readout / 2,
-                            T_cam_object_mid=T_co_mid, T_cam_cube_mid=T_co_mid @ T_oc)
+                            T_cam_object_mid=T_co_mid, T_cam_cube_mid=T_co_mid @ T_oc, **rows)
 
     out = Path(out)
     paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",

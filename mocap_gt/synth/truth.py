@@ -29,13 +29,13 @@ belongs to the band lo <= d < hi of its true distance d = ||t_cam_object|| [m].
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ..core.errors import InputError
-from ..core.geometry import invert, pose_error
+from ..core.geometry import invert, pose_error, se3_exp, se3_log
 from ..io.bop import load_json, save_json
 
 GT_FILE = "gt.json"
@@ -99,6 +99,36 @@ class GroundTruth:
         for k, T in self.placement_errors.items():
             out[k] = rig.tag(k).T_cube_tag @ invert(T)
         return out
+
+
+def pose_at(frame: TruthFrame, t: float) -> np.ndarray:
+    """True T_cam_object (4, 4) [m] of ``frame`` at time t [s] (a label's time): with a rolling
+    shutter interpolated between the frame's read-out samples (``T_cam_object_readout`` at
+    ``readout_times_s``, 1 ms apart: along the geodesic, T = Exp(u Log(T_b T_a^-1)) T_a); with a
+    global shutter only the frame's time (or its mid read-out). Other times: InputError."""
+    d = frame.data
+    ts = d.get("readout_times_s")
+    if ts:
+        ts = np.asarray(ts, float)
+        if not ts[0] - 1e-9 <= t <= ts[-1] + 1e-9:
+            raise InputError(f"frame {frame.index}: time {t:.6f} s is outside its read-out "
+                             f"[{ts[0]:.6f}, {ts[-1]:.6f}] s")
+        Ts = np.asarray(d["T_cam_object_readout"], float).reshape(-1, 4, 4)
+        j = int(np.clip(np.searchsorted(ts, t) - 1, 0, len(ts) - 2))
+        u = (t - ts[j]) / (ts[j + 1] - ts[j])
+        return se3_exp(u * se3_log(Ts[j + 1] @ invert(Ts[j]))) @ Ts[j]
+    if abs(t - frame.time_s) <= 1e-9:
+        return frame.T_cam_object
+    if d.get("T_cam_object_mid") is not None and abs(t - float(d.get("time_mid_s", np.nan))) <= 1e-9:
+        return np.asarray(d["T_cam_object_mid"], float).reshape(4, 4)
+    raise InputError(f"frame {frame.index}: no truth at {t:.6f} s (the file has none over the read-out)")
+
+
+def truth_at(truth: GroundTruth, times: Mapping) -> dict[int, TruthFrame]:
+    """{index: TruthFrame} of the frames in ``times`` ({index: time [s]}) with T_cam_object at
+    that time (:func:`pose_at`); for :func:`frame_errors` against labels at their own times."""
+    return {i: replace(truth.frames[i], T_cam_object=pose_at(truth.frames[i], float(t)))
+            for i, t in times.items() if i in truth.frames}
 
 
 def _flat(T) -> list[float]:

@@ -86,8 +86,8 @@ def add_arguments(p: argparse.ArgumentParser):
                         "calibration does not hold; errors grow with the rotation)")
     p.add_argument("--readout-ms", type=float, default=None, metavar="MS",
                    help="rolling-shutter read-out time of the rows top to bottom [ms]; each tag "
-                        "corner is then fitted at its row's time and the labels are poses at mid "
-                        "read-out (frame time + MS/2; scene_quality.json label_time_s). 0 = global "
+                        "corner is then fitted at its row's time and each label is the pose when the "
+                        "cube's rows were read (scene_quality.json label_time_s). 0 = global "
                         "shutter (default: a GoPro file's own read-out (SROT), else the calibration "
                         "sidecar's, else 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
