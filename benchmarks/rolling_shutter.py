@@ -2,19 +2,24 @@
 """Rolling shutter end to end: `process` with and without the read-out model against the
 global-shutter twin (docs/decisions/rolling-shutter.md).
 
-    python benchmarks/rolling_shutter.py [--presets tripod-rs,handheld-rs] [--resolution 1920x1080]
-                                         [--frames 120] [--readout-ms 20] [--cache DIR] [--smooth none]
+    python benchmarks/rolling_shutter.py [--recordings SPEC] [--resolution 3840x2160]
+                                         [--readout-ms 20] [--cache DIR] [--smooth none] [--markdown F]
 
-Per preset: renders (cached in --cache) the rolling-shutter recording (`mocap-gt synth rig
---preset P`) and its global-shutter twin (the same preset, seed, trajectory, exposure, noise
-and coding with `--readout-ms 0`), runs `mocap-gt process` on the twin (global shutter), and
-on the rolling-shutter recording twice: ignoring the rolling shutter (`--readout-ms 0`) and
-modelling it (`--readout-ms R`). Prints per distance band (mocap_gt.synth.truth.BANDS) the
-share labelled and the median translation [mm] / rotation [deg] errors against the truth at
-the label's time (mid read-out, gt.json `T_cam_object_mid`; for the twin the frame's pose),
-and the ratio of each median to the twin's (for the modelled run with a bootstrap 90 % interval:
-a band of 60 frames leaves the ratio uncertain by about +-30 %). Acceptance (issue 15): the modelled run within
-1.2x of the twin in every band.
+SPEC: comma-separated recordings ``PRESET[@EXPOSURE]:SEEDS:FRAMES`` (SEEDS joined by ``+``), e.g.
+the acceptance set (issue 15) ``tripod-rs:0:300,tripod-rs@1/1000:0:300,brisk-rs:1+9+6:120,
+daylight-rs:1+9+6:120``: a walking robot before a tripod camera and brisk hand-held motion, each
+at 1/120 s and 1/1000 s (daylight-rs is the brisk path at 1/1000 s). Per recording and seed:
+renders (cached in --cache) the rolling-shutter recording (`mocap-gt synth rig --preset P`) and
+its global-shutter twin (the same preset, seed, trajectory, exposure, noise and coding with
+`--readout-ms 0`), runs `mocap-gt process` on the twin (global shutter) and on the
+rolling-shutter recording twice: ignoring the rolling shutter (`--readout-ms 0`, compared with
+the truth at mid read-out, the fairest single time for it) and modelling it (`--readout-ms R`,
+compared with the truth at each label's own time, scene_quality.json `label_time_s`, from
+gt.json's truth over the read-out, `synth.truth.pose_at`). Prints the camera's speeds (p95)
+per clip and, per distance band (mocap_gt.synth.truth.BANDS) over the seeds pooled, the
+labelled share and the median translation [mm] / rotation [deg] errors with the ratio to the
+twin's median and its bootstrap 90 % interval (frames resampled). Acceptance (issue 15): the
+modelled run within 1.2x of the twin in every band.
 """
 from __future__ import annotations
 
@@ -28,21 +33,39 @@ import numpy as np
 
 from mocap_gt.cli import main as cli
 from mocap_gt.io.bop import read_scene
-from mocap_gt.synth.truth import BANDS, band_stats, frame_errors, read_gt
+from mocap_gt.synth.truth import BANDS, band_name, band_stats, frame_errors, read_gt, truth_at
+
+ACCEPTANCE = "tripod-rs:0:300,tripod-rs@1/1000:0:300,brisk-rs:1+9+6:120,daylight-rs:1+9+6:120"
+RUNS = ("twin (global shutter)", "rolling, ignored", "rolling, modelled")
 
 
-def _render(cache: Path, preset: str, readout_ms: float, res: str, frames: int, seed: int) -> Path:
-    out = cache / f"{preset}_{res}_f{frames}_s{seed}_ro{readout_ms:g}"
+def _parse(spec: str) -> list[tuple[str, str | None, list[int], int]]:
+    """[(preset, exposure or None, seeds, frames)] of SPEC (see the module doc)."""
+    out = []
+    for item in spec.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 3:
+            raise SystemExit(f"--recordings: '{item}' is not PRESET[@EXPOSURE]:SEEDS:FRAMES")
+        preset, _, exposure = parts[0].partition("@")
+        out.append((preset, exposure or None, [int(s) for s in parts[1].split("+")], int(parts[2])))
+    return out
+
+
+def _render(cache: Path, preset: str, exposure: str | None, readout_ms: float, res: str, frames: int,
+            seed: int) -> Path:
+    tag = f"_x{exposure.replace('1/', '').replace('/', '-')}" if exposure else ""
+    out = cache / f"{preset}_{res}_f{frames}_s{seed}_ro{readout_ms:g}{tag}"
     if not (out / "gt.json").exists():
-        rc = cli(["synth", "rig", "--preset", preset, "--readout-ms", str(readout_ms),
-                  "--resolution", res, "--frames", str(frames), "--seed", str(seed), "--out", str(out)])
+        rc = cli(["synth", "rig", "--preset", preset, "--readout-ms", str(readout_ms), "--resolution", res,
+                  "--frames", str(frames), "--seed", str(seed), "--out", str(out)]
+                 + (["--exposure", exposure] if exposure else []))
         if rc:
             raise SystemExit(f"synth rig failed ({rc}) for {out}")
     return out
 
 
-def _process(rec: Path, out: Path, readout_ms: float, smooth: str) -> dict:
-    """T_cam_object per frame index of `mocap-gt process` on rec (out replaced)."""
+def _process(rec: Path, out: Path, readout_ms: float, smooth: str) -> tuple[dict, dict]:
+    """(T_cam_object per frame index, label_time_s per frame index) of `mocap-gt process` on rec."""
     if out.exists():
         shutil.rmtree(out)
     rc = cli(["process", str(rec / "video.mp4"), "--camera", str(rec / "camchain.yaml"),
@@ -51,25 +74,36 @@ def _process(rec: Path, out: Path, readout_ms: float, smooth: str) -> dict:
               "--no-progress"])
     if rc:
         raise SystemExit(f"process failed ({rc}) on {rec}")
-    scene = read_scene(out / "train" / "000001")
-    src = json.loads((out / "train" / "000001" / "scene_source.json").read_text())
+    sd = out / "train" / "000001"
+    src = json.loads((sd / "scene_source.json").read_text())
     assert abs(src["rolling_shutter"]["readout_s"] - readout_ms / 1000) < 1e-12
-    return scene.poses
+    q = json.loads((sd / "scene_quality.json").read_text())
+    return read_scene(sd).poses, {int(k): v["label_time_s"] for k, v in q.items()}
 
 
-def _truth_mid(rec: Path):
-    """The truth at the label's time: each frame's mid read-out pose (the frame's pose when
-    the file has none, e.g. a global shutter)."""
-    gt = read_gt(rec)
-    frames = {}
+def _truth_mid(gt):
+    """The truth at each frame's mid read-out (the frame's pose when the file has none)."""
+    out = {}
     for i, g in gt.frames.items():
         mid = g.data.get("T_cam_object_mid")
-        frames[i] = replace(g, T_cam_object=np.asarray(mid, float).reshape(4, 4)) if mid else g
-    return frames
+        out[i] = replace(g, T_cam_object=np.asarray(mid, float).reshape(4, 4)) if mid else g
+    return out
 
 
-def _stats(poses, truth):
-    return {b.name: b for b in band_stats(frame_errors(poses, truth), BANDS)}
+def _errors(cache, preset, exposure, seed, frames, a) -> tuple[dict, dict]:
+    """({run: [FrameError]}, camera speeds p95) of one clip."""
+    rs = _render(cache, preset, exposure, a.readout_ms, a.resolution, frames, seed)
+    gs = _render(cache, preset, exposure, 0.0, a.resolution, frames, seed)
+    out = cache / "out"
+    gt_rs, gt_gs = read_gt(rs), read_gt(gs)
+    twin, _ = _process(gs, out / f"{gs.name}_gs", 0.0, a.smooth)
+    ign, _ = _process(rs, out / f"{rs.name}_ign", 0.0, a.smooth)
+    mod, times = _process(rs, out / f"{rs.name}_rs", a.readout_ms, a.smooth)
+    errs = {RUNS[0]: frame_errors(twin, gt_gs), RUNS[1]: frame_errors(ign, _truth_mid(gt_rs)),
+            RUNS[2]: frame_errors(mod, truth_at(gt_rs, {i: times.get(i, gt_rs.frames[i].time_s)
+                                                        for i in gt_rs.frames}))}
+    sp = gt_rs.data["speeds"]["camera"]
+    return errs, {"m_per_s": sp["m_per_s"]["p95"], "deg_per_s": sp["deg_per_s"]["p95"]}
 
 
 def _ratio_ci(a, b, n=2000, seed=0) -> tuple[float, float]:
@@ -79,54 +113,64 @@ def _ratio_ci(a, b, n=2000, seed=0) -> tuple[float, float]:
     return float(np.percentile(r, 5)), float(np.percentile(r, 95))
 
 
-def _fmt(v, ref=None, digits=2):
+def _cell(b, tb, digits, values) -> str:
+    v, ref = getattr(b, values[0]), getattr(tb, values[0])
     if v is None:
         return "-"
     s = f"{v:.{digits}f}"
-    if ref is not None and ref:
-        s += f" ({v / ref:.2f}x)"
+    if b is not tb and ref:
+        lo, hi = _ratio_ci(getattr(b, values[1]), getattr(tb, values[1]))
+        s += f" ({v / ref:.2f}x [{lo:.2f}, {hi:.2f}])"
     return s
+
+
+def _report(name, errs, md: list, worst: dict) -> None:
+    stats = {k: {b.name: b for b in band_stats(v, BANDS, include_all=False)} for k, v in errs.items()}
+    twin = stats[RUNS[0]]
+    print(f"{'run':24s} {'band':7s} {'labelled':>9s}  translation median mm (ratio [90 %])  rotation median deg")
+    for band in [band_name(*b) for b in BANDS]:
+        for run in RUNS:
+            b, tb = stats[run][band], twin[band]
+            if not b.frames or not tb.labelled:
+                continue
+            t = _cell(b, tb, 2, ("t_median_mm", "t_mm"))
+            r = _cell(b, tb, 3, ("r_median_deg", "r_deg"))
+            print(f"{run:24s} {band:7s} {b.labelled:4d}/{b.frames:<4d}  {t:34s}  {r}")
+            md.append(f"| {name} | {band} | {run} | {b.labelled}/{b.frames} | {t} | {r} |")
+            if run == RUNS[2] and b.t_median_mm and tb.t_median_mm:
+                worst[f"{name} {band}"] = b.t_median_mm / tb.t_median_mm
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--presets", default="tripod-rs,handheld-rs")
-    ap.add_argument("--resolution", default="1920x1080")
-    ap.add_argument("--frames", type=int, default=120)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--recordings", default=ACCEPTANCE, help="PRESET[@EXPOSURE]:SEEDS:FRAMES,... (module doc)")
+    ap.add_argument("--resolution", default="3840x2160")
     ap.add_argument("--readout-ms", type=float, default=20.0)
     ap.add_argument("--smooth", default="none", choices=("none", "rts"))
     ap.add_argument("--cache", type=Path, default=Path("../bench_cache/rolling_shutter"))
+    ap.add_argument("--markdown", type=Path, help="also write the table as Markdown rows here")
     a = ap.parse_args()
     a.cache.mkdir(parents=True, exist_ok=True)
-    worst = 0.0
-    for preset in a.presets.split(","):
-        rs = _render(a.cache, preset, a.readout_ms, a.resolution, a.frames, a.seed)
-        gs = _render(a.cache, preset, 0.0, a.resolution, a.frames, a.seed)
-        out = a.cache / "out"
-        runs = {"twin (global shutter)": (_process(gs, out / f"{gs.name}_gs", 0.0, a.smooth), _truth_mid(gs)),
-                "rolling, ignored": (_process(rs, out / f"{rs.name}_ign", 0.0, a.smooth), _truth_mid(rs)),
-                f"rolling, modelled ({a.readout_ms:g} ms)": (_process(rs, out / f"{rs.name}_rs", a.readout_ms,
-                                                                       a.smooth), _truth_mid(rs))}
-        stats = {k: _stats(p, t) for k, (p, t) in runs.items()}
-        twin = stats["twin (global shutter)"]
-        print(f"\n{preset} {a.resolution} {a.frames} frames, read-out {a.readout_ms:g} ms, "
-              f"smooth {a.smooth}; truth at mid read-out; (ratio to the twin)")
-        print(f"{'run':34s} {'band':7s} {'lab':>9s} {'t med mm':>16s} {'r med deg':>16s}")
-        for name, st in stats.items():
-            for band in [b.name for b in band_stats([], BANDS)]:
-                b, tb = st.get(band), twin.get(band)
-                if b is None or not b.frames:
-                    continue
-                print(f"{name:34s} {band:7s} {b.labelled:4d}/{b.frames:<4d} "
-                      f"{_fmt(b.t_median_mm, tb.t_median_mm):>16s} "
-                      f"{_fmt(b.r_median_deg, tb.r_median_deg, 3):>16s}")
-                if name.startswith("rolling, modelled") and band != "all" and b.t_median_mm and tb.t_median_mm:
-                    worst = max(worst, b.t_median_mm / tb.t_median_mm)
-                    lo, hi = _ratio_ci(b.t_mm, tb.t_mm)
-                    print(f"{'':34s} {'':7s} translation ratio, bootstrap 90 %: [{lo:.2f}, {hi:.2f}]")
-    print(f"\nworst band ratio of the modelled run to the twin (translation median): {worst:.2f}x "
-          f"(goal <= 1.2x: {'met' if worst <= 1.2 else 'NOT met'})")
+    md = ["| recording | band | run | labelled | translation mm (ratio to twin [90 %]) | rotation deg (ratio) |",
+          "|---|---|---|---|---|---|"]
+    worst: dict[str, float] = {}
+    for preset, exposure, seeds, frames in _parse(a.recordings):
+        name = preset + (f" @{exposure} s" if exposure else "")
+        pooled: dict[str, list] = {r: [] for r in RUNS}
+        print(f"\n{name}: {a.resolution}, seeds {'+'.join(map(str, seeds))} x {frames} frames, "
+              f"read-out {a.readout_ms:g} ms, smooth {a.smooth}")
+        for seed in seeds:
+            errs, sp = _errors(a.cache, preset, exposure, seed, frames, a)
+            print(f"  seed {seed}: camera p95 {sp['m_per_s']:.2f} m/s, {sp['deg_per_s']:.0f} deg/s")
+            for r in RUNS:
+                pooled[r] += errs[r]
+        _report(name, pooled, md, worst)
+    bad = {k: v for k, v in worst.items() if v > 1.2}
+    print(f"\nworst band ratio of the modelled run to the twin (translation median): "
+          f"{max(worst.values(), default=float('nan')):.2f}x; goal <= 1.2x in every band: "
+          + ("met" if worst and not bad else "NOT met (" + ", ".join(f"{k} {v:.2f}x" for k, v in bad.items()) + ")"))
+    if a.markdown:
+        a.markdown.write_text("\n".join(md) + "\n")
     return 0
 
 

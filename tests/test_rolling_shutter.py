@@ -71,6 +71,27 @@ def test_refine_rs_recovers_the_pose_at_the_reference_time():
     assert pnp.rs_rss(T_rs, obj, norm, dt, TWIST) < 1e-20
 
 
+def test_refine_rs_velocity_recovers_the_cubes_velocity_across_the_image():
+    rig, T0 = make_rig(), _T0()
+    dets = _rs_detections(rig, T0, 0.0)
+    uv = np.vstack([d.corners_px for d in sorted(dets, key=lambda d: d.tag_id)])
+    norm = np.vstack([d.corners_norm for d in sorted(dets, key=lambda d: d.tag_id)])
+    obj = np.vstack([next(t for t in rig.tags if t.id == d.tag_id).corners_cube()
+                     for d in sorted(dets, key=lambda d: d.tag_id)])
+    dt = uv[:, 1] / (H - 1) * READOUT - READOUT / 2
+    wrong = TWIST + np.r_[0, 0, 0, 0.4, -0.3, 0]          # the track's velocity 0.5 m/s off
+    T_true = _pose(T0, READOUT / 2)
+    T_fixed = pnp.refine_rs(T_true, obj, norm, dt, wrong)
+    assert max(geo.pose_error(T_fixed, T_true)) > 1e-4    # a wrong velocity shears the fit
+    T, tw = pnp.refine_rs_velocity(T_true, obj, norm, dt, wrong, 1e-4, np.array([10.0, 10.0]))
+    np.testing.assert_allclose(tw, TWIST, atol=2e-3)      # noise-free: the shear gives it back
+    assert max(geo.pose_error(T, T_true)) < 1e-5
+    # a tight prior keeps the track's velocity (and the fixed-twist fit)
+    T, tw = pnp.refine_rs_velocity(T_true, obj, norm, dt, wrong, 1e-4, np.array([1e-9, 1e-9]))
+    np.testing.assert_allclose(tw, wrong, atol=1e-6)
+    assert max(geo.pose_error(T, T_fixed)) < 1e-6
+
+
 def test_rs_jacobian_matches_finite_differences():
     rng = np.random.default_rng(1)
     obj = rng.uniform(-0.075, 0.075, (12, 3))

@@ -201,3 +201,56 @@ def refine_rs(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, dt: np.ndarray,
             if lam > 1e6:
                 break
     return T
+
+
+def refine_rs_velocity(T: np.ndarray, obj: np.ndarray, norm: np.ndarray, dt: np.ndarray,
+                       twist: np.ndarray, sigma_norm: float, sigma_v: np.ndarray,
+                       iters: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """(T (4, 4), twist (6,)): :func:`refine_rs` with the twist's translation velocity across
+    the optical axis (v_x, v_y [m/s], camera frame) fitted too, around ``twist`` with a Gaussian
+    prior of standard deviation ``sigma_v`` (2,) [m/s]; the corners' noise ``sigma_norm``
+    [normalised units]. Changing v moves every point of the cube alike: this is the velocity of
+    the cube across the image, which the shear of its rows fixes (a rotation velocity would need
+    the cube's depth extent, a depth velocity its scale change over ~1-3 ms of rows: neither is
+    fitted). Levenberg-Marquardt on (dtheta, dt, dv); the two dv columns by central differences
+    (no closed form of d Exp / d xi written by hand for them)."""
+    obj, norm = np.asarray(obj, float), np.asarray(norm, float)
+    twist, sv = np.asarray(twist, float), np.asarray(sigma_v, float)
+    dt = np.asarray(dt, float)
+
+    def full(T_, dv):
+        tw = twist + np.r_[0.0, 0.0, 0.0, dv, 0.0]
+        r, J = _rs_jacobian(T_, obj, norm, dt, tw)
+        h = 1e-4 * np.maximum(sv, 1e-3)
+        Jv = np.stack([(rs_residuals(T_, obj, norm, dt, tw + np.r_[0, 0, 0, e * h[k], 0])
+                        - rs_residuals(T_, obj, norm, dt, tw - np.r_[0, 0, 0, e * h[k], 0])) / (2 * h[k])
+                       for k, e in enumerate(np.eye(2))], axis=1)
+        ra = np.concatenate([r / sigma_norm, dv / sv])
+        Ja = np.zeros((len(ra), 8))
+        Ja[:len(r), :6], Ja[:len(r), 6:] = J / sigma_norm, Jv / sigma_norm
+        Ja[len(r):, 6:] = np.diag(1.0 / sv)
+        return ra, Ja
+
+    lam, dv = 1e-6, np.zeros(2)
+    r, J = full(T, dv)
+    cost = float(r @ r)
+    for _ in range(iters):
+        H = J.T @ J
+        try:
+            d = -np.linalg.solve(H + lam * np.diag(np.diag(H)), J.T @ r)
+        except np.linalg.LinAlgError:
+            break
+        T_new, dv_new = perturb(T, d[:6]), dv + d[6:]
+        r_new, J_new = full(T_new, dv_new)
+        c_new = float(r_new @ r_new)
+        if c_new <= cost:
+            converged = cost - c_new <= 1e-12 * cost
+            T, dv, r, J, cost = T_new, dv_new, r_new, J_new, c_new
+            lam = max(lam / 10.0, 1e-12)
+            if converged:
+                break
+        else:
+            lam *= 10.0
+            if lam > 1e6:
+                break
+    return T, twist + np.r_[0.0, 0.0, 0.0, dv, 0.0]

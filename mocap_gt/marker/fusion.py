@@ -49,6 +49,7 @@ from ..core import pnp
 from .track import Hypothesis, PoseEstimate, rot_std
 
 _COPLANAR_COS = np.cos(np.radians(5.0))   # tags whose normals are within 5 deg share a face
+RS_SHEAR_NOISE = 10.0  # fit a frame's velocity when its prior's shear over the rows >= this x corner noise
 
 
 def _same_minimum(T: np.ndarray, U: np.ndarray) -> bool:
@@ -398,6 +399,7 @@ class PoseTracker:
             self.rs_passes = n + 1
             if change < tol:
                 break
+        self._refine_velocity(ests, poses, twists)
         out = []
         for i, e in enumerate(ests):
             obs = self._rs_obs.get(e.frame)
@@ -408,6 +410,36 @@ class PoseTracker:
                 twists[i] = self._neighbour_twist(ests, poses, i)
             out.append(self._rs_estimate(e, obs, poses[i], twists[i]))
         return out
+
+    def _refine_velocity(self, ests, poses, twists) -> None:
+        """Poses and twists (lists, changed in place) refitted with the cube's velocity across
+        the image free (``pnp.refine_rs_velocity``) where its rows span enough read-out time to
+        show it: the track's central differences average the motion over +-1 frame and miss
+        the hand's shake and jerks within it. Prior: the track's own spread of that velocity's
+        change from one frame to the next (robust sigma per axis [m/s]); corner noise: the
+        track's median RMS residual. A frame is refitted only when the shear that prior allows
+        over its corners' rows is at least ``RS_SHEAR_NOISE`` x the corner noise (else the fit
+        would chase the corners' noise; measured: docs/decisions/rolling-shutter.md)."""
+        idx = [i for i, e in enumerate(ests) if twists[i] is not None and self._rs_obs.get(e.frame)]
+        vel = {i: np.cross(twists[i][:3], poses[i][:3, 3]) + twists[i][3:] for i in idx}
+        dv = np.array([vel[i + 1][:2] - vel[i][:2] for i in idx if i + 1 in vel])
+        if len(dv) < 5:
+            return
+        sigma_v = np.maximum(1.4826 * np.median(np.abs(dv - np.median(dv, 0)), 0), 1e-3)
+        rms = []
+        for i in idx:
+            obs = self._rs_obs[ests[i].frame]
+            rms.append(np.sqrt(pnp.rs_rss(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
+                               / len(obs.obj)))
+        sigma = max(float(np.median(rms)), 1e-9)     # [normalised units]
+        for i in idx:
+            obs = self._rs_obs[ests[i].frame]
+            dt = self._dt(obs.per_tag)
+            shear = float(np.linalg.norm(sigma_v)) * float(np.ptp(dt)) / max(poses[i][2, 3], 1e-3)
+            if shear < RS_SHEAR_NOISE * sigma:
+                continue
+            poses[i], twists[i] = pnp.refine_rs_velocity(poses[i], obs.obj, obs.norm, dt, twists[i],
+                                                         sigma, sigma_v)
 
     def _rs_estimate(self, e: PoseEstimate, obs: _Obs, T, twist) -> PoseEstimate:
         """e with pose T (4, 4) (or None) fitted under twist, its covariance, RMS, hypotheses."""
