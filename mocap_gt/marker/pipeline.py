@@ -21,7 +21,8 @@ time per stage (``benchmarks/bench_process.py`` prints them).
 After the track: with a rolling-shutter read-out (``--readout-ms``, else the GoPro metadata's)
 the track is refitted with each corner at its row's time (``PoseTracker.refine_rolling_shutter``:
 poses at mid read-out); ambiguous frames are resolved backwards (``fusion.resolve_backward``),
-optionally smoothed (``--smooth rts``), and the labels are written: poses in the output
+optionally smoothed (``--smooth rts``), each pose moved to the time its cube's rows were read
+(``fusion.to_label_time``), and the labels are written: poses in the output
 camera (identical to the source camera's: identity rotation), its cam_K, masks and
 scene_gt_info when the rig has an object model, a per-frame quality file, and
 ``scene_source.json``.

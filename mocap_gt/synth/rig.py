@@ -13,11 +13,13 @@ Output folder (docs/architecture.md): ``video.mp4``, ``camchain.yaml`` (true cam
      "speeds": {"camera": {...}, "cube_in_camera": {...}},
      "frames": [{"index": 0, "time_s": 0.0, "T_cam_object": [16], "T_cam_cube": [16],
                  "visible_tags": {"<id>": pixel_size_px}, "exposure_s": ..., "readout_s": ...,
-                 "time_mid_s": ..., "T_cam_object_mid": [16], "T_cam_cube_mid": [16]}]}
+                 "time_mid_s": ..., "T_cam_object_mid": [16], "T_cam_cube_mid": [16],
+                 "readout_times_s": [21], "T_cam_object_readout": [[16], ...]}]}   (read-out > 0)
 
 Poses are row-major 4x4 [m] at ``time_s``, the frame's start (row 0's mid-exposure; with a
-global shutter the middle of the whole frame's exposure), ``*_mid`` at the middle row's time
-(docs/conventions.md, "Time of a frame"). Orbit: the world is the object frame (the object
+global shutter the middle of the whole frame's exposure), ``*_mid`` at the middle row's time,
+``T_cam_object_readout`` at ``readout_times_s`` over the read-out (docs/conventions.md, "Time of
+a frame"). Orbit: the world is the object frame (the object
 stands still, z up); tripod / handheld: the world is the ground (z up) and the object walks.
 Tags are rendered at their TRUE poses T_cube_tag_true = T_cube_tag_nominal @ inv(T_true_nominal);
 ``rig.yaml`` holds the nominal ones. A tag is "visible" when it faces the camera, all four
