@@ -5,9 +5,9 @@ global-shutter twin (docs/decisions/rolling-shutter.md).
     python benchmarks/rolling_shutter.py [--recordings SPEC] [--resolution 3840x2160]
                                          [--readout-ms 20] [--cache DIR] [--smooth none] [--markdown F]
 
-SPEC: comma-separated recordings ``PRESET[@EXPOSURE]:SEEDS:FRAMES`` (SEEDS joined by ``+``), e.g.
-the acceptance set (issue 15) ``tripod-rs:0:300,tripod-rs@1/1000:0:300,brisk-rs:1+9+6:120,
-daylight-rs:1+9+6:120``: a walking robot before a tripod camera and brisk hand-held motion, each
+SPEC: comma-separated recordings ``PRESET[@EXPOSURE]:SEEDS:FRAMES`` (SEEDS joined by ``+``;
+FRAMES one number or one per seed, joined by ``+``), e.g. the acceptance set (issue 15, ACCEPTANCE
+below): a walking robot before a tripod camera and brisk hand-held motion, each
 at 1/120 s and 1/1000 s (daylight-rs is the brisk path at 1/1000 s). Per recording and seed:
 renders (cached in --cache) the rolling-shutter recording (`mocap-gt synth rig --preset P`) and
 its global-shutter twin (the same preset, seed, trajectory, exposure, noise and coding with
@@ -35,19 +35,24 @@ from mocap_gt.cli import main as cli
 from mocap_gt.io.bop import read_scene
 from mocap_gt.synth.truth import BANDS, band_name, band_stats, frame_errors, read_gt, truth_at
 
-ACCEPTANCE = "tripod-rs:0:300,tripod-rs@1/1000:0:300,brisk-rs:1+9+6:120,daylight-rs:1+9+6:120"
+# the tripod's robot starts each clip at the near end: seeds 1-3 add 1-2 m frames (60 frames each)
+ACCEPTANCE = ("tripod-rs:0+1+2+3:300+60+60+60,tripod-rs@1/1000:0+1+2+3:300+60+60+60,"
+              "brisk-rs:1+9+6:120,daylight-rs:1+9+6:120")
 RUNS = ("twin (global shutter)", "rolling, ignored", "rolling, modelled")
 
 
-def _parse(spec: str) -> list[tuple[str, str | None, list[int], int]]:
-    """[(preset, exposure or None, seeds, frames)] of SPEC (see the module doc)."""
+def _parse(spec: str) -> list[tuple[str, str | None, list[int], list[int]]]:
+    """[(preset, exposure or None, seeds, frames per seed)] of SPEC (see the module doc)."""
     out = []
     for item in spec.split(","):
         parts = item.strip().split(":")
         if len(parts) != 3:
             raise SystemExit(f"--recordings: '{item}' is not PRESET[@EXPOSURE]:SEEDS:FRAMES")
         preset, _, exposure = parts[0].partition("@")
-        out.append((preset, exposure or None, [int(s) for s in parts[1].split("+")], int(parts[2])))
+        seeds, frames = [int(s) for s in parts[1].split("+")], [int(f) for f in parts[2].split("+")]
+        if len(frames) not in (1, len(seeds)):
+            raise SystemExit(f"--recordings: '{item}': one FRAMES or one per seed")
+        out.append((preset, exposure or None, seeds, frames * len(seeds) if len(frames) == 1 else frames))
     return out
 
 
@@ -157,11 +162,11 @@ def main() -> int:
     for preset, exposure, seeds, frames in _parse(a.recordings):
         name = preset + (f" @{exposure} s" if exposure else "")
         pooled: dict[str, list] = {r: [] for r in RUNS}
-        print(f"\n{name}: {a.resolution}, seeds {'+'.join(map(str, seeds))} x {frames} frames, "
-              f"read-out {a.readout_ms:g} ms, smooth {a.smooth}")
-        for seed in seeds:
-            errs, sp = _errors(a.cache, preset, exposure, seed, frames, a)
-            print(f"  seed {seed}: camera p95 {sp['m_per_s']:.2f} m/s, {sp['deg_per_s']:.0f} deg/s")
+        print(f"\n{name}: {a.resolution}, seeds {'+'.join(map(str, seeds))} x {'+'.join(map(str, frames))} "
+              f"frames, read-out {a.readout_ms:g} ms, smooth {a.smooth}")
+        for seed, n in zip(seeds, frames):
+            errs, sp = _errors(a.cache, preset, exposure, seed, n, a)
+            print(f"  seed {seed} ({n} frames): camera p95 {sp['m_per_s']:.2f} m/s, {sp['deg_per_s']:.0f} deg/s")
             for r in RUNS:
                 pooled[r] += errs[r]
         _report(name, pooled, md, worst)
