@@ -137,7 +137,7 @@ def test_tracker_models_the_rolling_shutter_exactly():
 
 
 def test_labels_move_to_the_cubes_rows_time_exactly():
-    from mocap_gt.marker.fusion import to_label_time
+    from mocap_gt.marker.passes import to_label_time
 
     rs = _track(READOUT)
     labelled = to_label_time([e for e, _ in rs])

@@ -64,24 +64,6 @@ def _unlabelled(est: PoseEstimate, gate: str, **changes) -> PoseEstimate:
     return replace(est, T_cam_object=None, T_cam_cube=None, cov=None, gate=gate, **changes)
 
 
-def to_label_time(estimates: list[PoseEstimate]) -> list[PoseEstimate]:
-    """The poses moved from mid read-out (the track's, evenly spaced in time for the passes and
-    the smoother) to each frame's label time, mid read-out + ``label_dt_s`` (the cube's rows'
-    mean time, docs/conventions.md): T <- Exp(label_dt_s * twist) T, exact under the motion the
-    rolling-shutter fit assumed (a frame fitted without a twist keeps its pose: a global-shutter
-    fit is about the pose when the cube's rows were read). Hypotheses, covariance and times are
-    kept; ``label_dt_s`` stays (the written ``label_time_s`` is built from it)."""
-    out = []
-    for e in estimates:
-        if e.T_cam_cube is None or e.twist is None or e.label_dt_s == 0.0:
-            out.append(e)
-            continue
-        M = geo.se3_exp(e.label_dt_s * e.twist)
-        out.append(replace(e, T_cam_cube=M @ e.T_cam_cube,
-                           T_cam_object=None if e.T_cam_object is None else M @ e.T_cam_object))
-    return out
-
-
 # ----------------------------------------------------------------------------- the tracker
 
 @dataclass(frozen=True)
@@ -124,7 +106,7 @@ class PoseTracker:
     overrides replace its fields. readout_s: rolling-shutter read-out time [s] of the rows top
     to bottom (0: global shutter, the poses fitted to all corners at once); with a read-out the
     track's poses are at each frame's mid read-out (``time_s + readout_s / 2``), the labels at
-    the cube's rows' time (:func:`to_label_time`, docs/conventions.md); see
+    the cube's rows' time (``passes.to_label_time``, docs/conventions.md); see
     :meth:`refine_rolling_shutter`. ``multi_face_shortcut`` measured on four 4K recordings:
     tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same frames labelled, poses within 34 um /
     1.5e-4 deg of the full search (LM stopping).

@@ -1,5 +1,6 @@
 """Whole-track passes after the per-frame tracker: ambiguous frames resolved backwards from the
-following motion, and uncertain/ambiguous frames labelled from the smoothed track."""
+following motion, uncertain/ambiguous frames labelled from the smoothed track, and (rolling
+shutter) each pose moved to its label time."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -89,4 +90,22 @@ def label_from_track(estimates: list[PoseEstimate], config: SmootherConfig | Non
     for i, e in zip(sel, sm):
         if i in todo:
             out[i] = e if e.T_cam_cube is not None else replace(estimates[i], gate=e.gate)
+    return out
+
+
+def to_label_time(estimates: list[PoseEstimate]) -> list[PoseEstimate]:
+    """The poses moved from mid read-out (the track's, evenly spaced in time for the passes and
+    the smoother) to each frame's label time, mid read-out + ``label_dt_s`` (the cube's rows'
+    mean time, docs/conventions.md): T <- Exp(label_dt_s * twist) T, exact under the motion the
+    rolling-shutter fit assumed (a frame fitted without a twist keeps its pose: a global-shutter
+    fit is about the pose when the cube's rows were read). Hypotheses, covariance and times are
+    kept; ``label_dt_s`` stays (the written ``label_time_s`` is built from it)."""
+    out = []
+    for e in estimates:
+        if e.T_cam_cube is None or e.twist is None or e.label_dt_s == 0.0:
+            out.append(e)
+            continue
+        M = geo.se3_exp(e.label_dt_s * e.twist)
+        out.append(replace(e, T_cam_cube=M @ e.T_cam_cube,
+                           T_cam_object=None if e.T_cam_object is None else M @ e.T_cam_object))
     return out

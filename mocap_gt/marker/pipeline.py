@@ -22,7 +22,7 @@ After the track: with a rolling-shutter read-out (``--readout-ms``, else the GoP
 the track is refitted with each corner at its row's time (``PoseTracker.refine_rolling_shutter``:
 poses at mid read-out); ambiguous frames are resolved backwards (``fusion.resolve_backward``),
 optionally smoothed (``--smooth rts``), each pose moved to the time its cube's rows were read
-(``fusion.to_label_time``), and the labels are written: poses in the output
+(``passes.to_label_time``), and the labels are written: poses in the output
 camera (identical to the source camera's: identity rotation), its cam_K, masks and
 scene_gt_info when the rig has an object model, a per-frame quality file, and
 ``scene_source.json``.
@@ -57,12 +57,12 @@ from ..io.gopro import GoProMetadata, inspect_footage, read_calibration_sidecar
 from ..io.video import VideoReader, luma, sha256_file
 from ..robot.model import load_joint_states
 from ..tags.detect import TagDetector
-from .fusion import PoseTracker, to_label_time
+from .fusion import PoseTracker
 from .inputs import camera_for_video
 from ..robot.mask import visible_masks
 from .masks import _as_bool, _JointStateMasks, _mask_tools
 from .options import ProcessOptions, VideoResult
-from .passes import resolve_backward
+from .passes import resolve_backward, to_label_time
 from .smooth import smooth_track
 from .stream import _END, _Decoder, _stop_decoder, _Writers
 
