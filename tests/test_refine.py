@@ -336,3 +336,54 @@ def test_inner_template_removes_the_size_bias_of_the_surround(surround, blur):
         inner.append(_outward(r1.corners_px, quad))
     assert abs(np.mean(plain)) > 0.03, plain
     assert abs(np.mean(inner)) < 0.3 * abs(np.mean(plain)), (inner, plain)
+
+
+def test_detector_fits_the_exposure_and_aligns_moving_tags():
+    """A tag moving 16 px per frame, exposed for half the frame interval (8 px of smear): the
+    default detector fits the exposure share from the tracked tag and aligns a template smeared
+    by the motion; its corners are markedly closer than with a still template (which ECC
+    refuses on such blur: pupil's corners)."""
+    from helpers import render_tags
+    from mocap_gt.tags.refine import motion_kernel
+
+    w, h, v = 480, 300, np.array([16.0, 3.0])
+    cam = pinhole_camera(400.0, 400.0, (w - 1) / 2, (h - 1) / 2, (w, h))
+    rig = _rig()
+    ker = motion_kernel(0.5 * v)
+    frames = []
+    for k in range(7):
+        a = 0.3   # BL, BR, TR, TL of the upright tag (image y down), turned by a
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        quad = np.array([[-36, 36], [36, 36], [36, -36], [-36, -36]], float) @ R.T + [110.0, 130.0] + k * v
+        sharp = render_tags((w, h), [(3, quad)], blur=0.0).astype(np.float32)
+        img = cv2.GaussianBlur(cv2.filter2D(sharp, -1, ker), (0, 0), 0.6)
+        img += np.random.default_rng(k).normal(0.0, 1.0, img.shape).astype(np.float32)
+        frames.append((quad, np.clip(img + 0.5, 0, 255).astype(np.uint8)))
+    errs = {}
+    for name, kw in (("motion", {}), ("still", {"motion_blur": False})):
+        det = TagDetector(cam, rig, **kw)
+        e = []
+        for k, (quad, img) in enumerate(frames):
+            d = det.detect(img)
+            assert [x.tag_id for x in d] == [3], (name, k)
+            if k >= 4:
+                e.append(_err(d[0].corners_px, quad))
+        errs[name] = float(np.mean(e))
+        if name == "motion":
+            assert abs(det.fitted_exposure_frac() - 0.5) <= 0.125, det._fracs
+    assert errs["motion"] < 0.7 * errs["still"], errs   # measured 0.083 vs 0.137 px
+
+
+def test_appearance_of_an_earlier_fit_is_reused():
+    """Given (blur, margin level) of an earlier result, the fit is skipped: the result carries
+    them and the corners are as close as with the fit."""
+    rng = np.random.default_rng(4)
+    quad = _quad([100.3, 90.6], 40.0, 0.7)
+    img = _planar_tag(11, quad, seed=1)
+    start = quad + rng.normal(0.0, 0.35, (4, 2))
+    a = refine_tag_ecc(img, start, tag36h11_bits(11))
+    b = refine_tag_ecc(img, start, tag36h11_bits(11), appearance=(1.2, 0.9))
+    assert a is not None and b is not None
+    assert (b.blur_px, b.margin_level) == (1.2, 0.9) and a.blur_px != 1.2
+    c = refine_tag_ecc(img, start, tag36h11_bits(11), appearance=(a.blur_px, a.margin_level))
+    assert _err(c.corners_px, quad) < 0.05 and abs(_err(c.corners_px, quad) - _err(a.corners_px, quad)) < 0.01

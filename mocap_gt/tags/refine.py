@@ -233,11 +233,14 @@ def _candidates(bits_key: bytes, n: int, ppb: int, margin_px: int, motion_key=No
     AtA (K, 3, 3)) for the model y ~ a + b T_k + c M_k."""
     tag, margin = _template_parts(bits_key, n, ppb, margin_px)
     tag, margin = _smear(tag, motion_key), _smear(margin, motion_key)
-    T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
-    M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL]).astype(np.float64)
+    # float32 images, float64 sums (half the memory traffic of float64 stacks; measured 7.8 ->
+    # ms per call at 16 px/bit, a cache miss of every frame's motion)
+    T = np.stack([_blur(tag, float(s)).ravel() for s in _SIGMAS_TPL])
+    M = np.stack([_blur(margin, float(s)).ravel() for s in _SIGMAS_TPL])
     N = float(T.shape[1])
-    st, sm = T.sum(1), M.sum(1)
-    tt, tm, mm = (T * T).sum(1), (T * M).sum(1), (M * M).sum(1)
+    f8 = np.float64
+    st, sm = T.sum(1, dtype=f8), M.sum(1, dtype=f8)
+    tt, tm, mm = (T * T).sum(1, dtype=f8), (T * M).sum(1, dtype=f8), (M * M).sum(1, dtype=f8)
     AtA = np.stack([np.stack([np.full_like(st, N), st, sm], 1), np.stack([st, tt, tm], 1),
                     np.stack([sm, tm, mm], 1)], 1)
     for a in (T, M, AtA):
@@ -252,13 +255,16 @@ def _fit_appearance(warped: np.ndarray, cands):
     refined by a parabola (uniform spacing). cands: _candidates(...). Returns (sigma, level,
     residual sum of squares of the best candidate)."""
     T, M, AtA = cands
-    y = warped.ravel().astype(np.float64)
-    Aty = np.stack([np.full(len(T), y.sum()), T @ y, M @ y], 1)        # (K, 3)
+    y = warped.ravel().astype(np.float32)
+    f8 = np.float64
+    # element-wise products summed in float64, not BLAS gemv: OpenBLAS's threads on these small
+    # products spin against the decoder's (measured: 18 ms per call under load, 1.5 ms in one thread)
+    Aty = np.stack([np.full(len(T), y.sum(dtype=f8)), (T * y).sum(1, dtype=f8), (M * y).sum(1, dtype=f8)], 1)
     try:
         coef = np.linalg.solve(AtA, Aty[..., None])[..., 0]
     except np.linalg.LinAlgError:
         return float(_SIGMAS_TPL[0]), 1.0, float("inf")
-    res = float(y @ y) - np.sum(coef * Aty, 1)
+    res = float((y * y).sum(dtype=f8)) - np.sum(coef * Aty, 1)
     k = int(np.argmin(res))
     sigma = float(_SIGMAS_TPL[k])
     if 0 < k < len(_SIGMAS_TPL) - 1:
@@ -271,11 +277,13 @@ def _fit_appearance(warped: np.ndarray, cands):
 
 
 def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, motion=None,
-         fractions=None):
+         fractions=None, appearance=None):
     """ECC of the template on img (H, W) uint8 or float32 from the corner estimate quad (4, 2)
     [img px]. motion: (2,) [img px] straight image motion of the tag during the exposure
     (None: a still tag) -- or, with ``fractions`` (candidate exposure / frame interval
     ratios), its motion over one frame interval, the ratio being fitted with the blur.
+    appearance: (blur sigma [img px], margin level) of an earlier fit of this tag: used
+    instead of fitting them (not with ``fractions``).
     Returns (refined quad (4, 2), rho, blur sigma [img px], margin level, exposure fraction
     used (1.0 without fractions, 0.0 without motion)) or None."""
     edge = float(np.mean(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1)))
@@ -332,6 +340,12 @@ def _ecc(img: np.ndarray, quad: np.ndarray, bits: np.ndarray, cfg: EccConfig, mo
     steps = {"none": ("ecc",), "pre": ("fit", "ecc"), "post": ("ecc1", "fit", "ecc"),
              "twice": ("fit", "ecc1", "fit", "ecc")}[cfg.adapt]
     for step in steps:
+        if step == "fit" and appearance is not None and not fractions:
+            sigma, level = float(appearance[0]), float(appearance[1])
+            mk = _motion_key(m_tpl, 1.0)
+            frac = 1.0 if m_tpl is not None else 0.0
+            tpl, _ = tag_template(bits, ppb, margin_bits, sigma * scale, level, motion_px=mk)
+            continue
         if step == "fit":
             warped = cv2.warpPerspective(crop, warp, (S, S),
                                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
@@ -410,7 +424,7 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
                    camera=None, undistort: bool = True,
                    config: EccConfig = EccConfig(), motion_px=None,
-                   exposure_fractions=None) -> EccResult | None:
+                   exposure_fractions=None, appearance=None) -> EccResult | None:
     """Refine one tag's corners by aligning its bitmap to the image.
 
     gray: (H, W) uint8 (or float) image; corners_px: (4, 2) [px, OpenCV centres, pupil order]
@@ -425,8 +439,10 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     straight image motion during the exposure (the template is smeared by it: a tag moving
     during the exposure); with ``exposure_fractions`` (candidate ratios exposure / frame
     interval, e.g. (0, 0.125, ..., 1)) motion_px is its motion over one frame interval and the
-    ratio is fitted with the blur (least residual). Returns None for the refusals listed in the
-    module docstring; the caller then keeps the detected corners.
+    ratio is fitted with the blur (least residual). appearance: (blur_px, margin_level) of an
+    earlier result for this tag, reused instead of the appearance fit (a tracked tag's lens
+    blur and quiet-zone brightness change slowly; the fit is half of ECC's cost). Returns None
+    for the refusals listed in the module docstring; the caller then keeps the detected corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
     xy = J = None
@@ -435,7 +451,7 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         if J is None:
             return None
     if camera is None or not undistort:
-        r = _ecc(gray, c, bits, config, motion_px, exposure_fractions)
+        r = _ecc(gray, c, bits, config, motion_px, exposure_fractions, appearance)
         if r is None:
             return None
         out, rho, sigma, level, frac = r
@@ -480,7 +496,7 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
                          borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
         # the view has the raw image's local pixel density and orientation (J): the motion
         # in view px is the raw one to first order
-        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions)
+        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions, appearance)
         if r is None:
             return None
         q, rho, sigma, level, frac = r
