@@ -49,6 +49,7 @@ from ..core import pnp
 from .track import Hypothesis, PoseEstimate, rot_std
 
 _COPLANAR_COS = np.cos(np.radians(5.0))   # tags whose normals are within 5 deg share a face
+RS_SHEAR_NOISE = 10.0  # fit a frame's velocity when its prior's shear over the rows >= this x corner noise
 
 
 def _same_minimum(T: np.ndarray, U: np.ndarray) -> bool:
@@ -105,8 +106,9 @@ class PoseTracker:
     method: overrides ``config.method`` when given; config: :class:`TrackerConfig`, keyword
     overrides replace its fields. readout_s: rolling-shutter read-out time [s] of the rows top
     to bottom (0: global shutter, the poses fitted to all corners at once); with a read-out the
-    poses are at each frame's mid read-out (``time_s + readout_s / 2``, docs/conventions.md),
-    see :meth:`_rolling_shutter`. ``multi_face_shortcut`` measured on four 4K recordings:
+    track's poses are at each frame's mid read-out (``time_s + readout_s / 2``), the labels at
+    the cube's rows' time (``passes.to_label_time``, docs/conventions.md); see
+    :meth:`refine_rolling_shutter`. ``multi_face_shortcut`` measured on four 4K recordings:
     tracking 1.5-3.0 -> 0.8-1.8 ms/frame, the same frames labelled, poses within 34 um /
     1.5e-4 deg of the full search (LM stopping).
     """
@@ -408,6 +410,7 @@ class PoseTracker:
             self.rs_passes = n + 1
             if change < tol:
                 break
+        self._refine_velocity(ests, poses, twists)
         out = []
         for i, e in enumerate(ests):
             obs = self._rs_obs.get(e.frame)
@@ -419,11 +422,43 @@ class PoseTracker:
             out.append(self._rs_estimate(e, obs, poses[i], twists[i]))
         return out
 
+    def _refine_velocity(self, ests, poses, twists) -> None:
+        """Poses and twists (lists, changed in place) refitted with the cube's velocity across
+        the image free (``pnp.refine_rs_velocity``) where its rows span enough read-out time to
+        show it: the track's central differences average the motion over +-1 frame and miss
+        the hand's shake and jerks within it. Prior: the track's own spread of that velocity's
+        change from one frame to the next (robust sigma per axis [m/s]); corner noise: the
+        track's median RMS residual. A frame is refitted only when the shear that prior allows
+        over its corners' rows is at least ``RS_SHEAR_NOISE`` x the corner noise (else the fit
+        would chase the corners' noise; measured: docs/decisions/rolling-shutter.md)."""
+        idx = [i for i, e in enumerate(ests) if twists[i] is not None and self._rs_obs.get(e.frame)]
+        vel = {i: np.cross(twists[i][:3], poses[i][:3, 3]) + twists[i][3:] for i in idx}
+        dv = np.array([vel[i + 1][:2] - vel[i][:2] for i in idx if i + 1 in vel])
+        if len(dv) < 5:
+            return
+        sigma_v = np.maximum(1.4826 * np.median(np.abs(dv - np.median(dv, 0)), 0), 1e-3)
+        rms = []
+        for i in idx:
+            obs = self._rs_obs[ests[i].frame]
+            rms.append(np.sqrt(pnp.rs_rss(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
+                               / len(obs.obj)))
+        sigma = max(float(np.median(rms)), 1e-9)     # [normalised units]
+        for i in idx:
+            obs = self._rs_obs[ests[i].frame]
+            dt = self._dt(obs.per_tag)
+            shear = float(np.linalg.norm(sigma_v)) * float(np.ptp(dt)) / max(poses[i][2, 3], 1e-3)
+            if shear < RS_SHEAR_NOISE * sigma:
+                continue
+            poses[i], twists[i] = pnp.refine_rs_velocity(poses[i], obs.obj, obs.norm, dt, twists[i],
+                                                         sigma, sigma_v)
+
     def _rs_estimate(self, e: PoseEstimate, obs: _Obs, T, twist) -> PoseEstimate:
         """e with pose T (4, 4) (or None) fitted under twist, its covariance, RMS, hypotheses."""
-        if twist is None:
-            return e
+        label_dt = float(np.mean(self._dt(obs.per_tag)))   # the cube's rows' mean time
+        if twist is None:   # the global-shutter fit: about the pose when the cube's rows were read
+            return replace(e, label_dt_s=label_dt)
         self._twist = twist
+        e = replace(e, label_dt_s=label_dt, twist=np.asarray(twist, float))
         try:
             dt = self._dt(obs.per_tag)
             hyps = tuple(replace(h, T_cam_cube=pnp.refine_rs(h.T_cam_cube, obs.obj, obs.norm, dt, twist))

@@ -21,7 +21,8 @@ time per stage (``benchmarks/bench_process.py`` prints them).
 After the track: with a rolling-shutter read-out (``--readout-ms``, else the GoPro metadata's)
 the track is refitted with each corner at its row's time (``PoseTracker.refine_rolling_shutter``:
 poses at mid read-out); ambiguous frames are resolved backwards (``fusion.resolve_backward``),
-optionally smoothed (``--smooth rts``), and the labels are written: poses in the output
+optionally smoothed (``--smooth rts``), each pose moved to the time its cube's rows were read
+(``passes.to_label_time``), and the labels are written: poses in the output
 camera (identical to the source camera's: identity rotation), its cam_K, masks and
 scene_gt_info when the rig has an object model, a per-frame quality file, and
 ``scene_source.json``.
@@ -61,7 +62,7 @@ from .inputs import camera_for_video
 from ..robot.mask import visible_masks
 from .masks import _as_bool, _JointStateMasks, _mask_tools
 from .options import ProcessOptions, VideoResult
-from .passes import resolve_backward
+from .passes import resolve_backward, to_label_time
 from .smooth import smooth_track
 from .stream import _END, _Decoder, _stop_decoder, _Writers
 
@@ -75,7 +76,8 @@ def _quality(est, smoothed: bool, readout_s: float = 0.0) -> dict:
             "gate": str(est.gate),
             "labelled": est.T_cam_object is not None,
             "time_s": float(est.time_s),
-            "label_time_s": float(est.time_s) + readout_s / 2.0}   # the pose's time: mid read-out
+            # the pose's time: the cube's rows' mean time (mid read-out + label_dt_s; time_s at 0 read-out)
+            "label_time_s": float(est.time_s) + readout_s / 2.0 + float(getattr(est, "label_dt_s", 0.0))}
 
 
 @dataclass
@@ -276,8 +278,9 @@ def _scene_source(video: Path, run: _Run, estimates: list, reader: VideoReader, 
         "options": options.to_dict(), "mocap_gt_version": __version__,
         "gopro": run.gopro.to_json([e.frame for e in estimates]) if run.gopro is not None else None,
         "rolling_shutter": {"readout_s": run.readout_s, "source": run.readout_source,
-                            "label_time": "mid read-out: time_s + readout_s / 2 (scene_quality.json "
-                                          "label_time_s; docs/conventions.md, Time of a frame)"},
+                            "label_time": "the time the cube's rows were read: the mean row time of "
+                                          "the corners fitted (scene_quality.json label_time_s per "
+                                          "frame; docs/conventions.md, Time of a frame)"},
     }
     if rig_files and len(rig_files) > 1:   # several objects: obj_id k+1 = rig k
         source["objects"] = [{"obj_id": k + 1, "rig_file": str(f), "rig_file_sha256": sha256_file(f)}
@@ -361,6 +364,8 @@ def process_video(video: Path, scene_dir: Path, camera, rig, options: ProcessOpt
                      for est in estimates]
         if options.smooth == "rts":
             estimates = [smooth_track(est, options.smoother) for est in estimates]
+        # rolling shutter: each label at its cube's rows' time (no-op at 0 read-out)
+        estimates = [to_label_time(est) for est in estimates]
         n_tags, rms = _write_labels(run, estimates, renderers, pool)
     per_object = [sum(e.T_cam_object is not None for e in est) for est in estimates]
     if len(estimates) > 1:
