@@ -86,6 +86,23 @@ def test_greedy_select_prefers_new_information_and_skips_near_duplicates():
     assert sel != [10]
 
 
+def test_greedy_select_fill_takes_near_duplicates_only_after_the_distinct_views():
+    # 10 copies of a view informing parameter 0 (near-duplicates of each other) and one view
+    # informing parameter 1: without fill the copies count once; with fill they fill up to
+    # max_views, the distinct view always among the picks, never more than max_views
+    I0, I1 = np.diag([1.0, 1e-4]), np.diag([1e-4, 1.0])
+    info = np.array([I0] * 10 + [I1])
+    desc = np.zeros((11, 8))
+    desc[10] = 1.0
+    kw = dict(descriptors=desc, min_distance=0.01, M=np.eye(2))
+    assert len(greedy_select(info, 5, **kw)) == 2
+    for n in (2, 5, 11, 20):
+        sel = greedy_select(info, n, fill=True, **kw)
+        assert len(sel) == min(n, 11) and 10 in sel and len(set(sel)) == len(sel)
+    # the distinct views come first: with two picks the fill has nothing to add
+    assert greedy_select(info, 2, fill=True, **kw) == greedy_select(info, 2, **kw)
+
+
 def test_coarse_to_fine_covers_the_range_evenly_at_every_prefix():
     order = coarse_to_fine(100)
     assert sorted(order) == list(range(100))

@@ -74,6 +74,7 @@ class CalibrationOptions:
     max_views: int = 60            # views kept for the joint refinement
     min_views: int = 5             # fewer usable views -> CalibrationError
     min_view_distance: float = 0.01  # descriptor distance of near-duplicates (image-normalised)
+    fill_views: bool = False       # information selection: near-duplicates fill up to max_views
     outlier_sigma: float = 4.0     # Kalibr: 4 sigma per axis
     outlier_rounds: int = 5
     min_views_outlier: int = 20    # Kalibr --min-views-outlier: the rule needs > this many views
@@ -338,7 +339,8 @@ def _informative_views(cam: Camera, cands: list, target, resolution, options, vs
         weight *= np.minimum(1.0, (np.median(rms) / np.maximum(rms, 1e-9)) ** 2)
     M = projection_weight(cam) if options.criterion == "projection" else None
     idx = greedy_select(info, options.max_views, weight=weight, descriptors=desc,
-                        min_distance=options.min_view_distance, criterion=options.criterion, M=M)
+                        min_distance=options.min_view_distance, criterion=options.criterion, M=M,
+                        fill=options.fill_views)
     vstats["n_candidates"] = len(posed)
     return cam, [poses[i] for i in idx], [posed[i] for i in idx]
 

@@ -178,7 +178,7 @@ def projection_weight(cam, nx: int = 24) -> np.ndarray:
 
 def greedy_select(info: np.ndarray, max_views: int, *, weight=None, descriptors=None,
                   min_distance: float = 0.0, criterion: str = "projection",
-                  M: np.ndarray | None = None) -> list[int]:
+                  M: np.ndarray | None = None, fill: bool = False) -> list[int]:
     """Indices of at most ``max_views`` views picked one at a time by what each adds to the
     intrinsics' estimate. info: (K, ni, ni) per-view information (:func:`view_information`);
     weight: (K,) factor on each (e.g. 1 / relative corner variance of a blurred view);
@@ -186,7 +186,10 @@ def greedy_select(info: np.ndarray, max_views: int, *, weight=None, descriptors=
     image, trace(M (sum info)^-1) (M from :func:`projection_weight`); "d-optimal": the view
     that most raises log det(sum info). A weak prior (1e-6 of the mean information's diagonal)
     keeps the first steps defined. Views within ``min_distance`` of a picked one in
-    ``descriptors`` (K, d) are near-duplicates and never picked."""
+    ``descriptors`` (K, d) are near-duplicates and not picked while distinct views remain; with
+    ``fill`` the selection then goes on among the near-duplicates (by the same criterion) until
+    ``max_views`` are picked (a short recording with few distinct holds: the frames of one hold
+    still carry their own noise)."""
     K, ni, _ = info.shape
     I = info * (1.0 if weight is None else np.asarray(weight, float)[:, None, None])
     prior = np.diag(1e-6 * np.maximum(np.abs(np.einsum("kii->i", I)) / max(K, 1), 1e-12))
@@ -196,8 +199,9 @@ def greedy_select(info: np.ndarray, max_views: int, *, weight=None, descriptors=
     scale = 1.0 / np.sqrt(np.diag(prior))           # condition the inverses
     S = scale[:, None] * scale[None, :]
     Ms = None if M is None else M * S              # trace(M T^-1) = trace(DMD (DTD)^-1)
-    while len(chosen) < max_views and alive.any():
-        cand = np.flatnonzero(alive)
+    unpicked = np.ones(K, bool)
+    while len(chosen) < max_views and (alive.any() or (fill and unpicked.any())):
+        cand = np.flatnonzero(alive if alive.any() else unpicked)
         T = (acc[None] + I[cand]) * S
         if criterion == "d-optimal":
             score = np.linalg.slogdet(T)[1]
@@ -210,7 +214,7 @@ def greedy_select(info: np.ndarray, max_views: int, *, weight=None, descriptors=
         k = int(cand[int(np.argmax(score))])
         chosen.append(k)
         acc = acc + I[k]
-        alive[k] = False
+        alive[k] = unpicked[k] = False
         if descriptors is not None and min_distance > 0:
             alive &= np.linalg.norm(descriptors - descriptors[k], axis=1) >= min_distance
     return sorted(chosen)
