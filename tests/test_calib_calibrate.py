@@ -270,3 +270,25 @@ def test_ds_eucm(model):
     assert res.camera.model == model
     assert np.all(np.abs(np.array(res.camera.intrinsics[2:4]) / true.intrinsics[2:4] - 1) < 1e-3)
     assert model_disagreement(res.camera, true) < 0.3
+
+
+@pytest.mark.e2e  # a whole calibration run (not through the CLI)
+def test_fill_views_uses_near_duplicates_up_to_max_views():
+    """12 poses, each seen in 4 frames (own corner noise, same pose: near-duplicates): the
+    default selection keeps one frame per pose; ``fill_views`` adds the other frames up to
+    ``max_views``, every pose still among the picks."""
+    import dataclasses
+
+    true = TRUE["pinhole-radtan"]
+    rng = np.random.default_rng(3)
+    base = synthetic_views(true, 12, 0.0, seed=9)
+    obs = [dataclasses.replace(o, frame=4 * o.frame + c, time_s=(4 * o.frame + c) / 30,
+                               image_points=o.image_points + rng.normal(0, 0.05, o.image_points.shape))
+           for o in base for c in range(4)]
+    off = calibrate_observations(obs, GRID, (W, H), CalibrationOptions(max_views=30))
+    on = calibrate_observations(obs, GRID, (W, H), CalibrationOptions(max_views=30, fill_views=True))
+    poses = {o.frame // 4 for o in obs if o.usable}
+    assert len(off.views) == len({v.frame // 4 for v in off.views}) <= len(poses)
+    assert len(on.views) == 30 and {v.frame // 4 for v in on.views} == {v.frame // 4 for v in off.views}
+    # 2.5x the frames, each with its own noise: the focal lengths' 1-sigma shrinks
+    assert np.all(np.array(on.sigma_intrinsics[:2]) < 0.7 * np.array(off.sigma_intrinsics[:2]))
