@@ -75,6 +75,7 @@ class CalibrationOptions:
     min_views: int = 5             # fewer usable views -> CalibrationError
     min_view_distance: float = 0.01  # descriptor distance of near-duplicates (image-normalised)
     fill_views: bool = False       # information selection: near-duplicates fill up to max_views
+    # (off: frames of one hold count as independent, the sigma gets over-confident; calib_trust.md)
     outlier_sigma: float = 4.0     # Kalibr: 4 sigma per axis
     outlier_rounds: int = 5
     min_views_outlier: int = 20    # Kalibr --min-views-outlier: the rule needs > this many views

@@ -189,7 +189,7 @@ def greedy_select(info: np.ndarray, max_views: int, *, weight=None, descriptors=
     ``descriptors`` (K, d) are near-duplicates and not picked while distinct views remain; with
     ``fill`` the selection then goes on among the near-duplicates (by the same criterion) until
     ``max_views`` are picked (a short recording with few distinct holds: the frames of one hold
-    still carry their own noise)."""
+    still carry their own noise, though not independent of each other's; calib_trust.md)."""
     K, ni, _ = info.shape
     I = info * (1.0 if weight is None else np.asarray(weight, float)[:, None, None])
     prior = np.diag(1e-6 * np.maximum(np.abs(np.einsum("kii->i", I)) / max(K, 1), 1e-12))
