@@ -46,10 +46,10 @@ import numpy as np
 
 from ..core import geometry as geo
 from ..core import pnp
+from .rs_track import neighbour_twist, refit_velocity
 from .track import Hypothesis, PoseEstimate, rot_std
 
 _COPLANAR_COS = np.cos(np.radians(5.0))   # tags whose normals are within 5 deg share a face
-RS_SHEAR_NOISE = 10.0  # fit a frame's velocity when its prior's shear over the rows >= this x corner noise
 
 
 def _same_minimum(T: np.ndarray, U: np.ndarray) -> bool:
@@ -366,20 +366,6 @@ class PoseTracker:
             return pnp.pose_covariance(T, obj, norm, sigma2)
         return pnp.rs_pose_covariance(T, obj, norm, sigma2, self._dt(per_tag), self._twist)
 
-    def _neighbour_twist(self, ests, poses, i) -> np.ndarray | None:
-        """Twist (6,) [rad/s, m/s] in the camera frame at estimate i from the poses of its
-        neighbours (the previous and the next frame with a pose, each within ``history_s``):
-        central difference, else one-sided with frame i's own pose, else None."""
-        t = ests[i].time_s
-        prev = next((j for j in range(i - 1, -1, -1) if poses[j] is not None), None)
-        nxt = next((j for j in range(i + 1, len(ests)) if poses[j] is not None), None)
-        prev = prev if prev is not None and 0 < t - ests[prev].time_s <= self.history_s else None
-        nxt = nxt if nxt is not None and 0 < ests[nxt].time_s - t <= self.history_s else None
-        a, b = (prev if prev is not None else i), (nxt if nxt is not None else i)
-        if a == b or poses[a] is None or poses[b] is None:
-            return None
-        return geo.se3_log(poses[b] @ geo.invert(poses[a])) / (ests[b].time_s - ests[a].time_s)
-
     def refine_rolling_shutter(self, estimates: list[PoseEstimate], max_passes: int = 20,
                                tol: float = 1e-8) -> list[PoseEstimate]:
         """The track refitted with each corner at its row's time (``pnp.refine_rs``): the poses
@@ -395,6 +381,7 @@ class PoseTracker:
         if self.readout_s == 0:
             return ests
         poses = [e.T_cam_cube for e in ests]
+        times = [e.time_s for e in ests]
         twists: list = [None] * len(ests)
         for n in range(max_passes):
             new, change = list(poses), 0.0
@@ -402,7 +389,7 @@ class PoseTracker:
                 obs = self._rs_obs.get(e.frame)
                 if poses[i] is None or obs is None:
                     continue
-                twists[i] = self._neighbour_twist(ests, poses, i)
+                twists[i] = neighbour_twist(times, poses, i, self.history_s)
                 if twists[i] is not None:
                     new[i] = pnp.refine_rs(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
                     change = max(change, *geo.pose_error(new[i], poses[i]))
@@ -410,7 +397,7 @@ class PoseTracker:
             self.rs_passes = n + 1
             if change < tol:
                 break
-        self._refine_velocity(ests, poses, twists)
+        refit_velocity(poses, twists, [self._rs_corners(e) for e in ests])
         out = []
         for i, e in enumerate(ests):
             obs = self._rs_obs.get(e.frame)
@@ -418,39 +405,14 @@ class PoseTracker:
                 out.append(e)
                 continue
             if twists[i] is None and e.hypotheses:   # unlabelled: motion from the labelled neighbours
-                twists[i] = self._neighbour_twist(ests, poses, i)
+                twists[i] = neighbour_twist(times, poses, i, self.history_s)
             out.append(self._rs_estimate(e, obs, poses[i], twists[i]))
         return out
 
-    def _refine_velocity(self, ests, poses, twists) -> None:
-        """Poses and twists (lists, changed in place) refitted with the cube's velocity across
-        the image free (``pnp.refine_rs_velocity``) where its rows span enough read-out time to
-        show it: the track's central differences average the motion over +-1 frame and miss
-        the hand's shake and jerks within it. Prior: the track's own spread of that velocity's
-        change from one frame to the next (robust sigma per axis [m/s]); corner noise: the
-        track's median RMS residual. A frame is refitted only when the shear that prior allows
-        over its corners' rows is at least ``RS_SHEAR_NOISE`` x the corner noise (else the fit
-        would chase the corners' noise; measured: docs/decisions/rolling-shutter.md)."""
-        idx = [i for i, e in enumerate(ests) if twists[i] is not None and self._rs_obs.get(e.frame)]
-        vel = {i: np.cross(twists[i][:3], poses[i][:3, 3]) + twists[i][3:] for i in idx}
-        dv = np.array([vel[i + 1][:2] - vel[i][:2] for i in idx if i + 1 in vel])
-        if len(dv) < 5:
-            return
-        sigma_v = np.maximum(1.4826 * np.median(np.abs(dv - np.median(dv, 0)), 0), 1e-3)
-        rms = []
-        for i in idx:
-            obs = self._rs_obs[ests[i].frame]
-            rms.append(np.sqrt(pnp.rs_rss(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
-                               / len(obs.obj)))
-        sigma = max(float(np.median(rms)), 1e-9)     # [normalised units]
-        for i in idx:
-            obs = self._rs_obs[ests[i].frame]
-            dt = self._dt(obs.per_tag)
-            shear = float(np.linalg.norm(sigma_v)) * float(np.ptp(dt)) / max(poses[i][2, 3], 1e-3)
-            if shear < RS_SHEAR_NOISE * sigma:
-                continue
-            poses[i], twists[i] = pnp.refine_rs_velocity(poses[i], obs.obj, obs.norm, dt, twists[i],
-                                                         sigma, sigma_v)
+    def _rs_corners(self, e: PoseEstimate):
+        """(obj, norm, dt) of estimate e's corners for the rolling-shutter fits, or None."""
+        obs = self._rs_obs.get(e.frame)
+        return None if obs is None else (obs.obj, obs.norm, self._dt(obs.per_tag))
 
     def _rs_estimate(self, e: PoseEstimate, obs: _Obs, T, twist) -> PoseEstimate:
         """e with pose T (4, 4) (or None) fitted under twist, its covariance, RMS, hypotheses."""

@@ -356,6 +356,17 @@ def _paths(nominal, cam, planar, motion, duration, distance, seed, speed, ground
     return cam_path, obj_path
 
 
+def _readout_truth(T_cam_object, t: float, readout: float) -> dict:
+    """gt.json keys of the truth over a frame's read-out (a label's time anywhere in it):
+    ``READOUT_TRUTH_SAMPLES`` times [s] from the frame's start t over ``readout`` [s] and the
+    object's pose (4, 4) [m] in the camera at each; {} for a global shutter."""
+    if readout <= 0:
+        return {}
+    ts_r = t + np.linspace(0.0, readout, READOUT_TRUTH_SAMPLES)
+    return {"readout_times_s": [float(v) for v in ts_r],
+            "T_cam_object_readout": [[float(v) for v in T_cam_object(tr).ravel()] for tr in ts_r]}
+
+
 def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str = "pinhole-radtan",
                          resolution=(3840, 2160), frames: int = 300, fps: float = 30.0,
                          distance=(1.0, 6.0), placement_error=(0.0, 0.0), seed: int = 0,
@@ -428,14 +439,10 @@ def render_rig_recording(out, *, rig: str | Path | Rig | None = None, model: str
             if ok.all() and cam.in_image(uv).all():
                 visible[str(tag.id)] = round(float(np.sqrt(_quad_area(uv))), 3)
         T_co_mid = T_cam_object(t + readout / 2)
-        rows = {}
-        if readout > 0:   # the truth at any row's time (a label's time), interpolated 1 ms apart
-            ts_r = t + np.linspace(0.0, readout, READOUT_TRUTH_SAMPLES)
-            rows = {"readout_times_s": [float(v) for v in ts_r],
-                    "T_cam_object_readout": [[float(v) for v in T_cam_object(tr).ravel()] for tr in ts_r]}
         return frame_record(i, t, T_co, T_cc, visible,
                             exposure_s=float(exposures[i]), readout_s=readout, time_mid_s=t + readout / 2,
-                            T_cam_object_mid=T_co_mid, T_cam_cube_mid=T_co_mid @ T_oc, **rows)
+                            T_cam_object_mid=T_co_mid, T_cam_cube_mid=T_co_mid @ T_oc,
+                            **_readout_truth(T_cam_object, t, readout))
 
     out = Path(out)
     paths = _output_paths(out, {"video": "video.mp4", "camchain": "camchain.yaml",
