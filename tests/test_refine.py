@@ -2,6 +2,7 @@
 the TagDetector hook, an end-to-end run on a CLI-made recording and real images."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -312,6 +313,28 @@ def test_motion_template_aligns_a_moving_tag():
                 assert abs(r.exposure_frac - 0.5) <= 0.125
     assert np.mean(given) < 0.6 * np.mean(still), (given, still)
     assert np.mean(fitted) < 0.6 * np.mean(still), (fitted, still)
+
+
+def test_a_smeared_tag_may_move_by_half_its_smear():
+    """A tag smeared by 12 px during the exposure, the start corners 3 px off along the motion
+    (where a quad fitted to the blurred edges lands): aligned by the motion template and kept
+    (the move limit grows by ``move_per_smear`` x the smear); with the fixed 1.5 px limit the
+    same alignment is refused and the caller would keep the worse corners."""
+    rng = np.random.default_rng(8)
+    bits = tag36h11_bits(11)
+    for trial in range(3):
+        quad = _quad([90.3, 80.6], 34.0, rng.uniform(0, 2 * np.pi))
+        d = np.array([np.cos(trial + 0.3), np.sin(trial + 0.3)])
+        img = _moving_tag(11, quad, 12.0 * d, size=(180, 160), seed=trial)
+        start = quad + 3.0 * d * np.array([[1], [1], [-1], [-1]]) * rng.uniform(0.8, 1.0, (4, 1))
+        cfg = EccConfig(max_blur_px=4.0)
+        r = refine_tag_ecc(img, start, bits, config=cfg, motion_px=12.0 * d)
+        assert r is not None and r.moved_px > cfg.max_move_px
+        # (from so far off the alignment stops short, the template's smear being taken at the
+        # start's corners: 0.74-1.0 px; from the true corners 0.04-0.06 px)
+        assert _err(r.corners_px, quad) < 0.4 * _err(start, quad), (trial, _err(r.corners_px, quad))
+        fixed = replace(cfg, move_per_smear=0.0)
+        assert refine_tag_ecc(img, start, bits, config=fixed, motion_px=12.0 * d) is None
 
 
 @pytest.mark.parametrize("surround,blur", [(0.3, 4.0), (0.6, 4.0)])

@@ -41,7 +41,7 @@ curved edges), ECC in the raw image 0.86 px, ECC in the view 0.02 px; 110-300 px
 Refused (None; the caller keeps the detector's corners): ECC not converging, low
 correlation (occlusion), a fitted blur above ``max_blur_px`` (motion blur, which the
 isotropic blur model does not describe), a tag too foreshortened (``min_px_per_bit``), a
-patch leaving the image, a corner moving more than ``max_move_px``.
+patch leaving the image, a corner moving more than ``max_move_px`` (+ ``move_per_smear`` x the smear).
 
 Pixels: OpenCV convention (integer coordinates are pixel centres), as everywhere in mocap_gt.
 Corner order: pupil-apriltags (tag's bottom-left, bottom-right, top-right, top-left).
@@ -51,7 +51,7 @@ or the outer edges only); the pieces are OpenCV's (template warping, ECC, remap)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import cv2
@@ -81,7 +81,11 @@ class EccConfig:
     max_iter, eps: ECC termination (iterations, correlation increment).
     min_rho: reject the result when the final correlation coefficient is lower (occlusion,
         wrong template).
-    max_move_px: reject when a corner moved more than this [image px] from the detection.
+    max_move_px: reject when a corner moved more than this [image px] from the detection ...
+    move_per_smear: ... plus this x the tag's motion during the exposure [px/px] (the
+        detector's quad on a smeared tag is off along the motion by up to half the smear:
+        measured on the handheld preset, tags smeared 10-14 px aligned at rho 0.97-0.98 moved
+        2-4 px and were refused, their pupil corners put the label 8-31 mm off).
     adapt: "none" | "pre" | "post" | "twice": estimate the image's blur and the margin's
         brightness (linear least squares over blur candidates) at the initial corners ("pre"),
         after a first alignment of ``first_iter`` iterations ("post"), or both ("twice": fit,
@@ -119,6 +123,7 @@ class EccConfig:
     eps: float = 1e-5
     min_rho: float = 0.8
     max_move_px: float = 1.5
+    move_per_smear: float = 0.5
     adapt: str = "pre"
     max_blur_px: float = 2.0
     min_px_per_bit: float = 2.5
@@ -455,6 +460,22 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     for the refusals listed in the module docstring; the caller then keeps the detected corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
+    kw = dict(camera=camera, undistort=undistort, config=config, motion_px=motion_px,
+              exposure_fractions=exposure_fractions, appearance=appearance)
+    r = _refine_pass(gray, c, bits, **kw)
+    if r is None:
+        return None
+    moved = float(np.linalg.norm(r.corners_px - c, axis=1).max())
+    smear = 0.0 if motion_px is None else float(np.hypot(*motion_px)) * (
+        r.exposure_frac if exposure_fractions else 1.0)
+    if moved > config.max_move_px + config.move_per_smear * smear:
+        return None
+    return replace(r, moved_px=moved)
+
+
+def _refine_pass(gray: np.ndarray, c: np.ndarray, bits: np.ndarray, *, camera, undistort, config,
+                 motion_px, exposure_fractions, appearance) -> EccResult | None:
+    """One alignment of :func:`refine_tag_ecc` from corners c (4, 2) [px]; its move not checked."""
     xy = J = None
     if camera is not None:
         xy, J = _local_lens(camera, c)
@@ -515,6 +536,4 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         # projection, see above, and a projection call less)
         out = _sample(maps, q)
     moved = float(np.linalg.norm(out - c, axis=1).max())
-    if moved > config.max_move_px:
-        return None
     return EccResult(out, norm, rho, moved, sigma, level, frac)
