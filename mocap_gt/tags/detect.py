@@ -63,7 +63,7 @@ def _longest_edge(c: np.ndarray) -> float:
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
-def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6):
+def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6, max_iter: int = 6):
     """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
     when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
     quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
@@ -74,7 +74,7 @@ def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6):
     if cube_edge:
         quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
     return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0,
-                     max_px_per_bit=int(max_px_per_bit))
+                     max_px_per_bit=int(max_px_per_bit), max_iter=int(max_iter))
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
@@ -119,7 +119,7 @@ class DetectorConfig:
     curvature: bool = True               # correct non-ECC corners for the lens's edge curvature (curvature.py)
     full_every: int = 3                  # while a lost region is kept: full-frame search every n-th missed frame
     roi_contrast_frac: float = 0.3       # region tiles below this x the dimmest tag's contrast are skipped (0 = off)
-    contrast_reset_every: int = 10       # every n-th region search at pupil's default threshold
+    contrast_reset_every: int = 30       # every n-th region search at pupil's default threshold (5-9x a normal one)
     full_default_every: int = 3          # once the region is given up: every n-th full search at the default
     first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
     rig_region: bool = True              # with a predicted pose: the region covers every rig tag facing the camera
@@ -133,6 +133,7 @@ class DetectorConfig:
     motion_accel: bool = True            # tag motion extrapolated to the frame (backward difference + half its change)
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
+    ecc_max_iter: int = 4                # ECC iterations (from pupil's corners 4 reach 6's pose: accuracy-handheld.md)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -157,7 +158,7 @@ class TagDetector:
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
-         inner_edges, motion_accel, ecc_max_px_per_bit, appearance_every) = astuple(c)
+         inner_edges, motion_accel, ecc_max_px_per_bit, appearance_every, ecc_max_iter) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -175,7 +176,7 @@ class TagDetector:
         self.full_every = max(1, int(full_every))
         # the refinement knows the tag36h11 bitmaps only (other families keep pupil's corners)
         self.refine = refine if family == "tag36h11" else "none"
-        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges), int(ecc_max_px_per_bit))
+        self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges), int(ecc_max_px_per_bit), int(ecc_max_iter))
                             for t in rig.tags}
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
@@ -397,10 +398,30 @@ class TagDetector:
             if self._contrast is None and self.first_min_diff > 5:
                 # no tag seen yet (the first frame): a search at a moderate threshold first,
                 # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
-                raw = self._run(gray, scale, min_diff=self.first_min_diff)
+                raw = self._first_probe(gray)
+                if not raw:
+                    raw = self._run(gray, scale, min_diff=self.first_min_diff)
             if not raw:
                 raw = self._run(gray, scale, min_diff=thr)
         return raw, mode, scale
+
+    def _first_probe(self, gray: np.ndarray) -> list:
+        """Before any tag was seen: the whole frame decimated by ``discover_decimate`` at
+        ``first_min_diff`` locates the tags, then their region is searched as a tracked one
+        (the scale of ``predicted_roi``), so the first frame's corners come from the same
+        search as the next frames'. [] when either finds no rig tag (the caller then searches
+        the whole frame at ``full_decimate``). A 4K frame: ~25 + ~15 ms against ~600 ms at
+        decimation 2 (measured on the handheld preset: 6.8 ms per frame of a 90-frame clip)."""
+        probe = self._run(gray, 1.0 / self.discover_decimate, min_diff=self.first_min_diff)
+        if not probe:
+            return []
+        last, self._last = self._last, {r[0]: r[1] for r in probe}
+        pred = self.predicted_roi(gray.shape)
+        self._last = last
+        if pred is None:
+            return []
+        (x0, y0, x1, y1), scale = pred
+        return self._run(gray[y0:y1, x0:x1], scale, x0, y0, min_diff=self.first_min_diff)
 
     def _discover(self, gray: np.ndarray, roi, found: set) -> list | None:
         """The budgeted discovery search: every ``discover_every``-th frame searched only in a
