@@ -303,28 +303,53 @@ def test_velocity_kept_when_the_cube_shows_another_face():
 
 
 def test_first_frame_probe_threshold_falls_back_to_the_default():
-    """No tag seen yet: the full frame is searched at first_min_diff first; a tag of contrast
-    12 (below it) is still found, by the repeated search at pupil's default; a tag of full
-    contrast is found by the probe alone."""
+    """No tag seen yet: the whole frame decimated by discover_decimate at first_min_diff locates
+    the tag, then its region is searched at full resolution (as a tracked region); a tag of
+    contrast 12 (below the threshold) is missed by both probes and found by the full-frame
+    search at pupil's default. Only before the first detection: a reset keeps it off."""
     calls = []
     det = TagDetector(CAM, _rig())
     run = det._run
 
     def spy(img, scale, x0=0, y0=0, min_diff=5):
         out = run(img, scale, x0, y0, min_diff)
-        calls.append((min_diff, len(out)))
+        calls.append((min_diff, scale, img.shape, len(out)))
         return out
 
     det._run = spy
     img = render((960, 540), [(2, square(400, 300, 40))]).astype(float)
     dim = np.round(120 + (img - 15) * 12 / 230).astype(np.uint8)
     assert [d.tag_id for d in det.detect(dim)] == [2]
-    assert calls == [(det.first_min_diff, 0), (5, 1)]
+    f, full = det.first_min_diff, 1.0 / det.full_decimate
+    assert [(c[0], c[1], c[3]) for c in calls] == [(f, 1.0 / det.discover_decimate, 0), (f, full, 0), (5, full, 1)]
     calls.clear()
+    det = TagDetector(CAM, _rig())
+    run = det._run
+    det._run = spy
+    assert [d.tag_id for d in det.detect(img.astype(np.uint8))] == [2]
+    (d0, s0, sh0, n0), (d1, s1, sh1, n1) = calls
+    assert (d0, s0, sh0, n0) == (f, 1.0 / det.discover_decimate, (540, 960), 1)
+    assert d1 == f and s1 == 1.0 and n1 == 1                     # an 80 px tag: the region at full resolution
+    assert sh1[0] < 200 and sh1[1] < 200                         # the region, not the frame
     det.reset()
     det._contrast = None
+    calls.clear()
     assert [d.tag_id for d in det.detect(img.astype(np.uint8))] == [2]
-    assert calls == [(det.first_min_diff, 1)]
+    assert [(c[0], c[1]) for c in calls] == [(f, full)]          # seen before: no probe
+
+
+def test_first_probe_without_contrast_threshold_and_ecc_iterations_reach_the_refinement():
+    """With the contrast threshold off (first_min_diff 5) the first frame is still probed,
+    and ``ecc_max_iter`` reaches every tag's EccConfig."""
+    det = TagDetector(CAM, _rig(), roi_contrast_frac=0.0, ecc_max_iter=3)
+    assert {c.max_iter for c in det._ecc_config.values()} == {3}
+    scales = []
+    run = det._run
+    det._run = lambda img, scale, x0=0, y0=0, min_diff=5: scales.append((scale, min_diff)) or run(
+        img, scale, x0, y0, min_diff)
+    img = render((960, 540), [(2, square(400, 300, 40))])
+    assert [d.tag_id for d in det.detect(img)] == [2]
+    assert scales == [(1.0 / det.discover_decimate, 5), (1.0, 5)]
 
 
 def test_tag_motion_extrapolated_and_exposure_from_the_tag_fits():

@@ -213,6 +213,7 @@ class TagDetector:
         self._last: dict[int, np.ndarray] | None = None   # id -> corners_px (4, 2) last seen
         self._velocity = np.zeros(2)                        # px / call, of the tags' centroid
         self._missed = 0                                    # calls since the last detection
+        self._seen = False                                  # any rig tag detected yet (else: _first_probe)
         self.stats: DetectStats | None = None
 
     def reset(self):
@@ -395,23 +396,24 @@ class TagDetector:
             # once the region is given up, every full_default_every-th search at the default
             keep = pred is not None or self._n_full % self.full_default_every
             thr = self._contrast_threshold() if keep else 5
-            if self._contrast is None and self.first_min_diff > 5:
-                # no tag seen yet (the first frame): a search at a moderate threshold first,
-                # the default only when it finds nothing (4K: ~25 ms against ~300 ms)
-                raw = self._first_probe(gray)
-                if not raw:
-                    raw = self._run(gray, scale, min_diff=self.first_min_diff)
+            if not self._seen:
+                raw = self._first_probe(gray)   # no tag seen yet (the first frame)
+            if not raw and self._contrast is None and self.first_min_diff > 5:
+                # no contrast known: a search at a moderate threshold first, the default only
+                # when it finds nothing (4K: ~25 ms against ~300 ms)
+                raw = self._run(gray, scale, min_diff=self.first_min_diff)
             if not raw:
                 raw = self._run(gray, scale, min_diff=thr)
         return raw, mode, scale
 
     def _first_probe(self, gray: np.ndarray) -> list:
         """Before any tag was seen: the whole frame decimated by ``discover_decimate`` at
-        ``first_min_diff`` locates the tags, then their region is searched as a tracked one
-        (the scale of ``predicted_roi``), so the first frame's corners come from the same
-        search as the next frames'. [] when either finds no rig tag (the caller then searches
-        the whole frame at ``full_decimate``). A 4K frame: ~25 + ~15 ms against ~600 ms at
-        decimation 2 (measured on the handheld preset: 6.8 ms per frame of a 90-frame clip)."""
+        ``first_min_diff`` (5 with the contrast threshold off) locates the tags, then their
+        region is searched as a tracked one (the scale of ``predicted_roi``), so the first
+        frame's corners come from the same search as the next frames'. [] when either finds no
+        rig tag (the caller then searches the whole frame at ``full_decimate``). First 4K
+        frame, thread CPU: handheld preset 139 ms against 378 for that search, tripod-clean 70
+        against 190 (docs/decisions/accuracy-handheld.md, "Throughput")."""
         probe = self._run(gray, 1.0 / self.discover_decimate, min_diff=self.first_min_diff)
         if not probe:
             return []
@@ -459,6 +461,7 @@ class TagDetector:
             if self._missed > self.keep_lost:
                 self.reset()
             return
+        self._seen = True
         new = {d.tag_id: d.corners_px for d in dets}
         common = [i for i in new if i in self._last] if self._last else []
         if common:
