@@ -108,9 +108,9 @@ def run_chains(rec: Path, chains: list[str], frames: int) -> dict:
             if frames and fr.index >= frames:
                 break
             for c, run in runs.items():
-                t0 = time.process_time()
+                t0 = time.thread_time()   # this thread only: not the decoder's
                 dets = run["det"].detect(fr.image, T_cam_cube_pred=run["tracker"].predict(fr.time_s))
-                run["cpu_s"] += time.process_time() - t0
+                run["cpu_s"] += time.thread_time() - t0
                 run["dets"][fr.index] = [(d.tag_id, d.corners_px, d.corners_norm) for d in dets]
                 run["ests"].append(run["tracker"].update(fr.index, fr.time_s, dets))
             print(f"frame {fr.index}", flush=True)
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
     else:
         raise SystemExit(f"no {a.rec / 'strong_baseline.json'}: add the und chain")
     n = len(runs[chains[0]]["ests"])
-    print(f"{a.rec}: {n} frames; detector CPU ms/frame: "
+    print(f"{a.rec}: {n} frames; detector thread CPU ms/frame: "
           + ", ".join(f"{c} {1000 * runs[c]['cpu_s'] / n:.0f}" for c in chains))
 
     print("\ncorners: median |err| px / mean outward px (count) by tag size [px]")

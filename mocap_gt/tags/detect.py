@@ -119,7 +119,7 @@ class DetectorConfig:
     curvature: bool = True               # correct non-ECC corners for the lens's edge curvature (curvature.py)
     full_every: int = 3                  # while a lost region is kept: full-frame search every n-th missed frame
     roi_contrast_frac: float = 0.3       # region tiles below this x the dimmest tag's contrast are skipped (0 = off)
-    contrast_reset_every: int = 30       # every n-th region search at pupil's default threshold (5-9x a normal one)
+    contrast_reset_every: int = 30       # every n-th region search at pupil's default threshold (10 -> 30: same poses, -3 ms/frame)
     full_default_every: int = 3          # once the region is given up: every n-th full search at the default
     first_min_diff: int = 20             # first full-frame probe's threshold [grey levels] before any tag is seen
     rig_region: bool = True              # with a predicted pose: the region covers every rig tag facing the camera
@@ -133,7 +133,7 @@ class DetectorConfig:
     motion_accel: bool = True            # tag motion extrapolated to the frame (backward difference + half its change)
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
-    ecc_max_iter: int = 4                # ECC iterations (from pupil's corners 4 reach 6's pose: accuracy-handheld.md)
+    ecc_max_iter: int = 4                # ECC iterations (4 and 6: the same poses, accuracy-handheld.md)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
