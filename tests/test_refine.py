@@ -183,6 +183,35 @@ def test_detector_default_is_ecc_and_big_tags_keep_pupil_corners():
         np.testing.assert_array_equal(x.corners_px, y.corners_px)
 
 
+def test_detector_aligns_far_tags_on_their_inner_edges(monkeypatch):
+    """Tags shorter than ``inner_edges_below_px`` (a cube's 0.615-bit quiet zone) are aligned on
+    their inner edges (the surround beyond the quiet zone biased far tags' size: tripod 4-6 m
+    range -0.26 %, accuracy-handheld.md); bigger tags, or the option at 0, use the full template."""
+    import mocap_gt.tags.detect as D
+    rig = _rig()
+    used = []
+    orig = D.refine_tag_ecc
+
+    def spy(gray, c, bits, **kw):
+        edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
+        used.append((edge, kw["config"].inner_bits))
+        return orig(gray, c, bits, **kw)
+
+    monkeypatch.setattr(D, "refine_tag_ecc", spy)
+    for dist, option in ((1.4, 60.0), (0.5, 60.0), (1.4, 0.0)):
+        T = invert(look_at(np.array([0.6, -0.35, 0.45]) * dist, [0.0, 0.0, 0.0]))
+        img, _ = _render_cube(WIDE, T, rig)
+        used.clear()
+        dets = TagDetector(WIDE, rig, roi=False, inner_edges_below_px=option).detect(img)
+        assert len(dets) >= 2 and len(used) >= 2
+        for edge, inner in used:
+            assert inner == (0.5 if edge < option else 0.0), (dist, option, edge, inner)
+        if dist > 1:
+            assert all(edge < 60.0 for edge, _ in used)    # the far case is far
+        else:
+            assert all(edge > 60.0 for edge, _ in used)
+
+
 # ------------------------------------------------------------------------------ end to end
 @pytest.mark.e2e
 def test_end_to_end_on_a_cli_recording(synth_rig_small):

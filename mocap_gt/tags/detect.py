@@ -130,6 +130,7 @@ class DetectorConfig:
     motion_blur: bool = True             # ECC template smeared by the tag's image motion during the exposure (accuracy-handheld.md)
     exposure_frac: float | None = None   # exposure time x frame rate when known (metadata); None = fitted to the blur of tracked tags
     inner_edges: bool = False            # ECC of tags with a quiet zone < 1 bit on their inner edges only (accuracy-blur.md)
+    inner_edges_below_px: float = 60.0   # ... and of such tags shorter than this [px] (far tags: the surround reaches their edges; accuracy-handheld.md)
     motion_accel: bool = True            # tag motion extrapolated to the frame (backward difference + half its change)
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
@@ -158,7 +159,8 @@ class TagDetector:
          refine, refine_below_px, refine_raw_below_px, curvature, full_every, roi_contrast_frac,
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
-         inner_edges, motion_accel, ecc_max_px_per_bit, appearance_every, ecc_max_iter) = astuple(c)
+         inner_edges, inner_below, motion_accel, ecc_max_px_per_bit, appearance_every,
+         ecc_max_iter) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -178,6 +180,9 @@ class TagDetector:
         self.refine = refine if family == "tag36h11" else "none"
         self._ecc_config = {int(t.id): _ecc_config(rig, t, bool(inner_edges), int(ecc_max_px_per_bit), int(ecc_max_iter))
                             for t in rig.tags}
+        self._ecc_config_far = {int(t.id): _ecc_config(rig, t, True, int(ecc_max_px_per_bit), int(ecc_max_iter))
+                                for t in rig.tags}
+        self.inner_below_px = float(inner_below)
         self.refine_below_px = float(refine_below_px)
         self.refine_raw_below_px = float(refine_raw_below_px)
         self.motion_blur = bool(motion_blur)
@@ -487,7 +492,7 @@ class TagDetector:
         reuse = prev[:2] if prev is not None and prev[2] < self.appearance_every - 1 else None
 
         def ecc(m, f):
-            cfg = self._ecc_config[tag_id]
+            cfg = (self._ecc_config_far if edge < self.inner_below_px else self._ecc_config)[tag_id]
             if f is not None:   # the exposure fit on a coarser template (9 candidates: 2.5x cheaper)
                 cfg = replace(cfg, max_px_per_bit=min(cfg.max_px_per_bit, _FRAC_FIT_PPB))
             return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
