@@ -51,7 +51,7 @@ or the outer edges only); the pieces are OpenCV's (template warping, ECC, remap)
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache
 
 import cv2
@@ -460,22 +460,6 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     for the refusals listed in the module docstring; the caller then keeps the detected corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
-    kw = dict(camera=camera, undistort=undistort, config=config, motion_px=motion_px,
-              exposure_fractions=exposure_fractions, appearance=appearance)
-    r = _refine_pass(gray, c, bits, **kw)
-    if r is None:
-        return None
-    moved = float(np.linalg.norm(r.corners_px - c, axis=1).max())
-    smear = 0.0 if motion_px is None else float(np.hypot(*motion_px)) * (
-        r.exposure_frac if exposure_fractions else 1.0)
-    if moved > config.max_move_px + config.move_per_smear * smear:
-        return None
-    return replace(r, moved_px=moved)
-
-
-def _refine_pass(gray: np.ndarray, c: np.ndarray, bits: np.ndarray, *, camera, undistort, config,
-                 motion_px, exposure_fractions, appearance) -> EccResult | None:
-    """One alignment of :func:`refine_tag_ecc` from corners c (4, 2) [px]; its move not checked."""
     xy = J = None
     if camera is not None:
         xy, J = _local_lens(camera, c)
@@ -536,4 +520,7 @@ def _refine_pass(gray: np.ndarray, c: np.ndarray, bits: np.ndarray, *, camera, u
         # projection, see above, and a projection call less)
         out = _sample(maps, q)
     moved = float(np.linalg.norm(out - c, axis=1).max())
+    smear = 0.0 if motion_px is None else float(np.hypot(*motion_px)) * (frac if exposure_fractions else 1.0)
+    if moved > config.max_move_px + config.move_per_smear * smear:
+        return None
     return EccResult(out, norm, rho, moved, sigma, level, frac)
