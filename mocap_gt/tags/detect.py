@@ -279,20 +279,22 @@ class TagDetector:
         pts = uv.reshape(-1, 2)
         return pts.min(0), pts.max(0), max(_longest_edge(q) for q in uv)
 
-    def predicted_roi(self, shape, T_cam_cube_pred: np.ndarray | None = None
+    def predicted_roi(self, shape, T_cam_cube_pred: np.ndarray | None = None, around: dict | None = None
                       ) -> tuple[tuple[int, int, int, int], float] | None:
         """((x0, y0, x1, y1) [px], scale) predicted for the next frame, or None (lost).
         scale: 2 = upsampled, 1 = full resolution, 1/n = quads searched decimated by n.
         T_cam_cube_pred (4, 4) [m]: the tracker's predicted pose; the region then also covers
         every rig tag facing the camera there (``rig_region``) -- tags entering the view
-        anywhere on the rig -- with the same margins."""
+        anywhere on the rig -- with the same margins. around: {id: corners_px (4, 2)} to build
+        the region on instead of the tags last seen (the first frame's probe)."""
         h, w = shape
+        last = self._last if around is None else around
         boxes, longest = [], 0.0
-        speed = float(np.abs(self._velocity).max()) if self._last else 0.0
-        if self._last:
-            pts = np.vstack(list(self._last.values())) + self._velocity
+        speed = float(np.abs(self._velocity).max()) if last else 0.0
+        if last:
+            pts = np.vstack(list(last.values())) + self._velocity
             boxes.append((pts.min(0), pts.max(0)))
-            longest = max(_longest_edge(c) for c in self._last.values())
+            longest = max(_longest_edge(c) for c in last.values())
         if T_cam_cube_pred is not None and self.rig_region:
             rb = self._rig_box(shape, T_cam_cube_pred)
             if rb is not None:
@@ -422,9 +424,7 @@ class TagDetector:
         probe = self._run(gray, 1.0 / self.discover_decimate, min_diff=self.first_min_diff)
         if not probe:
             return []
-        last, self._last = self._last, {r[0]: r[1] for r in probe}
-        pred = self.predicted_roi(gray.shape)
-        self._last = last
+        pred = self.predicted_roi(gray.shape, around={r[0]: r[1] for r in probe})
         if pred is None:
             return []
         (x0, y0, x1, y1), scale = pred
