@@ -439,3 +439,79 @@ def test_appearance_of_an_earlier_fit_is_reused():
     assert (b.blur_px, b.margin_level) == (1.2, 0.9) and a.blur_px != 1.2
     c = refine_tag_ecc(img, start, tag36h11_bits(11), appearance=(a.blur_px, a.margin_level))
     assert _err(c.corners_px, quad) < 0.05 and abs(_err(c.corners_px, quad) - _err(a.corners_px, quad)) < 0.01
+
+
+# ------------------------------------------------------------------------------ rolling shutter
+def test_rolling_displacement_reads_each_point_on_its_own_row():
+    from mocap_gt.tags.refine import rolling_displacement
+    c = np.array([[100.0, 300.0], [300.0, 300.0], [300.0, 100.0], [100.0, 100.0]])
+    v = np.array([[12.0, -30.0]] * 4)              # a tag translating 12 / -30 px per frame
+    k = 0.6 / 1079                                  # 20 ms read-out of 1080 rows at 30 fps
+    uv = np.array([[150.0, 120.0], [280.0, 290.0], [200.0, 200.0]])
+    d = rolling_displacement(uv, c, v, k)
+    y_read = uv[:, 1] + d[:, 1]
+    # each point is where the tag was when its row was read (time relative to the centre row)
+    np.testing.assert_allclose(d, v[:1] * (k * (y_read - 200.0))[:, None], atol=1e-12)
+    np.testing.assert_allclose(d[2], 0.0, atol=1e-12)          # the centre row: no shift
+    # an affine velocity field (a turning tag) is followed exactly at the corners
+    w = 0.05                                         # rad per frame about the tag centre
+    vc = w * np.column_stack([-(c[:, 1] - 200.0), c[:, 0] - 200.0])
+    dc = rolling_displacement(c, c, vc, k)
+    np.testing.assert_allclose(dc, vc * (k * (c[:, 1] + dc[:, 1] - 200.0))[:, None], atol=1e-12)
+
+
+def _rolling_cube(cam, T0, twist, row_frames, rig, band=3):
+    """A cube image read row by row: rows [r, r + band) rendered at the pose Exp(t twist) T0 of
+    their time t = (r - centre) x row_frames [frames] (twist per frame), and the true corners
+    (each on the row it is read on). Returns (image, truth, corner motion per frame at t=0)."""
+    from mocap_gt.core.geometry import se3_exp
+    H = cam.height
+    pose = lambda t: se3_exp(t * np.asarray(twist, float)) @ T0
+    _, truth0 = _render_cube(cam, T0, rig, noise=0.0)
+    ys = np.concatenate([truth0[t.id][:, 1] for t in rig.tags if t.id in truth0])
+    r0, r1 = max(int(ys.min()) - 40, 0), min(int(ys.max()) + 40, H)
+    yc = 0.5 * (r0 + r1)
+    img = None
+    for r in range(r0, r1, band):
+        im, _ = _render_cube(cam, pose((r + 0.5 * (band - 1) - yc) * row_frames), rig, noise=0.0)
+        img = im.copy() if img is None else img
+        img[r:r + band] = im[r:r + band]
+    img = np.clip(img + np.random.default_rng(3).normal(0.0, 1.0, img.shape) + 0.5, 0, 255).astype(np.uint8)
+    truth, motion = {}, {}
+    for t in rig.tags:
+        pc = t.corners_cube()
+        uv = truth0[t.id].copy()
+        for _ in range(5):          # the row each corner is read on
+            uv = np.array([cam.project((pose((y - yc) * row_frames) @ np.r_[p, 1.0])[None, :3])[0][0]
+                           for p, y in zip(pc, uv[:, 1])])
+        truth[t.id] = uv
+        a = cam.project(pc @ pose(-0.01)[:3, :3].T + pose(-0.01)[:3, 3])[0]
+        b = cam.project(pc @ pose(0.01)[:3, :3].T + pose(0.01)[:3, 3])[0]
+        motion[t.id] = (b - a) / 0.02           # the corners' velocity [px per frame] at t=0
+    return img, truth, motion, yc
+
+
+def test_rolling_view_aligns_a_tag_read_row_by_row():
+    """A cube turning fast about the optical axis, read out over 0.9 frame intervals: no single
+    homography maps its tags (each row saw another turn); aligned in a view resampled to the
+    centre row's time the corners land on their own rows' positions."""
+    rig = _rig()
+    T0 = invert(look_at([0.38, -0.12, 0.32], [0.0, 0.0, 0.0]))
+    twist = np.r_[0.0, 0.0, 0.12, 0.03, 0.0, 0.0]   # per frame: 0.25 rad about the view axis
+    k = 0.9 / (WIDE.height - 1)
+    img, truth, motion, yc = _rolling_cube(WIDE, T0, twist, k, rig)
+    det = TagDetector(WIDE, rig, roi=False, refine="none").detect(img)
+    big = max(det, key=lambda d: np.ptp(d.corners_px, axis=0).max())
+    assert np.ptp(big.corners_px, axis=0).max() > 90
+    bits = tag36h11_bits(big.tag_id)
+    cfg = EccConfig(quiet_bits=1.0 / 1.3)
+    plain = refine_tag_ecc(img, big.corners_px, bits, camera=WIDE, config=cfg)
+    rolled = refine_tag_ecc(img, big.corners_px, bits, camera=WIDE, config=cfg,
+                            rolling=(motion[big.tag_id], k))
+    assert plain is not None and rolled is not None
+    e_plain, e_rolled = _err(plain.corners_px, truth[big.tag_id]), _err(rolled.corners_px, truth[big.tag_id])
+    assert e_rolled < 0.5 * e_plain, (e_rolled, e_plain)
+    assert e_rolled < 0.08, e_rolled
+    # corners_norm stay the undistorted coordinates of corners_px
+    xy, _ = WIDE.normalize(rolled.corners_px)
+    np.testing.assert_allclose(rolled.corners_norm, xy, atol=1e-9)

@@ -122,9 +122,11 @@ def _set_up(video: Path, reader: VideoReader, scene_dir: Path, camera, rigs: lis
         rect_future = pool.submit(FrameRectifier, cam, out_cam)
         gopro_future = pool.submit(inspect_footage, video, camera_file,
                                    allow_stabilised=options.allow_stabilised)
-        detectors = [TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming) for rig in rigs]
         gopro, gopro_warnings = gopro_future.result()
         readout_s, readout_source = _readout(options, gopro, camera_file)
+        # the detector aligns each tag as read row by row (tags.refine.rolling_displacement)
+        detectors = [TagDetector(cam, rig, options.detector, max_hamming=options.max_hamming,
+                                 readout_frac=readout_s * float(info.fps or 0.0)) for rig in rigs]
         trackers = [PoseTracker(cam, rig, method=options.fusion, config=options.tracker,
                                 readout_s=readout_s) for rig in rigs]
         # time-indexed joint states: checked per frame in the loop (fail early); frame-indexed

@@ -135,6 +135,7 @@ class DetectorConfig:
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
     ecc_max_iter: int = 4                # ECC iterations (4 and 6: the same poses, accuracy-handheld.md)
+    readout_frac: float = 0.0            # rolling-shutter read-out x frame rate (process sets it from the read-out); 0 = global shutter
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -160,7 +161,7 @@ class TagDetector:
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
          inner_edges, inner_below, motion_accel, ecc_max_px_per_bit, appearance_every,
-         ecc_max_iter) = astuple(c)
+         ecc_max_iter, readout_frac) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -187,6 +188,8 @@ class TagDetector:
         self.refine_raw_below_px = float(refine_raw_below_px)
         self.motion_blur = bool(motion_blur)
         self.motion_accel = bool(motion_accel)
+        # frame intervals per image row of the read-out (0: global shutter)
+        self._row_frames = float(readout_frac) / max(camera.height - 1, 1)
         self.appearance_every = max(1, int(appearance_every))
         self._appearance: dict[int, tuple[float, float, int]] = {}   # id -> (blur_px, level, frames since the fit)
         self._prev_v: dict[int, np.ndarray] = {}   # id -> per-frame motion of its centre before the last frame
@@ -498,7 +501,13 @@ class TagDetector:
             return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                                   undistort=edge >= self.refine_raw_below_px,
                                   config=cfg, motion_px=m, exposure_fractions=f,
-                                  appearance=None if f is not None else reuse)
+                                  appearance=None if f is not None else reuse, rolling=rolling)
+
+        rolling = None
+        if self._row_frames > 0 and self._last and tag_id in self._last:
+            # the corners' motion per frame since the tag was last seen (this frame's detected
+            # corners: their noise moves the read-out correction by < 0.02 px)
+            rolling = ((c - self._last[tag_id]) / (self._missed + 1), self._row_frames)
 
         r = ecc(motion, fracs)
         if fracs is not None and len(self._fracs) < _FRAC_FITS:

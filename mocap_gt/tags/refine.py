@@ -424,6 +424,29 @@ def _local_lens(camera, c: np.ndarray):
     return xy, J
 
 
+def rolling_displacement(uv: np.ndarray, c: np.ndarray, corner_motion: np.ndarray,
+                         row_frames: float) -> np.ndarray:
+    """(N, 2) [px] displacement of raw-image points uv (N, 2) [px], as the scene was when the
+    centre row of the tag c (4, 2) [px] was read, to where a rolling shutter shows them (row y
+    read at y x row_frames frame intervals). The tag's image velocity [px per frame] is the
+    affine field through its corners' motion ``corner_motion`` (4, 2) (a turning or approaching
+    tag moves its corners differently: the part one homography of the tag cannot follow).
+    Solved for the row the point is read on: dy = v_y k (y - y_c) / (1 - v_y k)."""
+    c = np.asarray(c, float)
+    A, *_ = np.linalg.lstsq(np.column_stack([c, np.ones(4)]), np.asarray(corner_motion, float),
+                            rcond=None)
+    v = np.column_stack([uv, np.ones(len(uv))]) @ A
+    k = float(row_frames)
+    y = uv[:, 1] - c[:, 1].mean()
+    dy = v[:, 1] * k * y / (1.0 - v[:, 1] * k)
+    return np.column_stack([v[:, 0] * k * (y + dy), dy])
+
+
+def _rolling_shift(c: np.ndarray, corner_motion, row_frames: float):
+    """uv (N, 2) -> :func:`rolling_displacement` of uv for the tag c."""
+    return lambda uv: rolling_displacement(np.asarray(uv, float).reshape(-1, 2), c, corner_motion, row_frames)
+
+
 def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of maps (H, W, 2) at points q (N, 2) [px, inside the map]."""
     x, y = q[:, 0], q[:, 1]
@@ -439,7 +462,7 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
                    camera=None, undistort: bool = True,
                    config: EccConfig = EccConfig(), motion_px=None,
-                   exposure_fractions=None, appearance=None) -> EccResult | None:
+                   exposure_fractions=None, appearance=None, rolling=None) -> EccResult | None:
     """Refine one tag's corners by aligning its bitmap to the image.
 
     gray: (H, W) uint8 (or float) image; corners_px: (4, 2) [px, OpenCV centres, pupil order]
@@ -456,8 +479,14 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     interval, e.g. (0, 0.125, ..., 1)) motion_px is its motion over one frame interval and the
     ratio is fitted with the blur (least residual). appearance: (blur_px, margin_level) of an
     earlier result for this tag, reused instead of the appearance fit (a tracked tag's lens
-    blur and quiet-zone brightness change slowly; the fit is half of ECC's cost). Returns None
-    for the refusals listed in the module docstring; the caller then keeps the detected corners.
+    blur and quiet-zone brightness change slowly; the fit is half of ECC's cost). rolling:
+    (corner_motion (4, 2) [px per frame] of the corners c, row_frames [frame intervals per image
+    row]: the rolling shutter's read-out / (H - 1) x frame rate) or None (global shutter): the
+    local view is then resampled as if every row of the tag had been read at the time of its
+    centre row, so that one homography maps the tag (:func:`rolling_displacement`), and the
+    corners are moved back to where the read-out shows them (only with ``undistort``). Returns
+    None for the refusals listed in the module docstring; the caller then keeps the detected
+    corners.
     """
     c = np.asarray(corners_px, float).reshape(4, 2)
     xy = J = None
@@ -491,6 +520,10 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         # (i + 0.5) * step - 0.5 (cv2.resize's pixel-area alignment); the view gets one extra
         # step of border where resize would only replicate.
         k = _MAP_STEP
+        shift = None
+        if rolling is not None:
+            shift = _rolling_shift(c, *rolling)
+            xy = xy - shift(c) @ Ji.T              # the corners at the centre row's time
         pq = (xy - xy_c) @ J.T                          # corners in the view, origin at p0
         p0 = -pq.min(0) + margin + k
         quad = pq + p0
@@ -505,6 +538,8 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         if (uv[:, 0].min() < 0 or uv[:, 1].min() < 0 or uv[:, 0].max() > w - 1
                 or uv[:, 1].max() > h - 1):
             return None                          # patch leaves the image: keep the detection
+        if shift is not None:
+            uv = uv + shift(uv)                  # where the read-out shows those points
         coarse = uv.reshape(nc[1], nc[0], 2).astype(np.float32)
         maps = cv2.resize(coarse, (int(nc[0]) * k, int(nc[1]) * k), interpolation=cv2.INTER_LINEAR)
         view = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
@@ -519,6 +554,10 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         # back to raw pixels through the view's own map (bilinear; < 2e-3 px from an exact
         # projection, see above, and a projection call less)
         out = _sample(maps, q)
+        if shift is not None:                    # the corners where (and when) their rows were read
+            norm, ok = camera.normalize(out)
+            if not np.all(ok):
+                return None
     moved = float(np.linalg.norm(out - c, axis=1).max())
     smear = 0.0 if motion_px is None else float(np.hypot(*motion_px)) * (frac if exposure_fractions else 1.0)
     if moved > config.max_move_px + config.move_per_smear * smear:
