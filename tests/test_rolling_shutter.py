@@ -244,3 +244,58 @@ def test_readout_default_comes_from_the_gopro_metadata_then_the_sidecar(tmp_path
     write_calibration_sidecar(camchain, cal, (3840, 2160))
     ro, src = _readout(ProcessOptions(), SimpleNamespace(readout_s=None), camchain)
     assert ro == 0.024 and "calibration recording" in src
+
+
+def test_neighbour_twist_follows_a_swaying_motion():
+    """A cube swaying at 3 Hz (a walking robot) seen at 30 fps: the five-point difference of the
+    track's poses follows the velocity to < 1 %, the plain central difference misses ~7 %."""
+    from mocap_gt.marker.rs_track import neighbour_twist
+
+    f, fps = 3.0, 30.0
+    amp = np.array([0.0, 0.02, 0.0])                    # +-2 cm vertical sway
+    def pose(t):
+        return geo.make_T(np.eye(3), np.array([0.1, 0.0, 1.5]) + amp * np.sin(2 * np.pi * f * t))
+    times = [k / fps for k in range(9)]
+    poses = [pose(t) for t in times]
+    i = 4
+    v_true = amp[1] * 2 * np.pi * f * np.cos(2 * np.pi * f * times[i])
+    v5 = neighbour_twist(times, poses, i, 0.1)[4]
+    v_cd = (poses[5][1, 3] - poses[3][1, 3]) * fps / 2
+    assert abs(v5 - v_true) < 0.01 * abs(v_true), (v5, v_true)
+    assert abs(v_cd - v_true) > 0.05 * abs(v_true)
+    # a gap two frames away: the central difference (no uneven five-point stencil)
+    poses_gap = list(poses)
+    poses_gap[6] = None
+    v3 = neighbour_twist(times, poses_gap, i, 0.1)[4]
+    assert v3 == pytest.approx(v_cd, rel=1e-9)
+    # at the ends of the track: one-sided with the frame's own pose
+    assert neighbour_twist(times, poses, 0, 0.1)[4] == pytest.approx((poses[1][1, 3] - poses[0][1, 3]) * fps)
+
+
+def test_velocity_refit_leaves_single_tag_frames_alone(monkeypatch):
+    """One tag's 4 corners determine pose + velocity exactly (8 numbers, 8 unknowns): the
+    refit would hand their noise to the pose, so frames with fewer than 8 corners keep theirs
+    (the shear gate opened for every frame here)."""
+    from mocap_gt.marker import rs_track
+    from mocap_gt.marker.rs_track import RS_REFIT_MIN_CORNERS, refit_velocity
+
+    monkeypatch.setattr(rs_track, "RS_SHEAR_NOISE", 0.0)
+
+    rig = make_rig()
+    rng = np.random.default_rng(4)
+    poses, twists, corners = [], [], []
+    for k in range(12):
+        T = _pose(_T0(), k / 30.0)
+        dets = _rs_detections(rig, T, 0.0)[:1 if k % 2 else None]
+        obj = np.concatenate([rig.tag(d.tag_id).corners_cube() for d in dets])
+        norm = np.concatenate([d.corners_norm for d in dets]) + rng.normal(0, 1e-4, (len(obj), 2))
+        dt = np.concatenate([d.corners_px[:, 1] for d in dets]) / (H - 1) * READOUT - READOUT / 2
+        poses.append(T.copy())
+        twists.append(TWIST + rng.normal(0, 0.05, 6))
+        corners.append((obj, norm, dt))
+    before = [p.copy() for p in poses]
+    refit_velocity(poses, twists, corners)
+    single = [k for k in range(12) if len(corners[k][0]) == 4]
+    assert RS_REFIT_MIN_CORNERS > 4
+    assert single and all(np.array_equal(poses[k], before[k]) for k in single)
+    assert any(not np.array_equal(poses[k], before[k]) for k in range(12) if k not in single)

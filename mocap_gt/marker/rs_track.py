@@ -10,13 +10,19 @@ import numpy as np
 from ..core import geometry as geo
 from ..core import pnp
 
+# a refit has 8 unknowns (pose, 2 velocities): one tag's 4 corners (8 numbers) fit them exactly
+# and hand the corners' noise to the pose (tripod-rs 4K, 1-2 m single-tag frames: 0.5-1 mm moves;
+# docs/decisions/rolling-shutter.md); two tags over-determine it
+RS_REFIT_MIN_CORNERS = 8
 RS_SHEAR_NOISE = 10.0  # fit a frame's velocity when its prior's shear over the rows >= this x corner noise
 
 
 def neighbour_twist(times: list[float], poses: list, i: int, history_s: float) -> np.ndarray | None:
     """Twist (6,) [rad/s, m/s] in the camera frame at frame i from the poses (4, 4) [m] of its
     neighbours (the previous and the next frame with a pose, each within ``history_s`` [s] of
-    ``times[i]``): central difference, else one-sided with frame i's own pose, else None."""
+    ``times[i]``): the five-point central difference when the two frames on each side are
+    evenly spaced (:func:`_five_point`), else the central difference, else one-sided with
+    frame i's own pose, else None."""
     t = times[i]
     prev = next((j for j in range(i - 1, -1, -1) if poses[j] is not None), None)
     nxt = next((j for j in range(i + 1, len(times)) if poses[j] is not None), None)
@@ -25,7 +31,30 @@ def neighbour_twist(times: list[float], poses: list, i: int, history_s: float) -
     a, b = (prev if prev is not None else i), (nxt if nxt is not None else i)
     if a == b or poses[a] is None or poses[b] is None:
         return None
+    if prev is not None and nxt is not None:
+        five = _five_point(times, poses, i, prev, nxt)
+        if five is not None:
+            return five
     return geo.se3_log(poses[b] @ geo.invert(poses[a])) / (times[b] - times[a])
+
+
+def _five_point(times, poses, i, prev, nxt) -> np.ndarray | None:
+    """(8 L1 - L2) / (12 h), L_k = Log(T(+k) T(-k)^-1), with frames prev / nxt at -+h and the
+    frames at -+2h, or None when those are missing or unevenly spaced (> 10 % of h). The
+    central difference is off by ~(w h)^2 / 6 of a motion of angular frequency w: 7 % of the
+    walking robot's 3 Hz sway at 30 fps (tripod-rs 4K, single-tag frames: 40 mm/s across the
+    image, docs/decisions/rolling-shutter.md); this one by ~(w h)^4 / 30 (0.5 %), for 1.35x the
+    noise of the poses."""
+    h = times[nxt] - times[i]
+    if abs((times[i] - times[prev]) - h) > 0.1 * h or prev < 1 or nxt + 1 >= len(times):
+        return None
+    p2, n2 = prev - 1, nxt + 1
+    if (poses[p2] is None or poses[n2] is None or abs(times[prev] - times[p2] - h) > 0.1 * h
+            or abs(times[n2] - times[nxt] - h) > 0.1 * h):
+        return None
+    L1 = geo.se3_log(poses[nxt] @ geo.invert(poses[prev]))
+    L2 = geo.se3_log(poses[n2] @ geo.invert(poses[p2]))
+    return (8.0 * L1 - L2) / (12.0 * h)
 
 
 def refit_velocity(poses: list, twists: list, corners: list) -> None:
@@ -49,6 +78,8 @@ def refit_velocity(poses: list, twists: list, corners: list) -> None:
     sigma = max(float(np.median(rms)), 1e-9)     # [normalised units]
     for i in idx:
         obj, norm, dt = corners[i]
+        if len(obj) < RS_REFIT_MIN_CORNERS:
+            continue
         shear = float(np.linalg.norm(sigma_v)) * float(np.ptp(dt)) / max(poses[i][2, 3], 1e-3)
         if shear < RS_SHEAR_NOISE * sigma:
             continue
