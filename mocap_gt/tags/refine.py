@@ -459,6 +459,68 @@ def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
     return (1 - fx) * (1 - fy) * m00 + fx * (1 - fy) * m01 + (1 - fx) * fy * m10 + fx * fy * m11
 
 
+def _aligned_in_local_view(gray, c, xy, J, bits, camera, config, motion_px, exposure_fractions,
+                           appearance, rolling):
+    """:func:`refine_tag_ecc` in the local undistorted view: (corners_px (4, 2) [px], corners_norm
+    (4, 2), rho, blur_px, margin_level, exposure_frac) or None; xy (4, 2) / J (2, 2): the
+    corners' normalised coordinates and the lens's Jacobian over the tag (:func:`_local_lens`)."""
+    # local undistorted view around the tag: view pixel p <-> normalised xy with
+    # p = J (xy - xy_c) + p0, J ~ the lens's Jacobian d(uv)/d(xy) over the tag. An affine
+    # image of the undistorted plane, so a plane still maps by a homography, and it matches
+    # the raw image to first order (same pixel density and blur in every direction).
+    xy_c = xy.mean(0)
+    Ji = np.linalg.inv(J)
+    n = bits.shape[0]
+    edge_px = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
+    margin = ((min(config.margin_bits, config.quiet_bits) + 0.5) * float(edge_px.mean()) / n
+              + 6 + config.gauss_filt_size)
+    # the lens map is smooth: exact projections on a coarse grid (every _MAP_STEP px of the
+    # view), bilinearly interpolated by cv2.resize (error ~ step^2/8 * u'' < 2e-3 px for
+    # GoPro-like distortion; 16x fewer projections). Coarse sample i sits at view pixel
+    # (i + 0.5) * step - 0.5 (cv2.resize's pixel-area alignment); the view gets one extra
+    # step of border where resize would only replicate.
+    k = _MAP_STEP
+    shift = None
+    if rolling is not None:
+        shift = _rolling_shift(c, *rolling)
+        xy = xy - shift(c) @ Ji.T              # the corners at the centre row's time
+    pq = (xy - xy_c) @ J.T                          # corners in the view, origin at p0
+    p0 = -pq.min(0) + margin + k
+    quad = pq + p0
+    nc = (np.ceil((quad.max(0) + margin + k) / k).astype(int) + 1)
+    gx, gy = np.meshgrid((np.arange(nc[0]) + 0.5) * k - 0.5,
+                         (np.arange(nc[1]) + 0.5) * k - 0.5)
+    g = (np.column_stack([gx.ravel(), gy.ravel()]) - p0) @ Ji.T + xy_c
+    uv, okp = camera.project(np.column_stack([g, np.ones(len(g))]))
+    if not np.all(okp):
+        return None
+    h, w = gray.shape
+    if (uv[:, 0].min() < 0 or uv[:, 1].min() < 0 or uv[:, 0].max() > w - 1
+            or uv[:, 1].max() > h - 1):
+        return None                      # patch leaves the image: keep the detection
+    if shift is not None:
+        uv = uv + shift(uv)                  # where the read-out shows those points
+    coarse = uv.reshape(nc[1], nc[0], 2).astype(np.float32)
+    maps = cv2.resize(coarse, (int(nc[0]) * k, int(nc[1]) * k), interpolation=cv2.INTER_LINEAR)
+    view = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
+    # the view has the raw image's local pixel density and orientation (J): the motion
+    # in view px is the raw one to first order
+    r = _ecc(view, quad, bits, config, motion_px, exposure_fractions, appearance)
+    if r is None:
+        return None
+    q, rho, sigma, level, frac = r
+    norm = (q - p0) @ Ji.T + xy_c
+    # back to raw pixels through the view's own map (bilinear; < 2e-3 px from an exact
+    # projection, see above, and a projection call less)
+    out = _sample(maps, q)
+    if shift is not None:                    # the corners where (and when) their rows were read
+        norm, ok = camera.normalize(out)
+        if not np.all(ok):
+            return None
+    return out, norm, rho, sigma, level, frac
+
+
 def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *,
                    camera=None, undistort: bool = True,
                    config: EccConfig = EccConfig(), motion_px=None,
@@ -504,60 +566,11 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
         # normalize of the refined corners, which would cost another 0.3 ms)
         norm = None if J is None else xy + (out - c) @ np.linalg.inv(J).T
     else:
-        # local undistorted view around the tag: view pixel p <-> normalised xy with
-        # p = J (xy - xy_c) + p0, J ~ the lens's Jacobian d(uv)/d(xy) over the tag. An affine
-        # image of the undistorted plane, so a plane still maps by a homography, and it matches
-        # the raw image to first order (same pixel density and blur in every direction).
-        xy_c = xy.mean(0)
-        Ji = np.linalg.inv(J)
-        n = bits.shape[0]
-        edge_px = np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)
-        margin = ((min(config.margin_bits, config.quiet_bits) + 0.5) * float(edge_px.mean()) / n
-                  + 6 + config.gauss_filt_size)
-        # the lens map is smooth: exact projections on a coarse grid (every _MAP_STEP px of the
-        # view), bilinearly interpolated by cv2.resize (error ~ step^2/8 * u'' < 2e-3 px for
-        # GoPro-like distortion; 16x fewer projections). Coarse sample i sits at view pixel
-        # (i + 0.5) * step - 0.5 (cv2.resize's pixel-area alignment); the view gets one extra
-        # step of border where resize would only replicate.
-        k = _MAP_STEP
-        shift = None
-        if rolling is not None:
-            shift = _rolling_shift(c, *rolling)
-            xy = xy - shift(c) @ Ji.T              # the corners at the centre row's time
-        pq = (xy - xy_c) @ J.T                          # corners in the view, origin at p0
-        p0 = -pq.min(0) + margin + k
-        quad = pq + p0
-        nc = (np.ceil((quad.max(0) + margin + k) / k).astype(int) + 1)
-        gx, gy = np.meshgrid((np.arange(nc[0]) + 0.5) * k - 0.5,
-                             (np.arange(nc[1]) + 0.5) * k - 0.5)
-        g = (np.column_stack([gx.ravel(), gy.ravel()]) - p0) @ Ji.T + xy_c
-        uv, okp = camera.project(np.column_stack([g, np.ones(len(g))]))
-        if not np.all(okp):
-            return None
-        h, w = gray.shape
-        if (uv[:, 0].min() < 0 or uv[:, 1].min() < 0 or uv[:, 0].max() > w - 1
-                or uv[:, 1].max() > h - 1):
-            return None                          # patch leaves the image: keep the detection
-        if shift is not None:
-            uv = uv + shift(uv)                  # where the read-out shows those points
-        coarse = uv.reshape(nc[1], nc[0], 2).astype(np.float32)
-        maps = cv2.resize(coarse, (int(nc[0]) * k, int(nc[1]) * k), interpolation=cv2.INTER_LINEAR)
-        view = cv2.remap(gray, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
-        # the view has the raw image's local pixel density and orientation (J): the motion
-        # in view px is the raw one to first order
-        r = _ecc(view, quad, bits, config, motion_px, exposure_fractions, appearance)
+        r = _aligned_in_local_view(gray, c, xy, J, bits, camera, config, motion_px,
+                                   exposure_fractions, appearance, rolling)
         if r is None:
             return None
-        q, rho, sigma, level, frac = r
-        norm = (q - p0) @ Ji.T + xy_c
-        # back to raw pixels through the view's own map (bilinear; < 2e-3 px from an exact
-        # projection, see above, and a projection call less)
-        out = _sample(maps, q)
-        if shift is not None:                    # the corners where (and when) their rows were read
-            norm, ok = camera.normalize(out)
-            if not np.all(ok):
-                return None
+        out, norm, rho, sigma, level, frac = r
     moved = float(np.linalg.norm(out - c, axis=1).max())
     smear = 0.0 if motion_px is None else float(np.hypot(*motion_px)) * (frac if exposure_fractions else 1.0)
     if moved > config.max_move_px + config.move_per_smear * smear:
