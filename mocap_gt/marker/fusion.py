@@ -389,7 +389,7 @@ class PoseTracker:
                 obs = self._rs_obs.get(e.frame)
                 if poses[i] is None or obs is None:
                     continue
-                twists[i] = neighbour_twist(times, poses, i, self.history_s)
+                twists[i] = neighbour_twist(times, poses, i, self.history_s, self._label_dt(obs))
                 if twists[i] is not None:
                     new[i] = pnp.refine_rs(poses[i], obs.obj, obs.norm, self._dt(obs.per_tag), twists[i])
                     change = max(change, *geo.pose_error(new[i], poses[i]))
@@ -405,9 +405,13 @@ class PoseTracker:
                 out.append(e)
                 continue
             if twists[i] is None and e.hypotheses:   # unlabelled: motion from the labelled neighbours
-                twists[i] = neighbour_twist(times, poses, i, self.history_s)
+                twists[i] = neighbour_twist(times, poses, i, self.history_s, self._label_dt(obs))
             out.append(self._rs_estimate(e, obs, poses[i], twists[i]))
         return out
+
+    def _label_dt(self, obs: _Obs) -> float:
+        """The cube's rows' mean time [s] from mid read-out (the label's time)."""
+        return float(np.mean(self._dt(obs.per_tag)))
 
     def _rs_corners(self, e: PoseEstimate):
         """(obj, norm, dt) of estimate e's corners for the rolling-shutter fits, or None."""
@@ -416,7 +420,7 @@ class PoseTracker:
 
     def _rs_estimate(self, e: PoseEstimate, obs: _Obs, T, twist) -> PoseEstimate:
         """e with pose T (4, 4) (or None) fitted under twist, its covariance, RMS, hypotheses."""
-        label_dt = float(np.mean(self._dt(obs.per_tag)))   # the cube's rows' mean time
+        label_dt = self._label_dt(obs)
         if twist is None:   # the global-shutter fit: about the pose when the cube's rows were read
             return replace(e, label_dt_s=label_dt)
         self._twist = twist

@@ -17,12 +17,17 @@ RS_REFIT_MIN_CORNERS = 8
 RS_SHEAR_NOISE = 10.0  # fit a frame's velocity when its prior's shear over the rows >= this x corner noise
 
 
-def neighbour_twist(times: list[float], poses: list, i: int, history_s: float) -> np.ndarray | None:
-    """Twist (6,) [rad/s, m/s] in the camera frame at frame i from the poses (4, 4) [m] of its
-    neighbours (the previous and the next frame with a pose, each within ``history_s`` [s] of
-    ``times[i]``): the five-point central difference when the two frames on each side are
-    evenly spaced (:func:`_five_point`), else the central difference, else one-sided with
-    frame i's own pose, else None."""
+def neighbour_twist(times: list[float], poses: list, i: int, history_s: float,
+                    at_s: float = 0.0) -> np.ndarray | None:
+    """Twist (6,) [rad/s, m/s] in the camera frame at time ``times[i] + at_s`` from the poses
+    (4, 4) [m] of frame i and its neighbours (the previous and the next frame with a pose, each
+    within ``history_s`` [s] of ``times[i]``): the derivative of the polynomial through the
+    logs of the evenly spaced frames i-2..i+2 that are there (:func:`_stencil_twist`), else the
+    difference of the previous and next frame, else one-sided with frame i's own pose, else
+    None. at_s: the time of the cube's rows from frame i's time (the pose fit holds the
+    twist constant over them only; taken at frame i's time it is off by the acceleration over
+    at_s: tripod-rs 4K, exact corners, 0.03-0.33 mm at the label against 0.002-0.03 mm,
+    docs/decisions/rolling-shutter.md)."""
     t = times[i]
     prev = next((j for j in range(i - 1, -1, -1) if poses[j] is not None), None)
     nxt = next((j for j in range(i + 1, len(times)) if poses[j] is not None), None)
@@ -31,30 +36,37 @@ def neighbour_twist(times: list[float], poses: list, i: int, history_s: float) -
     a, b = (prev if prev is not None else i), (nxt if nxt is not None else i)
     if a == b or poses[a] is None or poses[b] is None:
         return None
-    if prev is not None and nxt is not None:
-        five = _five_point(times, poses, i, prev, nxt)
-        if five is not None:
-            return five
+    if prev is not None and nxt is not None and poses[i] is not None:
+        tw = _stencil_twist(times, poses, i, prev, nxt, at_s)
+        if tw is not None:
+            return tw
     return geo.se3_log(poses[b] @ geo.invert(poses[a])) / (times[b] - times[a])
 
 
-def _five_point(times, poses, i, prev, nxt) -> np.ndarray | None:
-    """(8 L1 - L2) / (12 h), L_k = Log(T(+k) T(-k)^-1), with frames prev / nxt at -+h and the
-    frames at -+2h, or None when those are missing or unevenly spaced (> 10 % of h). The
-    central difference is off by ~(w h)^2 / 6 of a motion of angular frequency w: 7 % of the
-    walking robot's 3 Hz sway at 30 fps (tripod-rs 4K, single-tag frames: 40 mm/s across the
-    image, docs/decisions/rolling-shutter.md); this one by ~(w h)^4 / 30 (0.5 %), for 1.35x the
-    noise of the poses."""
+def _stencil_twist(times, poses, i, prev, nxt, at_s) -> np.ndarray | None:
+    """d/dt at times[i] + at_s of the polynomial through X_k = Log(T_{i+k} T_i^-1), k over the
+    evenly spaced frames -2..2 around i (prev / nxt at -+h; the outer pair only when both are
+    there: the five-point central difference, off by ~(w h)^4 / 30 of a motion of angular
+    frequency w against (w h)^2 / 6 for the +-1 frame difference: 0.5 % vs 7 % of the walking
+    robot's 3 Hz sway at 30 fps, for 1.35x the poses' noise), or None when prev / nxt are
+    not one frame interval h away (10 %)."""
     h = times[nxt] - times[i]
-    if abs((times[i] - times[prev]) - h) > 0.1 * h or prev < 1 or nxt + 1 >= len(times):
+    if abs((times[i] - times[prev]) - h) > 0.1 * h:
         return None
+    ks = [-1, 0, 1]
     p2, n2 = prev - 1, nxt + 1
-    if (poses[p2] is None or poses[n2] is None or abs(times[prev] - times[p2] - h) > 0.1 * h
-            or abs(times[n2] - times[nxt] - h) > 0.1 * h):
-        return None
-    L1 = geo.se3_log(poses[nxt] @ geo.invert(poses[prev]))
-    L2 = geo.se3_log(poses[n2] @ geo.invert(poses[p2]))
-    return (8.0 * L1 - L2) / (12.0 * h)
+    if (p2 >= 0 and n2 < len(times) and poses[p2] is not None and poses[n2] is not None
+            and abs(times[prev] - times[p2] - h) <= 0.1 * h and abs(times[n2] - times[nxt] - h) <= 0.1 * h):
+        ks = [-2, -1, 0, 1, 2]
+    frame = {-2: p2, -1: prev, 0: i, 1: nxt, 2: n2}
+    Ti = geo.invert(poses[i])
+    X = np.array([geo.se3_log(poses[frame[k]] @ Ti) for k in ks])         # (n, 6)
+    # the interpolating polynomial's derivative at x = at_s / h (nodes at the integers ks)
+    V = np.vander(np.array(ks, float), len(ks), increasing=True)          # (n, n)
+    x = float(at_s) / h
+    d = np.array([j * x ** (j - 1) if j else 0.0 for j in range(len(ks))])
+    w = np.linalg.solve(V.T, d)                                            # weights per node
+    return (w @ X) / h
 
 
 def refit_velocity(poses: list, twists: list, corners: list) -> None:
