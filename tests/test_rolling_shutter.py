@@ -248,7 +248,8 @@ def test_readout_default_comes_from_the_gopro_metadata_then_the_sidecar(tmp_path
 
 def test_neighbour_twist_follows_a_swaying_motion():
     """A cube swaying at 3 Hz (a walking robot) seen at 30 fps: the five-point difference of the
-    track's poses follows the velocity to < 1 %, the plain central difference misses ~7 %."""
+    track's poses follows the velocity to < 1 %, the plain central difference misses ~7 %; and
+    the velocity at an offset (the cube's rows' time) to < 1 % of its amplitude."""
     from mocap_gt.marker.rs_track import neighbour_twist
 
     f, fps = 3.0, 30.0
@@ -263,6 +264,11 @@ def test_neighbour_twist_follows_a_swaying_motion():
     v_cd = (poses[5][1, 3] - poses[3][1, 3]) * fps / 2
     assert abs(v5 - v_true) < 0.01 * abs(v_true), (v5, v_true)
     assert abs(v_cd - v_true) > 0.05 * abs(v_true)
+    # at the cube's rows' time, 5 ms after the frame's (mid read-out) time
+    for k in (2, 4, 5):
+        v_at = amp[1] * 2 * np.pi * f * np.cos(2 * np.pi * f * (times[k] + 0.005))
+        got = neighbour_twist(times, poses, k, 0.1, at_s=0.005)[4]
+        assert abs(got - v_at) < 0.01 * amp[1] * 2 * np.pi * f, (k, got, v_at)
     # a gap two frames away: the central difference (no uneven five-point stencil)
     poses_gap = list(poses)
     poses_gap[6] = None
