@@ -25,7 +25,7 @@ true layout does (0.138 vs 0.144 px) by tilting the tags and sinking them into t
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -39,6 +39,7 @@ from ..core.pnp import joint_pnp
 from ..io.video import VideoReader
 from ..tags.detect import TagDetector
 from .executor import LocalExecutor, TaskLost
+from .rigcal_board import N_GLOBAL, PrintPrior, print_prior
 
 
 @dataclass(frozen=True)
@@ -70,6 +71,8 @@ class RigCalibration:
     nfev: int = 0                        # residual evaluations of the adjustment
     converged: bool = True
     huber_px: float = 1.0                # robust (Huber) loss scale used [px]
+    n_screened: int = 0                  # tag detections left out as bad (RMS above the Huber scale)
+    layout_prior: tuple[float, float] | None = None   # printed-sheet prior used (sigma mm, deg)
 
 
 def _frame_obs(rig, detections) -> list:
@@ -186,7 +189,8 @@ class _Bundle:
     than the camera centre keeps rotation and translation nearly uncorrelated, which the
     trust-region steps need). Per observation m: frame fi, corners_norm (M, 4, 2), weight
     cos(viewing angle)^view_weight, the tag's corners (M, 4, 3) and nominal pose (M, 4, 4), its
-    column tcol (-1 = held)."""
+    column tcol (-1 = held). prior: the printed-sheet layout prior (a flat board; its
+    :data:`rigcal_board.N_GLOBAL` unknowns follow the frames'), None: none."""
 
     k_t: int
     n_t: int
@@ -200,6 +204,11 @@ class _Bundle:
     tcol: np.ndarray
     R0: np.ndarray
     t0: np.ndarray
+    prior: PrintPrior | None = None
+
+    @property
+    def n_g(self) -> int:
+        return N_GLOBAL if self.prior is not None else 0
 
     def tag_six(self, p: np.ndarray) -> np.ndarray:
         """(n, k_t) tag unknowns -> (n, 6) rotation vector [rad] + translation [m]."""
@@ -210,10 +219,19 @@ class _Bundle:
 
     def unpack(self, x):
         k = self.k_t * self.n_t
-        return self.tag_six(x[:k].reshape(self.n_t, self.k_t)), x[k:].reshape(self.n_f, 6)
+        return (self.tag_six(x[:k].reshape(self.n_t, self.k_t)),
+                x[k:k + 6 * self.n_f].reshape(self.n_f, 6))
 
     def residuals(self, x, weighted=True):
-        """Reprojection residuals [px] (M * 8,) of every corner (normalised x focal length)."""
+        """Reprojection residuals [px] (M * 8,) of every corner (normalised x focal length),
+        then the prior's (3 per linked tag) if there is one."""
+        r = self.corner_residuals(x, weighted)
+        if self.prior is None:
+            return r
+        return np.concatenate([r, self.prior.residuals(self.unpack(x)[0], x[-N_GLOBAL:])])
+
+    def corner_residuals(self, x, weighted=True):
+        """Reprojection residuals [px] (M * 8,) of every corner."""
         dt, fp = self.unpack(x)
         fi, tcol = self.fi, self.tcol
         R_corr = np.tile(np.eye(3), (len(fi), 1, 1))
@@ -234,13 +252,19 @@ class _Bundle:
         """Jacobian pattern: observation m (8 residuals) depends on its frame's 6 and its tag's
         k_t unknowns."""
         k = self.k_t * self.n_t
-        S = lil_matrix((8 * len(self.fi), k + 6 * self.n_f), dtype=np.int8)
+        n_p = 0 if self.prior is None else len(self.prior.tcol)
+        S = lil_matrix((8 * len(self.fi) + 3 * n_p, k + 6 * self.n_f + self.n_g), dtype=np.int8)
         for m in range(len(self.fi)):
             rows = slice(8 * m, 8 * m + 8)
             c0 = k + 6 * self.fi[m]
             S[rows, c0:c0 + 6] = 1
             if self.tcol[m] >= 0:
                 S[rows, self.k_t * self.tcol[m]:self.k_t * self.tcol[m] + self.k_t] = 1
+        for j in range(n_p):   # a prior row: its tag's unknowns and the layout's
+            rows = slice(8 * len(self.fi) + 3 * j, 8 * len(self.fi) + 3 * j + 3)
+            S[rows, k + 6 * self.n_f:] = 1
+            if self.prior.tcol[j] >= 0:
+                S[rows, self.k_t * self.prior.tcol[j]:self.k_t * (self.prior.tcol[j] + 1)] = 1
         return S
 
 
@@ -262,6 +286,9 @@ def _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight) -> _Bundle:
 # median absolute residual) of the plain fit's residuals (docs/decisions/planar_gauge.md)
 ROBUST_K = 3.0
 _MIN_ROBUST_PX = 0.01
+# printed-sheet prior of a flat board: sigma of a tag's centre [mm] and turn [deg] against the
+# nominal layout scaled per axis (docs/decisions/planar_gauge.md)
+LAYOUT_PRIOR = (0.02, 0.01)
 
 
 def robust_scale(residuals: np.ndarray) -> float:
@@ -270,9 +297,14 @@ def robust_scale(residuals: np.ndarray) -> float:
     return max(ROBUST_K * 1.4826 * float(np.median(np.abs(residuals))), _MIN_ROBUST_PX)
 
 
-def _solve(b: _Bundle, huber_px: float | None, max_nfev: int):
+def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
+           screen: bool = True, max_screens: int = 5):
     """least_squares on the bundle: plain, then Huber (scale ``huber_px``, None: from the plain
-    fit's residuals, :func:`robust_scale`). Returns (x, nfev of both, converged, Huber scale)."""
+    fit's residuals, :func:`robust_scale`), with the printed-sheet prior ``layout_prior``
+    (sigma mm, deg) when the bundle has one. screen: tag detections whose RMS corner residual
+    exceeds the Huber scale are left out and the Huber pass repeated (from all detections
+    again, up to ``max_screens`` times, until the set stops changing). Returns (x, nfev,
+    converged, Huber scale, detections left out)."""
     # plain least squares converges in a few steps from the nominal rig; the robust (Huber)
     # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
     # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
@@ -281,18 +313,36 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int):
     # scale is fixed only by the tags' own sizes (a shallow valley), where LSMR's default 1e-6
     # left the Huber pass crawling (500 evaluations, not converged, on a 150-frame board
     # recording; 17 with 1e-12, to a lower cost: docs/decisions/planar_gauge.md)
-    x0 = np.zeros(b.k_t * b.n_t + 6 * b.n_f)
-    opts = dict(jac_sparsity=b.sparsity(), method="trf", x_scale="jac", max_nfev=max_nfev,
+    b0 = replace(b, prior=None)
+    opts = dict(method="trf", x_scale="jac", max_nfev=max_nfev,
                 tr_options={"atol": 1e-12, "btol": 1e-12})
-    sol = least_squares(b.residuals, x0, **opts)
+    sol = least_squares(b0.residuals, np.zeros(b.k_t * b.n_t + 6 * b.n_f),
+                        jac_sparsity=b0.sparsity(), **opts)
     nfev = sol.nfev
     # a fixed scale does not fit every recording: with corners good to 0.03 px (a sharp
     # render) a 1 px Huber scale treats 1-8 px outliers (blurred corners of a jerk) almost as
     # inliers, and they bias a flat board's layout scale by 0.01-0.02 %; the scale is taken
     # from the plain fit's residuals instead (0.1 px there, about 1 px on real footage)
     f_scale = robust_scale(sol.fun) if huber_px is None else float(huber_px)
-    sol = least_squares(b.residuals, sol.x, loss="huber", f_scale=f_scale, **opts)
-    return sol.x, nfev + sol.nfev, sol.status != 0, f_scale
+    if b.prior is not None:
+        b = replace(b, prior=b.prior.weighted(f_scale / ROBUST_K, *layout_prior))
+    x = sol.x if b.prior is None else np.concatenate([sol.x, b.prior.fit(b0.unpack(sol.x)[0])])
+    S, keep = b.sparsity(), np.ones(len(b.fi), bool)
+    for it in range(max_screens + 1):
+        bk = replace(b, w_obs=b.w_obs * keep)
+        sol = least_squares(bk.residuals, x, loss="huber", f_scale=f_scale, jac_sparsity=S, **opts)
+        x, nfev = sol.x, nfev + sol.nfev
+        if not screen or it == max_screens:
+            break
+        # a blurred, cut or misfitted tag moves all four corners: a detection whose corners
+        # are off by more than the Huber scale on average is bad as a whole; the Huber loss
+        # alone still lets each such corner pull with the force of a 3-sigma inlier
+        rms = np.sqrt(np.mean(b.corner_residuals(x, weighted=False).reshape(-1, 8) ** 2, 1))
+        new = rms <= f_scale
+        if np.array_equal(new, keep):
+            break
+        keep = new
+    return x, nfev, sol.status != 0, f_scale, int((~keep).sum())
 
 
 def _apply_gauge(cal: dict, tags: dict, reference: int, gauge: str, hold_reference: bool,
@@ -341,7 +391,8 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                   min_tags: int = 2, max_frames: int = 400, huber_px: float | None = None,
                   max_reproj_px: float = 20.0, gauge: str = "planes",
                   tag_motion: str = "in-plane", view_weight: float = 2.0,
-                  max_nfev: int = 500) -> RigCalibration:
+                  max_nfev: int = 500, layout_prior: tuple[float, float] | None = LAYOUT_PRIOR,
+                  screen: bool = True) -> RigCalibration:
     """Bundle-adjust the tag poses of ``rig``.
 
     camera: ``camera.Camera`` (focal length for the px scale). rig: ``rig.Rig`` (nominal).
@@ -370,6 +421,12 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     recordings (one with gluing errors, four calibrated from a rig perturbed by 3 mm / 2 deg
     in-plane errors): largest pairwise tag rotation error 0.085/0.042/0.12/0.10/0.031 deg
     with 0, 0.024/0.040/0.021/0.031/0.033 deg with 2 (1 was between, 3 and 4 no better).
+    layout_prior: (sigma [mm], sigma [deg]) of the printed-sheet prior on a flat board (each
+    tag's centre and turn against the nominal layout scaled per axis, turned and shifted as a
+    whole: :mod:`.rigcal_board`; robust, so tags glued far off keep their own poses); None:
+    every tag on its own (hand-glued tags). Only with the planar gauge.
+    screen: leave out tag detections whose RMS corner residual exceeds the Huber scale and
+    refit (blurred, cut or misfitted tags; counted in ``n_screened``).
     Returns reprojection RMS [px] (unweighted) with the nominal and the calibrated rig.
     Raises CalibrationError when the tags are not connected.
     """
@@ -392,7 +449,11 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     if not poses or not free:
         raise CalibrationError("not enough frames with several connected tags to calibrate")
     b = _bundle(tags, free, poses, obs, tag_motion, f_px, view_weight)
-    x, nfev, converged, f_scale = _solve(b, huber_px, max_nfev)
+    use_prior = planar and layout_prior is not None
+    if use_prior:
+        b = replace(b, prior=print_prior(tags, linked, {t: k for k, t in enumerate(free)}, reference))
+    x, nfev, converged, f_scale, n_screened = _solve(b, huber_px, max_nfev,
+                                                     layout_prior if use_prior else None, screen)
     if not converged:
         warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without "
                       "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
@@ -419,11 +480,12 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                                   geo.rotation_angle(T_nt[:3, :3]), counts.get(t.id, 0), T_nt))
     corr.sort(key=lambda c: (c.tag_id != reference, c.tag_id))
     return RigCalibration(rig.replace_tags(new_tags), int(reference), tuple(corr),
-                          float(np.sqrt(np.mean(b.residuals(np.zeros_like(x), weighted=False) ** 2))),
-                          float(np.sqrt(np.mean(b.residuals(x, weighted=False) ** 2))),
+                          float(np.sqrt(np.mean(b.corner_residuals(np.zeros_like(x), weighted=False) ** 2))),
+                          float(np.sqrt(np.mean(b.corner_residuals(x, weighted=False) ** 2))),
                           b.n_f, len(obs), "plane" if planar and gauge == "planes" else gauge, tag_motion,
                           board_scale=scale, nfev=nfev, converged=converged,
-                          huber_px=f_scale)
+                          huber_px=f_scale, n_screened=n_screened,
+                          layout_prior=tuple(layout_prior) if use_prior else None)
 
 
 def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

@@ -1,0 +1,86 @@
+"""Flat-board helpers of the rig self-calibration (:mod:`.rigcal`): the printed-sheet layout
+prior and the screening of bad tag detections (docs/decisions/planar_gauge.md).
+
+A printed board is one sheet: its tags sit where the printer put them, i.e. on the nominal
+layout scaled per axis (the printer's scale error), turned and shifted as a whole. Per-tag
+departures from that are the paper's and the printer's local distortion. The prior adds, per
+tag, three residuals: the tag's centre against the scaled nominal layout (2, in the board
+plane) and its turn against the layout's (1), divided by ``sigma_mm`` / ``sigma_deg`` and
+expressed in px (times the corners' robust standard deviation), so that the bundle's robust
+(Huber) loss treats them like corner residuals: a tag within about three sigmas of the print
+is held to it; a tag glued further off pays a linear cost whose pull is bounded (it keeps its
+own position to within sigma_data^2 / sigma_prior of the data's). Five extra unknowns: the
+layout's turn [rad], shift (2) [m] and per-axis scale - 1 (2), in the plane frame (the
+nominal frame of the reference tag).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scipy.optimize import least_squares
+
+from ..core import geometry as geo
+
+N_GLOBAL = 5    # layout turn [rad], shift x, y [m], scale - 1 along x, y
+
+
+@dataclass(frozen=True)
+class PrintPrior:
+    """Per linked tag (T,): nominal centre in the plane frame c (T, 2) [m], in-plane angle of
+    the tag's x axis phi (T,) [rad], bundle column tcol (T,) (-1: held); weights [px / m] of
+    the centre and [px / rad] of the turn residuals (0: the prior is off)."""
+
+    c: np.ndarray
+    phi: np.ndarray
+    tcol: np.ndarray
+    w_shift: float = 0.0
+    w_turn: float = 0.0
+
+    def weighted(self, sigma_px: float, sigma_mm: float, sigma_deg: float) -> "PrintPrior":
+        """The prior with the corners' robust standard deviation sigma_px [px] per sigma."""
+        return PrintPrior(self.c, self.phi, self.tcol, sigma_px / (sigma_mm * 1e-3),
+                          sigma_px / np.radians(sigma_deg))
+
+    def residuals(self, six: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(3 T,) [px]: per tag the centre (2) and turn (1) against the scaled nominal layout.
+        six (n_t, 6): the bundle's tag corrections (rotation vector, translation, tag frame);
+        g (5,): the global unknowns (:data:`N_GLOBAL`)."""
+        m = self.tcol >= 0
+        turn = np.zeros(len(self.c))
+        d = np.zeros((len(self.c), 2))
+        turn[m] = six[self.tcol[m], 2]
+        d[m] = six[self.tcol[m], 3:5]
+        cp, sp = np.cos(self.phi), np.sin(self.phi)
+        centre = self.c + np.stack([cp * d[:, 0] - sp * d[:, 1], sp * d[:, 0] + cp * d[:, 1]], 1)
+        ct, st = np.cos(g[0]), np.sin(g[0])
+        s = self.c * (1.0 + g[3:5])
+        ideal = np.stack([ct * s[:, 0] - st * s[:, 1], st * s[:, 0] + ct * s[:, 1]], 1) + g[1:3]
+        r = np.hstack([(centre - ideal) * self.w_shift, ((turn - g[0]) * self.w_turn)[:, None]])
+        return r.ravel()
+
+    def fit(self, six: np.ndarray) -> np.ndarray:
+        """(5,) the global unknowns that best fit the tags' corrections six (n_t, 6) (the
+        starting point of the prior's pass: far from it the prior's residuals would sit in
+        the robust loss's linear zone, where its pull is bounded, and the pass end early)."""
+        unit = PrintPrior(self.c, self.phi, self.tcol, 1.0, 0.1)   # 0.1 m per rad
+        return least_squares(lambda g: unit.residuals(six, g), np.zeros(N_GLOBAL), method="lm").x
+
+
+def print_prior(tags: dict, linked: set, tag_col: dict, reference: int) -> PrintPrior:
+    """The (unweighted) prior of the linked tags {id: rig.RigTag} of a planar rig; tag_col:
+    id -> bundle column of the free tags; plane frame: the reference tag's nominal frame."""
+    inv = geo.invert(tags[reference].T_cube_tag)
+    ids = sorted(linked)
+    T = [inv @ tags[i].T_cube_tag for i in ids]
+    return PrintPrior(np.array([t[:2, 3] for t in T]),
+                      np.array([np.arctan2(t[1, 0], t[0, 0]) for t in T]),
+                      np.array([tag_col.get(i, -1) for i in ids]))
+
+
+def bad_detections(rms_px: np.ndarray, limit_px: float) -> np.ndarray:
+    """(M,) bool: the tag detections whose RMS corner residual rms_px (M,) [px] exceeds
+    limit_px. A detection's corner errors are not independent (a blurred, cut or misfitted
+    tag moves all four), so the screening is per detection, not per corner."""
+    return np.asarray(rms_px) > limit_px
