@@ -72,7 +72,8 @@ class RigCalibration:
     converged: bool = True
     huber_px: float = 1.0                # robust (Huber) loss scale used [px]
     n_screened: int = 0                  # tag detections left out as bad (RMS above the Huber scale)
-    layout_prior: tuple[float, float] | None = None   # printed-sheet prior used (sigma mm, deg)
+    layout_prior: tuple[float, ...] | None = None   # printed-sheet prior used (sigma mm, deg, release mm, deg)
+    off_print: tuple[int, ...] = ()      # tags released from the printed-sheet prior (off the print)
 
 
 def _frame_obs(rig, detections) -> list:
@@ -288,7 +289,8 @@ ROBUST_K = 3.0
 _MIN_ROBUST_PX = 0.01
 # printed-sheet prior of a flat board: sigma of a tag's centre [mm] and turn [deg] against the
 # nominal layout scaled per axis (docs/decisions/planar_gauge.md)
-LAYOUT_PRIOR = (0.02, 0.01)
+# and how far off it (by the data alone) a tag is released as not printed there
+LAYOUT_PRIOR = (0.002, 0.001, 0.1, 0.05)
 
 
 def robust_scale(residuals: np.ndarray) -> float:
@@ -300,11 +302,11 @@ def robust_scale(residuals: np.ndarray) -> float:
 def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
            screen: bool = True, max_screens: int = 5):
     """least_squares on the bundle: plain, then Huber (scale ``huber_px``, None: from the plain
-    fit's residuals, :func:`robust_scale`), with the printed-sheet prior ``layout_prior``
-    (sigma mm, deg) when the bundle has one. screen: tag detections whose RMS corner residual
-    exceeds the Huber scale are left out and the Huber pass repeated (from all detections
-    again, up to ``max_screens`` times, until the set stops changing). Returns (x, nfev,
-    converged, Huber scale, detections left out)."""
+    fit's residuals, :func:`robust_scale`) with the bad detections screened out
+    (:func:`_screened`), then, when the bundle has a printed-sheet prior and ``layout_prior``
+    = (sigma mm, deg, release mm, release deg), once more with the prior on the tags that the
+    data put on the print. Returns (x without the prior's unknowns, nfev, converged, Huber
+    scale, detections left out, tag ids released from the print)."""
     # plain least squares converges in a few steps from the nominal rig; the robust (Huber)
     # pass then down-weights the corners that do not fit (bad detections). The unknowns mix
     # radians and metres: x_scale="jac" lets the trust region see them on one scale (the
@@ -313,36 +315,52 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
     # scale is fixed only by the tags' own sizes (a shallow valley), where LSMR's default 1e-6
     # left the Huber pass crawling (500 evaluations, not converged, on a 150-frame board
     # recording; 17 with 1e-12, to a lower cost: docs/decisions/planar_gauge.md)
-    b0 = replace(b, prior=None)
+    prior, b = b.prior, replace(b, prior=None)
     opts = dict(method="trf", x_scale="jac", max_nfev=max_nfev,
                 tr_options={"atol": 1e-12, "btol": 1e-12})
-    sol = least_squares(b0.residuals, np.zeros(b.k_t * b.n_t + 6 * b.n_f),
-                        jac_sparsity=b0.sparsity(), **opts)
-    nfev = sol.nfev
+    sol = least_squares(b.residuals, np.zeros(b.k_t * b.n_t + 6 * b.n_f),
+                        jac_sparsity=b.sparsity(), **opts)
     # a fixed scale does not fit every recording: with corners good to 0.03 px (a sharp
     # render) a 1 px Huber scale treats 1-8 px outliers (blurred corners of a jerk) almost as
     # inliers, and they bias a flat board's layout scale by 0.01-0.02 %; the scale is taken
     # from the plain fit's residuals instead (0.1 px there, about 1 px on real footage)
     f_scale = robust_scale(sol.fun) if huber_px is None else float(huber_px)
-    if b.prior is not None:
-        b = replace(b, prior=b.prior.weighted(f_scale / ROBUST_K, *layout_prior))
-    x = sol.x if b.prior is None else np.concatenate([sol.x, b.prior.fit(b0.unpack(sol.x)[0])])
-    S, keep = b.sparsity(), np.ones(len(b.fi), bool)
+    opts["loss"], opts["f_scale"] = "huber", f_scale
+    x, keep, nfev, converged = _screened(b, sol.x, opts, max_screens if screen else 0)
+    nfev += sol.nfev
+    released: tuple[int, ...] = ()
+    if prior is not None and layout_prior is not None:
+        p, g = prior.released(b.unpack(x)[0], *layout_prior[2:])
+        released = tuple(i for i, on in zip(p.ids, p.on) if not on)
+        if p.on.sum() >= max(3, len(p.on) / 2):   # else not one printed sheet: no prior
+            bp = replace(b, prior=p.weighted(f_scale / ROBUST_K, *layout_prior[:2]), w_obs=b.w_obs * keep)
+            sol = least_squares(bp.residuals, np.concatenate([x, g]), jac_sparsity=bp.sparsity(), **opts)
+            x, nfev, converged = sol.x[:len(x)], nfev + sol.nfev, sol.status != 0
+        else:
+            released = tuple(p.ids)
+    return x, nfev, converged, f_scale, int((~keep).sum()), released
+
+
+def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
+    """The Huber pass from x0, repeated with the tag detections whose RMS corner residual
+    exceeds the Huber scale left out (judged from all detections again each time, until the
+    set stops changing or max_screens repeats). Returns (x, kept (M,) bool, nfev, converged)."""
+    keep, nfev, x = np.ones(len(b.fi), bool), 0, x0
+    S = b.sparsity()
     for it in range(max_screens + 1):
-        bk = replace(b, w_obs=b.w_obs * keep)
-        sol = least_squares(bk.residuals, x, loss="huber", f_scale=f_scale, jac_sparsity=S, **opts)
+        sol = least_squares(replace(b, w_obs=b.w_obs * keep).residuals, x, jac_sparsity=S, **opts)
         x, nfev = sol.x, nfev + sol.nfev
-        if not screen or it == max_screens:
+        if it == max_screens:
             break
         # a blurred, cut or misfitted tag moves all four corners: a detection whose corners
-        # are off by more than the Huber scale on average is bad as a whole; the Huber loss
-        # alone still lets each such corner pull with the force of a 3-sigma inlier
+        # are off by more than the Huber scale on average is bad as a whole (the Huber loss
+        # alone still lets each of its corners pull with the force of a 3-sigma inlier)
         rms = np.sqrt(np.mean(b.corner_residuals(x, weighted=False).reshape(-1, 8) ** 2, 1))
-        new = rms <= f_scale
+        new = rms <= opts["f_scale"]
         if np.array_equal(new, keep):
             break
         keep = new
-    return x, nfev, sol.status != 0, f_scale, int((~keep).sum())
+    return x, keep, nfev, sol.status != 0
 
 
 def _apply_gauge(cal: dict, tags: dict, reference: int, gauge: str, hold_reference: bool,
@@ -391,7 +409,7 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                   min_tags: int = 2, max_frames: int = 400, huber_px: float | None = None,
                   max_reproj_px: float = 20.0, gauge: str = "planes",
                   tag_motion: str = "in-plane", view_weight: float = 2.0,
-                  max_nfev: int = 500, layout_prior: tuple[float, float] | None = LAYOUT_PRIOR,
+                  max_nfev: int = 500, layout_prior: tuple[float, ...] | None = LAYOUT_PRIOR,
                   screen: bool = True) -> RigCalibration:
     """Bundle-adjust the tag poses of ``rig``.
 
@@ -421,9 +439,11 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     recordings (one with gluing errors, four calibrated from a rig perturbed by 3 mm / 2 deg
     in-plane errors): largest pairwise tag rotation error 0.085/0.042/0.12/0.10/0.031 deg
     with 0, 0.024/0.040/0.021/0.031/0.033 deg with 2 (1 was between, 3 and 4 no better).
-    layout_prior: (sigma [mm], sigma [deg]) of the printed-sheet prior on a flat board (each
-    tag's centre and turn against the nominal layout scaled per axis, turned and shifted as a
-    whole: :mod:`.rigcal_board`; robust, so tags glued far off keep their own poses); None:
+    layout_prior: (sigma [mm], sigma [deg], release [mm], release [deg]) of the printed-sheet
+    prior on a flat board (:mod:`.rigcal_board`): each tag's centre and turn are held to
+    within sigma of the nominal layout scaled per axis, turned and shifted as a whole; a tag
+    whose pose from the data alone is more than ``release`` off that layout is not held
+    (``off_print``), nor is any tag when fewer than half of them (or 3) are on it; None:
     every tag on its own (hand-glued tags). Only with the planar gauge.
     screen: leave out tag detections whose RMS corner residual exceeds the Huber scale and
     refit (blurred, cut or misfitted tags; counted in ``n_screened``).
@@ -452,8 +472,8 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     use_prior = planar and layout_prior is not None
     if use_prior:
         b = replace(b, prior=print_prior(tags, linked, {t: k for k, t in enumerate(free)}, reference))
-    x, nfev, converged, f_scale, n_screened = _solve(b, huber_px, max_nfev,
-                                                     layout_prior if use_prior else None, screen)
+    x, nfev, converged, f_scale, n_screened, released = _solve(
+        b, huber_px, max_nfev, layout_prior if use_prior else None, screen)
     if not converged:
         warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without "
                       "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
@@ -485,7 +505,8 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
                           b.n_f, len(obs), "plane" if planar and gauge == "planes" else gauge, tag_motion,
                           board_scale=scale, nfev=nfev, converged=converged,
                           huber_px=f_scale, n_screened=n_screened,
-                          layout_prior=tuple(layout_prior) if use_prior else None)
+                          layout_prior=tuple(layout_prior) if use_prior else None,
+                          off_print=released)
 
 
 def _align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:

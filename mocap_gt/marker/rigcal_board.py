@@ -15,7 +15,7 @@ nominal frame of the reference tag).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,16 +32,38 @@ class PrintPrior:
     the tag's x axis phi (T,) [rad], bundle column tcol (T,) (-1: held); weights [px / m] of
     the centre and [px / rad] of the turn residuals (0: the prior is off)."""
 
+    ids: tuple[int, ...]
     c: np.ndarray
     phi: np.ndarray
     tcol: np.ndarray
+    on: np.ndarray              # (T,) bool: the tag is held to the print (False: released)
     w_shift: float = 0.0
     w_turn: float = 0.0
 
     def weighted(self, sigma_px: float, sigma_mm: float, sigma_deg: float) -> "PrintPrior":
         """The prior with the corners' robust standard deviation sigma_px [px] per sigma."""
-        return PrintPrior(self.c, self.phi, self.tcol, sigma_px / (sigma_mm * 1e-3),
-                          sigma_px / np.radians(sigma_deg))
+        return replace(self, w_shift=sigma_px / (sigma_mm * 1e-3), w_turn=sigma_px / np.radians(sigma_deg))
+
+    def departures(self, six: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """(T, 2): each tag's centre distance [m] and turn [rad] from the layout g."""
+        r = replace(self, w_shift=1.0, w_turn=1.0).residuals(six, g).reshape(-1, 3)
+        return np.stack([np.hypot(r[:, 0], r[:, 1]), np.abs(r[:, 2])], 1)
+
+    def released(self, six: np.ndarray, release_mm: float, release_deg: float,
+                 rounds: int = 5) -> tuple["PrintPrior", np.ndarray]:
+        """(the prior with the tags off the print released, the layout's unknowns g (5,)).
+        A tag whose data-only pose six departs from the layout fitted to the tags still held
+        by more than release_mm / release_deg was not put there by the printer (glued on, or
+        the sheet is not one print): it is released; repeated until no tag changes."""
+        p = replace(self, on=np.ones(len(self.c), bool))
+        lim = np.array([release_mm * 1e-3, np.radians(release_deg)])
+        for _ in range(rounds):
+            g = p.fit(six)
+            on = np.all(self.departures(six, g) <= lim, 1)
+            if np.array_equal(on, p.on) or on.sum() < 3:
+                return replace(p, on=on), g
+            p = replace(p, on=on)
+        return p, p.fit(six)
 
     def residuals(self, six: np.ndarray, g: np.ndarray) -> np.ndarray:
         """(3 T,) [px]: per tag the centre (2) and turn (1) against the scaled nominal layout.
@@ -58,13 +80,13 @@ class PrintPrior:
         s = self.c * (1.0 + g[3:5])
         ideal = np.stack([ct * s[:, 0] - st * s[:, 1], st * s[:, 0] + ct * s[:, 1]], 1) + g[1:3]
         r = np.hstack([(centre - ideal) * self.w_shift, ((turn - g[0]) * self.w_turn)[:, None]])
-        return r.ravel()
+        return (r * self.on[:, None]).ravel()
 
     def fit(self, six: np.ndarray) -> np.ndarray:
         """(5,) the global unknowns that best fit the tags' corrections six (n_t, 6) (the
         starting point of the prior's pass: far from it the prior's residuals would sit in
         the robust loss's linear zone, where its pull is bounded, and the pass end early)."""
-        unit = PrintPrior(self.c, self.phi, self.tcol, 1.0, 0.1)   # 0.1 m per rad
+        unit = replace(self, w_shift=1.0, w_turn=0.1)   # 0.1 m per rad
         return least_squares(lambda g: unit.residuals(six, g), np.zeros(N_GLOBAL), method="lm").x
 
 
@@ -74,13 +96,8 @@ def print_prior(tags: dict, linked: set, tag_col: dict, reference: int) -> Print
     inv = geo.invert(tags[reference].T_cube_tag)
     ids = sorted(linked)
     T = [inv @ tags[i].T_cube_tag for i in ids]
-    return PrintPrior(np.array([t[:2, 3] for t in T]),
+    return PrintPrior(tuple(ids), np.array([t[:2, 3] for t in T]),
                       np.array([np.arctan2(t[1, 0], t[0, 0]) for t in T]),
-                      np.array([tag_col.get(i, -1) for i in ids]))
+                      np.array([tag_col.get(i, -1) for i in ids]), np.ones(len(ids), bool))
 
 
-def bad_detections(rms_px: np.ndarray, limit_px: float) -> np.ndarray:
-    """(M,) bool: the tag detections whose RMS corner residual rms_px (M,) [px] exceeds
-    limit_px. A detection's corner errors are not independent (a blurred, cut or misfitted
-    tag moves all four), so the screening is per detection, not per corner."""
-    return np.asarray(rms_px) > limit_px
