@@ -9,8 +9,10 @@ per seed, side by side:
 
 - calibrations of the nominal rig from the mis-printed recording (``rigcal.detect_in_videos``
   + ``rigcal.calibrate_rig``, as ``rig calibrate``): the default (motion-smeared ECC template,
-  Huber scale from the residuals), the previous default (still template, Huber 1 px), each of
-  the two changes alone, and ``--tag-motion free``: convergence, evaluations, largest distance
+  Huber scale from the residuals, bad detections screened out, the printed-sheet layout
+  prior), the previous default (neither screening nor prior), screening alone, the one before
+  (still template, Huber 1 px), and ``--tag-motion free``: convergence, evaluations, detections
+  screened out, tags off the print, largest distance
   of a tag from the best-fit plane of all tag corners [mm], largest tilt against its normal
   [deg], the board scale found and its error, the calibrated layout against the true one (tag
   centres [mm], turns [deg]) and the gauge offset (the rigid motion that best aligns the
@@ -21,8 +23,13 @@ per seed, side by side:
   calibration can do), with the nominal rig and with each calibration; and held out: the
   mis-printed recording of every other seed labelled with this seed's calibrations (calibrate
   once, use on new footage, as a user would).
+- with ``--glued MM,DEG``: per seed also a board with the exact pitch whose tags are glued
+  off their nominal poses (``synth rig``'s placement errors: shifts MM/2..MM, turns
+  DEG/2..DEG), calibrated with the default and without the printed-sheet prior: the layout
+  against the truth after the best rigid alignment (the frame of a glued board is a
+  convention) and the labels with the calibrated layout put in the truth's frame.
 
-  python benchmarks/board_calibration.py --cache ../bench_cache/board --seeds 2,3
+  python benchmarks/board_calibration.py --cache ../bench_cache/board --seeds 2,3 [--glued 1,0.5]
 """
 from __future__ import annotations
 
@@ -41,20 +48,23 @@ from mocap_gt.io.video import VideoReader
 from mocap_gt.marker.fusion import PoseTracker
 from mocap_gt.marker.passes import resolve_backward
 from mocap_gt.marker.rig import Rig, board_tags, save_rig
-from mocap_gt.marker.rigcal import calibrate_rig, detect_in_videos
+from mocap_gt.marker.rigcal import LAYOUT_PRIOR, calibrate_rig, detect_in_videos
 from mocap_gt.tags.detect import TagDetector
 
 from board_search import JERKS
 
-# name: (motion-smeared template, Huber scale [px] or None = from the residuals, tag motion)
-CALIBRATIONS = {"default": (True, None, "in-plane"),
-                "before (still template, Huber 1 px)": (False, 1.0, "in-plane"),
-                "still template, Huber from residuals": (False, None, "in-plane"),
-                "motion template, Huber 1 px": (True, 1.0, "in-plane"),
-                "--tag-motion free": (True, None, "free")}
+# name: (motion-smeared template, Huber scale [px] or None = from the residuals, tag motion,
+# screening of bad detections, printed-sheet layout prior)
+PREVIOUS = "previous default (no screening, no print prior)"
+BEFORE = "before (still template, Huber 1 px)"
+CALIBRATIONS = {"default": (True, None, "in-plane", True, LAYOUT_PRIOR),
+                PREVIOUS: (True, None, "in-plane", False, None),
+                "screening, no print prior": (True, None, "in-plane", True, None),
+                BEFORE: (False, 1.0, "in-plane", False, None),
+                "--tag-motion free": (True, None, "free", True, None)}
 
 
-def render(cache: Path, name: str, rig: Rig, seed: int, frames: int) -> Path:
+def render(cache: Path, name: str, rig: Rig, seed: int, frames: int, glued=(0.0, 0.0)) -> Path:
     out = cache / name
     if not (out / "gt.json").exists():
         from mocap_gt.synth.rig import render_rig_recording   # only to render
@@ -63,7 +73,8 @@ def render(cache: Path, name: str, rig: Rig, seed: int, frames: int) -> Path:
         save_rig(rig, cache / f"{name}.yaml")
         cam = pinhole_camera(600.0, 600.0, 319.5, 239.5, (640, 480))
         render_rig_recording(out, rig=cache / f"{name}.yaml", camera=cam, frames=frames,
-                             distance=(0.5, 1.0), seed=seed, jerks=JERKS, progress=False)
+                             distance=(0.5, 1.0), seed=seed, jerks=JERKS, progress=False,
+                             placement_error=glued)
     return out
 
 
@@ -114,27 +125,68 @@ def labels(rec: Path, rig: Rig) -> dict:
 
 
 def calibrate(cam, nominal: Rig, true: Rig, dets: dict, name: str, true_scale) -> tuple[dict, Rig]:
-    motion_tpl, huber, tag_motion = CALIBRATIONS[name]
+    motion_tpl, huber, tag_motion, screen, prior = CALIBRATIONS[name]
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
-        res = calibrate_rig(cam, nominal, dets[motion_tpl], huber_px=huber, tag_motion=tag_motion)
+        res = calibrate_rig(cam, nominal, dets[motion_tpl], huber_px=huber, tag_motion=tag_motion,
+                            screen=screen, layout_prior=prior)
     d_mm, ang = flatness(res.rig)
     sc = res.board_scale
     row = {"gauge": res.gauge, "tag_motion": res.tag_motion, "converged": res.converged,
            "nfev": res.nfev, "huber_px": res.huber_px, "plane_mm": d_mm, "tilt_deg": ang,
            "board_scale": sc, "rms_px": [res.rms_before_px, res.rms_after_px],
-           "layout": against_truth(res.rig, true), "warnings": [str(x.message) for x in w]}
+           "layout": against_truth(res.rig, true), "warnings": [str(x.message) for x in w],
+           "screened": res.n_screened, "observations": res.n_observations,
+           "off_print": list(res.off_print)}
     lay = row["layout"]
     scale = (f"scale x {100 * (sc[0] - 1):+.3f} % (error {100 * (sc[0] - true_scale[0]):+.4f} %), "
              f"y {100 * (sc[1] - 1):+.3f} % (error {100 * (sc[1] - true_scale[1]):+.4f} %)"
              if sc else "no scale")
     print(f"  calibrate [{name}]: gauge {res.gauge}, converged {res.converged} ({res.nfev} "
-          f"evaluations), Huber {res.huber_px:.3f} px, RMS {res.rms_before_px:.3f} -> "
+          f"evaluations), Huber {res.huber_px:.3f} px, screened {res.n_screened} of "
+          f"{res.n_observations} detections, off the print {list(res.off_print)}, RMS {res.rms_before_px:.3f} -> "
           f"{res.rms_after_px:.3f} px, plane {d_mm:.3f} mm, tilt {ang:.3f} deg, {scale}; layout "
           f"vs truth: centres {lay['centre_mm'][0]:.3f} / {lay['centre_mm'][1]:.3f} mm, turns "
           f"{lay['turn_deg'][0]:.4f} / {lay['turn_deg'][1]:.4f} deg (median / largest), gauge "
           f"offset {lay['gauge_mm']:.4f} mm / {lay['gauge_deg']:.5f} deg; warnings: {row['warnings']}")
     return row, res.rig
+
+
+def glued_board(cache: Path, nominal: Rig, seed: int, frames: int, glued, ref: dict) -> dict:
+    """A board of the exact pitch with tags glued off (``glued`` = mm, deg of synth rig's
+    placement errors): the default calibration and the one without the printed-sheet prior,
+    layout against the truth after the best rigid alignment and labels in the truth's frame."""
+    rec = render(cache, f"board_glued{glued[0]:g}_{glued[1]:g}_s{seed}_{frames}", nominal, seed, frames, glued)
+    gt = json.loads((rec / "gt.json").read_text())
+    err = {int(k): np.array(v["T_true_nominal"], float).reshape(4, 4)
+           for k, v in gt["tag_placement_errors"].items()}
+    true = nominal.replace_tags([type(t)(t.id, t.size, t.T_cube_tag @ geo.invert(err[t.id]))
+                                 for t in nominal.tags])
+    cam = read_camchain(rec / "camchain.yaml")
+    dets = detect_in_videos([rec / "video.mp4"], cam, nominal)
+    print(f"seed {seed}, board with tags glued off by {glued[0]:g} mm / {glued[1]:g} deg:")
+    out = {"true layout": labels(rec, true)}
+    print_labels("its true layout", out["true layout"], ref)
+    for name, prior in (("default", LAYOUT_PRIOR), ("no print prior", None)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = calibrate_rig(cam, nominal, dets, layout_prior=prior)
+        src = np.vstack([t.corners_cube() for t in res.rig.tags])
+        dst = np.vstack([true.tag(t.id).corners_cube() for t in res.rig.tags])
+        cs, cd = src.mean(0), dst.mean(0)
+        U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+        R = (U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt).T
+        G = geo.make_T(R, cd - R @ cs)
+        moved = res.rig.replace_tags([type(t)(t.id, t.size, G @ t.T_cube_tag) for t in res.rig.tags])
+        lay = against_truth(moved, true)
+        r = labels(rec, moved)
+        out[name] = {"layout": lay, "labels": r, "off_print": list(res.off_print),
+                     "screened": res.n_screened}
+        print(f"  calibrate [{name}]: off the print {list(res.off_print)}, layout vs truth (rigidly "
+              f"aligned): centres {lay['centre_mm'][0]:.3f} / {lay['centre_mm'][1]:.3f} mm, turns "
+              f"{lay['turn_deg'][0]:.4f} / {lay['turn_deg'][1]:.4f} deg (median / largest)")
+        print_labels(f"calibrated [{name}], in the truth's frame", r, ref)
+    return out
 
 
 def print_labels(name: str, r: dict, ref: dict | None) -> None:
@@ -151,6 +203,8 @@ def main(argv=None) -> int:
                     "also held-out labels)")
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--scale", default="1.013,0.993", help="true pitch / nominal along x, y")
+    ap.add_argument("--glued", default=None, metavar="MM,DEG",
+                    help="also a board with tags glued this far off (shift MM/2..MM, turn DEG/2..DEG)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     sx, sy = (float(v) for v in args.scale.split(","))
@@ -190,10 +244,14 @@ def main(argv=None) -> int:
             if e == s:
                 continue
             print(f"held out: calibrated on seed {s}, labels of seed {e}'s mis-printed recording:")
-            for name in ("default", "before (still template, Huber 1 px)"):
+            for name in ("default", PREVIOUS, BEFORE):
                 r = labels(recs[e][1], rigs[s, name])
                 out[f"heldout/s{s}->s{e}/{name}"] = r
                 print_labels(f"calibrated [{name}]", r, refs[e])
+    if args.glued:
+        glued = tuple(float(v) for v in args.glued.split(","))
+        for s in seeds:
+            out[f"glued/s{s}"] = glued_board(args.cache, nominal, s, args.frames, glued, refs[s])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0
