@@ -39,7 +39,7 @@ from ..core.pnp import joint_pnp
 from ..io.video import VideoReader
 from ..tags.detect import TagDetector
 from .executor import LocalExecutor, TaskLost
-from .rigcal_board import N_GLOBAL, PrintPrior, print_prior
+from .rigcal_board import N_GLOBAL, PrintPrior, print_prior, tag_std
 
 
 @dataclass(frozen=True)
@@ -326,11 +326,12 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
     # from the plain fit's residuals instead (0.1 px there, about 1 px on real footage)
     f_scale = robust_scale(sol.fun) if huber_px is None else float(huber_px)
     opts["loss"], opts["f_scale"] = "huber", f_scale
-    x, keep, nfev, converged = _screened(b, sol.x, opts, max_screens if screen else 0)
-    nfev += sol.nfev
+    x, keep, nfev, sol_h = _screened(b, sol.x, opts, max_screens if screen else 0)
+    nfev, converged = nfev + sol.nfev, sol_h.status != 0
     released: tuple[int, ...] = ()
-    if prior is not None and layout_prior is not None:
-        p, g = prior.released(b.unpack(x)[0], *layout_prior[2:])
+    if prior is not None and layout_prior is not None and b.k_t == 3:
+        std = tag_std(sol_h.jac, b.k_t, prior.tcol, f_scale / ROBUST_K)
+        p, g = prior.released(b.unpack(x)[0], *layout_prior[2:], std=std)
         released = tuple(i for i, on in zip(p.ids, p.on) if not on)
         if p.on.sum() >= max(3, len(p.on) / 2):   # else not one printed sheet: no prior
             bp = replace(b, prior=p.weighted(f_scale / ROBUST_K, *layout_prior[:2]), w_obs=b.w_obs * keep)
@@ -344,7 +345,8 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
 def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
     """The Huber pass from x0, repeated with the tag detections whose RMS corner residual
     exceeds the Huber scale left out (judged from all detections again each time, until the
-    set stops changing or max_screens repeats). Returns (x, kept (M,) bool, nfev, converged)."""
+    set stops changing or max_screens repeats). Returns (x, kept (M,) bool, nfev, the last
+    least_squares result)."""
     keep, nfev, x = np.ones(len(b.fi), bool), 0, x0
     S = b.sparsity()
     for it in range(max_screens + 1):
@@ -360,7 +362,7 @@ def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
         if np.array_equal(new, keep):
             break
         keep = new
-    return x, keep, nfev, sol.status != 0
+    return x, keep, nfev, sol
 
 
 def _apply_gauge(cal: dict, tags: dict, reference: int, gauge: str, hold_reference: bool,

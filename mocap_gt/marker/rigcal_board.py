@@ -24,6 +24,7 @@ from scipy.optimize import least_squares
 from ..core import geometry as geo
 
 N_GLOBAL = 5    # layout turn [rad], shift x, y [m], scale - 1 along x, y
+RELEASE_SIGMAS = 5.0   # a departure from the print within this many of the data's own standard deviations is noise
 
 
 @dataclass(frozen=True)
@@ -50,13 +51,17 @@ class PrintPrior:
         return np.stack([np.hypot(r[:, 0], r[:, 1]), np.abs(r[:, 2])], 1)
 
     def released(self, six: np.ndarray, release_mm: float, release_deg: float,
-                 rounds: int = 5) -> tuple["PrintPrior", np.ndarray]:
+                 std: np.ndarray | None = None, rounds: int = 5) -> tuple["PrintPrior", np.ndarray]:
         """(the prior with the tags off the print released, the layout's unknowns g (5,)).
         A tag whose data-only pose six departs from the layout fitted to the tags still held
-        by more than release_mm / release_deg was not put there by the printer (glued on, or
-        the sheet is not one print): it is released; repeated until no tag changes."""
+        by more than release_mm / release_deg, and by more than RELEASE_SIGMAS of its own
+        standard deviations std (T, 2) [m, rad] (None: 0) from the data, was not put there by
+        the printer (glued on, or the sheet is not one print): it is released; repeated until
+        no tag changes."""
         p = replace(self, on=np.ones(len(self.c), bool))
         lim = np.array([release_mm * 1e-3, np.radians(release_deg)])
+        if std is not None:
+            lim = np.maximum(lim, RELEASE_SIGMAS * std)
         for _ in range(rounds):
             g = p.fit(six)
             on = np.all(self.departures(six, g) <= lim, 1)
@@ -88,6 +93,21 @@ class PrintPrior:
         the robust loss's linear zone, where its pull is bounded, and the pass end early)."""
         unit = replace(self, w_shift=1.0, w_turn=0.1)   # 0.1 m per rad
         return least_squares(lambda g: unit.residuals(six, g), np.zeros(N_GLOBAL), method="lm").x
+
+
+def tag_std(jac, k_t: int, tcol: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(T, 2) standard deviations of each tag's shift (largest axis) [m] and turn [rad] from
+    the bundle's Jacobian jac (sparse, residuals [px] by unknowns, tags first: k_t = 3 per
+    tag, turn then shift) and the corners' standard deviation sigma_px [px]; 0 for held tags
+    (tcol -1). Gauss-Newton covariance, frames marginalised."""
+    N = jac.T @ jac
+    C = np.linalg.pinv(N.toarray() if hasattr(N, "toarray") else np.asarray(N)) * sigma_px ** 2
+    out = np.zeros((len(tcol), 2))
+    for j, col in enumerate(tcol):
+        if col >= 0:
+            k = k_t * col
+            out[j] = np.sqrt(np.linalg.eigvalsh(C[k + 1:k + 3, k + 1:k + 3]).max()), np.sqrt(C[k, k])
+    return out
 
 
 def print_prior(tags: dict, linked: set, tag_col: dict, reference: int) -> PrintPrior:
