@@ -335,11 +335,31 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
         released = tuple(i for i, on in zip(p.ids, p.on) if not on)
         if p.on.sum() >= max(3, len(p.on) / 2):   # else not one printed sheet: no prior
             bp = replace(b, prior=p.weighted(f_scale / ROBUST_K, *layout_prior[:2]), w_obs=b.w_obs * keep)
+            # the held tags' prior residuals are plain least squares (the release above is its
+            # robust part): under the Huber loss a tag starting tens of sigmas off the print
+            # would feel only a bounded pull, and stay where the data alone put it
+            opts["loss"] = _huber_then_plain(8 * len(b.fi))
             sol = least_squares(bp.residuals, np.concatenate([x, g]), jac_sparsity=bp.sparsity(), **opts)
             x, nfev, converged = sol.x[:len(x)], nfev + sol.nfev, sol.status != 0
         else:
             released = tuple(p.ids)
     return x, nfev, converged, f_scale, int((~keep).sum()), released
+
+
+def _huber_then_plain(n: int):
+    """A least_squares loss: Huber on the first n residuals (the corners), plain on the rest
+    (z: squared residuals over f_scale^2; returns rho, rho', rho'' (3, len(z)))."""
+    def loss(z):
+        out = np.empty((3, len(z)))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        c = z[:n]
+        big = c > 1.0
+        sq = np.sqrt(np.where(big, c, 1.0))
+        out[0, :n] = np.where(big, 2.0 * sq - 1.0, c)
+        out[1, :n] = np.where(big, 1.0 / sq, 1.0)
+        out[2, :n] = np.where(big, -0.5 / (sq * np.where(big, c, 1.0)), 0.0)
+        return out
+    return loss
 
 
 def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):

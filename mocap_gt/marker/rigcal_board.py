@@ -98,8 +98,9 @@ class PrintPrior:
 def tag_std(jac, k_t: int, tcol: np.ndarray, sigma_px: float) -> np.ndarray:
     """(T, 2) standard deviations of each tag's shift (largest axis) [m] and turn [rad] from
     the bundle's Jacobian jac (sparse, residuals [px] by unknowns, tags first: k_t = 3 per
-    tag, turn then shift) and the corners' standard deviation sigma_px [px]; 0 for held tags
-    (tcol -1). Gauss-Newton covariance, frames marginalised."""
+    tag, turn then shift) and the corners' standard deviation sigma_px [px]. Gauss-Newton
+    covariance, frames marginalised. A held tag (tcol -1) gets the largest of the others' (its
+    departure from the layout through them is their noise seen from it)."""
     N = jac.T @ jac
     C = np.linalg.pinv(N.toarray() if hasattr(N, "toarray") else np.asarray(N)) * sigma_px ** 2
     out = np.zeros((len(tcol), 2))
@@ -107,6 +108,7 @@ def tag_std(jac, k_t: int, tcol: np.ndarray, sigma_px: float) -> np.ndarray:
         if col >= 0:
             k = k_t * col
             out[j] = np.sqrt(np.linalg.eigvalsh(C[k + 1:k + 3, k + 1:k + 3]).max()), np.sqrt(C[k, k])
+    out[tcol < 0] = out.max(0)
     return out
 
 
