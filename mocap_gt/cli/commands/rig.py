@@ -9,7 +9,10 @@ within its face (a printed tag glued on a flat face; --tag-motion free allows an
 and with tags on three non-parallel faces the nominal face planes fix the cube frame, so the
 rig's mount T_object_cube still applies (--gauge). A rig whose tags all lie on one plane (a flat
 printed board) keeps them on that plane (each tag shifts and turns within it) and reports the
-board's per-axis scale (a printer's scale error).
+board's per-axis scale (a printer's scale error); by default its tags are held to the nominal
+layout scaled per axis (one printed sheet), except tags the data put clearly off it
+(--no-layout-prior for hand-glued tags). Tag detections whose corners fit worse than the Huber
+scale (a cut or blurred tag) are left out (--no-screen keeps them).
 Prints how far each tag was from its nominal pose (translation in mm, rotation in degrees) and
 writes a rig file in the same format with the calibrated tag poses (tags never seen together
 with others keep their nominal pose). Units: metres and quaternions in the rig file.
@@ -62,6 +65,15 @@ def add_arguments(p: argparse.ArgumentParser):
     c.add_argument("--huber-px", type=float, default=None, metavar="PX",
                    help="robust (Huber) loss scale [px] (default: three robust standard "
                         "deviations of the residuals of a plain least-squares fit)")
+    c.add_argument("--layout-prior", default=None, metavar="MM,DEG,RMM,RDEG",
+                   help="a flat board's printed-sheet prior: each tag held to within MM / DEG "
+                        "of the nominal layout scaled per axis, unless the data alone put it more "
+                        "than RMM / RDEG (and 5 of its standard deviations) off it (default: "
+                        "0.002,0.001,0.1,0.05)")
+    c.add_argument("--no-layout-prior", action="store_true",
+                   help="every tag of a flat board on its own (hand-glued tags)")
+    c.add_argument("--no-screen", action="store_true",
+                   help="keep the tag detections whose corners fit worse than the Huber scale")
     c.add_argument("--no-motion-blur", action="store_true",
                    help="align the tags with a still template (default: the template is smeared "
                         "by each tag's image motion, with the exposure fitted to the blur; a "
@@ -70,6 +82,24 @@ def add_arguments(p: argparse.ArgumentParser):
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(c)
     c.set_defaults(_run=run)
+
+
+def _layout_prior(args):
+    """The calibration's layout_prior from --layout-prior / --no-layout-prior."""
+    from ...core.errors import InputError
+    from ...marker.rigcal import LAYOUT_PRIOR
+
+    if args.no_layout_prior:
+        return None
+    if args.layout_prior is None:
+        return LAYOUT_PRIOR
+    try:
+        v = tuple(float(x) for x in args.layout_prior.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 4 or not all(x > 0 for x in v):
+        raise InputError(f"--layout-prior needs four positive numbers MM,DEG,RMM,RDEG, got {args.layout_prior!r}")
+    return v
 
 
 def run(args) -> int:
@@ -101,6 +131,7 @@ def run(args) -> int:
         raise InputError(f"--view-weight must be >= 0, got {args.view_weight}")
     if args.huber_px is not None and not args.huber_px > 0:
         raise InputError(f"--huber-px must be > 0, got {args.huber_px}")
+    prior = _layout_prior(args)
     if args.reference is not None and args.reference not in rig.ids:
         raise InputError(f"--reference {args.reference} is not a tag of the rig", file=rig_path)
     progress = not args.no_progress and sys.stderr.isatty()
@@ -116,7 +147,8 @@ def run(args) -> int:
     cam = camera.scaled(size)   # the camera itself at its own resolution
     res = calibrate_rig(cam, rig, frames, reference=args.reference, max_frames=args.max_frames,
                         huber_px=args.huber_px, gauge=args.gauge, tag_motion=args.tag_motion,
-                        view_weight=args.view_weight)
+                        view_weight=args.view_weight, layout_prior=prior,
+                        screen=not args.no_screen)
     out = save_rig(res.rig, Path(args.out))
     print(f"frames used: {res.n_frames} (of {len(frames)}), tag observations: {res.n_observations}, "
           f"reference tag: {res.reference}, gauge: {res.gauge}, tag motion: {res.tag_motion}")
@@ -125,7 +157,9 @@ def run(args) -> int:
     if unseen:
         print(f"never seen together with other tags (kept nominal): {unseen}")
     print(f"reprojection RMS: {res.rms_before_px:.3f} px nominal -> {res.rms_after_px:.3f} px calibrated "
-          f"(Huber scale {res.huber_px:.3f} px)")
+          f"(Huber scale {res.huber_px:.3f} px; {res.n_screened} detections left out as bad)")
+    if res.layout_prior is not None:
+        print(f"printed-sheet prior: tags off the print (each on its own): {list(res.off_print) or 'none'}")
     if res.board_scale is not None:
         sx, sy = res.board_scale
         print(f"flat board: layout scale along the board's x {100 * (sx - 1):+.3f} %, y {100 * (sy - 1):+.3f} % "
