@@ -39,7 +39,7 @@ from ..core.pnp import joint_pnp
 from ..io.video import VideoReader
 from ..tags.detect import TagDetector
 from .executor import LocalExecutor, TaskLost
-from .rigcal_board import N_GLOBAL, PrintPrior, print_prior, tag_std
+from .rigcal_board import N_GLOBAL, PrintPrior, huber_then_plain, print_prior, tag_std
 
 
 @dataclass(frozen=True)
@@ -338,28 +338,12 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
             # the held tags' prior residuals are plain least squares (the release above is its
             # robust part): under the Huber loss a tag starting tens of sigmas off the print
             # would feel only a bounded pull, and stay where the data alone put it
-            opts["loss"] = _huber_then_plain(8 * len(b.fi))
+            opts["loss"] = huber_then_plain(8 * len(b.fi))
             sol = least_squares(bp.residuals, np.concatenate([x, g]), jac_sparsity=bp.sparsity(), **opts)
             x, nfev, converged = sol.x[:len(x)], nfev + sol.nfev, sol.status != 0
         else:
             released = tuple(p.ids)
     return x, nfev, converged, f_scale, int((~keep).sum()), released
-
-
-def _huber_then_plain(n: int):
-    """A least_squares loss: Huber on the first n residuals (the corners), plain on the rest
-    (z: squared residuals over f_scale^2; returns rho, rho', rho'' (3, len(z)))."""
-    def loss(z):
-        out = np.empty((3, len(z)))
-        out[0], out[1], out[2] = z, 1.0, 0.0
-        c = z[:n]
-        big = c > 1.0
-        sq = np.sqrt(np.where(big, c, 1.0))
-        out[0, :n] = np.where(big, 2.0 * sq - 1.0, c)
-        out[1, :n] = np.where(big, 1.0 / sq, 1.0)
-        out[2, :n] = np.where(big, -0.5 / (sq * np.where(big, c, 1.0)), 0.0)
-        return out
-    return loss
 
 
 def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
@@ -377,7 +361,8 @@ def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
         # a blurred, cut or misfitted tag moves all four corners: a detection whose corners
         # are off by more than the Huber scale on average is bad as a whole (the Huber loss
         # alone still lets each of its corners pull with the force of a 3-sigma inlier)
-        rms = np.sqrt(np.mean(b.corner_residuals(x, weighted=False).reshape(-1, 8) ** 2, 1))
+        # (weighted by the viewing angle, as the loss and its scale see them)
+        rms = np.sqrt(np.mean(b.corner_residuals(x).reshape(-1, 8) ** 2, 1))
         new = rms <= opts["f_scale"]
         if np.array_equal(new, keep):
             break
@@ -467,8 +452,8 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     whose pose from the data alone is more than ``release`` off that layout is not held
     (``off_print``), nor is any tag when fewer than half of them (or 3) are on it; None:
     every tag on its own (hand-glued tags). Only with the planar gauge.
-    screen: leave out tag detections whose RMS corner residual exceeds the Huber scale and
-    refit (blurred, cut or misfitted tags; counted in ``n_screened``).
+    screen: leave out tag detections whose RMS corner residual exceeds the Huber scale, refit
+    (blurred, cut or misfitted tags; ``n_screened``).
     Returns reprojection RMS [px] (unweighted) with the nominal and the calibrated rig.
     Raises CalibrationError when the tags are not connected.
     """
@@ -494,15 +479,13 @@ def calibrate_rig(camera, rig, frames: list, *, reference: int | None = None,
     use_prior = planar and layout_prior is not None
     if use_prior:
         b = replace(b, prior=print_prior(tags, linked, {t: k for k, t in enumerate(free)}, reference))
-    x, nfev, converged, f_scale, n_screened, released = _solve(
-        b, huber_px, max_nfev, layout_prior if use_prior else None, screen)
+    x, nfev, converged, f_scale, n_screened, released = _solve(b, huber_px, max_nfev, layout_prior, screen)
     if not converged:
-        warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without "
-                      "converging: the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
+        warnings.warn(f"bundle adjustment stopped after {nfev} evaluations without converging: "
+                      "the calibrated rig may be inaccurate", RuntimeWarning, stacklevel=2)
     dt, _ = b.unpack(x)
     cal = {i: tags[i].T_cube_tag @ geo.T_from_rvec(dt[k, :3], dt[k, 3:]) for k, i in enumerate(free)}
-    if reference not in cal:
-        cal[reference] = tags[reference].T_cube_tag
+    cal.setdefault(reference, tags[reference].T_cube_tag)
     cal = _apply_gauge(cal, tags, reference, gauge, hold_reference, planar)
     if unlinked:
         warnings.warn(f"tags {unlinked} are never seen together with the reference: kept nominal",

@@ -123,3 +123,17 @@ def print_prior(tags: dict, linked: set, tag_col: dict, reference: int) -> Print
                       np.array([tag_col.get(i, -1) for i in ids]), np.ones(len(ids), bool))
 
 
+def huber_then_plain(n: int):
+    """A least_squares loss: Huber on the first n residuals (the corners), plain on the rest
+    (z: squared residuals over f_scale^2; returns rho, rho', rho'' (3, len(z)))."""
+    def loss(z):
+        out = np.empty((3, len(z)))
+        out[0], out[1], out[2] = z, 1.0, 0.0
+        c = z[:n]
+        big = c > 1.0
+        sq = np.sqrt(np.where(big, c, 1.0))
+        out[0, :n] = np.where(big, 2.0 * sq - 1.0, c)
+        out[1, :n] = np.where(big, 1.0 / sq, 1.0)
+        out[2, :n] = np.where(big, -0.5 / (sq * np.where(big, c, 1.0)), 0.0)
+        return out
+    return loss
