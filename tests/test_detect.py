@@ -62,7 +62,8 @@ def test_unknown_ids_and_hamming_are_rejected():
 
 
 def test_roi_tracking_and_fallback_to_full_frame():
-    det = TagDetector(CAM, _rig(), decimate_px=30.0, max_decimate=4.0, upsample_below_px=60.0)
+    det = TagDetector(CAM, _rig(), decimate_px=30.0, max_decimate=4.0, upsample_below_px=60.0,
+                      align_track=False)   # the pupil search cascade
     a = render((960, 540), [(0, square(300, 250, 46)), (5, square(420, 250, 46))])
     first = det.detect(a)
     assert det.stats.mode == "full" and {d.tag_id for d in first} == {0, 5}
@@ -118,7 +119,7 @@ def test_blurred_small_tag_found_by_the_decimated_region_and_velocity_kept():
 
 def test_small_tags_are_searched_upsampled():
     """Small tags: the ROI is upsampled 2x; corners come back in full-frame OpenCV pixels."""
-    det = TagDetector(CAM, _rig())
+    det = TagDetector(CAM, _rig(), align_track=False)   # the pupil search
     truth = {1: square(400.3, 300.2, 14.0, 10.0), 3: square(436.8, 300.9, 13.0, 10.0)}
     img = render((960, 540), list(truth.items()), blur=0.7, noise=1.0)
     det.detect(img)
@@ -215,7 +216,7 @@ def test_region_threshold_from_contrast_keeps_detections_identical():
 def test_region_search_repeated_at_default_threshold_when_contrast_drops():
     """The tag's contrast falls from 230 to 40 between two frames: the region search at the
     old contrast's threshold misses it and is repeated at pupil's default, which finds it."""
-    det = TagDetector(CAM, _rig())
+    det = TagDetector(CAM, _rig(), align_track=False)   # the pupil search
     c = square(300, 250, 40)
     det.detect(render((960, 540), [(0, c)]))
     det.detect(render((960, 540), [(0, c)]))

@@ -41,8 +41,9 @@ import numpy as np
 
 from .curvature import correct_edge_curvature
 from .family import tag36h11_bits
-from .pupil import pupil_detector, quad_thresh_params, tag_contrast  # noqa: F401 (re-exported)
-from .refine import EccConfig, refine_tag_ecc
+from .pupil import pupil_detector, quad_thresh_params, subpix_corners, tag_contrast  # noqa: F401 (re-exported)
+from .align_track import AlignConfig, track_tags
+from .refine import refine_tag_ecc, rig_ecc_config as _ecc_config
 
 
 @dataclass(frozen=True)
@@ -61,20 +62,6 @@ class TagDetection:
 def _longest_edge(c: np.ndarray) -> float:
     """Longest side [px] of a quad c (4, 2)."""
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
-
-
-def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6, max_iter: int = 6):
-    """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
-    when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
-    quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
-    inner edges (``inner_bits`` 0.5): what lies beyond the cube's edge, blurred into the narrow
-    quiet zone, biases the outer edge and with it the range (docs/decisions/accuracy-blur.md)."""
-    quiet = 1.0
-    cube_edge = getattr(rig, "cube_edge", None)
-    if cube_edge:
-        quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
-    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0,
-                     max_px_per_bit=int(max_px_per_bit), max_iter=int(max_iter))
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
@@ -135,6 +122,8 @@ class DetectorConfig:
     ecc_max_px_per_bit: int = 16         # finest ECC template [template px per bit] (a big tag's template is coarser than the image)
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
     ecc_max_iter: int = 4                # ECC iterations (4 and 6: the same poses, accuracy-handheld.md)
+    align_track: bool = True             # tags seen last frame aligned at their predicted place (align_track.py); pupil skipped where all are
+    pupil_every: int = 3                 # with align_track: pupil still searches every n-th frame (new tags, resync)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -160,7 +149,7 @@ class TagDetector:
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
          inner_edges, inner_below, motion_accel, ecc_max_px_per_bit, appearance_every,
-         ecc_max_iter) = astuple(c)
+         ecc_max_iter, align_track, pupil_every) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -220,6 +209,10 @@ class TagDetector:
         self._missed = 0                                    # calls since the last detection
         self._seen = False                                  # any rig tag detected yet (else: _first_probe)
         self.stats: DetectStats | None = None
+        self.align_track = bool(align_track) and self.refine == "ecc"
+        self.pupil_every = max(1, int(pupil_every))
+        self._since_pupil = 0                 # frames since pupil last searched (align_track)
+        self._align_cfg = AlignConfig()
 
     def reset(self):
         """Forget the tracked region (next call searches the full frame)."""
@@ -320,10 +313,27 @@ class TagDetector:
     def detect(self, gray: np.ndarray, T_cam_cube_pred: np.ndarray | None = None) -> list[TagDetection]:
         """Tags in one frame. gray (H, W) uint8 at the camera's resolution; T_cam_cube_pred
         (4, 4) [m]: the pose the tracker predicts for this frame (``PoseTracker.predict``), or
-        None (the region then follows the last frame's tags only)."""
+        None (the region then follows the last frame's tags only).
+
+        With ``align_track`` the tags of the last frame are first aligned at their predicted
+        place (``align_track.track_tags``); when every tag predicted visible was aligned and
+        neither a ``pupil_every``-th frame nor a discovery search is due, pupil is skipped
+        (mode "align"). Otherwise pupil searches as before; a tag it finds near its aligned
+        corners keeps those (no second ECC), one it misses is added from the alignment."""
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
+        aligned, complete = {}, False
+        if self.align_track:
+            aligned, complete = track_tags(self, gray, T_cam_cube_pred, self._align_cfg)
+        due = (self._since_pupil + 1 >= self.pupil_every
+               or (self.discover_every > 0 and self._since_full + 1 >= self.discover_every))
+        if aligned and complete and not due:
+            self._since_pupil += 1
+            self._since_full += 1
+            dets = [TagDetection(i, c, xy, 0, 0.0) for i, (c, xy, _) in sorted(aligned.items())]
+            return self._finish(gray, dets, "align", None, 1.0)
+        self._since_pupil = 0
         pred = self.predicted_roi(gray.shape, T_cam_cube_pred) if self.roi else None
         raw, mode, scale = self._search(gray, pred)
         if mode.startswith("roi") and mode != "roi+full":
@@ -342,13 +352,27 @@ class TagDetector:
                 best[r[0]] = r
         raw = [best[k] for k in sorted(best)]
         if self.subpix and raw:
-            raw = [(i, self._subpix(gray, c), h, m) for i, c, h, m in raw]
+            raw = [(i, subpix_corners(gray, c), h, m) for i, c, h, m in raw]
+        dets = self._corners(gray, raw, aligned)
+        if aligned and len({d.tag_id for d in dets}) > len(raw):
+            mode += "+align"
+        return self._finish(gray, dets, mode, roi, scale)
+
+    def _corners(self, gray: np.ndarray, raw: list, aligned: dict) -> list[TagDetection]:
+        """Detections from pupil's raw ones (ECC-refined, else curvature-corrected) and the
+        aligned tags {id: (corners_px, corners_norm, smear [px])}: an aligned tag whose pupil
+        corners lie within 1.5 px + half its smear of its aligned ones keeps the aligned corners
+        (a resync otherwise: pupil's), one pupil missed is added."""
         refined = []
         for tid, c, ham, margin in raw:
             xy = None
+            a = aligned.get(tid)
+            if a is not None and np.linalg.norm(c - a[0], axis=1).max() <= 1.5 + 0.5 * a[2]:
+                refined.append([tid, a[0], a[1], ham, margin])
+                continue
             edge = _longest_edge(c)
             if self.refine == "ecc" and edge < self.refine_below_px:
-                c, xy = self._refine_ecc(gray, tid, c, edge)
+                c, xy = self._refine_ecc(gray, tid, c, edge)[:2]
             refined.append([tid, c, xy, ham, margin])
         # the others: pupil's straight-edge corners corrected for the lens's edge curvature
         # (all tags of the frame in one call; see mocap_gt.tags.curvature)
@@ -361,8 +385,13 @@ class TagDetector:
                 xys = self.camera.normalize(cs.reshape(-1, 2))[0].reshape(-1, 4, 2)
             for r, c, xy in zip(todo, cs, xys):
                 r[1], r[2] = c, xy
-        dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
+        found = {r[0] for r in refined}
+        refined += [[i, c, xy, 0, 0.0] for i, (c, xy, _) in aligned.items() if i not in found]
+        return [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in sorted(refined, key=lambda r: r[0])
                 if np.all(np.isfinite(xy))]
+
+    def _finish(self, gray: np.ndarray, dets: list, mode: str, roi, scale: float) -> list[TagDetection]:
+        """Contrast and tracking state updated from the frame's detections; stats written."""
         if self.roi_contrast_frac > 0 and dets:
             cs = [tag_contrast(gray, d.corners_px, d.tag_id) for d in dets]
             cs = [c for c in cs if np.isfinite(c)]
@@ -483,9 +512,10 @@ class TagDetector:
         self._last = new
         self._missed = 0
 
-    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
-        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
-        edge: longest side of c [px]."""
+    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float, max_move: float | None = None):
+        """(corners_px (4, 2), corners_norm (4, 2), EccResult, smear (2,) [px] or None: the
+        template's motion) aligned by ECC, or (c, None, None, None) if rejected; edge: longest
+        side of c [px]; max_move: the corners' move limit [px] instead of EccConfig's."""
         motion, fracs = self._tag_motion(tag_id, c)
 
         prev = self._appearance.get(tag_id)
@@ -495,12 +525,15 @@ class TagDetector:
             cfg = (self._ecc_config_far if edge < self.inner_below_px else self._ecc_config)[tag_id]
             if f is not None:   # the exposure fit on a coarser template (9 candidates: 2.5x cheaper)
                 cfg = replace(cfg, max_px_per_bit=min(cfg.max_px_per_bit, _FRAC_FIT_PPB))
+            if max_move is not None:
+                cfg = replace(cfg, max_move_px=float(max_move))
             return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                                   undistort=edge >= self.refine_raw_below_px,
                                   config=cfg, motion_px=m, exposure_fractions=f,
                                   appearance=None if f is not None else reuse)
 
         r = ecc(motion, fracs)
+        smear = motion if fracs is None or r is None else motion * r.exposure_frac
         if fracs is not None and len(self._fracs) < _FRAC_FITS:
             if r is not None:
                 self._fracs.append(r.exposure_frac)
@@ -508,13 +541,15 @@ class TagDetector:
             if est is not None:
                 # one tag's fit is noisy (measured on the handheld preset: 0 to 0.5 around the
                 # true 0.25) or refused (fast tags): the corners from the fits so far
-                r = ecc(motion * est, None) or r
+                r2 = ecc(motion * est, None)
+                if r2 is not None:
+                    r, smear = r2, motion * est
         if r is None:
             self._appearance.pop(tag_id, None)
-            return c, None
+            return c, None, None, None
         self._appearance[tag_id] = ((r.blur_px, r.margin_level, 0) if reuse is None or fracs is not None
                                     else (prev[0], prev[1], prev[2] + 1))
-        return r.corners_px, r.corners_norm
+        return r.corners_px, r.corners_norm, r, smear
 
     def fitted_exposure_frac(self) -> float | None:
         """The exposure / frame interval fitted so far: the median of the tag fits (None: fewer
@@ -547,17 +582,3 @@ class TagDetector:
             est = self.fitted_exposure_frac()
             return (None, None) if est is None else (v * est, None)
         return v, _FRACS
-
-    @staticmethod
-    def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """cv2.cornerSubPix on the full-resolution image; window ~1/8 of the tag edge."""
-        edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min())
-        win = int(np.clip(edge / 8.0, 2, 10))
-        pts = c.astype(np.float32).reshape(-1, 1, 2).copy()
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
-        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), crit)
-        out = pts.reshape(4, 2).astype(float)
-        # cornerSubPix may wander to another corner on a blurred image: keep the pupil corner then
-        bad = np.linalg.norm(out - c, axis=1) > max(1.5, 0.1 * edge)
-        out[bad] = c[bad]
-        return out

@@ -86,3 +86,17 @@ def pupil_detector(**kwargs):
                 destroy(tf)
 
     return _Detector(**kwargs)
+
+
+def subpix_corners(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """cv2.cornerSubPix on the full-resolution image; window ~1/8 of the tag edge."""
+    edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min())
+    win = int(np.clip(edge / 8.0, 2, 10))
+    pts = c.astype(np.float32).reshape(-1, 1, 2).copy()
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
+    cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), crit)
+    out = pts.reshape(4, 2).astype(float)
+    # cornerSubPix may wander to another corner on a blurred image: keep the pupil corner then
+    bad = np.linalg.norm(out - c, axis=1) > max(1.5, 0.1 * edge)
+    out[bad] = c[bad]
+    return out

@@ -524,3 +524,17 @@ def refine_tag_ecc(gray: np.ndarray, corners_px: np.ndarray, bits: np.ndarray, *
     if moved > config.max_move_px + config.move_per_smear * smear:
         return None
     return EccResult(out, norm, rho, moved, sigma, level, frac)
+
+
+def rig_ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6, max_iter: int = 6):
+    """EccConfig of one rig tag (``TagDetector``'s): the white quiet zone around it is
+    (cube edge - tag size) / 2 when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
+    quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
+    inner edges (``inner_bits`` 0.5): what lies beyond the cube's edge, blurred into the narrow
+    quiet zone, biases the outer edge and with it the range (docs/decisions/accuracy-blur.md)."""
+    quiet = 1.0
+    cube_edge = getattr(rig, "cube_edge", None)
+    if cube_edge:
+        quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
+    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0,
+                     max_px_per_bit=int(max_px_per_bit), max_iter=int(max_iter))
