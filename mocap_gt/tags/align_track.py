@@ -27,13 +27,13 @@ The detector skips pupil on a frame where every tag it predicts visible was alig
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from .family import tag36h11_bits
-from .refine import _min_px_per_bit, _motion_in_template, tag_template
+from .refine import _min_px_per_bit, _motion_in_template, refine_tag_ecc, tag_template
 
 _N = 8   # tag36h11 with its black border: 8 x 8 bits
 
@@ -43,14 +43,16 @@ class AlignConfig:
     """Settings of the template tracking (module doc)."""
 
     search_ppb: int = 4              # [template px / bit] of the coarse search and the identity check
-    search_px: float = 4.0           # coarse search radius [img px] ...
-    search_per_motion: float = 0.5   # ... + this x the predicted image motion since the last sight [px/px]
+    search_px: float = 12.0          # coarse search radius [img px] ...
+    search_per_motion: float = 1.0   # ... + this x the predicted image motion since the last sight [px/px]
     max_search_bits: float = 4.0     # ... at most this many bits of the tag
     margin_bits: float = 0.5         # white margin of the check's template [bits] (at most the quiet zone)
     min_rho: float = 0.8             # the tag's template must correlate this well at the aligned corners ...
     min_gap: float = 0.1             # ... and this much better than another id's / a rotation's
     min_px_per_bit: float = 3.0      # a predicted tag this resolved (px/bit, most foreshortened) must be tracked
-    move_bits: float = 0.5           # ECC may move the coarse corners by 1.5 px + this x a bit's width
+    move_bits: float = 0.5           # the first ECC may move the coarse corners by 1.5 px + this x a bit's width
+    pre_ppb: int = 6                 # [template px / bit] of the first ECC ...
+    pre_iter: int = 20               # ... and its iterations
 
 
 def predict_quad(camera, corners_cube: np.ndarray, T_cam_cube: np.ndarray) -> np.ndarray | None:
@@ -212,7 +214,16 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
     if co is None:
         return None
     edge = _longest(co[0])
-    c, xy, r, m = det._refine_ecc(gray, tag_id, co[0], edge, max_move=1.5 + cfg.move_bits * edge / _N)
+    # a first ECC on a coarse template with more iterations (the coarse search leaves ~1 px and
+    # the predicted shape), then the detector's ECC as on a pupil quad (its move limit too)
+    pre = refine_tag_ecc(gray, co[0], tag36h11_bits(tag_id), camera=det.camera,
+                         config=replace(ecc_cfg, max_px_per_bit=cfg.pre_ppb, max_iter=cfg.pre_iter,
+                                        max_move_px=1.5 + cfg.move_bits * edge / _N, inner_bits=0.0),
+                         motion_px=smear, appearance=det._appearance.get(tag_id, (None, None, None))[:2]
+                         if tag_id in det._appearance else None)
+    if pre is None:
+        return None
+    c, xy, r, m = det._refine_ecc(gray, tag_id, pre.corners_px, edge)
     if xy is None or not np.all(np.isfinite(xy)):
         return None
     ok, _ = identity_check(gray, c, tag_id, det.ids, m, r.blur_px, cfg, ecc_cfg.quiet_bits)
