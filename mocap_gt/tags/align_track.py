@@ -50,6 +50,7 @@ class AlignConfig:
     min_rho: float = 0.8             # the tag's template must correlate this well at the aligned corners ...
     min_gap: float = 0.1             # ... and this much better than another id's / a rotation's
     min_px_per_bit: float = 3.0      # a predicted tag this resolved (px/bit, most foreshortened) must be tracked
+    resolved_px_per_bit: float = 8.0  # aligned tags less resolved than this do not replace pupil (ECC's optimum is flat there)
     move_bits: float = 0.5           # the first ECC may move the coarse corners by 1.5 px + this x a bit's width
     pre_ppb: int = 6                 # [template px / bit] of the first ECC ...
     pre_iter: int = 20               # ... and its iterations
@@ -192,8 +193,11 @@ def _longest(c: np.ndarray) -> float:
 
 
 def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
-    """(corners_px (4, 2), corners_norm (4, 2), smear length [px]) of one tag seen at the
-    detector's last sight, aligned in gray at its predicted place, or None (refused)."""
+    """(corners_px (4, 2), corners_norm (4, 2), smear length [px], resolved) of one tag seen at
+    the detector's last sight, aligned in gray at its predicted place, or None (refused).
+    resolved: at least ``resolved_px_per_bit`` px per bit in its most foreshortened direction
+    (below, ECC from the alignment's start stopped up to 0.65 px off on sharp 4-8 px/bit tags
+    where it stays within 0.05 px from pupil's corners: docs/decisions/accuracy-handheld.md)."""
     last = det._last[tag_id]
     k = det._missed + 1                                   # frames since the last sight
     v = det._prev_v.get(tag_id, det._velocity)            # [px / frame] its last motion
@@ -230,15 +234,15 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
     if not ok:
         det._appearance.pop(tag_id, None)
         return None
-    return c, xy, 0.0 if m is None else float(np.hypot(*m))
+    return c, xy, 0.0 if m is None else float(np.hypot(*m)), _min_px_per_bit(c, _N) >= cfg.resolved_px_per_bit
 
 
 def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig()) -> tuple[dict, bool]:
     """The tags of ``det``'s (``TagDetector``) last sight aligned in gray (H, W) uint8:
-    ({id: (corners_px (4, 2), corners_norm (4, 2), smear [px])}, complete). T_pred (4, 4) [m]:
-    the tracker's predicted cube pose or None. complete: every tag predicted visible was
-    aligned -- at T_pred those of ``visible_quads`` (and those of the last sight it still shows
-    facing), without a pose the tags of the last sight."""
+    ({id: (corners_px (4, 2), corners_norm (4, 2), smear [px], resolved)}, complete). T_pred
+    (4, 4) [m]: the tracker's predicted cube pose or None. complete: every tag predicted visible
+    was aligned and resolved -- at T_pred those of ``visible_quads``, without a pose the tags of
+    the last sight."""
     if not det._last or det._missed > det.keep_lost:
         return {}, False
     ids = list(det._last)
@@ -252,4 +256,4 @@ def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig()) 
         r = _align_one(det, gray, i, T_pred, cfg)
         if r is not None:
             out[i] = r
-    return out, bool(out) and need <= set(out)
+    return out, bool(out) and need <= set(out) and all(r[3] for r in out.values())

@@ -331,7 +331,7 @@ class TagDetector:
         if aligned and complete and not due:
             self._since_pupil += 1
             self._since_full += 1
-            dets = [TagDetection(i, c, xy, 0, 0.0) for i, (c, xy, _) in sorted(aligned.items())]
+            dets = [TagDetection(i, a[0], a[1], 0, 0.0) for i, a in sorted(aligned.items())]
             return self._finish(gray, dets, "align", None, 1.0)
         self._since_pupil = 0
         pred = self.predicted_roi(gray.shape, T_cam_cube_pred) if self.roi else None
@@ -360,14 +360,14 @@ class TagDetector:
 
     def _corners(self, gray: np.ndarray, raw: list, aligned: dict) -> list[TagDetection]:
         """Detections from pupil's raw ones (ECC-refined, else curvature-corrected) and the
-        aligned tags {id: (corners_px, corners_norm, smear [px])}: an aligned tag whose pupil
-        corners lie within 1.5 px + half its smear of its aligned ones keeps the aligned corners
-        (a resync otherwise: pupil's), one pupil missed is added."""
+        aligned tags {id: (corners_px, corners_norm, smear [px], resolved)}: a resolved aligned
+        tag whose pupil corners lie within 1.5 px + half its smear of its aligned ones keeps the
+        aligned corners (a resync otherwise: pupil's), one pupil missed is added."""
         refined = []
         for tid, c, ham, margin in raw:
             xy = None
             a = aligned.get(tid)
-            if a is not None and np.linalg.norm(c - a[0], axis=1).max() <= 1.5 + 0.5 * a[2]:
+            if a is not None and a[3] and np.linalg.norm(c - a[0], axis=1).max() <= 1.5 + 0.5 * a[2]:
                 refined.append([tid, a[0], a[1], ham, margin])
                 continue
             edge = _longest_edge(c)
@@ -386,7 +386,7 @@ class TagDetector:
             for r, c, xy in zip(todo, cs, xys):
                 r[1], r[2] = c, xy
         found = {r[0] for r in refined}
-        refined += [[i, c, xy, 0, 0.0] for i, (c, xy, _) in aligned.items() if i not in found]
+        refined += [[i, a[0], a[1], 0, 0.0] for i, a in aligned.items() if i not in found]
         return [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in sorted(refined, key=lambda r: r[0])
                 if np.all(np.isfinite(xy))]
 
