@@ -218,6 +218,8 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
     if co is None:
         return None
     edge = _longest(co[0])
+    if smear is not None:   # the smear of the motion to the found place (the prediction's may be off)
+        smear = (co[0].mean(0) - last.mean(0)) / k * frac
     # a first ECC on a coarse template with more iterations (the coarse search leaves ~1 px and
     # the predicted shape), then the detector's ECC as on a pupil quad (its move limit too)
     pre = refine_tag_ecc(gray, co[0], tag36h11_bits(tag_id), camera=det.camera,
