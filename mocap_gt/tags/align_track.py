@@ -54,6 +54,7 @@ class AlignConfig:
     move_bits: float = 0.5           # the first ECC may move the coarse corners by 1.5 px + this x a bit's width
     pre_ppb: int = 6                 # [template px / bit] of the first ECC ...
     pre_iter: int = 20               # ... and its iterations
+    pre_raw_below_px: float = 0.0    # the first ECC on the raw image for tags shorter than this [px] (else the undistorted view)
 
 
 def predict_quad(camera, corners_cube: np.ndarray, T_cam_cube: np.ndarray) -> np.ndarray | None:
@@ -192,7 +193,7 @@ def _longest(c: np.ndarray) -> float:
     return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
 
 
-def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
+def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig, near):
     """(corners_px (4, 2), corners_norm (4, 2), smear length [px], resolved) of one tag seen at
     the detector's last sight, aligned in gray at its predicted place, or None (refused).
     resolved: at least ``resolved_px_per_bit`` px per bit in its most foreshortened direction
@@ -200,7 +201,7 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
     where it stays within 0.05 px from pupil's corners: docs/decisions/accuracy-handheld.md)."""
     last = det._last[tag_id]
     k = det._missed + 1                                   # frames since the last sight
-    v = det._prev_v.get(tag_id, det._velocity)            # [px / frame] its last motion
+    v = det._corner_v.get(tag_id, det._velocity)          # [px / frame] its corners' last motion
     by_vel = last + k * np.asarray(v, float)
     by_pose = None if T_pred is None else predict_quad(det.camera, det._tag_corners[tag_id], T_pred)
     start = by_vel if by_pose is None else by_pose
@@ -222,7 +223,7 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
         smear = (co[0].mean(0) - last.mean(0)) / k * frac
     # a first ECC on a coarse template with more iterations (the coarse search leaves ~1 px and
     # the predicted shape), then the detector's ECC as on a pupil quad (its move limit too)
-    pre = refine_tag_ecc(gray, co[0], tag36h11_bits(tag_id), camera=det.camera,
+    pre = refine_tag_ecc(gray, co[0], tag36h11_bits(tag_id), camera=det.camera, undistort=edge >= cfg.pre_raw_below_px,
                          config=replace(ecc_cfg, max_px_per_bit=cfg.pre_ppb, max_iter=cfg.pre_iter,
                                         max_move_px=1.5 + cfg.move_bits * edge / _N, inner_bits=0.0),
                          motion_px=smear, appearance=det._appearance.get(tag_id, (None, None, None))[:2]
@@ -232,30 +233,34 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig):
     c, xy, r, m = det._refine_ecc(gray, tag_id, pre.corners_px, edge)
     if xy is None or not np.all(np.isfinite(xy)):
         return None
-    ok, _ = identity_check(gray, c, tag_id, det.ids, m, r.blur_px, cfg, ecc_cfg.quiet_bits)
+    ok, _ = identity_check(gray, c, tag_id, near, m, r.blur_px, cfg, ecc_cfg.quiet_bits)
     if not ok:
         det._appearance.pop(tag_id, None)
         return None
     return c, xy, 0.0 if m is None else float(np.hypot(*m)), _min_px_per_bit(c, _N) >= cfg.resolved_px_per_bit
 
 
-def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig()) -> tuple[dict, bool]:
+def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig(), only=None) -> tuple[dict, bool]:
     """The tags of ``det``'s (``TagDetector``) last sight aligned in gray (H, W) uint8:
     ({id: (corners_px (4, 2), corners_norm (4, 2), smear [px], resolved)}, complete). T_pred
     (4, 4) [m]: the tracker's predicted cube pose or None. complete: every tag predicted visible
     was aligned and resolved -- at T_pred those of ``visible_quads``, without a pose the tags of
-    the last sight."""
+    the last sight. only: the ids of the last sight to align (None: all). The identity check
+    compares with the tags seen last or predicted visible (the others cannot be in the image)."""
     if not det._last or det._missed > det.keep_lost:
         return {}, False
-    ids = list(det._last)
+    ids = [i for i in det._last if only is None or i in only]
     need = set(ids)
     if T_pred is not None:
         vis = visible_quads(det.camera, det._tag_corners, det._tag_axes, T_pred, det.facing_cos,
                             cfg.min_px_per_bit)
         need = set(vis)
+    # the identity check's alternatives: the rig tags that can be in the image (facing the
+    # camera at T_pred, or seen last), each in 4 rotations
+    near = set(det._last) | set(need)
     out = {}
     for i in ids:
-        r = _align_one(det, gray, i, T_pred, cfg)
+        r = _align_one(det, gray, i, T_pred, cfg, near)
         if r is not None:
             out[i] = r
     return out, bool(out) and need <= set(out) and all(r[3] for r in out.values())

@@ -218,6 +218,7 @@ class TagDetector:
         """Forget the tracked region (next call searches the full frame)."""
         self._last = None
         self._prev_v = {}
+        self._corner_v = {}
         self._velocity = np.zeros(2)
         self._missed = 0
 
@@ -315,20 +316,22 @@ class TagDetector:
         (4, 4) [m]: the pose the tracker predicts for this frame (``PoseTracker.predict``), or
         None (the region then follows the last frame's tags only).
 
-        With ``align_track`` the tags of the last frame are first aligned at their predicted
-        place (``align_track.track_tags``); when every tag predicted visible was aligned and
-        neither a ``pupil_every``-th frame nor a discovery search is due, pupil is skipped
-        (mode "align"). Otherwise pupil searches as before; a tag it finds near its aligned
-        corners keeps those (no second ECC), one it misses is added from the alignment."""
+        With ``align_track``, unless a ``pupil_every``-th frame or a discovery search is due, the
+        tags of the last frame are first aligned at their predicted place
+        (``align_track.track_tags``); when every tag predicted visible was aligned (and
+        resolved), pupil is skipped (mode "align"). Otherwise pupil searches as before; a tag it
+        finds near its aligned corners keeps those (no second ECC), a tag of the last frame it
+        misses is aligned and added ("+align"). pupil_every 1: pupil on every frame, the
+        alignment only rescues the tags it misses."""
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
         aligned, complete = {}, False
-        if self.align_track:
-            aligned, complete = track_tags(self, gray, T_cam_cube_pred, self._align_cfg)
         due = (self._since_pupil + 1 >= self.pupil_every
                or (self.discover_every > 0 and self._since_full + 1 >= self.discover_every))
-        if aligned and complete and not due:
+        if self.align_track and not due:
+            aligned, complete = track_tags(self, gray, T_cam_cube_pred, self._align_cfg)
+        if aligned and complete:
             self._since_pupil += 1
             self._since_full += 1
             dets = [TagDetection(i, a[0], a[1], 0, 0.0) for i, a in sorted(aligned.items())]
@@ -353,6 +356,11 @@ class TagDetector:
         raw = [best[k] for k in sorted(best)]
         if self.subpix and raw:
             raw = [(i, subpix_corners(gray, c), h, m) for i, c, h, m in raw]
+        if self.align_track and self._last:
+            # tracked tags pupil missed (a smear it cannot segment): aligned at their prediction
+            missed = set(self._last) - {r[0] for r in raw} - set(aligned)
+            if missed:
+                aligned = {**aligned, **track_tags(self, gray, T_cam_cube_pred, self._align_cfg, missed)[0]}
         dets = self._corners(gray, raw, aligned)
         if aligned and len({d.tag_id for d in dets}) > len(raw):
             mode += "+align"
@@ -509,6 +517,8 @@ class TagDetector:
         # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
         # after a face change)
         self._prev_v = {i: (new[i].mean(0) - self._last[i].mean(0)) / (self._missed + 1) for i in common}
+        # per-corner motion [px / frame] (align_track extrapolates the shape with it)
+        self._corner_v = {i: (new[i] - self._last[i]) / (self._missed + 1) for i in common}
         self._last = new
         self._missed = 0
 
