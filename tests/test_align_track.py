@@ -76,8 +76,8 @@ def test_tracked_tags_skip_pupil_and_keep_pupils_accuracy():
 
 def test_a_smear_pupil_cannot_detect_is_tracked():
     """A 64 px tag speeding up from 10 to 18 px per frame, exposed for the whole frame: pupil
-    loses it at 14 px of smear; the aligned template keeps it there (14 and 18 px of smear,
-    22-28 % of the tag) within half a px."""
+    loses it at 14 px of smear; the aligned template keeps it there within half a px (by default
+    at 14 px of smear, 22 % of the tag; tracked from aligned frames also at 18 px, 28 %)."""
     frames, c = [], np.array([100.0, 150.0])
     for k, s in enumerate((10.0, 10.0, 14.0, 18.0)):
         v = np.array([s, 0.25 * s])
@@ -86,8 +86,10 @@ def test_a_smear_pupil_cannot_detect_is_tracked():
         frames.append((quads, _frame(list(quads.items()), v, seed=k)))
     off = _run(frames, exposure_frac=1.0, align_track=False)
     assert not any(e for _, e in off[2:]), off          # pupil misses the smeared frames
-    on = _run(frames, exposure_frac=1.0)
-    assert all(2 in e and e[2] < 0.5 for _, e in on[2:]), on
+    on = _run(frames, exposure_frac=1.0)                  # default: pupil every frame, alignment rescues
+    assert 2 in on[2][1] and on[2][1][2] < 0.5, on
+    skip = _run(frames, exposure_frac=1.0, pupil_every=3)
+    assert all(2 in e and e[2] < 0.5 for _, e in skip[2:]), skip
 
 
 def test_identity_check_refuses_other_tags_shifts_and_occlusion():

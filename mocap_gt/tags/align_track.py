@@ -46,6 +46,7 @@ class AlignConfig:
     search_px: float = 12.0          # coarse search radius [img px] ...
     search_per_motion: float = 1.0   # ... + this x the predicted image motion since the last sight [px/px]
     max_search_bits: float = 4.0     # ... at most this many bits of the tag
+    min_coarse: float = 0.5          # the coarse match must correlate this well (else no ECC is tried)
     margin_bits: float = 0.5         # white margin of the check's template [bits] (at most the quiet zone)
     min_rho: float = 0.8             # the tag's template must correlate this well at the aligned corners ...
     min_gap: float = 0.1             # ... and this much better than another id's / a rotation's
@@ -204,23 +205,24 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig, nea
     v = det._corner_v.get(tag_id, det._velocity)          # [px / frame] its corners' last motion
     by_vel = last + k * np.asarray(v, float)
     by_pose = None if T_pred is None else predict_quad(det.camera, det._tag_corners[tag_id], T_pred)
-    start = by_vel if by_pose is None else by_pose
-    if T_pred is None and det._missed:
-        return None                                       # no prediction through a gap
-    step = (start.mean(0) - last.mean(0)) / k             # predicted motion [px / frame]
     frac = det.exposure_frac if det.exposure_frac is not None else (det.fitted_exposure_frac() or 0.0)
-    smear = step * frac if det.motion_blur else None
-    radius = cfg.search_px + cfg.search_per_motion * float(np.hypot(*step)) * k
-    if by_pose is not None:
-        radius += float(np.linalg.norm(by_pose.mean(0) - by_vel.mean(0)))
     ecc_cfg = det._ecc_config[tag_id]
     blur = det._appearance.get(tag_id, (ecc_cfg.template_blur_px,))[0]
-    co = coarse_align(gray, start, tag36h11_bits(tag_id), smear, radius, cfg, ecc_cfg.quiet_bits, blur)
-    if co is None:
+    co = None
+    # searched around both predictions (hand-held: each was ~18 px off on average, and the pose's
+    # 100+ px at a re-aim of the camera); the better match wins
+    for start in [q for q in (by_vel, by_pose) if q is not None]:
+        step = (start.mean(0) - last.mean(0)) / k         # predicted motion [px / frame]
+        smear = step * frac if det.motion_blur else None
+        radius = cfg.search_px + cfg.search_per_motion * float(np.hypot(*step)) * k
+        r = coarse_align(gray, start, tag36h11_bits(tag_id), smear, radius, cfg, ecc_cfg.quiet_bits, blur)
+        if r is not None and (co is None or r[1] > co[1]):
+            co = r
+    if co is None or co[1] < cfg.min_coarse:
         return None
     edge = _longest(co[0])
-    if smear is not None:   # the smear of the motion to the found place (the prediction's may be off)
-        smear = (co[0].mean(0) - last.mean(0)) / k * frac
+    # the smear of the motion to the found place (the prediction's may be off)
+    smear = (co[0].mean(0) - last.mean(0)) / k * frac if det.motion_blur else None
     # a first ECC on a coarse template with more iterations (the coarse search leaves ~1 px and
     # the predicted shape), then the detector's ECC as on a pupil quad (its move limit too)
     pre = refine_tag_ecc(gray, co[0], tag36h11_bits(tag_id), camera=det.camera, undistort=edge >= cfg.pre_raw_below_px,

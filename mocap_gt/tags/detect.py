@@ -123,7 +123,7 @@ class DetectorConfig:
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
     ecc_max_iter: int = 4                # ECC iterations (4 and 6: the same poses, accuracy-handheld.md)
     align_track: bool = True             # tags seen last frame aligned at their predicted place (align_track.py); pupil skipped where all are
-    pupil_every: int = 3                 # with align_track: pupil still searches every n-th frame (new tags, resync)
+    pupil_every: int = 1                 # with align_track: pupil searches every n-th frame (1: every frame, alignment rescues missed tags)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
