@@ -46,7 +46,8 @@ class AlignConfig:
     search_px: float = 12.0          # coarse search radius [img px] ...
     search_per_motion: float = 1.0   # ... + this x the predicted image motion since the last sight [px/px]
     max_search_bits: float = 4.0     # ... at most this many bits of the tag
-    min_coarse: float = 0.5          # the coarse match must correlate this well (else no ECC is tried)
+    min_coarse: float = 0.6          # the coarse match must correlate this well (else no ECC is tried)
+    max_missed: int = 2              # tags unseen for more frames are not searched (the predictions are off by 100+ px)
     margin_bits: float = 0.5         # white margin of the check's template [bits] (at most the quiet zone)
     min_rho: float = 0.8             # the tag's template must correlate this well at the aligned corners ...
     min_gap: float = 0.1             # ... and this much better than another id's / a rotation's
@@ -247,9 +248,10 @@ def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig(), 
     ({id: (corners_px (4, 2), corners_norm (4, 2), smear [px], resolved)}, complete). T_pred
     (4, 4) [m]: the tracker's predicted cube pose or None. complete: every tag predicted visible
     was aligned and resolved -- at T_pred those of ``visible_quads``, without a pose the tags of
-    the last sight. only: the ids of the last sight to align (None: all). The identity check
+    the last sight. only: the ids of the last sight to align (None: all); at T_pred only those
+    predicted visible are. The identity check
     compares with the tags seen last or predicted visible (the others cannot be in the image)."""
-    if not det._last or det._missed > det.keep_lost:
+    if not det._last or det._missed > min(det.keep_lost, cfg.max_missed):
         return {}, False
     ids = [i for i in det._last if only is None or i in only]
     need = set(ids)
@@ -257,6 +259,7 @@ def track_tags(det, gray: np.ndarray, T_pred, cfg: AlignConfig = AlignConfig(), 
         vis = visible_quads(det.camera, det._tag_corners, det._tag_axes, T_pred, det.facing_cos,
                             cfg.min_px_per_bit)
         need = set(vis)
+        ids = [i for i in ids if i in need]   # turned away or leaving the image: pupil's loss is right
     # the identity check's alternatives: the rig tags that can be in the image (facing the
     # camera at T_pred, or seen last), each in 4 rotations
     near = set(det._last) | set(need)
