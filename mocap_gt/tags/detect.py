@@ -30,6 +30,9 @@ image tiles whose grey-level range is below 0.3 x the tracked tags' measured con
 (``roi_contrast_frac``): noise forms no quad candidates (pupil 3x cheaper on the regions, a 4K
 full frame 300 -> 20-100 ms, the same detections).
 
+Tags of the last frame that pupil misses (a smear it cannot segment) are aligned at their
+predicted place (``align_track``; with ``pupil_every`` > 1 pupil is skipped where all are).
+
 One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector across threads.
 """
 from __future__ import annotations
