@@ -6,29 +6,31 @@ knows no lens distortion). Ids that are not in the rig and detections with more 
 than ``max_hamming`` are dropped.
 
 Speed. A 4K frame is expensive to search for quads (measured, busy machine: ~0.45-0.9 s at
-quad_decimate 2, 2.5-4 s at 1). After a detection the detector predicts where the cube will be
-in the next frame (last corners shifted by their velocity in px/frame), crops a region of
-interest around it (margin ``roi_margin`` x the cube's pixel extent, at least
-``roi_min_margin_px``) and detects there (measured 6-15 ms). Given the tracker's predicted pose
-(``detect(gray, T_cam_cube_pred)``), the region also covers every rig tag that faces the camera
-there (``rig_region``): tags that come into view anywhere on the rig -- a cube face turning
-round, the far side of a board entering the image -- are searched before they are ever seen.
-A budgeted discovery search (the whole frame decimated by ``discover_decimate``, every
-``discover_every``-th frame searched only in a region, skipped when the region covers most of
-the frame) finds tags outside the prediction (docs/decisions/search_region.md). The scale follows the largest tag
-of the last frame: big tags may be searched decimated (``decimate_px`` px of tag edge per
-decimation step, capped by ``max_decimate``: 1 by default, no decimation -- decimated regions gave
-worse corners under motion blur, docs/decisions/accuracy-handheld.md), small ones
-(< ``upsample_below_px``) on a 2x upsampled crop: far away the white quiet zone of a 13 cm tag
-on a 15 cm cube is 1-2 px wide and the quad segmentation merges neighbouring tags; upsampled
-they were found (measured on 4K synth frames: 35-45 px tags next to another face missed at full
-resolution, found 2x upsampled, corner error 0.1-0.3 px). Quads are found on the decimated
-image; ``refine_edges`` fits the edges on the full-resolution image, so corner accuracy does not
-depend on the decimation. When the ROI yields no rig tag the full frame is searched (decimated
-by ``full_decimate``); the last region stays in use for ``keep_lost`` frames. Searches ignore
-image tiles whose grey-level range is below 0.3 x the tracked tags' measured contrast
-(``roi_contrast_frac``): noise forms no quad candidates (pupil 3x cheaper on the regions, a 4K
-full frame 300 -> 20-100 ms, the same detections).
+quad_decimate 2, 2.5-4 s at 1). After a detection the detector predicts where the cube will be in
+the next frame (last corners shifted by their velocity in px/frame), crops a region of interest
+around it (margin ``roi_margin`` x the cube's pixel extent, at least ``roi_min_margin_px``) and
+detects there (measured 6-15 ms). Given the tracker's predicted pose (``detect(gray,
+T_cam_cube_pred)``), the region also covers every rig tag that faces the camera there
+(``rig_region``): tags that come into view anywhere on the rig -- a cube face turning round, the
+far side of a board entering the image -- are searched before they are ever seen. A budgeted
+discovery search (the whole frame decimated by ``discover_decimate``, every ``discover_every``-th
+frame searched only in a region, skipped when the region covers most of the frame) finds tags
+outside the prediction (docs/decisions/search_region.md). The scale follows the largest tag of the
+last frame: big tags may be searched decimated (``decimate_px`` px of tag edge per decimation step,
+capped by ``max_decimate``: 1 by default, no decimation -- decimated regions gave worse corners
+under motion blur, docs/decisions/accuracy-handheld.md), small ones (< ``upsample_below_px``) on a
+2x upsampled crop: far away the white quiet zone of a 13 cm tag on a 15 cm cube is 1-2 px wide and
+the quad segmentation merges neighbouring tags; upsampled they were found (measured on 4K synth
+frames: 35-45 px tags next to another face missed at full resolution, found 2x upsampled, corner
+error 0.1-0.3 px). Quads are found on the decimated image; ``refine_edges`` fits the edges on the
+full-resolution image, so corner accuracy does not depend on the decimation. When the ROI yields no
+rig tag the full frame is searched (decimated by ``full_decimate``); the last region stays in use
+for ``keep_lost`` frames. Searches ignore image tiles whose grey-level range is below 0.3 x the
+tracked tags' measured contrast (``roi_contrast_frac``): noise forms no quad candidates (pupil 3x
+cheaper on the regions, a 4K full frame 300 -> 20-100 ms, the same detections). With
+``align_track`` (off by default), tags of the last frame that pupil misses (a smear it cannot
+segment) are aligned at their predicted place (with ``pupil_every`` > 1 pupil is skipped where all
+are).
 
 One ``TagDetector`` owns one pupil ``Detector``: never share a TagDetector across threads.
 """
@@ -41,8 +43,10 @@ import numpy as np
 
 from .curvature import correct_edge_curvature
 from .family import tag36h11_bits
-from .pupil import pupil_detector, quad_thresh_params, tag_contrast  # noqa: F401 (re-exported)
-from .refine import EccConfig, refine_tag_ecc
+from .pupil import longest_edge as _longest_edge
+from .pupil import pupil_detector, quad_thresh_params, subpix_corners, tag_contrast  # noqa: F401 (re-exported)
+from .align_track import AlignConfig, track_tags
+from .refine import refine_tag_ecc, rig_ecc_config as _ecc_config
 
 
 @dataclass(frozen=True)
@@ -56,25 +60,6 @@ class TagDetection:
     corners_norm: np.ndarray
     hamming: int
     decision_margin: float
-
-
-def _longest_edge(c: np.ndarray) -> float:
-    """Longest side [px] of a quad c (4, 2)."""
-    return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
-
-
-def _ecc_config(rig, tag, inner_edges: bool = False, max_px_per_bit: int = 6, max_iter: int = 6):
-    """EccConfig of one rig tag: the white quiet zone around it is (cube edge - tag size) / 2
-    when the rig gives the cube's edge, else the official tag image's 1 bit. inner_edges: a
-    quiet zone narrower than a bit (a 13 cm tag on a 15 cm cube: 0.615) is aligned on the tag's
-    inner edges (``inner_bits`` 0.5): what lies beyond the cube's edge, blurred into the narrow
-    quiet zone, biases the outer edge and with it the range (docs/decisions/accuracy-blur.md)."""
-    quiet = 1.0
-    cube_edge = getattr(rig, "cube_edge", None)
-    if cube_edge:
-        quiet = float(np.clip((float(cube_edge) - tag.size) / 2.0 / (tag.size / 8.0), 0.0, 1.0))
-    return EccConfig(quiet_bits=quiet, inner_bits=0.5 if inner_edges and quiet < 1.0 else 0.0,
-                     max_px_per_bit=int(max_px_per_bit), max_iter=int(max_iter))
 
 
 _FRACS = tuple(np.arange(9) / 8.0)   # candidate exposure / frame-interval ratios of the fit
@@ -136,6 +121,8 @@ class DetectorConfig:
     appearance_every: int = 5            # a tag's ECC blur / quiet-zone level refitted every n-th frame (reused between)
     ecc_max_iter: int = 4                # ECC iterations (4 and 6: the same poses, accuracy-handheld.md)
     readout_frac: float = 0.0            # rolling-shutter read-out x frame rate (process sets it from the read-out); 0 = global shutter
+    align_track: bool = False            # tags seen last frame aligned at their predicted place when pupil misses them (align_track.py; off: costs 2-4 m accuracy, accuracy-handheld.md)
+    pupil_every: int = 1                 # with align_track: pupil searches every n-th frame (1: every frame, alignment rescues missed tags)
 
     def __post_init__(self):
         if self.refine not in ("none", "ecc"):
@@ -161,7 +148,7 @@ class TagDetector:
          contrast_reset_every, full_default_every, first_min_diff, rig_region, facing_cos,
          discover_every, discover_decimate, discover_max_region, motion_blur, exposure_frac,
          inner_edges, inner_below, motion_accel, ecc_max_px_per_bit, appearance_every,
-         ecc_max_iter, readout_frac) = astuple(c)
+         ecc_max_iter, readout_frac, align_track, pupil_every) = astuple(c)
         family = getattr(rig, "tag_family", "tag36h11") or "tag36h11"
         self.camera = camera
         self.ids = frozenset(int(t.id) for t in rig.tags)
@@ -223,11 +210,16 @@ class TagDetector:
         self._missed = 0                                    # calls since the last detection
         self._seen = False                                  # any rig tag detected yet (else: _first_probe)
         self.stats: DetectStats | None = None
+        self.align_track = bool(align_track) and self.refine == "ecc"
+        self.pupil_every = max(1, int(pupil_every))
+        self._since_pupil = 0                 # frames since pupil last searched (align_track)
+        self._align_cfg = AlignConfig()
 
     def reset(self):
         """Forget the tracked region (next call searches the full frame)."""
         self._last = None
         self._prev_v = {}
+        self._corner_v = {}
         self._velocity = np.zeros(2)
         self._missed = 0
 
@@ -323,10 +315,29 @@ class TagDetector:
     def detect(self, gray: np.ndarray, T_cam_cube_pred: np.ndarray | None = None) -> list[TagDetection]:
         """Tags in one frame. gray (H, W) uint8 at the camera's resolution; T_cam_cube_pred
         (4, 4) [m]: the pose the tracker predicts for this frame (``PoseTracker.predict``), or
-        None (the region then follows the last frame's tags only)."""
+        None (the region then follows the last frame's tags only).
+
+        With ``align_track``, unless a ``pupil_every``-th frame or a discovery search is due, the
+        tags of the last frame are first aligned at their predicted place
+        (``align_track.track_tags``); when every tag predicted visible was aligned (and
+        resolved), pupil is skipped (mode "align"). Otherwise pupil searches as before; a tag it
+        finds near its aligned corners keeps those (no second ECC), a tag of the last frame it
+        misses is aligned and added ("+align"). pupil_every 1: pupil on every frame, the
+        alignment only rescues the tags it misses."""
         gray = np.asarray(gray)
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"detect needs a (H, W) uint8 grey image, got {gray.shape} {gray.dtype}")
+        aligned, complete = {}, False
+        due = (self._since_pupil + 1 >= self.pupil_every
+               or (self.discover_every > 0 and self._since_full + 1 >= self.discover_every))
+        if self.align_track and not due:
+            aligned, complete = track_tags(self, gray, T_cam_cube_pred, self._align_cfg)
+        if aligned and complete:
+            self._since_pupil += 1
+            self._since_full += 1
+            dets = [TagDetection(i, a[0], a[1], 0, 0.0) for i, a in sorted(aligned.items())]
+            return self._finish(gray, dets, "align", None, 1.0)
+        self._since_pupil = 0
         pred = self.predicted_roi(gray.shape, T_cam_cube_pred) if self.roi else None
         raw, mode, scale = self._search(gray, pred)
         if mode.startswith("roi") and mode != "roi+full":
@@ -345,13 +356,32 @@ class TagDetector:
                 best[r[0]] = r
         raw = [best[k] for k in sorted(best)]
         if self.subpix and raw:
-            raw = [(i, self._subpix(gray, c), h, m) for i, c, h, m in raw]
+            raw = [(i, subpix_corners(gray, c), h, m) for i, c, h, m in raw]
+        if self.align_track and self._last:
+            # tracked tags pupil missed (a smear it cannot segment): aligned at their prediction
+            missed = set(self._last) - {r[0] for r in raw} - set(aligned)
+            if missed:
+                aligned = {**aligned, **track_tags(self, gray, T_cam_cube_pred, self._align_cfg, missed)[0]}
+        dets = self._corners(gray, raw, aligned)
+        if aligned and len({d.tag_id for d in dets}) > len(raw):
+            mode += "+align"
+        return self._finish(gray, dets, mode, roi, scale)
+
+    def _corners(self, gray: np.ndarray, raw: list, aligned: dict) -> list[TagDetection]:
+        """Detections from pupil's raw ones (ECC-refined, else curvature-corrected) and the
+        aligned tags {id: (corners_px, corners_norm, smear [px], resolved)}: a resolved aligned
+        tag whose pupil corners lie within 1.5 px + half its smear of its aligned ones keeps the
+        aligned corners (a resync otherwise: pupil's), one pupil missed is added."""
         refined = []
         for tid, c, ham, margin in raw:
             xy = None
+            a = aligned.get(tid)
+            if a is not None and a[3] and np.linalg.norm(c - a[0], axis=1).max() <= 1.5 + 0.5 * a[2]:
+                refined.append([tid, a[0], a[1], ham, margin])
+                continue
             edge = _longest_edge(c)
             if self.refine == "ecc" and edge < self.refine_below_px:
-                c, xy = self._refine_ecc(gray, tid, c, edge)
+                c, xy = self._refine_ecc(gray, tid, c, edge)[:2]
             refined.append([tid, c, xy, ham, margin])
         # the others: pupil's straight-edge corners corrected for the lens's edge curvature
         # (all tags of the frame in one call; see mocap_gt.tags.curvature)
@@ -364,8 +394,13 @@ class TagDetector:
                 xys = self.camera.normalize(cs.reshape(-1, 2))[0].reshape(-1, 4, 2)
             for r, c, xy in zip(todo, cs, xys):
                 r[1], r[2] = c, xy
-        dets = [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in refined
+        found = {r[0] for r in refined}
+        refined += [[i, a[0], a[1], 0, 0.0] for i, a in aligned.items() if i not in found]
+        return [TagDetection(tid, c, xy, ham, margin) for tid, c, xy, ham, margin in sorted(refined, key=lambda r: r[0])
                 if np.all(np.isfinite(xy))]
+
+    def _finish(self, gray: np.ndarray, dets: list, mode: str, roi, scale: float) -> list[TagDetection]:
+        """Contrast and tracking state updated from the frame's detections; stats written."""
         if self.roi_contrast_frac > 0 and dets:
             cs = [tag_contrast(gray, d.corners_px, d.tag_id) for d in dets]
             cs = [c for c in cs if np.isfinite(c)]
@@ -483,12 +518,15 @@ class TagDetector:
         # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
         # after a face change)
         self._prev_v = {i: (new[i].mean(0) - self._last[i].mean(0)) / (self._missed + 1) for i in common}
+        # per-corner motion [px / frame] (align_track extrapolates the shape with it)
+        self._corner_v = {i: (new[i] - self._last[i]) / (self._missed + 1) for i in common}
         self._last = new
         self._missed = 0
 
-    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float):
-        """(corners_px (4, 2), corners_norm (4, 2)) aligned by ECC, or (c, None) if rejected;
-        edge: longest side of c [px]."""
+    def _refine_ecc(self, gray: np.ndarray, tag_id: int, c: np.ndarray, edge: float, max_move: float | None = None):
+        """(corners_px (4, 2), corners_norm (4, 2), EccResult, smear (2,) [px] or None: the
+        template's motion) aligned by ECC, or (c, None, None, None) if rejected; edge: longest
+        side of c [px]; max_move: the corners' move limit [px] instead of EccConfig's."""
         motion, fracs = self._tag_motion(tag_id, c)
 
         prev = self._appearance.get(tag_id)
@@ -498,18 +536,19 @@ class TagDetector:
             cfg = (self._ecc_config_far if edge < self.inner_below_px else self._ecc_config)[tag_id]
             if f is not None:   # the exposure fit on a coarser template (9 candidates: 2.5x cheaper)
                 cfg = replace(cfg, max_px_per_bit=min(cfg.max_px_per_bit, _FRAC_FIT_PPB))
+            if max_move is not None:
+                cfg = replace(cfg, max_move_px=float(max_move))
             return refine_tag_ecc(gray, c, tag36h11_bits(tag_id), camera=self.camera,
                                   undistort=edge >= self.refine_raw_below_px,
                                   config=cfg, motion_px=m, exposure_fractions=f,
                                   appearance=None if f is not None else reuse, rolling=rolling)
 
-        rolling = None
-        if self._row_frames > 0 and self._last and tag_id in self._last:
-            # the corners' motion per frame since the tag was last seen (this frame's detected
-            # corners: their noise moves the read-out correction by < 0.02 px)
-            rolling = ((c - self._last[tag_id]) / (self._missed + 1), self._row_frames)
+        # rolling shutter: the corners' motion per frame since last seen (< 0.02 px from their noise)
+        rolling = (((c - self._last[tag_id]) / (self._missed + 1), self._row_frames)
+                   if self._row_frames > 0 and self._last and tag_id in self._last else None)
 
         r = ecc(motion, fracs)
+        smear = motion if fracs is None or r is None else motion * r.exposure_frac
         if fracs is not None and len(self._fracs) < _FRAC_FITS:
             if r is not None:
                 self._fracs.append(r.exposure_frac)
@@ -517,13 +556,15 @@ class TagDetector:
             if est is not None:
                 # one tag's fit is noisy (measured on the handheld preset: 0 to 0.5 around the
                 # true 0.25) or refused (fast tags): the corners from the fits so far
-                r = ecc(motion * est, None) or r
+                r2 = ecc(motion * est, None)
+                if r2 is not None:
+                    r, smear = r2, motion * est
         if r is None:
             self._appearance.pop(tag_id, None)
-            return c, None
+            return c, None, None, None
         self._appearance[tag_id] = ((r.blur_px, r.margin_level, 0) if reuse is None or fracs is not None
                                     else (prev[0], prev[1], prev[2] + 1))
-        return r.corners_px, r.corners_norm
+        return r.corners_px, r.corners_norm, r, smear
 
     def fitted_exposure_frac(self) -> float | None:
         """The exposure / frame interval fitted so far: the median of the tag fits (None: fewer
@@ -556,17 +597,3 @@ class TagDetector:
             est = self.fitted_exposure_frac()
             return (None, None) if est is None else (v * est, None)
         return v, _FRACS
-
-    @staticmethod
-    def _subpix(gray: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """cv2.cornerSubPix on the full-resolution image; window ~1/8 of the tag edge."""
-        edge = float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).min())
-        win = int(np.clip(edge / 8.0, 2, 10))
-        pts = c.astype(np.float32).reshape(-1, 1, 2).copy()
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 0.001)
-        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), crit)
-        out = pts.reshape(4, 2).astype(float)
-        # cornerSubPix may wander to another corner on a blurred image: keep the pupil corner then
-        bad = np.linalg.norm(out - c, axis=1) > max(1.5, 0.1 * edge)
-        out[bad] = c[bad]
-        return out
