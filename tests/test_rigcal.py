@@ -87,6 +87,20 @@ def test_no_frames_with_two_tags_is_an_error():
         calibrate_rig(CAM, rig, frames)
 
 
+def cli_cube_recording(tmp_path, n=4):
+    """(camera, nominal rig, `rig calibrate` arguments) of a small cube video in tmp_path."""
+    from mocap_gt.io.kalibr import write_camchain
+
+    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
+    nominal = make_rig()
+    _render_video(tmp_path / "cube.mp4", nominal, cam, n=n)
+    write_camchain(tmp_path / "camchain.yaml", cam)
+    save_rig(nominal, tmp_path / "rig.yaml")
+    return cam, nominal, ["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera",
+                          str(tmp_path / "camchain.yaml"), "--rig", str(tmp_path / "rig.yaml"),
+                          "--out", str(tmp_path / "cal.yaml"), "--no-progress"]
+
+
 def _render_video(path, true_rig, cam, n=60):
     from mocap_gt.io.video import VideoWriter
 
@@ -448,14 +462,9 @@ def test_flat_board_scale_survives_blurred_outliers_with_the_huber_scale_from_th
 
 @pytest.mark.e2e
 def test_rig_calibrate_detects_with_the_motion_template_unless_told(tmp_path, monkeypatch, capsys):
-    from mocap_gt.io.kalibr import write_camchain
     import mocap_gt.marker.rigcal as rigcal
 
-    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
-    nominal = make_rig()
-    _render_video(tmp_path / "cube.mp4", nominal, cam, n=4)
-    write_camchain(tmp_path / "camchain.yaml", cam)
-    save_rig(nominal, tmp_path / "rig.yaml")
+    cam, nominal, args = cli_cube_recording(tmp_path)
     seen = []
     real = rigcal.TagDetector
 
@@ -465,8 +474,6 @@ def test_rig_calibrate_detects_with_the_motion_template_unless_told(tmp_path, mo
 
     monkeypatch.setattr(rigcal, "TagDetector", spy)
     rigcal.detect_in_videos([tmp_path / "cube.mp4"], cam, nominal)
-    args = ["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
-            "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"), "--no-progress"]
     main(args + ["--no-motion-blur"])
     assert seen == [True, False]
     assert main(args + ["--huber-px", "0"]) == 2 and "--huber-px" in capsys.readouterr().err

@@ -168,19 +168,11 @@ def test_print_prior_residuals_vanish_on_a_turned_shifted_scaled_print():
 @pytest.mark.e2e
 def test_rig_calibrate_cli_passes_the_layout_prior_and_screening(tmp_path, monkeypatch, capsys):
     from mocap_gt.cli import main
-    from mocap_gt.core.camera import pinhole_camera
-    from mocap_gt.io.kalibr import write_camchain
     from mocap_gt.marker import rigcal
-    from mocap_gt.marker.rig import save_rig
 
-    from helpers import make_rig
-    from test_rigcal import _render_video
+    from test_rigcal import cli_cube_recording
 
-    cam = pinhole_camera(520.0, 520.0, 319.5, 179.5, (640, 360))
-    nominal = make_rig()
-    _render_video(tmp_path / "cube.mp4", nominal, cam, n=4)
-    write_camchain(tmp_path / "camchain.yaml", cam)
-    save_rig(nominal, tmp_path / "rig.yaml")
+    _, _, args = cli_cube_recording(tmp_path)
     seen, real = [], rigcal.calibrate_rig
 
     def spy(*a, **kw):
@@ -188,8 +180,6 @@ def test_rig_calibrate_cli_passes_the_layout_prior_and_screening(tmp_path, monke
         return real(*a, **kw)
 
     monkeypatch.setattr(rigcal, "calibrate_rig", spy)
-    args = ["rig", "calibrate", str(tmp_path / "cube.mp4"), "--camera", str(tmp_path / "camchain.yaml"),
-            "--rig", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "cal.yaml"), "--no-progress"]
     assert main(args) == 0 and "left out as bad" in capsys.readouterr().out
     assert main(args + ["--no-layout-prior", "--no-screen"]) == 0
     assert main(args + ["--layout-prior", "0.01,0.005,0.2,0.1"]) == 0
