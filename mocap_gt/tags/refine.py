@@ -432,19 +432,24 @@ def rolling_displacement(uv: np.ndarray, c: np.ndarray, corner_motion: np.ndarra
     affine field through its corners' motion ``corner_motion`` (4, 2) (a turning or approaching
     tag moves its corners differently: the part one homography of the tag cannot follow).
     Solved for the row the point is read on: dy = v_y k (y - y_c) / (1 - v_y k)."""
-    c = np.asarray(c, float)
-    A, *_ = np.linalg.lstsq(np.column_stack([c, np.ones(4)]), np.asarray(corner_motion, float),
-                            rcond=None)
-    v = np.column_stack([uv, np.ones(len(uv))]) @ A
-    k = float(row_frames)
-    y = uv[:, 1] - c[:, 1].mean()
-    dy = v[:, 1] * k * y / (1.0 - v[:, 1] * k)
-    return np.column_stack([v[:, 0] * k * (y + dy), dy])
+    return _rolling_shift(c, corner_motion, row_frames)(uv)
 
 
 def _rolling_shift(c: np.ndarray, corner_motion, row_frames: float):
-    """uv (N, 2) -> :func:`rolling_displacement` of uv for the tag c."""
-    return lambda uv: rolling_displacement(np.asarray(uv, float).reshape(-1, 2), c, corner_motion, row_frames)
+    """uv (N, 2) -> :func:`rolling_displacement` of uv for the tag c (its velocity field fitted
+    once: the view's map, the corners and their way back all use it)."""
+    c = np.asarray(c, float)
+    A, *_ = np.linalg.lstsq(np.column_stack([c, np.ones(4)]), np.asarray(corner_motion, float),
+                            rcond=None)
+    k, yc = float(row_frames), float(c[:, 1].mean())
+
+    def shift(uv):
+        uv = np.asarray(uv, float).reshape(-1, 2)
+        v = np.column_stack([uv, np.ones(len(uv))]) @ A
+        y = uv[:, 1] - yc
+        dy = v[:, 1] * k * y / (1.0 - v[:, 1] * k)
+        return np.column_stack([v[:, 0] * k * (y + dy), dy])
+    return shift
 
 
 def _sample(maps: np.ndarray, q: np.ndarray) -> np.ndarray:
