@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from .family import tag36h11_bits
+from .pupil import longest_edge
 from .refine import _min_px_per_bit, _motion_in_template, refine_tag_ecc, tag_template
 
 _N = 8   # tag36h11 with its black border: 8 x 8 bits
@@ -80,6 +81,11 @@ def _tpl_homography(quad: np.ndarray, ppb: int, margin_bits: float):
     return H, _N * ppb + 2 * m, c
 
 
+def _img_px_per_tpl_px(H: np.ndarray) -> float:
+    """Image px per template px of H (template -> image): the mean scale of its affine part."""
+    return float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+
+
 def _into_template(gray: np.ndarray, H: np.ndarray, S: int, R: int) -> np.ndarray | None:
     """The image resampled into the template frame extended by R template px on every side:
     (S + 2R, S + 2R) float32, low-passed first to the template's scale (None: off the image)."""
@@ -93,7 +99,7 @@ def _into_template(gray: np.ndarray, H: np.ndarray, S: int, R: int) -> np.ndarra
         return None
     crop = gray[y0:y1, x0:x1].astype(np.float32)
     # image px per template px (the mean scale of H): an anti-aliasing blur above 1.5
-    ratio = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+    ratio = _img_px_per_tpl_px(H)
     if ratio > 1.5:
         crop = cv2.GaussianBlur(crop, (0, 0), 0.5 * ratio)
     Hx = np.array([[1.0, 0, -x0], [0, 1.0, -y0], [0, 0, 1.0]]) @ H @ np.array(
@@ -106,7 +112,7 @@ def _template(bits: np.ndarray, ppb: int, margin_bits: float, H: np.ndarray, S: 
     """The check/search template (S, S) float32: bits smeared by the image motion ``motion`` (2,)
     [img px] (None: still) and blurred by blur_px [img px], both taken into template px by H."""
     m_tpl = _motion_in_template(H, S, motion)
-    ratio = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+    ratio = _img_px_per_tpl_px(H)
     return tag_template(bits, ppb, margin_bits, blur_px / max(ratio, 1e-6) + 0.5, 1.0, motion_px=m_tpl)[0]
 
 
@@ -130,7 +136,7 @@ def coarse_align(gray: np.ndarray, quad: np.ndarray, bits: np.ndarray, motion, r
     ppb = int(cfg.search_ppb)
     mb = min(cfg.margin_bits, quiet_bits)
     H, S, c = _tpl_homography(quad, ppb, mb)
-    ratio = float(np.sqrt(abs(np.linalg.det(H[:2, :2] / H[2, 2]))))
+    ratio = _img_px_per_tpl_px(H)
     R = int(np.ceil(min(radius_px, cfg.max_search_bits * ppb * ratio) / max(ratio, 1e-6))) + 1
     img = _into_template(gray, H, S, R)
     if img is None:
@@ -191,10 +197,6 @@ def visible_quads(camera, tag_corners: dict, tag_axes: dict, T_cam_cube: np.ndar
     return out
 
 
-def _longest(c: np.ndarray) -> float:
-    return float(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1).max())
-
-
 def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig, near):
     """(corners_px (4, 2), corners_norm (4, 2), smear length [px], resolved) of one tag seen at
     the detector's last sight, aligned in gray at its predicted place, or None (refused).
@@ -221,7 +223,7 @@ def _align_one(det, gray: np.ndarray, tag_id: int, T_pred, cfg: AlignConfig, nea
             co = r
     if co is None or co[1] < cfg.min_coarse:
         return None
-    edge = _longest(co[0])
+    edge = longest_edge(co[0])
     # the smear of the motion to the found place (the prediction's may be off)
     smear = (co[0].mean(0) - last.mean(0)) / k * frac if det.motion_blur else None
     # a first ECC on a coarse template with more iterations (the coarse search leaves ~1 px and
