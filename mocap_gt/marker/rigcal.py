@@ -318,15 +318,15 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
     prior, b = b.prior, replace(b, prior=None)
     opts = dict(method="trf", x_scale="jac", max_nfev=max_nfev,
                 tr_options={"atol": 1e-12, "btol": 1e-12})
-    sol = least_squares(b.residuals, np.zeros(b.k_t * b.n_t + 6 * b.n_f),
-                        jac_sparsity=b.sparsity(), **opts)
+    S = b.sparsity()
+    sol = least_squares(b.residuals, np.zeros(b.k_t * b.n_t + 6 * b.n_f), jac_sparsity=S, **opts)
     # a fixed scale does not fit every recording: with corners good to 0.03 px (a sharp
     # render) a 1 px Huber scale treats 1-8 px outliers (blurred corners of a jerk) almost as
     # inliers, and they bias a flat board's layout scale by 0.01-0.02 %; the scale is taken
     # from the plain fit's residuals instead (0.1 px there, about 1 px on real footage)
     f_scale = robust_scale(sol.fun) if huber_px is None else float(huber_px)
     opts["loss"], opts["f_scale"] = "huber", f_scale
-    x, keep, nfev, sol_h = _screened(b, sol.x, opts, max_screens if screen else 0)
+    x, keep, nfev, sol_h = _screened(b, sol.x, opts, max_screens if screen else 0, S)
     nfev, converged = nfev + sol.nfev, sol_h.status != 0
     released: tuple[int, ...] = ()
     if prior is not None and layout_prior is not None and b.k_t == 3:
@@ -346,13 +346,12 @@ def _solve(b: _Bundle, huber_px: float | None, max_nfev: int, layout_prior=None,
     return x, nfev, converged, f_scale, int((~keep).sum()), released
 
 
-def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int):
+def _screened(b: _Bundle, x0: np.ndarray, opts: dict, max_screens: int, S):
     """The Huber pass from x0, repeated with the tag detections whose RMS corner residual
     exceeds the Huber scale left out (judged from all detections again each time, until the
-    set stops changing or max_screens repeats). Returns (x, kept (M,) bool, nfev, the last
-    least_squares result)."""
+    set stops changing or max_screens repeats); S: the bundle's Jacobian sparsity. Returns (x,
+    kept (M,) bool, nfev, the last least_squares result)."""
     keep, nfev, x = np.ones(len(b.fi), bool), 0, x0
-    S = b.sparsity()
     for it in range(max_screens + 1):
         sol = least_squares(replace(b, w_obs=b.w_obs * keep).residuals, x, jac_sparsity=S, **opts)
         x, nfev = sol.x, nfev + sol.nfev
