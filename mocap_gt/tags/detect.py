@@ -518,8 +518,9 @@ class TagDetector:
         # the cube moved on: measured on a 4K recording, 7 frames of a 30 px/frame cube lost
         # after a face change)
         self._prev_v = {i: (new[i].mean(0) - self._last[i].mean(0)) / (self._missed + 1) for i in common}
-        # per-corner motion [px / frame] (align_track extrapolates the shape with it)
-        self._corner_v = {i: (new[i] - self._last[i]) / (self._missed + 1) for i in common}
+        # per-corner motion [px / frame] (align_track extrapolates the shape with it; else unused)
+        self._corner_v = ({i: (new[i] - self._last[i]) / (self._missed + 1) for i in common}
+                          if self.align_track else {})
         self._last = new
         self._missed = 0
 
